@@ -1,0 +1,1028 @@
+"""Ellipse estimation (SPEC §2): range scans -> tracked "surrounding ellipses" of obstacles.
+
+Pipeline of one `estimator_step` (all in the WORLD frame, SI units):
+
+1. predict every track's filter to the scan time (constant-velocity centre), shift the stored
+   points of moving tracks by their velocity and age their old points out; drop tracks unseen
+   for longer than `expiry_s`;
+2. turn the scan's hits into world points with a range-dependent variance (`scan_points`);
+3. split them into segments with the adaptive breakpoint rule, 360-degree wrap handled
+   (`cluster_points`);
+4. associate segments to tracks by gating against each track's ellipse inflated by a margin;
+   a segment touching two tracks is split between them point by point, and merges them only
+   when its points bridge them without a jump;
+5. accumulate the points per track (grid thinning, newest point per cell, bounded count);
+6. fit an ellipse to each updated track's points (Halir-Flusser weighted least squares, or the
+   principal-axis box fallback, `fit_ellipses`), enlarge it to surround every point
+   (`surround_ellipses`), and keep its axes from shrinking by more than `shrink_step_m`;
+7. filter it (a Kalman filter on (h, k, A, B, Omega, vx, vy) whose measurement is the
+   surrounding ellipse; Omega innovations are wrapped modulo pi and the axis-swapped
+   representation of the measurement is used when it is closer), then project the posterior
+   back onto "surrounds all points, shrinks at most one step" (estimate projection, the
+   "heuristic" the sources mention).
+
+Everything is a pure function of (state, scan, params): no clock, no RNG, no I/O; same inputs
+give bit-identical outputs (no set or dict iteration order is involved).
+
+Ellipse arrays are `(h, k, A, B, Omega)` with A >= B > 0 and Omega in [-pi/2, pi/2) (modulo
+pi, see ARCHITECTURE.md).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from typing import Any, TypeVar
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from lcnav_core.errors import LcnavInputError
+from lcnav_core.scan import Scan
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+_HALF_PI = 0.5 * math.pi
+_SQRT2 = math.sqrt(2.0)
+#: Filter state per track: h, k, A, B, Omega, vx, vy.
+N_STATE = 7
+#: Grid keys pack (track row, cell x, cell y) into one int64: 21 bits per cell coordinate.
+_CELL_BITS = 21
+_CELL_OFFSET = 1 << (_CELL_BITS - 1)
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    """Parameters of the ellipse estimator (SPEC §2). Defaults suit the default sensor
+    (64 beams over 360 deg, 4 m range, sigma 0.01 m) and a robot of radius 0.3 m.
+
+    Points
+        angular_sigma_rad: beam pointing standard deviation (rad). A point at range r gets the
+            isotropic variance `sigma_m^2 + (r * angular_sigma_rad)^2` (m^2): it grows with
+            range, and its inverse weights the fit.
+    Clustering (adaptive breakpoint, Borges & Aldon)
+        breakpoint_lambda_rad: smallest beam/surface incidence angle still taken as one
+            surface (rad). Two consecutive hits at beam separation dphi split when their gap
+            exceeds `r sin(dphi)/sin(lambda - dphi) + breakpoint_sigma_mult * sigma_m`, and
+            always when dphi >= lambda (so missing beams split once their span reaches lambda).
+            30 deg: with only 64 beams a smaller lambda would put two obstacles up to ~1.3 m
+            apart (at 2 m range) into one segment; over-splitting is repaired by association,
+            under-splitting is not.
+        breakpoint_sigma_mult: multiplier of the range noise sigma in that threshold (-).
+    Association
+        gate_margin_m: a track's gate is its ellipse with both axes grown by this (m) ...
+        gate_sigma_mult: ... plus this many standard deviations of its centre estimate (-).
+        gate_min_fraction: a segment matches a track when at least this fraction of its points
+            (and at least one) lie inside the track's gate (-).
+        bridge_gap_ratio: a segment split between two matched tracks merges them only when
+            the gap where its assignment changes is at most this times the neighbouring point
+            spacings, i.e. the points continue smoothly from one track to the other (-).
+    Point store
+        thin_cell_m: grid cell (m) for thinning a track's points: one point (the newest) per
+            cell. The cell of a track doubles whenever its points exceed the cap, so the kept
+            points stay spread over the whole seen boundary.
+        max_points_per_track: hard cap on a track's stored points (-); beyond it (after the
+            coarsening) the oldest go.
+    Fit
+        min_minor_axis_m: smallest semi-axis of any fit (m); the wall fallback's thickness.
+        collinear_thickness_m: points whose standard deviation across their principal axis
+            is below this (m) are a wall: principal-axis box fallback instead of a conic.
+        collinear_ratio: ... likewise when that deviation is below this fraction of the one
+            along the principal axis (-).
+        fit_max_extent_ratio: a conic fit whose major semi-axis or centre offset exceeds this
+            times the points' radius about their centroid is rejected as extrapolation from
+            too little curvature, and the box is used (-).
+    Surrounding
+        surround_margin_m: added to both axes after the enlargement that puts every point
+            inside (m); covers the points' own noise (about 2 sigma).
+        shrink_step_m: an axis never shrinks by more than this per update (m).
+    Filter (units of the process noises are per second of elapsed time)
+        meas_center_sigma_m, meas_axis_sigma_m, meas_omega_sigma_rad: measurement noise of
+            the surrounding ellipse (m, m, rad). The Omega one is divided by
+            max(1 - B/A, 0.05): the tilt of a near circle is not observed.
+        proc_center_m2_s: random-walk intensity of the centre (m^2/s).
+        proc_accel_m2_s3: white-acceleration intensity of the centre velocity (m^2/s^3).
+        proc_axis_m2_s: random-walk intensity of the axes (m^2/s).
+        proc_omega_rad2_s: random-walk intensity of Omega (rad^2/s).
+        init_velocity_sigma_m_s: prior standard deviation of a new track's velocity (m/s).
+    Lifecycle and motion
+        expiry_s: a track unseen for longer than this is dropped (s); its id is never reused.
+        moving_speed_min_m_s: a track is "moving" when its speed exceeds this (m/s) ...
+        moving_chi2: ... and v^T P_v^-1 v exceeds this (chi-square, 2 dof; 9.21 = 99 %).
+        moving_point_max_age_s: a moving track keeps only points younger than this (s); its
+            points are shifted by its velocity every step, so old ones do not smear the fit.
+    """
+
+    angular_sigma_rad: float = 0.003
+    breakpoint_lambda_rad: float = math.radians(30.0)
+    breakpoint_sigma_mult: float = 3.0
+    gate_margin_m: float = 0.2
+    gate_sigma_mult: float = 3.0
+    gate_min_fraction: float = 0.3
+    bridge_gap_ratio: float = 1.5
+    thin_cell_m: float = 0.05
+    max_points_per_track: int = 160
+    min_minor_axis_m: float = 0.05
+    collinear_thickness_m: float = 0.02
+    collinear_ratio: float = 0.05
+    fit_max_extent_ratio: float = 3.0
+    surround_margin_m: float = 0.02
+    shrink_step_m: float = 0.02
+    meas_center_sigma_m: float = 0.05
+    meas_axis_sigma_m: float = 0.05
+    meas_omega_sigma_rad: float = 0.1
+    proc_center_m2_s: float = 1e-3
+    proc_accel_m2_s3: float = 0.1
+    proc_axis_m2_s: float = 1e-3
+    proc_omega_rad2_s: float = 1e-2
+    init_velocity_sigma_m_s: float = 0.5
+    expiry_s: float = 5.0
+    moving_speed_min_m_s: float = 0.15
+    moving_chi2: float = 9.21
+    moving_point_max_age_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise LcnavInputError(f"estimator.{f.name}: expected a number, got {value!r}")
+            if not math.isfinite(value):
+                raise LcnavInputError(f"estimator.{f.name}: must be finite, got {value!r}")
+        positive = (
+            "breakpoint_lambda_rad",
+            "thin_cell_m",
+            "min_minor_axis_m",
+            "fit_max_extent_ratio",
+            "meas_center_sigma_m",
+            "meas_axis_sigma_m",
+            "meas_omega_sigma_rad",
+            "init_velocity_sigma_m_s",
+            "expiry_s",
+            "moving_point_max_age_s",
+            "bridge_gap_ratio",
+        )
+        for name in positive:
+            if not getattr(self, name) > 0.0:
+                raise LcnavInputError(f"estimator.{name}: must be > 0, got {getattr(self, name)}")
+        non_negative = (
+            "angular_sigma_rad",
+            "breakpoint_sigma_mult",
+            "gate_margin_m",
+            "gate_sigma_mult",
+            "collinear_thickness_m",
+            "collinear_ratio",
+            "surround_margin_m",
+            "shrink_step_m",
+            "proc_center_m2_s",
+            "proc_accel_m2_s3",
+            "proc_axis_m2_s",
+            "proc_omega_rad2_s",
+            "moving_speed_min_m_s",
+            "moving_chi2",
+        )
+        for name in non_negative:
+            if getattr(self, name) < 0.0:
+                raise LcnavInputError(f"estimator.{name}: must be >= 0, got {getattr(self, name)}")
+        if not self.breakpoint_lambda_rad < _HALF_PI:
+            raise LcnavInputError(
+                f"estimator.breakpoint_lambda_rad: must be below pi/2 (a grazing angle), got "
+                f"{self.breakpoint_lambda_rad}"
+            )
+        if not 0.0 <= self.gate_min_fraction <= 1.0:
+            raise LcnavInputError(
+                f"estimator.gate_min_fraction: must be in [0, 1], got {self.gate_min_fraction}"
+            )
+        if not isinstance(self.max_points_per_track, int) or self.max_points_per_track < 5:
+            raise LcnavInputError(
+                f"estimator.max_points_per_track: must be an integer >= 5 (a conic needs 5 "
+                f"points), got {self.max_points_per_track!r}"
+            )
+
+
+# --------------------------------------------------------------------------------------------
+# State and outputs
+# --------------------------------------------------------------------------------------------
+
+
+_Arr = TypeVar("_Arr", bound=NDArray[Any])
+
+
+def _ro(a: _Arr) -> _Arr:
+    """Mark an array read-only: a state is a value, nobody may edit it in place."""
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class TrackEstimate:
+    """One tracked obstacle as the navigator sees it (world frame).
+
+    ellipse (5,): (h_m, k_m, A_m, B_m, Omega_rad), the surrounding ellipse, A >= B > 0;
+    covariance (5, 5): its filter covariance (m^2, m*rad, rad^2); n_points: stored points;
+    last_seen_s: time of the last scan that gave it points; velocity_m_s (2,): centre velocity.
+    """
+
+    id: int
+    ellipse: FloatArray
+    covariance: FloatArray
+    n_points: int
+    last_seen_s: float
+    velocity_m_s: FloatArray
+
+
+@dataclass(frozen=True, eq=False)
+class EstimatorState:
+    """All the estimator remembers between scans (read-only arrays; build it with
+    `initial_state()` and advance it with `estimator_step`).
+
+    Tracks, one row each, rows sorted by id (ids only grow, so appending keeps the order):
+        ids (T,) int64; x (T, 7) filter mean (h, k, A, B, Omega, vx, vy) [m, m, m, m, rad,
+        m/s, m/s]; P (T, 7, 7) its covariance; last_seen_s (T,); moving (T,) bool;
+        cell_m (T,) the track's current thinning cell (m).
+    Points, world frame, grouped by track in row order, oldest first within a track:
+        pt_id (N,) owning track id; pt_xy (N, 2) m; pt_var (N,) m^2; pt_t (N,) s.
+    t_s: time of the last scan processed (None before the first); next_id: the next new id.
+    """
+
+    t_s: float | None
+    next_id: int
+    ids: IntArray
+    x: FloatArray
+    P: FloatArray
+    last_seen_s: FloatArray
+    moving: BoolArray
+    cell_m: FloatArray
+    pt_id: IntArray
+    pt_xy: FloatArray
+    pt_var: FloatArray
+    pt_t: FloatArray
+
+    @property
+    def n_tracks(self) -> int:
+        return int(self.ids.shape[0])
+
+
+def initial_state() -> EstimatorState:
+    """The empty estimator: no tracks, no points, next id 0."""
+    return EstimatorState(
+        t_s=None,
+        next_id=0,
+        ids=_ro(np.zeros(0, np.int64)),
+        x=_ro(np.zeros((0, N_STATE))),
+        P=_ro(np.zeros((0, N_STATE, N_STATE))),
+        last_seen_s=_ro(np.zeros(0)),
+        moving=_ro(np.zeros(0, bool)),
+        cell_m=_ro(np.zeros(0)),
+        pt_id=_ro(np.zeros(0, np.int64)),
+        pt_xy=_ro(np.zeros((0, 2))),
+        pt_var=_ro(np.zeros(0)),
+        pt_t=_ro(np.zeros(0)),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Small geometry helpers (TODO(geometry): use lcnav_core.geometry once it exists; it did not
+# when this was written, and these are batched, which the estimator's speed depends on)
+# --------------------------------------------------------------------------------------------
+
+
+def _wrap_half_pi(angle: FloatArray) -> FloatArray:
+    """Angle modulo pi into [-pi/2, pi/2) (an ellipse's tilt, or a tilt difference)."""
+    return np.asarray(angle - math.pi * np.floor((angle + _HALF_PI) / math.pi), np.float64)
+
+
+def _wrap_pi(angle: FloatArray) -> FloatArray:
+    """Angle into [-pi, pi) (beam angle differences)."""
+    return np.asarray(angle - 2.0 * math.pi * np.floor((angle + math.pi) / (2.0 * math.pi)))
+
+
+def _normalised_radius2(ell: FloatArray, pts: FloatArray) -> FloatArray:
+    """(p - c)^T Q (p - c) for ellipses `ell` (..., 5) and points `pts` (..., 2), broadcast:
+    1 on the boundary, < 1 inside."""
+    c = np.cos(ell[..., 4])
+    s = np.sin(ell[..., 4])
+    dx = pts[..., 0] - ell[..., 0]
+    dy = pts[..., 1] - ell[..., 1]
+    xl = (c * dx + s * dy) / ell[..., 2]
+    yl = (c * dy - s * dx) / ell[..., 3]
+    return np.asarray(xl * xl + yl * yl)
+
+
+def _conic_to_ellipse(conic: FloatArray) -> tuple[FloatArray, BoolArray]:
+    """General conic `a x^2 + b xy + c y^2 + d x + e y + f = 0`, rows of (T, 6) -> ellipses
+    (T, 5) and a mask of rows that really are real, non-degenerate ellipses.
+
+    Uses SPEC §0's corrected inversion: the centred form is scaled to the paper's
+    `a'(x-h)^2 + b'(y-k)^2 + c'(x-h)(y-k) = 1`, Omega = 0.5 atan2(-c', b' - a'), and the
+    semi-axes come from the eigenvalues of [[a', c'/2], [c'/2, b']] (the small one as
+    det/large, which is free of cancellation for thin ellipses). Invalid rows hold finite
+    filler (1, 1 axes).
+    """
+    a, b, c, d, e, f = (conic[:, i] for i in range(6))
+    det = 4.0 * a * c - b * b
+    scale2 = a * a + b * b + c * c
+    ok = det > 1e-12 * scale2
+    det_s = np.where(ok, det, 1.0)
+    h = (b * e - 2.0 * c * d) / det_s
+    k = (b * d - 2.0 * a * e) / det_s
+    g = -(a * h * h + b * h * k + c * k * k + d * h + e * k + f)
+    ok &= np.abs(g) > 1e-300
+    g_s = np.where(ok, g, 1.0)
+    qa, qb, qc = a / g_s, c / g_s, b / g_s  # paper's a', b' (y^2), c' (cross term)
+    tr = qa + qb
+    disc = np.hypot(qa - qb, qc)
+    l_big = 0.5 * (tr + disc)
+    ok &= l_big > 0.0
+    l_big_s = np.where(ok, l_big, 1.0)
+    l_small = (qa * qb - 0.25 * qc * qc) / l_big_s
+    ok &= l_small > 0.0
+    ok &= np.isfinite(h) & np.isfinite(k) & np.isfinite(l_small) & np.isfinite(l_big)
+    A = 1.0 / np.sqrt(np.where(ok, l_small, 1.0))
+    B = 1.0 / np.sqrt(np.where(ok, l_big_s, 1.0))
+    omega = _wrap_half_pi(0.5 * np.arctan2(-qc, qb - qa))
+    ell = np.stack([np.where(ok, h, 0.0), np.where(ok, k, 0.0), A, B, omega], axis=-1)
+    return ell, np.asarray(ok)
+
+
+# --------------------------------------------------------------------------------------------
+# 1. Points
+# --------------------------------------------------------------------------------------------
+
+
+def scan_points(scan: Scan, params: EstimatorParams) -> tuple[FloatArray, FloatArray, IntArray]:
+    """World points of a scan's hits, in beam order.
+
+    Returns (points (K, 2) m world frame, variances (K,) m^2, beam indices (K,)). The variance
+    is `sigma_m^2 + (r angular_sigma_rad)^2`: the range noise plus the lateral error of the
+    beam direction, which grows with the range r. `Scan` has already refused NaN and inf, so
+    everything here is finite.
+    """
+    beams = np.flatnonzero(scan.hit).astype(np.int64)
+    r = scan.ranges_m[beams]
+    a = scan.pose[2] + scan.angles_rad[beams]
+    pts = np.stack([scan.pose[0] + r * np.cos(a), scan.pose[1] + r * np.sin(a)], axis=-1)
+    var = scan.sigma_m**2 + (r * params.angular_sigma_rad) ** 2
+    return pts, np.asarray(var, np.float64), beams
+
+
+# --------------------------------------------------------------------------------------------
+# 2. Clustering
+# --------------------------------------------------------------------------------------------
+
+
+def _is_full_circle(angles_rad: FloatArray) -> bool:
+    """True when the beams cover 360 degrees, i.e. the last beam neighbours the first."""
+    n = angles_rad.shape[0]
+    if n < 3:
+        return False
+    span = float(angles_rad[-1] - angles_rad[0])
+    step = span / (n - 1)
+    return bool(abs(2.0 * math.pi - span - step) <= 0.5 * abs(step))
+
+
+def cluster_points(scan: Scan, params: EstimatorParams) -> list[IntArray]:
+    """Adaptive-breakpoint segments of a scan's hits.
+
+    Returns a list of index arrays into the hit points of `scan_points` (K points), each in
+    sweep order; together they partition range(K). Consecutive hits (skipping beams with no
+    return) at beam separation dphi and ranges r1, r2 are one surface unless dphi >= lambda
+    or their distance exceeds `min(r1, r2) sin(dphi)/sin(lambda - dphi) + k sigma`. On a
+    360-degree scan the last and first hits are neighbours too, so an object straddling
+    beam 0 is one segment (its indices run ..., K-1, 0, 1, ...).
+    """
+    beams = np.flatnonzero(scan.hit)
+    n_hits = beams.shape[0]
+    if n_hits == 0:
+        return []
+    r = scan.ranges_m[beams]
+    ang = scan.pose[2] + scan.angles_rad[beams]
+    x = r * np.cos(ang)
+    y = r * np.sin(ang)
+    full = _is_full_circle(scan.angles_rad)
+    # Pair j joins hit j and hit j+1 (pair K-1 joins K-1 and 0 when the scan is a full circle).
+    nxt = np.roll(np.arange(n_hits), -1)
+    dphi = np.abs(_wrap_pi(scan.angles_rad[beams[nxt]] - scan.angles_rad[beams]))
+    gap = np.hypot(x[nxt] - x, y[nxt] - y)
+    lam = params.breakpoint_lambda_rad
+    ok_angle = dphi < lam
+    thresh = np.minimum(r, r[nxt]) * np.sin(dphi) / np.sin(np.where(ok_angle, lam - dphi, 1.0))
+    thresh = thresh + params.breakpoint_sigma_mult * scan.sigma_m
+    brk = ~ok_angle | (gap > thresh)
+    if not full or n_hits == 1:
+        brk[-1] = True  # the last hit does not neighbour the first
+    if not np.any(brk):
+        # a closed loop of returns (the robot is surrounded): one segment
+        return [np.arange(n_hits, dtype=np.int64)]
+    cut = np.flatnonzero(brk)  # a segment ends at each cut
+    # rotate so the sweep starts right after a break: the wrap-straddling segment is whole
+    start = int(cut[-1] + 1) % n_hits
+    order = (np.arange(n_hits) + start) % n_hits
+    ends = (cut - start) % n_hits  # positions in `order` where segments end
+    ends = np.sort(ends)
+    bounds = np.concatenate([[0], ends + 1])
+    return [order[bounds[i] : bounds[i + 1]].astype(np.int64) for i in range(len(ends))]
+
+
+# --------------------------------------------------------------------------------------------
+# 3. Fit
+# --------------------------------------------------------------------------------------------
+
+
+def fit_ellipses(
+    pts: FloatArray, weights: FloatArray, params: EstimatorParams
+) -> tuple[FloatArray, BoolArray]:
+    """Ellipse-specific weighted least-squares fits, batched over tracks.
+
+    pts (T, P, 2) world points (m); weights (T, P) >= 0, 0 marks padding (each row needs one
+    weight > 0). Returns (ellipses (T, 5), fallback (T,) True where the box was used).
+
+    The conic fit is Fitzgibbon's (constraint 4ac - b^2 = 1) solved as Halir & Flusser (1998):
+    the scatter matrix is split into quadratic and linear parts, the linear part is eliminated,
+    and the 3x3 reduced eigenproblem is solved; the eigenvector with 4ac - b^2 > 0 is the fit.
+    Points are centred on their weighted mean and scaled to unit RMS radius first, which is
+    what keeps the 6x6 scatter well conditioned (coordinates in metres far from the origin
+    would make x^2 and 1 differ by orders of magnitude).
+
+    Fallback (fewer than 5 points, (near-)collinear points, or a conic that is not an ellipse
+    or extrapolates far beyond the points): the principal-axis box of the points, as the
+    ellipse through its corners, with semi-minor at least `min_minor_axis_m`. Always a
+    finite ellipse with A >= B >= min_minor_axis_m, never an exception.
+    """
+    n_t = pts.shape[0]
+    mask = weights > 0.0
+    wsum = weights.sum(axis=1)
+    n = mask.sum(axis=1)
+    mean = np.einsum("tp,tpi->ti", weights, pts) / wsum[:, None]
+    q = np.where(mask[..., None], pts - mean[:, None, :], 0.0)
+    rms = np.sqrt(np.einsum("tp,tpi,tpi->t", weights, q, q) / wsum)
+    tiny = rms <= 1e-12
+    s = np.where(tiny, 1.0, rms)
+    u = q / s[:, None, None]
+
+    # principal axes: the collinearity test and the fallback box
+    cov = np.einsum("tp,tpi,tpj->tij", weights, u, u) / wsum[:, None, None]
+    evals, evecs = np.linalg.eigh(cov)  # ascending: column 1 is the major axis
+    minor_std = np.sqrt(np.maximum(evals[:, 0], 0.0)) * rms
+    major_std = np.sqrt(np.maximum(evals[:, 1], 0.0)) * rms
+    degenerate = (
+        tiny
+        | (n < 5)
+        | (minor_std < params.collinear_thickness_m)
+        | (minor_std < params.collinear_ratio * major_std)
+    )
+
+    # Halir-Flusser on the normalised points
+    ux, uy = u[..., 0], u[..., 1]
+    d1 = np.stack([ux * ux, ux * uy, uy * uy], axis=-1)
+    d2 = np.stack([ux, uy, mask.astype(np.float64)], axis=-1)
+    wd1 = weights[..., None] * d1
+    s1 = np.einsum("tpi,tpj->tij", wd1, d1)
+    s2 = np.einsum("tpi,tpj->tij", wd1, d2)
+    s3 = np.einsum("tp,tpi,tpj->tij", weights, d2, d2)
+    eye = np.broadcast_to(np.eye(3), (n_t, 3, 3))
+    # degenerate rows get identity systems so that one bad track cannot make the batched
+    # solve raise; their results are discarded below
+    s3 = np.where(degenerate[:, None, None], eye, s3)
+    tmat = -np.linalg.solve(s3, np.swapaxes(s2, 1, 2))
+    m = s1 + s2 @ tmat
+    mc = np.stack([0.5 * m[:, 2, :], -m[:, 1, :], 0.5 * m[:, 0, :]], axis=1)
+    finite = np.all(np.isfinite(mc), axis=(1, 2))
+    degenerate |= ~finite
+    mc = np.where(degenerate[:, None, None], eye, mc)
+    ev, vec = np.linalg.eig(mc)
+    vr = np.real(vec)
+    cond = (4.0 * vr[:, 0, :] * vr[:, 2, :] - vr[:, 1, :] ** 2) / np.sum(vr * vr, axis=1)
+    if np.iscomplexobj(ev):
+        is_real = np.abs(np.imag(ev)) <= 1e-9 * (np.abs(ev) + 1e-300)
+        cond = np.where(is_real, cond, -np.inf)
+    best = np.argmax(cond, axis=1)
+    rows = np.arange(n_t)
+    a1 = vr[rows, :, best]
+    a2 = np.einsum("tij,tj->ti", tmat, a1)
+    ell_u, ok = _conic_to_ellipse(np.concatenate([a1, a2], axis=1))
+    ok &= cond[rows, best] > 0.0
+
+    # fallback box in the principal frame (normalised units)
+    e_major = evecs[:, :, 1]
+    e_minor = evecs[:, :, 0]
+    pu = np.einsum("tpi,ti->tp", u, e_major)
+    pv = np.einsum("tpi,ti->tp", u, e_minor)
+    u_hi = np.where(mask, pu, -np.inf).max(axis=1)
+    u_lo = np.where(mask, pu, np.inf).min(axis=1)
+    v_hi = np.where(mask, pv, -np.inf).max(axis=1)
+    v_lo = np.where(mask, pv, np.inf).min(axis=1)
+    radius_u = np.sqrt(np.where(mask, np.sum(u * u, axis=-1), 0.0).max(axis=1))
+
+    # reject conics that extrapolate far beyond the points (too little curvature seen)
+    lim = params.fit_max_extent_ratio * np.maximum(radius_u, 1e-12)
+    ok &= ~degenerate & (ell_u[:, 2] <= lim) & (np.hypot(ell_u[:, 0], ell_u[:, 1]) <= lim)
+
+    conic_ell = np.stack(
+        [
+            mean[:, 0] + s * ell_u[:, 0],
+            mean[:, 1] + s * ell_u[:, 1],
+            s * ell_u[:, 2],
+            s * ell_u[:, 3],
+            ell_u[:, 4],
+        ],
+        axis=-1,
+    )
+    cu = 0.5 * (u_hi + u_lo)
+    cv = 0.5 * (v_hi + v_lo)
+    ex = 0.5 * (u_hi - u_lo) * rms
+    ey = 0.5 * (v_hi - v_lo) * rms
+    centre = mean + s[:, None] * (cu[:, None] * e_major + cv[:, None] * e_minor)
+    b_box = np.maximum(_SQRT2 * ey, params.min_minor_axis_m)
+    # the ellipse of semi-minor b_box through the box corners (ey <= b_box / sqrt 2 here)
+    a_box = np.maximum(ex / np.sqrt(1.0 - (ey / b_box) ** 2), b_box)
+    box_ell = np.stack(
+        [
+            centre[:, 0],
+            centre[:, 1],
+            a_box,
+            b_box,
+            _wrap_half_pi(np.arctan2(e_major[:, 1], e_major[:, 0])),
+        ],
+        axis=-1,
+    )
+    out = np.where(ok[:, None], conic_ell, box_ell)
+    out[:, 3] = np.maximum(out[:, 3], params.min_minor_axis_m)
+    out[:, 2] = np.maximum(out[:, 2], out[:, 3])
+    return out, ~ok
+
+
+def fit_ellipse(
+    points: ArrayLike, variances: ArrayLike | None = None, params: EstimatorParams | None = None
+) -> tuple[FloatArray, bool]:
+    """The raw fit of one point set: points (N, 2) m, variances (N,) m^2 (None: all equal).
+
+    Returns (ellipse (5,), fallback): see `fit_ellipses`. N = 0 gives a circle of radius
+    `min_minor_axis_m` at the origin (there is nothing to fit); N >= 1 never raises.
+    """
+    p = params if params is not None else EstimatorParams()
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    if pts.shape[0] == 0:
+        return np.array([0.0, 0.0, p.min_minor_axis_m, p.min_minor_axis_m, 0.0]), True
+    if not np.all(np.isfinite(pts)):
+        raise LcnavInputError("fit_ellipse: points must be finite numbers")
+    if variances is None:
+        w = np.ones(pts.shape[0])
+    else:
+        var = np.asarray(variances, np.float64).reshape(-1)
+        if var.shape[0] != pts.shape[0] or not np.all(np.isfinite(var) & (var > 0)):
+            raise LcnavInputError(
+                "fit_ellipse: variances must be one finite positive number per point"
+            )
+        w = 1.0 / var
+        w = w / w.mean()
+    ell, fb = fit_ellipses(pts[None], w[None], p)
+    return ell[0], bool(fb[0])
+
+
+# --------------------------------------------------------------------------------------------
+# 4. Surrounding
+# --------------------------------------------------------------------------------------------
+
+
+def surround_ellipses(
+    ell: FloatArray, pts: FloatArray, mask: BoolArray, margin_m: float
+) -> FloatArray:
+    """Grow each ellipse about its centre until it holds all its points, then add a margin.
+
+    ell (T, 5); pts (T, P, 2) world points (m); mask (T, P) real points (False = padding).
+    Both axes are scaled by max(1, max normalised radius of the points), so the farthest
+    point lands on the boundary, then `margin_m` is added to both. Returns (T, 5).
+    """
+    rho2 = np.where(mask, _normalised_radius2(ell[:, None, :], pts), 0.0)
+    scale = np.sqrt(np.maximum(rho2.max(axis=1, initial=0.0), 1.0))
+    out: FloatArray = ell.copy()
+    out[:, 2] = ell[:, 2] * scale + margin_m
+    out[:, 3] = ell[:, 3] * scale + margin_m
+    return out
+
+
+def _min_scale_to_contain(ell: FloatArray, pts: FloatArray, mask: BoolArray) -> FloatArray:
+    rho2 = np.where(mask, _normalised_radius2(ell[:, None, :], pts), 0.0)
+    return np.asarray(np.sqrt(np.maximum(rho2.max(axis=1, initial=0.0), 1.0)))
+
+
+# --------------------------------------------------------------------------------------------
+# 5. Filter
+# --------------------------------------------------------------------------------------------
+
+
+def _meas_noise(z: FloatArray, params: EstimatorParams) -> FloatArray:
+    """Diagonal measurement covariance (T, 5, 5) for measured ellipses z (T, 5)."""
+    ecc = np.maximum(1.0 - z[:, 3] / z[:, 2], 0.05)
+    sig = np.empty((z.shape[0], 5))
+    sig[:, 0:2] = params.meas_center_sigma_m
+    sig[:, 2:4] = params.meas_axis_sigma_m
+    sig[:, 4] = params.meas_omega_sigma_rad / ecc
+    r = np.zeros((z.shape[0], 5, 5))
+    idx = np.arange(5)
+    r[:, idx, idx] = sig * sig
+    return r
+
+
+def _predict(
+    x: FloatArray, P: FloatArray, dt: float, params: EstimatorParams
+) -> tuple[FloatArray, FloatArray]:
+    """Constant-velocity centre, random-walk shape, over dt seconds (batched over tracks)."""
+    if dt == 0.0 or x.shape[0] == 0:
+        return x.copy(), P.copy()
+    F = np.eye(N_STATE)
+    F[0, 5] = F[1, 6] = dt
+    xn = x @ F.T
+    Q = np.zeros((N_STATE, N_STATE))
+    qa = params.proc_accel_m2_s3
+    for i, j in ((0, 5), (1, 6)):
+        Q[i, i] = params.proc_center_m2_s * dt + qa * dt**3 / 3.0
+        Q[i, j] = Q[j, i] = qa * dt**2 / 2.0
+        Q[j, j] = qa * dt
+    Q[2, 2] = Q[3, 3] = params.proc_axis_m2_s * dt
+    Q[4, 4] = params.proc_omega_rad2_s * dt
+    Pn = F @ P @ F.T + Q
+    return xn, Pn
+
+
+_SWAP = np.array([0, 1, 3, 2, 4, 5, 6])
+
+
+def _normalise(x: FloatArray, P: FloatArray) -> None:
+    """In place: Omega into [-pi/2, pi/2); where B > A swap the axes and turn Omega by pi/2,
+    permuting the covariance alike (the same ellipse, the other name)."""
+    swap = x[:, 3] > x[:, 2]
+    if np.any(swap):
+        xs = x[swap][:, _SWAP]
+        xs[:, 4] += _HALF_PI
+        x[swap] = xs
+        P[swap] = P[swap][:, _SWAP][:, :, _SWAP]
+    x[:, 4] = _wrap_half_pi(x[:, 4])
+
+
+def _update(
+    x: FloatArray, P: FloatArray, z: FloatArray, params: EstimatorParams
+) -> tuple[FloatArray, FloatArray]:
+    """Kalman update of rows x (U, 7), P (U, 7, 7) with measured ellipses z (U, 5).
+
+    The measurement is the state's first five components, so H = [I 0]; the filter is
+    "extended" only in the angle: the Omega innovation is wrapped modulo pi, and the
+    measurement is taken in whichever of its two names, (A, B, O) or (B, A, O + pi/2), lies
+    closer (Mahalanobis) to the prediction, so a near circle swapping its axes is no jump.
+    Joseph form keeps P symmetric positive definite.
+    """
+    R = _meas_noise(z, params)
+    S = P[:, :5, :5] + R
+    zs = z[:, _SWAP[:5]].copy()
+    zs[:, 4] += _HALF_PI
+    best_y = np.empty_like(z)
+    best_m = np.full(z.shape[0], np.inf)
+    for cand in (z, zs):
+        y = cand - x[:, :5]
+        y[:, 4] = _wrap_half_pi(y[:, 4])
+        m = np.einsum("ti,ti->t", y, np.linalg.solve(S, y[..., None])[..., 0])
+        better = m < best_m
+        best_y[better] = y[better]
+        best_m = np.where(better, m, best_m)
+    K = np.swapaxes(np.linalg.solve(S, P[:, :5, :]), 1, 2)  # P H^T S^-1, (U, 7, 5)
+    xn = x + np.einsum("tij,tj->ti", K, best_y)
+    IKH = np.broadcast_to(np.eye(N_STATE), P.shape).copy()
+    IKH[:, :, :5] -= K
+    Pn = IKH @ P @ np.swapaxes(IKH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
+    Pn = 0.5 * (Pn + np.swapaxes(Pn, 1, 2))
+    _normalise(xn, Pn)
+    return xn, Pn
+
+
+def _init_cov(z: FloatArray, params: EstimatorParams) -> FloatArray:
+    P = np.zeros((z.shape[0], N_STATE, N_STATE))
+    P[:, :5, :5] = _meas_noise(z, params)
+    P[:, 5, 5] = P[:, 6, 6] = params.init_velocity_sigma_m_s**2
+    return P
+
+
+# --------------------------------------------------------------------------------------------
+# 6. The step
+# --------------------------------------------------------------------------------------------
+
+
+def _gate_rho2(
+    x: FloatArray, P: FloatArray, pts: FloatArray, params: EstimatorParams
+) -> FloatArray:
+    """Normalised radius^2 (K, T) of points in each track's inflated gate ellipse."""
+    grow = params.gate_margin_m + params.gate_sigma_mult * np.sqrt(P[:, 0, 0] + P[:, 1, 1])
+    gate = x[:, :5].copy()
+    gate[:, 2] += grow
+    gate[:, 3] += grow
+    return _normalised_radius2(gate[None, :, :], pts[:, None, :])
+
+
+def _bridges(seg_pts: FloatArray, j: int, ratio: float) -> bool:
+    """Does the assignment change between points j-1 and j of a segment happen without a
+    jump, i.e. is the gap there at most `ratio` times the neighbouring spacings?"""
+    gaps = np.hypot(*(np.diff(seg_pts, axis=0).T))  # gaps[i] between points i and i+1
+    ref = [gaps[i] for i in (j - 2, j) if 0 <= i < gaps.shape[0]]
+    if not ref:
+        return False
+    return bool(gaps[j - 1] <= ratio * max(ref))
+
+
+def _associate(
+    pts: FloatArray,
+    segments: list[IntArray],
+    x: FloatArray,
+    P: FloatArray,
+    params: EstimatorParams,
+) -> tuple[IntArray, int, list[tuple[int, int]]]:
+    """Rows for the scan's points: existing rows 0..T-1, new rows T.. (one per unmatched
+    segment, in segment order), and pairs of existing rows to merge."""
+    n_tracks = x.shape[0]
+    row = np.full(pts.shape[0], -1, np.int64)
+    merges: list[tuple[int, int]] = []
+    n_new = 0
+    rho2 = _gate_rho2(x, P, pts, params) if n_tracks else np.zeros((pts.shape[0], 0))
+    inside = rho2 <= 1.0
+    for seg in segments:
+        need = max(1, math.ceil(params.gate_min_fraction * seg.shape[0]))
+        counts = inside[seg].sum(axis=0)
+        matched = np.flatnonzero(counts >= need)
+        if matched.shape[0] == 0:
+            row[seg] = n_tracks + n_new
+            n_new += 1
+        elif matched.shape[0] == 1:
+            row[seg] = matched[0]
+        else:
+            choice = matched[np.argmin(rho2[np.ix_(seg, matched)], axis=1)]
+            row[seg] = choice
+            seg_pts = pts[seg]
+            for j in np.flatnonzero(choice[1:] != choice[:-1]) + 1:
+                if _bridges(seg_pts, int(j), params.bridge_gap_ratio):
+                    a, b = int(choice[j - 1]), int(choice[j])
+                    merges.append((min(a, b), max(a, b)))
+    return row, n_new, merges
+
+
+def _thin(
+    rows: IntArray, xy: FloatArray, cell: FloatArray, cap: int
+) -> tuple[IntArray, FloatArray]:
+    """Indices to keep of points grouped by track (rows sorted, oldest first in a track):
+    the newest point in each grid cell of its track (cell sizes `cell` per point row), then
+    at most `cap` per track, newest kept. Also returns the per-row cell sizes, doubled for
+    tracks that still exceed the cap so the next scans thin them coarser."""
+    n_rows = cell.shape[0]
+    cell_pt = cell[rows]
+    cx = np.floor(xy[:, 0] / cell_pt).astype(np.int64) + _CELL_OFFSET
+    cy = np.floor(xy[:, 1] / cell_pt).astype(np.int64) + _CELL_OFFSET
+    mask = (1 << _CELL_BITS) - 1
+    key = (rows << (2 * _CELL_BITS)) | ((cx & mask) << _CELL_BITS) | (cy & mask)
+    n = key.shape[0]
+    # last occurrence of each key = first occurrence in the reversed array
+    _, first_rev = np.unique(key[::-1], return_index=True)
+    keep = np.sort(n - 1 - first_rev)
+    kept_rows = rows[keep]
+    counts = np.bincount(kept_rows, minlength=n_rows)
+    over = counts > cap
+    new_cell = np.where(over, 2.0 * cell, cell)
+    if np.any(over):
+        # rank from the newest within each track (kept indices are sorted, so rows group)
+        ends = np.cumsum(counts)
+        rank_from_end = ends[kept_rows] - 1 - np.arange(keep.shape[0])
+        keep = keep[rank_from_end < cap]
+    return keep.astype(np.int64), np.asarray(new_cell, np.float64)
+
+
+def estimator_step(
+    state: EstimatorState, scan: Scan, params: EstimatorParams
+) -> tuple[EstimatorState, tuple[TrackEstimate, ...]]:
+    """Advance the estimator by one scan (see the module docstring for the pipeline).
+
+    Returns the new state and the tracks after this scan, sorted by id (ids are stable and
+    never reused). Scans must come in time order; a scan older than the previous one raises
+    `LcnavInputError` (restart from `initial_state()` after a time reset).
+    """
+    t = float(scan.t_s)
+    if not math.isfinite(t):
+        raise LcnavInputError("estimator: scan time must be finite")
+    if state.t_s is not None and t < state.t_s:
+        raise LcnavInputError(
+            f"estimator: scan time {t} s is before the previous scan's {state.t_s} s; "
+            f"scans must arrive in time order (start again from initial_state() after a reset)"
+        )
+    dt = 0.0 if state.t_s is None else t - state.t_s
+
+    # -- predict, and drop tracks unseen for too long
+    alive = (t - state.last_seen_s) <= params.expiry_s
+    x, P = _predict(state.x[alive], state.P[alive], dt, params)
+    ids = state.ids[alive]
+    last_seen = state.last_seen_s[alive].copy()
+    moving = state.moving[alive].copy()
+    cell = state.cell_m[alive].copy()
+    n_old = ids.shape[0]
+    pt_keep = np.isin(state.pt_id, ids)
+    pt_id = state.pt_id[pt_keep]
+    pt_rows = np.searchsorted(ids, pt_id).astype(np.int64)
+    pt_xy = state.pt_xy[pt_keep].copy()
+    pt_var = state.pt_var[pt_keep]
+    pt_t = state.pt_t[pt_keep]
+    if dt > 0.0 and np.any(moving):
+        # a moving obstacle's points move with it; its old points are dropped so an error in
+        # the velocity cannot smear the fit for long
+        mv = moving[pt_rows]
+        pt_xy[mv] += x[pt_rows[mv], 5:7] * dt
+        fresh = ~mv | ((t - pt_t) <= params.moving_point_max_age_s)
+        pt_rows, pt_xy, pt_var, pt_t = pt_rows[fresh], pt_xy[fresh], pt_var[fresh], pt_t[fresh]
+
+    # -- perceive and associate
+    new_pts, new_var, _ = scan_points(scan, params)
+    segments = cluster_points(scan, params)
+    new_rows, n_new, merges = _associate(new_pts, segments, x, P, params)
+
+    # merges: union-find onto the smallest row (= smallest id), in a fixed order
+    parent = np.arange(n_old + n_new)
+    for a, b in sorted(merges):
+        ra, rb = a, b
+        while parent[ra] != ra:
+            ra = int(parent[ra])
+        while parent[rb] != rb:
+            rb = int(parent[rb])
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    for i in range(parent.shape[0]):
+        r = i
+        while parent[r] != r:
+            r = int(parent[r])
+        parent[i] = r
+    merged_into = np.zeros(n_old + n_new, bool)
+    merged_into[parent[parent != np.arange(parent.shape[0])]] = True
+    survivor = parent == np.arange(parent.shape[0])
+    # compact row numbers: survivors keep their order (old by id, then new in segment order)
+    compact = np.cumsum(survivor) - 1
+    row_map = compact[parent]
+    n_rows = int(survivor.sum())
+
+    # track table after merges, new rows appended with fresh ids
+    keep_old = survivor[:n_old]
+    ids = np.concatenate([ids[keep_old], state.next_id + np.arange(n_new, dtype=np.int64)])
+    x = np.concatenate([x[keep_old], np.zeros((n_new, N_STATE))])
+    P = np.concatenate([P[keep_old], np.zeros((n_new, N_STATE, N_STATE))])
+    last_seen = np.concatenate([last_seen[keep_old], np.full(n_new, t)])
+    moving = np.concatenate([moving[keep_old], np.zeros(n_new, bool)])
+    cell = np.concatenate([cell[keep_old], np.full(n_new, params.thin_cell_m)])
+    fresh_track = np.concatenate([merged_into[:n_old][keep_old], np.ones(n_new, bool)])
+    if np.any(merged_into[:n_old]):
+        # a merged track has lost its meaning for velocity; its cells restart fine
+        cell[fresh_track] = params.thin_cell_m
+
+    # -- accumulate points (old then new, grouped by row with a stable sort)
+    all_rows = np.concatenate([row_map[pt_rows], row_map[new_rows]])
+    all_xy = np.concatenate([pt_xy, new_pts])
+    all_var = np.concatenate([pt_var, new_var])
+    all_t = np.concatenate([pt_t, np.full(new_pts.shape[0], t)])
+    order = np.argsort(all_rows, kind="stable")
+    all_rows, all_xy, all_var, all_t = all_rows[order], all_xy[order], all_var[order], all_t[order]
+    keep, cell = _thin(all_rows, all_xy, cell, params.max_points_per_track)
+    all_rows, all_xy, all_var, all_t = all_rows[keep], all_xy[keep], all_var[keep], all_t[keep]
+    counts = np.bincount(all_rows, minlength=n_rows)
+
+    # -- fit, surround, filter the tracks that got points this scan
+    seen = np.zeros(n_rows, bool)
+    seen[row_map[new_rows]] = True
+    upd = np.flatnonzero(seen)
+    if upd.shape[0]:
+        last_seen[upd] = t
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        sel = seen[all_rows]
+        sel_rows = all_rows[sel]
+        slot = np.cumsum(seen) - 1  # row -> position in upd
+        rank = np.flatnonzero(sel) - starts[sel_rows]
+        pmax = int(counts[upd].max())
+        pad = np.zeros((upd.shape[0], pmax, 2))
+        w = np.zeros((upd.shape[0], pmax))
+        pad[slot[sel_rows], rank] = all_xy[sel]
+        w[slot[sel_rows], rank] = 1.0 / all_var[sel]
+        w /= w.max(axis=1, keepdims=True)  # conditioning only; the fit is scale-free in w
+        pmask = w > 0.0
+        raw, _ = fit_ellipses(pad, w, params)
+        z = surround_ellipses(raw, pad, pmask, params.surround_margin_m)
+        is_new = fresh_track[upd]
+        old_sel = upd[~is_new]
+        # bounded shrink against the prediction (axes compared by size: A >= B in both)
+        prior_ax = x[old_sel, 2:4]
+        z_old = z[~is_new]
+        z_old[:, 2:4] = np.maximum(z_old[:, 2:4], prior_ax - params.shrink_step_m)
+        z[~is_new] = z_old
+        if old_sel.shape[0]:
+            xo, Po = _update(x[old_sel], P[old_sel], z_old, params)
+            # projection: the posterior must still surround every point and not shrink more
+            # than a step (the filter alone would lag behind a growing estimate)
+            xo[:, 2:4] = np.maximum(xo[:, 2:4], prior_ax - params.shrink_step_m)
+            sc = _min_scale_to_contain(xo[:, :5], pad[~is_new], pmask[~is_new])
+            grow = sc > 1.0
+            xo[grow, 2:4] = xo[grow, 2:4] * sc[grow, None] + params.surround_margin_m
+            x[old_sel], P[old_sel] = xo, Po
+        new_sel = upd[is_new]
+        if new_sel.shape[0]:
+            z_new = z[is_new]
+            x[new_sel] = np.concatenate([z_new, np.zeros((z_new.shape[0], 2))], axis=1)
+            P[new_sel] = _init_cov(z_new, params)
+
+    # -- motion classification: speed well above its uncertainty and above a floor
+    if n_rows:
+        v = x[:, 5:7]
+        pv = P[:, 5:7, 5:7]
+        det = pv[:, 0, 0] * pv[:, 1, 1] - pv[:, 0, 1] ** 2
+        chi = (
+            v[:, 0] ** 2 * pv[:, 1, 1]
+            - 2 * v[:, 0] * v[:, 1] * pv[:, 0, 1]
+            + v[:, 1] ** 2 * pv[:, 0, 0]
+        ) / np.maximum(det, 1e-300)
+        moving = (np.hypot(v[:, 0], v[:, 1]) > params.moving_speed_min_m_s) & (
+            chi > params.moving_chi2
+        )
+
+    new_state = EstimatorState(
+        t_s=t,
+        next_id=state.next_id + n_new,
+        ids=_ro(ids),
+        x=_ro(x),
+        P=_ro(P),
+        last_seen_s=_ro(last_seen),
+        moving=_ro(np.asarray(moving, bool)),
+        cell_m=_ro(cell),
+        pt_id=_ro(ids[all_rows]),
+        pt_xy=_ro(all_xy),
+        pt_var=_ro(all_var),
+        pt_t=_ro(all_t),
+    )
+    return new_state, estimates(new_state)
+
+
+def estimates(state: EstimatorState) -> tuple[TrackEstimate, ...]:
+    """The state's tracks as `TrackEstimate`s, sorted by id."""
+    counts = np.bincount(np.searchsorted(state.ids, state.pt_id), minlength=state.n_tracks)
+    return tuple(
+        TrackEstimate(
+            id=int(state.ids[i]),
+            ellipse=state.x[i, :5].copy(),
+            covariance=state.P[i, :5, :5].copy(),
+            n_points=int(counts[i]),
+            last_seen_s=float(state.last_seen_s[i]),
+            velocity_m_s=state.x[i, 5:7].copy(),
+        )
+        for i in range(state.n_tracks)
+    )
+
+
+def track_points(state: EstimatorState, track_id: int) -> FloatArray:
+    """The stored world points (N, 2) m of one track (empty if the id is unknown)."""
+    return np.asarray(state.pt_xy[state.pt_id == track_id])
+
+
+# --------------------------------------------------------------------------------------------
+# Navigator input
+# --------------------------------------------------------------------------------------------
+
+
+def tracks_to_arrays(
+    tracks: Sequence[TrackEstimate],
+    max_tracks: int,
+    *,
+    reference_xy: ArrayLike | None = None,
+) -> tuple[FloatArray, BoolArray, IntArray]:
+    """Pack tracks into the navigator's fixed-size obstacle arrays.
+
+    Returns (ellipses (M, 5), valid (M,) bool, ids (M,) int64) with M = max_tracks; padding
+    rows are valid=False, id -1, ellipse (0, 0, 1, 1, 0) (finite, so batched maths on them
+    stays finite). With more tracks than slots, `reference_xy` (the robot's (x, y), m) is
+    required: the tracks nearest to it (centre distance minus major axis, ties by id) are
+    kept. Without it that raises, rather than silently dropping obstacles.
+    """
+    if max_tracks < 0:
+        raise LcnavInputError(f"tracks_to_arrays: max_tracks must be >= 0, got {max_tracks}")
+    chosen = list(tracks)
+    if len(chosen) > max_tracks:
+        if reference_xy is None:
+            raise LcnavInputError(
+                f"tracks_to_arrays: {len(chosen)} tracks do not fit in {max_tracks} slots; "
+                f"pass reference_xy (the robot position) to keep the nearest, or raise max_tracks"
+            )
+        ref = np.asarray(reference_xy, np.float64).reshape(2)
+        key = [(float(np.hypot(*(tr.ellipse[:2] - ref)) - tr.ellipse[2]), tr.id) for tr in chosen]
+        order = sorted(range(len(chosen)), key=lambda i: key[i])[:max_tracks]
+        chosen = [chosen[i] for i in sorted(order, key=lambda i: chosen[i].id)]
+    ell = np.tile(np.array([0.0, 0.0, 1.0, 1.0, 0.0]), (max_tracks, 1))
+    valid = np.zeros(max_tracks, bool)
+    ids = np.full(max_tracks, -1, np.int64)
+    for i, tr in enumerate(chosen):
+        ell[i] = tr.ellipse
+        valid[i] = True
+        ids[i] = tr.id
+    return ell, valid, ids
