@@ -1,0 +1,380 @@
+"""The reactive navigator of SPEC §3 (Adouane 2013), batched over robots.
+
+`navigator_step` is steps 1-15 as one pure function over an explicit state. Every array has
+a leading batch axis `B` (one robot is a batch of one); obstacles are padded to `M` per robot
+with a `valid` mask. There is no other implementation of the method: the in-process
+simulator, `lcnav bench` and the navigator service all call this function.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lcnav_core.errors import LcnavInputError
+from lcnav_core.geometry import radius_towards, segment_intersects_ellipse, wrap_angle
+from lcnav_core.limit_cycle import desired_heading_and_rate
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+# Controller codes (NavigatorState.controller, Trace.controller).
+ATTRACTION, AVOIDANCE, REACHED = 0, 1, 2
+CONTROLLER_NAMES = ("attraction", "avoidance", "reached")
+# Phase codes.
+PHASE_NONE, PHASE_ATTRACTIVE, PHASE_REPULSIVE = 0, 1, 2
+PHASE_NAMES = ("none", "attractive", "repulsive")
+# Switch events (SPEC §3.12), as bits of Trace.events.
+EVENT_CONTROLLER = 1
+EVENT_OBSTACLE = 2
+EVENT_REPULSIVE = 4
+EVENT_SETPOINT_JUMP = 8
+EVENT_TARGET = 16
+EVENT_NAMES = {
+    EVENT_CONTROLLER: "controller_switch",
+    EVENT_OBSTACLE: "obstacle_switch",
+    EVENT_REPULSIVE: "phase_repulsive",
+    EVENT_SETPOINT_JUMP: "setpoint_jump",
+    EVENT_TARGET: "target_change",
+}
+
+
+def event_names(bits: int) -> list[str]:
+    """The names of the events set in an event bit field."""
+    return [name for bit, name in EVENT_NAMES.items() if bits & bit]
+
+
+@dataclass(frozen=True)
+class NavigatorParams:
+    """Parameters of the control architecture (SPEC §3; defaults are SPEC's choices)."""
+
+    dt_s: float = 0.05  # control period
+    robot_radius_m: float = 0.3  # R_R
+    v_max_m_s: float = 1.0  # linear speed saturation
+    w_max_rad_s: float = 2.0  # angular speed saturation
+    k_v_m: float = 0.1  # K_v of eq 9: v = v_max exp(-K_v/d) cos(theta_e)
+    k_p_1_s: float = 4.0  # K_p of eq 9: w = theta_d_dot + K_p theta_e
+    margin_m: float = 0.3  # Margin of the ellipse of influence
+    xi_m: float = 0.1  # attractive-phase limit cycle: EI axes minus xi
+    xi_rep_m_s: float = 0.2  # repulsive-phase axis growth rate
+    mu: float = 1.0  # limit-cycle convergence gain
+    safety_p: float = 0.5  # p of eq 18: T reaches eps at delta = p * Margin
+    t_max_s: float = 3.0  # T_max: adaptive-function settling time
+    eps: float = 1e-3  # |G(t0 + T)| = eps
+    adaptive: bool = True  # the adaptive function (AF); False: G = 0 always
+    safety: bool = True  # the safety mode (eq 18); False: T = T_max always
+    safety_scope: Literal["deepest", "avoided"] = "deepest"  # which obstacles set delta
+    cycle_field: Literal["elliptic", "paper"] = "elliptic"  # limit-cycle rotation term (see
+    # lcnav_core.limit_cycle: the printed eqs 7-8 are only tangent to circles)
+    jump_centre_m: float = 0.15  # avoided ellipse centre moving more than this in a tick
+    jump_axis_m: float = 0.15  # ... or an axis changing more than this: a set-point jump
+
+    def __post_init__(self) -> None:
+        positive = ("dt_s", "robot_radius_m", "v_max_m_s", "w_max_rad_s", "k_p_1_s",
+                    "margin_m", "t_max_s", "eps", "safety_p", "jump_centre_m", "jump_axis_m")
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise LcnavInputError(f"navigator.{name} must be a positive number, got {value}")
+        for name in ("k_v_m", "xi_m", "xi_rep_m_s", "mu"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise LcnavInputError(f"navigator.{name} must be >= 0, got {value}")
+        if self.xi_m >= self.robot_radius_m + self.margin_m:
+            raise LcnavInputError(
+                "navigator.xi_m must be smaller than robot_radius_m + margin_m, or the "
+                "attractive limit cycle could be smaller than the obstacle")
+        if self.eps >= self.t_max_s:
+            raise LcnavInputError("navigator.eps must be much smaller than t_max_s")
+        if self.cycle_field not in ("elliptic", "paper"):
+            raise LcnavInputError(
+                f"navigator.cycle_field must be 'elliptic' or 'paper', got {self.cycle_field!r}")
+        if self.safety_scope not in ("deepest", "avoided"):
+            raise LcnavInputError(
+                f"navigator.safety_scope must be 'deepest' or 'avoided', got {self.safety_scope!r}")
+
+    @property
+    def influence_m(self) -> float:
+        """What the ellipse of influence adds to each semi-axis: R_R + Margin."""
+        return self.robot_radius_m + self.margin_m
+
+
+@dataclass(frozen=True)
+class NavigatorState:
+    """Everything the navigator remembers between ticks, one entry per robot (B,)."""
+
+    controller: IntArray  # controller applied on the last tick
+    avoided_id: IntArray  # id of the obstacle avoided on the last tick (-1: none)
+    direction: IntArray  # +1 clockwise, -1 counter-clockwise, 0 none (the direction memory)
+    phase: IntArray  # PHASE_* of the last tick
+    growth_m: FloatArray  # repulsive-phase growth of the limit-cycle axes so far
+    avoided_ellipse: FloatArray  # (B, 5) the avoided obstacle's ellipse last tick
+    target: FloatArray  # (B, 2) target position last tick
+    v_applied: FloatArray  # last applied commands (m/s, rad/s)
+    w_applied: FloatArray
+    g_v: FloatArray  # adaptive-function terms G_v, G_w at the last tick
+    g_w: FloatArray
+    amp_v: FloatArray  # |A_u| of the event the current G decays from
+    amp_w: FloatArray
+    started: BoolArray  # False before the first tick (no previous command to continue)
+
+    @staticmethod
+    def initial(batch: int, v0_m_s: FloatArray | float = 0.0,
+                w0_rad_s: FloatArray | float = 0.0) -> NavigatorState:
+        """State before the first tick; v0, w0 are the robot's current commands."""
+        zeros = np.zeros(batch)
+        return NavigatorState(
+            controller=np.full(batch, ATTRACTION, dtype=np.int64),
+            avoided_id=np.full(batch, -1, dtype=np.int64),
+            direction=np.zeros(batch, dtype=np.int64),
+            phase=np.zeros(batch, dtype=np.int64),
+            growth_m=zeros.copy(),
+            avoided_ellipse=np.zeros((batch, 5)),
+            target=np.full((batch, 2), np.nan),
+            v_applied=np.broadcast_to(np.asarray(v0_m_s, dtype=np.float64), (batch,)).copy(),
+            w_applied=np.broadcast_to(np.asarray(w0_rad_s, dtype=np.float64), (batch,)).copy(),
+            g_v=zeros.copy(), g_w=zeros.copy(), amp_v=zeros.copy(), amp_w=zeros.copy(),
+            started=np.zeros(batch, dtype=bool),
+        )
+
+    def take(self, index: IntArray) -> NavigatorState:
+        """The state of a subset of robots (for compacting a batch)."""
+        return NavigatorState(**{f: getattr(self, f)[index] for f in self.__dataclass_fields__})
+
+
+@dataclass(frozen=True)
+class Obstacles:
+    """The obstacle ellipses a navigator sees, padded to M per robot.
+
+    `ellipses` (B, M, 5), `valid` (B, M), `ids` (B, M) stable ids (-1 for padding),
+    `velocity` (B, M, 2) m/s in the world frame (zeros when unknown).
+    """
+
+    ellipses: FloatArray
+    valid: BoolArray
+    ids: IntArray
+    velocity: FloatArray = field(default_factory=lambda: np.zeros((0, 0, 2)))
+
+    def __post_init__(self) -> None:
+        if self.velocity.shape != self.ellipses.shape[:2] + (2,):
+            object.__setattr__(self, "velocity", np.zeros(self.ellipses.shape[:2] + (2,)))
+
+    @staticmethod
+    def none(batch: int) -> Obstacles:
+        return Obstacles(np.ones((batch, 1, 5)), np.zeros((batch, 1), dtype=bool),
+                         np.full((batch, 1), -1, dtype=np.int64))
+
+
+@dataclass(frozen=True)
+class Trace:
+    """What the navigator did on one tick, per robot (B,): the set-point, the nominal and
+    applied commands, the adaptive function and the stability monitor."""
+
+    v_nominal: FloatArray
+    w_nominal: FloatArray
+    v: FloatArray
+    w: FloatArray
+    g_v: FloatArray
+    g_w: FloatArray
+    t_s: FloatArray  # T of the adaptive function on this tick (safety mode)
+    lyapunov: FloatArray  # V = theta_e^2 / 2
+    theta_d: FloatArray
+    theta_d_dot: FloatArray
+    theta_e: FloatArray
+    controller: IntArray
+    avoided_id: IntArray
+    avoided_index: IntArray  # index into the obstacle arrays (-1: none)
+    direction: IntArray
+    phase: IntArray
+    cycle_axes: FloatArray  # (B, 2) the limit cycle's semi-axes (zeros when none)
+    events: IntArray  # EVENT_* bits
+    stability_ok: BoolArray  # K_p > -G_w / theta_e (eq 17)
+    delta_m: FloatArray  # deepest penetration into an ellipse of influence
+
+
+def influence_ellipses(ellipses: FloatArray, params: NavigatorParams) -> FloatArray:
+    """Ellipses of influence (SPEC §3.1): same centre and tilt, axes + R_R + Margin."""
+    ei = np.array(ellipses, dtype=np.float64, copy=True)
+    ei[..., 2:4] += params.influence_m
+    return ei
+
+
+def safety_horizon(delta_m: FloatArray, params: NavigatorParams) -> FloatArray:
+    """T(delta) of the safety mode (eq 18): T_max outside, linear to 0 at p Margin, eps beyond."""
+    depth = params.safety_p * params.margin_m
+    t = params.t_max_s * (1.0 - np.clip(delta_m, 0.0, None) / depth)
+    return np.where(delta_m > depth, params.eps, np.maximum(t, params.eps))
+
+
+def _choose_obstacle(constrained: BoolArray, d_ro: FloatArray, centres: FloatArray,
+                     p: FloatArray, target: FloatArray) -> IntArray:
+    """Step 4: the closest constrained obstacle; ties by distance from the centre to the line
+    robot-target, then by target-obstacle distance."""
+    inf = np.inf
+    key1 = np.where(constrained, d_ro, inf)
+    best1 = np.min(key1, axis=1, keepdims=True)
+    tie1 = constrained & (key1 <= best1 * (1.0 + 1e-12))
+    line = target - p
+    line_len = np.maximum(np.hypot(line[:, 0], line[:, 1]), 1e-12)
+    rel = centres - p[:, None, :]
+    line_dist = np.abs(line[:, None, 0] * rel[..., 1] - line[:, None, 1] * rel[..., 0])
+    key2 = np.where(tie1, line_dist / line_len[:, None], inf)
+    best2 = np.min(key2, axis=1, keepdims=True)
+    tie2 = tie1 & (key2 <= best2 * (1.0 + 1e-12) + 1e-15)
+    target_dist = np.hypot(centres[..., 0] - target[:, None, 0], centres[..., 1] - target[:, None, 1])
+    key3 = np.where(tie2, target_dist, inf)
+    return np.argmin(key3, axis=1).astype(np.int64)
+
+
+def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles,
+                   target: FloatArray, params: NavigatorParams,
+                   ) -> tuple[FloatArray, NavigatorState, Trace]:
+    """One control tick (SPEC §3 steps 1-15) for a batch of robots.
+
+    `pose` (B, 3) is (x_m, y_m, theta_rad); `target` (B, 3) is (x_m, y_m, radius_m).
+    Returns the applied command (B, 2) as (v_m_s, w_rad_s), the new state and the trace.
+    """
+    batch = pose.shape[0]
+    rows = np.arange(batch)
+    p = pose[:, :2]
+    theta = pose[:, 2]
+    goal = target[:, :2]
+    to_goal = goal - p
+    d_target = np.hypot(to_goal[:, 0], to_goal[:, 1])
+    reached = (d_target > 0.0) & (d_target <= target[:, 2])
+
+    # Steps 1-3: ellipses of influence, constrained obstacles, action selection.
+    ei = influence_ellipses(obstacles.ellipses, params)
+    valid = obstacles.valid
+    constrained = valid & segment_intersects_ellipse(p[:, None, :], goal[:, None, :], ei)
+    avoiding = np.any(constrained, axis=1) & ~reached
+
+    # Step 4: the obstacle to avoid, re-chosen every tick.
+    centres = obstacles.ellipses[..., :2]
+    rel_c = p[:, None, :] - centres
+    d_ro_all = np.hypot(rel_c[..., 0], rel_c[..., 1])
+    chosen = _choose_obstacle(constrained, d_ro_all, centres, p, goal)
+    chosen_ellipse = obstacles.ellipses[rows, chosen]
+    chosen_ei = ei[rows, chosen]
+    chosen_id = np.where(avoiding, obstacles.ids[rows, chosen], -1)
+    d_ro = d_ro_all[rows, chosen]
+
+    # Step 5: decision frame (origin at the obstacle, X_O toward the target).
+    c = chosen_ellipse[:, :2]
+    u = goal - c
+    u = u / np.maximum(np.hypot(u[:, 0], u[:, 1]), 1e-12)[:, None]
+    rp = p - c
+    x_o = u[:, 0] * rp[:, 0] + u[:, 1] * rp[:, 1]
+    y_o = u[:, 0] * rp[:, 1] - u[:, 1] * rp[:, 0]
+
+    # Step 6: direction, with the anti-deadlock memory while avoidance goes on.
+    was_avoiding = state.started & (state.controller == AVOIDANCE)
+    fresh_direction = np.where(y_o >= 0.0, 1, -1).astype(np.int64)
+    direction = np.where(avoiding, np.where(was_avoiding, state.direction, fresh_direction), 0)
+
+    # Step 7: phase; repulsive is kept for as long as the same obstacle is avoided.
+    same_obstacle = was_avoiding & (chosen_id == state.avoided_id)
+    was_repulsive = same_obstacle & (state.phase == PHASE_REPULSIVE)
+    repulsive = avoiding & (was_repulsive | (x_o > 0.0))
+    growth = np.where(was_repulsive, state.growth_m + params.xi_rep_m_s * params.dt_s, 0.0)
+    growth = np.where(repulsive, growth, 0.0)
+    phase = np.where(avoiding, np.where(repulsive, PHASE_REPULSIVE, PHASE_ATTRACTIVE), PHASE_NONE)
+    cycle = chosen_ei.copy()
+    cycle[:, 2:4] += (growth - params.xi_m)[:, None]
+    axis_rate = np.where(repulsive, params.xi_rep_m_s, 0.0)
+
+    # Steps 8-9: set-point heading and its analytic derivative along the last command.
+    velocity = state.v_applied[:, None] * np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+    lc_heading, lc_rate = desired_heading_and_rate(
+        p, velocity, cycle, direction.astype(np.float64), params.mu, axis_rate,
+        obstacles.velocity[rows, chosen], params.cycle_field)
+    d2 = np.maximum(d_target**2, 1e-12)
+    att_heading = np.arctan2(to_goal[:, 1], to_goal[:, 0])
+    att_rate = (to_goal[:, 1] * velocity[:, 0] - to_goal[:, 0] * velocity[:, 1]) / d2
+    theta_d = np.where(avoiding, lc_heading, att_heading)
+    theta_d_dot = np.where(avoiding, lc_rate, att_rate)
+    theta_e = wrap_angle(theta_d - theta)
+
+    # Step 10: nominal control law (eq 9).
+    dist = np.where(avoiding, d_ro, d_target)
+    v_nom = params.v_max_m_s * np.exp(-params.k_v_m / np.maximum(dist, 1e-12)) * np.cos(theta_e)
+    w_nom = theta_d_dot + params.k_p_1_s * theta_e
+    v_nom = np.where(reached, 0.0, v_nom)
+    w_nom = np.where(reached, 0.0, w_nom)
+
+    # Step 12: switch events.
+    controller = np.where(reached, REACHED, np.where(avoiding, AVOIDANCE, ATTRACTION))
+    started = state.started
+    ev_controller = started & (controller != state.controller) & ~reached
+    ev_obstacle = started & was_avoiding & avoiding & (chosen_id != state.avoided_id)
+    ev_repulsive = same_obstacle & avoiding & repulsive & (state.phase == PHASE_ATTRACTIVE)
+    jump = np.abs(chosen_ellipse - state.avoided_ellipse)
+    ev_jump = same_obstacle & avoiding & (
+        (np.hypot(jump[:, 0], jump[:, 1]) > params.jump_centre_m)
+        | (np.max(jump[:, 2:4], axis=1) > params.jump_axis_m))
+    moved = np.hypot(*(goal - state.target).T)
+    ev_target = started & ~reached & (moved > 1e-9)
+    events = (ev_controller * EVENT_CONTROLLER + ev_obstacle * EVENT_OBSTACLE
+              + ev_repulsive * EVENT_REPULSIVE + ev_jump * EVENT_SETPOINT_JUMP
+              + ev_target * EVENT_TARGET).astype(np.int64)
+    event = events != 0
+
+    # Step 13: safety mode: T from the penetration delta = D_OE - D_RO.
+    delta_all = np.where(valid, radius_towards(p[:, None, :], ei) - d_ro_all, -np.inf)
+    if params.safety_scope == "deepest":
+        delta = np.max(delta_all, axis=1)
+    else:
+        delta = np.where(avoiding, delta_all[rows, chosen], -np.inf)
+    horizon = safety_horizon(delta, params) if params.safety else np.full(batch, params.t_max_s)
+
+    # Step 11: adaptive function, step-wise so that a changing T stays monotone.
+    def adapt(g_prev: FloatArray, amp_prev: FloatArray, applied_prev: FloatArray,
+              nominal: FloatArray) -> tuple[FloatArray, FloatArray]:
+        start = applied_prev - nominal
+        amp_new = np.abs(start)
+        ratio = params.eps / np.maximum(amp_prev, params.eps)
+        decayed = g_prev * np.exp(np.log(ratio) * params.dt_s / horizon)
+        decayed = np.where(np.abs(decayed) <= params.eps * (1.0 + 1e-9), 0.0, decayed)
+        g = np.where(event, np.where(amp_new > params.eps, start, 0.0), decayed)
+        amp = np.where(event, amp_new, amp_prev)
+        if not params.adaptive:
+            g = np.zeros_like(g)
+        return np.where(reached, 0.0, g), amp
+
+    g_v, amp_v = adapt(state.g_v, state.amp_v, state.v_applied, v_nom)
+    g_w, amp_w = adapt(state.g_w, state.amp_w, state.w_applied, w_nom)
+
+    # Step 15: saturate after adding G.
+    v = np.clip(v_nom + g_v, -params.v_max_m_s, params.v_max_m_s)
+    w = np.clip(w_nom + g_w, -params.w_max_rad_s, params.w_max_rad_s)
+
+    # Step 14: stability monitor (eqs 15-17).
+    lyapunov = 0.5 * theta_e**2
+    stability_ok = (theta_e == 0.0) | (params.k_p_1_s * theta_e**2 + g_w * theta_e > 0.0)
+
+    new_state = NavigatorState(
+        controller=controller.astype(np.int64),
+        avoided_id=chosen_id.astype(np.int64),
+        direction=direction.astype(np.int64),
+        phase=phase.astype(np.int64),
+        growth_m=growth,
+        avoided_ellipse=np.where(avoiding[:, None], chosen_ellipse, 0.0),
+        target=goal.copy(),
+        v_applied=v, w_applied=w, g_v=g_v, g_w=g_w, amp_v=amp_v, amp_w=amp_w,
+        started=np.ones(batch, dtype=bool),
+    )
+    trace = Trace(
+        v_nominal=v_nom, w_nominal=w_nom, v=v, w=w, g_v=g_v, g_w=g_w, t_s=horizon,
+        lyapunov=lyapunov, theta_d=theta_d, theta_d_dot=theta_d_dot, theta_e=theta_e,
+        controller=controller.astype(np.int64), avoided_id=chosen_id.astype(np.int64),
+        avoided_index=np.where(avoiding, chosen, -1).astype(np.int64),
+        direction=direction.astype(np.int64), phase=phase.astype(np.int64),
+        cycle_axes=np.where(avoiding[:, None], cycle[:, 2:4], 0.0), events=events,
+        stability_ok=stability_ok, delta_m=delta,
+    )
+    return np.stack([v, w], axis=-1), new_state, trace

@@ -1,0 +1,437 @@
+"""Scenarios: the YAML format, its validation, the shipped examples, the random generator.
+
+A scenario file (see `lcnav_core/scenarios/default.yaml`)::
+
+    name: default
+    arena: [0, 0, 20, 20]          # x_min, y_min, x_max, y_max (m); for drawing and the generator
+    timeout_s: 120
+    robot: {x_m: 1, y_m: 1, theta_rad: 0.8, radius_m: 0.3, v_max_m_s: 1.0, w_max_rad_s: 2.0}
+    target: {x_m: 19, y_m: 19, radius_m: 0.2}
+    sensor: {beams: 64, range_max_m: 4.0, sigma_m: 0.01}
+    navigator: {k_p_1_s: 4.0}       # any NavigatorParams field
+    obstacles:
+      - ellipse: {x_m: 5, y_m: 5, a_m: 1.2, b_m: 0.5, omega_rad: 0.3}
+      - circle: {x_m: 9, y_m: 9, radius_m: 0.6}
+        motion: {velocity_m_s: [0.1, 0.0]}
+      - rectangle: {x_m: 12, y_m: 14, length_m: 3, width_m: 0.4, angle_rad: 0.5}
+      - polygon: {vertices: [[14, 4], [17, 4], [17, 4.4], [14.4, 4.4], [14.4, 7], [14, 7]]}
+        motion: {waypoints: [[0, 0], [1, 0]], speed_m_s: 0.2}   # offsets of the shape
+
+Every error names the file, the field and the fix; unknown keys get a "did you mean".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lcnav_core.config import from_mapping
+from lcnav_core.errors import LcnavInputError
+from lcnav_core.geometry import (
+    disc_ellipse_overlap,
+    ellipse_level,
+    enclosing_ellipse,
+    normalise_ellipse,
+    point_polygon_distance,
+    rectangle_vertices,
+)
+from lcnav_core.navigator import NavigatorParams, influence_ellipses
+from lcnav_core.world import Motion, RobotParams, SensorParams
+
+FloatArray = NDArray[np.float64]
+SHAPE_KINDS = ("ellipse", "circle", "rectangle", "polygon")
+
+
+@dataclass(frozen=True)
+class ObstacleSpec:
+    """One true obstacle. Ellipses and circles carry `ellipse` (5,); rectangles and polygons
+    carry `vertices` (counter-clockwise or not) and their surrounding ellipse."""
+
+    id: int
+    kind: str
+    ellipse: tuple[float, float, float, float, float]  # the shape (ellipse, circle) or its
+    # minimum-area enclosing ellipse (rectangle, polygon): what `truth` perception reports
+    vertices: tuple[tuple[float, float], ...] = ()
+    motion: Motion = field(default_factory=Motion)
+
+    @property
+    def is_polygon(self) -> bool:
+        return self.kind in ("rectangle", "polygon")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    start: tuple[float, float, float]  # x_m, y_m, theta_rad
+    target: tuple[float, float, float]  # x_m, y_m, radius_m
+    obstacles: tuple[ObstacleSpec, ...]
+    arena: tuple[float, float, float, float] = (0.0, 0.0, 20.0, 20.0)
+    timeout_s: float = 120.0
+    robot: RobotParams = field(default_factory=RobotParams)
+    sensor: SensorParams = field(default_factory=SensorParams)
+    navigator: NavigatorParams = field(default_factory=NavigatorParams)
+
+    def with_navigator(self, **changes: Any) -> Scenario:
+        return dataclasses.replace(self, navigator=dataclasses.replace(self.navigator, **changes))
+
+
+# -- the YAML format ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _EllipseIn:
+    x_m: float
+    y_m: float
+    a_m: float
+    b_m: float
+    omega_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class _CircleIn:
+    x_m: float
+    y_m: float
+    radius_m: float
+
+
+@dataclass(frozen=True)
+class _RectangleIn:
+    x_m: float
+    y_m: float
+    length_m: float
+    width_m: float
+    angle_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class _PolygonIn:
+    vertices: tuple[tuple[float, float], ...]
+
+
+@dataclass(frozen=True)
+class _MotionIn:
+    velocity_m_s: tuple[float, float] | None = None
+    waypoints: tuple[tuple[float, float], ...] | None = None
+    speed_m_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class _RobotIn:
+    x_m: float
+    y_m: float
+    theta_rad: float = 0.0
+    radius_m: float = 0.3
+    v_max_m_s: float = 1.0
+    w_max_rad_s: float = 2.0
+    accel_max_m_s2: float = 0.0
+    alpha_max_rad_s2: float = 0.0
+
+
+@dataclass(frozen=True)
+class _TargetIn:
+    x_m: float
+    y_m: float
+    radius_m: float = 0.2
+
+
+_TOP_KEYS = ("name", "description", "arena", "timeout_s", "robot", "target", "sensor",
+             "navigator", "obstacles")
+_SHAPE_IN = {"ellipse": _EllipseIn, "circle": _CircleIn, "rectangle": _RectangleIn,
+             "polygon": _PolygonIn}
+
+
+def _required(cls: type, data: Any, where: str) -> Any:
+    if not isinstance(data, Mapping):
+        raise LcnavInputError(f"{where}: expected a mapping, got {data!r}")
+    missing = [f.name for f in dataclasses.fields(cls)
+               if f.default is dataclasses.MISSING and f.name not in data]
+    if missing:
+        raise LcnavInputError(f"{where}: missing {', '.join(missing)} (add it to the file)")
+    return from_mapping(cls, data, where)
+
+
+def _motion(data: Any, where: str) -> Motion:
+    m = _required(_MotionIn, data, where)
+    if m.velocity_m_s is not None and m.waypoints is not None:
+        raise LcnavInputError(f"{where}: give either velocity_m_s or waypoints, not both")
+    if m.velocity_m_s is not None:
+        return Motion(kind="velocity", velocity_m_s=m.velocity_m_s)
+    if m.waypoints is not None:
+        if len(m.waypoints) < 2 or not m.speed_m_s > 0:
+            raise LcnavInputError(
+                f"{where}: waypoints needs at least 2 points and a positive speed_m_s")
+        return Motion(kind="waypoints", waypoints=m.waypoints, speed_m_s=m.speed_m_s)
+    return Motion()
+
+
+def make_obstacle(oid: int, kind: str, spec: Any, motion: Motion = Motion(),
+                  where: str = "obstacle") -> ObstacleSpec:
+    """An ObstacleSpec from validated shape parameters (one of the `_*In` dataclasses)."""
+    if kind == "ellipse":
+        if not (spec.a_m > 0 and spec.b_m > 0):
+            raise LcnavInputError(f"{where}: a_m and b_m must be positive")
+        e = normalise_ellipse(np.array([spec.x_m, spec.y_m, spec.a_m, spec.b_m, spec.omega_rad]))
+        return ObstacleSpec(oid, kind, tuple(map(float, e)), (), motion)  # type: ignore[arg-type]
+    if kind == "circle":
+        if not spec.radius_m > 0:
+            raise LcnavInputError(f"{where}: radius_m must be positive")
+        r = spec.radius_m
+        return ObstacleSpec(oid, kind, (spec.x_m, spec.y_m, r, r, 0.0), (), motion)
+    if kind == "rectangle":
+        if not (spec.length_m > 0 and spec.width_m > 0):
+            raise LcnavInputError(f"{where}: length_m and width_m must be positive")
+        verts = rectangle_vertices(spec.x_m, spec.y_m, spec.length_m, spec.width_m, spec.angle_rad)
+    else:
+        verts = np.asarray(spec.vertices, dtype=np.float64)
+        if verts.shape[0] < 3:
+            raise LcnavInputError(f"{where}: a polygon needs at least 3 vertices")
+        area = 0.5 * abs(float(np.sum(verts[:, 0] * np.roll(verts[:, 1], -1)
+                                      - np.roll(verts[:, 0], -1) * verts[:, 1])))
+        if area <= 1e-9:
+            raise LcnavInputError(f"{where}: the polygon's vertices enclose no area")
+    e = enclosing_ellipse(verts)
+    vt = tuple((float(x), float(y)) for x, y in verts)
+    return ObstacleSpec(oid, kind, tuple(map(float, e)), vt, motion)  # type: ignore[arg-type]
+
+
+def scenario_from_mapping(data: Any, source: str = "scenario") -> Scenario:
+    """Validate a parsed YAML mapping into a Scenario (errors name `source` and the field)."""
+    if not isinstance(data, Mapping):
+        raise LcnavInputError(f"{source}: the file must hold a mapping of keys (name, robot, ...)")
+    for key in data:
+        if key not in _TOP_KEYS:
+            import difflib
+
+            close = difflib.get_close_matches(str(key), _TOP_KEYS, n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else f" (known: {', '.join(_TOP_KEYS)})"
+            raise LcnavInputError(f"{source}: unknown key '{key}'{hint}")
+    for key in ("robot", "target"):
+        if key not in data:
+            raise LcnavInputError(f"{source}: missing '{key}' section (add {key}: {{x_m: .., y_m: ..}})")
+    robot_in = _required(_RobotIn, data["robot"], f"{source}: robot")
+    target_in = _required(_TargetIn, data["target"], f"{source}: target")
+    if not target_in.radius_m > 0:
+        raise LcnavInputError(f"{source}: target.radius_m must be positive")
+    robot = from_mapping(RobotParams, {k: v for k, v in dataclasses.asdict(robot_in).items()
+                                       if k not in ("x_m", "y_m", "theta_rad")}, f"{source}: robot")
+    sensor = from_mapping(SensorParams, data.get("sensor"), f"{source}: sensor")
+    nav_data = dict(data.get("navigator") or {})
+    if not isinstance(data.get("navigator") or {}, Mapping):
+        raise LcnavInputError(f"{source}: navigator must be a mapping of NavigatorParams fields")
+    nav_data.setdefault("robot_radius_m", robot.radius_m)
+    nav_data.setdefault("v_max_m_s", robot.v_max_m_s)
+    nav_data.setdefault("w_max_rad_s", robot.w_max_rad_s)
+    navigator = from_mapping(NavigatorParams, nav_data, f"{source}: navigator")
+    arena = data.get("arena", (0.0, 0.0, 20.0, 20.0))
+    if (not isinstance(arena, Sequence) or len(arena) != 4
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in arena)
+            or not (arena[2] > arena[0] and arena[3] > arena[1])):
+        raise LcnavInputError(f"{source}: arena must be [x_min, y_min, x_max, y_max] with max > min")
+    timeout = data.get("timeout_s", 120.0)
+    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not timeout > 0:
+        raise LcnavInputError(f"{source}: timeout_s must be a positive number of seconds")
+    raw_obstacles = data.get("obstacles") or []
+    if not isinstance(raw_obstacles, Sequence) or isinstance(raw_obstacles, str):
+        raise LcnavInputError(f"{source}: obstacles must be a list")
+    obstacles = []
+    used_ids: set[int] = set()
+    for i, item in enumerate(raw_obstacles):
+        where = f"{source}: obstacles[{i}]"
+        if not isinstance(item, Mapping):
+            raise LcnavInputError(f"{where}: expected a mapping such as {{circle: {{...}}}}")
+        kinds = [k for k in item if k in SHAPE_KINDS]
+        extra = [k for k in item if k not in (*SHAPE_KINDS, "motion", "id")]
+        if extra or len(kinds) != 1:
+            raise LcnavInputError(
+                f"{where}: give exactly one shape ({', '.join(SHAPE_KINDS)}) plus optional "
+                f"motion and id; got keys {', '.join(map(str, item))}")
+        kind = kinds[0]
+        oid = item.get("id", i)
+        if isinstance(oid, bool) or not isinstance(oid, int) or oid < 0 or oid in used_ids:
+            raise LcnavInputError(f"{where}: id must be a unique non-negative integer")
+        used_ids.add(oid)
+        spec = _required(_SHAPE_IN[kind], item[kind], f"{where}.{kind}")
+        motion = _motion(item["motion"], f"{where}.motion") if "motion" in item else Motion()
+        obstacles.append(make_obstacle(oid, kind, spec, motion, f"{where}.{kind}"))
+    return Scenario(
+        name=str(data.get("name", Path(source).stem)),
+        start=(robot_in.x_m, robot_in.y_m, robot_in.theta_rad),
+        target=(target_in.x_m, target_in.y_m, target_in.radius_m),
+        obstacles=tuple(obstacles), arena=tuple(float(v) for v in arena),  # type: ignore[arg-type]
+        timeout_s=float(timeout), robot=robot, sensor=sensor, navigator=navigator)
+
+
+def shipped_scenarios() -> list[str]:
+    """Names of the scenarios shipped in `lcnav_core/scenarios/`."""
+    folder = resources.files("lcnav_core") / "scenarios"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A scenario from a YAML file, or by the name of a shipped one (`default`, ...)."""
+    import yaml
+
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        if not path.is_file():
+            raise LcnavInputError(f"scenario file {path} does not exist (check the path, or give "
+                                  f"a shipped name: {', '.join(shipped_scenarios())})")
+        text = path.read_text(encoding="utf-8")
+        source = str(path)
+    else:
+        resource = resources.files("lcnav_core") / "scenarios" / f"{name_or_path}.yaml"
+        if not resource.is_file():
+            raise LcnavInputError(f"no scenario named '{name_or_path}': give a YAML file or one of "
+                                  f"{', '.join(shipped_scenarios())}")
+        text = resource.read_text(encoding="utf-8")
+        source = f"{name_or_path}.yaml"
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise LcnavInputError(f"{source}: not valid YAML ({exc})") from exc
+    return scenario_from_mapping(data, source)
+
+
+def scenario_to_mapping(s: Scenario) -> dict[str, Any]:
+    """The YAML-ready mapping of a scenario (inverse of `scenario_from_mapping`)."""
+    def shape(o: ObstacleSpec) -> dict[str, Any]:
+        h, k, a, b, om = o.ellipse
+        if o.kind == "ellipse":
+            body: dict[str, Any] = {"ellipse": {"x_m": h, "y_m": k, "a_m": a, "b_m": b,
+                                                "omega_rad": om}}
+        elif o.kind == "circle":
+            body = {"circle": {"x_m": h, "y_m": k, "radius_m": a}}
+        else:
+            body = {"polygon": {"vertices": [list(v) for v in o.vertices]}}
+        body["id"] = o.id
+        if o.motion.kind == "velocity":
+            body["motion"] = {"velocity_m_s": list(o.motion.velocity_m_s)}
+        elif o.motion.kind == "waypoints":
+            body["motion"] = {"waypoints": [list(w) for w in o.motion.waypoints],
+                              "speed_m_s": o.motion.speed_m_s}
+        return body
+
+    robot = dataclasses.asdict(s.robot)
+    robot.update(x_m=s.start[0], y_m=s.start[1], theta_rad=s.start[2])
+    return {
+        "name": s.name, "arena": list(s.arena), "timeout_s": s.timeout_s, "robot": robot,
+        "target": {"x_m": s.target[0], "y_m": s.target[1], "radius_m": s.target[2]},
+        "sensor": dataclasses.asdict(s.sensor), "navigator": dataclasses.asdict(s.navigator),
+        "obstacles": [shape(o) for o in s.obstacles],
+    }
+
+
+# -- the random generator of SPEC §4 -------------------------------------------------------
+
+@dataclass(frozen=True)
+class GeneratorParams:
+    """Random scenarios (SPEC §4 defaults)."""
+
+    arena_m: float = 20.0  # square arena side
+    obstacles: int = 10
+    a_range_m: tuple[float, float] = (0.4, 1.5)
+    b_min_m: float = 0.2
+    corner_offset_m: float = 1.5  # start/target this far in from their corners
+    jitter_m: float = 1.0  # uniform jitter of start and target in each axis
+    kinds: tuple[str, ...] = ("ellipse",)  # shapes drawn in turn: ellipse, circle, rectangle,
+    # polygon (an L-shaped wall), wall (a long thin rectangle)
+    max_attempts: int = 10_000
+
+    def __post_init__(self) -> None:
+        for kind in self.kinds:
+            if kind not in (*SHAPE_KINDS, "wall"):
+                raise LcnavInputError(f"generator.kinds: unknown shape '{kind}'")
+        if not 0 < self.b_min_m <= self.a_range_m[0] <= self.a_range_m[1]:
+            raise LcnavInputError("generator: need 0 < b_min_m <= a_range_m[0] <= a_range_m[1]")
+
+
+def _boundary_samples(o: ObstacleSpec, n: int = 48) -> FloatArray:
+    if o.is_polygon:
+        v = np.asarray(o.vertices)
+        t = np.linspace(0, 1, 8, endpoint=False)
+        edges = np.roll(v, -1, axis=0) - v
+        return (v[:, None, :] + t[None, :, None] * edges[:, None, :]).reshape(-1, 2)
+    h, k, a, b, om = o.ellipse
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    c, s = math.cos(om), math.sin(om)
+    x, y = a * np.cos(t), b * np.sin(t)
+    return np.stack([h + c * x - s * y, k + s * x + c * y], axis=-1)
+
+
+def _inside(points: FloatArray, o: ObstacleSpec) -> bool:
+    if o.is_polygon:
+        return bool(np.any(point_polygon_distance(points, np.asarray(o.vertices)) <= 0))
+    return bool(np.any(ellipse_level(points, np.asarray(o.ellipse)) <= 1.0))
+
+
+def shapes_overlap(o1: ObstacleSpec, o2: ObstacleSpec) -> bool:
+    """Conservative overlap test on dense boundary samples (for scenario generation)."""
+    return _inside(_boundary_samples(o1), o2) or _inside(_boundary_samples(o2), o1)
+
+
+def _draw_shape(kind: str, oid: int, rng: np.random.Generator, gen: GeneratorParams) -> ObstacleSpec:
+    x, y = rng.uniform(0, gen.arena_m, size=2)
+    a = rng.uniform(*gen.a_range_m)
+    tilt = rng.uniform(-math.pi / 2, math.pi / 2)
+    if kind == "ellipse":
+        b = rng.uniform(gen.b_min_m, a)
+        return make_obstacle(oid, kind, _EllipseIn(x, y, a, b, tilt))
+    if kind == "circle":
+        return make_obstacle(oid, kind, _CircleIn(x, y, a))
+    if kind == "rectangle":
+        return make_obstacle(oid, kind, _RectangleIn(x, y, 2 * a, 2 * rng.uniform(gen.b_min_m, a),
+                                                     tilt))
+    if kind == "wall":
+        return make_obstacle(oid, "rectangle", _RectangleIn(x, y, rng.uniform(3.0, 6.0), 0.3, tilt))
+    # An L-shaped wall: two 0.3 m thick arms of 1.5-3 m.
+    l1, l2, t = rng.uniform(1.5, 3.0), rng.uniform(1.5, 3.0), 0.3
+    local = np.array([[0, 0], [l1, 0], [l1, t], [t, t], [t, l2], [0, l2]])
+    c, s = math.cos(tilt), math.sin(tilt)
+    verts = np.stack([x + c * local[:, 0] - s * local[:, 1], y + s * local[:, 0] + c * local[:, 1]], -1)
+    return make_obstacle(oid, "polygon", _PolygonIn(tuple(map(tuple, verts))))
+
+
+def random_scenario(rng: np.random.Generator, gen: GeneratorParams = GeneratorParams(),
+                    navigator: NavigatorParams = NavigatorParams(), name: str = "random",
+                    ) -> Scenario:
+    """SPEC §4's random scenario: start and target in opposite corners with jitter, a random
+    start heading, `gen.obstacles` shapes that do not overlap each other and whose ellipse of
+    influence (of the surrounding ellipse) contains neither the start nor the target."""
+    side = gen.arena_m
+    off = gen.corner_offset_m
+    start_xy = np.array([off, off]) + rng.uniform(-gen.jitter_m, gen.jitter_m, 2)
+    target_xy = np.array([side - off, side - off]) + rng.uniform(-gen.jitter_m, gen.jitter_m, 2)
+    heading = rng.uniform(-math.pi, math.pi)
+    ends = np.stack([start_xy, target_xy])
+    obstacles: list[ObstacleSpec] = []
+    attempts = 0
+    while len(obstacles) < gen.obstacles:
+        attempts += 1
+        if attempts > gen.max_attempts:
+            raise LcnavInputError(
+                f"generator: could not place {gen.obstacles} obstacles in {gen.max_attempts} "
+                "attempts; use fewer or smaller obstacles, or a larger arena")
+        kind = gen.kinds[len(obstacles) % len(gen.kinds)]
+        o = _draw_shape(kind, len(obstacles), rng, gen)
+        ei = influence_ellipses(np.asarray(o.ellipse), navigator)
+        if np.any(ellipse_level(ends, ei) <= 1.0):
+            continue
+        if o.is_polygon and np.any(disc_ellipse_overlap(ends, navigator.influence_m,
+                                                        np.asarray(o.ellipse))):
+            continue
+        if any(shapes_overlap(o, other) for other in obstacles):
+            continue
+        obstacles.append(o)
+    return Scenario(
+        name=name, start=(float(start_xy[0]), float(start_xy[1]), float(heading)),
+        target=(float(target_xy[0]), float(target_xy[1]), 0.2), obstacles=tuple(obstacles),
+        arena=(0.0, 0.0, side, side), navigator=navigator,
+        robot=RobotParams(radius_m=navigator.robot_radius_m, v_max_m_s=navigator.v_max_m_s,
+                          w_max_rad_s=navigator.w_max_rad_s))

@@ -1,0 +1,332 @@
+"""The in-process simulator: world + perception + navigator, batched over episodes.
+
+One tick k (t = k dt) of an episode, in this order, everywhere (here, in `lcnav bench` and in
+the distributed stack, whose world service calls these same functions):
+
+1. the world at t: obstacle shapes moved to t (`WorldModel.at`);
+2. outcome check on the current pose: collision (the disc overlaps a true shape), reached
+   (0 < d <= R_T), or timeout (t >= timeout_s); an ended episode takes no more ticks;
+3. perception: `truth` (discovered surrounding ellipses) or `estimated` (a scan -> estimator);
+4. `navigator_step` -> the applied command;
+5. the world integrates the command over dt (`limit_command`, `unicycle_step`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lcnav_core.errors import LcnavInputError
+from lcnav_core.metrics import MetricsAccumulator
+from lcnav_core.navigator import NavigatorParams, NavigatorState, Obstacles, Trace, navigator_step
+from lcnav_core.perception import discover, truth_obstacles
+from lcnav_core.scenario import Scenario
+from lcnav_core.world import (
+    Motion,
+    RobotParams,
+    SensorParams,
+    Shapes,
+    limit_command,
+    signed_clearance,
+    unicycle_step,
+)
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+OUTCOMES = ("running", "reached", "collision", "timeout")
+RUNNING, REACHED, COLLISION, TIMEOUT = range(4)
+
+
+@dataclass(frozen=True)
+class WorldModel:
+    """The true worlds of a batch of episodes, at t = 0, and how their obstacles move."""
+
+    shapes0: Shapes
+    truth0: FloatArray  # (B, O, 5) surrounding ellipses, in scenario obstacle order
+    truth_ids: IntArray  # (B, O)
+    truth_valid: NDArray[np.bool_]
+    targets: FloatArray  # (B, 3)
+    starts: FloatArray  # (B, 3)
+    # (row, truth index, shape kind, shape index, motion) of each moving obstacle
+    movers: tuple[tuple[int, int, str, int, Motion], ...]
+    robot: RobotParams
+    sensor: SensorParams
+    dt_s: float
+    timeout_s: float
+
+    @property
+    def batch(self) -> int:
+        return int(self.targets.shape[0])
+
+    def at(self, t_s: float) -> tuple[Shapes, FloatArray, FloatArray]:
+        """True shapes, surrounding ellipses (B, O, 5) and their velocities (B, O, 2) at t."""
+        velocity = np.zeros(self.truth0.shape[:2] + (2,))
+        if not self.movers:
+            return self.shapes0, self.truth0, velocity
+        ellipses = self.shapes0.ellipses.copy()
+        polygons = self.shapes0.polygons.copy()
+        truth = self.truth0.copy()
+        for row, ti, kind, si, motion in self.movers:
+            offset, vel = motion.offset_and_velocity(t_s)
+            truth[row, ti, :2] += offset
+            velocity[row, ti] = vel
+            if kind == "ellipse":
+                ellipses[row, si, :2] += offset
+            else:
+                polygons[row, si] += offset
+        shapes = Shapes(ellipses, self.shapes0.ellipse_valid, self.shapes0.ellipse_ids,
+                        polygons, self.shapes0.polygon_valid, self.shapes0.polygon_ids)
+        return shapes, truth, velocity
+
+    def take(self, index: IntArray) -> WorldModel:
+        remap = {int(old): new for new, old in enumerate(index)}
+        movers = tuple((remap[r], ti, k, si, m) for r, ti, k, si, m in self.movers if r in remap)
+        return WorldModel(self.shapes0.take(index), self.truth0[index], self.truth_ids[index],
+                          self.truth_valid[index], self.targets[index], self.starts[index], movers,
+                          self.robot, self.sensor, self.dt_s, self.timeout_s)
+
+
+def build_world(scenarios: Sequence[Scenario]) -> WorldModel:
+    """Stack scenarios into one batched world. They must share robot, sensor and dt."""
+    if not scenarios:
+        raise LcnavInputError("no scenarios to run")
+    first = scenarios[0]
+    for s in scenarios[1:]:
+        if (s.robot, s.sensor, s.navigator.dt_s, s.timeout_s) != (
+                first.robot, first.sensor, first.navigator.dt_s, first.timeout_s):
+            raise LcnavInputError("scenarios run in one batch must share robot, sensor, dt "
+                                  "and timeout; run them in separate batches")
+    b = len(scenarios)
+    n_obst = max(1, max(len(s.obstacles) for s in scenarios))
+    n_ell = max(1, max(sum(not o.is_polygon for o in s.obstacles) for s in scenarios))
+    n_poly = max(sum(o.is_polygon for o in s.obstacles) for s in scenarios)
+    n_vert = max([len(o.vertices) for s in scenarios for o in s.obstacles if o.is_polygon] or [3])
+    ellipses = np.ones((b, n_ell, 5))
+    ell_valid = np.zeros((b, n_ell), dtype=bool)
+    ell_ids = np.full((b, n_ell), -1, dtype=np.int64)
+    polygons = np.zeros((b, n_poly, n_vert, 2))
+    poly_valid = np.zeros((b, n_poly), dtype=bool)
+    poly_ids = np.full((b, n_poly), -1, dtype=np.int64)
+    truth = np.ones((b, n_obst, 5))
+    truth_ids = np.full((b, n_obst), -1, dtype=np.int64)
+    truth_valid = np.zeros((b, n_obst), dtype=bool)
+    movers = []
+    for row, s in enumerate(scenarios):
+        ie = ip = 0
+        for ti, o in enumerate(s.obstacles):
+            truth[row, ti] = o.ellipse
+            truth_ids[row, ti] = o.id
+            truth_valid[row, ti] = True
+            if o.is_polygon:
+                v = np.asarray(o.vertices)
+                polygons[row, ip, : len(v)] = v
+                polygons[row, ip, len(v):] = v[-1]  # pad by repeating the last vertex
+                poly_valid[row, ip] = True
+                poly_ids[row, ip] = o.id
+                kind, si = "polygon", ip
+                ip += 1
+            else:
+                ellipses[row, ie] = o.ellipse
+                ell_valid[row, ie] = True
+                ell_ids[row, ie] = o.id
+                kind, si = "ellipse", ie
+                ie += 1
+            if o.motion.kind != "static":
+                movers.append((row, ti, kind, si, o.motion))
+    return WorldModel(
+        shapes0=Shapes(ellipses, ell_valid, ell_ids, polygons, poly_valid, poly_ids),
+        truth0=truth, truth_ids=truth_ids, truth_valid=truth_valid,
+        targets=np.array([s.target for s in scenarios], dtype=np.float64),
+        starts=np.array([s.start for s in scenarios], dtype=np.float64),
+        movers=tuple(movers), robot=first.robot, sensor=first.sensor,
+        dt_s=first.navigator.dt_s, timeout_s=first.timeout_s)
+
+
+def outcome_of(pose: FloatArray, clearance: FloatArray, targets: FloatArray, t_s: float,
+               timeout_s: float) -> IntArray:
+    """RUNNING / REACHED / COLLISION / TIMEOUT for poses (B, 3) at time t."""
+    d = np.hypot(targets[:, 0] - pose[:, 0], targets[:, 1] - pose[:, 1])
+    reached = (d > 0.0) & (d <= targets[:, 2])
+    out = np.full(pose.shape[0], RUNNING, dtype=np.int64)
+    out = np.where(t_s >= timeout_s - 1e-9, TIMEOUT, out)
+    out = np.where(reached, REACHED, out)
+    return np.where(clearance <= 0.0, COLLISION, out)
+
+
+def integrate(pose: FloatArray, command: FloatArray, previous: FloatArray, robot: RobotParams,
+              dt_s: float) -> tuple[FloatArray, FloatArray]:
+    """World step 5: the actuated command and the pose after dt."""
+    actuated = limit_command(command, previous, robot, dt_s)
+    return unicycle_step(pose, actuated, dt_s), actuated
+
+
+TRACE_FIELDS = ("t_s", "x_m", "y_m", "theta_rad", "v_nominal", "w_nominal", "v", "w", "g_v", "g_w",
+                "T_s", "V", "theta_d", "theta_d_dot", "theta_e", "controller", "avoided_id",
+                "direction", "phase", "events", "stability_ok", "clearance_m", "delta_m",
+                "cycle_a_m", "cycle_b_m")
+
+
+@dataclass
+class EpisodeResult:
+    """What one episode did (`result.json`)."""
+
+    outcome: str
+    metrics: dict[str, Any]
+    final_pose: list[float]
+    seed: int
+    params: dict[str, Any]
+    trace: dict[str, list[float]] | None = None
+    obstacles_seen: list[dict[str, Any]] = field(default_factory=list)
+
+
+Perceiver = Callable[[int, float, FloatArray, FloatArray, FloatArray], Obstacles]
+
+
+def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams, seeds: Sequence[int],
+                 perception: str = "truth", record: Sequence[int] = (),
+                 progress: Callable[[int], None] | None = None,
+                 estimator_params: Any = None) -> list[EpisodeResult]:
+    """Run a batch of episodes to their outcomes with one navigator parameter set.
+
+    `record` lists the episodes whose per-tick trace is kept. `progress(n)` is called with
+    the number of episodes that ended on each tick. Finished episodes are dropped from the
+    batch, so the cost follows the episodes still running.
+    """
+    world = build_world(scenarios)
+    batch = world.batch
+    dt = params.dt_s
+    pose = world.starts.copy()
+    actuated = np.zeros((batch, 2))
+    state = NavigatorState.initial(batch)
+    discovered = np.zeros(world.truth_valid.shape, dtype=bool)
+    acc = MetricsAccumulator.zeros(batch)
+    alive = np.arange(batch)  # original episode index of each row still running
+    outcome = np.full(batch, RUNNING, dtype=np.int64)
+    final_pose = np.zeros((batch, 3))
+    final_metrics: list[dict[str, Any] | None] = [None] * batch
+    record_set = set(record)
+    traces: dict[int, dict[str, list[float]]] = {i: {f: [] for f in TRACE_FIELDS} for i in record_set}
+    estimators: dict[int, Any] = {}
+    rngs = {i: np.random.default_rng([seeds[i], 1]) for i in range(batch)}
+    if perception == "estimated":
+        from lcnav_core import estimation
+
+        est_params = estimator_params or estimation.EstimatorParams()
+        estimators = {i: estimation.initial_state() for i in range(batch)}
+    elif perception != "truth":
+        raise LcnavInputError(f"perception must be one of truth, estimated; got {perception!r}")
+
+    tick = 0
+    while alive.size:
+        t = tick * dt
+        shapes, truth, truth_vel = world.at(t)
+        clearance = signed_clearance(pose, shapes, world.robot)
+        out_now = outcome_of(pose, clearance, world.targets, t, world.timeout_s)
+        ended = out_now != RUNNING
+        acc = acc.observe(pose, clearance)
+        if np.any(ended):
+            for row in np.nonzero(ended)[0]:
+                ep = int(alive[row])
+                outcome[ep] = out_now[row]
+                final_pose[ep] = pose[row]
+                final_metrics[ep] = acc.summary(int(row), t, int(out_now[row]) == REACHED,
+                                                   int(out_now[row]) == COLLISION)
+            if progress:
+                progress(int(np.sum(ended)))
+            keep = np.nonzero(~ended)[0]
+            alive, pose, actuated, state, acc = (alive[keep], pose[keep], actuated[keep],
+                                                 state.take(keep), acc.take(keep))
+            world = world.take(keep)
+            discovered = discovered[keep]
+            shapes, truth, truth_vel = shapes.take(keep), truth[keep], truth_vel[keep]
+            clearance = clearance[keep]
+            if not alive.size:
+                break
+
+        if perception == "truth":
+            discovered = discover(pose, truth, world.truth_valid, discovered,
+                                  world.sensor.range_max_m)
+            seen = truth_obstacles(truth, world.truth_ids, truth_vel, discovered)
+        else:
+            seen = _estimated(alive, pose, t, shapes, world, estimators, rngs, est_params)
+
+        command, state, trace = navigator_step(state, pose, seen, world.targets, params)
+        acc = acc.command(command, trace)
+        for row in np.nonzero(np.isin(alive, list(record_set)))[0] if record_set else ():
+            _record(traces[int(alive[row])], int(row), t, pose, trace, clearance)
+        pose, actuated = integrate(pose, command, actuated, world.robot, dt)
+        tick += 1
+
+    results = []
+    for ep in range(batch):
+        metrics = final_metrics[ep]
+        assert metrics is not None
+        results.append(EpisodeResult(
+            outcome=OUTCOMES[int(outcome[ep])], metrics=metrics,
+            final_pose=[float(v) for v in final_pose[ep]], seed=int(seeds[ep]),
+            params=_params_dict(params), trace=traces.get(ep)))
+    return results
+
+
+def _estimated(alive: IntArray, pose: FloatArray, t: float, shapes: Shapes, world: WorldModel,
+               estimators: dict[int, Any], rngs: dict[int, np.random.Generator],
+               est_params: Any) -> Obstacles:
+    """`estimated` perception for every running robot: a simulated scan into its estimator."""
+    from lcnav_core import estimation
+    from lcnav_core.world import take_scan
+
+    per_robot = []
+    for row, ep in enumerate(alive):
+        scan = take_scan(pose[row], t, shapes.take(np.array([row])), world.sensor, rngs[int(ep)])
+        estimators[int(ep)], tracks = estimation.estimator_step(estimators[int(ep)], scan,
+                                                                est_params)
+        per_robot.append([(tr.id, tr.ellipse, tr.velocity_m_s) for tr in tracks])
+    m = max(1, max(len(r) for r in per_robot))
+    ellipses = np.ones((len(alive), m, 5))
+    valid = np.zeros((len(alive), m), dtype=bool)
+    ids = np.full((len(alive), m), -1, dtype=np.int64)
+    vel = np.zeros((len(alive), m, 2))
+    for row, tracks in enumerate(per_robot):
+        for i, (oid, ell, v) in enumerate(tracks):
+            ellipses[row, i], valid[row, i], ids[row, i], vel[row, i] = ell, True, oid, v
+    return Obstacles(ellipses, valid, ids, vel)
+
+
+def _record(trace: dict[str, list[float]], row: int, t: float, pose: FloatArray, tr: Trace,
+            clearance: FloatArray) -> None:
+    values = {
+        "t_s": t, "x_m": pose[row, 0], "y_m": pose[row, 1], "theta_rad": pose[row, 2],
+        "v_nominal": tr.v_nominal[row], "w_nominal": tr.w_nominal[row], "v": tr.v[row],
+        "w": tr.w[row], "g_v": tr.g_v[row], "g_w": tr.g_w[row], "T_s": tr.t_s[row],
+        "V": tr.lyapunov[row], "theta_d": tr.theta_d[row], "theta_d_dot": tr.theta_d_dot[row],
+        "theta_e": tr.theta_e[row], "controller": tr.controller[row],
+        "avoided_id": tr.avoided_id[row], "direction": tr.direction[row], "phase": tr.phase[row],
+        "events": tr.events[row], "stability_ok": tr.stability_ok[row],
+        "clearance_m": clearance[row], "delta_m": tr.delta_m[row],
+        "cycle_a_m": tr.cycle_axes[row, 0], "cycle_b_m": tr.cycle_axes[row, 1],
+    }
+    for key, value in values.items():
+        v = float(value) if not isinstance(value, (bool, np.bool_)) else bool(value)
+        trace[key].append(v if not (isinstance(v, float) and math.isinf(v)) else -1e9)
+
+
+def _params_dict(params: NavigatorParams) -> dict[str, Any]:
+    import dataclasses
+
+    return dataclasses.asdict(params)
+
+
+def run_one(scenario: Scenario, seed: int = 0, perception: str = "truth",
+            adaptive: bool = True, safety: bool = True, record: bool = True) -> EpisodeResult:
+    """`lcnav sim`: one episode in one process, with its trace."""
+    params = scenario.navigator
+    import dataclasses
+
+    params = dataclasses.replace(params, adaptive=adaptive, safety=safety)
+    return run_episodes([scenario], params, [seed], perception, record=(0,) if record else ())[0]

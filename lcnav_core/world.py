@@ -1,0 +1,259 @@
+"""The simulated world (SPEC §1): unicycle robots, true obstacle shapes, a range sensor.
+
+True shapes live only here. A world holds a batch of `B` independent episodes; obstacle
+shapes are ellipses `(B, M, 5)` (circles are ellipses with A = B) and polygons
+`(B, P, V, 2)` (rectangles are 4-gons; shorter polygons are padded by repeating their last
+vertex), each with a validity mask. Moving obstacles are described by `Motion`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lcnav_core.errors import LcnavInputError
+from lcnav_core.geometry import (
+    point_ellipse_distance,
+    point_polygon_distance,
+    radius_towards,
+    ray_ellipse,
+    ray_polygon,
+    wrap_angle,
+)
+from lcnav_core.scan import Scan
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """The robot disc and its actuator limits."""
+
+    radius_m: float = 0.3  # R_R
+    v_max_m_s: float = 1.0
+    w_max_rad_s: float = 2.0
+    accel_max_m_s2: float = 0.0  # |dv/dt| limit; 0 = none (SPEC: rate limits optional)
+    alpha_max_rad_s2: float = 0.0  # |dw/dt| limit; 0 = none
+
+    def __post_init__(self) -> None:
+        for name in ("radius_m", "v_max_m_s", "w_max_rad_s"):
+            if not getattr(self, name) > 0:
+                raise LcnavInputError(f"robot.{name} must be positive, got {getattr(self, name)}")
+        for name in ("accel_max_m_s2", "alpha_max_rad_s2"):
+            if not getattr(self, name) >= 0:
+                raise LcnavInputError(f"robot.{name} must be >= 0 (0 = no limit)")
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """The range sensor (SPEC §1; defaults of SPEC §3)."""
+
+    beams: int = 64
+    fov_rad: float = 2.0 * math.pi
+    range_max_m: float = 4.0
+    sigma_m: float = 0.01  # Gaussian range noise
+    dropout: float = 0.0  # probability that a beam returns nothing
+
+    def __post_init__(self) -> None:
+        if self.beams < 1:
+            raise LcnavInputError(f"sensor.beams must be at least 1, got {self.beams}")
+        if not 0 < self.fov_rad <= 2 * math.pi:
+            raise LcnavInputError("sensor.fov_rad must be in (0, 2 pi]")
+        if not self.range_max_m > 0:
+            raise LcnavInputError("sensor.range_max_m must be positive")
+        if not self.sigma_m >= 0:
+            raise LcnavInputError("sensor.sigma_m must be >= 0")
+        if not 0 <= self.dropout < 1:
+            raise LcnavInputError("sensor.dropout must be in [0, 1)")
+
+    @property
+    def angles_rad(self) -> FloatArray:
+        """Beam angles in the body frame; a full circle does not repeat its first beam."""
+        if self.fov_rad >= 2 * math.pi - 1e-12:
+            return -math.pi + np.arange(self.beams) * (2 * math.pi / self.beams)
+        if self.beams == 1:
+            return np.zeros(1)
+        return np.linspace(-0.5 * self.fov_rad, 0.5 * self.fov_rad, self.beams)
+
+
+@dataclass(frozen=True)
+class Motion:
+    """How an obstacle moves: `static`, constant `velocity`, or a looped `waypoints` path
+    of its centre at `speed_m_s` (the first waypoint is where it starts)."""
+
+    kind: str = "static"
+    velocity_m_s: tuple[float, float] = (0.0, 0.0)
+    waypoints: tuple[tuple[float, float], ...] = ()
+    speed_m_s: float = 0.0
+
+    def offset_and_velocity(self, t_s: float) -> tuple[FloatArray, FloatArray]:
+        """Displacement (2,) of the obstacle from its initial pose at time t, and its
+        velocity (2,)."""
+        if self.kind == "velocity":
+            v = np.asarray(self.velocity_m_s, dtype=np.float64)
+            return v * t_s, v
+        if self.kind == "waypoints":
+            pts = np.asarray(self.waypoints, dtype=np.float64)
+            loop = np.vstack([pts, pts[:1]])
+            seg = np.diff(loop, axis=0)
+            lengths = np.hypot(seg[:, 0], seg[:, 1])
+            total = float(np.sum(lengths))
+            if total <= 0 or self.speed_m_s <= 0:
+                return np.zeros(2), np.zeros(2)
+            s = (self.speed_m_s * t_s) % total
+            i = int(np.searchsorted(np.cumsum(lengths), s, side="right"))
+            i = min(i, len(lengths) - 1)
+            before = float(np.sum(lengths[:i]))
+            direction = seg[i] / lengths[i]
+            pos = loop[i] + direction * (s - before)
+            return pos - pts[0], direction * self.speed_m_s
+        return np.zeros(2), np.zeros(2)
+
+
+@dataclass(frozen=True)
+class Shapes:
+    """True obstacle shapes of a batch of worlds at one instant.
+
+    `ellipses` (B, M, 5) + `ellipse_valid` (B, M); `polygons` (B, P, V, 2) + `polygon_valid`
+    (B, P). `ellipse_ids` (B, M), `polygon_ids` (B, P) are the obstacles' scenario ids.
+    """
+
+    ellipses: FloatArray
+    ellipse_valid: BoolArray
+    ellipse_ids: NDArray[np.int64]
+    polygons: FloatArray
+    polygon_valid: BoolArray
+    polygon_ids: NDArray[np.int64]
+
+    @property
+    def batch(self) -> int:
+        return int(self.ellipses.shape[0])
+
+    def take(self, index: NDArray[np.int64]) -> Shapes:
+        return Shapes(self.ellipses[index], self.ellipse_valid[index], self.ellipse_ids[index],
+                      self.polygons[index], self.polygon_valid[index], self.polygon_ids[index])
+
+
+def unicycle_step(pose: FloatArray, command: FloatArray, dt_s: float) -> FloatArray:
+    """Exact integration (an arc) of eq 6 over dt with the command held constant.
+
+    `pose` (B, 3), `command` (B, 2) as (v_m_s, w_rad_s).
+    """
+    x, y, th = pose[:, 0], pose[:, 1], pose[:, 2]
+    v, w = command[:, 0], command[:, 1]
+    dth = w * dt_s
+    straight = np.abs(dth) < 1e-9
+    safe_w = np.where(straight, 1.0, w)
+    # Second-order series near w = 0 keeps the arc formula continuous.
+    sx = np.where(straight, v * dt_s * (np.cos(th) - 0.5 * dth * np.sin(th)),
+                  v / safe_w * (np.sin(th + dth) - np.sin(th)))
+    sy = np.where(straight, v * dt_s * (np.sin(th) + 0.5 * dth * np.cos(th)),
+                  -v / safe_w * (np.cos(th + dth) - np.cos(th)))
+    return np.stack([x + sx, y + sy, wrap_angle(th + dth)], axis=-1)
+
+
+def limit_command(command: FloatArray, previous: FloatArray, robot: RobotParams,
+                  dt_s: float) -> FloatArray:
+    """Saturate (v, w) and apply the optional actuator rate limits."""
+    v = np.clip(command[:, 0], -robot.v_max_m_s, robot.v_max_m_s)
+    w = np.clip(command[:, 1], -robot.w_max_rad_s, robot.w_max_rad_s)
+    if robot.accel_max_m_s2 > 0:
+        dv = robot.accel_max_m_s2 * dt_s
+        v = np.clip(v, previous[:, 0] - dv, previous[:, 0] + dv)
+    if robot.alpha_max_rad_s2 > 0:
+        dw = robot.alpha_max_rad_s2 * dt_s
+        w = np.clip(w, previous[:, 1] - dw, previous[:, 1] + dw)
+    return np.stack([v, w], axis=-1)
+
+
+def _nearest_ellipse_distance(points: FloatArray, shapes: Shapes) -> FloatArray:
+    """Exact signed distance (B,) from each point (B, 2) to the nearest true ellipse.
+
+    Exact distances are only computed for the ellipses that could be nearest: those whose
+    lower bound |p - c| - A does not exceed the smallest upper bound |p - c| - D_OE (the
+    distance to the boundary point on the ray from the centre). This keeps a batch of
+    thousands of robots cheap while staying exact.
+    """
+    e = shapes.ellipses
+    rel = points[:, None, :] - e[..., :2]
+    r = np.hypot(rel[..., 0], rel[..., 1])
+    upper = np.where(shapes.ellipse_valid, r - radius_towards(points[:, None, :], e), np.inf)
+    upper = np.where(upper < 0, np.inf, upper)  # inside: no cheap upper bound
+    lower = np.where(shapes.ellipse_valid, r - e[..., 2], np.inf)
+    bound = np.min(upper, axis=1, keepdims=True)
+    candidate = shapes.ellipse_valid & (lower <= bound)
+    b_idx, m_idx = np.nonzero(candidate)
+    out = np.full(points.shape[0], np.inf)
+    if b_idx.size:
+        d = point_ellipse_distance(points[b_idx], e[b_idx, m_idx])
+        np.minimum.at(out, b_idx, d)
+    return out
+
+
+def signed_clearance(pose: FloatArray, shapes: Shapes, robot: RobotParams) -> FloatArray:
+    """Distance (B,) from the robot disc to the nearest true obstacle; <= 0 is a collision."""
+    p = pose[:, :2]
+    dist = _nearest_ellipse_distance(p, shapes)
+    if shapes.polygons.shape[1]:
+        dp = point_polygon_distance(p[:, None, :], shapes.polygons)
+        dp = np.where(shapes.polygon_valid, dp, np.inf)
+        dist = np.minimum(dist, np.min(dp, axis=1))
+    return dist - robot.radius_m
+
+
+def cast_rays(pose: FloatArray, angles_rad: FloatArray, shapes: Shapes) -> FloatArray:
+    """Exact ranges (B, N) from each pose along body-frame beam angles to the nearest shape
+    (inf where a beam meets nothing)."""
+    a = pose[:, 2:3] + angles_rad[None, :]
+    dirs = np.stack([np.cos(a), np.sin(a)], axis=-1)  # (B, N, 2)
+    origin = pose[:, None, :2]
+    ranges = np.full(a.shape, np.inf)
+    if shapes.ellipses.shape[1]:
+        r = ray_ellipse(origin[:, :, None, :], dirs[:, :, None, :], shapes.ellipses[:, None])
+        r = np.where(shapes.ellipse_valid[:, None, :], r, np.inf)
+        ranges = np.minimum(ranges, np.min(r, axis=2))
+    if shapes.polygons.shape[1]:
+        r = ray_polygon(origin[:, :, None, :], dirs[:, :, None, :], shapes.polygons[:, None])
+        r = np.where(shapes.polygon_valid[:, None, :], r, np.inf)
+        ranges = np.minimum(ranges, np.min(r, axis=2))
+    return ranges
+
+
+def take_scan(pose: FloatArray, t_s: float, shapes: Shapes, sensor: SensorParams,
+              rng: np.random.Generator) -> Scan:
+    """One noisy scan of a single robot (pose (3,)) with seeded noise and dropout."""
+    angles = sensor.angles_rad
+    exact = cast_rays(pose[None, :], angles, shapes.take(np.zeros(1, dtype=np.int64)))[0]
+    noise = rng.normal(0.0, sensor.sigma_m, size=angles.shape) if sensor.sigma_m > 0 else 0.0
+    dropped = rng.random(angles.shape) < sensor.dropout if sensor.dropout > 0 else False
+    measured = np.maximum(exact + noise, 0.0)
+    hit = np.isfinite(exact) & (measured < sensor.range_max_m) & ~np.asarray(dropped)
+    ranges = np.where(hit, measured, sensor.range_max_m)
+    return Scan(t_s=t_s, pose=np.asarray(pose, dtype=np.float64).copy(), angles_rad=angles,
+                ranges_m=ranges, hit=np.asarray(hit, dtype=bool), range_max_m=sensor.range_max_m,
+                sigma_m=sensor.sigma_m)
+
+
+def moved_shapes(initial: Shapes, motions: tuple[tuple[int, str, int, Motion], ...],
+                 t_s: float) -> tuple[Shapes, dict[int, FloatArray]]:
+    """Shapes at time t from their initial ones. `motions` lists (batch row, "ellipse" or
+    "polygon", index, Motion) of the moving obstacles only. Returns the shapes and each moving
+    obstacle's velocity by its id."""
+    if not motions:
+        return initial, {}
+    ellipses = initial.ellipses.copy()
+    polygons = initial.polygons.copy()
+    velocities: dict[int, FloatArray] = {}
+    for row, kind, index, motion in motions:
+        offset, velocity = motion.offset_and_velocity(t_s)
+        if kind == "ellipse":
+            ellipses[row, index, :2] += offset
+            velocities[int(initial.ellipse_ids[row, index])] = velocity
+        else:
+            polygons[row, index] += offset
+            velocities[int(initial.polygon_ids[row, index])] = velocity
+    return replace(initial, ellipses=ellipses, polygons=polygons), velocities
