@@ -1,0 +1,401 @@
+"""Figures of a run or a bench, over plain data, each written as one PNG.
+
+Every function takes plain Python data (lists of floats, dicts) and a path, draws with
+matplotlib's Agg backend (no display needed, safe in worker processes) and writes the PNG.
+A ``trace`` is the column dict of ``lcnav_core.sim.TRACE_FIELDS``: one list of floats per
+field, one entry per navigator tick. ``controller``, ``phase``, ``direction`` and ``events``
+are stored as floats; ``events`` is the bit field of ``lcnav_core.navigator.EVENT_NAMES``.
+
+Used by ``lcnav report`` and ``lcnav bench``; the functions return the path written so callers
+can list the figures.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # before pyplot: no display in CI, workers or over ssh
+
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle, Ellipse, Polygon
+from numpy.typing import NDArray
+
+from lcnav_core.errors import LcnavInputError
+from lcnav_core.navigator import CONTROLLER_NAMES, EVENT_NAMES
+
+__all__ = [
+    "SceneShapes",
+    "estimator_errors",
+    "plot_adaptive",
+    "plot_clearance",
+    "plot_commands",
+    "plot_distributions",
+    "plot_estimator_error",
+    "plot_lyapunov",
+    "plot_trajectory",
+    "scene_shapes",
+]
+
+Trace = Mapping[str, Sequence[float]]
+FloatArray = NDArray[np.float64]
+
+# One colour per event kind, stable across figures so a reader learns them once.
+EVENT_COLOURS = {
+    "controller_switch": "tab:red",
+    "obstacle_switch": "tab:purple",
+    "phase_repulsive": "tab:orange",
+    "setpoint_jump": "tab:brown",
+    "target_change": "tab:pink",
+}
+CONTROLLER_COLOURS = ("tab:blue", "tab:orange", "tab:green")  # attraction, avoidance, reached
+DPI = 110
+
+
+def _column(trace: Trace, name: str, where: str = "trace") -> FloatArray:
+    if name not in trace:
+        raise LcnavInputError(
+            f"{where} has no '{name}' column (it has: {', '.join(sorted(trace)) or 'none'}); "
+            "record the run with its trace (lcnav sim keeps it in result.json)")
+    return np.asarray(trace[name], dtype=np.float64)
+
+
+def _save(fig: Figure, path: str | Path) -> Path:
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=DPI)
+    plt.close(fig)
+    return out
+
+
+def _event_ticks(trace: Trace) -> dict[str, FloatArray]:
+    """Event name -> times (s) at which that switch event fired."""
+    t = _column(trace, "t_s")
+    bits = _column(trace, "events").astype(np.int64)
+    return {name: t[(bits & bit) != 0] for bit, name in EVENT_NAMES.items()}
+
+
+def _mark_events(ax: Any, trace: Trace, legend: bool = True) -> None:
+    """Vertical lines at the switch events, one colour per kind (legend once per kind)."""
+    for name, times in _event_ticks(trace).items():
+        for i, t in enumerate(times):
+            ax.axvline(t, color=EVENT_COLOURS[name], lw=0.8, ls=":", alpha=0.9,
+                       label=name.replace("_", " ") if (legend and i == 0) else None)
+
+
+def plot_commands(traces: Mapping[str, Trace], path: str | Path) -> Path:
+    """v and w over time for one or more runs (label -> trace): nominal dashed, applied
+    solid, switch events of the first run as dotted vertical lines."""
+    if not traces:
+        raise LcnavInputError("plot_commands needs at least one trace")
+    fig, (ax_v, ax_w) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, layout="constrained")
+    for i, (label, trace) in enumerate(traces.items()):
+        colour = f"C{i}"
+        t = _column(trace, "t_s", label)
+        ax_v.plot(t, _column(trace, "v", label), color=colour, lw=1.4, label=f"{label} applied")
+        ax_v.plot(t, _column(trace, "v_nominal", label), color=colour, lw=0.9, ls="--",
+                  alpha=0.8, label=f"{label} nominal")
+        ax_w.plot(t, _column(trace, "w", label), color=colour, lw=1.4)
+        ax_w.plot(t, _column(trace, "w_nominal", label), color=colour, lw=0.9, ls="--",
+                  alpha=0.8)
+    first = next(iter(traces.values()))
+    _mark_events(ax_v, first)
+    _mark_events(ax_w, first, legend=False)
+    ax_v.set_ylabel("v (m/s)")
+    ax_w.set_ylabel("w (rad/s)")
+    ax_w.set_xlabel("time (s)")
+    ax_v.set_title("Commands: applied (solid) and nominal (dashed); switch events dotted")
+    ax_v.legend(fontsize=7, ncol=3, loc="lower right")
+    for ax in (ax_v, ax_w):
+        ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_adaptive(trace: Trace, path: str | Path) -> Path:
+    """The adaptive function: G_v and G_w (top) and its settling time T (bottom, safety
+    mode shortens it inside an ellipse of influence), with switch events marked."""
+    t = _column(trace, "t_s")
+    fig, (ax_g, ax_t) = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True, layout="constrained")
+    ax_g.plot(t, _column(trace, "g_v"), label="G_v (m/s)", color="tab:blue")
+    ax_g.plot(t, _column(trace, "g_w"), label="G_w (rad/s)", color="tab:red")
+    ax_g.axhline(0.0, color="k", lw=0.5)
+    _mark_events(ax_g, trace)
+    ax_g.legend(fontsize=7, ncol=3)
+    ax_g.set_ylabel("G")
+    ax_g.set_title("Adaptive function G and its settling time T")
+    ax_t.plot(t, _column(trace, "T_s"), color="tab:green")
+    ax_t.set_ylabel("T (s)")
+    ax_t.set_xlabel("time (s)")
+    for ax in (ax_g, ax_t):
+        ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_lyapunov(trace: Trace, path: str | Path) -> Path:
+    """V = theta_e^2/2 over time; ticks where eq 17 (K_p > -G_w/theta_e) fails marked with red
+    crosses, those outside event ticks (the counted violations) filled."""
+    t = _column(trace, "t_s")
+    v = _column(trace, "V")
+    ok = _column(trace, "stability_ok") > 0.5
+    events = _column(trace, "events").astype(np.int64)
+    fig, ax = plt.subplots(figsize=(10, 4), layout="constrained")
+    ax.plot(t, v, color="tab:blue", lw=1.2, label="V = θe²/2")
+    counted = ~ok & (events == 0)
+    at_event = ~ok & (events != 0)
+    if np.any(counted):
+        ax.scatter(t[counted], v[counted], marker="x", color="tab:red", s=18, zorder=3,
+                   label=f"eq 17 violated ({int(counted.sum())} ticks, counted)")
+    if np.any(at_event):
+        ax.scatter(t[at_event], v[at_event], marker="o", facecolors="none",
+                   edgecolors="tab:red", s=18, zorder=3,
+                   label=f"eq 17 violated at an event ({int(at_event.sum())})")
+    _mark_events(ax, trace)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("V (rad²)")
+    ax.set_title("Lyapunov function and stability monitor")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_clearance(trace: Trace, path: str | Path) -> Path:
+    """Signed clearance between the robot disc and the nearest true obstacle over time
+    (negative = collision), with the minimum marked."""
+    t = _column(trace, "t_s")
+    c = _column(trace, "clearance_m")
+    fig, ax = plt.subplots(figsize=(10, 4), layout="constrained")
+    ax.plot(t, c, color="tab:blue", lw=1.2)
+    ax.axhline(0.0, color="tab:red", lw=1.0, label="contact")
+    if c.size:
+        i = int(np.argmin(c))
+        ax.scatter([t[i]], [c[i]], color="tab:red", zorder=3,
+                   label=f"minimum {c[i]:.3f} m at t = {t[i]:.2f} s")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("clearance (m)")
+    ax.set_title("Clearance to the nearest true obstacle")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+@dataclass(frozen=True)
+class SceneShapes:
+    """What a top-down figure draws: true shapes, target and (if known) the arena."""
+
+    ellipses: tuple[tuple[float, float, float, float, float], ...]  # (h, k, A, B, Omega)
+    polygons: tuple[tuple[tuple[float, float], ...], ...]  # vertices, world frame (m)
+    target: tuple[float, float, float] | None  # x_m, y_m, radius_m
+    arena: tuple[float, float, float, float] | None  # x_min, y_min, x_max, y_max
+
+
+def scene_shapes(source: Any) -> SceneShapes:
+    """Normalise a scenario description to `SceneShapes`.
+
+    Accepts a `lcnav_core.scenario.Scenario`, a scenario mapping (the YAML form, as
+    `scenario_to_mapping` writes it), a `services.messages.Truth` message or its JSON dict
+    (``{"obstacles": [{"kind", "ellipse", "vertices"}...], "target": [x, y, r]}``).
+    """
+    if hasattr(source, "obstacles") and hasattr(source, "target") and not isinstance(
+            source, Mapping):
+        if hasattr(source, "arena"):  # a Scenario
+            ells = tuple(tuple(o.ellipse) for o in source.obstacles if not o.is_polygon)
+            polys = tuple(tuple(map(tuple, o.vertices)) for o in source.obstacles if o.is_polygon)
+            return SceneShapes(ells, polys, tuple(source.target), tuple(source.arena))
+        source = source.to_dict()  # a Truth message
+    if not isinstance(source, Mapping):
+        raise LcnavInputError(f"cannot draw obstacles from a {type(source).__name__}: give a "
+                              "Scenario, a scenario mapping or a Truth message")
+    ells_l: list[tuple[float, float, float, float, float]] = []
+    polys_l: list[tuple[tuple[float, float], ...]] = []
+    target: tuple[float, float, float] | None = None
+    raw_target = source.get("target")
+    if isinstance(raw_target, Mapping):
+        target = (float(raw_target["x_m"]), float(raw_target["y_m"]),
+                  float(raw_target.get("radius_m", 0.2)))
+    elif raw_target is not None:
+        target = tuple(float(v) for v in raw_target)  # type: ignore[assignment]
+    for i, o in enumerate(source.get("obstacles", [])):
+        if "kind" in o:  # Truth obstacle
+            if o["kind"] in ("rectangle", "polygon") and o.get("vertices"):
+                polys_l.append(tuple((float(x), float(y)) for x, y in o["vertices"]))
+            else:
+                ells_l.append(tuple(float(v) for v in o["ellipse"]))  # type: ignore[arg-type]
+        elif "ellipse" in o:
+            e = o["ellipse"]
+            ells_l.append((e["x_m"], e["y_m"], e["a_m"], e["b_m"], e.get("omega_rad", 0.0)))
+        elif "circle" in o:
+            c = o["circle"]
+            ells_l.append((c["x_m"], c["y_m"], c["radius_m"], c["radius_m"], 0.0))
+        elif "polygon" in o:
+            polys_l.append(tuple((float(x), float(y)) for x, y in o["polygon"]["vertices"]))
+        elif "rectangle" in o:
+            r = o["rectangle"]
+            from lcnav_core.geometry import rectangle_vertices
+
+            v = rectangle_vertices(r["x_m"], r["y_m"], r["length_m"], r["width_m"],
+                                   r.get("angle_rad", 0.0))
+            polys_l.append(tuple((float(x), float(y)) for x, y in v))
+        else:
+            raise LcnavInputError(f"obstacle {i} has no shape I know (ellipse, circle, "
+                                  f"rectangle, polygon, or a Truth 'kind'): {dict(o)!r}")
+    arena = source.get("arena")
+    return SceneShapes(tuple(ells_l), tuple(polys_l), target,
+                       tuple(float(v) for v in arena) if arena else None)  # type: ignore[arg-type]
+
+
+def plot_trajectory(trace: Trace, scene: Any, path: str | Path,
+                    estimated: Sequence[Sequence[float]] = ()) -> Path:
+    """Top-down path over the true obstacles, coloured by active controller, with start,
+    target and switch events. `scene` is anything `scene_shapes` accepts; `estimated`
+    (optional) is a list of estimated ellipses (h, k, A, B, Omega) drawn as outlines."""
+    shapes = scene_shapes(scene)
+    x, y = _column(trace, "x_m"), _column(trace, "y_m")
+    ctrl = _column(trace, "controller").astype(np.int64)
+    fig, ax = plt.subplots(figsize=(7.5, 7.5), layout="constrained")
+    for h, k, a, b, om in shapes.ellipses:
+        ax.add_patch(Ellipse((h, k), 2 * a, 2 * b, angle=math.degrees(om), color="0.35"))
+    for verts in shapes.polygons:
+        ax.add_patch(Polygon(np.asarray(verts), closed=True, color="0.35"))
+    for h, k, a, b, om in estimated:
+        ax.add_patch(Ellipse((h, k), 2 * a, 2 * b, angle=math.degrees(om), fill=False,
+                             ec="tab:cyan", lw=1.0))
+    if shapes.target is not None:
+        tx, ty, tr = shapes.target
+        ax.add_patch(Circle((tx, ty), max(tr, 0.05), color="tab:green", alpha=0.6))
+        ax.plot([tx], [ty], marker="*", color="tab:green", ms=14, label="target")
+    # One segment per tick, coloured by the controller active on it.
+    for code, name in enumerate(CONTROLLER_NAMES):
+        if np.any(ctrl == code):
+            # Extend each run by one point so the coloured pieces join up.
+            mask = (ctrl == code) | np.roll(ctrl == code, 1)
+            mask[0] = ctrl[0] == code
+            xs, ys = np.where(mask, x, np.nan), np.where(mask, y, np.nan)
+            ax.plot(xs, ys, color=CONTROLLER_COLOURS[code], lw=2.0, label=name)
+    if x.size:
+        ax.plot([x[0]], [y[0]], marker="o", color="k", ms=7, label="start")
+    bits = _column(trace, "events").astype(np.int64)
+    for bit, name in EVENT_NAMES.items():
+        hit = (bits & bit) != 0
+        if np.any(hit):
+            ax.scatter(x[hit], y[hit], marker="D", s=28, color=EVENT_COLOURS[name], zorder=4,
+                       label=name.replace("_", " "))
+    if shapes.arena is not None:
+        x0, y0, x1, y1 = shapes.arena
+        ax.set_xlim(x0, x1)
+        ax.set_ylim(y0, y1)
+    else:
+        ax.autoscale()
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("Trajectory (colour = active controller)")
+    ax.legend(fontsize=7, loc="upper left")
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_distributions(per_mode: Mapping[str, Mapping[str, Sequence[float | None]]],
+                       path: str | Path, metrics: Sequence[str] = ("I_v", "I_w")) -> Path:
+    """Distributions of the smoothness indicators per mode: one row per metric, a box plot
+    (median, quartiles, means as diamonds) next to overlaid histograms. None entries (e.g.
+    runs that did not reach the target) are dropped and the count shown."""
+    if not per_mode:
+        raise LcnavInputError("plot_distributions needs at least one mode")
+    modes = list(per_mode)
+    fig, axes = plt.subplots(len(metrics), 2, figsize=(11, 3.6 * len(metrics)),
+                             layout="constrained", squeeze=False)
+    for row, metric in enumerate(metrics):
+        data = []
+        for mode in modes:
+            values = per_mode[mode].get(metric)
+            if values is None:
+                raise LcnavInputError(f"mode '{mode}' has no '{metric}' values")
+            arr = np.array([v for v in values if v is not None], dtype=np.float64)
+            data.append(arr[np.isfinite(arr)])
+        ax_box, ax_hist = axes[row]
+        labels = [f"{m}\n(n={d.size})" for m, d in zip(modes, data, strict=True)]
+        nonempty = [d if d.size else np.array([np.nan]) for d in data]
+        ax_box.boxplot(nonempty, tick_labels=labels, showmeans=True, showfliers=True,
+                       meanprops={"marker": "D", "markerfacecolor": "white"})
+        ax_box.set_ylabel(metric)
+        ax_box.set_title(f"{metric} per mode (box: quartiles, line: median, ◇: mean)")
+        ax_box.grid(alpha=0.3, axis="y")
+        every = np.concatenate([d for d in data if d.size]) if any(d.size for d in data) else \
+            np.array([0.0, 1.0])
+        bins = np.histogram_bin_edges(every, bins=min(30, max(5, every.size // 8)))
+        for i, (mode, d) in enumerate(zip(modes, data, strict=True)):
+            if d.size:
+                ax_hist.hist(d, bins=bins, histtype="step", lw=1.6, color=f"C{i}",
+                             label=f"{mode}: median {np.median(d):.3g}")
+        ax_hist.set_xlabel(metric)
+        ax_hist.set_ylabel("runs")
+        ax_hist.legend(fontsize=8)
+        ax_hist.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def _ellipse_mask(points: FloatArray, e: Sequence[float]) -> NDArray[np.bool_]:
+    h, k, a, b, om = e
+    c, s = math.cos(om), math.sin(om)
+    dx, dy = points[:, 0] - h, points[:, 1] - k
+    xs, ys = c * dx + s * dy, -s * dx + c * dy
+    return (xs / a) ** 2 + (ys / b) ** 2 <= 1.0
+
+
+def estimator_errors(truth: Sequence[Sequence[float]], estimated: Sequence[Sequence[float]],
+                     grid: int = 96) -> list[dict[str, float]]:
+    """Accuracy of each estimated ellipse against the true ellipse with the nearest centre:
+    centre error (m), IoU and the fraction of the true area enclosed, both on a `grid` x `grid`
+    raster of the pair's bounding box (error ~ 1/grid of the box side)."""
+    out: list[dict[str, float]] = []
+    if not truth:
+        return out
+    tr = np.asarray(truth, dtype=np.float64)
+    for e in estimated:
+        d = np.hypot(tr[:, 0] - e[0], tr[:, 1] - e[1])
+        j = int(np.argmin(d))
+        t = tr[j]
+        r = max(t[2], e[2])
+        lo = np.minimum(t[:2], np.asarray(e[:2])) - r
+        hi = np.maximum(t[:2], np.asarray(e[:2])) + r
+        gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], grid), np.linspace(lo[1], hi[1], grid))
+        pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        mt, me = _ellipse_mask(pts, t), _ellipse_mask(pts, e)
+        union = int(np.sum(mt | me))
+        out.append({"centre_error_m": float(d[j]),
+                    "iou": float(np.sum(mt & me) / union) if union else 0.0,
+                    "enclosed": float(np.sum(mt & me) / max(1, int(np.sum(mt))))})
+    return out
+
+
+def plot_estimator_error(series: Mapping[str, Sequence[float]], path: str | Path) -> Path:
+    """Estimator accuracy over time: ``series`` has ``t_s`` and any of ``centre_error_m``
+    (mean over tracks), ``iou`` and ``enclosed`` (mean fraction of the true area inside the
+    estimate), and ``n_tracks``. Built by `lcnav.report` from the truth and obstacles topics."""
+    t = np.asarray(series["t_s"], dtype=np.float64)
+    fig, (ax_e, ax_q) = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True, layout="constrained")
+    if "centre_error_m" in series:
+        ax_e.plot(t, series["centre_error_m"], color="tab:red", label="centre error (m)")
+    if "n_tracks" in series:
+        ax_n = ax_e.twinx()
+        ax_n.step(t, series["n_tracks"], where="post", color="0.5", lw=0.8)
+        ax_n.set_ylabel("tracks", color="0.5")
+    ax_e.set_ylabel("m")
+    ax_e.legend(fontsize=8, loc="upper left")
+    ax_e.set_title("Ellipse estimator against the truth (mean over tracks)")
+    for name, colour in (("iou", "tab:blue"), ("enclosed", "tab:green")):
+        if name in series:
+            ax_q.plot(t, series[name], color=colour, label=name)
+    ax_q.set_ylim(0.0, 1.05)
+    ax_q.set_xlabel("time (s)")
+    ax_q.legend(fontsize=8)
+    for ax in (ax_e, ax_q):
+        ax.grid(alpha=0.3)
+    return _save(fig, path)
