@@ -91,6 +91,10 @@ class EstimatorParams:
             points stay spread over the whole seen boundary.
         max_points_per_track: hard cap on a track's stored points (-); beyond it (after the
             coarsening) the oldest go.
+        carve_margin_m: free-space carving (m): a stored point is dropped when the beams on
+            both sides of it reach more than this beyond it (`carved_points`). That is the
+            evidence that removes a moving obstacle's old points; the margin covers noise
+            and surfaces seen at a grazing angle.
     Fit
         min_minor_axis_m: smallest semi-axis of any fit (m); the wall fallback's thickness.
         collinear_thickness_m: points whose standard deviation across their principal axis
@@ -108,6 +112,9 @@ class EstimatorParams:
         meas_center_sigma_m, meas_axis_sigma_m, meas_omega_sigma_rad: measurement noise of
             the surrounding ellipse (m, m, rad). The Omega one is divided by
             max(1 - B/A, 0.05): the tilt of a near circle is not observed.
+        meas_growth_gain: while the surrounding ellipse grows by g (sum of the axes' growth
+            this update, m), its centre measurement gets the extra variance (gain g)^2: more
+            of a static obstacle coming into view moves its centre, which is not velocity (-).
         proc_center_m2_s: random-walk intensity of the centre (m^2/s).
         proc_accel_m2_s3: white-acceleration intensity of the centre velocity (m^2/s^3).
         proc_axis_m2_s: random-walk intensity of the axes (m^2/s).
@@ -116,7 +123,9 @@ class EstimatorParams:
     Lifecycle and motion
         expiry_s: a track unseen for longer than this is dropped (s); its id is never reused.
         moving_speed_min_m_s: a track is "moving" when its speed exceeds this (m/s) ...
-        moving_chi2: ... and v^T P_v^-1 v exceeds this (chi-square, 2 dof; 9.21 = 99 %).
+        moving_chi2: ... and v^T P_v^-1 v exceeds this (chi-square, 2 dof; 9.21 = 99 %) ...
+        moving_confirm_s: ... without a break for at least this long (s): a static obstacle
+            coming into view drifts for a moment, a moving one keeps going.
         moving_point_max_age_s: a moving track keeps only points younger than this (s); its
             points are shifted by its velocity every step, so old ones do not smear the fit.
     """
@@ -129,6 +138,7 @@ class EstimatorParams:
     gate_min_fraction: float = 0.3
     bridge_gap_ratio: float = 1.5
     thin_cell_m: float = 0.05
+    carve_margin_m: float = 0.15
     max_points_per_track: int = 160
     min_minor_axis_m: float = 0.05
     collinear_thickness_m: float = 0.02
@@ -139,6 +149,7 @@ class EstimatorParams:
     meas_center_sigma_m: float = 0.05
     meas_axis_sigma_m: float = 0.05
     meas_omega_sigma_rad: float = 0.1
+    meas_growth_gain: float = 1.0
     proc_center_m2_s: float = 1e-3
     proc_accel_m2_s3: float = 0.1
     proc_axis_m2_s: float = 1e-3
@@ -148,6 +159,7 @@ class EstimatorParams:
     moving_speed_min_m_s: float = 0.15
     moving_chi2: float = 9.21
     moving_point_max_age_s: float = 1.0
+    moving_confirm_s: float = 1.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -178,15 +190,18 @@ class EstimatorParams:
             "gate_margin_m",
             "gate_sigma_mult",
             "collinear_thickness_m",
+            "carve_margin_m",
             "collinear_ratio",
             "surround_margin_m",
             "shrink_step_m",
             "proc_center_m2_s",
+            "meas_growth_gain",
             "proc_accel_m2_s3",
             "proc_axis_m2_s",
             "proc_omega_rad2_s",
             "moving_speed_min_m_s",
             "moving_chi2",
+            "moving_confirm_s",
         )
         for name in non_negative:
             if getattr(self, name) < 0.0:
@@ -246,6 +261,7 @@ class EstimatorState:
     Tracks, one row each, rows sorted by id (ids only grow, so appending keeps the order):
         ids (T,) int64; x (T, 7) filter mean (h, k, A, B, Omega, vx, vy) [m, m, m, m, rad,
         m/s, m/s]; P (T, 7, 7) its covariance; last_seen_s (T,); moving (T,) bool;
+        significant_since_s (T,) since when its velocity has been significant (inf: not);
         cell_m (T,) the track's current thinning cell (m).
     Points, world frame, grouped by track in row order, oldest first within a track:
         pt_id (N,) owning track id; pt_xy (N, 2) m; pt_var (N,) m^2; pt_t (N,) s.
@@ -259,6 +275,7 @@ class EstimatorState:
     P: FloatArray
     last_seen_s: FloatArray
     moving: BoolArray
+    significant_since_s: FloatArray
     cell_m: FloatArray
     pt_id: IntArray
     pt_xy: FloatArray
@@ -280,6 +297,7 @@ def initial_state() -> EstimatorState:
         P=_ro(np.zeros((0, N_STATE, N_STATE))),
         last_seen_s=_ro(np.zeros(0)),
         moving=_ro(np.zeros(0, bool)),
+        significant_since_s=_ro(np.zeros(0)),
         cell_m=_ro(np.zeros(0)),
         pt_id=_ro(np.zeros(0, np.int64)),
         pt_xy=_ro(np.zeros((0, 2))),
@@ -371,6 +389,42 @@ def scan_points(scan: Scan, params: EstimatorParams) -> tuple[FloatArray, FloatA
     pts = np.stack([scan.pose[0] + r * np.cos(a), scan.pose[1] + r * np.sin(a)], axis=-1)
     var = scan.sigma_m**2 + (r * params.angular_sigma_rad) ** 2
     return pts, np.asarray(var, np.float64), beams
+
+
+def carved_points(scan: Scan, pts: FloatArray, params: EstimatorParams) -> BoolArray:
+    """Which world points (N, 2) this scan shows to be free space.
+
+    A point is carved when the two beams on either side of its bearing (adjacent beams,
+    angularly) both returned a range (or no return: max range) longer than the point's range
+    by more than `carve_margin_m`, the point lying within the sensor's range: the wedge
+    between them is empty up to beyond the point. Testing the whole wedge rather than the
+    nearest beam matters at a static obstacle's silhouette, where one beam grazes past the
+    obstacle while its neighbour still hits it, so the stored points there survive.
+    Returns (N,) bool.
+    """
+    ang = scan.angles_rad
+    n_beams = ang.shape[0]
+    if n_beams < 2 or pts.shape[0] == 0:
+        return np.zeros(pts.shape[0], bool)
+    dx = pts[:, 0] - scan.pose[0]
+    dy = pts[:, 1] - scan.pose[1]
+    rp = np.hypot(dx, dy)
+    bearing = _wrap_pi(np.arctan2(dy, dx) - scan.pose[2])
+    order = np.argsort(ang, kind="stable")
+    sorted_ang = ang[order]
+    step = float(np.median(np.diff(sorted_ang))) if n_beams > 1 else 0.0
+    j = np.searchsorted(sorted_ang, bearing)
+    lo = order[(j - 1) % n_beams]
+    hi = order[j % n_beams]
+    # the bracketing pair must be neighbours (not the two ends of a partial field of view)
+    span = np.abs(_wrap_pi(ang[hi] - ang[lo]))
+    reach = rp + params.carve_margin_m
+    return np.asarray(
+        (span <= 1.5 * step)
+        & (reach < scan.range_max_m)
+        & (scan.ranges_m[lo] > reach)
+        & (scan.ranges_m[hi] > reach)
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -619,16 +673,25 @@ def _min_scale_to_contain(ell: FloatArray, pts: FloatArray, mask: BoolArray) -> 
 # --------------------------------------------------------------------------------------------
 
 
-def _meas_noise(z: FloatArray, params: EstimatorParams) -> FloatArray:
-    """Diagonal measurement covariance (T, 5, 5) for measured ellipses z (T, 5)."""
+def _meas_noise(
+    z: FloatArray, params: EstimatorParams, centre_extra_var: FloatArray | None = None
+) -> FloatArray:
+    """Diagonal measurement covariance (T, 5, 5) for measured ellipses z (T, 5).
+
+    `centre_extra_var` (T,) m^2 is added to the centre's variance: while a surrounding
+    ellipse grows (more of the obstacle comes into view) its centre moves without the
+    obstacle moving, and that shift must not be read as velocity.
+    """
     ecc = np.maximum(1.0 - z[:, 3] / z[:, 2], 0.05)
-    sig = np.empty((z.shape[0], 5))
-    sig[:, 0:2] = params.meas_center_sigma_m
-    sig[:, 2:4] = params.meas_axis_sigma_m
-    sig[:, 4] = params.meas_omega_sigma_rad / ecc
+    var = np.empty((z.shape[0], 5))
+    var[:, 0:2] = params.meas_center_sigma_m**2
+    if centre_extra_var is not None:
+        var[:, 0:2] += centre_extra_var[:, None]
+    var[:, 2:4] = params.meas_axis_sigma_m**2
+    var[:, 4] = (params.meas_omega_sigma_rad / ecc) ** 2
     r = np.zeros((z.shape[0], 5, 5))
     idx = np.arange(5)
-    r[:, idx, idx] = sig * sig
+    r[:, idx, idx] = var
     return r
 
 
@@ -669,7 +732,11 @@ def _normalise(x: FloatArray, P: FloatArray) -> None:
 
 
 def _update(
-    x: FloatArray, P: FloatArray, z: FloatArray, params: EstimatorParams
+    x: FloatArray,
+    P: FloatArray,
+    z: FloatArray,
+    params: EstimatorParams,
+    centre_extra_var: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Kalman update of rows x (U, 7), P (U, 7, 7) with measured ellipses z (U, 5).
 
@@ -677,9 +744,9 @@ def _update(
     "extended" only in the angle: the Omega innovation is wrapped modulo pi, and the
     measurement is taken in whichever of its two names, (A, B, O) or (B, A, O + pi/2), lies
     closer (Mahalanobis) to the prediction, so a near circle swapping its axes is no jump.
-    Joseph form keeps P symmetric positive definite.
+    Joseph form keeps P symmetric positive definite. `centre_extra_var`: see `_meas_noise`.
     """
-    R = _meas_noise(z, params)
+    R = _meas_noise(z, params, centre_extra_var)
     S = P[:, :5, :5] + R
     zs = z[:, _SWAP[:5]].copy()
     zs[:, 4] += _HALF_PI
@@ -824,6 +891,7 @@ def estimator_step(
     ids = state.ids[alive]
     last_seen = state.last_seen_s[alive].copy()
     moving = state.moving[alive].copy()
+    since = state.significant_since_s[alive]
     cell = state.cell_m[alive].copy()
     n_old = ids.shape[0]
     pt_keep = np.isin(state.pt_id, ids)
@@ -839,6 +907,13 @@ def estimator_step(
         pt_xy[mv] += x[pt_rows[mv], 5:7] * dt
         fresh = ~mv | ((t - pt_t) <= params.moving_point_max_age_s)
         pt_rows, pt_xy, pt_var, pt_t = pt_rows[fresh], pt_xy[fresh], pt_var[fresh], pt_t[fresh]
+    if pt_xy.shape[0]:
+        # free-space carving: a stored point that a beam of this scan passes through is no
+        # longer an obstacle (the obstacle moved), so it must not hold the fit back
+        free = carved_points(scan, pt_xy, params)
+        if np.any(free):
+            kept = ~free
+            pt_rows, pt_xy, pt_var, pt_t = pt_rows[kept], pt_xy[kept], pt_var[kept], pt_t[kept]
 
     # -- perceive and associate
     new_pts, new_var, _ = scan_points(scan, params)
@@ -875,8 +950,10 @@ def estimator_step(
     P = np.concatenate([P[keep_old], np.zeros((n_new, N_STATE, N_STATE))])
     last_seen = np.concatenate([last_seen[keep_old], np.full(n_new, t)])
     moving = np.concatenate([moving[keep_old], np.zeros(n_new, bool)])
+    since = np.concatenate([since[keep_old], np.full(n_new, np.inf)])
     cell = np.concatenate([cell[keep_old], np.full(n_new, params.thin_cell_m)])
     fresh_track = np.concatenate([merged_into[:n_old][keep_old], np.ones(n_new, bool)])
+    since[fresh_track] = np.inf
     if np.any(merged_into[:n_old]):
         # a merged track has lost its meaning for velocity; its cells restart fine
         cell[fresh_track] = params.thin_cell_m
@@ -917,10 +994,13 @@ def estimator_step(
         # bounded shrink against the prediction (axes compared by size: A >= B in both)
         prior_ax = x[old_sel, 2:4]
         z_old = z[~is_new]
+        growth = np.sum(np.maximum(z_old[:, 2:4] - prior_ax, 0.0), axis=1)
         z_old[:, 2:4] = np.maximum(z_old[:, 2:4], prior_ax - params.shrink_step_m)
         z[~is_new] = z_old
         if old_sel.shape[0]:
-            xo, Po = _update(x[old_sel], P[old_sel], z_old, params)
+            xo, Po = _update(
+                x[old_sel], P[old_sel], z_old, params, (params.meas_growth_gain * growth) ** 2
+            )
             # projection: the posterior must still surround every point and not shrink more
             # than a step (the filter alone would lag behind a growing estimate)
             xo[:, 2:4] = np.maximum(xo[:, 2:4], prior_ax - params.shrink_step_m)
@@ -944,9 +1024,11 @@ def estimator_step(
             - 2 * v[:, 0] * v[:, 1] * pv[:, 0, 1]
             + v[:, 1] ** 2 * pv[:, 0, 0]
         ) / np.maximum(det, 1e-300)
-        moving = (np.hypot(v[:, 0], v[:, 1]) > params.moving_speed_min_m_s) & (
+        significant = (np.hypot(v[:, 0], v[:, 1]) > params.moving_speed_min_m_s) & (
             chi > params.moving_chi2
         )
+        since = np.where(significant, np.minimum(since, t), np.inf)
+        moving = (t - since) >= params.moving_confirm_s
 
     new_state = EstimatorState(
         t_s=t,
@@ -956,6 +1038,7 @@ def estimator_step(
         P=_ro(P),
         last_seen_s=_ro(last_seen),
         moving=_ro(np.asarray(moving, bool)),
+        significant_since_s=_ro(np.asarray(since, np.float64)),
         cell_m=_ro(cell),
         pt_id=_ro(ids[all_rows]),
         pt_xy=_ro(all_xy),
