@@ -1,0 +1,707 @@
+"""The Zenoh layer every lcnav service uses: config, session, typed pub/sub, liveliness, stats.
+
+How peers on loopback find each other without multicast
+-------------------------------------------------------
+Multicast scouting is off everywhere (loopback only, nothing leaks onto a LAN), so a peer can
+only learn about another through a TCP endpoint it was told. The embedded default solves this
+with one well-known *rendezvous* endpoint, ``tcp/127.0.0.1:7460`` unless told otherwise:
+
+* every peer **connects** to the rendezvous endpoint (retrying in the background);
+* every peer also **tries once** to listen on the rendezvous endpoint (``exit_on_failure:
+  false``, ``timeout_ms: 0``), plus a private OS-chosen port ``tcp/127.0.0.1:0``. The first
+  peer to start binds the rendezvous port; the others fail to bind it, carry on, and serve on
+  their private port;
+* Zenoh's **gossip scouting** (on by default in peer mode, multicast not needed) tells every
+  peer that connects to the rendezvous holder the locators of the others, so the full peer mesh
+  forms (each of 3 processes ends up with 2 direct peers; the 3-process test in
+  ``tests/services/test_transport.py`` proves a source -> echo link that only gossip can make);
+* if the rendezvous holder exits, the others stay meshed (their links are direct), but a
+  process started *after* that cannot join until the port is held again. So a launcher should
+  start a long-lived service first (the world, or ``python -m services.transport --router``).
+  Retrying the listen in the background would self-heal (tried: another peer takes the port
+  over within 0.5 s), but zenoh 1.10 then cannot close the session: ``close()`` waits for the
+  retry task and fails after 10 s, so it is not used.
+
+Startup order therefore does not matter and nothing has to be installed or started besides
+the services themselves. ``--connect tcp/127.0.0.1:P`` moves the rendezvous to port P (the
+tests use an OS-chosen free port per test); ``--listen`` replaces the listen list entirely.
+The alternative, giving every peer every other peer's endpoint, needs a port plan per
+service and breaks when one is renumbered, so it is not the default.
+
+Across hosts, use a Zenoh router and ``deploy/zenoh/client-via-router.json5`` (see
+``deploy/zenoh/README.md``; the eclipse-zenoh Python package runs a router itself with
+``python -m services.transport --router``).
+
+Threading: Zenoh delivers samples on its own threads. Subscriber callbacks here only decode,
+count and store under a lock; they never raise (a malformed payload is a counted drop with a
+reason). Ages use ``time.monotonic()``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import dataclasses
+import json
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from services import messages as msgs
+from services import topics
+
+__all__ = [
+    "DEFAULT_RENDEZVOUS",
+    "Node",
+    "Publisher",
+    "Subscriber",
+    "TransportError",
+    "add_common_args",
+    "config_from_args",
+    "loopback_config",
+    "make_config",
+    "open_node",
+    "open_session",
+    "wait_for_alive",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PORT = 7460
+"""Rendezvous port of the embedded default (not 7447, Zenoh's router default, so that a router
+installed for something else on the machine does not silently join the lcnav mesh)."""
+DEFAULT_RENDEZVOUS = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+REPO_DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
+"""Where the shipped Zenoh JSON5 configs live."""
+PRIVATE_LISTEN = "tcp/127.0.0.1:0"
+
+# Fast retries: on loopback a refused connection is cheap, and the default 1-4 s backoff would
+# make a stack started in the "wrong" order take seconds to connect.
+_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+
+M = TypeVar("M", bound=msgs.Message)
+
+
+class TransportError(RuntimeError):
+    """The Zenoh layer could not do what was asked (config, session, waiting for peers)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration.
+
+
+def loopback_config(
+    rendezvous: Sequence[str] = (DEFAULT_RENDEZVOUS,),
+    listen: Sequence[str] | None = None,
+) -> zenoh.Config:
+    """The embedded default: a peer on loopback meeting others through ``rendezvous``.
+
+    ``rendezvous``: endpoints every peer connects to and tries (once) to listen on.
+    ``listen``: replaces the listen endpoints (default: the rendezvous endpoints plus a private
+    ``tcp/127.0.0.1:0``). Multicast scouting is off, gossip on, timestamps on (latency stats).
+    """
+    cfg = zenoh.Config()
+    listen_eps = list(listen) if listen is not None else [*rendezvous, PRIVATE_LISTEN]
+    _insert(cfg, "mode", "peer")
+    _insert(cfg, "scouting/multicast/enabled", False)
+    _insert(cfg, "scouting/gossip/enabled", True)
+    _insert(cfg, "listen/endpoints", listen_eps)
+    # Binding the rendezvous port fails for every peer but one: try once and carry on
+    # (a background retry, timeout_ms -1, makes session.close() hang for 10 s in zenoh 1.10).
+    _insert(cfg, "listen/exit_on_failure", False)
+    _insert(cfg, "listen/timeout_ms", 0)
+    _insert(cfg, "connect/endpoints", list(rendezvous))
+    _insert(cfg, "connect/exit_on_failure", False)
+    _insert(cfg, "connect/retry", _RETRY)
+    _insert(cfg, "timestamping/enabled", True)
+    return cfg
+
+
+def make_config(
+    config_file: str | Path | None = None,
+    *,
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> zenoh.Config:
+    """Build a zenoh.Config: a JSON5 file if given, else the embedded loopback default.
+
+    ``listen``/``connect`` replace the endpoint lists (for the default, ``connect`` sets the
+    rendezvous endpoints); ``overrides`` maps Zenoh config paths (``"scouting/gossip/enabled"``)
+    to JSON values, applied last.
+    """
+    if config_file is None:
+        cfg = loopback_config(
+            rendezvous=list(connect) if connect else (DEFAULT_RENDEZVOUS,), listen=listen
+        )
+    else:
+        path = Path(config_file)
+        if not path.is_file():
+            raise TransportError(
+                f"Zenoh config file {str(path)!r} does not exist: give a JSON5 file such as "
+                "deploy/zenoh/peer-loopback.json5, or drop --zenoh-config to use the default"
+            )
+        try:
+            cfg = zenoh.Config.from_file(str(path))
+        except zenoh.ZError as exc:
+            raise TransportError(f"Zenoh config file {str(path)!r} is invalid: {exc}") from exc
+        if listen is not None:
+            _insert(cfg, "listen/endpoints", list(listen))
+        if connect is not None:
+            _insert(cfg, "connect/endpoints", list(connect))
+    for path_key, value in (overrides or {}).items():
+        _insert(cfg, path_key, value)
+    return cfg
+
+
+def _insert(cfg: zenoh.Config, path: str, value: Any) -> None:
+    try:
+        cfg.insert_json5(path, json.dumps(value))
+    except zenoh.ZError as exc:
+        raise TransportError(f"Zenoh config key {path!r} = {value!r} is refused: {exc}") from exc
+
+
+def add_common_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the flags every service shares: --robot, --config, --zenoh-config, --listen and
+    --connect (repeatable)."""
+    g = parser.add_argument_group("lcnav transport")
+    g.add_argument("--robot", default="r1", help="robot name: topics are lcnav/<robot>/...")
+    g.add_argument("--config", type=Path, default=None, help="service YAML config file")
+    g.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        help="Zenoh JSON5 config (default: embedded loopback peer, multicast off)",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="Zenoh listen endpoint, repeatable (replaces the listen list)",
+    )
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"Zenoh connect endpoint, repeatable (default rendezvous {DEFAULT_RENDEZVOUS})",
+    )
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    """The zenoh.Config described by the flags of ``add_common_args``."""
+    topics.check_name("robot", args.robot)
+    return make_config(args.zenoh_config, listen=args.listen, connect=args.connect)
+
+
+def common_argv(robot: str, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> list[str]:
+    """The command-line form of the common flags (for launchers and tests starting services)."""
+    argv = ["--robot", robot]
+    for ep in connect:
+        argv += ["--connect", ep]
+    for ep in listen:
+        argv += ["--listen", ep]
+    return argv
+
+
+@contextlib.contextmanager
+def open_session(config: zenoh.Config | None = None) -> Iterator[zenoh.Session]:
+    """Open a Zenoh session (default: the embedded loopback config); close it on exit."""
+    try:
+        session = zenoh.open(config if config is not None else loopback_config())
+    except zenoh.ZError as exc:
+        raise TransportError(
+            f"cannot open a Zenoh session: {exc}. Check the --listen/--connect endpoints "
+            "and the --zenoh-config file"
+        ) from exc
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Counters shared by a node's publishers and subscribers.
+
+
+class _Counters:
+    """Thread-safe per-topic counters and latency samples, rendered as ServiceStats."""
+
+    _LATENCY_WINDOW = 2000  # samples kept per hop: enough for a stable p99 at 20 Hz
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.received: collections.Counter[str] = collections.Counter()
+        self.published: collections.Counter[str] = collections.Counter()
+        self.dropped: collections.Counter[str] = collections.Counter()
+        self.drop_reasons: collections.Counter[str] = collections.Counter()
+        self.latency: dict[str, collections.deque[float]] = {}
+        self.latency_n: collections.Counter[str] = collections.Counter()
+
+    def drop(self, topic: str, reason: str) -> None:
+        with self.lock:
+            self.dropped[topic] += 1
+            self.drop_reasons[reason] += 1
+
+    def add_latency(self, hop: str, ms: float) -> None:
+        # caller holds the lock
+        d = self.latency.get(hop)
+        if d is None:
+            d = self.latency[hop] = collections.deque(maxlen=self._LATENCY_WINDOW)
+        d.append(ms)
+        self.latency_n[hop] += 1
+
+    def snapshot(self, service: str, stamp_s: float, seq: int = 0) -> msgs.ServiceStats:
+        with self.lock:
+            lat = {}
+            for hop, d in self.latency.items():
+                if d:
+                    s = sorted(d)
+                    p50 = s[(len(s) - 1) // 2]
+                    p99 = s[min(len(s) - 1, math.ceil(0.99 * len(s)) - 1)]
+                    lat[hop] = (max(p50, 0.0), max(p99, 0.0), max(s[-1], 0.0), self.latency_n[hop])
+            return msgs.ServiceStats(
+                stamp_s=stamp_s,
+                seq=seq,
+                service=service,
+                received=dict(self.received),
+                published=dict(self.published),
+                dropped=dict(self.dropped),
+                drop_reasons=dict(self.drop_reasons),
+                latency_ms=lat,
+            )
+
+
+# ---------------------------------------------------------------------------------------------
+# Publisher and subscriber.
+
+
+class Publisher(Generic[M]):
+    """Publishes one message type on one key expression; assigns ``seq`` and counts."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        msg_type: type[M],
+        counters: _Counters,
+        topic: str,
+    ) -> None:
+        self.key_expr = key_expr
+        self.msg_type = msg_type
+        self.topic = topic
+        self._counters = counters
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._pub = session.declare_publisher(
+            key_expr,
+            encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(msg_type.schema_tag()),
+            # Control data: block rather than silently drop when the link is congested.
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+
+    def publish(self, msg: M) -> M:
+        """Send ``msg`` with the next sequence number; return the message as sent."""
+        if not isinstance(msg, self.msg_type):
+            raise TypeError(
+                f"{self.key_expr} carries {self.msg_type.SCHEMA}, not {type(msg).__name__}"
+            )
+        with self._lock:
+            sent = dataclasses.replace(msg, seq=self._seq) if msg.seq != self._seq else msg
+            self._seq += 1
+            self._pub.put(sent.encode())
+        with self._counters.lock:
+            self._counters.published[self.topic] += 1
+        return sent
+
+    @property
+    def matched(self) -> bool:
+        """True when at least one subscriber matches this publisher's key expression."""
+        return bool(self._pub.matching_status)
+
+    def wait_matched(self, timeout_s: float) -> None:
+        """Block until a subscriber matches, or raise TransportError after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        event = threading.Event()
+        listener = self._pub.declare_matching_listener(
+            lambda status: event.set() if status.matching else None
+        )
+        try:
+            while not self._pub.matching_status:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TransportError(
+                        f"no subscriber for {self.key_expr} after {timeout_s:g} s: is the "
+                        "consuming service running and on the same Zenoh network?"
+                    )
+                event.wait(min(remaining, 0.1))
+        finally:
+            listener.undeclare()
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+class Subscriber(Generic[M]):
+    """Decodes and validates every sample of one topic; keeps the latest value and its age.
+
+    ``queue_size > 0`` also keeps messages in arrival order (``get``/``drain``); when the queue
+    is full the oldest is dropped and counted (reason ``<topic>: queue full``). A payload that
+    fails validation is dropped and counted with reason ``<topic>: bad <field>``; the full
+    error text is kept in ``last_error``. ``callback`` (optional) runs on Zenoh's thread after a
+    successful decode; an exception from it is counted (``<topic>: callback error``), logged
+    and never propagated into Zenoh.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        msg_type: type[M],
+        counters: _Counters,
+        topic: str,
+        *,
+        queue_size: int = 0,
+        callback: Callable[[M], None] | None = None,
+        stale_s: float | None = None,
+        hop: str | None = None,
+    ) -> None:
+        self.key_expr = key_expr
+        self.msg_type = msg_type
+        self.topic = topic
+        self.stale_s = stale_s
+        self.last_error: str | None = None
+        self._counters = counters
+        self._callback = callback
+        self._hop = hop or topic
+        self._cond = threading.Condition()
+        self._latest: M | None = None
+        self._latest_t = -math.inf
+        self._count = 0
+        self._queue: queue.Queue[M] | None = queue.Queue(queue_size) if queue_size > 0 else None
+        self._sub = session.declare_subscriber(key_expr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        now = time.monotonic()
+        try:
+            msg = self.msg_type.decode(sample.payload.to_bytes())
+        except msgs.MessageError as exc:
+            self.last_error = str(exc)
+            reason = f"{self.topic}: bad {exc.field}" if exc.field else f"{self.topic}: bad payload"
+            self._counters.drop(self.topic, reason)
+            return
+        ts = sample.timestamp
+        with self._counters.lock:
+            self._counters.received[self.topic] += 1
+            if ts is not None:
+                # Both clocks are this machine's wall clock (Zenoh HLC), so on loopback this is
+                # the publish -> decoded latency of this hop.
+                self._counters.add_latency(
+                    self._hop, (time.time() - ts.get_time().timestamp()) * 1e3
+                )
+        with self._cond:
+            self._latest = msg
+            self._latest_t = now
+            self._count += 1
+            if self._queue is not None:
+                if self._queue.full():
+                    with contextlib.suppress(queue.Empty):
+                        self._queue.get_nowait()
+                    self._counters.drop(self.topic, f"{self.topic}: queue full")
+                self._queue.put_nowait(msg)
+            self._cond.notify_all()
+        if self._callback is not None:
+            try:
+                self._callback(msg)
+            except Exception as exc:  # an exception must not unwind into Zenoh's thread
+                self.last_error = f"callback on {self.key_expr} raised {exc!r}"
+                self._counters.drop(self.topic, f"{self.topic}: callback error")
+                log.exception("callback on %s failed", self.key_expr)
+
+    @property
+    def latest(self) -> M | None:
+        """The last valid message received, or None."""
+        return self._latest
+
+    @property
+    def count(self) -> int:
+        """Valid messages received so far."""
+        return self._count
+
+    def age_s(self, now: float | None = None) -> float:
+        """Seconds (monotonic) since the latest valid message arrived; inf if none yet."""
+        return (time.monotonic() if now is None else now) - self._latest_t
+
+    def fresh(self, now: float | None = None) -> M | None:
+        """The latest message if younger than the topic's stale timeout, else None."""
+        if self._latest is None:
+            return None
+        if self.stale_s is not None and self.age_s(now) > self.stale_s:
+            return None
+        return self._latest
+
+    def get(self, timeout_s: float | None = None) -> M | None:
+        """Next queued message in arrival order (needs queue_size > 0); None on timeout."""
+        if self._queue is None:
+            raise TransportError(f"subscriber on {self.key_expr} was declared without a queue")
+        try:
+            return self._queue.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    def drain(self) -> list[M]:
+        """Every queued message, oldest first."""
+        out: list[M] = []
+        if self._queue is not None:
+            with contextlib.suppress(queue.Empty):
+                while True:
+                    out.append(self._queue.get_nowait())
+        return out
+
+    def wait_for(
+        self, predicate: Callable[[M], bool] | None = None, *, count: int = 1, timeout_s: float
+    ) -> M:
+        """Block until ``count`` valid messages have arrived in total and the latest satisfies
+        ``predicate``; return it. Raise TransportError naming the topic after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                m = self._latest
+                if m is not None and self._count >= count and (predicate is None or predicate(m)):
+                    return m
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TransportError(
+                        f"waited {timeout_s:g} s on {self.key_expr}: {self._count} valid "
+                        f"message(s), wanted {count}"
+                        + (" matching the condition" if predicate else "")
+                        + (f"; last error: {self.last_error}" if self.last_error else "")
+                    )
+                self._cond.wait(remaining)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+# ---------------------------------------------------------------------------------------------
+# A service's handle on the bus.
+
+
+class Node:
+    """One service on the bus: session, liveliness token, typed publishers and subscribers, and
+    the counters published as ``stats/<service>``.
+
+    Use ``open_node(config, robot, service)``; the node closes its session on exit. Typical
+    service::
+
+        with open_node(config_from_args(args), args.robot, "navigator") as node:
+            pose = node.subscribe("pose")
+            cmd = node.publisher("cmd_vel")
+            node.declare_alive()
+            while running:
+                p = pose.fresh()          # None when stale -> stop
+                ...
+                cmd.publish(CmdVel(stamp_s=now, seq=0, tick=k, v_m_s=v, w_rad_s=w))
+                node.publish_stats(now)
+    """
+
+    STATS_PERIOD_S = 1.0
+
+    def __init__(self, session: zenoh.Session, robot: str, service: str) -> None:
+        self.session = session
+        self.robot = topics.check_name("robot", robot)
+        self.service = topics.check_name("service", service)
+        self.counters = _Counters()
+        self._closables: list[Publisher[Any] | Subscriber[Any]] = []
+        self._stats_pub: Publisher[msgs.ServiceStats] | None = None
+        self._last_stats_t = -math.inf
+        self._token: zenoh.LivelinessToken | None = None
+
+    def declare_alive(self) -> None:
+        """Declare the liveliness token ``lcnav/<robot>/alive/<service>``.
+
+        Call it after declaring the subscribers: a peer that sees the token and starts
+        publishing then knows it is being listened to (declarations travel in order on a link).
+        """
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(
+                topics.alive_key(self.robot, self.service)
+            )
+
+    def publisher(self, name: str, robot: str | None = None) -> Publisher[Any]:
+        """Publisher for registry topic ``name`` (``"pose"``, ``"stats/<service>"``)."""
+        key = topics.key(robot or self.robot, name)
+        spec = topics.lookup(key)
+        pub: Publisher[Any] = Publisher(self.session, key, spec.type, self.counters, name)
+        self._closables.append(pub)
+        return pub
+
+    def subscribe(
+        self,
+        name: str,
+        *,
+        robot: str | None = None,
+        queue_size: int = 0,
+        callback: Callable[[Any], None] | None = None,
+    ) -> Subscriber[Any]:
+        """Subscriber for registry topic ``name``; stale timeout taken from the registry."""
+        key = topics.key(robot or self.robot, name)
+        spec = topics.lookup(key)
+        sub: Subscriber[Any] = Subscriber(
+            self.session,
+            key,
+            spec.type,
+            self.counters,
+            name,
+            queue_size=queue_size,
+            callback=callback,
+            stale_s=spec.stale_s,
+            hop=f"{name}->{self.service}",
+        )
+        self._closables.append(sub)
+        return sub
+
+    def stats(self, stamp_s: float) -> msgs.ServiceStats:
+        """The node's counters now, as a ServiceStats message."""
+        return self.counters.snapshot(self.service, stamp_s)
+
+    def publish_stats(self, stamp_s: float, *, force: bool = False) -> msgs.ServiceStats | None:
+        """Publish ``stats/<service>`` at most once per STATS_PERIOD_S (monotonic); call it
+        from the service loop. Returns the message sent, or None if it was not yet time."""
+        now = time.monotonic()
+        if not force and now - self._last_stats_t < self.STATS_PERIOD_S:
+            return None
+        self._last_stats_t = now
+        if self._stats_pub is None:
+            self._stats_pub = self.publisher(f"{topics.STATS}/{self.service}")
+        return self._stats_pub.publish(self.stats(stamp_s))
+
+    def wait_for_alive(self, services: Iterable[str], timeout_s: float) -> set[str]:
+        """Wait until every service in ``services`` of this robot holds its liveliness token."""
+        return wait_for_alive(self.session, self.robot, services, timeout_s)
+
+    def close(self) -> None:
+        for c in reversed(self._closables):
+            with contextlib.suppress(zenoh.ZError):
+                c.close()
+        self._closables.clear()
+        if self._token is not None:
+            with contextlib.suppress(zenoh.ZError):
+                self._token.undeclare()
+            self._token = None
+
+    def __enter__(self) -> Node:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@contextlib.contextmanager
+def open_node(config: zenoh.Config | None, robot: str, service: str) -> Iterator[Node]:
+    """Open a session and a Node for ``service`` of ``robot``; close both on exit."""
+    with open_session(config) as session, Node(session, robot, service) as node:
+        yield node
+
+
+# ---------------------------------------------------------------------------------------------
+# Liveliness.
+
+
+def wait_for_alive(
+    session: zenoh.Session, robot: str, services: Iterable[str], timeout_s: float
+) -> set[str]:
+    """Block until every named service of ``robot`` holds its liveliness token.
+
+    Returns the set of services alive at that moment (a superset of ``services``). Raises
+    TransportError naming the missing ones after ``timeout_s``. Event-driven: a liveliness
+    subscriber with history reports tokens already present and every later change.
+    """
+    wanted = {topics.check_name("service", s) for s in services}
+    alive: set[str] = set()
+    cond = threading.Condition()
+
+    def on_change(sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.add(name)
+            else:
+                alive.discard(name)
+            cond.notify_all()
+
+    sub = session.liveliness().declare_subscriber(
+        topics.alive_pattern(robot), on_change, history=True
+    )
+    try:
+        with cond:
+            ok = cond.wait_for(lambda: wanted <= alive, timeout=timeout_s)
+            if not ok:
+                missing = ", ".join(sorted(wanted - alive))
+                raise TransportError(
+                    f"after {timeout_s:g} s these services of robot {robot!r} are not alive: "
+                    f"{missing} (alive: {', '.join(sorted(alive)) or 'none'}); start them or "
+                    "check that they use the same --connect rendezvous endpoint"
+                )
+            return set(alive)
+    finally:
+        sub.undeclare()
+
+
+def alive_services(session: zenoh.Session, robot: str, timeout_s: float = 1.0) -> set[str]:
+    """Services of ``robot`` whose liveliness token is present now (one liveliness query)."""
+    replies = session.liveliness().get(topics.alive_pattern(robot), timeout=timeout_s)
+    return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+
+
+# ---------------------------------------------------------------------------------------------
+# `python -m services.transport --router`: a Zenoh router from the Python package itself.
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run a Zenoh router (``--router``) or a peer that prints which lcnav services are alive."""
+    p = argparse.ArgumentParser(
+        prog="python -m services.transport",
+        description="Run a Zenoh router from the eclipse-zenoh Python package, or list the "
+        "lcnav services alive on the bus.",
+    )
+    p.add_argument("--router", action="store_true", help="run a router until interrupted")
+    p.add_argument("--robot", default="r1")
+    p.add_argument("--zenoh-config", type=Path, default=None)
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT")
+    args = p.parse_args(argv)
+    if args.router:
+        if args.zenoh_config is None:
+            cfg = make_config(
+                REPO_DEPLOY / "router.json5",
+                listen=args.listen,
+                connect=args.connect,
+            )
+        else:
+            cfg = make_config(args.zenoh_config, listen=args.listen, connect=args.connect)
+        _insert(cfg, "mode", "router")
+        with open_session(cfg) as session:
+            print(f"zenoh router {session.info.zid()} running; Ctrl-C to stop", flush=True)
+            with contextlib.suppress(KeyboardInterrupt):
+                threading.Event().wait()
+        return 0
+    with open_session(
+        make_config(args.zenoh_config, listen=args.listen, connect=args.connect)
+    ) as s:
+        print(" ".join(sorted(alive_services(s, args.robot))))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
