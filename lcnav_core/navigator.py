@@ -69,6 +69,7 @@ class NavigatorParams:
     adaptive: bool = True  # the adaptive function (AF); False: G = 0 always
     safety: bool = True  # the safety mode (eq 18); False: T = T_max always
     safety_scope: Literal["deepest", "avoided"] = "deepest"  # which obstacles set delta
+    inside_first: bool = True  # step 4: an obstacle whose EI the robot is inside goes first
     cycle_field: Literal["elliptic", "paper"] = "elliptic"  # limit-cycle rotation term (see
     # lcnav_core.limit_cycle: the printed eqs 7-8 are only tangent to circles)
     jump_centre_m: float = 0.15  # avoided ellipse centre moving more than this in a tick
@@ -254,11 +255,18 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     constrained = valid & segment_intersects_ellipse(p[:, None, :], goal[:, None, :], ei)
     avoiding = np.any(constrained, axis=1) & ~reached
 
-    # Step 4: the obstacle to avoid, re-chosen every tick.
+    # Step 4: the obstacle to avoid, re-chosen every tick. With `inside_first` (choice), the
+    # obstacles whose EI the robot is already inside are chosen among first: the distance to a
+    # centre says little about a long ellipse the robot is cutting into.
     centres = obstacles.ellipses[..., :2]
     rel_c = p[:, None, :] - centres
     d_ro_all = np.hypot(rel_c[..., 0], rel_c[..., 1])
-    chosen = _choose_obstacle(constrained, d_ro_all, centres, p, goal)
+    delta_all = np.where(valid, radius_towards(p[:, None, :], ei) - d_ro_all, -np.inf)
+    candidates = constrained
+    if params.inside_first:
+        inside = constrained & (delta_all > 0.0)
+        candidates = np.where(np.any(inside, axis=1, keepdims=True), inside, constrained)
+    chosen = _choose_obstacle(candidates, d_ro_all, centres, p, goal)
     chosen_ellipse = obstacles.ellipses[rows, chosen]
     chosen_ei = ei[rows, chosen]
     chosen_id = np.where(avoiding, obstacles.ids[rows, chosen], -1)
@@ -325,7 +333,6 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     event = events != 0
 
     # Step 13: safety mode: T from the penetration delta = D_OE - D_RO.
-    delta_all = np.where(valid, radius_towards(p[:, None, :], ei) - d_ro_all, -np.inf)
     if params.safety_scope == "deepest":
         delta = np.max(delta_all, axis=1)
     else:
