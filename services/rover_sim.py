@@ -392,6 +392,7 @@ class RoverSim:
         self._next_due: dict[int, float] = {}
         self._next_heartbeat = t0
         self._outbox = Outbox()
+        self._text_id = 0
 
     # -- timeline ----------------------------------------------------------------------------------
     def has_origin(self, now: float) -> bool:
@@ -410,9 +411,20 @@ class RoverSim:
 
     # -- actions that any source (a GCS message, the pilot's switch) can take -----------------
     def _text(self, severity: int, text: str) -> None:
-        self._outbox.broadcast.append(
-            mavlink2.MAVLink_statustext_message(severity, text.encode("ascii")[:50])
-        )
+        # MAVLink 2 STATUSTEXT carries 50 characters; longer texts go out in chunks sharing
+        # a non-zero id, as ArduPilot does; the last chunk is shorter than 50 (or empty).
+        raw = text.encode("ascii")
+        if len(raw) <= 50:
+            self._outbox.broadcast.append(mavlink2.MAVLink_statustext_message(severity, raw))
+            return
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [raw[i : i + 50] for i in range(0, len(raw), 50)]
+        if len(chunks[-1]) == 50:
+            chunks.append(b"")
+        for seq, chunk in enumerate(chunks):
+            self._outbox.broadcast.append(
+                mavlink2.MAVLink_statustext_message(severity, chunk, self._text_id, seq)
+            )
 
     def _set_target(self, now: float, target: GuidedTarget) -> None:
         self.target = target
@@ -808,9 +820,10 @@ class RoverServer:
                 continue
             self.received[msg.get_type()] += 1
             box = self.sim.handle(msg, self.clock())
-            ch.send(box.reply)
+            # Texts raised while handling go out before the ACK, as on ArduPilot.
             for other in self.channels:
                 other.send(box.broadcast)
+            ch.send(box.reply)
 
 
 def load_signing_key(path: str) -> bytes:

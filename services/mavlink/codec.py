@@ -345,6 +345,27 @@ def ekf_flags_ready(flags: int) -> bool:
     return bool(flags & EKF_POS_HORIZ_ABS) and not flags & EKF_CONST_POS_MODE
 
 
+class StatusTextAssembler:
+    """Joins MAVLink 2 STATUSTEXT chunks (same non-zero ``id``; last chunk < 50 characters)."""
+
+    def __init__(self) -> None:
+        self._parts: dict[tuple[int, int], list[str]] = {}
+
+    def feed(self, msg: MavMessage) -> str | None:
+        """The complete text once it is complete, else None."""
+        text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
+        ident = int(getattr(msg, "id", 0))
+        if ident == 0:
+            return str(text)
+        key = (msg.get_srcSystem(), ident)
+        parts = self._parts.setdefault(key, [])
+        parts.append(text)
+        if len(text) < 50 or len(parts) >= 8:  # 8 chunks bounds a lost final chunk
+            del self._parts[key]
+            return "".join(parts)
+        return None
+
+
 # --- mode tables ----------------------------------------------------------------------------------
 
 #: ArduPilot Rover: mode name -> custom_mode number (from pymavlink's table).

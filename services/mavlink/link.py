@@ -276,6 +276,7 @@ class LinkLogic:
         self.reconnects = 0
         self.statustext = ""
         self.texts: deque[str] = deque(maxlen=50)
+        self._texts_in = codec.StatusTextAssembler()
         self.acks: deque[tuple[int, int]] = deque(maxlen=50)
         self._local: MavMessage | None = None
         self._local_s = 0.0
@@ -355,9 +356,10 @@ class LinkLogic:
             self._local, self._local_s = msg, now
             self._update_pose()
         elif kind == "STATUSTEXT":
-            text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
-            self.statustext = text
-            self.texts.append(text)
+            text = self._texts_in.feed(msg)
+            if text is not None:
+                self.statustext = text
+                self.texts.append(text)
         elif kind == "COMMAND_ACK":
             self._on_ack(int(msg.command), int(msg.result))
         else:

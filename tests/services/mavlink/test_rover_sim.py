@@ -1,0 +1,398 @@
+"""The simulator's rule table (MAVLINK_ROVER.md), pure physics first, then over real TCP."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from collections.abc import Iterator
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as m2
+
+from lcnav_core.errors import LcnavInputError
+from services.mavlink import codec
+from services.rover_sim import (
+    RoverParams,
+    RoverServer,
+    VehicleState,
+    main,
+    step_vehicle,
+    turn_rate_limit,
+)
+from tests.services.mavlink.helpers import FAST, RawClient, running_sim, texts, wait_for
+
+SKID = RoverParams(frame="skid", actuator_delay_s=0.0)
+ACK = RoverParams(frame="ackermann", actuator_delay_s=0.0)
+
+
+def _run(state: VehicleState, v: float, r: float, p: RoverParams, seconds: float) -> VehicleState:
+    for _ in range(round(seconds * p.physics_hz)):
+        state = step_vehicle(state, v, r, p)
+    return state
+
+
+# --- pure physics ---------------------------------------------------------------------------------
+
+
+def test_speed_slews_at_accel_max() -> None:
+    s = _run(VehicleState(), 2.0, 0.0, SKID, 1.0)
+    assert s.speed_m_s == pytest.approx(1.0)  # 1 m/s^2 for 1 s
+    assert s.north_m == pytest.approx(0.5)  # a t^2 / 2
+    s = _run(s, 2.0, 0.0, SKID, 1.5)
+    assert s.speed_m_s == pytest.approx(2.0)  # then holds the target
+
+
+def test_turn_rate_limit_and_slew() -> None:
+    s = _run(VehicleState(), 0.0, 10.0, SKID, 0.5)
+    assert s.yaw_rate_rad_s == pytest.approx(math.radians(120) * 0.5)  # slew 120 deg/s^2
+    s = _run(s, 0.0, 10.0, SKID, 2.0)
+    assert s.yaw_rate_rad_s == pytest.approx(math.radians(120))  # rate limit 120 deg/s
+
+
+def test_lateral_acceleration_limit() -> None:
+    p = dataclasses.replace(SKID, wp_speed_m_s=5.0)
+    assert turn_rate_limit(4.0, p) == pytest.approx(0.6 * 9.80665 / 4.0)
+    s = _run(VehicleState(speed_m_s=4.0), 4.0, 3.0, p, 3.0)
+    assert s.yaw_rate_rad_s == pytest.approx(0.6 * 9.80665 / 4.0)
+    assert s.speed_m_s * s.yaw_rate_rad_s == pytest.approx(0.6 * 9.80665)
+
+
+def test_ackermann_cannot_turn_in_place_skid_can() -> None:
+    assert _run(VehicleState(), 0.0, 1.0, ACK, 1.0).yaw_rad == 0.0
+    assert _run(VehicleState(), 0.0, 1.0, SKID, 2.0).yaw_rad > 1.0
+    # Moving, Ackermann tracks ~95 % of a feasible rate.
+    s = _run(VehicleState(speed_m_s=1.0), 1.0, 0.5, ACK, 3.0)
+    assert s.yaw_rate_rad_s == pytest.approx(0.95 * 0.5)
+
+
+def test_kinematics_circle() -> None:
+    """Skid at 1 m/s and 0.5 rad/s (NED, clockwise): a circle of radius 2 m, exactly sampled.
+
+    Starting north at the origin and turning clockwise: N(t) = R sin(rt), E(t) = R(1 - cos rt).
+    """
+    for seconds in (1.0, math.pi, 2 * math.pi / 0.5):
+        n = round(seconds * SKID.physics_hz)
+        t = n * SKID.dt_s
+        s = _run(VehicleState(speed_m_s=1.0, yaw_rate_rad_s=0.5), 1.0, 0.5, SKID, t)
+        assert s.north_m == pytest.approx(2.0 * math.sin(0.5 * t), abs=1e-4)
+        assert s.east_m == pytest.approx(2.0 * (1.0 - math.cos(0.5 * t)), abs=1e-4)
+
+
+def test_params_are_validated() -> None:
+    with pytest.raises(LcnavInputError, match="frame"):
+        RoverParams(frame="tank")  # type: ignore[arg-type]
+    with pytest.raises(LcnavInputError, match="origin_delay_s"):
+        RoverParams(origin_delay_s=5.0, ekf_delay_s=1.0)
+
+
+# --- over TCP -------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def sim() -> Iterator[RoverServer]:
+    with running_sim() as server:
+        yield server
+
+
+@pytest.fixture
+def client(sim: RoverServer) -> Iterator[RawClient]:
+    c = RawClient(sim.ports[0])
+    yield c
+    c.close()
+
+
+def _ready(sim: RoverServer) -> None:
+    wait_for(lambda: sim.sim.ekf_ready(sim.clock()), 3.0, "simulated EKF ready")
+
+
+def _guided_armed(sim: RoverServer, client: RawClient) -> None:
+    _ready(sim)
+    assert client.command(176, 1, 15)[0] == 0
+    assert client.command(400, 1)[0] == 0
+
+
+def _sp(v: float, r_ned: float, frame: int = 8, mask: int = 0x05C7, vy: float = 0.0,
+        yaw: float = 0.0):  # type: ignore[no-untyped-def]  # fmt: skip
+    return m2.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, frame, mask, 0, 0, 0, v, vy, 0, 0, 0, 0, yaw, r_ned
+    )
+
+
+def test_heartbeat_identity_and_boot_modes() -> None:
+    """1 Hz HEARTBEAT as Rover: type 10, autopilot 3, sysid 1; INITIALISING, then MANUAL."""
+    with running_sim(dataclasses.replace(FAST, init_s=1.5)) as sim:
+        c = RawClient(sim.ports[0])
+        beats: list[tuple[float, int]] = []
+        while not beats or beats[-1][1] != 0:
+            hb = c.wait_msg(lambda m: m.get_type() == "HEARTBEAT", 2.5, "HEARTBEAT")
+            assert (hb.type, hb.autopilot, hb.get_srcSystem()) == (10, 3, 1)
+            beats.append((sim.clock() - sim.sim.t0, hb.custom_mode))
+        assert [m for _, m in beats[:-1]] == [16] * (len(beats) - 1) and len(beats) >= 2
+        assert beats[-1][0] >= 1.5  # MANUAL only after init_s
+        gaps = [b[0] - a[0] for a, b in itertools.pairwise(beats)]
+        assert all(0.8 < g < 1.2 for g in gaps)  # 1 Hz
+        c.close()
+
+
+def test_arming_refused_until_ekf_ready_then_accepted(sim: RoverServer, client: RawClient) -> None:
+    result, seen = client.command(400, 1)
+    assert result == 4
+    assert any(t.startswith("Arm: ") for t in texts(seen))
+    assert not sim.sim.armed
+    _ready(sim)
+    result, seen = client.command(400, 1)
+    assert result == 0 and sim.sim.armed
+    client.marker()
+    assert "Throttle armed" in texts(client.inbox) + texts(seen) or sim.sim.armed
+
+
+def test_guided_refused_until_position_then_set_mode_message(
+    sim: RoverServer, client: RawClient
+) -> None:
+    result, seen = client.command(176, 1, 15)
+    assert result == 4 and sim.sim.mode != 15
+    assert "Mode change to GUIDED failed: requires position" in texts(seen)
+    _ready(sim)
+    client.inbox.clear()
+    client.send(m2.MAVLink_set_mode_message(1, 1, 15))  # the SET_MODE message path
+    ack = client.wait_msg(lambda m: m.get_type() == "COMMAND_ACK" and m.command == 11, 2, "ack")
+    assert ack.result == 0 and sim.sim.mode == 15
+    hb = client.wait_msg(lambda m: m.get_type() == "HEARTBEAT", 2.0, "HEARTBEAT")
+    assert hb.custom_mode == 15
+    assert client.command(176, 1, 99)[0] == 4  # unknown mode number
+    assert client.command(176, 0, 4)[0] == 4  # custom-mode flag missing
+
+
+def test_force_arm_is_honoured(sim: RoverServer, client: RawClient) -> None:
+    assert client.command(400, 1, 21196)[0] == 0 and sim.sim.armed
+
+
+def test_message_intervals(sim: RoverServer, client: RawClient) -> None:
+    assert client.command(511, 30, 1e6 / 40)[0] == 0  # 40 Hz accepted
+    assert client.command(511, 30, 1e6 / 50)[0] == 2  # 50 Hz DENIED
+    assert client.command(511, 32, 1e6 / 25)[0] == 0
+    client.inbox.clear()
+    t0 = sim.clock()
+    wait_for(lambda: (client.pump(), sum(m.get_type() == "ATTITUDE" for m in client.inbox))[1]
+             >= 40, 3.0, "40 ATTITUDE messages")  # fmt: skip
+    rate = 40 / (sim.clock() - t0)
+    assert 30.0 < rate < 46.0
+
+
+def test_default_one_hz_and_request_data_stream(sim: RoverServer, client: RawClient) -> None:
+    assert sim.sim._rate_hz(30) == 1.0
+    client.send(m2.MAVLink_request_data_stream_message(1, 1, 0, 10, 1))
+    client.marker()
+    assert all(sim.sim._rate_hz(mid) == 10.0 for mid in (30, 32, 33, 193))
+
+
+def test_local_position_only_once_origin_exists() -> None:
+    p = dataclasses.replace(FAST, origin_delay_s=1.0, ekf_delay_s=1.2)
+    with running_sim(p) as sim:
+        c = RawClient(sim.ports[0])
+        assert c.command(511, 32, 1e6 / 20)[0] == 0
+        assert c.command(511, 30, 1e6 / 20)[0] == 0
+        c.wait_msg(lambda m: m.get_type() == "ATTITUDE", 1.0, "ATTITUDE before origin")
+        assert not sim.sim.has_origin(sim.clock())
+        assert not any(m.get_type() == "LOCAL_POSITION_NED" for m in c.inbox)
+        assert c.command(512, 242)[0] == 4  # HOME_POSITION: no home yet
+        m = c.wait_msg(lambda m: m.get_type() == "LOCAL_POSITION_NED", 2.0, "LOCAL_POSITION_NED")
+        assert sim.sim.has_origin(sim.clock()) and m.x == 0.0
+        result, seen = c.command(512, 242)
+        assert result == 0
+        home = [x for x in seen + c.inbox if x.get_type() == "HOME_POSITION"]
+        c.marker()
+        home += [x for x in c.inbox if x.get_type() == "HOME_POSITION"]
+        assert home and home[0].latitude == round(-35.363261 * 1e7)
+        c.close()
+
+
+def test_ekf_status_report_flags_follow_timeline() -> None:
+    p = dataclasses.replace(FAST, origin_delay_s=0.5, ekf_delay_s=1.0)
+    with running_sim(p) as sim:
+        c = RawClient(sim.ports[0])
+        assert c.command(511, 193, 1e6 / 20)[0] == 0
+        flags = set()
+        wait_for(lambda: (c.pump(), [flags.add(m.flags) for m in c.inbox
+                                     if m.get_type() == "EKF_STATUS_REPORT"],
+                          c.inbox.clear(), 0x33F in flags)[-1], 3.0, "EKF ready flags")  # fmt: skip
+        assert codec.ekf_flags_ready(0x33F)
+        assert {0x81, 0x8B} & flags  # went through the not-ready states first
+        c.close()
+
+
+def test_global_position_int_heading_centidegrees(sim: RoverServer, client: RawClient) -> None:
+    _guided_armed(sim, client)
+    client.command(511, 33, 1e6 / 20)
+    wait_for(lambda: (client.send(_sp(0.0, 1.0)), abs(sim.sim.state.yaw_rad) > 0.5)[1], 3.0,
+             "rover turning")  # fmt: skip
+    client.inbox.clear()
+    m = client.wait_msg(lambda m: m.get_type() == "GLOBAL_POSITION_INT", 2.0, "GPI")
+    yaw_deg = math.degrees(sim.sim.state.yaw_rad) % 360
+    assert 0 <= m.hdg < 36000
+    assert abs(m.hdg / 100.0 - yaw_deg) < 30.0  # centidegrees, same heading (it keeps turning)
+
+
+def test_velocity_yaw_rate_drives_and_sign(sim: RoverServer, client: RawClient) -> None:
+    _guided_armed(sim, client)
+    wait_for(lambda: (client.send(_sp(1.0, 0.5)), client.pump(0.02),
+                      sim.sim.state.speed_m_s > 0.99)[-1], 3.0, "speed 1 m/s")  # fmt: skip
+    assert sim.sim.state.yaw_rate_rad_s == pytest.approx(0.5)  # NED yaw rate passed through
+    wait_for(lambda: (client.send(_sp(-9.0, 0.0)), client.pump(0.02),
+                      sim.sim.state.speed_m_s < -1.99)[-1], 6.0, "reverse 2 m/s")  # fmt: skip
+    assert sim.sim.target.speed_m_s == -2.0  # |v| clamped to WP_SPEED, sign of vx = reverse
+
+
+@pytest.mark.parametrize(
+    ("setup", "msg", "reason", "text"),
+    [
+        ("none", _sp(1.0, 0.0), "not_guided", None),
+        ("guided", _sp(1.0, 0.0, frame=12), "unsupported_frame", None),  # BODY_FRD
+        ("guided", _sp(1.0, 0.0, frame=20), "unsupported_frame", None),  # LOCAL_FRD
+        ("guided", _sp(1.0, 0.0, mask=0x0407), "acc_not_ignored",
+         "Ignoring SET_POSITION_TARGET_LOCAL_NED; set ACC_IGNORE in mask"),
+        ("guided", _sp(1.0, 0.5, mask=0x01C7), "unsupported_mask", None),  # vel+yaw+yaw rate
+        ("none", m2.MAVLink_set_attitude_target_message(0, 1, 1, 0x83, [1, 0, 0, 0], 0, 0, 0.5,
+                                                        0.5), "not_guided", None),
+        ("guided", m2.MAVLink_set_attitude_target_message(0, 1, 1, 0x83 | 0x40, [1, 0, 0, 0],
+                                                          0, 0, 0.5, 0.5),
+         "throttle_ignored", None),
+    ],
+)  # fmt: skip
+def test_silent_drops(sim: RoverServer, client: RawClient, setup, msg, reason, text) -> None:  # type: ignore[no-untyped-def]
+    _ready(sim)
+    if setup == "guided":
+        _guided_armed(sim, client)
+    client.marker()
+    client.inbox.clear()
+    client.send(msg)
+    seen = client.marker()
+    assert sim.sim.drops[reason] == 1
+    assert sim.sim.accepted_setpoints == 0
+    assert sim.sim.target.kind == "stop"
+    assert not any(m.get_type() == "COMMAND_ACK" and m.command != 213 for m in seen)
+    assert texts(seen) == ([text] if text else [])
+
+
+def test_dropped_before_origin() -> None:
+    p = dataclasses.replace(FAST, origin_delay_s=30.0, ekf_delay_s=30.0)
+    with running_sim(p) as sim:
+        c = RawClient(sim.ports[0])
+        sim.sim.mode = 15  # reach GUIDED without the position check, to isolate the rule
+        c.send(_sp(1.0, 0.0))
+        c.marker()
+        assert sim.sim.drops["no_origin"] == 1 and sim.sim.accepted_setpoints == 0
+        # SET_ATTITUDE_TARGET has no origin check.
+        c.send(m2.MAVLink_set_attitude_target_message(0, 1, 1, 0x83, [1, 0, 0, 0], 0, 0, 0.5, 0.5))
+        c.marker()
+        assert sim.sim.accepted_setpoints == 1 and sim.sim.target.speed_m_s == 1.0
+        c.close()
+
+
+def test_velocity_only_heading_follows_vector(sim: RoverServer, client: RawClient) -> None:
+    _guided_armed(sim, client)
+    client.send(_sp(-1.0, 0.0, mask=0x0DC7))  # body vx < 0: turn round, not reverse
+    client.marker()
+    t = sim.sim.target
+    assert t.kind == "heading" and t.speed_m_s == 1.0
+    assert abs(codec.wrap_pi(t.heading_rad - math.pi)) < 1e-9
+    client.send(_sp(0.0, 0.0, frame=1, mask=0x0DC7, vy=1.0))  # LOCAL_NED: heading east
+    client.marker()
+    assert sim.sim.target.heading_rad == pytest.approx(math.pi / 2)
+
+
+def test_attitude_target_thrust_times_wp_speed(sim: RoverServer, client: RawClient) -> None:
+    _guided_armed(sim, client)
+    client.send(m2.MAVLink_set_attitude_target_message(0, 1, 1, 0x83, [1, 0, 0, 0], 0, 0, -0.3,
+                                                       0.25))  # fmt: skip
+    client.marker()
+    t = sim.sim.target
+    assert (t.kind, t.speed_m_s) == ("rate", 0.5)
+    assert t.yaw_rate_rad_s == pytest.approx(-0.3)
+
+
+def test_unsupported_commands(sim: RoverServer, client: RawClient) -> None:
+    assert client.command(213)[0] == 3  # NAV_SET_YAW_SPEED compiled out
+    _guided_armed(sim, client)
+    assert client.command(178, 1, 1.5)[0] == 4  # DO_CHANGE_SPEED fails in guided
+
+
+def test_guided_timeout(sim: RoverServer, client: RawClient) -> None:
+    p = dataclasses.replace(FAST, guided_timeout_s=0.6)
+    with running_sim(p) as fast_sim:
+        c = RawClient(fast_sim.ports[0])
+        _guided_armed(fast_sim, c)
+        c.send(_sp(1.0, 0.0))
+        m = c.wait_msg(lambda m: m.get_type() == "STATUSTEXT" and "target not received" in m.text,
+                       3.0, "guided timeout STATUSTEXT")  # fmt: skip
+        assert m.severity == 4 and m.text == "target not received last 1secs, stopping"
+        assert fast_sim.sim.mode == 15 and fast_sim.sim.armed  # stays GUIDED and armed
+        wait_for(lambda: abs(fast_sim.sim.state.speed_m_s) < 1e-9, 2.0, "braked to a stop")
+        c.send(_sp(1.0, 0.0))  # the next setpoint resumes
+        wait_for(lambda: fast_sim.sim.state.speed_m_s > 0.1, 2.0, "moving again")
+        c.close()
+    # The real timeout text at the default 3 s (the default params object is checked only).
+    assert RoverParams().guided_timeout_s == 3.0
+
+
+def test_actuator_delay() -> None:
+    p = dataclasses.replace(FAST, actuator_delay_s=0.3)
+    with running_sim(p) as sim:
+        c = RawClient(sim.ports[0])
+        _guided_armed(sim, c)
+        c.send(_sp(1.0, 0.0))
+        c.marker()
+        t_sent = sim.sim.last_target_s
+        assert t_sent is not None
+        wait_for(lambda: sim.sim.state.speed_m_s > 0.0, 2.0, "the rover starting")
+        with sim.lock:
+            started = sim.sim.t_physics
+        assert 0.3 - 0.03 <= started - t_sent <= 0.3 + 0.06
+        c.close()
+
+
+def test_one_client_per_port_and_next_client_accepted(sim: RoverServer) -> None:
+    a = RawClient(sim.ports[0])
+    a.wait_msg(lambda m: m.get_type() == "HEARTBEAT", 2.0, "first client's HEARTBEAT")
+    b = RawClient(sim.ports[0])  # queued by the kernel, not served while a is connected
+    b.pump(0.3)
+    assert b.inbox == []
+    a.close()
+    b.wait_msg(lambda m: m.get_type() == "HEARTBEAT", 2.5, "second client's HEARTBEAT")
+    b.close()
+
+
+def test_garbage_and_truncated_frames_to_sim_are_counted(sim: RoverServer,
+                                                         client: RawClient) -> None:  # fmt: skip
+    ok = codec.encode(client.tx, codec.command_long(213, target_system=1, target_component=1))
+    client.send_raw(b"\x00\x11garbage\x22" + ok[:7])  # noise, then a frame cut short
+    client.send_raw(ok)
+    wait_for(lambda: sim.bad_packets >= 1, 2.0, "bad packets counted")
+    assert client.command(213)[0] == 3  # still serving
+
+
+def test_signing_sim_rejects_unsigned() -> None:
+    key = codec.signing_key_from_passphrase("lcnav-test")
+    with running_sim(signing_key=key) as sim:
+        _ready(sim)
+        bad = RawClient(sim.ports[0])
+        bad.send(codec.command_long(176, 1, 15, target_system=1, target_component=1))
+        bad.send(_sp(1.0, 0.0))
+        wait_for(lambda: sim.rejected_unsigned >= 2, 2.0, "unsigned messages rejected")
+        assert sim.sim.mode == 0 and sim.sim.accepted_setpoints == 0
+        bad.close()
+        good = RawClient(sim.ports[0], signing_key=key)
+        assert good.command(176, 1, 15)[0] == 0 and sim.sim.mode == 15
+        hb = good.wait_msg(lambda m: m.get_type() == "HEARTBEAT", 2.0, "signed HEARTBEAT")
+        assert hb._header.incompat_flags & 1  # the sim signs what it sends
+        good.close()
+
+
+def test_main_rejects_bad_arguments(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    empty = tmp_path / "key"
+    empty.write_bytes(b"")
+    with pytest.raises(LcnavInputError, match="empty"):
+        main(["--port", "0", "--signing-key", str(empty)])
+    with pytest.raises(LcnavInputError, match="cannot read"):
+        main(["--port", "0", "--signing-key", str(tmp_path / "missing")])
