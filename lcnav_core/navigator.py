@@ -346,7 +346,8 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         amp_new = np.abs(start)
         ratio = params.eps / np.maximum(amp_prev, params.eps)
         decayed = g_prev * np.exp(np.log(ratio) * params.dt_s / horizon)
-        decayed = np.where(np.abs(decayed) <= params.eps * (1.0 + 1e-9), 0.0, decayed)
+        # |G| reaches eps at t0 + T (kept on that tick, SPEC §3.11); below eps it is over.
+        decayed = np.where(np.abs(decayed) < params.eps * (1.0 - 1e-9), 0.0, decayed)
         g = np.where(event, np.where(amp_new > params.eps, start, 0.0), decayed)
         amp = np.where(event, amp_new, amp_prev)
         if not params.adaptive:
