@@ -77,6 +77,10 @@ class EstimatorParams:
             apart (at 2 m range) into one segment; over-splitting is repaired by association,
             under-splitting is not.
         breakpoint_sigma_mult: multiplier of the range noise sigma in that threshold (-).
+        max_missing_beams: hits separated by more beams with no return than this always
+            split (-). 0: a beam that saw nothing saw free space between two obstacles;
+            1 bridges single dropouts of a sensor that drops beams, at the price of merging
+            obstacles a single beam passes between.
     Association
         gate_margin_m: a track's gate is its ellipse with both axes grown by this (m) ...
         gate_sigma_mult: ... plus this many standard deviations of its centre estimate (-).
@@ -133,6 +137,7 @@ class EstimatorParams:
     angular_sigma_rad: float = 0.003
     breakpoint_lambda_rad: float = math.radians(30.0)
     breakpoint_sigma_mult: float = 3.0
+    max_missing_beams: int = 0
     gate_margin_m: float = 0.2
     gate_sigma_mult: float = 3.0
     gate_min_fraction: float = 0.3
@@ -214,6 +219,11 @@ class EstimatorParams:
         if not 0.0 <= self.gate_min_fraction <= 1.0:
             raise LcnavInputError(
                 f"estimator.gate_min_fraction: must be in [0, 1], got {self.gate_min_fraction}"
+            )
+        if not isinstance(self.max_missing_beams, int) or self.max_missing_beams < 0:
+            raise LcnavInputError(
+                f"estimator.max_missing_beams: must be an integer >= 0, got "
+                f"{self.max_missing_beams!r}"
             )
         if not isinstance(self.max_points_per_track, int) or self.max_points_per_track < 5:
             raise LcnavInputError(
@@ -446,11 +456,12 @@ def cluster_points(scan: Scan, params: EstimatorParams) -> list[IntArray]:
     """Adaptive-breakpoint segments of a scan's hits.
 
     Returns a list of index arrays into the hit points of `scan_points` (K points), each in
-    sweep order; together they partition range(K). Consecutive hits (skipping beams with no
-    return) at beam separation dphi and ranges r1, r2 are one surface unless dphi >= lambda
-    or their distance exceeds `min(r1, r2) sin(dphi)/sin(lambda - dphi) + k sigma`. On a
-    360-degree scan the last and first hits are neighbours too, so an object straddling
-    beam 0 is one segment (its indices run ..., K-1, 0, 1, ...).
+    sweep order; together they partition range(K). Consecutive hits (skipping at most
+    `max_missing_beams` beams with no return) at beam separation dphi and ranges r1, r2
+    are one surface unless dphi >= lambda or their distance exceeds
+    `min(r1, r2) sin(dphi)/sin(lambda - dphi) + k sigma`. On a 360-degree scan the last
+    and first hits are neighbours too, so an object straddling beam 0 is one segment (its
+    indices run ..., K-1, 0, 1, ...).
     """
     beams = np.flatnonzero(scan.hit)
     n_hits = beams.shape[0]
@@ -469,7 +480,8 @@ def cluster_points(scan: Scan, params: EstimatorParams) -> list[IntArray]:
     ok_angle = dphi < lam
     thresh = np.minimum(r, r[nxt]) * np.sin(dphi) / np.sin(np.where(ok_angle, lam - dphi, 1.0))
     thresh = thresh + params.breakpoint_sigma_mult * scan.sigma_m
-    brk = ~ok_angle | (gap > thresh)
+    missing = (beams[nxt] - beams - 1) % scan.angles_rad.shape[0]
+    brk = ~ok_angle | (gap > thresh) | (missing > params.max_missing_beams)
     if not full or n_hits == 1:
         brk[-1] = True  # the last hit does not neighbour the first
     if not np.any(brk):
@@ -514,15 +526,24 @@ def fit_ellipses(
     mask = weights > 0.0
     wsum = weights.sum(axis=1)
     n = mask.sum(axis=1)
-    mean = np.einsum("tp,tpi->ti", weights, pts) / wsum[:, None]
+    mean = (weights[:, None, :] @ pts)[:, 0, :] / wsum[:, None]
     q = np.where(mask[..., None], pts - mean[:, None, :], 0.0)
-    rms = np.sqrt(np.einsum("tp,tpi,tpi->t", weights, q, q) / wsum)
+    rms = np.sqrt(np.sum(weights * np.sum(q * q, axis=-1), axis=1) / wsum)
     tiny = rms <= 1e-12
     s = np.where(tiny, 1.0, rms)
     u = q / s[:, None, None]
 
+    # one weighted scatter matrix of the design [x^2, xy, y^2, x, y, 1] (T, 6, 6): one matmul
+    # instead of many small reductions (this function is most of the step's cost)
+    ux, uy = u[..., 0], u[..., 1]
+    design = np.stack([ux * ux, ux * uy, uy * uy, ux, uy, mask.astype(np.float64)], axis=-1)
+    scatter = np.swapaxes(weights[..., None] * design, 1, 2) @ design
+    s1 = scatter[:, :3, :3]
+    s2 = scatter[:, :3, 3:]
+    s3 = scatter[:, 3:, 3:]
+
     # principal axes: the collinearity test and the fallback box
-    cov = np.einsum("tp,tpi,tpj->tij", weights, u, u) / wsum[:, None, None]
+    cov = s3[:, :2, :2] / wsum[:, None, None]
     evals, evecs = np.linalg.eigh(cov)  # ascending: column 1 is the major axis
     minor_std = np.sqrt(np.maximum(evals[:, 0], 0.0)) * rms
     major_std = np.sqrt(np.maximum(evals[:, 1], 0.0)) * rms
@@ -534,13 +555,6 @@ def fit_ellipses(
     )
 
     # Halir-Flusser on the normalised points
-    ux, uy = u[..., 0], u[..., 1]
-    d1 = np.stack([ux * ux, ux * uy, uy * uy], axis=-1)
-    d2 = np.stack([ux, uy, mask.astype(np.float64)], axis=-1)
-    wd1 = weights[..., None] * d1
-    s1 = np.einsum("tpi,tpj->tij", wd1, d1)
-    s2 = np.einsum("tpi,tpj->tij", wd1, d2)
-    s3 = np.einsum("tp,tpi,tpj->tij", weights, d2, d2)
     eye = np.broadcast_to(np.eye(3), (n_t, 3, 3))
     # degenerate rows get identity systems so that one bad track cannot make the batched
     # solve raise; their results are discarded below
@@ -560,15 +574,16 @@ def fit_ellipses(
     best = np.argmax(cond, axis=1)
     rows = np.arange(n_t)
     a1 = vr[rows, :, best]
-    a2 = np.einsum("tij,tj->ti", tmat, a1)
+    a2 = (tmat @ a1[..., None])[..., 0]
     ell_u, ok = _conic_to_ellipse(np.concatenate([a1, a2], axis=1))
     ok &= cond[rows, best] > 0.0
 
     # fallback box in the principal frame (normalised units)
     e_major = evecs[:, :, 1]
     e_minor = evecs[:, :, 0]
-    pu = np.einsum("tpi,ti->tp", u, e_major)
-    pv = np.einsum("tpi,ti->tp", u, e_minor)
+    proj = u @ evecs  # (T, P, 2): minor, major coordinates
+    pu = proj[..., 1]
+    pv = proj[..., 0]
     u_hi = np.where(mask, pu, -np.inf).max(axis=1)
     u_lo = np.where(mask, pu, np.inf).min(axis=1)
     v_hi = np.where(mask, pv, -np.inf).max(axis=1)

@@ -231,16 +231,20 @@ def test_clustering_wraps_around_beam_zero():
     assert seg[pos + 1] == 0
 
 
-def test_clustering_single_dropout_does_not_split_but_a_gap_of_beams_does():
+def test_clustering_missing_beams_split_unless_bridged():
     ell = [(1.2, 0.0, 0.5, 0.8, 0.0)]
     scan, _who = make_scan((0, 0, 0), ell)
     hits = np.flatnonzero(scan.hit)
     mid = hits[len(hits) // 2]
     one, _ = make_scan((0, 0, 0), ell, dropout=[mid])
-    assert len(E.cluster_points(one, PARAMS)) == 1
+    # default: a beam with no return saw free space, so it splits ...
+    assert len(E.cluster_points(one, PARAMS)) == 2
+    # ... unless single dropouts are bridged; a wide gap still splits then
+    bridging = E.EstimatorParams(max_missing_beams=1)
+    assert len(E.cluster_points(one, bridging)) == 1
     gap = [mid - 2, mid - 1, mid, mid + 1, mid + 2]  # 6 beam steps > lambda = 30 deg
     three, _ = make_scan((0, 0, 0), ell, dropout=gap)
-    assert len(E.cluster_points(three, PARAMS)) == 2
+    assert len(E.cluster_points(three, bridging)) == 2
 
 
 # -- tracks -----------------------------------------------------------------------------------
