@@ -487,8 +487,7 @@ class Recorder:
         self.counters = tr._Counters()
         self._wlock = threading.Lock()
         self._stop = threading.Event()
-        self._stats_seq = 0
-        self._last_stats = time.monotonic()
+        self.next_stats_seq = 0
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
         self._thread.start()
@@ -558,10 +557,10 @@ class Recorder:
                     )
 
     def write_stats(self) -> msgs.ServiceStats:
-        """Record the logger's own counters on ``lcnav/<robot>/stats/logger``."""
+        """Record the logger's counters on ``lcnav/<robot>/stats/logger`` directly (at close,
+        when the bus is gone; while running they are published and recorded like any topic)."""
         now_ns = time.time_ns()
-        st = self.counters.snapshot(SERVICE, now_ns / 1e9, self._stats_seq)
-        self._stats_seq += 1
+        st = self.counters.snapshot(SERVICE, now_ns / 1e9, self.next_stats_seq)
         key = topics.stats_key(self.robot, SERVICE)
         with self._wlock:
             cid = self._channel(key, msgs.ServiceStats.SCHEMA, msgs.ServiceStats.json_schema())
@@ -582,9 +581,6 @@ class Recorder:
                 print(
                     f"lcnav-logger: cannot write a message of {item[0]}: {exc!r}", file=sys.stderr
                 )
-            if time.monotonic() - self._last_stats >= tr.Node.STATS_PERIOD_S:
-                self._last_stats = time.monotonic()
-                self.write_stats()
 
     def _flush_loop(self) -> None:
         while not self._stop.wait(FLUSH_PERIOD_S):
@@ -657,7 +653,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         sub = node.session.declare_subscriber(topics.ALL_PATTERN, rec.on_sample)
         node.declare_alive()
         print(f"lcnav-logger: recording {topics.ALL_PATTERN} into {path}", flush=True)
-        stop.wait(args.duration_s)
+        stats_pub = node.publisher(f"{topics.STATS}/{SERVICE}")
+        t_end = math.inf if args.duration_s is None else time.monotonic() + args.duration_s
+        while not stop.wait(min(tr.Node.STATS_PERIOD_S, max(t_end - time.monotonic(), 0))):
+            if time.monotonic() >= t_end:
+                break
+            # Published, hence also recorded through the subscription like any other stats.
+            sent = stats_pub.publish(rec.counters.snapshot(SERVICE, time.time()))
+            rec.next_stats_seq = sent.seq + 1
         sub.undeclare()
     st = rec.close()
     total = sum(st.received.values())

@@ -1,0 +1,157 @@
+"""lcnav log info / recover on whole, truncated and corrupt MCAP files (no processes).
+
+Oracles: a file written by the logger's Recorder with known content; cutting it at any byte
+never raises, never reports more than was written, never loses a message that lies in a chunk
+completely before the cut, and recover() writes a file the indexed mcap reader agrees with.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from mcap.reader import make_reader
+
+from lcnav import logtools
+from services import logger as lg
+from services import messages as m
+from tests.services.zenoh_worker import REPO
+
+N = 400
+
+
+@pytest.fixture(scope="module")
+def log_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("logs") / "known.mcap"
+    rec = lg.Recorder(path, lg.LoggerParams(viz=False), "r1")
+    t0 = 1_700_000_000_000_000_000
+    for i in range(N):
+        pose = m.Pose(
+            stamp_s=0.05 * i,
+            seq=i,
+            tick=i,
+            x_m=float(i),
+            y_m=0.0,
+            theta_rad=0.0,
+            v_m_s=0.0,
+            w_rad_s=0.0,
+        )
+        rec.offer("lcnav/r1/pose", pose.encode(), t0 + i * 50_000_000, t0 + i * 50_000_000)
+    rec.offer("lcnav/r1/pose", b"{bad", t0, t0)
+    rec.offer("lcnav/r1/nonsense", b"{}", t0, t0)
+    rec.close()
+    return path
+
+
+def test_info_on_a_clean_file(log_file: Path) -> None:
+    d = logtools.info(log_file)
+    assert not d["truncated"] and d["problems"] == []
+    pose = d["topics"]["lcnav/r1/pose"]
+    assert pose["count"] == N and pose["schema"] == "lcnav.Pose"
+    assert pose["rate_hz"] == pytest.approx(20.0)
+    # the final stats record is stamped at close (now), so the span is at least the poses'
+    assert d["duration_s"] >= (N - 1) * 0.05 - 1e-6
+    drops = d["drops"]["logger"]
+    assert drops["dropped"] == {"pose": 1, "nonsense": 1}
+    assert drops["drop_reasons"] == {"pose: bad payload": 1, "unknown topic": 1}
+
+
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(frac=st.floats(0.0, 1.0))
+def test_truncated_anywhere_never_raises(
+    log_file: Path, frac: float, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    data = log_file.read_bytes()
+    cut = int(frac * len(data))
+    p = tmp_path_factory.mktemp("cut") / "cut.mcap"
+    p.write_bytes(data[:cut])
+    d = logtools.info(p)
+    n = d["topics"].get("lcnav/r1/pose", {"count": 0})["count"]
+    assert 0 <= n <= N
+    assert d["truncated"] == (cut < len(data))
+    if cut < len(data):
+        assert d["problems"], "a truncated file must say what could not be read"
+    # Every chunk that ends before the cut is read: count messages of complete chunks.
+    with open(log_file, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    complete_chunks = [
+        ci for ci in summary.chunk_indexes if ci.chunk_start_offset + ci.chunk_length <= cut
+    ]
+    lower = 0
+    for ci in complete_chunks:
+        lower += _pose_messages_in_chunk(log_file, ci)
+    assert d["messages"] >= lower  # (lower counts every message, poses and stats)
+    r = logtools.recover(p, p.with_name("rec.mcap"))
+    assert r["messages"] == d["messages"]
+    with open(p.with_name("rec.mcap"), "rb") as fh:
+        reader = make_reader(fh)
+        assert reader.get_summary() is not None
+        assert sum(1 for _ in reader.iter_messages(topics=["lcnav/r1/pose"])) == n
+
+
+def _pose_messages_in_chunk(path: Path, ci) -> int:  # type: ignore[no-untyped-def]
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    with open(path, "rb") as fh:
+        fh.seek(ci.chunk_start_offset)
+        rec = next(StreamReader(fh, skip_magic=True, emit_chunks=True).records)
+        assert isinstance(rec, Chunk)
+        return sum(isinstance(r, Message) for r in breakup_chunk(rec))
+
+
+def test_corrupt_chunk_is_skipped_and_reported(log_file: Path, tmp_path: Path) -> None:
+    data = bytearray(log_file.read_bytes())
+    with open(log_file, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert len(summary.chunk_indexes) >= 2  # type: ignore[union-attr]
+    # The first chunk holds the channel definitions: damage the last one, which holds poses.
+    ci = summary.chunk_indexes[-1]  # type: ignore[union-attr]
+    # Flip bytes inside the chunk's compressed payload (past its header).
+    mid = ci.chunk_start_offset + ci.chunk_length - 10
+    data[mid : mid + 4] = bytes(b ^ 0xFF for b in data[mid : mid + 4])
+    p = tmp_path / "corrupt.mcap"
+    p.write_bytes(bytes(data))
+    d = logtools.info(p)
+    assert d["bad_chunks"] == 1
+    assert 0 < d["topics"]["lcnav/r1/pose"]["count"] < N
+    assert any("chunk" in s for s in d["problems"])
+
+
+def test_cli_info_json_and_recover(log_file: Path, tmp_path: Path) -> None:
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(log_file.read_bytes()[: log_file.stat().st_size // 2])
+    out = subprocess.run(
+        [sys.executable, "-m", "lcnav.logtools", "info", str(cut), "--json"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    d = json.loads(out.stdout)
+    assert d["truncated"] and d["problems"]
+    clean = tmp_path / "clean.mcap"
+    out = subprocess.run(
+        [sys.executable, "-m", "lcnav.logtools", "recover", str(cut), "-o", str(clean)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert "source was truncated" in out.stdout
+    assert logtools.info(clean)["messages"] == d["messages"]
+    bad = subprocess.run(
+        [sys.executable, "-m", "lcnav.logtools", "info", "nope.mcap"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and "no MCAP file at 'nope.mcap'" in bad.stdout
