@@ -148,11 +148,13 @@ def point_ellipse_distance(points: FloatArray, ellipses: FloatArray) -> FloatArr
     y0, y1 = ps[..., 0], ps[..., 1]
     z0, z1 = y0 / e0, y1 / e1
     r0 = (e0 / e1) ** 2
-    s = _ellipse_root(r0, z0, np.maximum(z1, 1e-300), iterations=80)
+    # On the major axis (y1 ~ 0) the closed form below is used: the bisection would drive
+    # s + 1 to 0 there (a division by zero), so it gets a harmless stand-in for z1.
+    on_axis = z1 <= 1e-12
+    s = _ellipse_root(r0, z0, np.where(on_axis, 1.0, z1), iterations=80)
     x0 = r0 * y0 / (s + r0)
     x1 = y1 / (s + 1.0)
-    # On the major axis inside (y1 = 0) the closest point may be off-axis (Eberly's case).
-    on_axis = y1 <= 1e-300
+    # On the major axis inside the closest point may be off-axis (Eberly's case).
     numer0 = e0 * y0
     denom0 = e0 * e0 - e1 * e1
     inside_axis = on_axis & (numer0 < denom0)
