@@ -1,0 +1,128 @@
+"""Reading lcnav messages back from an MCAP log, including a truncated one.
+
+The logger (services/logger.py) writes one channel per key expression ``lcnav/<robot>/<name>``
+with JSON payloads, plus Foxglove ``/viz/...`` channels that are derived data and are skipped
+here. The file is read front to back with mcap's non-seeking reader, so a log cut short by a
+crash (no summary, no footer, a partial last record) yields everything before the cut; the
+cut is reported in `LogReport`, never raised.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
+
+from lcnav_core.errors import LcnavInputError
+from services import messages as msgs
+from services import topics
+
+__all__ = ["LogReport", "read_log"]
+
+
+@dataclass
+class LogReport:
+    """What reading a log found: counts per topic, the stamps covered, bad payloads, and, for
+    a truncated file, where and why reading stopped (`truncated` is then a sentence)."""
+
+    path: Path
+    messages: int = 0
+    per_topic: dict[str, int] = field(default_factory=dict)
+    robots: set[str] = field(default_factory=set)
+    first_stamp_s: float | None = None
+    last_stamp_s: float | None = None
+    bad_payloads: int = 0
+    bad_examples: list[str] = field(default_factory=list)
+    truncated: str | None = None
+    bytes_read: int = 0
+    bytes_total: int = 0
+
+    def missing(self, wanted: tuple[str, ...] = ("pose", "truth", "nav_state")) -> list[str]:
+        """Sentences naming what the log lacks for a complete picture."""
+        out = []
+        if self.truncated:
+            out.append(self.truncated)
+        for name in wanted:
+            if not self.per_topic.get(name):
+                out.append(f"no '{name}' messages in the log")
+        if self.bad_payloads:
+            out.append(f"{self.bad_payloads} payload(s) failed validation and were skipped "
+                       f"(first: {self.bad_examples[0]})")
+        return out
+
+
+def read_log(path: str | Path, robot: str | None = None,
+             names: tuple[str, ...] | None = None, report: LogReport | None = None,
+             progress: Callable[[int], None] | None = None,
+             ) -> Iterator[tuple[str, str, msgs.Message]]:
+    """Yield (robot, topic name, decoded message) in log order from the MCAP at `path`.
+
+    `robot`: only that robot's topics (default: the first robot seen with a pose... more
+    precisely, the first robot any lcnav message is seen for). `names`: only these topic names
+    (decoding is skipped for the others, which is most of the cost). `report` is filled in as
+    reading goes; `progress(bytes)` is called with the bytes consumed since the last call.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise LcnavInputError(f"log file {str(p)!r} does not exist: give the .mcap the logger "
+                              "wrote (lcnav-logger --out FILE)")
+    rep = report if report is not None else LogReport(p)
+    rep.bytes_total = p.stat().st_size
+    parsed: dict[int, topics.TopicRef | None] = {}
+    with p.open("rb") as f:
+        reader = NonSeekingReader(f, validate_crcs=False)
+        last_pos = 0
+        try:
+            for count, (_schema, channel, message) in enumerate(reader.iter_messages()):
+                if progress is not None and count % 256 == 0:
+                    # tell() is not free on a buffered file: report progress in steps.
+                    pos = f.tell()
+                    progress(pos - last_pos)
+                    last_pos = pos
+                ref = parsed.get(channel.id, ...)
+                if ref is ...:
+                    try:
+                        ref = topics.parse(channel.topic)
+                    except KeyError:
+                        ref = None  # /viz/... and anything foreign
+                    parsed[channel.id] = ref
+                if ref is None:
+                    continue
+                if robot is None:
+                    robot = ref.robot
+                if ref.robot != robot or (names is not None and ref.name not in names):
+                    rep.robots.add(ref.robot)
+                    continue
+                rep.robots.add(ref.robot)
+                try:
+                    m = ref.spec.type.decode(message.data)
+                except msgs.MessageError as exc:
+                    rep.bad_payloads += 1
+                    if len(rep.bad_examples) < 3:
+                        rep.bad_examples.append(f"{channel.topic}: {exc}")
+                    continue
+                rep.messages += 1
+                rep.per_topic[ref.name] = rep.per_topic.get(ref.name, 0) + 1
+                if rep.first_stamp_s is None or m.stamp_s < rep.first_stamp_s:
+                    rep.first_stamp_s = m.stamp_s
+                if rep.last_stamp_s is None or m.stamp_s > rep.last_stamp_s:
+                    rep.last_stamp_s = m.stamp_s
+                yield ref.robot, ref.name, m
+        except (McapError, struct.error, zlib.error, EOFError, ValueError) as exc:
+            # A log cut short (crash, kill, copy in progress): keep what was read, say where.
+            pos = f.tell()
+            rep.truncated = (
+                f"{p.name} ends early: reading stopped at byte {pos} of {rep.bytes_total} "
+                f"({type(exc).__name__}: {exc or 'end of data'}); everything after the last "
+                f"complete chunk is missing (last stamp read: "
+                f"{'none' if rep.last_stamp_s is None else f'{rep.last_stamp_s:.2f} s'}). "
+                "`lcnav log recover` rewrites the readable part as a clean file")
+        finally:
+            rep.bytes_read = f.tell()
+            if progress is not None and rep.bytes_read > last_pos:
+                progress(rep.bytes_read - last_pos)
