@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from lcnav_core.navigator import EVENT_NAMES, Trace
+from lcnav_core.navigator import EVENT_NAMES
 
 FloatArray = NDArray[np.float64]
 _EVENT_BITS = tuple(EVENT_NAMES)
@@ -54,13 +54,15 @@ class MetricsAccumulator:
                                   np.minimum(self.min_clearance_m, clearance), self.events,
                                   self.violations, self.ticks, self.last_command, xy.copy())
 
-    def command(self, command: FloatArray, trace: Trace) -> MetricsAccumulator:
-        """Account for the command applied on a tick and its trace."""
+    def command(self, command: FloatArray, events: NDArray[np.int64],
+                stability_ok: NDArray[np.bool_]) -> MetricsAccumulator:
+        """Account for the command (B, 2) applied on a tick, its switch-event bits and its
+        stability-monitor verdict (navigator.Trace.events, .stability_ok)."""
         diff = np.abs(command - self.last_command)
         diff = np.where(np.isnan(diff), 0.0, diff)
         bits = np.array(_EVENT_BITS, dtype=np.int64)
-        fired = (trace.events[:, None] & bits[None, :]) != 0
-        violation = ~trace.stability_ok & (trace.events == 0)
+        fired = (events[:, None] & bits[None, :]) != 0
+        violation = ~stability_ok & (events == 0)
         return MetricsAccumulator(self.i_v + diff[:, 0], self.i_w + diff[:, 1], self.path_m,
                                   self.min_clearance_m, self.events + fired,
                                   self.violations + violation, self.ticks + 1, command.copy(),

@@ -159,6 +159,30 @@ def outcome_of(pose: FloatArray, clearance: FloatArray, targets: FloatArray, t_s
     return np.where(clearance <= 0.0, COLLISION, out)
 
 
+@dataclass(frozen=True)
+class Observation:
+    """The world at the start of a tick: steps 1-2 of the module docstring, plus discovery."""
+
+    shapes: Shapes
+    truth: FloatArray  # (B, O, 5) surrounding ellipses at t
+    truth_velocity: FloatArray  # (B, O, 2)
+    clearance_m: FloatArray  # (B,)
+    outcome: IntArray  # (B,) RUNNING / REACHED / COLLISION / TIMEOUT
+    discovered: NDArray[np.bool_]  # (B, O) known to `truth` perception so far
+
+    def truth_view(self, world: WorldModel) -> Obstacles:
+        return truth_obstacles(self.truth, world.truth_ids, self.truth_velocity, self.discovered)
+
+
+def observe(world: WorldModel, pose: FloatArray, t_s: float,
+            discovered: NDArray[np.bool_]) -> Observation:
+    shapes, truth, velocity = world.at(t_s)
+    clearance = signed_clearance(pose, shapes, world.robot)
+    outcome = outcome_of(pose, clearance, world.targets, t_s, world.timeout_s)
+    discovered = discover(pose, truth, world.truth_valid, discovered, world.sensor.range_max_m)
+    return Observation(shapes, truth, velocity, clearance, outcome, discovered)
+
+
 def integrate(pose: FloatArray, command: FloatArray, previous: FloatArray, robot: RobotParams,
               dt_s: float) -> tuple[FloatArray, FloatArray]:
     """World step 5: the actuated command and the pose after dt."""
@@ -225,9 +249,8 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams, seeds: 
     tick = 0
     while alive.size:
         t = tick * dt
-        shapes, truth, truth_vel = world.at(t)
-        clearance = signed_clearance(pose, shapes, world.robot)
-        out_now = outcome_of(pose, clearance, world.targets, t, world.timeout_s)
+        obs = observe(world, pose, t, discovered)
+        shapes, clearance, out_now, discovered = obs.shapes, obs.clearance_m, obs.outcome, obs.discovered
         ended = out_now != RUNNING
         acc = acc.observe(pose, clearance)
         if np.any(ended):
@@ -243,21 +266,19 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams, seeds: 
             alive, pose, actuated, state, acc = (alive[keep], pose[keep], actuated[keep],
                                                  state.take(keep), acc.take(keep))
             world = world.take(keep)
-            discovered = discovered[keep]
-            shapes, truth, truth_vel = shapes.take(keep), truth[keep], truth_vel[keep]
-            clearance = clearance[keep]
+            obs = Observation(obs.shapes.take(keep), obs.truth[keep], obs.truth_velocity[keep],
+                              obs.clearance_m[keep], obs.outcome[keep], obs.discovered[keep])
+            shapes, clearance, discovered = obs.shapes, obs.clearance_m, obs.discovered
             if not alive.size:
                 break
 
         if perception == "truth":
-            discovered = discover(pose, truth, world.truth_valid, discovered,
-                                  world.sensor.range_max_m)
-            seen = truth_obstacles(truth, world.truth_ids, truth_vel, discovered)
+            seen = obs.truth_view(world)
         else:
             seen = _estimated(alive, pose, t, shapes, world, estimators, rngs, est_params)
 
         command, state, trace = navigator_step(state, pose, seen, world.targets, params)
-        acc = acc.command(command, trace)
+        acc = acc.command(command, trace.events, trace.stability_ok)
         for row in np.nonzero(np.isin(alive, list(record_set)))[0] if record_set else ():
             _record(traces[int(alive[row])], int(row), t, pose, trace, clearance)
         pose, actuated = integrate(pose, command, actuated, world.robot, dt)

@@ -71,13 +71,29 @@ class SensorParams:
             raise LcnavInputError("sensor.dropout must be in [0, 1)")
 
     @property
+    def full_circle(self) -> bool:
+        return self.fov_rad >= 2 * math.pi - 1e-12
+
+    @property
+    def angle_min_rad(self) -> float:
+        return -math.pi if self.full_circle else (-0.5 * self.fov_rad if self.beams > 1 else 0.0)
+
+    @property
+    def angle_increment_rad(self) -> float:
+        """A full circle does not repeat its first beam."""
+        if self.full_circle:
+            return 2 * math.pi / self.beams
+        return self.fov_rad / (self.beams - 1) if self.beams > 1 else 0.0
+
+    @property
     def angles_rad(self) -> FloatArray:
-        """Beam angles in the body frame; a full circle does not repeat its first beam."""
-        if self.fov_rad >= 2 * math.pi - 1e-12:
-            return -math.pi + np.arange(self.beams) * (2 * math.pi / self.beams)
-        if self.beams == 1:
-            return np.zeros(1)
-        return np.linspace(-0.5 * self.fov_rad, 0.5 * self.fov_rad, self.beams)
+        """Beam angles in the body frame: angle_min + i * increment (the same formula a
+        scan message is decoded with, so both give identical angles)."""
+        return beam_angles(self.angle_min_rad, self.angle_increment_rad, self.beams)
+
+
+def beam_angles(angle_min_rad: float, angle_increment_rad: float, beams: int) -> FloatArray:
+    return angle_min_rad + np.arange(beams) * angle_increment_rad
 
 
 @dataclass(frozen=True)

@@ -849,6 +849,33 @@ class ServiceStats(Message):
     )
 
 
+@dataclass(frozen=True)
+class RunResult(Message):
+    """The outcome of a run as the world saw it: the fields of `lcnav sim`'s result.json
+    (metrics of SPEC §4), published once when the episode ends."""
+
+    SCHEMA: ClassVar[str] = "lcnav.RunResult"
+    VERSION: ClassVar[int] = 1
+
+    stamp_s: float
+    seq: int
+    outcome: Literal["reached", "collision", "timeout", "stopped"]
+    I_v: NonNeg
+    I_w: NonNeg
+    time_to_target_s: NonNeg | None
+    path_length_m: NonNeg
+    min_clearance_m: float
+    collisions: Annotated[int, Ge(0)]
+    stability_violations: Annotated[int, Ge(0)]
+    ticks: Annotated[int, Ge(0)]
+    duration_s: NonNeg
+    final_pose: tuple[float, float, float]
+    seed: int
+    events: dict[str, Annotated[int, Ge(0)]] = field(default_factory=dict)
+    missed_ticks: Annotated[int, Ge(0)] = 0
+    stale_stops: Annotated[int, Ge(0)] = 0
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.SCHEMA: cls
     for cls in (
@@ -863,6 +890,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         WorldEvent,
         VehicleStatus,
         ServiceStats,
+        RunResult,
     )
 }
 """Schema name -> message class."""

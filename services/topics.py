@@ -80,6 +80,7 @@ TOPICS: dict[str, TopicSpec] = {
         TopicSpec("nav_state", msg.NavState, 20.0, stale_s=1.0),
         TopicSpec("events", msg.WorldEvent, None, stale_s=None),
         TopicSpec("vehicle_status", msg.VehicleStatus, 2.0, stale_s=2.0),
+        TopicSpec("result", msg.RunResult, None, stale_s=None),
     )
 }
 """Topic name -> spec, for every fixed topic (the stats topics are matched by ``lookup``)."""

@@ -1,0 +1,35 @@
+# The processes of the local lcnav stack, read by `lcnav up` (lcnav/launcher.py).
+#
+# Each service: `module` (run as `python -m MODULE`, so the launcher's own environment is
+# used), `args` (with {placeholders} filled by the launcher: out, scenario, seed, mode,
+# perception, robot, rate, nav_flags, wait_for), `when` (run only when the condition holds:
+# always | estimated | video), and `restart` (what a crash does: stop = end the stack,
+# restart = start it again with backoff). Services start in this order; the world starts
+# last and waits for the others' liveliness tokens before tick 0.
+services:
+  - name: logger
+    module: services.logger
+    args: [--out, "{out}/log.mcap"]
+    when: always
+    restart: restart
+  - name: renderer
+    module: services.renderer
+    args: [--out, "{out}/video.mp4", --scenario, "{scenario}"]
+    when: video
+    restart: restart
+  - name: estimator
+    module: services.estimator
+    args: [--scenario, "{scenario}", --mode, "{mode}"]
+    when: estimated
+    restart: stop
+  - name: navigator
+    module: services.navigator
+    args: [--scenario, "{scenario}", --mode, "{mode}", "{nav_flags}"]
+    when: always
+    restart: stop
+  - name: world
+    module: services.world
+    args: [--scenario, "{scenario}", --mode, "{mode}", --seed, "{seed}", --perception,
+           "{perception}", --rate, "{rate}", --wait-for, "{wait_for}"]
+    when: always
+    restart: stop

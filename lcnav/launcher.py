@@ -1,0 +1,291 @@
+"""`lcnav up`: start the multi-process stack of `deploy/stack.yaml`, follow the run, stop it.
+
+The launcher opens its own Zenoh session first (so it holds the rendezvous endpoint every
+service connects to), starts the services in the stack file's order, waits for their
+liveliness tokens, shows progress (sim time, distance to target, controller), and ends at the
+world's result or on Ctrl-C. It stops every child (SIGTERM, then SIGKILL after a grace period)
+so no process is left behind, writes `DIR/summary.json`, prints the summary and exits with a
+code per outcome (0 reached, 3 collision, 4 timeout, 2 error, 130 interrupted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from lcnav_core.errors import LcnavInputError
+from lcnav_core.scenario import load_scenario
+
+STACK_FILE = Path(__file__).resolve().parent.parent / "deploy" / "stack.yaml"
+EXIT = {"reached": 0, "collision": 3, "timeout": 4, "stopped": 2, "error": 2, "interrupted": 130}
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    module: str
+    args: tuple[str, ...]
+    when: str = "always"
+    restart: str = "stop"
+
+
+def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
+    """The services of a stack file, validated."""
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise LcnavInputError(f"stack file {path}: cannot read it ({exc})") from exc
+    if not isinstance(data, dict) or not isinstance(data.get("services"), list):
+        raise LcnavInputError(f"stack file {path}: expected 'services:' with a list of services")
+    specs = []
+    for i, item in enumerate(data["services"]):
+        where = f"stack file {path}: services[{i}]"
+        if not isinstance(item, dict) or not {"name", "module"} <= set(item):
+            raise LcnavInputError(f"{where}: each service needs a name and a module")
+        unknown = set(item) - {"name", "module", "args", "when", "restart"}
+        if unknown:
+            raise LcnavInputError(f"{where}: unknown keys {', '.join(sorted(unknown))}")
+        if item.get("when", "always") not in ("always", "estimated", "video"):
+            raise LcnavInputError(f"{where}: when must be always, estimated or video")
+        if item.get("restart", "stop") not in ("stop", "restart"):
+            raise LcnavInputError(f"{where}: restart must be stop or restart")
+        specs.append(ServiceSpec(str(item["name"]), str(item["module"]),
+                                 tuple(str(a) for a in item.get("args", ())),
+                                 item.get("when", "always"), item.get("restart", "stop")))
+    return specs
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _expand(args: tuple[str, ...], values: dict[str, str]) -> list[str]:
+    out: list[str] = []
+    for a in args:
+        if a == "{nav_flags}":
+            out += values["nav_flags"].split()
+            continue
+        out.append(a.format(**values))
+    return out
+
+
+class Stack:
+    """The child processes of one `lcnav up`, started and stopped as a unit."""
+
+    def __init__(self, specs: list[ServiceSpec], values: dict[str, str], common: list[str],
+                 out_dir: Path) -> None:
+        self.specs = specs
+        self.values = values
+        self.common = common
+        self.out_dir = out_dir
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.restarts: dict[str, int] = {}
+
+    def start(self, spec: ServiceSpec) -> None:
+        log = open(self.out_dir / f"{spec.name}.log", "ab")  # noqa: SIM115 - the child owns it
+        cmd = [sys.executable, "-m", spec.module, *self.common, *_expand(spec.args, self.values)]
+        self.procs[spec.name] = subprocess.Popen(
+            cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            start_new_session=True)  # our Ctrl-C must not reach them before we decide
+        log.close()
+
+    def dead(self) -> list[str]:
+        return [n for n, p in self.procs.items() if p.poll() is not None]
+
+    def stop(self, grace_s: float = 8.0) -> dict[str, int | None]:
+        """SIGTERM every child in reverse start order, SIGKILL what is left after grace_s."""
+        for name in reversed(list(self.procs)):
+            p = self.procs[name]
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        return {n: p.returncode for n, p in self.procs.items()}
+
+
+def run_up(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from services import messages as msgs
+    from services import transport
+
+    scenario = load_scenario(args.scenario)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in ("log.mcap", "video.mp4", "summary.json"):
+        (out / stale).unlink(missing_ok=True)
+    specs = load_stack(Path(args.stack))
+    video = not args.no_video
+    chosen = [s for s in specs if s.when == "always" or (s.when == "estimated" and
+              args.perception == "estimated") or (s.when == "video" and video)]
+    if video and not any(s.when == "video" for s in chosen):
+        video = False
+    port = args.port or free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    common = ["--robot", args.robot]
+    if args.zenoh_config:
+        common += ["--zenoh-config", str(args.zenoh_config)]
+    else:
+        common += ["--connect", endpoint]
+    others = [s.name for s in chosen if s.name != "world"]
+    nav_flags = " ".join(f for f, on in (("--no-af", args.no_af), ("--no-safety", args.no_safety))
+                         if on)
+    scenario_arg = str(Path(args.scenario).resolve()) if Path(args.scenario).exists() else args.scenario
+    values = {"out": str(out.resolve()), "scenario": scenario_arg, "seed": str(args.seed),
+              "mode": "realtime" if args.realtime else "lockstep", "perception": args.perception,
+              "robot": args.robot, "rate": str(args.rate or 1.0 / scenario.navigator.dt_s),
+              "nav_flags": nav_flags, "wait_for": ",".join([*others, "launcher"])}
+    cfg = transport.make_config(args.zenoh_config, connect=None if args.zenoh_config else [endpoint])
+    result: msgs.RunResult | None = None
+    interrupted = False
+    stats: dict[str, msgs.ServiceStats] = {}
+    stack = Stack(chosen, values, common, out)
+    t_wall = time.monotonic()
+    with transport.open_node(cfg, args.robot, "launcher") as node:
+        result_sub = node.subscribe("result")
+        pose_sub = node.subscribe("pose")
+        nav_sub = node.subscribe("nav_state")
+        for spec in chosen:
+            node.subscribe(f"stats/{spec.name}",
+                           callback=lambda m, n=spec.name: stats.__setitem__(n, m))
+        node.declare_alive()
+        previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+        try:
+            for spec in chosen:
+                stack.start(spec)
+            node.wait_for_alive([s.name for s in chosen], timeout_s=args.start_timeout)
+            total = scenario.timeout_s
+            with tqdm(total=round(total, 1), unit="s sim", disable=args.quiet,
+                      bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s sim {postfix}") as bar:
+                while result is None:
+                    try:
+                        result = result_sub.wait_for(timeout_s=0.2)
+                    except transport.TransportError:
+                        pass
+                    pose, nav = pose_sub.latest, nav_sub.latest
+                    if pose is not None:
+                        d = math.hypot(scenario.target[0] - pose.x_m, scenario.target[1] - pose.y_m)
+                        bar.n = round(pose.tick * scenario.navigator.dt_s, 1)
+                        bar.set_postfix_str(f"d={d:.2f} m {nav.controller if nav else ''}")
+                    dead = stack.dead()
+                    if dead and result is None:
+                        raise LcnavInputError(
+                            f"service(s) {', '.join(dead)} exited before the run ended; see "
+                            + ", ".join(str(out / f'{n}.log') for n in dead))
+                bar.n = round(result.duration_s, 1)
+                bar.refresh()
+            # Let the services publish their final counters before they are stopped.
+            time.sleep(0.3)
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            signal.signal(signal.SIGINT, previous)
+            codes = stack.stop()
+    wall = time.monotonic() - t_wall
+    summary = build_summary(result, stats, codes, scenario, args, wall, video, out)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print_summary(summary, out)
+    if interrupted:
+        return EXIT["interrupted"]
+    return EXIT.get(summary["outcome"], 2)
+
+
+def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | None],
+                  scenario: Any, args: argparse.Namespace, wall_s: float, video: bool,
+                  out: Path) -> dict[str, Any]:
+    """summary.json: result.json's fields plus latency, message counts and drops per service."""
+    metric_keys = ("I_v", "I_w", "time_to_target_s", "path_length_m", "min_clearance_m",
+                   "collisions", "events", "stability_violations", "ticks", "duration_s")
+    r = dataclasses.asdict(result) if result is not None else {}
+    latency = {hop: {"p50_ms": v[0], "p99_ms": v[1], "max_ms": v[2], "n": v[3]}
+               for s in stats.values() for hop, v in s.latency_ms.items()}
+    ticks = r.get("ticks", 0)
+    return {
+        "outcome": r.get("outcome", "interrupted"),
+        "metrics": {k: r.get(k) for k in metric_keys},
+        "final_pose": list(r.get("final_pose", ())),
+        "seed": args.seed,
+        "params": dataclasses.asdict(scenario.navigator)
+        | {"adaptive": not args.no_af, "safety": not args.no_safety},
+        "scenario": scenario.name,
+        "mode": "realtime" if args.realtime else "lockstep",
+        "perception": args.perception,
+        "missed_ticks": r.get("missed_ticks"),
+        "stale_stops": r.get("stale_stops"),
+        "wall_s": wall_s,
+        "ticks_per_s": ticks / wall_s if wall_s > 0 else None,
+        "latency_ms": latency,
+        "services": {name: {"received": s.received, "published": s.published,
+                            "dropped": s.dropped, "drop_reasons": s.drop_reasons}
+                     for name, s in stats.items()},
+        "exit_codes": codes,
+        "files": {"log": str(out / "log.mcap"), "video": str(out / "video.mp4") if video else None},
+    }
+
+
+def print_summary(summary: dict[str, Any], out: Path) -> None:
+    m = summary["metrics"]
+    print(f"outcome: {summary['outcome']}  ({summary['mode']}, perception "
+          f"{summary['perception']}, {summary['wall_s']:.1f} s wall)")
+    if m.get("I_v") is not None:
+        print(f"  I_v {m['I_v']:.4f}  I_w {m['I_w']:.4f}  path {m['path_length_m']:.2f} m  "
+              f"min clearance {m['min_clearance_m']:.3f} m  ticks {m['ticks']} "
+              f"({summary['ticks_per_s']:.0f}/s)  missed {summary['missed_ticks']}")
+    for hop, lat in summary["latency_ms"].items():
+        if hop.endswith("->logger") or hop.startswith(("goal", "stats")):
+            continue  # every hop is in summary.json; print the control loop's
+        print(f"  latency {hop}: p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms")
+    drops = {n: sum(s["dropped"].values()) for n, s in summary["services"].items()}
+    print("  drops per service: " + ", ".join(f"{n} {d}" for n, d in drops.items()))
+    print(f"wrote {out / 'summary.json'}, {out / 'log.mcap'}"
+          + (f", {out / 'video.mp4'}" if summary["files"]["video"] else ""))
+
+
+def register(subparsers: Any) -> None:
+    up = subparsers.add_parser(
+        "up", help="run the multi-process stack over Zenoh; writes log.mcap, summary.json, video",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    up.add_argument("scenario", nargs="?", default="default",
+                    help="scenario YAML file or shipped name (default: default)")
+    clock = up.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", action="store_true", default=True,
+                       help="tick by tick, deterministic (the default)")
+    clock.add_argument("--realtime", action="store_true", help="the world steps on the wall clock")
+    up.add_argument("--rate", type=float, default=None, help="real-time tick rate in Hz "
+                    "(default 1/dt = 20)")
+    up.add_argument("--seed", type=int, default=0)
+    up.add_argument("--perception", choices=("truth", "estimated"), default="truth")
+    up.add_argument("--no-af", action="store_true", help="adaptive function off")
+    up.add_argument("--no-safety", action="store_true", help="safety mode off")
+    up.add_argument("--no-video", action="store_true", help="do not start the live renderer")
+    up.add_argument("--out", default="runs/up", help="output directory (default runs/up)")
+    up.add_argument("--robot", default="r1", help="robot name (topics lcnav/<robot>/...)")
+    up.add_argument("--stack", default=str(STACK_FILE), help="stack file (default deploy/stack.yaml)")
+    up.add_argument("--zenoh-config", type=Path, default=None,
+                    help="Zenoh JSON5 config for every process (default: loopback peers)")
+    up.add_argument("--port", type=int, default=None,
+                    help="rendezvous port on 127.0.0.1 (default: a free one)")
+    up.add_argument("--start-timeout", type=float, default=30.0,
+                    help="seconds to wait for every service to come alive")
+    up.add_argument("--quiet", action="store_true", help="no progress bar")
+    up.set_defaults(func=run_up)

@@ -1,0 +1,98 @@
+"""The one place where lcnav_core's types and the Zenoh messages meet.
+
+Every conversion is exact for floats (JSON carries Python's shortest round-trip repr), which
+is what lets a lockstep run over Zenoh reproduce the in-process simulator bit for bit.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from lcnav_core.navigator import (
+    CONTROLLER_NAMES,
+    PHASE_NAMES,
+    Obstacles,
+    Trace,
+    event_names,
+)
+from lcnav_core.perception import obstacles_from_tracks
+from lcnav_core.scan import Scan
+from lcnav_core.scenario import Scenario
+from lcnav_core.world import beam_angles
+from services import messages as msgs
+
+_NO_COVARIANCE = tuple(tuple(0.0 for _ in range(5)) for _ in range(5))
+
+
+def scan_to_msg(scan: Scan, tick: int, stamp_s: float, angle_min_rad: float,
+                angle_increment_rad: float) -> msgs.Scan:
+    ranges = tuple(float(r) if h else None for r, h in zip(scan.ranges_m, scan.hit))
+    return msgs.Scan(stamp_s=stamp_s, seq=0, tick=tick,
+                     pose=(float(scan.pose[0]), float(scan.pose[1]), float(scan.pose[2])),
+                     angle_min_rad=angle_min_rad, angle_increment_rad=angle_increment_rad,
+                     range_max_m=scan.range_max_m, ranges=ranges)
+
+
+def scan_from_msg(msg: msgs.Scan, sigma_m: float) -> Scan:
+    """The core Scan of a message (None ranges -> no hit). Raises LcnavInputError on
+    non-finite values (the message decoder already rejects them)."""
+    n = len(msg.ranges)
+    hit = np.array([r is not None for r in msg.ranges], dtype=bool)
+    ranges = np.array([msg.range_max_m if r is None else r for r in msg.ranges], dtype=np.float64)
+    return Scan(t_s=msg.stamp_s, pose=np.array(msg.pose, dtype=np.float64),
+                angles_rad=beam_angles(msg.angle_min_rad, msg.angle_increment_rad, n),
+                ranges_m=ranges, hit=hit, range_max_m=msg.range_max_m, sigma_m=sigma_m)
+
+
+def track_msg(oid: int, ellipse: Any, velocity: Any, n_points: int = 0, last_seen_s: float = 0.0,
+              covariance: Any = None) -> msgs.Track:
+    cov = _NO_COVARIANCE if covariance is None else tuple(
+        tuple(float(v) for v in row) for row in np.asarray(covariance))
+    e = tuple(float(v) for v in ellipse)
+    return msgs.Track(id=int(oid), ellipse=e, covariance=cov,  # type: ignore[arg-type]
+                      n_points=int(n_points), last_seen_s=float(last_seen_s),
+                      vx_m_s=float(velocity[0]), vy_m_s=float(velocity[1]))
+
+
+def obstacles_to_core(msg: msgs.Obstacles) -> Obstacles:
+    """The navigator's arrays (B = 1) of an obstacles message, in message order."""
+    return obstacles_from_tracks([(t.id, t.ellipse, (t.vx_m_s, t.vy_m_s)) for t in msg.tracks])
+
+
+def truth_msg(scenario: Scenario, truth: np.ndarray, velocity: np.ndarray,
+              tick: int, stamp_s: float) -> msgs.Truth:
+    """Every true obstacle of a batch-of-one world at one instant (row 0 of `truth`)."""
+    obstacles = []
+    for i, o in enumerate(scenario.obstacles):
+        offset = truth[0, i, :2] - np.asarray(o.ellipse[:2])
+        verts = tuple((float(x + offset[0]), float(y + offset[1])) for x, y in o.vertices)
+        obstacles.append(msgs.TruthObstacle(
+            id=o.id, kind=o.kind, ellipse=tuple(float(v) for v in truth[0, i]),  # type: ignore[arg-type]
+            vertices=verts, vx_m_s=float(velocity[0, i, 0]), vy_m_s=float(velocity[0, i, 1])))
+    return msgs.Truth(stamp_s=stamp_s, seq=0, tick=tick, obstacles=tuple(obstacles),
+                      target=tuple(float(v) for v in scenario.target))  # type: ignore[arg-type]
+
+
+def nav_state_msg(trace: Trace, tick: int, stamp_s: float, stop_reason: str = "") -> msgs.NavState:
+    """Row 0 of a navigator trace as a NavState message."""
+    direction = int(trace.direction[0])
+    return msgs.NavState(
+        stamp_s=stamp_s, seq=0, tick=tick,
+        controller=CONTROLLER_NAMES[int(trace.controller[0])] if not stop_reason else "stopped",  # type: ignore[arg-type]
+        avoided_id=int(trace.avoided_id[0]), direction=direction,  # type: ignore[arg-type]
+        phase=PHASE_NAMES[int(trace.phase[0])],  # type: ignore[arg-type]
+        theta_d_rad=float(trace.theta_d[0]), theta_e_rad=float(trace.theta_e[0]),
+        v_nominal_m_s=float(trace.v_nominal[0]), w_nominal_rad_s=float(trace.w_nominal[0]),
+        v_m_s=float(trace.v[0]), w_rad_s=float(trace.w[0]), G_v=float(trace.g_v[0]),
+        G_w=float(trace.g_w[0]), T_s=float(trace.t_s[0]), V=float(trace.lyapunov[0]),
+        stability_ok=bool(trace.stability_ok[0]),
+        events=tuple(event_names(int(trace.events[0]))), stop_reason=stop_reason)
+
+
+def event_bits(names: tuple[str, ...]) -> int:
+    from lcnav_core.navigator import EVENT_NAMES
+
+    by_name = {v: k for k, v in EVENT_NAMES.items()}
+    return sum(by_name.get(n, 0) for n in names)

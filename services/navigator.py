@@ -1,0 +1,99 @@
+"""`lcnav-navigator`: the reactive navigator (SPEC §3) as a process.
+
+Lockstep: for each tick k it waits until it holds both the pose and the obstacles of tick k,
+steps lcnav_core's navigator and publishes nav_state then cmd_vel (tick k). Real time: it steps
+on every new pose with the latest obstacles; when the obstacles or the pose go stale it
+commands a stop instead of driving blind (nav_state.stop_reason says why).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import queue
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from lcnav_core.navigator import NavigatorState, navigator_step
+from services import convert, topics, transport
+from services import messages as msgs
+from services.service import parse, service_parser, stop_event
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = service_parser("navigator", __doc__.split("\n\n")[0])
+    parser.add_argument("--no-af", action="store_true", help="turn the adaptive function off")
+    parser.add_argument("--no-safety", action="store_true", help="turn the safety mode off")
+    args, scenario = parse(parser, argv)
+    assert scenario is not None
+    params = dataclasses.replace(scenario.navigator, adaptive=not args.no_af,
+                                 safety=not args.no_safety)
+    stop = stop_event()
+    lockstep = args.mode == "lockstep"
+    inbox: queue.Queue[msgs.Pose | msgs.Obstacles] = queue.Queue()
+    obstacles_stale = topics.TOPICS["obstacles"].stale_s or 0.5
+
+    with transport.open_node(transport.config_from_args(args), args.robot, "navigator") as node:
+        goal_sub = node.subscribe("goal")
+        node.subscribe("pose", callback=inbox.put)
+        obstacles_sub = node.subscribe("obstacles", callback=inbox.put)
+        cmd_pub = node.publisher("cmd_vel")
+        state_pub = node.publisher("nav_state")
+        node.declare_alive()
+        state = NavigatorState.initial(1)
+        poses: dict[int, msgs.Pose] = {}
+        seen: dict[int, msgs.Obstacles] = {}
+        while not stop.is_set():
+            try:
+                item = inbox.get(timeout=0.2)
+            except queue.Empty:
+                node.publish_stats(time.time())
+                continue
+            if isinstance(item, msgs.Pose):
+                poses[item.tick] = item
+            else:
+                seen[item.tick] = item
+            goal = goal_sub.latest
+            if goal is None:
+                continue
+            if lockstep:
+                ready = sorted(set(poses) & set(seen))
+                if not ready:
+                    continue
+                tick = ready[-1]
+                pose, obstacles = poses[tick], seen[tick]
+                stop_reason = ""
+            else:
+                if not isinstance(item, msgs.Pose):
+                    continue
+                tick, pose = item.tick, item
+                obstacles = obstacles_sub.fresh()
+                stop_reason = "" if obstacles is not None else (
+                    f"obstacles stale (none newer than {obstacles_stale:g} s)")
+            # Forget what is older than the tick served: a late message never drives the robot.
+            poses = {k: v for k, v in poses.items() if k > tick}
+            seen = {k: v for k, v in seen.items() if k > tick}
+
+            pose_arr = np.array([[pose.x_m, pose.y_m, pose.theta_rad]])
+            target = np.array([[goal.x_m, goal.y_m, goal.radius_m]])
+            view = convert.obstacles_to_core(obstacles) if obstacles is not None else None
+            if view is None:
+                view = convert.obstacles_to_core(msgs.Obstacles(stamp_s=0.0, seq=0, tick=tick,
+                                                                source="truth", tracks=()))
+            command, new_state, trace = navigator_step(state, pose_arr, view, target, params)
+            if stop_reason:
+                command = np.zeros((1, 2))  # never drive blind; keep the old state
+            else:
+                state = new_state
+            stamp = pose.stamp_s
+            state_pub.publish(convert.nav_state_msg(trace, tick, stamp, stop_reason))
+            cmd_pub.publish(msgs.CmdVel(stamp_s=stamp, seq=0, tick=tick,
+                                        v_m_s=float(command[0, 0]), w_rad_s=float(command[0, 1])))
+            node.publish_stats(time.time())
+        node.publish_stats(time.time(), force=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
