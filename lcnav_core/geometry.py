@@ -97,7 +97,9 @@ def radius_towards(points: FloatArray, ellipses: FloatArray) -> FloatArray:
     ps = to_principal(points, ellipses)
     r = np.hypot(ps[..., 0], ps[..., 1])
     safe_r = np.where(r > 0.0, r, 1.0)
-    ux, uy = ps[..., 0] / safe_r, ps[..., 1] / safe_r
+    # At the centre any unit vector keeps the expression finite; the result is replaced below.
+    ux = np.where(r > 0.0, ps[..., 0] / safe_r, 1.0)
+    uy = ps[..., 1] / safe_r
     boundary = 1.0 / np.sqrt((ux / ellipses[..., A]) ** 2 + (uy / ellipses[..., B]) ** 2)
     return np.where(r > 0.0, boundary, ellipses[..., B])
 
