@@ -201,7 +201,9 @@ def _nearest_ellipse_distance(points: FloatArray, shapes: Shapes) -> FloatArray:
     upper = np.where(upper < 0, np.inf, upper)  # inside: no cheap upper bound
     lower = np.where(shapes.ellipse_valid, r - e[..., 2], np.inf)
     bound = np.min(upper, axis=1, keepdims=True)
-    candidate = shapes.ellipse_valid & (lower <= bound)
+    # The slack keeps a circle (lower == upper up to rounding) a candidate of itself: without
+    # it, 1-ulp rounding dropped every ellipse and the clearance came out inf.
+    candidate = shapes.ellipse_valid & (lower <= bound + 1e-9 * (1.0 + np.abs(bound)))
     b_idx, m_idx = np.nonzero(candidate)
     out = np.full(points.shape[0], np.inf)
     if b_idx.size:
