@@ -169,15 +169,22 @@ class Snapshot:
         return None
 
 
+STAMP_TOLERANCE_S = 1e-9
+"""Stamps this close after a frame's instant count as at it (float noise in tick * dt)."""
+
 # Topic names the builder folds; anything else is ignored (cmd_vel, stats, vehicle_status).
-FOLDED = ("pose", "truth", "obstacles", "nav_state", "scan", "goal", "events")
+FOLDED = ("goal", "truth", "obstacles", "scan", "pose", "nav_state", "events")
+# Messages with equal stamps are folded in this topic order (then in arrival order), so
+# the way topics interleave on the bus or in a log cannot change a frame: the world's
+# messages of tick k first, then the navigator's answer to them.
+_PRIORITY = {name: i for i, name in enumerate(FOLDED)}
 
 
 class SnapshotBuilder:
     """Folds lcnav messages in stamp order and hands out `Snapshot`s at given instants.
 
     `push(name, msg)` queues a message (name = topic name under ``lcnav/<robot>/``, e.g.
-    ``"pose"``); `snapshot(t_s)` applies, in (stamp, arrival) order, every queued message
+    ``"pose"``); `snapshot(t_s)` applies, in (stamp, topic, arrival) order, every queued message
     stamped at or before `t_s` and returns the state at `t_s`. Instants must not go backwards.
     Messages stamped before the last snapshot's instant are applied at the next one (they were
     late) and counted in `late`, so a live renderer that lags still renders in order.
@@ -193,7 +200,7 @@ class SnapshotBuilder:
         self.flash_s = flash_s
         self.planned_duration_s = planned_duration_s
         self.keep_scan = scan
-        self._queue: list[tuple[float, int, str, Any]] = []
+        self._queue: list[tuple[float, int, int, str, Any]] = []
         self._arrival = 0
         self._t = -math.inf
         self.late = 0
@@ -208,12 +215,12 @@ class SnapshotBuilder:
         if name not in FOLDED or (name == "scan" and not self.keep_scan):
             return
         stamp = float(msg.stamp_s)
-        if stamp < self._t:
+        if stamp < self._t - STAMP_TOLERANCE_S:
             self.late += 1
         if name == "pose" and (self.first_stamp_s is None or stamp < self.first_stamp_s):
             self.first_stamp_s = stamp
         self.last_stamp_s = max(self.last_stamp_s, stamp)
-        heapq.heappush(self._queue, (stamp, self._arrival, name, msg))
+        heapq.heappush(self._queue, (stamp, _PRIORITY[name], self._arrival, name, msg))
         self._arrival += 1
 
     @property
@@ -228,8 +235,9 @@ class SnapshotBuilder:
                              f"t = {self._t} s")
         self._t = t_s
         s = self._state
-        while self._queue and self._queue[0][0] <= t_s:
-            _, _, name, msg = heapq.heappop(self._queue)
+        # A 1 ns tolerance: a stamp computed as 3 * 0.1 belongs to the frame at 0.3 s.
+        while self._queue and self._queue[0][0] <= t_s + STAMP_TOLERANCE_S:
+            _, _, _, name, msg = heapq.heappop(self._queue)
             s = self._apply(s, name, msg)
         cut = bisect.bisect_left([e[0] for e in self._events], t_s - self.flash_s)
         del self._events[:cut]

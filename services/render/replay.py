@@ -78,7 +78,10 @@ def read_log(path: str | Path, robot: str | None = None,
         reader = NonSeekingReader(f, validate_crcs=False)
         last_pos = 0
         try:
-            for count, (_schema, channel, message) in enumerate(reader.iter_messages()):
+            # log_time_order=False: the default sorts the whole file in memory first, which
+            # both costs memory and yields nothing at all from a truncated file.
+            messages = reader.iter_messages(log_time_order=False)
+            for count, (_schema, channel, message) in enumerate(messages):
                 if progress is not None and count % 256 == 0:
                     # tell() is not free on a buffered file: report progress in steps.
                     pos = f.tell()
