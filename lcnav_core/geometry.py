@@ -121,51 +121,41 @@ def segment_intersects_ellipse(p0: FloatArray, p1: FloatArray, ellipses: FloatAr
     return np.sum(closest * closest, axis=-1) <= 1.0
 
 
-def _ellipse_root(r0: FloatArray, z0: FloatArray, z1: FloatArray, iterations: int) -> FloatArray:
-    """Root s of G(s) = (r0 z0/(s + r0))^2 + (z1/(s + 1))^2 - 1 (Eberly, 'Distance from a
-    point to an ellipse'), by bisection: robust for every point, inside or out."""
-    n0 = r0 * z0
-    g = z0 * z0 + z1 * z1 - 1.0
-    lo = z1 - 1.0
-    hi = np.where(g < 0.0, 0.0, np.hypot(n0, z1) - 1.0)
-    s = 0.5 * (lo + hi)
-    for _ in range(iterations):
-        s = 0.5 * (lo + hi)
-        ratio0 = n0 / (s + r0)
-        ratio1 = z1 / (s + 1.0)
-        gs = ratio0 * ratio0 + ratio1 * ratio1 - 1.0
-        positive = gs > 0.0
-        lo = np.where(positive, s, lo)
-        hi = np.where(positive, hi, s)
-    return s
-
-
-def point_ellipse_distance(points: FloatArray, ellipses: FloatArray) -> FloatArray:
+def point_ellipse_distance(points: FloatArray, ellipses: FloatArray,
+                           iterations: int = 24, tolerance: float = 1e-15) -> FloatArray:
     """Signed Euclidean distance from points to ellipse boundaries (negative inside).
 
-    Exact to ~1e-12 m (Eberly's bisection, vectorised with a fixed iteration count).
+    The closest boundary point is found by the evolute iteration (each step moves the
+    candidate along the ellipse by the arc that the point subtends from the local centre of
+    curvature; C. Gilbert, "Distance from a point to an ellipse", 2017): no trigonometry, no
+    root bracketing, robust inside and outside. It stops once no candidate moves by more than
+    `tolerance` (8 steps give ~1e-13 m up to A/B = 5, 16 up to A/B = 20; at most `iterations`;
+    the tests check it against dense sampling).
     """
-    ps = np.abs(to_principal(points, ellipses))
-    e0, e1 = ellipses[..., A], ellipses[..., B]
-    y0, y1 = ps[..., 0], ps[..., 1]
-    z0, z1 = y0 / e0, y1 / e1
-    r0 = (e0 / e1) ** 2
-    # On the major axis (y1 ~ 0) the closed form below is used: the bisection would drive
-    # s + 1 to 0 there (a division by zero), so it gets a harmless stand-in for z1.
-    on_axis = z1 <= 1e-12
-    s = _ellipse_root(r0, z0, np.where(on_axis, 1.0, z1), iterations=80)
-    x0 = r0 * y0 / (s + r0)
-    x1 = y1 / (s + 1.0)
-    # On the major axis inside the closest point may be off-axis (Eberly's case).
-    numer0 = e0 * y0
-    denom0 = e0 * e0 - e1 * e1
-    inside_axis = on_axis & (numer0 < denom0)
-    xde0 = np.where(inside_axis, numer0 / np.where(denom0 > 0, denom0, 1.0), 0.0)
-    x0 = np.where(inside_axis, e0 * xde0, np.where(on_axis, e0, x0))
-    x1 = np.where(inside_axis, e1 * np.sqrt(np.maximum(1.0 - xde0 * xde0, 0.0)),
-                  np.where(on_axis, 0.0, x1))
-    dist = np.hypot(x0 - y0, x1 - y1)
-    inside = z0 * z0 + z1 * z1 < 1.0
+    ps = to_principal(points, ellipses)
+    px, py = np.abs(ps[..., 0]), np.abs(ps[..., 1])
+    a, b = ellipses[..., A], ellipses[..., B]
+    c2 = a * a - b * b
+    tx = np.full(np.broadcast_shapes(px.shape, a.shape), 0.7071067811865476)
+    ty = tx.copy()
+    for step in range(iterations):
+        ex = c2 * tx**3 / a  # centre of curvature at the candidate point
+        ey = -c2 * ty**3 / b
+        rx, ry = a * tx - ex, b * ty - ey
+        qx, qy = px - ex, py - ey
+        ratio = np.hypot(rx, ry) / np.maximum(np.hypot(qx, qy), 1e-300)
+        nx = np.clip((qx * ratio + ex) / a, 0.0, 1.0)
+        ny = np.clip((qy * ratio + ey) / b, 0.0, 1.0)
+        norm = np.hypot(nx, ny)
+        moved = norm > 0.0  # zero only for the centre of a circle: any point is closest
+        safe = np.where(moved, norm, 1.0)
+        nx, ny = np.where(moved, nx / safe, tx), np.where(moved, ny / safe, ty)
+        change = np.max(np.abs(nx - tx) + np.abs(ny - ty), initial=0.0)
+        tx, ty = nx, ny
+        if step >= 5 and change <= tolerance:
+            break
+    dist = np.hypot(px - a * tx, py - b * ty)
+    inside = (px / a) ** 2 + (py / b) ** 2 < 1.0
     return np.where(inside, -dist, dist)
 
 

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from lcnav_core.geometry import point_ellipse_distance
+from lcnav_core.geometry import point_ellipse_distance, radius_towards
 from lcnav_core.navigator import Obstacles
 
 FloatArray = NDArray[np.float64]
@@ -26,10 +26,13 @@ def discover(pose: FloatArray, truth: FloatArray, truth_valid: BoolArray, discov
     range of an obstacle's surrounding ellipse, it stays known (choice: occlusion is ignored
     by `truth` perception; `estimated` perception sees only what the beams hit)."""
     rel = pose[:, None, :2] - truth[..., :2]
-    lower = np.hypot(rel[..., 0], rel[..., 1]) - truth[..., 2]
-    candidate = truth_valid & ~discovered & (lower <= range_max_m)
-    out = discovered.copy()
-    b, o = np.nonzero(candidate)
+    r = np.hypot(rel[..., 0], rel[..., 1])
+    lower = r - truth[..., 2]  # |p - c| - A <= distance <= |p - c| - D_OE (outside)
+    upper = r - radius_towards(pose[:, None, :2], truth)
+    open_ = truth_valid & ~discovered
+    out = discovered | (open_ & (upper <= range_max_m))
+    # Only the few whose bounds straddle the range need the exact distance.
+    b, o = np.nonzero(open_ & (lower <= range_max_m) & (upper > range_max_m))
     if b.size:
         d = point_ellipse_distance(pose[b, :2], truth[b, o])
         out[b, o] = d <= range_max_m
