@@ -86,7 +86,7 @@ def test_bad_yaml_and_missing_file(tmp_path: Path) -> None:
     assert str(bad) in str(info.value)
     with pytest.raises(LcnavInputError, match="does not exist"):
         load_scenario(tmp_path / "nope.yaml")
-    with pytest.raises(LcnavInputError, match="no scenario named 'nope'.*default"):
+    with pytest.raises(LcnavInputError, match=r"no scenario named 'nope'.*default"):
         load_scenario("nope")
     nonmap = tmp_path / "list.yaml"
     nonmap.write_text("- 1\n- 2\n", encoding="utf-8")
@@ -101,7 +101,7 @@ def test_shipped_scenarios_load_and_round_trip() -> None:
     again = scenario_from_mapping(scenario_to_mapping(s), "default.yaml")
     assert again.start == s.start and again.target == s.target
     assert again.navigator == s.navigator and again.robot == s.robot
-    for a, b in zip(again.obstacles, s.obstacles):
+    for a, b in zip(again.obstacles, s.obstacles, strict=True):
         np.testing.assert_allclose(a.ellipse, b.ellipse, atol=1e-9)
         assert a.vertices == b.vertices
 
