@@ -31,11 +31,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                                  safety=not args.no_safety)
     stop = stop_event()
     lockstep = args.mode == "lockstep"
-    inbox: queue.Queue[msgs.Pose | msgs.Obstacles] = queue.Queue()
+    inbox: queue.Queue[msgs.Pose | msgs.Obstacles | msgs.Goal] = queue.Queue()
     obstacles_stale = topics.TOPICS["obstacles"].stale_s or 0.5
 
     with transport.open_node(transport.config_from_args(args), args.robot, "navigator") as node:
-        goal_sub = node.subscribe("goal")
+        # The goal also wakes the loop: it may arrive after the pose and obstacles of tick 0
+        # (another topic, another Zenoh thread), and then nothing else would answer tick 0.
+        goal_sub = node.subscribe("goal", callback=inbox.put)
         node.subscribe("pose", callback=inbox.put)
         obstacles_sub = node.subscribe("obstacles", callback=inbox.put)
         cmd_pub = node.publisher("cmd_vel")
@@ -52,7 +54,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 continue
             if isinstance(item, msgs.Pose):
                 poses[item.tick] = item
-            else:
+            elif isinstance(item, msgs.Obstacles):
                 seen[item.tick] = item
             goal = goal_sub.latest
             if goal is None:
