@@ -4,8 +4,16 @@
 # used), `args` (with {placeholders} filled by the launcher: out, scenario, seed, mode,
 # perception, robot, rate, nav_flags, wait_for), `when` (run only when the condition holds:
 # always | estimated | video), and `restart` (what a crash does: stop = end the stack,
-# restart = start it again with backoff). Services start in this order; the world starts
-# last and waits for the others' liveliness tokens before tick 0.
+# restart = start it again with backoff; `lcnav up --no-restart` makes every crash stop the
+# stack). Services start in this order; the world starts last and waits for the others'
+# liveliness tokens before tick 0.
+#
+# Every failure ends safe: while the navigator is down the world gets no fresh command and
+# stops the robot (lockstep: a missed tick is a zero command; real time: a command older than
+# 0.3 s means stop); while the estimator is down the navigator's obstacles go stale and it
+# commands a stop instead of driving blind; a restarted logger writes a new segment
+# (log.1.mcap, ...) and the old one stays readable. The world is the robot: if it dies the run
+# is over, so its policy is stop.
 services:
   - name: logger
     module: services.logger
@@ -21,12 +29,12 @@ services:
     module: services.estimator
     args: [--scenario, "{scenario}", --mode, "{mode}"]
     when: estimated
-    restart: stop
+    restart: restart
   - name: navigator
     module: services.navigator
     args: [--scenario, "{scenario}", --mode, "{mode}", "{nav_flags}"]
     when: always
-    restart: stop
+    restart: restart
   - name: world
     module: services.world
     args: [--scenario, "{scenario}", --mode, "{mode}", --seed, "{seed}", --perception,

@@ -95,6 +95,9 @@ class Stack:
         self.out_dir = out_dir
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.restarts: dict[str, int] = {}
+        self.died_at: dict[str, float] = {}
+
+    MAX_RESTARTS = 5
 
     def start(self, spec: ServiceSpec) -> None:
         log = open(self.out_dir / f"{spec.name}.log", "ab")  # noqa: SIM115 - the child owns it
@@ -106,6 +109,26 @@ class Stack:
 
     def dead(self) -> list[str]:
         return [n for n, p in self.procs.items() if p.poll() is not None]
+
+    def supervise(self, now: float) -> list[str]:
+        """Restart dead services whose policy says so, with exponential backoff (0.5 s,
+        1 s, 2 s, ... capped at 5 s, at most MAX_RESTARTS each); return the dead ones whose
+        policy is to stop the stack."""
+        fatal = []
+        for spec in self.specs:
+            proc = self.procs.get(spec.name)
+            if proc is None or proc.poll() is None:
+                continue
+            n = self.restarts.get(spec.name, 0)
+            if spec.restart != "restart" or n >= self.MAX_RESTARTS:
+                fatal.append(spec.name)
+                continue
+            due = self.died_at.setdefault(spec.name, now) + min(0.5 * 2**n, 5.0)
+            if now >= due:
+                self.restarts[spec.name] = n + 1
+                del self.died_at[spec.name]
+                self.start(spec)
+        return fatal
 
     def stop(self, grace_s: float = 8.0) -> dict[str, int | None]:
         """SIGTERM every child in reverse start order, SIGKILL what is left after grace_s."""
@@ -135,6 +158,8 @@ def run_up(args: argparse.Namespace) -> int:
     for stale in ("log.mcap", "video.mp4", "summary.json"):
         (out / stale).unlink(missing_ok=True)
     specs = load_stack(Path(args.stack))
+    if args.no_restart:
+        specs = [dataclasses.replace(s, restart="stop") for s in specs]
     video = not args.no_video
     chosen = [s for s in specs if s.when == "always" or (s.when == "estimated" and
               args.perception == "estimated") or (s.when == "video" and video)]
@@ -187,7 +212,7 @@ def run_up(args: argparse.Namespace) -> int:
                         d = math.hypot(scenario.target[0] - pose.x_m, scenario.target[1] - pose.y_m)
                         bar.n = round(pose.tick * scenario.navigator.dt_s, 1)
                         bar.set_postfix_str(f"d={d:.2f} m {nav.controller if nav else ''}")
-                    dead = stack.dead()
+                    dead = stack.supervise(time.monotonic())
                     if dead and result is None:
                         raise LcnavInputError(
                             f"service(s) {', '.join(dead)} exited before the run ended; see "
@@ -202,7 +227,8 @@ def run_up(args: argparse.Namespace) -> int:
             signal.signal(signal.SIGINT, previous)
             codes = stack.stop()
     wall = time.monotonic() - t_wall
-    summary = build_summary(result, stats, codes, scenario, args, wall, video, out)
+    summary = build_summary(result, stats, codes, scenario, args, wall, video, out,
+                            dict(stack.restarts))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print_summary(summary, out)
     if interrupted:
@@ -212,7 +238,7 @@ def run_up(args: argparse.Namespace) -> int:
 
 def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | None],
                   scenario: Any, args: argparse.Namespace, wall_s: float, video: bool,
-                  out: Path) -> dict[str, Any]:
+                  out: Path, restarts: dict[str, int]) -> dict[str, Any]:
     """summary.json: result.json's fields plus latency, message counts and drops per service."""
     metric_keys = ("I_v", "I_w", "time_to_target_s", "path_length_m", "min_clearance_m",
                    "collisions", "events", "stability_violations", "ticks", "duration_s")
@@ -239,6 +265,7 @@ def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | Non
                             "dropped": s.dropped, "drop_reasons": s.drop_reasons}
                      for name, s in stats.items()},
         "exit_codes": codes,
+        "restarts": restarts,
         "files": {"log": str(out / "log.mcap"), "video": str(out / "video.mp4") if video else None},
     }
 
@@ -287,5 +314,7 @@ def register(subparsers: Any) -> None:
                     help="rendezvous port on 127.0.0.1 (default: a free one)")
     up.add_argument("--start-timeout", type=float, default=30.0,
                     help="seconds to wait for every service to come alive")
+    up.add_argument("--no-restart", action="store_true",
+                    help="a crashed service stops the stack, whatever its restart policy")
     up.add_argument("--quiet", action="store_true", help="no progress bar")
     up.set_defaults(func=run_up)
