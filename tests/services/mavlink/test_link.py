@@ -232,11 +232,22 @@ def test_end_to_end_rover_moves_as_commanded(sim: RoverServer) -> None:
         wait_for(lambda: abs(sim.sim.state.yaw_rate_rad_s + 0.5) < 1e-6, 3.0, "turning")
         # NED yaw rate -0.5 = counter-clockwise 0.5 rad/s in lcnav's frame.
         assert sim.sim.interval_override_hz == {30: 25.0, 32: 25.0}
-        sample = wait_for(link.pose, 1.0, "pose")
-        with sim.lock:
+        # The link's pose shows the commanded motion (CCW +0.5 rad/s in ENU).
+        wait_for(
+            lambda: (p := link.pose()) and abs(p.pose.v_m_s - 1.0) < 1e-3
+            and abs(p.pose.w_rad_s - 0.5) < 1e-3,
+            2.0,
+            "pose at 1 m/s, +0.5 rad/s",
+        )  # fmt: skip
+        with sim.lock:  # freeze the sim while both are read
+            sample = link.pose()
             s = sim.sim.state
-        assert sample.pose.x_m == pytest.approx(s.east_m, abs=0.1)
-        assert sample.pose.y_m == pytest.approx(s.north_m, abs=0.1)
+            age_s = sim.clock() - sample.stamp_s if sample else 1.0
+        assert sample is not None
+        # At 1 m/s the sim is ahead by the pose's age, plus one physics step of rounding.
+        tol_m = 1.0 * age_s + 0.03
+        assert sample.pose.x_m == pytest.approx(s.east_m, abs=tol_m)
+        assert sample.pose.y_m == pytest.approx(s.north_m, abs=tol_m)
         assert sample.pose.v_m_s == pytest.approx(1.0, abs=1e-3)
         assert sample.pose.w_rad_s == pytest.approx(0.5, abs=1e-3)
         st = link.status()
