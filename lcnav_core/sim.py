@@ -334,7 +334,9 @@ def _record(trace: dict[str, list[float]], row: int, t: float, pose: FloatArray,
     }
     for key, value in values.items():
         v = float(value) if not isinstance(value, (bool, np.bool_)) else bool(value)
-        trace[key].append(v if not (isinstance(v, float) and math.isinf(v)) else -1e9)
+        # JSON has no inf: keep the sign (no obstacle is clearance +inf, not a collision).
+        trace[key].append(v if not (isinstance(v, float) and math.isinf(v))
+                          else math.copysign(1e9, v))
 
 
 def _params_dict(params: NavigatorParams) -> dict[str, Any]:
