@@ -133,6 +133,15 @@ def test_moving_obstacle_head_on() -> None:
     assert set(tr["direction"][tr["controller"] == AVOIDANCE]) == {-1}
 
 
+def test_empty_world_is_a_straight_run() -> None:
+    """No obstacle: attraction only, and the trace's clearance is not a (sentinel) collision."""
+    s = scenario([], start=(0.0, 0.0, 0.0))
+    result, tr = run(s)
+    assert_safe_arrival(result, tr, s)
+    assert np.all(tr["controller"] == 0) and np.all(tr["events"] == 0)
+    np.testing.assert_allclose(tr["y_m"], 0.0, atol=1e-12)
+
+
 @pytest.mark.parametrize("perception", ["truth", "estimated"])
 def test_one_seed_one_trace(perception: str) -> None:
     s = scenario([{"circle": {"x_m": 6.0, "y_m": -0.3, "radius_m": 1.0}}])
