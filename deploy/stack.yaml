@@ -4,7 +4,8 @@
 # used), `args` (with {placeholders} filled by the launcher: out, scenario, seed, mode,
 # perception, robot, rate, nav_flags, wait_for), `when` (run only when the condition holds:
 # always | estimated | video), and `restart` (what a crash does: stop = end the stack,
-# restart = start it again with backoff; `lcnav up --no-restart` makes every crash stop the
+# restart = start it again with backoff; `nice`: niceness added, so observers (logger,
+# renderer) use the CPU the control loop leaves idle instead of slowing it; `lcnav up --no-restart` makes every crash stop the
 # stack). Services start in this order; the world starts last and waits for the others'
 # liveliness tokens before tick 0.
 #
@@ -20,11 +21,13 @@ services:
     args: [--out, "{out}/log.mcap"]
     when: always
     restart: restart
+    nice: 5
   - name: renderer
     module: services.renderer
-    args: [--out, "{out}/video.mp4", --scenario, "{scenario}"]
+    args: [--out, "{out}/video.mp4"]
     when: video
     restart: restart
+    nice: 10
   - name: estimator
     module: services.estimator
     args: [--scenario, "{scenario}", --mode, "{mode}"]

@@ -40,6 +40,7 @@ class ServiceSpec:
     args: tuple[str, ...]
     when: str = "always"
     restart: str = "stop"
+    nice: int = 0  # added to the process's niceness: observers yield the CPU to the loop
 
 
 def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
@@ -55,7 +56,7 @@ def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
         where = f"stack file {path}: services[{i}]"
         if not isinstance(item, dict) or not {"name", "module"} <= set(item):
             raise LcnavInputError(f"{where}: each service needs a name and a module")
-        unknown = set(item) - {"name", "module", "args", "when", "restart"}
+        unknown = set(item) - {"name", "module", "args", "when", "restart", "nice"}
         if unknown:
             raise LcnavInputError(f"{where}: unknown keys {', '.join(sorted(unknown))}")
         if item.get("when", "always") not in ("always", "estimated", "video"):
@@ -64,7 +65,8 @@ def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
             raise LcnavInputError(f"{where}: restart must be stop or restart")
         specs.append(ServiceSpec(str(item["name"]), str(item["module"]),
                                  tuple(str(a) for a in item.get("args", ())),
-                                 item.get("when", "always"), item.get("restart", "stop")))
+                                 item.get("when", "always"), item.get("restart", "stop"),
+                                 int(item.get("nice", 0))))
     return specs
 
 
@@ -104,7 +106,8 @@ class Stack:
         cmd = [sys.executable, "-m", spec.module, *self.common, *_expand(spec.args, self.values)]
         self.procs[spec.name] = subprocess.Popen(
             cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            start_new_session=True)  # our Ctrl-C must not reach them before we decide
+            start_new_session=True,  # our Ctrl-C must not reach them before we decide
+            preexec_fn=(lambda n=spec.nice: os.nice(n)) if spec.nice else None)
         log.close()
 
     def dead(self) -> list[str]:
@@ -188,7 +191,9 @@ def run_up(args: argparse.Namespace) -> int:
     t_wall = time.monotonic()
     with transport.open_node(cfg, args.robot, "launcher") as node:
         result_sub = node.subscribe("result")
-        pose_sub = node.subscribe("pose")
+        first_pose: list[float] = []  # wall time of tick 0: the loop's rate excludes start-up
+        pose_sub = node.subscribe(
+            "pose", callback=lambda m: first_pose.append(time.monotonic()) if not first_pose else None)
         nav_sub = node.subscribe("nav_state")
         for spec in chosen:
             node.subscribe(f"stats/{spec.name}",
@@ -221,14 +226,16 @@ def run_up(args: argparse.Namespace) -> int:
                 bar.refresh()
             # Let the services publish their final counters before they are stopped.
             time.sleep(0.3)
+            loop_s = time.monotonic() - first_pose[0] if first_pose else None
         except KeyboardInterrupt:
             interrupted = True
+            loop_s = None
         finally:
             signal.signal(signal.SIGINT, previous)
             codes = stack.stop()
     wall = time.monotonic() - t_wall
     summary = build_summary(result, stats, codes, scenario, args, wall, video, out,
-                            dict(stack.restarts))
+                            dict(stack.restarts), loop_s)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print_summary(summary, out)
     if interrupted:
@@ -238,7 +245,7 @@ def run_up(args: argparse.Namespace) -> int:
 
 def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | None],
                   scenario: Any, args: argparse.Namespace, wall_s: float, video: bool,
-                  out: Path, restarts: dict[str, int]) -> dict[str, Any]:
+                  out: Path, restarts: dict[str, int], loop_s: float | None) -> dict[str, Any]:
     """summary.json: result.json's fields plus latency, message counts and drops per service."""
     metric_keys = ("I_v", "I_w", "time_to_target_s", "path_length_m", "min_clearance_m",
                    "collisions", "events", "stability_violations", "ticks", "duration_s")
@@ -259,7 +266,8 @@ def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | Non
         "missed_ticks": r.get("missed_ticks"),
         "stale_stops": r.get("stale_stops"),
         "wall_s": wall_s,
-        "ticks_per_s": ticks / wall_s if wall_s > 0 else None,
+        "loop_s": loop_s,  # from tick 0 to the result, without start-up and shutdown
+        "ticks_per_s": ticks / loop_s if loop_s else None,
         "latency_ms": latency,
         "services": {name: {"received": s.received, "published": s.published,
                             "dropped": s.dropped, "drop_reasons": s.drop_reasons}
