@@ -31,13 +31,17 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _m(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f} m"
+
+
 def _print_result(result: dict[str, Any]) -> None:
     m = result["metrics"]
     t = m["time_to_target_s"]
     print(f"outcome: {result['outcome']}"
           + (f" in {t:.2f} s" if t is not None else f" after {m['duration_s']:.2f} s"))
     print(f"  I_v {m['I_v']:.4f}   I_w {m['I_w']:.4f}   path {m['path_length_m']:.2f} m   "
-          f"min clearance {m['min_clearance_m']:.3f} m")
+          f"min clearance {_m(m['min_clearance_m'])}")
     events = ", ".join(f"{k} {v}" for k, v in m["events"].items() if v) or "none"
     print(f"  switch events: {events};  stability violations: {m['stability_violations']}")
     print(f"  final pose: x {result['final_pose'][0]:.3f} m, y {result['final_pose'][1]:.3f} m, "

@@ -278,13 +278,17 @@ def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | Non
     }
 
 
+def _m(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f} m"
+
+
 def print_summary(summary: dict[str, Any], out: Path) -> None:
     m = summary["metrics"]
     print(f"outcome: {summary['outcome']}  ({summary['mode']}, perception "
           f"{summary['perception']}, {summary['wall_s']:.1f} s wall)")
     if m.get("I_v") is not None:
         print(f"  I_v {m['I_v']:.4f}  I_w {m['I_w']:.4f}  path {m['path_length_m']:.2f} m  "
-              f"min clearance {m['min_clearance_m']:.3f} m  ticks {m['ticks']} "
+              f"min clearance {_m(m['min_clearance_m'])}  ticks {m['ticks']} "
               f"({summary['ticks_per_s']:.0f}/s)  missed {summary['missed_ticks']}")
     for hop, lat in summary["latency_ms"].items():
         if hop.endswith("->logger") or hop.startswith(("goal", "stats")):

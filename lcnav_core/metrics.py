@@ -75,7 +75,9 @@ class MetricsAccumulator:
             "I_w": float(self.i_w[row]),
             "time_to_target_s": float(t_s) if reached else None,
             "path_length_m": float(self.path_m[row]),
-            "min_clearance_m": float(self.min_clearance_m[row]),
+            # None when nothing was ever in range (inf is not JSON)
+            "min_clearance_m": (float(self.min_clearance_m[row])
+                                if np.isfinite(self.min_clearance_m[row]) else None),
             "collisions": int(collided),
             "events": {EVENT_NAMES[b]: int(self.events[row, i]) for i, b in enumerate(_EVENT_BITS)},
             "stability_violations": int(self.violations[row]),

@@ -185,7 +185,10 @@ class _Number(_Spec):
         if type(value) is not float:
             if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
                 raise _InvalidError(path, f"expected a number, got {_describe(value)}")
-            value = float(value)
+            try:
+                value = float(value)
+            except OverflowError:  # an integer literal beyond the float range
+                raise _InvalidError(path, "expected a finite number, got a huge integer") from None
         if not math.isfinite(value):
             raise _InvalidError(path, f"expected a finite number, got {value!r}")
         if self.lower is not None:
@@ -239,6 +242,7 @@ class _String(_Spec):
     def coerce(self, value: Any, path: str) -> str:
         if not isinstance(value, str):
             raise _InvalidError(path, f"expected a string, got {_describe(value)}")
+        _check_unicode(value, path)
         if self._re is not None and not self._re.fullmatch(value):
             raise _InvalidError(path, f"{value!r} does not match the pattern {self.pattern!r}")
         return value
@@ -248,6 +252,16 @@ class _String(_Spec):
         if self.pattern:
             out["pattern"] = f"^(?:{self.pattern})$"
         return out
+
+
+def _check_unicode(text: str, path: str) -> None:
+    # JSON can spell a lone surrogate ("\\ud800"); it decodes to a str that encode() cannot
+    # write as UTF-8, so it is refused here rather than crashing a later re-encode.
+    if not text.isascii():
+        try:
+            text.encode("utf-8")
+        except UnicodeEncodeError:
+            raise _InvalidError(path, f"{_describe(text)} holds a lone surrogate") from None
 
 
 class _Enum(_Spec):
@@ -291,6 +305,19 @@ def _as_sequence(value: Any, path: str) -> Sequence[Any]:
     return value
 
 
+def _finite_floats(seq: Sequence[Any]) -> tuple[float, ...] | None:
+    """The values as a tuple when every one is already a finite float (the common case,
+    checked without building an error path per element), else None."""
+    # C-level checks: a NaN or inf anywhere makes the sum non-finite (so does an overflow of
+    # huge finite values, which then takes the slow path and passes there).
+    if set(map(type, seq)) <= _FLOAT_ONLY and math.isfinite(sum(seq)):
+        return tuple(seq)
+    return None
+
+
+_FLOAT_ONLY = frozenset({float})
+
+
 class _List(_Spec):
     """Variable-length list, stored as a tuple."""
 
@@ -318,11 +345,16 @@ class _Tuple(_Spec):
     def __init__(self, items: tuple[_Spec, ...]) -> None:
         self.items = items
         self._nested = any(isinstance(s, (_Tuple, _Message)) for s in items)
+        self._plain_floats = all(type(s) is _Number and s.lower is None for s in items)
 
     def coerce(self, value: Any, path: str) -> tuple[Any, ...]:
         seq = _as_sequence(value, path)
         if len(seq) != len(self.items):
             raise _InvalidError(path, f"expected {len(self.items)} values, got {len(seq)}")
+        if self._plain_floats:
+            fast = _finite_floats(seq)
+            if fast is not None:  # else the slow path below names the bad element
+                return fast
         pairs = enumerate(zip(self.items, seq, strict=True))
         return tuple(s.coerce(v, f"{path}[{i}]") for i, (s, v) in pairs)
 
@@ -355,6 +387,7 @@ class _Mapping(_Spec):
         for k, v in value.items():
             if not isinstance(k, str):
                 raise _InvalidError(path, f"keys must be strings, got {_describe(k)}")
+            _check_unicode(k, path)
             out[k] = self.value.coerce(v, f"{path}[{k!r}]")
         return out
 
@@ -591,7 +624,7 @@ class Message(_Validated):
 def _split_tag(schema: str, tag: Any) -> tuple[str, int]:
     if isinstance(tag, str) and "/" in tag:
         name, _, version = tag.rpartition("/")
-        if version.isdigit():
+        if version.isascii() and version.isdigit():  # not "²", which int() refuses
             return name, int(version)
     raise MessageError(schema, "_schema", f"expected 'Name/version', got {_describe(tag)}")
 
@@ -604,6 +637,8 @@ def _parse(schema: str, data: bytes | bytearray | memoryview | str) -> Any:
         raise MessageError(schema, "", f"payload is not UTF-8 text ({exc.reason})") from None
     except ValueError as exc:  # json.JSONDecodeError and the NaN/Infinity refusal
         raise MessageError(schema, "", f"payload is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise MessageError(schema, "", "payload is nested too deeply to parse") from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -864,7 +899,7 @@ class RunResult(Message):
     I_w: NonNeg
     time_to_target_s: NonNeg | None
     path_length_m: NonNeg
-    min_clearance_m: float
+    min_clearance_m: float | None  # None: no obstacle was ever near
     collisions: Annotated[int, Ge(0)]
     stability_violations: Annotated[int, Ge(0)]
     ticks: Annotated[int, Ge(0)]
@@ -900,7 +935,7 @@ def peek_schema(data: bytes | bytearray | memoryview) -> str | None:
     """The ``"_schema"`` tag of a payload (``"lcnav.Pose/1"``) or None if unreadable."""
     try:
         obj = json.loads(bytes(data), parse_constant=_reject_constant)
-    except ValueError:
+    except (ValueError, RecursionError):
         return None
     tag = obj.get("_schema") if isinstance(obj, dict) else None
     return tag if isinstance(tag, str) else None

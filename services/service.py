@@ -4,11 +4,19 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
 from collections.abc import Sequence
 
 from lcnav_core.scenario import Scenario, load_scenario
 from services import transport
+
+
+def realtime_friendly() -> None:
+    """Zenoh hands samples to Python on its own threads; with CPython's default 5 ms GIL
+    switch interval a waiting service loop can sit that long before it runs. 0.5 ms keeps a
+    lockstep tick's hand-offs short (measured: see benchmarks/bench_stack.py)."""
+    sys.setswitchinterval(0.0005)
 
 
 def service_parser(name: str, description: str, scenario: bool = True) -> argparse.ArgumentParser:
@@ -26,6 +34,7 @@ def service_parser(name: str, description: str, scenario: bool = True) -> argpar
 def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> tuple[
         argparse.Namespace, Scenario | None]:
     args = parser.parse_args(argv)
+    realtime_friendly()
     scenario = load_scenario(args.scenario) if hasattr(args, "scenario") else None
     return args, scenario
 

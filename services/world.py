@@ -82,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             outcome = int(obs.outcome[0])
             if outcome != RUNNING:
                 break
-            if tick % 20 == 0:
+            if tick % 20 == 0:  # 1 Hz, so late joiners get them; truth every tick if it moves
                 pub["goal"].publish(goal)
             pub["clock"].publish(msgs.Clock(stamp_s=stamp, seq=0, tick=tick, t_s=t, dt_s=dt,
                                             mode=args.mode))
@@ -90,8 +90,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 stamp_s=stamp, seq=0, tick=tick, x_m=float(pose[0, 0]), y_m=float(pose[0, 1]),
                 theta_rad=float(pose[0, 2]), v_m_s=float(actuated[0, 0]),
                 w_rad_s=float(actuated[0, 1])))
-            pub["truth"].publish(convert.truth_msg(scenario, obs.truth, obs.truth_velocity, tick,
-                                                   stamp))
+            if world.movers or tick % 20 == 0:
+                pub["truth"].publish(convert.truth_msg(scenario, obs.truth, obs.truth_velocity,
+                                                       tick, stamp))
             scan = take_scan(pose[0], t, obs.shapes, sensor, rng)
             pub["scan"].publish(convert.scan_to_msg(scan, tick, stamp, sensor.angle_min_rad,
                                                     sensor.angle_increment_rad))

@@ -31,7 +31,10 @@ def run(s: Scenario, **kwargs: Any) -> tuple[Any, dict[str, np.ndarray]]:
 def assert_safe_arrival(result: Any, trace: dict[str, np.ndarray], s: Scenario) -> None:
     assert result.outcome == "reached"
     assert result.metrics["collisions"] == 0
-    assert result.metrics["min_clearance_m"] > 0.0
+    if s.obstacles:
+        assert result.metrics["min_clearance_m"] > 0.0
+    else:  # nothing to be near: no clearance rather than a non-JSON inf
+        assert result.metrics["min_clearance_m"] is None
     assert np.min(trace["clearance_m"]) > 0.0
     d = np.hypot(result.final_pose[0] - s.target[0], result.final_pose[1] - s.target[1])
     assert 0.0 < d <= s.target[2]
