@@ -305,6 +305,19 @@ def _as_sequence(value: Any, path: str) -> Sequence[Any]:
     return value
 
 
+def _finite_floats(seq: Sequence[Any]) -> tuple[float, ...] | None:
+    """The values as a tuple when every one is already a finite float (the common case,
+    checked without building an error path per element), else None."""
+    # C-level checks: a NaN or inf anywhere makes the sum non-finite (so does an overflow of
+    # huge finite values, which then takes the slow path and passes there).
+    if set(map(type, seq)) <= _FLOAT_ONLY and math.isfinite(sum(seq)):
+        return tuple(seq)
+    return None
+
+
+_FLOAT_ONLY = frozenset({float})
+
+
 class _List(_Spec):
     """Variable-length list, stored as a tuple."""
 
@@ -332,11 +345,16 @@ class _Tuple(_Spec):
     def __init__(self, items: tuple[_Spec, ...]) -> None:
         self.items = items
         self._nested = any(isinstance(s, (_Tuple, _Message)) for s in items)
+        self._plain_floats = all(type(s) is _Number and s.lower is None for s in items)
 
     def coerce(self, value: Any, path: str) -> tuple[Any, ...]:
         seq = _as_sequence(value, path)
         if len(seq) != len(self.items):
             raise _InvalidError(path, f"expected {len(self.items)} values, got {len(seq)}")
+        if self._plain_floats:
+            fast = _finite_floats(seq)
+            if fast is not None:  # else the slow path below names the bad element
+                return fast
         pairs = enumerate(zip(self.items, seq, strict=True))
         return tuple(s.coerce(v, f"{path}[{i}]") for i, (s, v) in pairs)
 
@@ -881,7 +899,7 @@ class RunResult(Message):
     I_w: NonNeg
     time_to_target_s: NonNeg | None
     path_length_m: NonNeg
-    min_clearance_m: float
+    min_clearance_m: float | None  # None: no obstacle was ever near
     collisions: Annotated[int, Ge(0)]
     stability_violations: Annotated[int, Ge(0)]
     ticks: Annotated[int, Ge(0)]
