@@ -84,7 +84,8 @@ def test_the_vehicle_sees_what_the_simulated_robot_would(vehicle) -> None:  # ty
     sensor = SensorParams(beams=90, range_max_m=6.0, sigma_m=0.0)
     p0 = np.array([MOVING.start])
     p1 = np.array([placed.start])
-    assert placed.start == pytest.approx(vehicle, abs=1e-9)
+    assert placed.start[:2] == pytest.approx(vehicle[:2], abs=1e-9)
+    assert float(wrap_angle(placed.start[2] - vehicle[2])) == pytest.approx(0.0, abs=1e-12)
     for t in (0.0, 3.7, 12.0):  # moving obstacles stay where the robot expects them
         s0, _, v0 = w0.at(t)
         s1, _, v1 = w1.at(t)
