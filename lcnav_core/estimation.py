@@ -317,6 +317,81 @@ def initial_state() -> EstimatorState:
 
 
 # --------------------------------------------------------------------------------------------
+# Speed notes
+# --------------------------------------------------------------------------------------------
+# One step handles ~10 tracks and ~30 hits, so nearly every numpy call works on a few dozen
+# numbers and costs its fixed overhead (~0.3-2 us), not its arithmetic. The step is therefore
+# written as a short, fixed sequence of batched calls over all hits / segments / tracks
+# (no per-segment or per-track loops on the common path; the rare paths, a segment matching
+# two tracks or a merge, keep their loops). Every arithmetic expression is the one of the
+# reference implementation, in the same order, so results are bit-identical to it (checked on
+# recorded scan sequences, see benchmarks/bench_estimator.py's notes). The batched LAPACK
+# kernels are called through numpy's gufuncs (`numpy.linalg._umath_linalg`) when available:
+# they are what `numpy.linalg.solve/eig/eigh` call, minus ~5-10 us of argument checking
+# each, with the same error behaviour (singular -> LinAlgError).
+
+_EYE3 = _ro(np.eye(3))
+_EYE5 = _ro(np.eye(5))
+_EYE7 = _ro(np.eye(N_STATE))
+#: Halir-Flusser's constraint matrix C1^-1 applied to the reduced scatter: rows (2, 1, 0)
+#: scaled by (1/2, -1, 1/2).
+_MC_ROWS = _ro(np.array([2, 1, 0]))
+_MC_SCALE = _ro(np.array([[0.5], [-1.0], [0.5]]))
+
+try:  # the gufuncs behind numpy.linalg (present in numpy >= 1.8; private, hence the fallback)
+    from numpy.linalg import _umath_linalg as _gufuncs
+
+    _HAVE_GUFUNCS = all(hasattr(_gufuncs, n) for n in ("solve", "eig", "eigh_lo"))
+except ImportError:  # pragma: no cover - depends on the numpy build
+    _HAVE_GUFUNCS = False
+
+
+def _raise_singular(err: str, flag: int) -> None:
+    raise np.linalg.LinAlgError("Singular matrix")
+
+
+def _raise_nonconvergence(err: str, flag: int) -> None:
+    raise np.linalg.LinAlgError("Eigenvalues did not converge")
+
+
+def _solve(a: FloatArray, b: FloatArray) -> FloatArray:
+    """`numpy.linalg.solve` for stacked (..., n, n) and (..., n, k) float64 arrays."""
+    if not _HAVE_GUFUNCS:
+        return np.asarray(np.linalg.solve(a, b), np.float64)
+    with np.errstate(
+        call=_raise_singular, invalid="call", over="ignore", divide="ignore", under="ignore"
+    ):
+        out: FloatArray = _gufuncs.solve(a, b, signature="dd->d")
+    return out
+
+
+def _eig(a: FloatArray) -> tuple[NDArray[np.complex128], NDArray[np.complex128]]:
+    """`numpy.linalg.eig` of stacked finite float64 (..., n, n), always complex results."""
+    if not _HAVE_GUFUNCS:
+        w, v = np.linalg.eig(a)
+        return w.astype(np.complex128), v.astype(np.complex128)
+    with np.errstate(
+        call=_raise_nonconvergence, invalid="call", over="ignore", divide="ignore",
+        under="ignore",
+    ):
+        w, v = _gufuncs.eig(a, signature="d->DD")
+    return w, v
+
+
+def _eigh(a: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """`numpy.linalg.eigh` (lower triangle) of stacked float64 (..., n, n)."""
+    if not _HAVE_GUFUNCS:
+        w, v = np.linalg.eigh(a)
+        return w, v
+    with np.errstate(
+        call=_raise_nonconvergence, invalid="call", over="ignore", divide="ignore",
+        under="ignore",
+    ):
+        w, v = _gufuncs.eigh_lo(a, signature="d->dd")
+    return w, v
+
+
+# --------------------------------------------------------------------------------------------
 # Small geometry helpers (TODO(geometry): use lcnav_core.geometry once it exists; it did not
 # when this was written, and these are batched, which the estimator's speed depends on)
 # --------------------------------------------------------------------------------------------
@@ -354,7 +429,7 @@ def _conic_to_ellipse(conic: FloatArray) -> tuple[FloatArray, BoolArray]:
     det/large, which is free of cancellation for thin ellipses). Invalid rows hold finite
     filler (1, 1 axes).
     """
-    a, b, c, d, e, f = (conic[:, i] for i in range(6))
+    a, b, c, d, e, f = conic.T
     det = 4.0 * a * c - b * b
     scale2 = a * a + b * b + c * c
     ok = det > 1e-12 * scale2
@@ -373,16 +448,37 @@ def _conic_to_ellipse(conic: FloatArray) -> tuple[FloatArray, BoolArray]:
     l_small = (qa * qb - 0.25 * qc * qc) / l_big_s
     ok &= l_small > 0.0
     ok &= np.isfinite(h) & np.isfinite(k) & np.isfinite(l_small) & np.isfinite(l_big)
-    A = 1.0 / np.sqrt(np.where(ok, l_small, 1.0))
-    B = 1.0 / np.sqrt(np.where(ok, l_big_s, 1.0))
-    omega = _wrap_half_pi(0.5 * np.arctan2(-qc, qb - qa))
-    ell = np.stack([np.where(ok, h, 0.0), np.where(ok, k, 0.0), A, B, omega], axis=-1)
+    ell = np.empty((conic.shape[0], 5))
+    ell[:, 0] = np.where(ok, h, 0.0)
+    ell[:, 1] = np.where(ok, k, 0.0)
+    ell[:, 2] = 1.0 / np.sqrt(np.where(ok, l_small, 1.0))
+    ell[:, 3] = 1.0 / np.sqrt(np.where(ok, l_big_s, 1.0))
+    ell[:, 4] = _wrap_half_pi(0.5 * np.arctan2(-qc, qb - qa))
     return ell, np.asarray(ok)
 
 
 # --------------------------------------------------------------------------------------------
 # 1. Points
 # --------------------------------------------------------------------------------------------
+
+
+def _hits(scan: Scan) -> tuple[IntArray, FloatArray, FloatArray, FloatArray]:
+    """The scan's hits, shared by the point and the clustering stages: (beam indices (K,),
+    ranges r (K,) m, r cos(a), r sin(a) (K,) m, a the beam's world angle)."""
+    beams = np.flatnonzero(scan.hit)
+    r = scan.ranges_m[beams]
+    a = scan.pose[2] + scan.angles_rad[beams]
+    return beams, r, r * np.cos(a), r * np.sin(a)
+
+
+def _points_of(
+    scan: Scan, r: FloatArray, rc: FloatArray, rs: FloatArray, params: EstimatorParams
+) -> tuple[FloatArray, FloatArray]:
+    pts = np.empty((r.shape[0], 2))
+    pts[:, 0] = scan.pose[0] + rc
+    pts[:, 1] = scan.pose[1] + rs
+    var = scan.sigma_m**2 + (r * params.angular_sigma_rad) ** 2
+    return pts, np.asarray(var, np.float64)
 
 
 def scan_points(scan: Scan, params: EstimatorParams) -> tuple[FloatArray, FloatArray, IntArray]:
@@ -393,12 +489,9 @@ def scan_points(scan: Scan, params: EstimatorParams) -> tuple[FloatArray, FloatA
     beam direction, which grows with the range r. `Scan` has already refused NaN and inf, so
     everything here is finite.
     """
-    beams = np.flatnonzero(scan.hit).astype(np.int64)
-    r = scan.ranges_m[beams]
-    a = scan.pose[2] + scan.angles_rad[beams]
-    pts = np.stack([scan.pose[0] + r * np.cos(a), scan.pose[1] + r * np.sin(a)], axis=-1)
-    var = scan.sigma_m**2 + (r * params.angular_sigma_rad) ** 2
-    return pts, np.asarray(var, np.float64), beams
+    beams, r, rc, rs = _hits(scan)
+    pts, var = _points_of(scan, r, rc, rs, params)
+    return pts, var, beams.astype(np.int64)
 
 
 def carved_points(scan: Scan, pts: FloatArray, params: EstimatorParams) -> BoolArray:
@@ -422,18 +515,22 @@ def carved_points(scan: Scan, pts: FloatArray, params: EstimatorParams) -> BoolA
     bearing = _wrap_pi(np.arctan2(dy, dx) - scan.pose[2])
     order = np.argsort(ang, kind="stable")
     sorted_ang = ang[order]
-    step = float(np.median(np.diff(sorted_ang))) if n_beams > 1 else 0.0
+    # the median beam step (np.median, without its overhead: the middle of the sorted steps)
+    steps = np.sort(sorted_ang[1:] - sorted_ang[:-1])
+    mid = steps.shape[0] // 2
+    step = float(steps[mid]) if steps.shape[0] % 2 else float((steps[mid - 1] + steps[mid]) / 2)
     j = np.searchsorted(sorted_ang, bearing)
     lo = order[(j - 1) % n_beams]
     hi = order[j % n_beams]
     # the bracketing pair must be neighbours (not the two ends of a partial field of view)
     span = np.abs(_wrap_pi(ang[hi] - ang[lo]))
     reach = rp + params.carve_margin_m
+    ranges = scan.ranges_m
     return np.asarray(
         (span <= 1.5 * step)
         & (reach < scan.range_max_m)
-        & (scan.ranges_m[lo] > reach)
-        & (scan.ranges_m[hi] > reach)
+        & (ranges[lo] > reach)
+        & (ranges[hi] > reach)
     )
 
 
@@ -452,6 +549,52 @@ def _is_full_circle(angles_rad: FloatArray) -> bool:
     return bool(abs(2.0 * math.pi - span - step) <= 0.5 * abs(step))
 
 
+def _segments(
+    scan: Scan,
+    beams: IntArray,
+    r: FloatArray,
+    x: FloatArray,
+    y: FloatArray,
+    params: EstimatorParams,
+) -> tuple[IntArray, IntArray]:
+    """The segments of `cluster_points` as (order (K,), bounds (S + 1,)): segment i is
+    `order[bounds[i]:bounds[i + 1]]`. x, y are the hits relative to the sensor (m)."""
+    n_hits = beams.shape[0]
+    if n_hits == 0:
+        return np.zeros(0, np.int64), np.zeros(1, np.int64)
+    full = _is_full_circle(scan.angles_rad)
+    # Pair j joins hit j and hit j+1 (pair K-1 joins K-1 and 0 when the scan is a full circle).
+    nxt = np.arange(1, n_hits + 1)
+    nxt[-1] = 0
+    beam_ang = scan.angles_rad[beams]
+    beams_n = beams[nxt]
+    r_n = r[nxt]
+    dphi = np.abs(_wrap_pi(beam_ang[nxt] - beam_ang))
+    gap = np.hypot(x[nxt] - x, y[nxt] - y)
+    lam = params.breakpoint_lambda_rad
+    ok_angle = dphi < lam
+    thresh = np.minimum(r, r_n) * np.sin(dphi) / np.sin(np.where(ok_angle, lam - dphi, 1.0))
+    thresh = thresh + params.breakpoint_sigma_mult * scan.sigma_m
+    missing = (beams_n - beams - 1) % scan.angles_rad.shape[0]
+    brk = ~ok_angle | (gap > thresh) | (missing > params.max_missing_beams)
+    if not full or n_hits == 1:
+        brk[-1] = True  # the last hit does not neighbour the first
+    cut = np.flatnonzero(brk)  # a segment ends at each cut
+    if cut.shape[0] == 0:
+        # a closed loop of returns (the robot is surrounded): one segment
+        return np.arange(n_hits, dtype=np.int64), np.array([0, n_hits], np.int64)
+    # rotate so the sweep starts right after a break: the wrap-straddling segment is whole
+    start = (int(cut[-1]) + 1) % n_hits
+    order = np.arange(start, start + n_hits, dtype=np.int64)
+    if start:
+        order %= n_hits
+    bounds = np.empty(cut.shape[0] + 1, np.int64)
+    bounds[0] = 0
+    # positions in `order` where segments end (cut is sorted; rotating keeps it sorted)
+    bounds[1:] = np.sort((cut - start) % n_hits) + 1
+    return order, bounds
+
+
 def cluster_points(scan: Scan, params: EstimatorParams) -> list[IntArray]:
     """Adaptive-breakpoint segments of a scan's hits.
 
@@ -463,38 +606,10 @@ def cluster_points(scan: Scan, params: EstimatorParams) -> list[IntArray]:
     and first hits are neighbours too, so an object straddling beam 0 is one segment (its
     indices run ..., K-1, 0, 1, ...).
     """
-    beams = np.flatnonzero(scan.hit)
-    n_hits = beams.shape[0]
-    if n_hits == 0:
-        return []
-    r = scan.ranges_m[beams]
-    ang = scan.pose[2] + scan.angles_rad[beams]
-    x = r * np.cos(ang)
-    y = r * np.sin(ang)
-    full = _is_full_circle(scan.angles_rad)
-    # Pair j joins hit j and hit j+1 (pair K-1 joins K-1 and 0 when the scan is a full circle).
-    nxt = np.roll(np.arange(n_hits), -1)
-    dphi = np.abs(_wrap_pi(scan.angles_rad[beams[nxt]] - scan.angles_rad[beams]))
-    gap = np.hypot(x[nxt] - x, y[nxt] - y)
-    lam = params.breakpoint_lambda_rad
-    ok_angle = dphi < lam
-    thresh = np.minimum(r, r[nxt]) * np.sin(dphi) / np.sin(np.where(ok_angle, lam - dphi, 1.0))
-    thresh = thresh + params.breakpoint_sigma_mult * scan.sigma_m
-    missing = (beams[nxt] - beams - 1) % scan.angles_rad.shape[0]
-    brk = ~ok_angle | (gap > thresh) | (missing > params.max_missing_beams)
-    if not full or n_hits == 1:
-        brk[-1] = True  # the last hit does not neighbour the first
-    if not np.any(brk):
-        # a closed loop of returns (the robot is surrounded): one segment
-        return [np.arange(n_hits, dtype=np.int64)]
-    cut = np.flatnonzero(brk)  # a segment ends at each cut
-    # rotate so the sweep starts right after a break: the wrap-straddling segment is whole
-    start = int(cut[-1] + 1) % n_hits
-    order = (np.arange(n_hits) + start) % n_hits
-    ends = (cut - start) % n_hits  # positions in `order` where segments end
-    ends = np.sort(ends)
-    bounds = np.concatenate([[0], ends + 1])
-    return [order[bounds[i] : bounds[i + 1]].astype(np.int64) for i in range(len(ends))]
+    beams, r, rc, rs = _hits(scan)
+    order, bounds = _segments(scan, beams, r, rc, rs, params)
+    b = bounds.tolist()
+    return [order[b[i] : b[i + 1]] for i in range(len(b) - 1)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -534,9 +649,14 @@ def fit_ellipses(
     u = q / s[:, None, None]
 
     # one weighted scatter matrix of the design [x^2, xy, y^2, x, y, 1] (T, 6, 6): one matmul
-    # instead of many small reductions (this function is most of the step's cost)
+    # instead of many small reductions
     ux, uy = u[..., 0], u[..., 1]
-    design = np.stack([ux * ux, ux * uy, uy * uy, ux, uy, mask.astype(np.float64)], axis=-1)
+    design = np.empty((*ux.shape, 6))
+    design[..., 0] = ux * ux
+    design[..., 1] = ux * uy
+    design[..., 2] = uy * uy
+    design[..., 3:5] = u
+    design[..., 5] = mask
     scatter = np.swapaxes(weights[..., None] * design, 1, 2) @ design
     s1 = scatter[:, :3, :3]
     s2 = scatter[:, :3, 3:]
@@ -544,33 +664,31 @@ def fit_ellipses(
 
     # principal axes: the collinearity test and the fallback box
     cov = s3[:, :2, :2] / wsum[:, None, None]
-    evals, evecs = np.linalg.eigh(cov)  # ascending: column 1 is the major axis
-    minor_std = np.sqrt(np.maximum(evals[:, 0], 0.0)) * rms
-    major_std = np.sqrt(np.maximum(evals[:, 1], 0.0)) * rms
+    evals, evecs = _eigh(cov)  # ascending: column 1 is the major axis
+    std = np.sqrt(np.maximum(evals, 0.0)) * rms[:, None]
+    minor_std = std[:, 0]
     degenerate = (
         tiny
         | (n < 5)
         | (minor_std < params.collinear_thickness_m)
-        | (minor_std < params.collinear_ratio * major_std)
+        | (minor_std < params.collinear_ratio * std[:, 1])
     )
 
-    # Halir-Flusser on the normalised points
-    eye = np.broadcast_to(np.eye(3), (n_t, 3, 3))
-    # degenerate rows get identity systems so that one bad track cannot make the batched
-    # solve raise; their results are discarded below
-    s3 = np.where(degenerate[:, None, None], eye, s3)
-    tmat = -np.linalg.solve(s3, np.swapaxes(s2, 1, 2))
+    # Halir-Flusser on the normalised points; degenerate rows get identity systems so that
+    # one bad track cannot make the batched solve raise (their results are discarded below)
+    s3 = np.where(degenerate[:, None, None], _EYE3, s3)
+    tmat = -_solve(s3, np.swapaxes(s2, 1, 2))
     m = s1 + s2 @ tmat
-    mc = np.stack([0.5 * m[:, 2, :], -m[:, 1, :], 0.5 * m[:, 0, :]], axis=1)
-    finite = np.all(np.isfinite(mc), axis=(1, 2))
+    mc = m[:, _MC_ROWS, :] * _MC_SCALE
+    finite = np.isfinite(mc).all(axis=(1, 2))
     degenerate |= ~finite
-    mc = np.where(degenerate[:, None, None], eye, mc)
-    ev, vec = np.linalg.eig(mc)
-    vr = np.real(vec)
+    mc = np.where(degenerate[:, None, None], _EYE3, mc)
+    ev, vec = _eig(mc)
+    vr = vec.real
     cond = (4.0 * vr[:, 0, :] * vr[:, 2, :] - vr[:, 1, :] ** 2) / np.sum(vr * vr, axis=1)
-    if np.iscomplexobj(ev):
-        is_real = np.abs(np.imag(ev)) <= 1e-9 * (np.abs(ev) + 1e-300)
-        cond = np.where(is_real, cond, -np.inf)
+    # complex eigenpairs are not fits (a no-op where every eigenvalue is real)
+    is_real = np.abs(ev.imag) <= 1e-9 * (np.abs(ev) + 1e-300)
+    cond = np.where(is_real, cond, -np.inf)
     best = np.argmax(cond, axis=1)
     rows = np.arange(n_t)
     a1 = vr[rows, :, best]
@@ -580,49 +698,28 @@ def fit_ellipses(
 
     # fallback box in the principal frame (normalised units)
     e_major = evecs[:, :, 1]
-    e_minor = evecs[:, :, 0]
     proj = u @ evecs  # (T, P, 2): minor, major coordinates
-    pu = proj[..., 1]
-    pv = proj[..., 0]
-    u_hi = np.where(mask, pu, -np.inf).max(axis=1)
-    u_lo = np.where(mask, pu, np.inf).min(axis=1)
-    v_hi = np.where(mask, pv, -np.inf).max(axis=1)
-    v_lo = np.where(mask, pv, np.inf).min(axis=1)
+    hi = np.where(mask[..., None], proj, -np.inf).max(axis=1)  # (T, 2): minor, major
+    lo = np.where(mask[..., None], proj, np.inf).min(axis=1)
     radius_u = np.sqrt(np.where(mask, np.sum(u * u, axis=-1), 0.0).max(axis=1))
 
     # reject conics that extrapolate far beyond the points (too little curvature seen)
     lim = params.fit_max_extent_ratio * np.maximum(radius_u, 1e-12)
     ok &= ~degenerate & (ell_u[:, 2] <= lim) & (np.hypot(ell_u[:, 0], ell_u[:, 1]) <= lim)
 
-    conic_ell = np.stack(
-        [
-            mean[:, 0] + s * ell_u[:, 0],
-            mean[:, 1] + s * ell_u[:, 1],
-            s * ell_u[:, 2],
-            s * ell_u[:, 3],
-            ell_u[:, 4],
-        ],
-        axis=-1,
-    )
-    cu = 0.5 * (u_hi + u_lo)
-    cv = 0.5 * (v_hi + v_lo)
-    ex = 0.5 * (u_hi - u_lo) * rms
-    ey = 0.5 * (v_hi - v_lo) * rms
-    centre = mean + s[:, None] * (cu[:, None] * e_major + cv[:, None] * e_minor)
+    mid = 0.5 * (hi + lo)  # (T, 2): cv, cu
+    ext = 0.5 * (hi - lo) * rms[:, None]  # (T, 2): ey, ex
+    ex = ext[:, 1]
+    ey = ext[:, 0]
+    centre = mean + s[:, None] * (mid[:, 1:2] * e_major + mid[:, 0:1] * evecs[:, :, 0])
     b_box = np.maximum(_SQRT2 * ey, params.min_minor_axis_m)
     # the ellipse of semi-minor b_box through the box corners (ey <= b_box / sqrt 2 here)
     a_box = np.maximum(ex / np.sqrt(1.0 - (ey / b_box) ** 2), b_box)
-    box_ell = np.stack(
-        [
-            centre[:, 0],
-            centre[:, 1],
-            a_box,
-            b_box,
-            _wrap_half_pi(np.arctan2(e_major[:, 1], e_major[:, 0])),
-        ],
-        axis=-1,
-    )
-    out = np.where(ok[:, None], conic_ell, box_ell)
+    out = np.empty((n_t, 5))
+    ok_c = ok[:, None]
+    out[:, 0:2] = np.where(ok_c, mean + s[:, None] * ell_u[:, 0:2], centre)
+    out[:, 2:4] = np.where(ok_c, s[:, None] * ell_u[:, 2:4], np.stack([a_box, b_box], axis=1))
+    out[:, 4] = np.where(ok, ell_u[:, 4], _wrap_half_pi(np.arctan2(e_major[:, 1], e_major[:, 0])))
     out[:, 3] = np.maximum(out[:, 3], params.min_minor_axis_m)
     out[:, 2] = np.maximum(out[:, 2], out[:, 3])
     return out, ~ok
@@ -670,11 +767,9 @@ def surround_ellipses(
     Both axes are scaled by max(1, max normalised radius of the points), so the farthest
     point lands on the boundary, then `margin_m` is added to both. Returns (T, 5).
     """
-    rho2 = np.where(mask, _normalised_radius2(ell[:, None, :], pts), 0.0)
-    scale = np.sqrt(np.maximum(rho2.max(axis=1, initial=0.0), 1.0))
+    scale = _min_scale_to_contain(ell, pts, mask)
     out: FloatArray = ell.copy()
-    out[:, 2] = ell[:, 2] * scale + margin_m
-    out[:, 3] = ell[:, 3] * scale + margin_m
+    out[:, 2:4] = ell[:, 2:4] * scale[:, None] + margin_m
     return out
 
 
@@ -704,10 +799,8 @@ def _meas_noise(
         var[:, 0:2] += centre_extra_var[:, None]
     var[:, 2:4] = params.meas_axis_sigma_m**2
     var[:, 4] = (params.meas_omega_sigma_rad / ecc) ** 2
-    r = np.zeros((z.shape[0], 5, 5))
-    idx = np.arange(5)
-    r[:, idx, idx] = var
-    return r
+    # diag(var): the variances are positive and finite, so var * I is exact
+    return var[:, :, None] * _EYE5
 
 
 def _predict(
@@ -718,27 +811,38 @@ def _predict(
         return x.copy(), P.copy()
     F = np.eye(N_STATE)
     F[0, 5] = F[1, 6] = dt
-    xn = x @ F.T
-    Q = np.zeros((N_STATE, N_STATE))
+    Ft = F.T
+    xn = x @ Ft
     qa = params.proc_accel_m2_s3
-    for i, j in ((0, 5), (1, 6)):
-        Q[i, i] = params.proc_center_m2_s * dt + qa * dt**3 / 3.0
-        Q[i, j] = Q[j, i] = qa * dt**2 / 2.0
-        Q[j, j] = qa * dt
-    Q[2, 2] = Q[3, 3] = params.proc_axis_m2_s * dt
-    Q[4, 4] = params.proc_omega_rad2_s * dt
-    Pn = F @ P @ F.T + Q
+    qc = params.proc_center_m2_s * dt + qa * dt**3 / 3.0
+    qx = qa * dt**2 / 2.0
+    qv = qa * dt
+    qs = params.proc_axis_m2_s * dt
+    # fmt: off
+    Q = np.array([
+        [qc, 0.0, 0.0, 0.0, 0.0, qx, 0.0],
+        [0.0, qc, 0.0, 0.0, 0.0, 0.0, qx],
+        [0.0, 0.0, qs, 0.0, 0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0, qs, 0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0, 0.0, params.proc_omega_rad2_s * dt, 0.0, 0.0],
+        [qx, 0.0, 0.0, 0.0, 0.0, qv, 0.0],
+        [0.0, qx, 0.0, 0.0, 0.0, 0.0, qv],
+    ])
+    # fmt: on
+    Pn = F @ P @ Ft + Q
     return xn, Pn
 
 
 _SWAP = np.array([0, 1, 3, 2, 4, 5, 6])
+_SWAP5 = _ro(_SWAP[:5].copy())
+_SWAP.setflags(write=False)
 
 
 def _normalise(x: FloatArray, P: FloatArray) -> None:
     """In place: Omega into [-pi/2, pi/2); where B > A swap the axes and turn Omega by pi/2,
     permuting the covariance alike (the same ellipse, the other name)."""
     swap = x[:, 3] > x[:, 2]
-    if np.any(swap):
+    if swap.any():
         xs = x[swap][:, _SWAP]
         xs[:, 4] += _HALF_PI
         x[swap] = xs
@@ -761,22 +865,26 @@ def _update(
     closer (Mahalanobis) to the prediction, so a near circle swapping its axes is no jump.
     Joseph form keeps P symmetric positive definite. `centre_extra_var`: see `_meas_noise`.
     """
+    n = z.shape[0]
     R = _meas_noise(z, params, centre_extra_var)
     S = P[:, :5, :5] + R
-    zs = z[:, _SWAP[:5]].copy()
-    zs[:, 4] += _HALF_PI
-    best_y = np.empty_like(z)
-    best_m = np.full(z.shape[0], np.inf)
-    for cand in (z, zs):
-        y = cand - x[:, :5]
-        y[:, 4] = _wrap_half_pi(y[:, 4])
-        m = np.einsum("ti,ti->t", y, np.linalg.solve(S, y[..., None])[..., 0])
-        better = m < best_m
-        best_y[better] = y[better]
-        best_m = np.where(better, m, best_m)
-    K = np.swapaxes(np.linalg.solve(S, P[:, :5, :]), 1, 2)  # P H^T S^-1, (U, 7, 5)
+    # both names of the measurement in one batch: rows [0, n) as given, [n, 2n) swapped
+    y2 = np.empty((2 * n, 5))
+    y2[:n] = z
+    y2[n:] = z[:, _SWAP5]
+    y2[n:, 4] += _HALF_PI
+    y2 -= np.concatenate([x[:, :5], x[:, :5]])
+    y2[:, 4] = _wrap_half_pi(y2[:, 4])
+    S2 = np.concatenate([S, S])
+    m2 = np.einsum("ti,ti->t", y2, _solve(S2, y2[..., None])[..., 0])
+    # the swapped name only when strictly closer (a non-finite distance counts as inf)
+    m_given = m2[:n]
+    take_swapped = m2[n:] < np.where(m_given < np.inf, m_given, np.inf)
+    best_y = np.where(take_swapped[:, None], y2[n:], y2[:n])
+    K = np.swapaxes(_solve(S, P[:, :5, :]), 1, 2)  # P H^T S^-1, (U, 7, 5)
     xn = x + np.einsum("tij,tj->ti", K, best_y)
-    IKH = np.broadcast_to(np.eye(N_STATE), P.shape).copy()
+    IKH = np.empty(P.shape)
+    IKH[...] = _EYE7
     IKH[:, :, :5] -= K
     Pn = IKH @ P @ np.swapaxes(IKH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
     Pn = 0.5 * (Pn + np.swapaxes(Pn, 1, 2))
@@ -802,8 +910,7 @@ def _gate_rho2(
     """Normalised radius^2 (K, T) of points in each track's inflated gate ellipse."""
     grow = params.gate_margin_m + params.gate_sigma_mult * np.sqrt(P[:, 0, 0] + P[:, 1, 1])
     gate = x[:, :5].copy()
-    gate[:, 2] += grow
-    gate[:, 3] += grow
+    gate[:, 2:4] += grow[:, None]
     return _normalised_radius2(gate[None, :, :], pts[:, None, :])
 
 
@@ -819,66 +926,95 @@ def _bridges(seg_pts: FloatArray, j: int, ratio: float) -> bool:
 
 def _associate(
     pts: FloatArray,
-    segments: list[IntArray],
+    order: IntArray,
+    bounds: IntArray,
     x: FloatArray,
     P: FloatArray,
     params: EstimatorParams,
 ) -> tuple[IntArray, int, list[tuple[int, int]]]:
     """Rows for the scan's points: existing rows 0..T-1, new rows T.. (one per unmatched
-    segment, in segment order), and pairs of existing rows to merge."""
+    segment, in segment order), and pairs of existing rows to merge. Segments are given as
+    `_segments` returns them; all segments are matched at once, only a segment that matches
+    several tracks is looked at point by point."""
     n_tracks = x.shape[0]
-    row = np.full(pts.shape[0], -1, np.int64)
+    n_seg = bounds.shape[0] - 1
+    row = np.empty(pts.shape[0], np.int64)
     merges: list[tuple[int, int]] = []
-    n_new = 0
-    rho2 = _gate_rho2(x, P, pts, params) if n_tracks else np.zeros((pts.shape[0], 0))
+    if n_seg == 0:
+        return row, 0, merges
+    lens = bounds[1:] - bounds[:-1]
+    if n_tracks == 0:
+        row[order] = np.repeat(np.arange(n_seg, dtype=np.int64), lens)
+        return row, n_seg, merges
+    rho2 = _gate_rho2(x, P, pts, params)
     inside = rho2 <= 1.0
-    for seg in segments:
-        need = max(1, math.ceil(params.gate_min_fraction * seg.shape[0]))
-        counts = inside[seg].sum(axis=0)
-        matched = np.flatnonzero(counts >= need)
-        if matched.shape[0] == 0:
-            row[seg] = n_tracks + n_new
-            n_new += 1
-        elif matched.shape[0] == 1:
-            row[seg] = matched[0]
-        else:
-            choice = matched[np.argmin(rho2[np.ix_(seg, matched)], axis=1)]
+    counts = np.add.reduceat(inside[order], bounds[:-1], axis=0, dtype=np.int64)  # (S, T)
+    need = np.maximum(np.ceil(params.gate_min_fraction * lens), 1.0)
+    matched = counts >= need[:, None]
+    n_match = matched.sum(axis=1)
+    unmatched = n_match == 0
+    new_no = np.cumsum(unmatched)
+    n_new = int(new_no[-1])
+    seg_row = np.where(unmatched, n_tracks - 1 + new_no, np.argmax(matched, axis=1))
+    row[order] = np.repeat(seg_row, lens)
+    if n_match.max() > 1:
+        b = bounds.tolist()
+        for i in np.flatnonzero(n_match > 1).tolist():
+            seg = order[b[i] : b[i + 1]]
+            hit = np.flatnonzero(matched[i])
+            choice = hit[np.argmin(rho2[np.ix_(seg, hit)], axis=1)]
             row[seg] = choice
             seg_pts = pts[seg]
-            for j in np.flatnonzero(choice[1:] != choice[:-1]) + 1:
-                if _bridges(seg_pts, int(j), params.bridge_gap_ratio):
-                    a, b = int(choice[j - 1]), int(choice[j])
-                    merges.append((min(a, b), max(a, b)))
+            for j in (np.flatnonzero(choice[1:] != choice[:-1]) + 1).tolist():
+                if _bridges(seg_pts, j, params.bridge_gap_ratio):
+                    a, c = int(choice[j - 1]), int(choice[j])
+                    merges.append((min(a, c), max(a, c)))
     return row, n_new, merges
 
 
 def _thin(
     rows: IntArray, xy: FloatArray, cell: FloatArray, cap: int
-) -> tuple[IntArray, FloatArray]:
-    """Indices to keep of points grouped by track (rows sorted, oldest first in a track):
-    the newest point in each grid cell of its track (cell sizes `cell` per point row), then
-    at most `cap` per track, newest kept. Also returns the per-row cell sizes, doubled for
-    tracks that still exceed the cap so the next scans thin them coarser."""
+) -> tuple[IntArray, IntArray, FloatArray]:
+    """Which points to keep of a track store (any order; among a track's points, a later
+    index is newer): the newest point in each grid cell of its track (cell sizes `cell` per
+    track row), then at most `cap` per track, newest kept.
+
+    Returns (keep: indices into the input, sorted by (row, index), i.e. grouped by track with
+    the oldest first; their rows; the per-row cell sizes, doubled for tracks that still
+    exceed the cap so the next scans thin them coarser).
+    """
     n_rows = cell.shape[0]
+    n = rows.shape[0]
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), cell
     cell_pt = cell[rows]
     cx = np.floor(xy[:, 0] / cell_pt).astype(np.int64) + _CELL_OFFSET
     cy = np.floor(xy[:, 1] / cell_pt).astype(np.int64) + _CELL_OFFSET
     mask = (1 << _CELL_BITS) - 1
     key = (rows << (2 * _CELL_BITS)) | ((cx & mask) << _CELL_BITS) | (cy & mask)
-    n = key.shape[0]
-    # last occurrence of each key = first occurrence in the reversed array
-    _, first_rev = np.unique(key[::-1], return_index=True)
-    keep = np.sort(n - 1 - first_rev)
-    kept_rows = rows[keep]
+    # the last occurrence of each key: the end of its run in a stable sort
+    perm = np.argsort(key, kind="stable")
+    sk = key[perm]
+    last = np.empty(n, bool)
+    np.not_equal(sk[1:], sk[:-1], out=last[:-1])
+    last[-1] = True
+    keep = perm[last]
+    # group by track, oldest first: one sort of (row, index) packed in an int64
+    packed = rows[keep] * n + keep
+    packed.sort()
+    kept_rows = packed // n
+    keep = packed - kept_rows * n
     counts = np.bincount(kept_rows, minlength=n_rows)
     over = counts > cap
-    new_cell = np.where(over, 2.0 * cell, cell)
-    if np.any(over):
-        # rank from the newest within each track (kept indices are sorted, so rows group)
+    if over.any():
+        new_cell = np.where(over, 2.0 * cell, cell)
+        # rank from the newest within each track (kept indices are grouped by row)
         ends = np.cumsum(counts)
         rank_from_end = ends[kept_rows] - 1 - np.arange(keep.shape[0])
-        keep = keep[rank_from_end < cap]
-    return keep.astype(np.int64), np.asarray(new_cell, np.float64)
+        sel = rank_from_end < cap
+        keep, kept_rows = keep[sel], kept_rows[sel]
+        return keep, kept_rows, new_cell
+    return keep, kept_rows, cell
 
 
 def estimator_step(
@@ -900,146 +1036,134 @@ def estimator_step(
         )
     dt = 0.0 if state.t_s is None else t - state.t_s
 
-    # -- predict, and drop tracks unseen for too long
+    # -- predict, and drop tracks unseen for too long (state arrays are read-only: whatever
+    # is edited in place below is a copy)
     alive = (t - state.last_seen_s) <= params.expiry_s
-    x, P = _predict(state.x[alive], state.P[alive], dt, params)
-    ids = state.ids[alive]
-    last_seen = state.last_seen_s[alive].copy()
-    moving = state.moving[alive].copy()
-    since = state.significant_since_s[alive]
-    cell = state.cell_m[alive].copy()
+    if alive.all():
+        x, P = _predict(state.x, state.P, dt, params)
+        ids = state.ids
+        last_seen = state.last_seen_s.copy()
+        moving = state.moving
+        since = state.significant_since_s
+        cell = state.cell_m
+        pt_xy, pt_var, pt_t = state.pt_xy, state.pt_var, state.pt_t
+        pt_id = state.pt_id
+    else:
+        x, P = _predict(state.x[alive], state.P[alive], dt, params)
+        ids = state.ids[alive]
+        last_seen = state.last_seen_s[alive]
+        moving = state.moving[alive]
+        since = state.significant_since_s[alive]
+        cell = state.cell_m[alive]
+        pt_keep = np.isin(state.pt_id, ids)
+        pt_id = state.pt_id[pt_keep]
+        pt_xy, pt_var, pt_t = state.pt_xy[pt_keep], state.pt_var[pt_keep], state.pt_t[pt_keep]
     n_old = ids.shape[0]
-    pt_keep = np.isin(state.pt_id, ids)
-    pt_id = state.pt_id[pt_keep]
-    pt_rows = np.searchsorted(ids, pt_id).astype(np.int64)
-    pt_xy = state.pt_xy[pt_keep].copy()
-    pt_var = state.pt_var[pt_keep]
-    pt_t = state.pt_t[pt_keep]
-    if dt > 0.0 and np.any(moving):
+    pt_rows = np.searchsorted(ids, pt_id)
+    if dt > 0.0 and moving.any():
         # a moving obstacle's points move with it; its old points are dropped so an error in
         # the velocity cannot smear the fit for long
         mv = moving[pt_rows]
+        pt_xy = pt_xy.copy()
         pt_xy[mv] += x[pt_rows[mv], 5:7] * dt
         fresh = ~mv | ((t - pt_t) <= params.moving_point_max_age_s)
         pt_rows, pt_xy, pt_var, pt_t = pt_rows[fresh], pt_xy[fresh], pt_var[fresh], pt_t[fresh]
     if pt_xy.shape[0]:
         # free-space carving: a stored point that a beam of this scan passes through is no
         # longer an obstacle (the obstacle moved), so it must not hold the fit back
-        free = carved_points(scan, pt_xy, params)
-        if np.any(free):
-            kept = ~free
+        kept = ~carved_points(scan, pt_xy, params)
+        if not kept.all():
             pt_rows, pt_xy, pt_var, pt_t = pt_rows[kept], pt_xy[kept], pt_var[kept], pt_t[kept]
 
     # -- perceive and associate
-    new_pts, new_var, _ = scan_points(scan, params)
-    segments = cluster_points(scan, params)
-    new_rows, n_new, merges = _associate(new_pts, segments, x, P, params)
+    beams, r, rc, rs = _hits(scan)
+    new_pts, new_var = _points_of(scan, r, rc, rs, params)
+    seg_order, seg_bounds = _segments(scan, beams, r, rc, rs, params)
+    new_rows, n_new, merges = _associate(new_pts, seg_order, seg_bounds, x, P, params)
 
-    # merges: union-find onto the smallest row (= smallest id), in a fixed order
-    parent = np.arange(n_old + n_new)
-    for a, b in sorted(merges):
-        ra, rb = a, b
-        while parent[ra] != ra:
-            ra = int(parent[ra])
-        while parent[rb] != rb:
-            rb = int(parent[rb])
-        if ra != rb:
-            parent[max(ra, rb)] = min(ra, rb)
-    for i in range(parent.shape[0]):
-        r = i
-        while parent[r] != r:
-            r = int(parent[r])
-        parent[i] = r
-    merged_into = np.zeros(n_old + n_new, bool)
-    merged_into[parent[parent != np.arange(parent.shape[0])]] = True
-    survivor = parent == np.arange(parent.shape[0])
-    # compact row numbers: survivors keep their order (old by id, then new in segment order)
-    compact = np.cumsum(survivor) - 1
-    row_map = compact[parent]
-    n_rows = int(survivor.sum())
+    if merges or n_new:
+        (
+            ids, x, P, last_seen, moving, since, cell, fresh_track, pt_rows, new_rows, n_rows
+        ) = _new_and_merged(
+            state.next_id, n_old, n_new, merges, ids, x, P, last_seen, moving, since, cell,
+            pt_rows, new_rows, t, params,
+        )  # fmt: skip
+    else:
+        fresh_track = None
+        n_rows = n_old
 
-    # track table after merges, new rows appended with fresh ids
-    keep_old = survivor[:n_old]
-    ids = np.concatenate([ids[keep_old], state.next_id + np.arange(n_new, dtype=np.int64)])
-    x = np.concatenate([x[keep_old], np.zeros((n_new, N_STATE))])
-    P = np.concatenate([P[keep_old], np.zeros((n_new, N_STATE, N_STATE))])
-    last_seen = np.concatenate([last_seen[keep_old], np.full(n_new, t)])
-    moving = np.concatenate([moving[keep_old], np.zeros(n_new, bool)])
-    since = np.concatenate([since[keep_old], np.full(n_new, np.inf)])
-    cell = np.concatenate([cell[keep_old], np.full(n_new, params.thin_cell_m)])
-    fresh_track = np.concatenate([merged_into[:n_old][keep_old], np.ones(n_new, bool)])
-    since[fresh_track] = np.inf
-    if np.any(merged_into[:n_old]):
-        # a merged track has lost its meaning for velocity; its cells restart fine
-        cell[fresh_track] = params.thin_cell_m
-
-    # -- accumulate points (old then new, grouped by row with a stable sort)
-    all_rows = np.concatenate([row_map[pt_rows], row_map[new_rows]])
-    all_xy = np.concatenate([pt_xy, new_pts])
-    all_var = np.concatenate([pt_var, new_var])
-    all_t = np.concatenate([pt_t, np.full(new_pts.shape[0], t)])
-    order = np.argsort(all_rows, kind="stable")
-    all_rows, all_xy, all_var, all_t = all_rows[order], all_xy[order], all_var[order], all_t[order]
-    keep, cell = _thin(all_rows, all_xy, cell, params.max_points_per_track)
-    all_rows, all_xy, all_var, all_t = all_rows[keep], all_xy[keep], all_var[keep], all_t[keep]
+    # -- accumulate points (old then new; thinning groups them by row, oldest first)
+    cat_rows = np.concatenate([pt_rows, new_rows])
+    cat_xy = np.concatenate([pt_xy, new_pts])
+    keep, all_rows, cell = _thin(cat_rows, cat_xy, cell, params.max_points_per_track)
+    all_xy = cat_xy[keep]
+    all_var = np.concatenate([pt_var, new_var])[keep]
+    all_t = np.concatenate([pt_t, np.full(new_pts.shape[0], t)])[keep]
     counts = np.bincount(all_rows, minlength=n_rows)
 
     # -- fit, surround, filter the tracks that got points this scan
     seen = np.zeros(n_rows, bool)
-    seen[row_map[new_rows]] = True
+    seen[new_rows] = True
     upd = np.flatnonzero(seen)
     if upd.shape[0]:
         last_seen[upd] = t
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        ends = np.cumsum(counts)
         sel = seen[all_rows]
         sel_rows = all_rows[sel]
         slot = np.cumsum(seen) - 1  # row -> position in upd
-        rank = np.flatnonzero(sel) - starts[sel_rows]
-        pmax = int(counts[upd].max())
-        pad = np.zeros((upd.shape[0], pmax, 2))
-        w = np.zeros((upd.shape[0], pmax))
-        pad[slot[sel_rows], rank] = all_xy[sel]
-        w[slot[sel_rows], rank] = 1.0 / all_var[sel]
+        rank = np.flatnonzero(sel) - (ends - counts)[sel_rows]
+        n_upd = upd.shape[0]
+        pad = np.zeros((n_upd, int(counts[upd].max()), 2))
+        w = np.zeros(pad.shape[:2])
+        at = (slot[sel_rows], rank)
+        pad[at] = all_xy[sel]
+        w[at] = 1.0 / all_var[sel]
         w /= w.max(axis=1, keepdims=True)  # conditioning only; the fit is scale-free in w
         pmask = w > 0.0
         raw, _ = fit_ellipses(pad, w, params)
         z = surround_ellipses(raw, pad, pmask, params.surround_margin_m)
-        is_new = fresh_track[upd]
-        old_sel = upd[~is_new]
-        # bounded shrink against the prediction (axes compared by size: A >= B in both)
-        prior_ax = x[old_sel, 2:4]
-        z_old = z[~is_new]
-        growth = np.sum(np.maximum(z_old[:, 2:4] - prior_ax, 0.0), axis=1)
-        z_old[:, 2:4] = np.maximum(z_old[:, 2:4], prior_ax - params.shrink_step_m)
-        z[~is_new] = z_old
+        if fresh_track is None:
+            is_new = None
+            old_sel = upd
+            z_old = z
+            pad_old, pmask_old = pad, pmask
+        else:
+            is_new = fresh_track[upd]
+            old = ~is_new
+            old_sel = upd[old]
+            z_old = z[old]
+            pad_old, pmask_old = pad[old], pmask[old]
         if old_sel.shape[0]:
+            # bounded shrink against the prediction (axes compared by size: A >= B in both)
+            prior_ax = x[old_sel, 2:4]
+            floor_ax = prior_ax - params.shrink_step_m
+            growth = np.sum(np.maximum(z_old[:, 2:4] - prior_ax, 0.0), axis=1)
+            z_old[:, 2:4] = np.maximum(z_old[:, 2:4], floor_ax)
             xo, Po = _update(
                 x[old_sel], P[old_sel], z_old, params, (params.meas_growth_gain * growth) ** 2
             )
             # projection: the posterior must still surround every point and not shrink more
             # than a step (the filter alone would lag behind a growing estimate)
-            xo[:, 2:4] = np.maximum(xo[:, 2:4], prior_ax - params.shrink_step_m)
-            sc = _min_scale_to_contain(xo[:, :5], pad[~is_new], pmask[~is_new])
+            xo[:, 2:4] = np.maximum(xo[:, 2:4], floor_ax)
+            sc = _min_scale_to_contain(xo[:, :5], pad_old, pmask_old)
             grow = sc > 1.0
-            xo[grow, 2:4] = xo[grow, 2:4] * sc[grow, None] + params.surround_margin_m
+            if grow.any():
+                xo[grow, 2:4] = xo[grow, 2:4] * sc[grow, None] + params.surround_margin_m
             x[old_sel], P[old_sel] = xo, Po
-        new_sel = upd[is_new]
-        if new_sel.shape[0]:
+        if is_new is not None and is_new.any():
+            new_sel = upd[is_new]
             z_new = z[is_new]
-            x[new_sel] = np.concatenate([z_new, np.zeros((z_new.shape[0], 2))], axis=1)
+            x[new_sel, :5] = z_new
+            x[new_sel, 5:] = 0.0
             P[new_sel] = _init_cov(z_new, params)
 
     # -- motion classification: speed well above its uncertainty and above a floor
     if n_rows:
-        v = x[:, 5:7]
-        pv = P[:, 5:7, 5:7]
-        det = pv[:, 0, 0] * pv[:, 1, 1] - pv[:, 0, 1] ** 2
-        chi = (
-            v[:, 0] ** 2 * pv[:, 1, 1]
-            - 2 * v[:, 0] * v[:, 1] * pv[:, 0, 1]
-            + v[:, 1] ** 2 * pv[:, 0, 0]
-        ) / np.maximum(det, 1e-300)
-        significant = (np.hypot(v[:, 0], v[:, 1]) > params.moving_speed_min_m_s) & (
+        vx, vy = x[:, 5], x[:, 6]
+        pxx, pxy, pyy = P[:, 5, 5], P[:, 5, 6], P[:, 6, 6]
+        det = pxx * pyy - pxy**2
+        chi = (vx**2 * pyy - 2 * vx * vy * pxy + vy**2 * pxx) / np.maximum(det, 1e-300)
+        significant = (np.hypot(vx, vy) > params.moving_speed_min_m_s) & (
             chi > params.moving_chi2
         )
         since = np.where(significant, np.minimum(since, t), np.inf)
@@ -1060,23 +1184,95 @@ def estimator_step(
         pt_var=_ro(all_var),
         pt_t=_ro(all_t),
     )
-    return new_state, estimates(new_state)
+    return new_state, _estimates(new_state, counts)
+
+
+def _new_and_merged(
+    next_id: int,
+    n_old: int,
+    n_new: int,
+    merges: list[tuple[int, int]],
+    ids: IntArray,
+    x: FloatArray,
+    P: FloatArray,
+    last_seen: FloatArray,
+    moving: BoolArray,
+    since: FloatArray,
+    cell: FloatArray,
+    pt_rows: IntArray,
+    new_rows: IntArray,
+    t: float,
+    params: EstimatorParams,
+) -> tuple[
+    IntArray, FloatArray, FloatArray, FloatArray, BoolArray, FloatArray, FloatArray,
+    BoolArray, IntArray, IntArray, int,
+]:  # fmt: skip
+    """The track table after this scan's merges and new tracks (the uncommon path).
+
+    Merges: union-find onto the smallest row (= smallest id), in a fixed order; survivors
+    keep their order (old by id, then new in segment order); new rows get fresh ids.
+    Returns the new table, which rows are fresh (new or merged), the points' rows remapped
+    (old store, scan) and the number of rows."""
+    parent = np.arange(n_old + n_new)
+    for a, b in sorted(merges):
+        ra, rb = a, b
+        while parent[ra] != ra:
+            ra = int(parent[ra])
+        while parent[rb] != rb:
+            rb = int(parent[rb])
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    for i in range(parent.shape[0]):
+        r = i
+        while parent[r] != r:
+            r = int(parent[r])
+        parent[i] = r
+    merged_into = np.zeros(n_old + n_new, bool)
+    merged_into[parent[parent != np.arange(parent.shape[0])]] = True
+    survivor = parent == np.arange(parent.shape[0])
+    compact = np.cumsum(survivor) - 1
+    row_map = compact[parent]
+    n_rows = int(survivor.sum())
+
+    keep_old = survivor[:n_old]
+    ids = np.concatenate([ids[keep_old], next_id + np.arange(n_new, dtype=np.int64)])
+    x = np.concatenate([x[keep_old], np.zeros((n_new, N_STATE))])
+    P = np.concatenate([P[keep_old], np.zeros((n_new, N_STATE, N_STATE))])
+    last_seen = np.concatenate([last_seen[keep_old], np.full(n_new, t)])
+    moving = np.concatenate([moving[keep_old], np.zeros(n_new, bool)])
+    since = np.concatenate([since[keep_old], np.full(n_new, np.inf)])
+    cell = np.concatenate([cell[keep_old], np.full(n_new, params.thin_cell_m)])
+    fresh_track = np.concatenate([merged_into[:n_old][keep_old], np.ones(n_new, bool)])
+    since[fresh_track] = np.inf
+    if np.any(merged_into[:n_old]):
+        # a merged track has lost its meaning for velocity; its cells restart fine
+        cell[fresh_track] = params.thin_cell_m
+    return (
+        ids, x, P, last_seen, moving, since, cell, fresh_track, row_map[pt_rows],
+        row_map[new_rows], n_rows,
+    )  # fmt: skip
 
 
 def estimates(state: EstimatorState) -> tuple[TrackEstimate, ...]:
     """The state's tracks as `TrackEstimate`s, sorted by id."""
     counts = np.bincount(np.searchsorted(state.ids, state.pt_id), minlength=state.n_tracks)
+    return _estimates(state, counts)
+
+
+def _estimates(state: EstimatorState, counts: IntArray) -> tuple[TrackEstimate, ...]:
+    # one copy per field for all tracks; each track gets its own rows of them
+    ell = state.x[:, :5].copy()
+    cov = state.P[:, :5, :5].copy()
+    vel = state.x[:, 5:7].copy()
     return tuple(
         TrackEstimate(
-            id=int(state.ids[i]),
-            ellipse=state.x[i, :5].copy(),
-            covariance=state.P[i, :5, :5].copy(),
-            n_points=int(counts[i]),
-            last_seen_s=float(state.last_seen_s[i]),
-            velocity_m_s=state.x[i, 5:7].copy(),
+            id=i, ellipse=ell[row], covariance=cov[row], n_points=n, last_seen_s=seen,
+            velocity_m_s=vel[row],
         )
-        for i in range(state.n_tracks)
-    )
+        for row, (i, n, seen) in enumerate(
+            zip(state.ids.tolist(), counts.tolist(), state.last_seen_s.tolist(), strict=True)
+        )
+    )  # fmt: skip
 
 
 def track_points(state: EstimatorState, track_id: int) -> FloatArray:
