@@ -1,0 +1,48 @@
+# The processes of `lcnav up SCENARIO --vehicle mavlink:URL [--arm]` (lcnav/launcher.py):
+# MAVLink mode (SPEC §5). The autopilot owns the motion: the bridge (`mavlink`) turns cmd_vel
+# into guided setpoints and publishes the vehicle's pose; `world` (services.vehicle_world)
+# places the scenario's virtual obstacles and target around the vehicle's start pose and
+# publishes perception, collisions and metrics, never a pose. Real time only.
+#
+# Placeholders as in stack.yaml, plus: url (the MAVLink connection), autopilot (ardupilot |
+# px4), bridge_flags (--arm, --signing-key FILE). {scenario} is the derived scenario the
+# launcher writes into the run directory: the navigator's v_max/w_max clipped to what the
+# rover can follow (WP_SPEED, ATC_STR_RAT_MAX, ATC_TURN_MAX_G).
+#
+# Failures end safe: navigator or estimator down -> no fresh cmd_vel -> the bridge sends zero
+# speed after 0.5 s and asks HOLD 1.5 s later; bridge down -> ArduPilot's own 3 s guided
+# timeout stops the rover (the bridge restarts and reconnects); world down -> the run is over.
+services:
+  - name: logger
+    module: services.logger
+    args: [--out, "{out}/log.mcap"]
+    when: always
+    restart: restart
+    nice: 5
+  - name: renderer
+    module: services.renderer
+    args: [--out, "{out}/video.mp4"]
+    when: video
+    restart: restart
+    nice: 10
+  - name: estimator
+    module: services.estimator
+    args: [--scenario, "{scenario}", --mode, realtime]
+    when: estimated
+    restart: restart
+  - name: navigator
+    module: services.navigator
+    args: [--scenario, "{scenario}", --mode, realtime, "{nav_flags}"]
+    when: always
+    restart: restart
+  - name: mavlink
+    module: services.mavlink_bridge
+    args: [--url, "{url}", --autopilot, "{autopilot}", "{bridge_flags}"]
+    when: always
+    restart: restart
+  - name: world
+    module: services.vehicle_world
+    args: [--scenario, "{scenario}", --seed, "{seed}", --perception, "{perception}", --rate,
+           "{rate}", --wait-for, "{wait_for}", --placed-out, "{out}/scenario-placed.yaml"]
+    when: always
+    restart: stop

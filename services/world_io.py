@@ -1,0 +1,55 @@
+"""What a world service publishes about one tick and at the end of a run, from lcnav_core's
+observation and metrics (shared by the world services; conversions stay in services.convert).
+
+`publish_perception` sends truth, scan and (under `truth` perception) obstacles for one tick;
+`run_result` builds the final RunResult from the metrics accumulator.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from lcnav_core.metrics import MetricsAccumulator
+from lcnav_core.scenario import Scenario
+from lcnav_core.sim import Observation, WorldModel
+from lcnav_core.world import take_scan
+from services import convert
+from services import messages as msgs
+from services.transport import Publisher
+
+
+def publish_perception(pub: Mapping[str, Publisher[Any]], scenario: Scenario, world: WorldModel,
+                       obs: Observation, pose: np.ndarray, t_s: float, tick: int, stamp_s: float,
+                       perception: str, rng: np.random.Generator) -> None:
+    """Publish truth, a scan taken from ``pose`` (3,) at ``t_s`` and, under ``truth``
+    perception, the discovered true ellipses as obstacles (batch row 0 of ``obs``)."""
+    sensor = scenario.sensor
+    pub["truth"].publish(convert.truth_msg(scenario, obs.truth, obs.truth_velocity, tick,
+                                           stamp_s))
+    scan = take_scan(pose, t_s, obs.shapes, sensor, rng)
+    pub["scan"].publish(convert.scan_to_msg(scan, tick, stamp_s, sensor.angle_min_rad,
+                                            sensor.angle_increment_rad))
+    if perception == "truth":
+        view = obs.truth_view(world)
+        tracks = tuple(convert.track_msg(view.ids[0, i], view.ellipses[0, i],
+                                         view.velocity[0, i], last_seen_s=t_s)
+                       for i in np.nonzero(view.valid[0])[0])
+        pub["obstacles"].publish(msgs.Obstacles(stamp_s=stamp_s, seq=0, tick=tick,
+                                                source="truth", tracks=tracks))
+
+
+def run_result(acc: MetricsAccumulator, outcome: str, t_s: float, pose: np.ndarray, seed: int,
+               stamp_s: float, missed_ticks: int = 0, stale_stops: int = 0) -> msgs.RunResult:
+    """The RunResult of batch row 0 (``outcome``: reached, collision, timeout or stopped)."""
+    summary = acc.summary(0, t_s, outcome == "reached", outcome == "collision")
+    return msgs.RunResult(
+        stamp_s=stamp_s, seq=0, outcome=outcome,  # type: ignore[arg-type]
+        I_v=summary["I_v"], I_w=summary["I_w"], time_to_target_s=summary["time_to_target_s"],
+        path_length_m=summary["path_length_m"], min_clearance_m=summary["min_clearance_m"],
+        collisions=summary["collisions"], stability_violations=summary["stability_violations"],
+        ticks=summary["ticks"], duration_s=t_s,
+        final_pose=tuple(float(v) for v in pose),  # type: ignore[arg-type]
+        seed=seed, events=summary["events"], missed_ticks=missed_ticks, stale_stops=stale_stops)
