@@ -30,6 +30,7 @@ from lcnav_core.errors import LcnavInputError
 from lcnav_core.scenario import load_scenario
 
 STACK_FILE = Path(__file__).resolve().parent.parent / "deploy" / "stack.yaml"
+MAVLINK_STACK_FILE = STACK_FILE.with_name("stack-mavlink.yaml")
 EXIT = {"reached": 0, "collision": 3, "timeout": 4, "stopped": 2, "error": 2, "interrupted": 130}
 
 
@@ -79,8 +80,8 @@ def free_port() -> int:
 def _expand(args: tuple[str, ...], values: dict[str, str]) -> list[str]:
     out: list[str] = []
     for a in args:
-        if a == "{nav_flags}":
-            out += values["nav_flags"].split()
+        if a in ("{nav_flags}", "{bridge_flags}"):
+            out += values[a[1:-1]].split()
             continue
         out.append(a.format(**values))
     return out
@@ -149,6 +150,37 @@ class Stack:
         return {n: p.returncode for n, p in self.procs.items()}
 
 
+def vehicle_stack(args: argparse.Namespace, scenario: Any, out: Path) -> tuple[
+        Path, Any, dict[str, str]] | None:
+    """MAVLink mode (`--vehicle mavlink:URL`): the stack file, the derived scenario (navigator
+    limits clipped to what the rover can follow, written to DIR/scenario-vehicle.yaml for the
+    navigator and the world) and the extra placeholders; None without --vehicle."""
+    if not args.vehicle:
+        if args.arm:
+            raise LcnavInputError("--arm needs --vehicle mavlink:URL")
+        return None
+    from lcnav_core.placement import RoverLimits, navigator_limits
+    from lcnav_core.scenario import scenario_to_mapping
+
+    kind, _, url = args.vehicle.partition(":")
+    if kind != "mavlink" or not url:
+        raise LcnavInputError(f"--vehicle {args.vehicle!r}: use mavlink:URL, e.g. "
+                              "mavlink:tcp:127.0.0.1:5760 (SITL) or mavlink:/dev/ttyUSB0,57600")
+    v, w = navigator_limits(scenario.navigator.v_max_m_s, scenario.navigator.w_max_rad_s,
+                            RoverLimits(wp_speed_m_s=args.wp_speed))
+    derived = dataclasses.replace(
+        scenario.with_navigator(v_max_m_s=v, w_max_rad_s=w),
+        robot=dataclasses.replace(scenario.robot, v_max_m_s=v, w_max_rad_s=w))
+    path = (out / "scenario-vehicle.yaml").resolve()
+    path.write_text(yaml.safe_dump(scenario_to_mapping(derived), sort_keys=False))
+    flags = ["--arm"] if args.arm else []
+    if args.signing_key:
+        flags += ["--signing-key", str(Path(args.signing_key).resolve())]
+    return MAVLINK_STACK_FILE, derived, {"scenario": str(path), "mode": "realtime", "url": url,
+                                         "autopilot": args.autopilot,
+                                         "bridge_flags": " ".join(flags)}
+
+
 def run_up(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -160,7 +192,10 @@ def run_up(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("log.mcap", "video.mp4", "summary.json"):
         (out / stale).unlink(missing_ok=True)
-    specs = load_stack(Path(args.stack))
+    vehicle = vehicle_stack(args, scenario, out)
+    if vehicle is not None:
+        scenario = vehicle[1]
+    specs = load_stack(vehicle[0] if vehicle else Path(args.stack))
     if args.no_restart:
         specs = [dataclasses.replace(s, restart="stop") for s in specs]
     video = not args.no_video
@@ -183,6 +218,8 @@ def run_up(args: argparse.Namespace) -> int:
               "mode": "realtime" if args.realtime else "lockstep", "perception": args.perception,
               "robot": args.robot, "rate": str(args.rate or 1.0 / scenario.navigator.dt_s),
               "nav_flags": nav_flags, "wait_for": ",".join([*others, "launcher"])}
+    if vehicle is not None:
+        values |= vehicle[2]
     cfg = transport.make_config(args.zenoh_config, connect=None if args.zenoh_config else [endpoint])
     result: msgs.RunResult | None = None
     interrupted = False
@@ -195,6 +232,7 @@ def run_up(args: argparse.Namespace) -> int:
         pose_sub = node.subscribe(
             "pose", callback=lambda m: first_pose.append(time.monotonic()) if not first_pose else None)
         nav_sub = node.subscribe("nav_state")
+        goal_sub = node.subscribe("goal")  # MAVLink mode places the target around the vehicle
         for spec in chosen:
             node.subscribe(f"stats/{spec.name}",
                            callback=lambda m, n=spec.name: stats.__setitem__(n, m))
@@ -214,7 +252,9 @@ def run_up(args: argparse.Namespace) -> int:
                         pass
                     pose, nav = pose_sub.latest, nav_sub.latest
                     if pose is not None:
-                        d = math.hypot(scenario.target[0] - pose.x_m, scenario.target[1] - pose.y_m)
+                        goal = goal_sub.latest
+                        tx, ty = (goal.x_m, goal.y_m) if goal else scenario.target[:2]
+                        d = math.hypot(tx - pose.x_m, ty - pose.y_m)
                         bar.n = round(pose.tick * scenario.navigator.dt_s, 1)
                         bar.set_postfix_str(f"d={d:.2f} m {nav.controller if nav else ''}")
                     dead = stack.supervise(time.monotonic())
@@ -236,6 +276,8 @@ def run_up(args: argparse.Namespace) -> int:
     wall = time.monotonic() - t_wall
     summary = build_summary(result, stats, codes, scenario, args, wall, video, out,
                             dict(stack.restarts), loop_s)
+    if vehicle is not None:
+        summary |= {"mode": "mavlink", "vehicle": args.vehicle}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print_summary(summary, out)
     if interrupted:
@@ -329,4 +371,14 @@ def register(subparsers: Any) -> None:
     up.add_argument("--no-restart", action="store_true",
                     help="a crashed service stops the stack, whatever its restart policy")
     up.add_argument("--quiet", action="store_true", help="no progress bar")
+    mav = up.add_argument_group("MAVLink mode (deploy/stack-mavlink.yaml)")
+    mav.add_argument("--vehicle", default=None, metavar="mavlink:URL",
+                     help="drive a MAVLink rover (e.g. mavlink:tcp:127.0.0.1:5760): the "
+                     "autopilot owns the motion, the scenario is placed around its pose")
+    mav.add_argument("--arm", action="store_true", help="let the bridge arm the vehicle")
+    mav.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
+    mav.add_argument("--wp-speed", type=float, default=2.0,
+                     help="the autopilot's WP_SPEED, m/s: the navigator's v_max is capped by it")
+    mav.add_argument("--signing-key", default=None, metavar="FILE",
+                     help="MAVLink 2 signing key file for the bridge")
     up.set_defaults(func=run_up)
