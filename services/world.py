@@ -12,7 +12,6 @@ stale timeout means stop.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Sequence
 
@@ -21,7 +20,7 @@ import numpy as np
 from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.sim import COLLISION, OUTCOMES, REACHED, RUNNING, build_world, integrate, observe
 from lcnav_core.world import take_scan
-from services import convert, topics, transport
+from services import convert, transport
 from services import messages as msgs
 from services.service import parse, service_parser, stop_event
 
@@ -46,7 +45,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     period = 1.0 / args.rate if args.rate else dt
     sensor = scenario.sensor
     rng = np.random.default_rng([args.seed, 1])  # the stream lcnav_core.sim uses
-    cmd_stale = topics.TOPICS["cmd_vel"].stale_s or 0.3
     lockstep = args.mode == "lockstep"
 
     with transport.open_node(transport.config_from_args(args), args.robot, "world") as node:
@@ -66,8 +64,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         discovered = np.zeros(world.truth_valid.shape, dtype=bool)
         acc = MetricsAccumulator.zeros(1)
         missed = stale_stops = 0
-        last_cmd: msgs.CmdVel | None = None
-        last_cmd_t = -math.inf
         outcome = RUNNING
         tick = 0
         t0_wall = time.monotonic()
@@ -116,10 +112,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 while (remaining := deadline - time.monotonic()) > 0 and not stop.is_set():
                     got = cmds.get(timeout_s=remaining)
                     if got is not None:
-                        last_cmd, last_cmd_t = got, time.monotonic()
-                        _latency(node, "scan->cmd_vel", last_cmd_t - sent_wall, got.tick == tick)
-                fresh = last_cmd is not None and time.monotonic() - last_cmd_t <= cmd_stale
-                cmd = last_cmd if fresh else None
+                        _latency(node, "scan->cmd_vel", time.monotonic() - sent_wall,
+                                 got.tick == tick)
+                # Behind schedule the loop above does not run: the commands that arrived meanwhile
+                # still count. The newest one drives, if it arrived within cmd_vel's stale timeout.
+                cmds.drain()
+                cmd = cmds.fresh()
                 if cmd is None and tick > 0:
                     stale_stops += 1
                 if time.monotonic() - deadline > period:  # a scheduling hiccup: skip ahead
