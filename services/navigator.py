@@ -8,6 +8,7 @@ commands a stop instead of driving blind (nav_state.stop_reason says why).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import queue
 import time
@@ -52,6 +53,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             except queue.Empty:
                 node.publish_stats(time.time())
                 continue
+            if not lockstep:
+                # Serve the newest pose only: after falling behind (load, a pause) a backlog of
+                # old poses must not be answered one by one, each answer already late.
+                with contextlib.suppress(queue.Empty):
+                    while True:
+                        newer = inbox.get_nowait()
+                        if isinstance(newer, msgs.Pose) or not isinstance(item, msgs.Pose):
+                            item = newer
             if isinstance(item, msgs.Pose):
                 poses[item.tick] = item
             elif isinstance(item, msgs.Obstacles):
