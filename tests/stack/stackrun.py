@@ -39,6 +39,10 @@ obstacles:
   - rectangle: {x_m: 6.5, y_m: 3.5, length_m: 1.5, width_m: 0.3, angle_rad: 0.8}
 """
 
+ENDLESS_SCENARIO = SMALL_SCENARIO.replace("name: small", "name: endless").replace(
+    "timeout_s: 30", "timeout_s: 100000").replace("x_m: 8.0, y_m: 7.5", "x_m: 100000.0, y_m: 7.5")
+"""The small scenario with a target out of reach: the run goes on until it is stopped."""
+
 RUN_TIMEOUT_S = 240.0
 """Generous: a loaded 2-core machine may run the stack several times slower than idle."""
 
@@ -46,6 +50,12 @@ RUN_TIMEOUT_S = 240.0
 def small_scenario(directory: Path) -> Path:
     path = directory / "small.yaml"
     path.write_text(SMALL_SCENARIO)
+    return path
+
+
+def endless_scenario(directory: Path) -> Path:
+    path = directory / "endless.yaml"
+    path.write_text(ENDLESS_SCENARIO)
     return path
 
 

@@ -26,6 +26,7 @@ from services import topics
 from tests.stack.stackrun import (
     Run,
     bus,
+    endless_scenario,
     read_mcap,
     running,
     service_name,
@@ -57,7 +58,7 @@ def _assert_nothing_left(run: Run, pids: dict[int, str]) -> None:
 
 def test_ctrl_c_mid_run(tmp_path: Path) -> None:
     out = tmp_path / "int"
-    with running("default", out, "--lockstep") as run:
+    with running(endless_scenario(tmp_path), out, "--lockstep") as run:
         with bus(run) as node:
             poses = node.subscribe("pose")
             poses.wait_for(lambda p: p.tick >= 40, timeout_s=120.0)
@@ -77,7 +78,7 @@ def test_ctrl_c_mid_run(tmp_path: Path) -> None:
     ticks = sorted(msgs.Pose.decode(m.data).tick for m in log if m.topic == key)
     assert ticks[0] == 0 and ticks == list(range(len(ticks)))
     assert last_seen is not None and ticks[-1] >= 40
-    assert not any(m.topic == topics.key("r1", "result") for m in log), "the run did not end"
+    assert not any(m.topic == topics.key("r1", "result") for m in log), "the run cannot end"
 
 
 def test_crashed_navigator_ends_the_run(tmp_path: Path) -> None:
@@ -87,7 +88,8 @@ def test_crashed_navigator_ends_the_run(tmp_path: Path) -> None:
     stack_file = tmp_path / "stack.yaml"
     stack_file.write_text(yaml.safe_dump(stack))
     out = tmp_path / "crash"
-    with running("default", out, "--lockstep", "--stack", str(stack_file)) as run:
+    with running(endless_scenario(tmp_path), out, "--lockstep", "--stack",
+                 str(stack_file)) as run:
         with bus(run) as node:
             node.subscribe("pose").wait_for(lambda p: p.tick >= 40, timeout_s=120.0)
             pids = _services_up(run)
