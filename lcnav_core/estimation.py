@@ -643,7 +643,8 @@ def fit_ellipses(
     n = mask.sum(axis=1)
     mean = (weights[:, None, :] @ pts)[:, 0, :] / wsum[:, None]
     q = np.where(mask[..., None], pts - mean[:, None, :], 0.0)
-    rms = np.sqrt(np.sum(weights * np.sum(q * q, axis=-1), axis=1) / wsum)
+    qq = q * q  # squared radii as qq_x + qq_y: a reduction over an axis of 2 costs ~10x more
+    rms = np.sqrt(np.sum(weights * (qq[..., 0] + qq[..., 1]), axis=1) / wsum)
     tiny = rms <= 1e-12
     s = np.where(tiny, 1.0, rms)
     u = q / s[:, None, None]
@@ -685,7 +686,8 @@ def fit_ellipses(
     mc = np.where(degenerate[:, None, None], _EYE3, mc)
     ev, vec = _eig(mc)
     vr = vec.real
-    cond = (4.0 * vr[:, 0, :] * vr[:, 2, :] - vr[:, 1, :] ** 2) / np.sum(vr * vr, axis=1)
+    vv = vr * vr
+    cond = (4.0 * vr[:, 0, :] * vr[:, 2, :] - vr[:, 1, :] ** 2) / (vv[:, 0] + vv[:, 1] + vv[:, 2])
     # complex eigenpairs are not fits (a no-op where every eigenvalue is real)
     is_real = np.abs(ev.imag) <= 1e-9 * (np.abs(ev) + 1e-300)
     cond = np.where(is_real, cond, -np.inf)
@@ -696,17 +698,41 @@ def fit_ellipses(
     ell_u, ok = _conic_to_ellipse(np.concatenate([a1, a2], axis=1))
     ok &= cond[rows, best] > 0.0
 
-    # fallback box in the principal frame (normalised units)
-    e_major = evecs[:, :, 1]
-    proj = u @ evecs  # (T, P, 2): minor, major coordinates
-    hi = np.where(mask[..., None], proj, -np.inf).max(axis=1)  # (T, 2): minor, major
-    lo = np.where(mask[..., None], proj, np.inf).min(axis=1)
-    radius_u = np.sqrt(np.where(mask, np.sum(u * u, axis=-1), 0.0).max(axis=1))
+    uu = u * u
+    radius_u = np.sqrt(np.where(mask, uu[..., 0] + uu[..., 1], 0.0).max(axis=1))
 
     # reject conics that extrapolate far beyond the points (too little curvature seen)
     lim = params.fit_max_extent_ratio * np.maximum(radius_u, 1e-12)
     ok &= ~degenerate & (ell_u[:, 2] <= lim) & (np.hypot(ell_u[:, 0], ell_u[:, 1]) <= lim)
 
+    out = np.empty((n_t, 5))
+    out[:, 0:2] = mean + s[:, None] * ell_u[:, 0:2]
+    out[:, 2:4] = s[:, None] * ell_u[:, 2:4]
+    out[:, 4] = ell_u[:, 4]
+    if not ok.all():
+        box = _box_fallback(u, mask, mean, s, rms, evecs, params)
+        out = np.where(ok[:, None], out, box)
+    out[:, 3] = np.maximum(out[:, 3], params.min_minor_axis_m)
+    out[:, 2] = np.maximum(out[:, 2], out[:, 3])
+    return out, ~ok
+
+
+def _box_fallback(
+    u: FloatArray,
+    mask: BoolArray,
+    mean: FloatArray,
+    s: FloatArray,
+    rms: FloatArray,
+    evecs: FloatArray,
+    params: EstimatorParams,
+) -> FloatArray:
+    """`fit_ellipses`' fallback (T, 5): the principal-axis box of the normalised points u
+    (T, P, 2), as the ellipse through its corners."""
+    e_major = evecs[:, :, 1]
+    # (T, 2, P): minor, major coordinates (reduced along the last axis: contiguous, fast)
+    proj = np.swapaxes(evecs, 1, 2) @ np.swapaxes(u, 1, 2)
+    hi = np.where(mask[:, None, :], proj, -np.inf).max(axis=2)  # (T, 2): minor, major
+    lo = np.where(mask[:, None, :], proj, np.inf).min(axis=2)
     mid = 0.5 * (hi + lo)  # (T, 2): cv, cu
     ext = 0.5 * (hi - lo) * rms[:, None]  # (T, 2): ey, ex
     ex = ext[:, 1]
@@ -715,14 +741,12 @@ def fit_ellipses(
     b_box = np.maximum(_SQRT2 * ey, params.min_minor_axis_m)
     # the ellipse of semi-minor b_box through the box corners (ey <= b_box / sqrt 2 here)
     a_box = np.maximum(ex / np.sqrt(1.0 - (ey / b_box) ** 2), b_box)
-    out = np.empty((n_t, 5))
-    ok_c = ok[:, None]
-    out[:, 0:2] = np.where(ok_c, mean + s[:, None] * ell_u[:, 0:2], centre)
-    out[:, 2:4] = np.where(ok_c, s[:, None] * ell_u[:, 2:4], np.stack([a_box, b_box], axis=1))
-    out[:, 4] = np.where(ok, ell_u[:, 4], _wrap_half_pi(np.arctan2(e_major[:, 1], e_major[:, 0])))
-    out[:, 3] = np.maximum(out[:, 3], params.min_minor_axis_m)
-    out[:, 2] = np.maximum(out[:, 2], out[:, 3])
-    return out, ~ok
+    box = np.empty((u.shape[0], 5))
+    box[:, 0:2] = centre
+    box[:, 2] = a_box
+    box[:, 3] = b_box
+    box[:, 4] = _wrap_half_pi(np.arctan2(e_major[:, 1], e_major[:, 0]))
+    return box
 
 
 def fit_ellipse(
