@@ -71,25 +71,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = stop_event()
     link = VehicleLink(params)
     min_gap_s = 1.0 / args.pose_rate
-    last_pose = {"tick": 0, "at": -1.0}
-    lock = threading.Lock()
+    latest: list[PoseSample] = []
+    wake = threading.Event()
 
     with transport.open_node(transport.config_from_args(args), args.robot, "mavlink") as node:
         pose_pub = node.publisher("pose")
         status_pub = node.publisher("vehicle_status")
 
-        def on_pose(sample: PoseSample) -> None:  # the link's thread
-            with lock:
-                if sample.stamp_s - last_pose["at"] < min_gap_s:
-                    return
-                last_pose["at"] = sample.stamp_s
-                tick = last_pose["tick"]
-                last_pose["tick"] += 1
-            p = sample.pose
-            wall = time.time() - (time.monotonic() - sample.stamp_s)  # when it arrived
-            pose_pub.publish(msgs.Pose(stamp_s=wall, seq=0, tick=tick, x_m=p.x_m, y_m=p.y_m,
-                                       theta_rad=p.theta_rad, v_m_s=p.v_m_s,
-                                       w_rad_s=p.w_rad_s))
+        def on_pose(sample: PoseSample) -> None:
+            # The link's thread only hands the sample over: a Zenoh put may block (congestion
+            # control BLOCK) and must never delay the setpoint stream.
+            latest[:] = [sample]
+            wake.set()
 
         def on_cmd(m: msgs.CmdVel) -> None:  # Zenoh's thread
             link.set_command(m.v_m_s, m.w_rad_s, m.stamp_s)
@@ -101,14 +94,24 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.arm:
                 link.arm()
             sent: msgs.VehicleStatus | None = None
-            sent_at = -1.0
+            sent_at = last_pose_s = -1.0
+            tick = 0
             while not stop.is_set():
+                wake.wait(0.05)
+                wake.clear()
+                sample = latest[0] if latest else None
+                if sample is not None and sample.stamp_s - last_pose_s >= min_gap_s:
+                    last_pose_s, p = sample.stamp_s, sample.pose
+                    wall = time.time() - (time.monotonic() - sample.stamp_s)  # when it arrived
+                    pose_pub.publish(msgs.Pose(stamp_s=wall, seq=0, tick=tick, x_m=p.x_m,
+                                               y_m=p.y_m, theta_rad=p.theta_rad,
+                                               v_m_s=p.v_m_s, w_rad_s=p.w_rad_s))
+                    tick += 1
                 st = _status_msg(link.status())
                 now = time.monotonic()
                 if _changed(sent, st) or now - sent_at >= STATUS_PERIOD_S:
                     sent, sent_at = status_pub.publish(st), now
                 node.publish_stats(time.time())
-                stop.wait(0.05)
             # Clean stop: one zero setpoint out (if we are streaming), then close.
             before = link.status().setpoints_sent
             link.on_pose = None
