@@ -28,6 +28,11 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
     if annotation is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise LcnavInputError(f"{where}: expected a number, got {value!r}")
+        try:
+            value = float(value)
+        except OverflowError:  # an integer beyond the float range
+            raise LcnavInputError(f"{where}: expected a finite number, got a huge integer") \
+                from None
         if not math.isfinite(value):
             raise LcnavInputError(f"{where}: expected a finite number, got {value!r}")
         return float(value)
@@ -89,7 +94,10 @@ def from_mapping(cls: type[T], data: Any, where: str = "config") -> T:
         kwargs[key] = _coerce(value, hints[key], f"{where}.{key}")
     try:
         return cls(**kwargs)
-    except LcnavInputError:
-        raise
+    except LcnavInputError as exc:
+        if str(exc).startswith(where):
+            raise
+        # A range check in __post_init__ names the field, not the file: add where it was.
+        raise LcnavInputError(f"{where}: {exc}") from exc
     except (TypeError, ValueError) as exc:
         raise LcnavInputError(f"{where}: {exc}") from exc

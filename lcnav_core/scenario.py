@@ -187,18 +187,38 @@ def make_obstacle(oid: int, kind: str, spec: Any, motion: Motion = Motion(),
     if kind == "rectangle":
         if not (spec.length_m > 0 and spec.width_m > 0):
             raise LcnavInputError(f"{where}: length_m and width_m must be positive")
-        verts = rectangle_vertices(spec.x_m, spec.y_m, spec.length_m, spec.width_m, spec.angle_rad)
+        with np.errstate(over="ignore", invalid="ignore"):
+            verts = rectangle_vertices(spec.x_m, spec.y_m, spec.length_m, spec.width_m,
+                                       spec.angle_rad)
     else:
         verts = np.asarray(spec.vertices, dtype=np.float64)
         if verts.shape[0] < 3:
             raise LcnavInputError(f"{where}: a polygon needs at least 3 vertices")
-        area = 0.5 * abs(float(np.sum(verts[:, 0] * np.roll(verts[:, 1], -1)
-                                      - np.roll(verts[:, 0], -1) * verts[:, 1])))
-        if area <= 1e-9:
+        with np.errstate(over="ignore", invalid="ignore"):
+            area = 0.5 * abs(float(np.sum(verts[:, 0] * np.roll(verts[:, 1], -1)
+                                          - np.roll(verts[:, 0], -1) * verts[:, 1])))
+        if not area > 1e-9:  # NaN (overflow) fails too
             raise LcnavInputError(f"{where}: the polygon's vertices enclose no area")
-    e = enclosing_ellipse(verts)
+    try:
+        with np.errstate(all="ignore"):  # huge or degenerate coordinates: refused just below
+            e = enclosing_ellipse(verts)
+    except np.linalg.LinAlgError:
+        e = np.full(5, np.nan)
+    if not (np.all(np.isfinite(verts)) and np.all(np.isfinite(e)) and e[2] >= e[3] > 0):
+        raise LcnavInputError(f"{where}: coordinates or sizes too large (or degenerate) for an "
+                              "enclosing ellipse; use metres of a sensible magnitude")
     vt = tuple((float(x), float(y)) for x, y in verts)
     return ObstacleSpec(oid, kind, tuple(map(float, e)), vt, motion)  # type: ignore[arg-type]
+
+
+def _finite_number(v: Any) -> bool:
+    """A real number that converts to a finite float (not a bool, NaN, inf or a huge int)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
 
 
 def scenario_from_mapping(data: Any, source: str = "scenario") -> Scenario:
@@ -222,20 +242,21 @@ def scenario_from_mapping(data: Any, source: str = "scenario") -> Scenario:
     robot = from_mapping(RobotParams, {k: v for k, v in dataclasses.asdict(robot_in).items()
                                        if k not in ("x_m", "y_m", "theta_rad")}, f"{source}: robot")
     sensor = from_mapping(SensorParams, data.get("sensor"), f"{source}: sensor")
-    nav_data = dict(data.get("navigator") or {})
     if not isinstance(data.get("navigator") or {}, Mapping):
         raise LcnavInputError(f"{source}: navigator must be a mapping of NavigatorParams fields")
+    nav_data = dict(data.get("navigator") or {})
     nav_data.setdefault("robot_radius_m", robot.radius_m)
     nav_data.setdefault("v_max_m_s", robot.v_max_m_s)
     nav_data.setdefault("w_max_rad_s", robot.w_max_rad_s)
     navigator = from_mapping(NavigatorParams, nav_data, f"{source}: navigator")
     arena = data.get("arena", (0.0, 0.0, 20.0, 20.0))
     if (not isinstance(arena, Sequence) or len(arena) != 4
-            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in arena)
+            or not all(_finite_number(v) for v in arena)
             or not (arena[2] > arena[0] and arena[3] > arena[1])):
         raise LcnavInputError(f"{source}: arena must be [x_min, y_min, x_max, y_max] with max > min")
     timeout = data.get("timeout_s", 120.0)
-    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not timeout > 0:
+    if (isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not timeout > 0
+            or (isinstance(timeout, int) and not _finite_number(timeout))):
         raise LcnavInputError(f"{source}: timeout_s must be a positive number of seconds")
     raw_obstacles = data.get("obstacles") or []
     if not isinstance(raw_obstacles, Sequence) or isinstance(raw_obstacles, str):
@@ -283,7 +304,11 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         if not path.is_file():
             raise LcnavInputError(f"scenario file {path} does not exist (check the path, or give "
                                   f"a shipped name: {', '.join(shipped_scenarios())})")
-        text = path.read_text(encoding="utf-8")
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError as exc:
+            raise LcnavInputError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}); "
+                                  "save the scenario as UTF-8 YAML") from None
         source = str(path)
     else:
         resource = resources.files("lcnav_core") / "scenarios" / f"{name_or_path}.yaml"
@@ -296,6 +321,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise LcnavInputError(f"{source}: not valid YAML ({exc})") from exc
+    except RecursionError:
+        raise LcnavInputError(f"{source}: YAML nested too deeply to read") from None
     return scenario_from_mapping(data, source)
 
 
