@@ -85,7 +85,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             wake.set()
 
         def on_cmd(m: msgs.CmdVel) -> None:  # Zenoh's thread
-            link.set_command(m.v_m_s, m.w_rad_s, m.stamp_s)
+            if not stop.is_set():  # once stopping, the zero setpoint must not be overwritten
+                link.set_command(m.v_m_s, m.w_rad_s, m.stamp_s)
 
         link.on_pose = on_pose
         with link:

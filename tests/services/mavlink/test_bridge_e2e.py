@@ -343,6 +343,35 @@ def test_a_killed_navigator_brakes_the_vehicle_and_is_restarted(
             up.proc.communicate(timeout=30)
 
 
+def test_sigterm_to_the_bridge_sends_a_zero_setpoint_and_it_comes_back(
+        rover_sim: Sim, tmp_path: Path, bus: Any) -> None:
+    """The bridge's clean stop brakes the rover at once (not after ArduPilot's 3 s guided
+    timeout); the launcher restarts it, it reconnects without re-arming trouble, and the run
+    reaches the target."""
+    w = Watcher(rover_sim.extra_port)
+    up = start_up(tmp_path, STRAIGHT, f"tcp:127.0.0.1:{rover_sim.port}")
+    try:
+        moving(w, 0.95, up)
+        time.sleep(0.3)
+        v0 = w.latest_speed()
+        os.kill(up.child("services.mavlink_bridge"), signal.SIGTERM)
+        t0 = time.monotonic()
+        wait_for(lambda: w.latest_speed() < v0 - 0.2, 3.0, "braking", poll_s=0.02)
+        t_brake = next(t for t, v in w.speeds_since(t0) if v < v0 - 0.2) - t0
+        # 0.2 m/s of braking at 1 m/s^2 takes 0.2 s; the guided timeout would take 3 s.
+        assert t_brake <= 0.2 / ACCEL_M_S2 + 0.5, w.speeds_since(t0)
+        code, text = finish(up, 120.0)
+        s = up.summary()
+        assert (code, s["outcome"]) == (0, "reached"), text + up.logs()
+        assert s["restarts"].get("mavlink") == 1
+        print(f"\nbraking {t_brake:.2f} s after SIGTERM to the bridge; restarted, reached")
+    finally:
+        w.close()
+        if up.proc.poll() is None:
+            up.proc.send_signal(signal.SIGINT)
+            up.proc.communicate(timeout=30)
+
+
 def test_a_mode_change_by_someone_else_is_respected(
         rover_sim: Sim, tmp_path: Path, bus: Any) -> None:
     w = Watcher(rover_sim.extra_port)
