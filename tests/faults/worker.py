@@ -1,0 +1,124 @@
+"""Helper process for the fault tests (``python -m tests.faults.worker``, repo root).
+
+Roles (common transport flags as for every service: --zenoh-config, --connect, --robot):
+  pub    publish ``--topics`` (cmd_vel, pose, vehicle_status) at 20 Hz, every message tagged
+         with ``--marker`` (CmdVel.tick, Pose.tick, VehicleStatus.statustext), and subscribe to
+         ``lcnav/<robot>/**`` counting what arrives from the others. Prints ``{"connected":
+         [router ids]}`` once the session is open; when stdin closes, prints ``{"put": {topic:
+         n}, "received": n}`` and exits.
+  probe  subscribe to ``pose`` and print one JSON line per pose: ``{"t": monotonic receipt
+         time, "tick", "x", "y", "th", "v", "w"}`` (``time.monotonic`` is the same clock in
+         every network namespace of the machine). Exits when stdin closes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+
+import zenoh
+
+from services import messages as m
+from services import topics
+from services import transport as tr
+
+PERIOD_S = 0.05
+
+
+def _message(topic: str, marker: int, now: float) -> m.Message:
+    if topic == "cmd_vel":
+        return m.CmdVel(stamp_s=now, seq=0, tick=marker, v_m_s=0.5, w_rad_s=0.0)
+    if topic == "pose":
+        return m.Pose(stamp_s=now, seq=0, tick=marker, x_m=0.0, y_m=0.0, theta_rad=0.0,
+                      v_m_s=0.0, w_rad_s=0.0)
+    if topic == "vehicle_status":
+        return m.VehicleStatus(stamp_s=now, seq=0, autopilot="ardupilot", mode="GUIDED",
+                               armed=True, ekf_ready=True, link_alive=True, valid=True,
+                               statustext=str(marker))
+    raise SystemExit(f"worker: no message for topic {topic!r}")
+
+
+def marker_of(msg: m.Message) -> int:
+    """The marker a ``pub`` worker put into ``msg`` (see _message)."""
+    if isinstance(msg, m.VehicleStatus):
+        return int(msg.statustext)
+    if isinstance(msg, (m.CmdVel, m.Pose)):
+        return msg.tick
+    raise ValueError(f"no marker in a {msg.SCHEMA}")
+
+
+def _stdin_closed() -> threading.Event:
+    done = threading.Event()
+
+    def wait() -> None:
+        sys.stdin.read()
+        done.set()
+
+    threading.Thread(target=wait, daemon=True).start()
+    return done
+
+
+def _emit(obj: object) -> None:
+    print(json.dumps(obj), flush=True)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("role", choices=["pub", "probe"])
+    p.add_argument("--topics", default="cmd_vel")
+    p.add_argument("--marker", type=int, default=0)
+    tr.add_common_args(p)
+    args = p.parse_args()
+    done = _stdin_closed()
+    with tr.open_session(tr.config_from_args(args)) as session:
+        if args.role == "probe":
+            def on_pose(sample: zenoh.Sample) -> None:
+                t = time.monotonic()
+                ps = m.Pose.decode(sample.payload.to_bytes())
+                _emit({"t": t, "tick": ps.tick, "x": ps.x_m, "y": ps.y_m, "th": ps.theta_rad,
+                       "v": ps.v_m_s, "w": ps.w_rad_s})
+
+            sub = session.declare_subscriber(topics.key(args.robot, "pose"), on_pose)
+            _emit({"connected": [str(z) for z in session.info.routers_zid()]})
+            done.wait()
+            sub.undeclare()
+            return 0
+
+        received = [0]
+        lock = threading.Lock()
+
+        def on_any(sample: zenoh.Sample) -> None:
+            # A session delivers its own puts to its own subscribers without the router:
+            # count only what came from others.
+            try:
+                mine = marker_of(m.decode_any(sample.payload.to_bytes())) == args.marker
+            except (m.MessageError, ValueError, AttributeError):
+                mine = False
+            if not mine:
+                with lock:
+                    received[0] += 1
+
+        sub = session.declare_subscriber(topics.robot_pattern(args.robot), on_any)
+        names = [t for t in args.topics.split(",") if t]
+        pubs = {t: session.declare_publisher(topics.key(args.robot, t)) for t in names}
+        put = dict.fromkeys(names, 0)
+        _emit({"connected": [str(z) for z in session.info.routers_zid()]})
+        next_t = time.monotonic()
+        while not done.is_set():
+            now = time.time()
+            for t, pub in pubs.items():
+                pub.put(_message(t, args.marker, now).encode())
+                put[t] += 1
+            next_t += PERIOD_S
+            done.wait(max(0.0, next_t - time.monotonic()))
+        sub.undeclare()
+        with lock:
+            _emit({"put": put, "received": received[0]})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
