@@ -69,7 +69,7 @@ class NavigatorParams:
     adaptive: bool = True  # the adaptive function (AF); False: G = 0 always
     safety: bool = True  # the safety mode (eq 18); False: T = T_max always
     safety_scope: Literal["deepest", "avoided"] = "deepest"  # which obstacles set delta
-    inside_first: bool = True  # step 4: an obstacle whose EI the robot is inside goes first
+    inside_first: bool = True  # step 4: inside some EIs, avoid the deepest penetration
     cycle_field: Literal["elliptic", "paper"] = "elliptic"  # limit-cycle rotation term (see
     # lcnav_core.limit_cycle: the printed eqs 7-8 are only tangent to circles)
     jump_centre_m: float = 0.15  # avoided ellipse centre moving more than this in a tick
@@ -255,9 +255,10 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     constrained = valid & segment_intersects_ellipse(p[:, None, :], goal[:, None, :], ei)
     avoiding = np.any(constrained, axis=1) & ~reached
 
-    # Step 4: the obstacle to avoid, re-chosen every tick. With `inside_first` (choice), the
-    # obstacles whose EI the robot is already inside are chosen among first: the distance to a
-    # centre says little about a long ellipse the robot is cutting into.
+    # Step 4: the obstacle to avoid, re-chosen every tick. With `inside_first` (choice), when
+    # the robot is already inside some EIs the deepest penetration (largest delta) is avoided:
+    # the distance to a centre says little about a long ellipse the robot is cutting into, and
+    # between two obstacles whose EIs overlap the nearest centre is often the wrong one.
     centres = obstacles.ellipses[..., :2]
     rel_c = p[:, None, :] - centres
     d_ro_all = np.hypot(rel_c[..., 0], rel_c[..., 1])
@@ -267,6 +268,9 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         inside = constrained & (delta_all > 0.0)
         candidates = np.where(np.any(inside, axis=1, keepdims=True), inside, constrained)
     chosen = _choose_obstacle(candidates, d_ro_all, centres, p, goal)
+    if params.inside_first:
+        deepest = np.argmax(np.where(inside, delta_all, -np.inf), axis=1)
+        chosen = np.where(np.any(inside, axis=1), deepest, chosen)
     chosen_ellipse = obstacles.ellipses[rows, chosen]
     chosen_ei = ei[rows, chosen]
     chosen_id = np.where(avoiding, obstacles.ids[rows, chosen], -1)

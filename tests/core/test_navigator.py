@@ -271,14 +271,18 @@ def test_safety_horizon_in_the_navigator() -> None:
 
 
 def test_safety_scope_deepest_uses_any_obstacle() -> None:
-    """The robot is inside two EIs: it avoids obstacle 0 (closest centre, 0.05 m deep) while
-    it is 0.12 m deep in obstacle 1's. 'deepest' takes 0.12 m, 'avoided' 0.05 m."""
+    """The robot is inside two EIs: with SPEC's rule (inside_first off) it avoids obstacle 0
+    (closest centre, 0.05 m deep) while it is 0.12 m deep in obstacle 1's. 'deepest' takes
+    0.12 m, 'avoided' 0.05 m. With inside_first (the default) it avoids obstacle 1."""
     near = (0.0, 0.0, 0.5, 0.5, 0.0)  # EI radius 1.1 m, robot at 1.05 m
     far = (-1.05, 1.48, 1.0, 1.0, 0.0)  # EI radius 1.6 m, robot at 1.48 m
     pose = (-1.05, 0.0, 0.0)
-    _, _, tr_deep = step(NavigatorState.initial(1), pose, obstacles(near, far))
+    spec_rule = dataclasses.replace(P, inside_first=False)
+    _, _, tr_deep = step(NavigatorState.initial(1), pose, obstacles(near, far), params=spec_rule)
     _, _, tr_av = step(NavigatorState.initial(1), pose, obstacles(near, far),
-                       params=dataclasses.replace(P, safety_scope="avoided"))
+                       params=dataclasses.replace(spec_rule, safety_scope="avoided"))
+    _, _, tr_default = step(NavigatorState.initial(1), pose, obstacles(near, far))
+    assert tr_default.avoided_id[0] == 1
     assert tr_deep.avoided_id[0] == tr_av.avoided_id[0] == 0
     assert tr_deep.delta_m[0] == pytest.approx(0.12, abs=1e-9)
     assert tr_av.delta_m[0] == pytest.approx(0.05, abs=1e-9)
