@@ -49,6 +49,9 @@ def _records(path: Path, scan: _Scan) -> Iterator[Message]:
                 scan.complete = True
                 break
             except Exception as exc:  # any damage ends the readable part: say where and why
+                # A footer followed by a cut closing magic is still a cut file (indexed readers
+                # cannot open it): only a clean end of the stream counts as complete.
+                scan.complete = False
                 where = fh.tell()
                 scan.problems.append(
                     f"unreadable from about byte {scan.bytes_read} of {size} "
