@@ -2,8 +2,9 @@
 #
 # Each service: `module` (run as `python -m MODULE`, so the launcher's own environment is
 # used), `args` (with {placeholders} filled by the launcher: out, scenario, seed, mode,
-# perception, robot, rate, nav_flags, wait_for), `when` (run only when the condition holds:
-# always | estimated | video), and `restart` (what a crash does: stop = end the stack,
+# perception, robot, rate, nav_flags, wait_for, robots), `when` (run only when the condition holds:
+# always | estimated | video), `per_robot` (one instance per robot with `lcnav up --robots N`),
+# and `restart` (what a crash does: stop = end the stack,
 # restart = start it again with backoff; `nice`: niceness added, so observers (logger,
 # renderer) use the CPU the control loop leaves idle instead of slowing it; `lcnav up --no-restart` makes every crash stop the
 # stack). Services start in this order; the world starts last and waits for the others'
@@ -33,14 +34,16 @@ services:
     args: [--scenario, "{scenario}", --mode, "{mode}"]
     when: estimated
     restart: restart
+    per_robot: true
   - name: navigator
     module: services.navigator
     args: [--scenario, "{scenario}", --mode, "{mode}", "{nav_flags}"]
     when: always
     restart: restart
+    per_robot: true
   - name: world
     module: services.world
     args: [--scenario, "{scenario}", --mode, "{mode}", --seed, "{seed}", --perception,
-           "{perception}", --rate, "{rate}", --wait-for, "{wait_for}"]
+           "{perception}", --rate, "{rate}", --wait-for, "{wait_for}", --robots, "{robots}"]
     when: always
     restart: stop

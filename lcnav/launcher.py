@@ -42,6 +42,13 @@ class ServiceSpec:
     when: str = "always"
     restart: str = "stop"
     nice: int = 0  # added to the process's niceness: observers yield the CPU to the loop
+    per_robot: bool = False  # one instance per robot (navigator, estimator) with --robots N
+    robot: str | None = None  # the instance's robot; None: the stack's main robot
+
+    @property
+    def key(self) -> str:
+        """Process, log file and liveliness name: `navigator`, or `navigator@r2`."""
+        return self.name if self.robot is None else f"{self.name}@{self.robot}"
 
 
 def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
@@ -57,7 +64,7 @@ def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
         where = f"stack file {path}: services[{i}]"
         if not isinstance(item, dict) or not {"name", "module"} <= set(item):
             raise LcnavInputError(f"{where}: each service needs a name and a module")
-        unknown = set(item) - {"name", "module", "args", "when", "restart", "nice"}
+        unknown = set(item) - {"name", "module", "args", "when", "restart", "nice", "per_robot"}
         if unknown:
             raise LcnavInputError(f"{where}: unknown keys {', '.join(sorted(unknown))}")
         if item.get("when", "always") not in ("always", "estimated", "video"):
@@ -67,7 +74,7 @@ def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
         specs.append(ServiceSpec(str(item["name"]), str(item["module"]),
                                  tuple(str(a) for a in item.get("args", ())),
                                  item.get("when", "always"), item.get("restart", "stop"),
-                                 int(item.get("nice", 0))))
+                                 int(item.get("nice", 0)), bool(item.get("per_robot", False))))
     return specs
 
 
@@ -91,11 +98,12 @@ class Stack:
     """The child processes of one `lcnav up`, started and stopped as a unit."""
 
     def __init__(self, specs: list[ServiceSpec], values: dict[str, str], common: list[str],
-                 out_dir: Path) -> None:
+                 out_dir: Path, robot: str) -> None:
         self.specs = specs
         self.values = values
-        self.common = common
+        self.common = common  # transport flags shared by every process
         self.out_dir = out_dir
+        self.robot = robot
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.restarts: dict[str, int] = {}
         self.died_at: dict[str, float] = {}
@@ -103,9 +111,10 @@ class Stack:
     MAX_RESTARTS = 5
 
     def start(self, spec: ServiceSpec) -> None:
-        log = open(self.out_dir / f"{spec.name}.log", "ab")  # noqa: SIM115 - the child owns it
-        cmd = [sys.executable, "-m", spec.module, *self.common, *_expand(spec.args, self.values)]
-        self.procs[spec.name] = subprocess.Popen(
+        log = open(self.out_dir / f"{spec.key}.log", "ab")  # noqa: SIM115 - the child owns it
+        cmd = [sys.executable, "-m", spec.module, "--robot", spec.robot or self.robot,
+               *self.common, *_expand(spec.args, self.values)]
+        self.procs[spec.key] = subprocess.Popen(
             cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True,  # our Ctrl-C must not reach them before we decide
             preexec_fn=(lambda n=spec.nice: os.nice(n)) if spec.nice else None)
@@ -120,17 +129,17 @@ class Stack:
         policy is to stop the stack."""
         fatal = []
         for spec in self.specs:
-            proc = self.procs.get(spec.name)
+            proc = self.procs.get(spec.key)
             if proc is None or proc.poll() is None:
                 continue
-            n = self.restarts.get(spec.name, 0)
+            n = self.restarts.get(spec.key, 0)
             if spec.restart != "restart" or n >= self.MAX_RESTARTS:
-                fatal.append(spec.name)
+                fatal.append(spec.key)
                 continue
-            due = self.died_at.setdefault(spec.name, now) + min(0.5 * 2**n, 5.0)
+            due = self.died_at.setdefault(spec.key, now) + min(0.5 * 2**n, 5.0)
             if now >= due:
-                self.restarts[spec.name] = n + 1
-                del self.died_at[spec.name]
+                self.restarts[spec.key] = n + 1
+                del self.died_at[spec.key]
                 self.start(spec)
         return fatal
 
@@ -203,49 +212,58 @@ def run_up(args: argparse.Namespace) -> int:
               args.perception == "estimated") or (s.when == "video" and video)]
     if video and not any(s.when == "video" for s in chosen):
         video = False
+    robots = [args.robot] if args.robots == 1 else [f"r{i + 1}" for i in range(args.robots)]
+    if len(robots) > 1:
+        if vehicle is not None:
+            raise LcnavInputError("--robots N runs simulated robots; it does not go with --vehicle")
+        args.robot = robots[0]
+        chosen = [dataclasses.replace(s, robot=r) if s.per_robot else s
+                  for s in chosen for r in (robots if s.per_robot else [None])]
     port = args.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    common = ["--robot", args.robot]
-    if args.zenoh_config:
-        common += ["--zenoh-config", str(args.zenoh_config)]
-    else:
-        common += ["--connect", endpoint]
-    others = [s.name for s in chosen if s.name != "world"]
+    common = ["--zenoh-config", str(args.zenoh_config)] if args.zenoh_config else [
+        "--connect", endpoint]
+    others = [f"{s.robot}/{s.name}" if s.robot else s.name for s in chosen if s.name != "world"]
     nav_flags = " ".join(f for f, on in (("--no-af", args.no_af), ("--no-safety", args.no_safety))
                          if on)
     scenario_arg = str(Path(args.scenario).resolve()) if Path(args.scenario).exists() else args.scenario
     values = {"out": str(out.resolve()), "scenario": scenario_arg, "seed": str(args.seed),
               "mode": "realtime" if args.realtime else "lockstep", "perception": args.perception,
               "robot": args.robot, "rate": str(args.rate or 1.0 / scenario.navigator.dt_s),
-              "nav_flags": nav_flags, "wait_for": ",".join([*others, "launcher"])}
+              "nav_flags": nav_flags, "wait_for": ",".join([*others, "launcher"]),
+              "robots": ",".join(robots) if len(robots) > 1 else ""}
     if vehicle is not None:
         values |= vehicle[2]
     cfg = transport.make_config(args.zenoh_config, connect=None if args.zenoh_config else [endpoint])
     result: msgs.RunResult | None = None
     interrupted = False
     stats: dict[str, msgs.ServiceStats] = {}
-    stack = Stack(chosen, values, common, out)
+    stack = Stack(chosen, values, common, out, args.robot)
     t_wall = time.monotonic()
     with transport.open_node(cfg, args.robot, "launcher") as node:
         result_sub = node.subscribe("result")
+        results = {r: node.subscribe("result", robot=r) for r in robots}
         first_pose: list[float] = []  # wall time of tick 0: the loop's rate excludes start-up
         pose_sub = node.subscribe(
             "pose", callback=lambda m: first_pose.append(time.monotonic()) if not first_pose else None)
         nav_sub = node.subscribe("nav_state")
         goal_sub = node.subscribe("goal")  # MAVLink mode places the target around the vehicle
         for spec in chosen:
-            node.subscribe(f"stats/{spec.name}",
-                           callback=lambda m, n=spec.name: stats.__setitem__(n, m))
+            node.subscribe(f"stats/{spec.name}", robot=spec.robot,
+                           callback=lambda m, n=spec.key: stats.__setitem__(n, m))
         node.declare_alive()
         previous = signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
             for spec in chosen:
                 stack.start(spec)
-            node.wait_for_alive([s.name for s in chosen], timeout_s=args.start_timeout)
+            for robot in robots:
+                transport.wait_for_alive(
+                    node.session, robot, [s.name for s in chosen if (s.robot or args.robot) == robot],
+                    args.start_timeout)
             total = scenario.timeout_s
             with tqdm(total=round(total, 1), unit="s sim", disable=args.quiet,
                       bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s sim {postfix}") as bar:
-                while result is None:
+                while result is None or any(r.latest is None for r in results.values()):
                     try:
                         result = result_sub.wait_for(timeout_s=0.2)
                     except transport.TransportError:
@@ -278,6 +296,9 @@ def run_up(args: argparse.Namespace) -> int:
                             dict(stack.restarts), loop_s)
     if vehicle is not None:
         summary |= {"mode": "mavlink", "vehicle": args.vehicle}
+    if len(robots) > 1:
+        summary["robots"] = {r: dataclasses.asdict(sub.latest) if sub.latest else None
+                             for r, sub in results.items()}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print_summary(summary, out)
     if interrupted:
@@ -292,8 +313,10 @@ def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | Non
     metric_keys = ("I_v", "I_w", "time_to_target_s", "path_length_m", "min_clearance_m",
                    "collisions", "events", "stability_violations", "ticks", "duration_s")
     r = dataclasses.asdict(result) if result is not None else {}
-    latency = {hop: {"p50_ms": v[0], "p99_ms": v[1], "max_ms": v[2], "n": v[3]}
-               for s in stats.values() for hop, v in s.latency_ms.items()}
+    # Hops are named by the receiving service; with several robots, suffixed by the robot.
+    latency = {hop + (f"@{name.partition('@')[2]}" if "@" in name else ""):
+               {"p50_ms": v[0], "p99_ms": v[1], "max_ms": v[2], "n": v[3]}
+               for name, s in stats.items() for hop, v in s.latency_ms.items()}
     ticks = r.get("ticks", 0)
     return {
         "outcome": r.get("outcome", "interrupted"),
@@ -361,6 +384,9 @@ def register(subparsers: Any) -> None:
     up.add_argument("--no-video", action="store_true", help="do not start the live renderer")
     up.add_argument("--out", default="runs/up", help="output directory (default runs/up)")
     up.add_argument("--robot", default="r1", help="robot name (topics lcnav/<robot>/...)")
+    up.add_argument("--robots", type=int, default=1, metavar="N",
+                    help="N robots r1..rN in one world, each with its own navigator (and "
+                    "estimator), seeing the others as moving obstacles; placed antipodally")
     up.add_argument("--stack", default=str(STACK_FILE), help="stack file (default deploy/stack.yaml)")
     up.add_argument("--zenoh-config", type=Path, default=None,
                     help="Zenoh JSON5 config for every process (default: loopback peers)")

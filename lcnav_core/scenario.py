@@ -355,6 +355,25 @@ def scenario_to_mapping(s: Scenario) -> dict[str, Any]:
     }
 
 
+def crowd_placement(s: Scenario, n: int) -> tuple[list[tuple[float, float, float]],
+                                                   list[tuple[float, float, float]]]:
+    """Starts and targets of n robots sharing one world: the scenario's own for n = 1, else on
+    a circle of radius 0.4 x the arena's smaller side around its centre, each robot heading
+    for the antipodal point (the classic crossing test: every path meets in the middle)."""
+    if n == 1:
+        return [s.start], [s.target]
+    x0, y0, x1, y1 = s.arena
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    radius = 0.4 * min(x1 - x0, y1 - y0)
+    starts, targets = [], []
+    for j in range(n):
+        phi = math.pi / 4 + 2 * math.pi * j / n + math.pi
+        sx, sy = cx + radius * math.cos(phi), cy + radius * math.sin(phi)
+        starts.append((sx, sy, math.atan2(cy - sy, cx - sx)))
+        targets.append((2 * cx - sx, 2 * cy - sy, s.target[2]))
+    return starts, targets
+
+
 # -- the random generator of SPEC §4 -------------------------------------------------------
 
 @dataclass(frozen=True)

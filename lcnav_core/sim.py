@@ -59,6 +59,7 @@ class WorldModel:
     sensor: SensorParams
     dt_s: float
     timeout_s: float
+    crowd: bool = False  # the rows are robots of ONE world: each sees the others as obstacles
 
     @property
     def batch(self) -> int:
@@ -87,9 +88,51 @@ class WorldModel:
     def take(self, index: IntArray) -> WorldModel:
         remap = {int(old): new for new, old in enumerate(index)}
         movers = tuple((remap[r], ti, k, si, m) for r, ti, k, si, m in self.movers if r in remap)
+        if self.crowd:
+            raise ValueError("the robots of one world cannot be taken apart")
         return WorldModel(self.shapes0.take(index), self.truth0[index], self.truth_ids[index],
                           self.truth_valid[index], self.targets[index], self.starts[index], movers,
                           self.robot, self.sensor, self.dt_s, self.timeout_s)
+
+    def initial_discovered(self) -> NDArray[np.bool_]:
+        """Nothing discovered yet: (B, O), or (B, O + B) in a crowd (the robots come last)."""
+        b, o = self.truth_valid.shape
+        return np.zeros((b, o + (b if self.crowd else 0)), dtype=bool)
+
+
+ROBOT_ID_BASE = 1000  # obstacle id of robot j as the others see it: ROBOT_ID_BASE + j
+
+
+def build_crowd(scenario: Scenario, starts: Sequence[Sequence[float]],
+                targets: Sequence[Sequence[float]]) -> WorldModel:
+    """One world holding several robots (row j = robot j), each with its own start and target;
+    every robot sees the others as moving circular obstacles of radius R_R."""
+    import dataclasses
+
+    rows = [dataclasses.replace(scenario, start=tuple(st), target=tuple(tg))  # type: ignore[arg-type]
+            for st, tg in zip(starts, targets)]
+    return dataclasses.replace(build_world(rows), crowd=True)
+
+
+def _add_robots(world: WorldModel, shapes: Shapes, truth: FloatArray, velocity: FloatArray,
+                pose: FloatArray, actuated: FloatArray) -> tuple[Shapes, FloatArray, FloatArray,
+                                                                  IntArray]:
+    """Append every robot as a circle to every other robot's shapes and truth."""
+    b = pose.shape[0]
+    r = world.robot.radius_m
+    circles = np.column_stack([pose[:, 0], pose[:, 1], np.full(b, r), np.full(b, r), np.zeros(b)])
+    circles = np.broadcast_to(circles, (b, b, 5))
+    others = ~np.eye(b, dtype=bool)
+    ids = np.broadcast_to(ROBOT_ID_BASE + np.arange(b), (b, b))
+    vel = actuated[:, 0:1] * np.column_stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])])
+    shapes = Shapes(np.concatenate([shapes.ellipses, circles], axis=1),
+                    np.concatenate([shapes.ellipse_valid, others], axis=1),
+                    np.concatenate([shapes.ellipse_ids, ids], axis=1),
+                    shapes.polygons, shapes.polygon_valid, shapes.polygon_ids)
+    truth = np.concatenate([truth, circles], axis=1)
+    velocity = np.concatenate([velocity, np.broadcast_to(vel, (b, b, 2))], axis=1)
+    truth_ids = np.concatenate([world.truth_ids, ids], axis=1)
+    return shapes, truth, velocity, truth_ids
 
 
 def build_world(scenarios: Sequence[Scenario]) -> WorldModel:
@@ -169,18 +212,32 @@ class Observation:
     clearance_m: FloatArray  # (B,)
     outcome: IntArray  # (B,) RUNNING / REACHED / COLLISION / TIMEOUT
     discovered: NDArray[np.bool_]  # (B, O) known to `truth` perception so far
+    truth_ids: IntArray  # (B, O) obstacle ids (robots of a crowd: ROBOT_ID_BASE + row)
 
     def truth_view(self, world: WorldModel) -> Obstacles:
-        return truth_obstacles(self.truth, world.truth_ids, self.truth_velocity, self.discovered)
+        return truth_obstacles(self.truth, self.truth_ids, self.truth_velocity, self.discovered)
+
+    def take(self, index: IntArray) -> Observation:
+        return Observation(self.shapes.take(index), self.truth[index],
+                           self.truth_velocity[index], self.clearance_m[index],
+                           self.outcome[index], self.discovered[index], self.truth_ids[index])
 
 
-def observe(world: WorldModel, pose: FloatArray, t_s: float,
-            discovered: NDArray[np.bool_]) -> Observation:
+def observe(world: WorldModel, pose: FloatArray, t_s: float, discovered: NDArray[np.bool_],
+            actuated: FloatArray | None = None) -> Observation:
+    """Steps 1-2 and discovery. In a crowd, `actuated` (B, 2) are the robots' current
+    commands, which give their velocities as obstacles of the others."""
     shapes, truth, velocity = world.at(t_s)
+    truth_ids, truth_valid = world.truth_ids, world.truth_valid
+    if world.crowd:
+        moving = actuated if actuated is not None else np.zeros((world.batch, 2))
+        shapes, truth, velocity, truth_ids = _add_robots(world, shapes, truth, velocity, pose,
+                                                         moving)
+        truth_valid = np.concatenate([truth_valid, ~np.eye(world.batch, dtype=bool)], axis=1)
     clearance = signed_clearance(pose, shapes, world.robot)
     outcome = outcome_of(pose, clearance, world.targets, t_s, world.timeout_s)
-    discovered = discover(pose, truth, world.truth_valid, discovered, world.sensor.range_max_m)
-    return Observation(shapes, truth, velocity, clearance, outcome, discovered)
+    discovered = discover(pose, truth, truth_valid, discovered, world.sensor.range_max_m)
+    return Observation(shapes, truth, velocity, clearance, outcome, discovered, truth_ids)
 
 
 def integrate(pose: FloatArray, command: FloatArray, previous: FloatArray, robot: RobotParams,
@@ -228,7 +285,7 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams, seeds: 
     pose = world.starts.copy()
     actuated = np.zeros((batch, 2))
     state = NavigatorState.initial(batch)
-    discovered = np.zeros(world.truth_valid.shape, dtype=bool)
+    discovered = world.initial_discovered()
     acc = MetricsAccumulator.zeros(batch)
     alive = np.arange(batch)  # original episode index of each row still running
     outcome = np.full(batch, RUNNING, dtype=np.int64)
@@ -266,8 +323,7 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams, seeds: 
             alive, pose, actuated, state, acc = (alive[keep], pose[keep], actuated[keep],
                                                  state.take(keep), acc.take(keep))
             world = world.take(keep)
-            obs = Observation(obs.shapes.take(keep), obs.truth[keep], obs.truth_velocity[keep],
-                              obs.clearance_m[keep], obs.outcome[keep], obs.discovered[keep])
+            obs = obs.take(keep)
             shapes, clearance, discovered = obs.shapes, obs.clearance_m, obs.discovered
             if not alive.size:
                 break

@@ -7,22 +7,54 @@ lockstep run equals `lcnav sim` on the same scenario and seed.
 
 Lockstep: waits for the cmd_vel of tick k (a timeout counts a miss and stops the robot for
 that tick). Real time: steps on the wall clock at --rate; a command older than the cmd_vel
-stale timeout means stop.
+stale timeout means stop. With --robots r1,r2,... one world holds several robots, each on its
+own topics `lcnav/<robot>/...` with its own navigator, and each sees the others as moving
+obstacles through its sensor.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from lcnav_core.metrics import MetricsAccumulator
-from lcnav_core.sim import COLLISION, OUTCOMES, REACHED, RUNNING, build_world, integrate, observe
-from lcnav_core.world import take_scan
+from lcnav_core.scenario import Scenario, crowd_placement
+from lcnav_core.sim import (
+    OUTCOMES,
+    RUNNING,
+    Observation,
+    WorldModel,
+    build_crowd,
+    build_world,
+    integrate,
+    observe,
+)
 from services import convert, transport
 from services import messages as msgs
 from services.service import parse, service_parser, stop_event
+from services.world_io import publish_perception, run_result
+
+TOPICS_OUT = ("clock", "pose", "truth", "scan", "obstacles", "goal", "events", "result")
+
+
+@dataclass
+class RobotIO:
+    """One robot's topics and running figures inside the world."""
+
+    name: str
+    pub: dict[str, transport.Publisher[msgs.Message]]
+    cmds: transport.Subscriber[msgs.CmdVel]
+    nav_states: transport.Subscriber[msgs.NavState]
+    goal: msgs.Goal
+    rng: np.random.Generator
+    acc: MetricsAccumulator = field(default_factory=lambda: MetricsAccumulator.zeros(1))
+    missed: int = 0
+    stale_stops: int = 0
+    outcome: int = RUNNING
+    ended_tick: int = -1
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -33,124 +65,152 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "estimated: leave obstacles to lcnav-estimator")
     parser.add_argument("--rate", type=float, default=None,
                         help="real-time tick rate in Hz (default 1/dt of the scenario)")
+    parser.add_argument("--robots", default="",
+                        help="comma-separated robot names for several robots in one world "
+                        "(default: just --robot); starts and targets are placed antipodally")
     parser.add_argument("--wait-for", default="", help="comma-separated services that must be "
-                        "alive before tick 0 (e.g. navigator,estimator,logger)")
+                        "alive before tick 0, as SERVICE or ROBOT/SERVICE")
     parser.add_argument("--cmd-timeout", type=float, default=2.0,
                         help="lockstep: seconds to wait for the command of a tick (a miss)")
     args, scenario = parse(parser, argv)
     assert scenario is not None
     stop = stop_event()
-    world = build_world([scenario])
+    names = [r for r in args.robots.split(",") if r] or [args.robot]
+    if len(names) == 1:
+        world = build_world([scenario])
+        targets = [scenario.target]
+    else:
+        starts, targets = crowd_placement(scenario, len(names))
+        world = build_crowd(scenario, starts, targets)
     dt = scenario.navigator.dt_s
     period = 1.0 / args.rate if args.rate else dt
-    sensor = scenario.sensor
-    rng = np.random.default_rng([args.seed, 1])  # the stream lcnav_core.sim uses
     lockstep = args.mode == "lockstep"
 
     with transport.open_node(transport.config_from_args(args), args.robot, "world") as node:
-        pub = {name: node.publisher(name) for name in
-               ("clock", "pose", "truth", "scan", "obstacles", "goal", "events", "result")}
-        nav_states = node.subscribe("nav_state", queue_size=256)
-        cmds = node.subscribe("cmd_vel", queue_size=256)
+        robots = [RobotIO(
+            name=r, pub={t: node.publisher(t, robot=r) for t in TOPICS_OUT},
+            cmds=node.subscribe("cmd_vel", robot=r, queue_size=256),
+            nav_states=node.subscribe("nav_state", robot=r, queue_size=256),
+            goal=msgs.Goal(stamp_s=0.0, seq=0, x_m=targets[j][0], y_m=targets[j][1],
+                           radius_m=targets[j][2]),
+            # Robot 0 draws from the stream lcnav_core.sim uses, so a lone robot matches it.
+            rng=np.random.default_rng([args.seed, 1] if j == 0 else [args.seed, 1, j]))
+            for j, r in enumerate(names)]
         node.declare_alive()
-        wanted = [s for s in args.wait_for.split(",") if s]
-        if wanted:
-            node.wait_for_alive(wanted, timeout_s=30.0)
-        goal = msgs.Goal(stamp_s=0.0, seq=0, x_m=scenario.target[0], y_m=scenario.target[1],
-                         radius_m=scenario.target[2])
+        for entry in filter(None, args.wait_for.split(",")):
+            robot, _, service = entry.rpartition("/")
+            transport.wait_for_alive(node.session, robot or args.robot, [service], 30.0)
 
         pose = world.starts.copy()
-        actuated = np.zeros((1, 2))
-        discovered = np.zeros(world.truth_valid.shape, dtype=bool)
-        acc = MetricsAccumulator.zeros(1)
-        missed = stale_stops = 0
-        outcome = RUNNING
+        actuated = np.zeros((len(robots), 2))
+        discovered = world.initial_discovered()
         tick = 0
         t0_wall = time.monotonic()
-        pub["events"].publish(msgs.WorldEvent(stamp_s=0.0, seq=0, tick=0, kind="started",
-                                              detail=scenario.name))
+        for r in robots:
+            r.pub["events"].publish(msgs.WorldEvent(stamp_s=0.0, seq=0, tick=0, kind="started",
+                                                    detail=scenario.name))
         while not stop.is_set():
             t = tick * dt
             stamp = t if lockstep else time.time()
-            obs = observe(world, pose, t, discovered)
+            obs = observe(world, pose, t, discovered, actuated)
             discovered = obs.discovered
-            acc = acc.observe(pose, obs.clearance_m)
-            outcome = int(obs.outcome[0])
-            if outcome != RUNNING:
+            active = []
+            for j, r in enumerate(robots):
+                if r.outcome != RUNNING:
+                    continue
+                r.acc = r.acc.observe(pose[j:j + 1], obs.clearance_m[j:j + 1])
+                r.outcome = int(obs.outcome[j])
+                if r.outcome != RUNNING:
+                    _finish(r, pose[j], tick, dt, lockstep, args.seed)
+                else:
+                    active.append(j)
+            if not active:
                 break
-            if tick % 20 == 0:  # 1 Hz, so late joiners get them; truth every tick if it moves
-                pub["goal"].publish(goal)
-            pub["clock"].publish(msgs.Clock(stamp_s=stamp, seq=0, tick=tick, t_s=t, dt_s=dt,
-                                            mode=args.mode))
-            pub["pose"].publish(msgs.Pose(
-                stamp_s=stamp, seq=0, tick=tick, x_m=float(pose[0, 0]), y_m=float(pose[0, 1]),
-                theta_rad=float(pose[0, 2]), v_m_s=float(actuated[0, 0]),
-                w_rad_s=float(actuated[0, 1])))
-            if world.movers or tick % 20 == 0:
-                pub["truth"].publish(convert.truth_msg(scenario, obs.truth, obs.truth_velocity,
-                                                       tick, stamp))
-            scan = take_scan(pose[0], t, obs.shapes, sensor, rng)
-            pub["scan"].publish(convert.scan_to_msg(scan, tick, stamp, sensor.angle_min_rad,
-                                                    sensor.angle_increment_rad))
-            if args.perception == "truth":
-                view = obs.truth_view(world)
-                tracks = tuple(convert.track_msg(view.ids[0, i], view.ellipses[0, i],
-                                                 view.velocity[0, i], last_seen_s=t)
-                               for i in np.nonzero(view.valid[0])[0])
-                pub["obstacles"].publish(msgs.Obstacles(stamp_s=stamp, seq=0, tick=tick,
-                                                        source="truth", tracks=tracks))
+            for j in active:
+                _publish_tick(robots[j], j, tick, t, stamp, pose, actuated, obs, world, scenario,
+                              args.mode, args.perception)
             sent_wall = time.monotonic()
 
-            if lockstep:
-                cmd = _await_tick(cmds, tick, args.cmd_timeout, stop)
-                if cmd is None:
-                    missed += 1
-                    pub["events"].publish(msgs.WorldEvent(stamp_s=stamp, seq=0, tick=tick,
-                                                          kind="miss"))
-            else:
-                deadline = t0_wall + (tick + 1) * period
-                while (remaining := deadline - time.monotonic()) > 0 and not stop.is_set():
-                    got = cmds.get(timeout_s=remaining)
-                    if got is not None:
-                        _latency(node, "scan->cmd_vel", time.monotonic() - sent_wall,
-                                 got.tick == tick)
-                # Behind schedule the loop above does not run: the commands that arrived meanwhile
-                # still count. The newest one drives, if it arrived within cmd_vel's stale timeout.
-                cmds.drain()
-                cmd = cmds.fresh()
-                if cmd is None and tick > 0:
-                    stale_stops += 1
-                if time.monotonic() - deadline > period:  # a scheduling hiccup: skip ahead
-                    missed += 1
-            if lockstep and cmd is not None:
-                _latency(node, "scan->cmd_vel", time.monotonic() - sent_wall, True)
-            command = np.array([[cmd.v_m_s, cmd.w_rad_s]]) if cmd is not None else np.zeros((1, 2))
-            state = (_nav_state_for(nav_states, cmd.tick, 0.05 if lockstep else 0.0)
-                     if cmd is not None else None)
-            events = np.array([convert.event_bits(state.events) if state else 0])
-            ok = np.array([state.stability_ok if state else True])
-            acc = acc.command(command, events, ok)
+            command = np.zeros((len(robots), 2))
+            deadline = t0_wall + (tick + 1) * period
+            for j in active:
+                r = robots[j]
+                if lockstep:
+                    cmd = _await_tick(r.cmds, tick, args.cmd_timeout, stop)
+                    if cmd is None:
+                        r.missed += 1
+                        r.pub["events"].publish(msgs.WorldEvent(stamp_s=stamp, seq=0, tick=tick,
+                                                                kind="miss"))
+                    else:
+                        _latency(node, "scan->cmd_vel", time.monotonic() - sent_wall)
+                else:
+                    remaining = deadline - time.monotonic()
+                    if remaining > 0:
+                        try:
+                            r.cmds.wait_for(lambda m, k=tick: m.tick == k, timeout_s=remaining)
+                            _latency(node, "scan->cmd_vel", time.monotonic() - sent_wall)
+                        except transport.TransportError:
+                            pass  # no answer this tick: the last fresh command, or a stop
+                    # Behind schedule there is no wait: the commands that arrived meanwhile
+                    # still count. The newest drives, if within cmd_vel's stale timeout.
+                    r.cmds.drain()
+                    cmd = r.cmds.fresh()
+                    if cmd is None and tick > 0:
+                        r.stale_stops += 1
+                if cmd is not None:
+                    command[j] = (cmd.v_m_s, cmd.w_rad_s)
+                state = (_nav_state_for(r.nav_states, cmd.tick, 0.05 if lockstep else 0.0)
+                         if cmd is not None else None)
+                events = np.array([convert.event_bits(state.events) if state else 0])
+                ok = np.array([state.stability_ok if state else True])
+                r.acc = r.acc.command(command[j:j + 1], events, ok)
+            if not lockstep:
+                if (remaining := deadline - time.monotonic()) > 0:
+                    stop.wait(remaining)  # every robot answered early: hold the tick grid
+                if time.monotonic() - deadline > period:  # a scheduling hiccup
+                    for j in active:
+                        robots[j].missed += 1
             pose, actuated = integrate(pose, command, actuated, world.robot, dt)
             tick += 1
             node.publish_stats(stamp)
 
-        t = tick * dt
-        stamp = t if lockstep else time.time()
-        name = OUTCOMES[outcome] if outcome != RUNNING else "stopped"
-        summary = acc.summary(0, t, outcome == REACHED, outcome == COLLISION)
-        pub["events"].publish(msgs.WorldEvent(stamp_s=stamp, seq=0, tick=tick, kind=name))
-        pub["result"].publish(msgs.RunResult(
-            stamp_s=stamp, seq=0, outcome=name, I_v=summary["I_v"], I_w=summary["I_w"],  # type: ignore[arg-type]
-            time_to_target_s=summary["time_to_target_s"], path_length_m=summary["path_length_m"],
-            min_clearance_m=summary["min_clearance_m"], collisions=summary["collisions"],
-            stability_violations=summary["stability_violations"], ticks=summary["ticks"],
-            duration_s=t, final_pose=tuple(float(v) for v in pose[0]),  # type: ignore[arg-type]
-            seed=args.seed, events=summary["events"], missed_ticks=missed,
-            stale_stops=stale_stops))
-        node.publish_stats(stamp, force=True)
+        for j, r in enumerate(robots):
+            if r.outcome == RUNNING:  # stopped from outside before an outcome
+                _finish(r, pose[j], tick, dt, lockstep, args.seed)
+        node.publish_stats(time.time(), force=True)
         # Stay on the bus until stopped so late subscribers (the launcher) can see the result.
         stop.wait(timeout=30.0)
     return 0
+
+
+def _publish_tick(r: RobotIO, j: int, tick: int, t: float, stamp: float, pose: np.ndarray,
+                  actuated: np.ndarray, obs: Observation, world: WorldModel, scenario: Scenario,
+                  mode: str, perception: str) -> None:
+    """Everything robot j's navigator and the observers need for tick k."""
+    if tick % 20 == 0:  # 1 Hz, so late joiners get it
+        r.pub["goal"].publish(r.goal)
+    r.pub["clock"].publish(msgs.Clock(stamp_s=stamp, seq=0, tick=tick, t_s=t,
+                                      dt_s=world.dt_s, mode=mode))  # type: ignore[arg-type]
+    r.pub["pose"].publish(msgs.Pose(
+        stamp_s=stamp, seq=0, tick=tick, x_m=float(pose[j, 0]), y_m=float(pose[j, 1]),
+        theta_rad=float(pose[j, 2]), v_m_s=float(actuated[j, 0]), w_rad_s=float(actuated[j, 1])))
+    # Static truth is republished at 1 Hz for late joiners; moving truth every tick.
+    publish_perception(r.pub, scenario, world, obs, pose[j], t, tick, stamp, perception, r.rng,
+                       row=j, with_truth=bool(world.movers) or tick % 20 == 0)
+
+
+def _finish(r: RobotIO, pose: np.ndarray, tick: int, dt: float, lockstep: bool,
+            seed: int) -> None:
+    """Publish robot r's outcome and its RunResult."""
+    t = tick * dt
+    stamp = t if lockstep else time.time()
+    name = OUTCOMES[r.outcome] if r.outcome != RUNNING else "stopped"
+    r.pub["events"].publish(msgs.WorldEvent(stamp_s=stamp, seq=0, tick=tick, kind=name))
+    r.pub["result"].publish(run_result(r.acc, name, t, pose, seed, stamp, r.missed,
+                                       r.stale_stops))
+    if r.outcome == RUNNING:
+        r.outcome = -1  # published as stopped; never again
+    r.ended_tick = tick
 
 
 def _await_tick(cmds: transport.Subscriber[msgs.CmdVel], tick: int, timeout_s: float,
@@ -183,10 +243,9 @@ def _nav_state_for(states: transport.Subscriber[msgs.NavState], tick: int,
             return s
 
 
-def _latency(node: transport.Node, hop: str, seconds: float, answered: bool) -> None:
-    if answered:
-        with node.counters.lock:
-            node.counters.add_latency(hop, 1e3 * seconds)
+def _latency(node: transport.Node, hop: str, seconds: float) -> None:
+    with node.counters.lock:
+        node.counters.add_latency(hop, 1e3 * seconds)
 
 
 if __name__ == "__main__":

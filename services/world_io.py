@@ -23,20 +23,23 @@ from services.transport import Publisher
 
 def publish_perception(pub: Mapping[str, Publisher[Any]], scenario: Scenario, world: WorldModel,
                        obs: Observation, pose: np.ndarray, t_s: float, tick: int, stamp_s: float,
-                       perception: str, rng: np.random.Generator) -> None:
-    """Publish truth, a scan taken from ``pose`` (3,) at ``t_s`` and, under ``truth``
-    perception, the discovered true ellipses as obstacles (batch row 0 of ``obs``)."""
+                       perception: str, rng: np.random.Generator, row: int = 0,
+                       with_truth: bool = True) -> None:
+    """Publish truth (if ``with_truth``), a scan taken from ``pose`` (3,) at ``t_s`` and, under
+    ``truth`` perception, the discovered true ellipses as obstacles, for batch row ``row`` of
+    ``obs`` (a robot of a crowd)."""
     sensor = scenario.sensor
-    pub["truth"].publish(convert.truth_msg(scenario, obs.truth, obs.truth_velocity, tick,
-                                           stamp_s))
-    scan = take_scan(pose, t_s, obs.shapes, sensor, rng)
+    if with_truth:
+        pub["truth"].publish(convert.truth_msg(scenario, obs.truth[row:row + 1],
+                                               obs.truth_velocity[row:row + 1], tick, stamp_s))
+    scan = take_scan(pose, t_s, obs.shapes.take(np.array([row])), sensor, rng)
     pub["scan"].publish(convert.scan_to_msg(scan, tick, stamp_s, sensor.angle_min_rad,
                                             sensor.angle_increment_rad))
     if perception == "truth":
         view = obs.truth_view(world)
-        tracks = tuple(convert.track_msg(view.ids[0, i], view.ellipses[0, i],
-                                         view.velocity[0, i], last_seen_s=t_s)
-                       for i in np.nonzero(view.valid[0])[0])
+        tracks = tuple(convert.track_msg(view.ids[row, i], view.ellipses[row, i],
+                                         view.velocity[row, i], last_seen_s=t_s)
+                       for i in np.nonzero(view.valid[row])[0])
         pub["obstacles"].publish(msgs.Obstacles(stamp_s=stamp_s, seq=0, tick=tick,
                                                 source="truth", tracks=tracks))
 
