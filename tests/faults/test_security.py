@@ -9,6 +9,8 @@ free one on 127.0.0.1. Oracles:
   subscriber (the path works, continuously, during the whole observation window), and every
   pair it forbids is delivered zero times over that window although its publisher, connected
   to the router, put at least a second's worth of messages;
+- the real world and navigator services, each with its shipped client config, drive the
+  robot through the router (liveliness, poses, commands all pass the rules);
 - a client that presents no certificate, a certificate from another CA, or plain TCP does not
   get a session at all, while an authorised client connects to the same router.
 """
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import collections
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -208,6 +211,47 @@ def test_only_the_authorised_certificates_publish_what_the_rules_allow(secure: S
     # rule set) receives nothing of what the others publish.
     assert reports[1]["received"] > 0 and reports[3]["received"] > 0
     assert reports[2]["received"] == 0, reports[2]
+
+
+def test_the_real_stack_drives_through_the_secure_router(secure: Secure) -> None:
+    """World and navigator services, real time, each with its shipped client config: the
+    access control leaves the liveliness wait, the poses and the commands working."""
+    poses: list[m.Pose] = []
+    cmds: list[m.CmdVel] = []
+    cond = threading.Condition()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        msg = m.decode_any(sample.payload.to_bytes())
+        with cond:
+            if isinstance(msg, m.Pose):
+                poses.append(msg)
+            elif isinstance(msg, m.CmdVel):
+                cmds.append(msg)
+            cond.notify_all()
+
+    def moved_m() -> float:
+        return math.hypot(poses[-1].x_m - poses[0].x_m, poses[-1].y_m - poses[0].y_m)
+
+    common = ["--mode", "realtime", "--scenario", "default", "--robot", ROBOT,
+              "--connect", secure.endpoint]
+    with tr.open_session(secure.client_config("logger")) as session:
+        sub = session.declare_subscriber(topics.robot_pattern(ROBOT), on_sample)
+        procs = [subprocess.Popen(
+            [sys.executable, "-m", f"services.{name}", *common, "--zenoh-config",
+             str(secure.config_file(name)), *extra],
+            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            for name, extra in (("navigator", []), ("world", ["--wait-for", "navigator"]))]
+        try:
+            with cond:
+                ok = cond.wait_for(lambda: len(poses) > 1 and moved_m() >= 1.0, timeout=40.0)
+                assert ok, f"{len(poses)} poses, {len(cmds)} commands"
+                assert len(cmds) >= 10 and any(c.v_m_s > 0 for c in cmds)
+        finally:
+            for proc in procs:
+                proc.terminate()
+            errs = [proc.communicate(timeout=15)[1] for proc in procs]
+        sub.undeclare()
+    assert [proc.returncode for proc in procs] == [0, 0], [e[-2000:] for e in errs]
 
 
 @pytest.mark.parametrize("case", ["no certificate", "certificate from another CA",
