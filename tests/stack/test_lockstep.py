@@ -111,8 +111,9 @@ def test_lockstep_over_zenoh_equals_sim_truth(default_truth: LockstepRun) -> Non
 def test_lockstep_over_zenoh_equals_sim_estimated(small_estimated: LockstepRun) -> None:
     assert small_estimated.summary["perception"] == "estimated"
     assert {m.topic for m in small_estimated.log} >= {"lcnav/r1/stats/estimator"}
-    for obs in small_estimated.messages("obstacles"):
-        assert obs.source == "estimated"
+    estimated = small_estimated.messages("obstacles")
+    assert all(obs.source == "estimated" for obs in estimated)
+    assert max(len(obs.tracks) for obs in estimated) >= 2, "the estimator saw the obstacles"
     _assert_same_run(small_estimated)
 
 
