@@ -239,12 +239,16 @@ def rectangle_vertices(cx: float, cy: float, length: float, width: float,
                      cy + s * local[:, 0] + c * local[:, 1]], axis=-1)
 
 
-def enclosing_ellipse(points: FloatArray, tolerance: float = 1e-9,
-                      max_iterations: int = 10_000) -> FloatArray:
+def enclosing_ellipse(points: FloatArray, tolerance: float = 1e-3,
+                      max_iterations: int = 100_000) -> FloatArray:
     """Minimum-area ellipse (5,) enclosing points (N, 2) (Khachiyan's algorithm).
 
     Used for the `truth` perception of polygons: the smallest "surrounding ellipse". For a
-    rectangle L x W it gives semi-axes L/sqrt(2), W/sqrt(2).
+    rectangle L x W it gives semi-axes L/sqrt(2), W/sqrt(2). Stops when the largest lifted
+    Mahalanobis value is within `tolerance` of its optimum 3 (the duality gap), so the area is
+    within a factor (1 + tolerance) of the minimum (Khachiyan converges linearly: 1e-3 takes
+    ~40 ms for an L-shaped wall, 1e-5 over a second); the result is then scaled so that every
+    point is inside.
     """
     pts = np.asarray(points, dtype=np.float64)
     n = pts.shape[0]
@@ -254,13 +258,11 @@ def enclosing_ellipse(points: FloatArray, tolerance: float = 1e-9,
         x = lifted @ (u[:, None] * lifted.T)
         m = np.einsum("ij,ji->i", lifted.T, np.linalg.solve(x, lifted))
         j = int(np.argmax(m))
-        step = (m[j] - 3.0) / (3.0 * (m[j] - 1.0))
-        new_u = (1.0 - step) * u
-        new_u[j] += step
-        if np.linalg.norm(new_u - u) < tolerance:
-            u = new_u
+        if m[j] <= 3.0 * (1.0 + tolerance):
             break
-        u = new_u
+        step = (m[j] - 3.0) / (3.0 * (m[j] - 1.0))
+        u = (1.0 - step) * u
+        u[j] += step
     centre = pts.T @ u
     cov = (pts - centre).T @ (u[:, None] * (pts - centre))
     q = np.linalg.inv(cov) / 2.0
