@@ -32,6 +32,16 @@ Across hosts, use a Zenoh router and ``deploy/zenoh/client-via-router.json5`` (s
 ``deploy/zenoh/README.md``; the eclipse-zenoh Python package runs a router itself with
 ``python -m services.transport --router``).
 
+Fault injection (``--inject-loss P --inject-delay-ms D [--inject-seed S]``, off by default): every
+``Subscriber`` of the process drops a received sample with probability P (a counted drop, reason
+``<topic>: injected loss``) and hands the others over D ms late, through one delay thread per
+node (Zenoh's thread only enqueues). It acts on the receiving side only, so the logger, which
+records the wire through a raw session subscriber, still sees every published message. The
+injection travels with the ``zenoh.Config`` made by ``config_from_args`` (in its free-form
+``metadata`` object, which Zenoh only shows in its admin space), so every service that does
+``open_node(config_from_args(args), ...)`` gets it without further code; ``open_node(...,
+faults=FaultInjection(...))`` sets it explicitly.
+
 Threading: Zenoh delivers samples on its own threads. Subscriber callbacks here only decode,
 count and store under a lock; they never raise (a malformed payload is a counted drop with a
 reason). Ages use ``time.monotonic()``.
@@ -43,16 +53,20 @@ import argparse
 import collections
 import contextlib
 import dataclasses
+import heapq
+import itertools
 import json
 import logging
 import math
 import queue
 import threading
 import time
+import zlib
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
+import numpy as np
 import zenoh
 
 from services import messages as msgs
@@ -60,12 +74,15 @@ from services import topics
 
 __all__ = [
     "DEFAULT_RENDEZVOUS",
+    "FaultInjection",
     "Node",
     "Publisher",
     "Subscriber",
     "TransportError",
     "add_common_args",
     "config_from_args",
+    "faults_from_args",
+    "faults_of",
     "loopback_config",
     "make_config",
     "open_node",
@@ -92,6 +109,89 @@ M = TypeVar("M", bound=msgs.Message)
 
 class TransportError(RuntimeError):
     """The Zenoh layer could not do what was asked (config, session, waiting for peers)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Fault injection on the receiving side.
+
+_FAULTS_KEY = "lcnav_fault_injection"
+"""Key of the injection inside the zenoh.Config's ``metadata`` object (see the module doc)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultInjection:
+    """Seeded faults a node's subscribers apply to what they receive (tests, benchmarks).
+
+    loss: probability (0..1) that a received sample is dropped before decoding; counted as a
+        drop with reason ``<topic>: injected loss``.
+    delay_ms: every sample that is kept is delivered this many milliseconds (>= 0) after it
+        arrived (its age counts from delivery, so staleness checks see the delay).
+    seed: seeds one ``numpy.random.Generator`` per subscriber, drawn from
+        ``[seed, crc32(service), crc32(key expression)]``: a topic's losses do not depend on the
+        interleaving of other topics, nor on which other services use the same seed.
+    """
+
+    loss: float = 0.0
+    delay_ms: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.loss <= 1.0):
+            raise ValueError(
+                f"fault injection: loss must be a probability in [0, 1], got "
+                f"{self.loss!r} (--inject-loss)"
+            )
+        if not (math.isfinite(self.delay_ms) and self.delay_ms >= 0.0):
+            raise ValueError(
+                f"fault injection: delay_ms must be finite and >= 0 ms, got "
+                f"{self.delay_ms!r} (--inject-delay-ms)"
+            )
+
+    @property
+    def active(self) -> bool:
+        """True when it changes anything."""
+        return self.loss > 0.0 or self.delay_ms > 0.0
+
+    def rng(self, service: str, key_expr: str) -> np.random.Generator:
+        """The loss draws of one subscriber."""
+        return np.random.default_rng(
+            [self.seed, zlib.crc32(service.encode()), zlib.crc32(key_expr.encode())]
+        )
+
+
+class _DelayLine:
+    """One thread that runs callables at their due time (monotonic), in due order; the Zenoh
+    callback only pushes onto its heap, so Zenoh's threads are never held up by a delay."""
+
+    def __init__(self, name: str) -> None:
+        self._heap: list[tuple[float, int, Callable[[], None]]] = []
+        self._order = itertools.count()  # equal due times keep arrival order
+        self._cond = threading.Condition()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def call_at(self, due: float, fn: Callable[[], None]) -> None:
+        with self._cond:
+            heapq.heappush(self._heap, (due, next(self._order), fn))
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._closed and (not self._heap or self._heap[0][0] > time.monotonic()):
+                    timeout = self._heap[0][0] - time.monotonic() if self._heap else None
+                    self._cond.wait(timeout)
+                if self._closed:
+                    return
+                _, _, fn = heapq.heappop(self._heap)
+            fn()  # Subscriber._deliver never raises
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        self._thread.join(timeout=1.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -195,13 +295,55 @@ def add_common_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         help=f"Zenoh connect endpoint, repeatable (default rendezvous {DEFAULT_RENDEZVOUS})",
     )
+    f = parser.add_argument_group("fault injection (tests; off by default)")
+    f.add_argument(
+        "--inject-loss",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="drop each received sample with probability P (counted as a drop)",
+    )
+    f.add_argument(
+        "--inject-delay-ms",
+        type=float,
+        default=0.0,
+        metavar="D",
+        help="deliver each received sample D ms late",
+    )
+    f.add_argument(
+        "--inject-seed", type=int, default=0, metavar="S", help="seed of the injected losses"
+    )
     return parser
 
 
+def faults_from_args(args: argparse.Namespace) -> FaultInjection | None:
+    """The fault injection asked for by the flags of ``add_common_args``; None when off."""
+    faults = FaultInjection(
+        loss=getattr(args, "inject_loss", 0.0),
+        delay_ms=getattr(args, "inject_delay_ms", 0.0),
+        seed=getattr(args, "inject_seed", 0),
+    )
+    return faults if faults.active else None
+
+
+def faults_of(config: zenoh.Config) -> FaultInjection | None:
+    """The fault injection carried by ``config`` (put there by ``config_from_args``)."""
+    meta = json.loads(config.get_json("metadata"))
+    spec = meta.get(_FAULTS_KEY) if isinstance(meta, dict) else None
+    return FaultInjection(**spec) if spec else None
+
+
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
-    """The zenoh.Config described by the flags of ``add_common_args``."""
+    """The zenoh.Config described by the flags of ``add_common_args`` (with the fault
+    injection, if any, in its ``metadata``: ``open_node`` applies it)."""
     topics.check_name("robot", args.robot)
-    return make_config(args.zenoh_config, listen=args.listen, connect=args.connect)
+    cfg = make_config(args.zenoh_config, listen=args.listen, connect=args.connect)
+    faults = faults_from_args(args)
+    if faults is not None:
+        meta = json.loads(cfg.get_json("metadata"))
+        meta = meta if isinstance(meta, dict) else {}
+        _insert(cfg, "metadata", meta | {_FAULTS_KEY: dataclasses.asdict(faults)})
+    return cfg
 
 
 def common_argv(robot: str, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> list[str]:
@@ -375,6 +517,9 @@ class Subscriber(Generic[M]):
         callback: Callable[[M], None] | None = None,
         stale_s: float | None = None,
         hop: str | None = None,
+        faults: FaultInjection | None = None,
+        delay_line: _DelayLine | None = None,
+        service: str = "",
     ) -> None:
         self.key_expr = key_expr
         self.msg_type = msg_type
@@ -389,18 +534,45 @@ class Subscriber(Generic[M]):
         self._latest_t = -math.inf
         self._count = 0
         self._queue: queue.Queue[M] | None = queue.Queue(queue_size) if queue_size > 0 else None
+        self._faults = faults if faults is not None and faults.active else None
+        self._loss_rng = self._faults.rng(service, key_expr) if self._faults else None
+        self._loss_lock = threading.Lock()  # Zenoh may call back on several threads
+        if self._faults is not None and self._faults.delay_ms > 0 and delay_line is None:
+            raise TransportError(f"subscriber on {key_expr}: an injected delay needs a delay line")
+        self._delay_line = delay_line
         self._sub = session.declare_subscriber(key_expr, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        payload, ts = sample.payload.to_bytes(), sample.timestamp
+        faults = self._faults
+        if faults is None:
+            self._deliver(payload, ts)
+            return
+        if faults.loss > 0.0:
+            assert self._loss_rng is not None
+            with self._loss_lock:
+                lost = bool(self._loss_rng.random() < faults.loss)
+            if lost:
+                self._counters.drop(self.topic, f"{self.topic}: injected loss")
+                return
+        if faults.delay_ms > 0.0:
+            assert self._delay_line is not None
+            self._delay_line.call_at(
+                time.monotonic() + faults.delay_ms / 1e3, lambda: self._deliver(payload, ts)
+            )
+        else:
+            self._deliver(payload, ts)
+
+    def _deliver(self, payload: bytes, ts: zenoh.Timestamp | None) -> None:
+        """Decode, count, store and call back; never raises."""
         now = time.monotonic()
         try:
-            msg = self.msg_type.decode(sample.payload.to_bytes())
+            msg = self.msg_type.decode(payload)
         except msgs.MessageError as exc:
             self.last_error = str(exc)
             reason = f"{self.topic}: bad {exc.field}" if exc.field else f"{self.topic}: bad payload"
             self._counters.drop(self.topic, reason)
             return
-        ts = sample.timestamp
         with self._counters.lock:
             self._counters.received[self.topic] += 1
             if ts is not None:
@@ -517,10 +689,19 @@ class Node:
 
     STATS_PERIOD_S = 1.0
 
-    def __init__(self, session: zenoh.Session, robot: str, service: str) -> None:
+    def __init__(
+        self, session: zenoh.Session, robot: str, service: str, faults: FaultInjection | None = None
+    ) -> None:
         self.session = session
         self.robot = topics.check_name("robot", robot)
         self.service = topics.check_name("service", service)
+        self.faults = faults if faults is not None and faults.active else None
+        """What this node's subscribers inject (None: nothing)."""
+        self._delay_line = (
+            _DelayLine(f"lcnav-delay-{service}")
+            if self.faults is not None and self.faults.delay_ms > 0
+            else None
+        )
         self.counters = _Counters()
         self._closables: list[Publisher[Any] | Subscriber[Any]] = []
         self._stats_pub: Publisher[msgs.ServiceStats] | None = None
@@ -567,6 +748,9 @@ class Node:
             callback=callback,
             stale_s=spec.stale_s,
             hop=f"{name}->{self.service}",
+            faults=self.faults,
+            delay_line=self._delay_line,
+            service=self.service,
         )
         self._closables.append(sub)
         return sub
@@ -595,6 +779,9 @@ class Node:
             with contextlib.suppress(zenoh.ZError):
                 c.close()
         self._closables.clear()
+        if self._delay_line is not None:
+            self._delay_line.close()  # what is still in it is lost, as on a closed link
+            self._delay_line = None
         if self._token is not None:
             with contextlib.suppress(zenoh.ZError):
                 self._token.undeclare()
@@ -608,9 +795,16 @@ class Node:
 
 
 @contextlib.contextmanager
-def open_node(config: zenoh.Config | None, robot: str, service: str) -> Iterator[Node]:
-    """Open a session and a Node for ``service`` of ``robot``; close both on exit."""
-    with open_session(config) as session, Node(session, robot, service) as node:
+def open_node(
+    config: zenoh.Config | None, robot: str, service: str, *, faults: FaultInjection | None = None
+) -> Iterator[Node]:
+    """Open a session and a Node for ``service`` of ``robot``; close both on exit.
+
+    ``faults``: what the node's subscribers inject; default: what ``config`` carries (see
+    ``config_from_args``), usually nothing."""
+    if faults is None and config is not None:
+        faults = faults_of(config)
+    with open_session(config) as session, Node(session, robot, service, faults) as node:
         yield node
 
 
