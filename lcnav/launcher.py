@@ -223,6 +223,13 @@ def run_up(args: argparse.Namespace) -> int:
     endpoint = f"tcp/127.0.0.1:{port}"
     common = ["--zenoh-config", str(args.zenoh_config)] if args.zenoh_config else [
         "--connect", endpoint]
+    if args.inject_loss or args.inject_delay_ms:  # every service's subscribers (transport.py)
+        try:
+            transport.FaultInjection(args.inject_loss, args.inject_delay_ms, args.seed)
+        except ValueError as exc:
+            raise LcnavInputError(str(exc)) from exc
+        common += ["--inject-loss", repr(args.inject_loss), "--inject-delay-ms",
+                   repr(args.inject_delay_ms), "--inject-seed", str(args.seed)]
     others = [f"{s.robot}/{s.name}" if s.robot else s.name for s in chosen if s.name != "world"]
     nav_flags = " ".join(f for f, on in (("--no-af", args.no_af), ("--no-safety", args.no_safety))
                          if on)
@@ -397,6 +404,11 @@ def register(subparsers: Any) -> None:
     up.add_argument("--no-restart", action="store_true",
                     help="a crashed service stops the stack, whatever its restart policy")
     up.add_argument("--quiet", action="store_true", help="no progress bar")
+    up.add_argument("--inject-loss", type=float, default=0.0, metavar="P",
+                    help="fault injection: every service drops each received sample with "
+                    "probability P (seeded by --seed; counted in summary.json's drops)")
+    up.add_argument("--inject-delay-ms", type=float, default=0.0, metavar="D",
+                    help="fault injection: every service receives each sample D ms late")
     mav = up.add_argument_group("MAVLink mode (deploy/stack-mavlink.yaml)")
     mav.add_argument("--vehicle", default=None, metavar="mavlink:URL",
                      help="drive a MAVLink rover (e.g. mavlink:tcp:127.0.0.1:5760): the "
