@@ -138,6 +138,7 @@ def point_ellipse_distance(points: FloatArray, ellipses: FloatArray,
     c2 = a * a - b * b
     tx = np.full(np.broadcast_shapes(px.shape, a.shape), 0.7071067811865476)
     ty = tx.copy()
+    active = np.ones(tx.shape, dtype=bool)
     for step in range(iterations):
         ex = c2 * tx**3 / a  # centre of curvature at the candidate point
         ey = -c2 * ty**3 / b
@@ -150,9 +151,13 @@ def point_ellipse_distance(points: FloatArray, ellipses: FloatArray,
         moved = norm > 0.0  # zero only for the centre of a circle: any point is closest
         safe = np.where(moved, norm, 1.0)
         nx, ny = np.where(moved, nx / safe, tx), np.where(moved, ny / safe, ty)
-        change = np.max(np.abs(nx - tx) + np.abs(ny - ty), initial=0.0)
+        # Each point stops on its own convergence, so its result does not depend on what else
+        # is in the batch (a lone robot and the same robot in `lcnav bench` agree bit for bit).
+        nx, ny = np.where(active, nx, tx), np.where(active, ny, ty)
+        if step >= 5:
+            active = active & (np.abs(nx - tx) + np.abs(ny - ty) > tolerance)
         tx, ty = nx, ny
-        if step >= 5 and change <= tolerance:
+        if not np.any(active):
             break
     dist = np.hypot(px - a * tx, py - b * ty)
     inside = (px / a) ** 2 + (py / b) ** 2 < 1.0

@@ -224,9 +224,11 @@ class Observation:
 
 
 def observe(world: WorldModel, pose: FloatArray, t_s: float, discovered: NDArray[np.bool_],
-            actuated: FloatArray | None = None) -> Observation:
+            actuated: FloatArray | None = None,
+            exact_below: FloatArray | None = None) -> Observation:
     """Steps 1-2 and discovery. In a crowd, `actuated` (B, 2) are the robots' current
-    commands, which give their velocities as obstacles of the others."""
+    commands, which give their velocities as obstacles of the others. `exact_below` (B,):
+    see `signed_clearance` (the clearance is exact only where it is below)."""
     shapes, truth, velocity = world.at(t_s)
     truth_ids, truth_valid = world.truth_ids, world.truth_valid
     if world.crowd:
@@ -234,7 +236,7 @@ def observe(world: WorldModel, pose: FloatArray, t_s: float, discovered: NDArray
         shapes, truth, velocity, truth_ids = _add_robots(world, shapes, truth, velocity, pose,
                                                          moving)
         truth_valid = np.concatenate([truth_valid, ~np.eye(world.batch, dtype=bool)], axis=1)
-    clearance = signed_clearance(pose, shapes, world.robot)
+    clearance = signed_clearance(pose, shapes, world.robot, exact_below)
     outcome = outcome_of(pose, clearance, world.targets, t_s, world.timeout_s)
     discovered = discover(pose, truth, truth_valid, discovered, world.sensor.range_max_m)
     return Observation(shapes, truth, velocity, clearance, outcome, discovered, truth_ids)
@@ -306,7 +308,9 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams, seeds: 
     tick = 0
     while alive.size:
         t = tick * dt
-        obs = observe(world, pose, t, discovered)
+        # Exact clearances only where they can lower an episode's minimum (and in the traces).
+        exact_below = np.where(np.isin(alive, list(record_set)), np.inf, acc.min_clearance_m)
+        obs = observe(world, pose, t, discovered, exact_below=exact_below)
         shapes, clearance, out_now, discovered = obs.shapes, obs.clearance_m, obs.outcome, obs.discovered
         ended = out_now != RUNNING
         acc = acc.observe(pose, clearance)

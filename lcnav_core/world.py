@@ -186,13 +186,16 @@ def limit_command(command: FloatArray, previous: FloatArray, robot: RobotParams,
     return np.stack([v, w], axis=-1)
 
 
-def _nearest_ellipse_distance(points: FloatArray, shapes: Shapes) -> FloatArray:
-    """Exact signed distance (B,) from each point (B, 2) to the nearest true ellipse.
+def _nearest_ellipse_distance(points: FloatArray, shapes: Shapes,
+                              exact_below: FloatArray | None = None) -> FloatArray:
+    """Signed distance (B,) from each point (B, 2) to the nearest true ellipse.
 
     Exact distances are only computed for the ellipses that could be nearest: those whose
     lower bound |p - c| - A does not exceed the smallest upper bound |p - c| - D_OE (the
     distance to the boundary point on the ray from the centre). This keeps a batch of
-    thousands of robots cheap while staying exact.
+    thousands of robots cheap while staying exact. With `exact_below` (B,), a row whose lower
+    bound already exceeds it gets that lower bound instead (a caller that only needs to know
+    the distance is above a running minimum saves the exact computation).
     """
     e = shapes.ellipses
     rel = points[:, None, :] - e[..., :2]
@@ -204,18 +207,29 @@ def _nearest_ellipse_distance(points: FloatArray, shapes: Shapes) -> FloatArray:
     # The slack keeps a circle (lower == upper up to rounding) a candidate of itself: without
     # it, 1-ulp rounding dropped every ellipse and the clearance came out inf.
     candidate = shapes.ellipse_valid & (lower <= bound + 1e-9 * (1.0 + np.abs(bound)))
-    b_idx, m_idx = np.nonzero(candidate)
     out = np.full(points.shape[0], np.inf)
+    if exact_below is not None:
+        far = np.min(lower, axis=1) > exact_below
+        out = np.where(far, np.min(lower, axis=1), out)
+        candidate &= ~far[:, None]
+    b_idx, m_idx = np.nonzero(candidate)
     if b_idx.size:
         d = point_ellipse_distance(points[b_idx], e[b_idx, m_idx])
         np.minimum.at(out, b_idx, d)
     return out
 
 
-def signed_clearance(pose: FloatArray, shapes: Shapes, robot: RobotParams) -> FloatArray:
-    """Distance (B,) from the robot disc to the nearest true obstacle; <= 0 is a collision."""
+def signed_clearance(pose: FloatArray, shapes: Shapes, robot: RobotParams,
+                     exact_below: FloatArray | None = None) -> FloatArray:
+    """Distance (B,) from the robot disc to the nearest true obstacle; <= 0 is a collision.
+
+    With `exact_below` (B,) (>= 0), rows whose clearance certainly exceeds it get a lower
+    bound that also exceeds it instead of the exact value: enough for collision checks and a
+    running minimum, much cheaper for a large batch.
+    """
     p = pose[:, :2]
-    dist = _nearest_ellipse_distance(p, shapes)
+    below = None if exact_below is None else exact_below + robot.radius_m
+    dist = _nearest_ellipse_distance(p, shapes, below)
     if shapes.polygons.shape[1]:
         dp = point_polygon_distance(p[:, None, :], shapes.polygons)
         dp = np.where(shapes.polygon_valid, dp, np.inf)
