@@ -142,7 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
     sc.set_defaults(func=cmd_scenarios)
 
     # Subcommands that live with the code they drive; each module registers its own parser.
-    for module in ("lcnav.launcher", "lcnav.logtools", "lcnav.render_cmd", "lcnav.report"):
+    for module in ("lcnav.launcher", "lcnav.logtools", "lcnav.render_cmd", "lcnav.report",
+                   "lcnav.bench_perception"):
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as exc:
