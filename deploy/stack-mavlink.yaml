@@ -21,6 +21,7 @@ services:
     nice: 5
   - name: renderer
     module: services.renderer
+    grace_s: 300
     args: [--out, "{out}/video.mp4"]
     when: video
     restart: restart

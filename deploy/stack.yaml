@@ -1,14 +1,18 @@
 # The processes of the local lcnav stack, read by `lcnav up` (lcnav/launcher.py).
 #
-# Each service: `module` (run as `python -m MODULE`, so the launcher's own environment is
-# used), `args` (with {placeholders} filled by the launcher: out, scenario, seed, mode,
-# perception, robot, rate, nav_flags, wait_for, robots), `when` (run only when the condition holds:
-# always | estimated | video), `per_robot` (one instance per robot with `lcnav up --robots N`),
-# and `restart` (what a crash does: stop = end the stack,
-# restart = start it again with backoff; `nice`: niceness added, so observers (logger,
-# renderer) use the CPU the control loop leaves idle instead of slowing it; `lcnav up --no-restart` makes every crash stop the
-# stack). Services start in this order; the world starts last and waits for the others'
-# liveliness tokens before tick 0.
+# Each service:
+#   module     run as `python -m MODULE`, so the launcher's own environment is used
+#   args       with {placeholders} filled by the launcher: out, scenario, seed, mode,
+#              perception, robot, rate, nav_flags, wait_for, robots
+#   when       always | estimated (--perception estimated) | video (unless --no-video)
+#   restart    what a crash does: stop = end the stack; restart = start it again with
+#              exponential backoff (`lcnav up --no-restart` makes every crash stop the stack)
+#   nice       niceness added, so observers (logger, renderer) use the CPU the control loop
+#              leaves idle instead of slowing it
+#   per_robot  one instance per robot with `lcnav up --robots N`
+#   grace_s    after SIGTERM, how long before SIGKILL (default 8 s)
+# Services start in this order; the world starts last and waits for the others' liveliness
+# tokens before tick 0.
 #
 # Every failure ends safe: while the navigator is down the world gets no fresh command and
 # stops the robot (lockstep: a missed tick is a zero command; real time: a command older than
@@ -29,6 +33,7 @@ services:
     when: video
     restart: restart
     nice: 10
+    grace_s: 300  # a lockstep run outpaces drawing: the backlog is encoded after the run
   - name: estimator
     module: services.estimator
     args: [--scenario, "{scenario}", --mode, "{mode}"]

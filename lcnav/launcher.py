@@ -43,6 +43,7 @@ class ServiceSpec:
     restart: str = "stop"
     nice: int = 0  # added to the process's niceness: observers yield the CPU to the loop
     per_robot: bool = False  # one instance per robot (navigator, estimator) with --robots N
+    grace_s: float = 8.0  # after SIGTERM, how long before SIGKILL
     robot: str | None = None  # the instance's robot; None: the stack's main robot
 
     @property
@@ -64,7 +65,8 @@ def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
         where = f"stack file {path}: services[{i}]"
         if not isinstance(item, dict) or not {"name", "module"} <= set(item):
             raise LcnavInputError(f"{where}: each service needs a name and a module")
-        unknown = set(item) - {"name", "module", "args", "when", "restart", "nice", "per_robot"}
+        unknown = set(item) - {"name", "module", "args", "when", "restart", "nice", "per_robot",
+                               "grace_s"}
         if unknown:
             raise LcnavInputError(f"{where}: unknown keys {', '.join(sorted(unknown))}")
         if item.get("when", "always") not in ("always", "estimated", "video"):
@@ -74,7 +76,8 @@ def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
         specs.append(ServiceSpec(str(item["name"]), str(item["module"]),
                                  tuple(str(a) for a in item.get("args", ())),
                                  item.get("when", "always"), item.get("restart", "stop"),
-                                 int(item.get("nice", 0)), bool(item.get("per_robot", False))))
+                                 int(item.get("nice", 0)), bool(item.get("per_robot", False)),
+                                 float(item.get("grace_s", 8.0))))
     return specs
 
 
@@ -143,16 +146,18 @@ class Stack:
                 self.start(spec)
         return fatal
 
-    def stop(self, grace_s: float = 8.0) -> dict[str, int | None]:
-        """SIGTERM every child in reverse start order, SIGKILL what is left after grace_s."""
+    def stop(self) -> dict[str, int | None]:
+        """SIGTERM every child in reverse start order; SIGKILL any still there after its
+        service's grace period (the renderer's is long: it finishes encoding its backlog)."""
         for name in reversed(list(self.procs)):
             p = self.procs[name]
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + grace_s
-        for p in self.procs.values():
+        start = time.monotonic()
+        grace = {s.key: s.grace_s for s in self.specs}
+        for name, p in self.procs.items():
             try:
-                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+                p.wait(timeout=max(0.0, start + grace.get(name, 8.0) - time.monotonic()))
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
@@ -297,6 +302,9 @@ def run_up(args: argparse.Namespace) -> int:
             loop_s = None
         finally:
             signal.signal(signal.SIGINT, previous)
+            if video and not args.quiet:
+                print("lcnav up: stopping the stack; the renderer finishes video.mp4 first",
+                      file=sys.stderr)
             codes = stack.stop()
     wall = time.monotonic() - t_wall
     summary = build_summary(result, stats, codes, scenario, args, wall, video, out,
