@@ -83,7 +83,13 @@ class EstimatorParams:
             obstacles a single beam passes between.
     Association
         gate_margin_m: a track's gate is its ellipse with both axes grown by this (m) ...
-        gate_sigma_mult: ... plus this many standard deviations of its centre estimate (-).
+        gate_sigma_mult: ... plus this many standard deviations of its centre estimate (-),
+        gate_sigma_max_m: ... that standard deviation capped at this (m). An unseen track's
+            centre variance grows without bound under the constant-velocity prediction (about
+            3 m of 3-sigma after 3 s unseen with the defaults); uncapped, its gate swallowed
+            the next obstacle the robot met, whose points then merged into one giant ellipse
+            that held the robot inside its ellipse of influence (the main cause of collisions
+            under `estimated` perception, see benchmarks/bench_perception.py).
         gate_min_fraction: a segment matches a track when at least this fraction of its points
             (and at least one) lie inside the track's gate (-).
         bridge_gap_ratio: a segment split between two matched tracks merges them only when
@@ -140,6 +146,7 @@ class EstimatorParams:
     max_missing_beams: int = 0
     gate_margin_m: float = 0.2
     gate_sigma_mult: float = 3.0
+    gate_sigma_max_m: float = 0.2
     gate_min_fraction: float = 0.3
     bridge_gap_ratio: float = 1.5
     thin_cell_m: float = 0.05
@@ -194,6 +201,7 @@ class EstimatorParams:
             "breakpoint_sigma_mult",
             "gate_margin_m",
             "gate_sigma_mult",
+            "gate_sigma_max_m",
             "collinear_thickness_m",
             "carve_margin_m",
             "collinear_ratio",
@@ -932,7 +940,8 @@ def _gate_rho2(
     x: FloatArray, P: FloatArray, pts: FloatArray, params: EstimatorParams
 ) -> FloatArray:
     """Normalised radius^2 (K, T) of points in each track's inflated gate ellipse."""
-    grow = params.gate_margin_m + params.gate_sigma_mult * np.sqrt(P[:, 0, 0] + P[:, 1, 1])
+    sigma = np.minimum(np.sqrt(P[:, 0, 0] + P[:, 1, 1]), params.gate_sigma_max_m)
+    grow = params.gate_margin_m + params.gate_sigma_mult * sigma
     gate = x[:, :5].copy()
     gate[:, 2:4] += grow[:, None]
     return _normalised_radius2(gate[None, :, :], pts[:, None, :])
