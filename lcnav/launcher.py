@@ -147,17 +147,17 @@ class Stack:
         return fatal
 
     def stop(self) -> dict[str, int | None]:
-        """SIGTERM every child in reverse start order; SIGKILL any still there after its
-        service's grace period (the renderer's is long: it finishes encoding its backlog)."""
+        """Stop the children one by one in reverse start order: the world first, the logger
+        last, so what the producers sent before they exited still reaches the recorders.
+        Each gets SIGTERM, then SIGKILL after its service's grace period (the renderer's is
+        long: it finishes encoding its backlog)."""
+        grace = {s.key: s.grace_s for s in self.specs}
         for name in reversed(list(self.procs)):
             p = self.procs[name]
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
-        start = time.monotonic()
-        grace = {s.key: s.grace_s for s in self.specs}
-        for name, p in self.procs.items():
             try:
-                p.wait(timeout=max(0.0, start + grace.get(name, 8.0) - time.monotonic()))
+                p.wait(timeout=grace.get(name, 8.0))
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait()

@@ -78,7 +78,9 @@ def test_ctrl_c_mid_run(tmp_path: Path) -> None:
     ticks = sorted(msgs.Pose.decode(m.data).tick for m in log if m.topic == key)
     assert ticks[0] == 0 and ticks == list(range(len(ticks)))
     assert last_seen is not None and ticks[-1] >= 40
-    assert not any(m.topic == topics.key("r1", "result") for m in log), "the run cannot end"
+    # The world reports how it ended: stopped from outside, never reached or collided.
+    results = [msgs.RunResult.decode(m.data) for m in log if m.topic == topics.key("r1", "result")]
+    assert [r.outcome for r in results] in ([], ["stopped"]), results
 
 
 def test_crashed_navigator_ends_the_run(tmp_path: Path) -> None:
