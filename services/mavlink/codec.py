@@ -466,7 +466,6 @@ class AutopilotStrategy(ABC):
     ) -> MavMessage:
         """MAV_CMD_DO_SET_MODE (176) for a mode name (raises MavlinkModeError if unknown)."""
 
-    @abstractmethod
     def setpoint(
         self,
         v_m_s: float,
@@ -476,7 +475,15 @@ class AutopilotStrategy(ABC):
         target_system: int,
         target_component: int,
     ) -> MavMessage:
-        """The speed-and-turn-rate setpoint message (lcnav units: m/s, rad/s CCW)."""
+        """The speed-and-turn-rate setpoint message (lcnav units: m/s, rad/s CCW): a body-frame
+        velocity + yaw-rate target, which ArduPilot Rover and PX4 rovers both accept."""
+        return velocity_yaw_rate_setpoint(
+            v_m_s,
+            w_rad_s,
+            time_boot_ms=time_boot_ms,
+            target_system=target_system,
+            target_component=target_component,
+        )
 
     @abstractmethod
     def ekf_ready(self, msg: MavMessage) -> bool | None:
@@ -538,23 +545,6 @@ class ArduPilotRover(AutopilotStrategy):
             target_component=target_component,
         )
 
-    def setpoint(
-        self,
-        v_m_s: float,
-        w_rad_s: float,
-        *,
-        time_boot_ms: int,
-        target_system: int,
-        target_component: int,
-    ) -> MavMessage:
-        return velocity_yaw_rate_setpoint(
-            v_m_s,
-            w_rad_s,
-            time_boot_ms=time_boot_ms,
-            target_system=target_system,
-            target_component=target_component,
-        )
-
     def ekf_ready(self, msg: MavMessage) -> bool | None:
         if msg.get_type() != "EKF_STATUS_REPORT":
             return None
@@ -581,24 +571,6 @@ class PX4Rover(AutopilotStrategy):
             mode.base_mode,
             mode.main_mode,
             mode.sub_mode,
-            target_system=target_system,
-            target_component=target_component,
-        )
-
-    def setpoint(
-        self,
-        v_m_s: float,
-        w_rad_s: float,
-        *,
-        time_boot_ms: int,
-        target_system: int,
-        target_component: int,
-    ) -> MavMessage:
-        # PX4 rovers accept the same body-frame velocity + yaw-rate target.
-        return velocity_yaw_rate_setpoint(
-            v_m_s,
-            w_rad_s,
-            time_boot_ms=time_boot_ms,
             target_system=target_system,
             target_component=target_component,
         )
