@@ -248,6 +248,7 @@ def run_up(args: argparse.Namespace) -> int:
         values |= vehicle[2]
     cfg = transport.make_config(args.zenoh_config, connect=None if args.zenoh_config else [endpoint])
     result: msgs.RunResult | None = None
+    failed: list[str] = []  # services that died with a stop policy: the run ends in error
     interrupted = False
     stats: dict[str, msgs.ServiceStats] = {}
     stack = Stack(chosen, values, common, out, args.robot)
@@ -287,13 +288,12 @@ def run_up(args: argparse.Namespace) -> int:
                         d = math.hypot(tx - pose.x_m, ty - pose.y_m)
                         bar.n = round(pose.tick * scenario.navigator.dt_s, 1)
                         bar.set_postfix_str(f"d={d:.2f} m {nav.controller if nav else ''}")
-                    dead = stack.supervise(time.monotonic())
-                    if dead and result is None:
-                        raise LcnavInputError(
-                            f"service(s) {', '.join(dead)} exited before the run ended; see "
-                            + ", ".join(str(out / f'{n}.log') for n in dead))
-                bar.n = round(result.duration_s, 1)
-                bar.refresh()
+                    failed = stack.supervise(time.monotonic())
+                    if failed and result is None:
+                        break
+                if result is not None:
+                    bar.n = round(result.duration_s, 1)
+                    bar.refresh()
             # Let the services publish their final counters before they are stopped.
             time.sleep(0.3)
             loop_s = time.monotonic() - first_pose[0] if first_pose else None
@@ -314,8 +314,14 @@ def run_up(args: argparse.Namespace) -> int:
     if len(robots) > 1:
         summary["robots"] = {r: dataclasses.asdict(sub.latest) if sub.latest else None
                              for r, sub in results.items()}
+    if failed and result is None:
+        summary |= {"outcome": "error", "failed_services": failed}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print_summary(summary, out)
+    if failed and result is None:
+        print(f"lcnav up: error: service(s) {', '.join(failed)} exited before the run ended; "
+              "see " + ", ".join(str(out / f"{n}.log") for n in failed), file=sys.stderr)
+        return EXIT["error"]
     if interrupted:
         return EXIT["interrupted"]
     return EXIT.get(summary["outcome"], 2)

@@ -159,7 +159,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         r.stale_stops += 1
                 if cmd is not None:
                     command[j] = (cmd.v_m_s, cmd.w_rad_s)
-                state = (_nav_state_for(r.nav_states, cmd.tick, 0.05 if lockstep else 0.0)
+                # Lockstep waits as long as for the command, so the metrics stay those of
+                # `lcnav sim` even under load; real time takes what is there.
+                state = (_nav_state_for(r.nav_states, cmd.tick,
+                                        args.cmd_timeout if lockstep else 0.0)
                          if cmd is not None else None)
                 events = np.array([convert.event_bits(state.events) if state else 0])
                 ok = np.array([state.stability_ok if state else True])

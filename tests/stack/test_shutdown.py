@@ -13,6 +13,7 @@ service's restart policy is "stop", so what it tests does not depend on the ship
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 from pathlib import Path
@@ -103,3 +104,6 @@ def test_crashed_navigator_ends_the_run(tmp_path: Path) -> None:
 
     assert code == EXIT["error"] == 2, console
     assert "navigator" in console and "exited before the run ended" in console, console
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outcome"] == "error" and summary["failed_services"] == ["navigator"]
+    assert summary["exit_codes"]["navigator"] == -signal.SIGKILL
