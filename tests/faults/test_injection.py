@@ -73,17 +73,19 @@ def test_delay_holds_each_sample_keeps_order_and_ages_from_delivery() -> None:
     faults = tr.FaultInjection(0.0, delay_ms, 0)
     with tr.open_node(_cfg(port), "fe", "sink", faults=faults) as sink, \
             tr.open_node(_cfg(port), "fe", "src") as src:
-        got: list[tuple[int, float]] = []  # tick, wall time from publish to delivery (s)
-        sub = sink.subscribe(
-            "cmd_vel", callback=lambda m: got.append((m.tick, time.time() - m.stamp_s)))
+        # Per delivery: tick, publish -> callback (wall s), age of the sample at the callback (s).
+        got: list[tuple[int, float, float]] = []
+        subs: list[tr.Subscriber[msgs.CmdVel]] = []
+        subs.append(sink.subscribe("cmd_vel", callback=lambda m: got.append(
+            (m.tick, time.time() - m.stamp_s, subs[0].age_s()))))
         pub = src.publisher("cmd_vel")
         pub.wait_matched(10.0)
         for k in range(20):
             pub.publish(_cmd(k, stamp=time.time()))
             time.sleep(0.005)  # the stimulus: samples spaced closer than the delay
-        sub.wait_for(lambda m: m.tick == 19, timeout_s=10.0)
-        age_s = sub.age_s()
-    assert [k for k, _ in got] == list(range(20)), "delivered in arrival order"
-    # Publisher and subscriber share this machine's wall clock.
-    assert min(lag for _, lag in got) >= delay_ms / 1e3
-    assert age_s < delay_ms / 1e3, "the age counts from delivery, not from arrival"
+        subs[0].wait_for(lambda m: m.tick == 19, timeout_s=10.0)
+    assert [k for k, _, _ in got] == list(range(20)), "delivered in arrival order"
+    # Publisher and subscriber share this machine's wall clock. lag - age is the time from
+    # publishing to delivery, whatever the scheduler did after: at least the delay, so the age
+    # (what staleness checks read) counts from delivery, not from arrival.
+    assert min(lag - age for _, lag, age in got) >= delay_ms / 1e3 - 1e-3
