@@ -155,6 +155,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     # still count. The newest drives, if within cmd_vel's stale timeout.
                     r.cmds.drain()
                     cmd = r.cmds.fresh()
+                    # Fresh on arrival is not enough: a command held up on the way (a stalled
+                    # link, a backlog) answers an old pose. Its stamp is that pose's wall time.
+                    if cmd is not None and time.time() - cmd.stamp_s > (r.cmds.stale_s or 0.3):
+                        cmd = None
                     if cmd is None and tick > 0:
                         r.stale_stops += 1
                 if cmd is not None:
