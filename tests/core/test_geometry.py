@@ -227,8 +227,8 @@ def test_ray_concave_polygon_matches_dense_sampling(x: float, y: float, heading:
     if math.isinf(expected):
         # No interior crossing: either a miss, or a ray that grazes the boundary (along an
         # edge or through a vertex), which touches the wall and counts as a hit there.
-        touch = origin + got * d
-        assert math.isinf(got) or abs(float(point_polygon_distance(touch, L_SHAPE))) < 1e-9
+        assert math.isinf(got) or abs(
+            float(point_polygon_distance(origin + got * d, L_SHAPE))) < 1e-9
     else:
         assert got == pytest.approx(expected, abs=2e-4)
 
