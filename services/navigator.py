@@ -80,6 +80,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     continue
                 tick, pose = item.tick, item
                 obstacles = obstacles_sub.fresh()
+                # Stale by arrival, or by stamp (the wall time of the scan they come from): a
+                # set held up on the way must not pass for fresh.
+                if obstacles is not None and time.time() - obstacles.stamp_s > obstacles_stale:
+                    obstacles = None
                 stop_reason = "" if obstacles is not None else (
                     f"obstacles stale (none newer than {obstacles_stale:g} s)")
             # Forget what is older than the tick served: a late message never drives the robot.
