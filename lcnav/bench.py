@@ -46,15 +46,24 @@ def make_scenarios(episodes: int, obstacles: int, seed: int,
                    kinds: tuple[str, ...] = ("ellipse",)) -> list[Scenario]:
     """The protocol's scenarios: episode i is drawn from its own stream (seed, i), so a
     scenario does not depend on how many others are drawn."""
+    return [make_scenario(i, obstacles, seed, kinds) for i in range(episodes)]
+
+
+def make_scenario(i: int, obstacles: int, seed: int, kinds: tuple[str, ...]) -> Scenario:
+    """Episode i's scenario, drawn from its own stream (seed, i)."""
     gen = GeneratorParams(obstacles=obstacles, kinds=kinds)
-    return [random_scenario(np.random.default_rng([seed, i]), gen, name=f"random-{seed}-{i}")
-            for i in range(episodes)]
+    return random_scenario(np.random.default_rng([seed, i]), gen, name=f"random-{seed}-{i}")
 
 
-def _run_chunk(args: tuple[list[Scenario], NavigatorParams, list[int], str, tuple[int, ...],
-                           str, int]) -> tuple[str, int, list[EpisodeResult]]:
-    scenarios, params, seeds, perception, record, mode, first = args
-    return mode, first, run_episodes(scenarios, params, seeds, perception, record=record)
+def _run_chunk(args: tuple[list[tuple[str, int]], dict[str, NavigatorParams], int, int,
+                           tuple[str, ...], str],
+               ) -> tuple[list[tuple[str, int]], list[EpisodeResult]]:
+    """One worker's share: it draws its own scenarios (so generation runs in parallel too)."""
+    part, mode_params, obstacles, seed, kinds, perception = args
+    drawn = {i: make_scenario(i, obstacles, seed, kinds) for i in sorted({i for _, i in part})}
+    record = tuple(k for k, (_, i) in enumerate(part) if i == 0)
+    return part, run_episodes([drawn[i] for _, i in part], [mode_params[m] for m, _ in part],
+                              [seed * 1_000_003 + i for _, i in part], perception, record=record)
 
 
 def run_protocol(episodes: int = 1000, obstacles: int = 10, seed: int = 0,
@@ -65,33 +74,33 @@ def run_protocol(episodes: int = 1000, obstacles: int = 10, seed: int = 0,
     """Run the protocol; returns (the bench.json mapping, per-mode episode results)."""
     t0 = time.perf_counter()
     workers = workers or min(os.cpu_count() or 1, 8)
-    scenarios = make_scenarios(episodes, obstacles, seed, kinds)
-    seeds = [seed * 1_000_003 + i for i in range(episodes)]
+    # The modes are paired on the same scenarios and differ only in two switches, so they run
+    # in one batch: fewer, larger numpy calls, and one slow tail per chunk instead of one per
+    # mode and chunk (a timed-out episode runs 2400 ticks with a nearly empty batch). Jobs
+    # are ordered by scenario so that each worker draws only the scenarios it runs.
+    jobs = [(mode, i) for i in range(episodes) for mode in modes]
+    base = NavigatorParams()
+    mode_params = {mode: dataclasses.replace(base, **MODES[mode]) for mode in modes}
     # Big chunks amortise numpy's per-call cost; estimated perception is a per-robot loop, so
     # small chunks there only buy a smoother progress bar.
-    size = chunk or (max(1, -(-episodes // workers)) if perception == "truth" else 25)
-    tasks = []
-    for mode in modes:
-        params = dataclasses.replace(NavigatorParams(), **MODES[mode])
-        for first in range(0, episodes, size):
-            part = list(range(first, min(first + size, episodes)))
-            tasks.append(([scenarios[i] for i in part], params, [seeds[i] for i in part],
-                          perception, (0,) if first == 0 else (), mode, first))
+    size = chunk or (max(1, -(-len(jobs) // workers)) if perception == "truth" else 75)
+    tasks = [(jobs[first:first + size], mode_params, obstacles, seed, tuple(kinds), perception)
+             for first in range(0, len(jobs), size)]
     results: dict[str, list[EpisodeResult | None]] = {m: [None] * episodes for m in modes}
+
+    def collect(part: list[tuple[str, int]], res: list[EpisodeResult]) -> None:
+        for (mode, i), r in zip(part, res, strict=True):
+            results[mode][i] = r
+        if progress:
+            progress(len(res))
+
     if workers <= 1:
-        done = (_run_chunk(t) for t in tasks)
-        for mode, first, res in done:
-            results[mode][first:first + len(res)] = res
-            if progress:
-                progress(len(res))
+        for t in tasks:
+            collect(*_run_chunk(t))
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(_run_chunk, t) for t in tasks]
-            for fut in as_completed(futures):
-                mode, first, res = fut.result()
-                results[mode][first:first + len(res)] = res
-                if progress:
-                    progress(len(res))
+            for fut in as_completed([pool.submit(_run_chunk, t) for t in tasks]):
+                collect(*fut.result())
     wall = time.perf_counter() - t0
     complete = {m: [r for r in rs if r is not None] for m, rs in results.items()}
     summary = summarise(complete, wall)

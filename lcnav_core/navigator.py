@@ -234,11 +234,14 @@ def _choose_obstacle(constrained: BoolArray, d_ro: FloatArray, centres: FloatArr
 
 def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles,
                    target: FloatArray, params: NavigatorParams,
+                   modes: tuple[BoolArray, BoolArray] | None = None,
                    ) -> tuple[FloatArray, NavigatorState, Trace]:
     """One control tick (SPEC §3 steps 1-15) for a batch of robots.
 
     `pose` (B, 3) is (x_m, y_m, theta_rad); `target` (B, 3) is (x_m, y_m, radius_m).
-    Returns the applied command (B, 2) as (v_m_s, w_rad_s), the new state and the trace.
+    `modes`, when given, is (adaptive (B,), safety (B,)): per-robot switches that replace
+    `params.adaptive` and `params.safety`, so that `lcnav bench` runs its paired modes in one
+    batch. Returns the applied command (B, 2) as (v_m_s, w_rad_s), the new state and the trace.
     """
     batch = pose.shape[0]
     rows = np.arange(batch)
@@ -341,7 +344,9 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         delta = np.max(delta_all, axis=1)
     else:
         delta = np.where(avoiding, delta_all[rows, chosen], -np.inf)
-    horizon = safety_horizon(delta, params) if params.safety else np.full(batch, params.t_max_s)
+    adaptive_on, safety_on = modes if modes is not None else (
+        np.full(batch, params.adaptive), np.full(batch, params.safety))
+    horizon = np.where(safety_on, safety_horizon(delta, params), params.t_max_s)
 
     # Step 11: adaptive function, step-wise so that a changing T stays monotone.
     def adapt(g_prev: FloatArray, amp_prev: FloatArray, applied_prev: FloatArray,
@@ -354,9 +359,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         decayed = np.where(np.abs(decayed) < params.eps * (1.0 - 1e-9), 0.0, decayed)
         g = np.where(event, np.where(amp_new > params.eps, start, 0.0), decayed)
         amp = np.where(event, amp_new, amp_prev)
-        if not params.adaptive:
-            g = np.zeros_like(g)
-        return np.where(reached, 0.0, g), amp
+        return np.where(reached | ~adaptive_on, 0.0, g), amp
 
     g_v, amp_v = adapt(state.g_v, state.amp_v, state.v_applied, v_nom)
     g_w, amp_w = adapt(state.g_w, state.amp_w, state.w_applied, w_nom)

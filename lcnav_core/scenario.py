@@ -422,6 +422,24 @@ def shapes_overlap(o1: ObstacleSpec, o2: ObstacleSpec) -> bool:
     return _inside(_boundary_samples(o1), o2) or _inside(_boundary_samples(o2), o1)
 
 
+def _overlaps_any(o: ObstacleSpec, mine: FloatArray, placed: list[ObstacleSpec],
+                  placed_samples: list[FloatArray]) -> bool:
+    """`shapes_overlap(o, p)` for any placed p: the ellipse pairs in one numpy call (the
+    generator's hot path), polygons one by one."""
+    ell = [i for i, p in enumerate(placed) if not p.is_polygon]
+    if ell and not o.is_polygon:
+        others = np.array([placed[i].ellipse for i in ell])
+        if np.any(ellipse_level(mine[:, None, :], others[None]) <= 1.0):
+            return True
+        theirs = np.stack([placed_samples[i] for i in ell])
+        if np.any(ellipse_level(theirs, np.asarray(o.ellipse)) <= 1.0):
+            return True
+        rest = [i for i, p in enumerate(placed) if p.is_polygon]
+    else:
+        rest = list(range(len(placed)))
+    return any(_inside(mine, placed[i]) or _inside(placed_samples[i], o) for i in rest)
+
+
 def _draw_shape(kind: str, oid: int, rng: np.random.Generator, gen: GeneratorParams) -> ObstacleSpec:
     x, y = rng.uniform(0, gen.arena_m, size=2)
     a = rng.uniform(*gen.a_range_m)
@@ -457,6 +475,7 @@ def random_scenario(rng: np.random.Generator, gen: GeneratorParams = GeneratorPa
     heading = rng.uniform(-math.pi, math.pi)
     ends = np.stack([start_xy, target_xy])
     obstacles: list[ObstacleSpec] = []
+    samples: list[FloatArray] = []  # boundary samples of each placed obstacle
     attempts = 0
     while len(obstacles) < gen.obstacles:
         attempts += 1
@@ -472,9 +491,11 @@ def random_scenario(rng: np.random.Generator, gen: GeneratorParams = GeneratorPa
         if o.is_polygon and np.any(disc_ellipse_overlap(ends, navigator.influence_m,
                                                         np.asarray(o.ellipse))):
             continue
-        if any(shapes_overlap(o, other) for other in obstacles):
+        mine = _boundary_samples(o)
+        if _overlaps_any(o, mine, obstacles, samples):
             continue
         obstacles.append(o)
+        samples.append(mine)
     return Scenario(
         name=name, start=(float(start_xy[0]), float(start_xy[1]), float(heading)),
         target=(float(target_xy[0]), float(target_xy[1]), 0.2), obstacles=tuple(obstacles),

@@ -271,18 +271,31 @@ class EpisodeResult:
 Perceiver = Callable[[int, float, FloatArray, FloatArray, FloatArray], Obstacles]
 
 
-def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams, seeds: Sequence[int],
-                 perception: str = "truth", record: Sequence[int] = (),
+def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequence[NavigatorParams],
+                 seeds: Sequence[int], perception: str = "truth", record: Sequence[int] = (),
                  progress: Callable[[int], None] | None = None,
                  estimator_params: Any = None) -> list[EpisodeResult]:
-    """Run a batch of episodes to their outcomes with one navigator parameter set.
+    """Run a batch of episodes to their outcomes.
 
-    `record` lists the episodes whose per-tick trace is kept. `progress(n)` is called with
-    the number of episodes that ended on each tick. Finished episodes are dropped from the
-    batch, so the cost follows the episodes still running.
+    `params` is one navigator parameter set, or one per episode differing at most in
+    `adaptive` and `safety` (the modes `lcnav bench` pairs, run in one batch). `record` lists
+    the episodes whose per-tick trace is kept. `progress(n)` is called with the number of
+    episodes that ended on each tick. Finished episodes are dropped from the batch, so the
+    cost follows the episodes still running.
     """
     world = build_world(scenarios)
     batch = world.batch
+    per_episode = [params] * batch if isinstance(params, NavigatorParams) else list(params)
+    import dataclasses
+
+    base = dataclasses.replace(per_episode[0], adaptive=True, safety=True)
+    if len(per_episode) != batch or any(
+            dataclasses.replace(p, adaptive=True, safety=True) != base for p in per_episode):
+        raise LcnavInputError("run_episodes: one parameter set per episode, differing only in "
+                              "adaptive and safety")
+    adaptive = np.array([p.adaptive for p in per_episode])
+    safety = np.array([p.safety for p in per_episode])
+    params = base
     dt = params.dt_s
     pose = world.starts.copy()
     actuated = np.zeros((batch, 2))
@@ -337,7 +350,8 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams, seeds: 
         else:
             seen = _estimated(alive, pose, t, shapes, world, estimators, rngs, est_params)
 
-        command, state, trace = navigator_step(state, pose, seen, world.targets, params)
+        command, state, trace = navigator_step(state, pose, seen, world.targets, params,
+                                               (adaptive[alive], safety[alive]))
         acc = acc.command(command, trace.events, trace.stability_ok)
         for row in np.nonzero(np.isin(alive, list(record_set)))[0] if record_set else ():
             _record(traces[int(alive[row])], int(row), t, pose, trace, clearance)
@@ -351,7 +365,7 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams, seeds: 
         results.append(EpisodeResult(
             outcome=OUTCOMES[int(outcome[ep])], metrics=metrics,
             final_pose=[float(v) for v in final_pose[ep]], seed=int(seeds[ep]),
-            params=_params_dict(params), trace=traces.get(ep)))
+            params=_params_dict(per_episode[ep]), trace=traces.get(ep)))
     return results
 
 
