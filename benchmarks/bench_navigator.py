@@ -1,0 +1,60 @@
+"""Cost of one navigator step (SPEC §3 steps 1-15) for one robot and per robot in a batch.
+
+    .venv/bin/python benchmarks/bench_navigator.py [--repeat 5]
+
+The state is taken from the middle of the default scenario's run (avoidance active), so the
+step does the whole limit-cycle computation. Medians of repeated timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+
+import numpy as np
+
+from lcnav_core.navigator import NavigatorState, navigator_step
+from lcnav_core.scenario import load_scenario
+from lcnav_core.sim import build_world, observe, run_one
+
+
+def timed(fn, n: int) -> float:  # type: ignore[no-untyped-def]
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--repeat", type=int, default=5)
+    args = p.parse_args()
+    scenario = load_scenario("default")
+    trace = run_one(scenario).trace
+    assert trace is not None
+    k = next(i for i, c in enumerate(trace["controller"]) if c == 1) + 40
+    pose1 = np.array([[trace["x_m"][k], trace["y_m"][k], trace["theta_rad"][k]]])
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
+          f"{platform.python_version()}, numpy {np.__version__}")
+    for batch in (1, 100, 1000):
+        world = build_world([scenario] * batch)
+        pose = np.repeat(pose1, batch, axis=0)
+        obs = observe(world, pose, trace["t_s"][k], np.ones((batch, len(scenario.obstacles)),
+                                                            dtype=bool))
+        view = obs.truth_view(world)
+        state = NavigatorState.initial(batch, v0_m_s=trace["v"][k - 1])
+        n = max(20, 2000 // batch)
+        runs = [timed(lambda: navigator_step(state, pose, view, world.targets,
+                                             scenario.navigator), n)
+                for _ in range(args.repeat)]
+        med = statistics.median(runs)
+        print(f"batch {batch:5d}: {1e6 * med:9.1f} us per step, {1e6 * med / batch:7.2f} us "
+              f"per robot, {batch / med:10.0f} robot-steps/s")
+
+
+if __name__ == "__main__":
+    main()
