@@ -99,9 +99,11 @@ def profiled(target: str, out: Path, argv: list[str]) -> int:
             prof.wrap(convert, name, "convert")
     if target == "services.world":
         from lcnav_core.sim import Observation
+        from services import world_io
 
-        for name in ("observe", "take_scan", "integrate"):
+        for name in ("observe", "integrate"):
             prof.wrap(mod, name, "step")
+        prof.wrap(world_io, "take_scan", "step")  # world_io publishes the tick's perception
         prof.wrap(Observation, "truth_view", "step")
     elif target == "services.navigator":
         prof.wrap(mod, "navigator_step", "step")
