@@ -11,6 +11,7 @@
 #              leaves idle instead of slowing it
 #   per_robot  one instance per robot with `lcnav up --robots N`
 #   grace_s    after SIGTERM, how long before SIGKILL (default 8 s)
+#   idle       run under Linux SCHED_IDLE: only on CPU time nothing else wants
 # Services start in this order; the world starts last and waits for the others' liveliness
 # tokens before tick 0.
 #
@@ -34,6 +35,7 @@ services:
     restart: restart
     nice: 10
     grace_s: 300  # a lockstep run outpaces drawing: the backlog is encoded after the run
+    idle: true  # draws only on CPU time the loop and the logger leave
   - name: estimator
     module: services.estimator
     args: [--scenario, "{scenario}", --mode, "{mode}"]

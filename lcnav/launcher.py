@@ -44,6 +44,7 @@ class ServiceSpec:
     nice: int = 0  # added to the process's niceness: observers yield the CPU to the loop
     per_robot: bool = False  # one instance per robot (navigator, estimator) with --robots N
     grace_s: float = 8.0  # after SIGTERM, how long before SIGKILL
+    idle: bool = False  # Linux SCHED_IDLE: runs only on CPU time nothing else wants
     robot: str | None = None  # the instance's robot; None: the stack's main robot
 
     @property
@@ -66,7 +67,7 @@ def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
         if not isinstance(item, dict) or not {"name", "module"} <= set(item):
             raise LcnavInputError(f"{where}: each service needs a name and a module")
         unknown = set(item) - {"name", "module", "args", "when", "restart", "nice", "per_robot",
-                               "grace_s"}
+                               "grace_s", "idle"}
         if unknown:
             raise LcnavInputError(f"{where}: unknown keys {', '.join(sorted(unknown))}")
         if item.get("when", "always") not in ("always", "estimated", "video"):
@@ -77,8 +78,16 @@ def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
                                  tuple(str(a) for a in item.get("args", ())),
                                  item.get("when", "always"), item.get("restart", "stop"),
                                  int(item.get("nice", 0)), bool(item.get("per_robot", False)),
-                                 float(item.get("grace_s", 8.0))))
+                                 float(item.get("grace_s", 8.0)), bool(item.get("idle", False))))
     return specs
+
+
+def _lower_priority(spec: ServiceSpec) -> None:
+    """In the child before exec: add niceness, and SCHED_IDLE where asked and available."""
+    if spec.nice:
+        os.nice(spec.nice)
+    if spec.idle and hasattr(os, "SCHED_IDLE"):
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
 
 
 def free_port() -> int:
@@ -120,7 +129,7 @@ class Stack:
         self.procs[spec.key] = subprocess.Popen(
             cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True,  # our Ctrl-C must not reach them before we decide
-            preexec_fn=(lambda n=spec.nice: os.nice(n)) if spec.nice else None)
+            preexec_fn=(lambda s=spec: _lower_priority(s)) if spec.nice or spec.idle else None)
         log.close()
 
     def dead(self) -> list[str]:
