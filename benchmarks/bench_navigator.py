@@ -48,9 +48,10 @@ def main() -> None:
         view = obs.truth_view(world)
         state = NavigatorState.initial(batch, v0_m_s=trace["v"][k - 1])
         n = max(20, 2000 // batch)
-        runs = [timed(lambda: navigator_step(state, pose, view, world.targets,
-                                             scenario.navigator), n)
-                for _ in range(args.repeat)]
+        def step(state=state, pose=pose, view=view, targets=world.targets):  # type: ignore[no-untyped-def]
+            return navigator_step(state, pose, view, targets, scenario.navigator)
+
+        runs = [timed(step, n) for _ in range(args.repeat)]
         med = statistics.median(runs)
         print(f"batch {batch:5d}: {1e6 * med:9.1f} us per step, {1e6 * med / batch:7.2f} us "
               f"per robot, {batch / med:10.0f} robot-steps/s")

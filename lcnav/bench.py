@@ -115,7 +115,7 @@ def machine_note() -> str:
 
 def _gain(base: list[EpisodeResult], other: list[EpisodeResult], key: str) -> dict[str, Any]:
     """1 - I(other)/I(base) over the scenarios both runs reached (paired)."""
-    pairs = [(b.metrics[key], o.metrics[key]) for b, o in zip(base, other)
+    pairs = [(b.metrics[key], o.metrics[key]) for b, o in zip(base, other, strict=True)
              if b.outcome == "reached" and o.outcome == "reached" and b.metrics[key] > 0]
     if not pairs:
         return {"ratio_of_means": None, "median_paired": None, "pairs": 0}
@@ -192,7 +192,8 @@ def markdown_table(summary: dict[str, Any]) -> str:
         lines.append("")
         lines.append(
             f"Smoothness gain of {mode} over noaf (1 - I({mode})/I(noaf), {g['I_v']['pairs']} "
-            f"paired scenarios reached by both): I_v ratio of means {_fmt(g['I_v']['ratio_of_means'], True)}, "
+            f"paired scenarios reached by both): I_v ratio of means "
+            f"{_fmt(g['I_v']['ratio_of_means'], True)}, "
             f"median paired {_fmt(g['I_v']['median_paired'], True)}; I_w ratio of means "
             f"{_fmt(g['I_w']['ratio_of_means'], True)}, median paired "
             f"{_fmt(g['I_w']['median_paired'], True)}")

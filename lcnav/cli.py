@@ -2,7 +2,8 @@
 
     lcnav sim SCENARIO      one run in one process            -> DIR/result.json
     lcnav bench             the Monte-Carlo protocol           -> DIR/bench.json, bench.md, *.png
-    lcnav up [SCENARIO]     the multi-process stack over Zenoh -> DIR/log.mcap, summary.json, video.mp4
+    lcnav up [SCENARIO]     the multi-process stack over Zenoh -> DIR/log.mcap, summary.json,
+                                                                 video.mp4
     lcnav scenarios         list the shipped scenarios
     lcnav log info|recover, lcnav render, lcnav report   (review tools)
 """
@@ -94,7 +95,8 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
     for name in shipped_scenarios():
         s = load_scenario(name)
-        print(f"{name:20s} {len(s.obstacles)} obstacles, start {s.start[:2]}, target {s.target[:2]}")
+        print(f"{name:20s} {len(s.obstacles)} obstacles, start {s.start[:2]}, "
+              f"target {s.target[:2]}")
     return 0
 
 

@@ -11,6 +11,7 @@ code per outcome (0 reached, 3 collision, 4 timeout, 2 error, 130 interrupted).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -247,7 +248,8 @@ def run_up(args: argparse.Namespace) -> int:
     others = [f"{s.robot}/{s.name}" if s.robot else s.name for s in chosen if s.name != "world"]
     nav_flags = " ".join(f for f, on in (("--no-af", args.no_af), ("--no-safety", args.no_safety))
                          if on)
-    scenario_arg = str(Path(args.scenario).resolve()) if Path(args.scenario).exists() else args.scenario
+    scenario_arg = (str(Path(args.scenario).resolve()) if Path(args.scenario).exists()
+                    else args.scenario)
     values = {"out": str(out.resolve()), "scenario": scenario_arg, "seed": str(args.seed),
               "mode": "realtime" if args.realtime else "lockstep", "perception": args.perception,
               "robot": args.robot, "rate": str(args.rate or 1.0 / scenario.navigator.dt_s),
@@ -255,7 +257,8 @@ def run_up(args: argparse.Namespace) -> int:
               "robots": ",".join(robots) if len(robots) > 1 else ""}
     if vehicle is not None:
         values |= vehicle[2]
-    cfg = transport.make_config(args.zenoh_config, connect=None if args.zenoh_config else [endpoint])
+    cfg = transport.make_config(args.zenoh_config,
+                                connect=None if args.zenoh_config else [endpoint])
     result: msgs.RunResult | None = None
     failed: list[str] = []  # services that died with a stop policy: the run ends in error
     interrupted = False
@@ -267,7 +270,8 @@ def run_up(args: argparse.Namespace) -> int:
         results = {r: node.subscribe("result", robot=r) for r in robots}
         first_pose: list[float] = []  # wall time of tick 0: the loop's rate excludes start-up
         pose_sub = node.subscribe(
-            "pose", callback=lambda m: first_pose.append(time.monotonic()) if not first_pose else None)
+            "pose",
+            callback=lambda m: first_pose.append(time.monotonic()) if not first_pose else None)
         nav_sub = node.subscribe("nav_state")
         goal_sub = node.subscribe("goal")  # MAVLink mode places the target around the vehicle
         for spec in chosen:
@@ -280,16 +284,15 @@ def run_up(args: argparse.Namespace) -> int:
                 stack.start(spec)
             for robot in robots:
                 transport.wait_for_alive(
-                    node.session, robot, [s.name for s in chosen if (s.robot or args.robot) == robot],
+                    node.session, robot,
+                    [s.name for s in chosen if (s.robot or args.robot) == robot],
                     args.start_timeout)
             total = scenario.timeout_s
             with tqdm(total=round(total, 1), unit="s sim", disable=args.quiet,
                       bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s sim {postfix}") as bar:
                 while result is None or any(r.latest is None for r in results.values()):
-                    try:
+                    with contextlib.suppress(transport.TransportError):
                         result = result_sub.wait_for(timeout_s=0.2)
-                    except transport.TransportError:
-                        pass
                     pose, nav = pose_sub.latest, nav_sub.latest
                     if pose is not None:
                         goal = goal_sub.latest
@@ -417,7 +420,8 @@ def register(subparsers: Any) -> None:
     up.add_argument("--robots", type=int, default=1, metavar="N",
                     help="N robots r1..rN in one world, each with its own navigator (and "
                     "estimator), seeing the others as moving obstacles; placed antipodally")
-    up.add_argument("--stack", default=str(STACK_FILE), help="stack file (default deploy/stack.yaml)")
+    up.add_argument("--stack", default=str(STACK_FILE),
+                    help="stack file (default deploy/stack.yaml)")
     up.add_argument("--zenoh-config", type=Path, default=None,
                     help="Zenoh JSON5 config for every process (default: loopback peers)")
     up.add_argument("--port", type=int, default=None,

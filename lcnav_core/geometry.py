@@ -118,7 +118,7 @@ def segment_intersects_ellipse(p0: FloatArray, p1: FloatArray, ellipses: FloatAr
     dd = np.sum(d * d, axis=-1)
     t = np.clip(-np.sum(u0 * d, axis=-1) / np.where(dd > 0.0, dd, 1.0), 0.0, 1.0)
     closest = u0 + t[..., None] * d
-    return np.sum(closest * closest, axis=-1) <= 1.0
+    return np.asarray(np.sum(closest * closest, axis=-1) <= 1.0)
 
 
 def point_ellipse_distance(points: FloatArray, ellipses: FloatArray,
@@ -161,7 +161,7 @@ def point_ellipse_distance(points: FloatArray, ellipses: FloatArray,
             break
     dist = np.hypot(px - a * tx, py - b * ty)
     inside = (px / a) ** 2 + (py / b) ** 2 < 1.0
-    return np.where(inside, -dist, dist)
+    return np.asarray(np.where(inside, -dist, dist), dtype=np.float64)
 
 
 def ray_ellipse(origins: FloatArray, directions: FloatArray, ellipses: FloatArray) -> FloatArray:
@@ -208,7 +208,7 @@ def ray_polygon(origins: FloatArray, directions: FloatArray, vertices: FloatArra
     s = (rel[..., 0] * edge[..., 1] - rel[..., 1] * edge[..., 0]) / safe
     u = (rel[..., 0] * d[..., 1] - rel[..., 1] * d[..., 0]) / safe
     valid = ok & (s >= 0.0) & (u >= 0.0) & (u <= 1.0)
-    return np.min(np.where(valid, s, np.inf), axis=-1)
+    return np.asarray(np.min(np.where(valid, s, np.inf), axis=-1), dtype=np.float64)
 
 
 def point_in_polygon(points: FloatArray, vertices: FloatArray) -> BoolArray:
@@ -230,7 +230,8 @@ def point_polygon_distance(points: FloatArray, vertices: FloatArray) -> FloatArr
     t = np.clip(np.sum(rel * edge, axis=-1) / np.where(ee > 0, ee, 1.0), 0.0, 1.0)
     diff = rel - t[..., None] * edge
     dist = np.min(np.hypot(diff[..., 0], diff[..., 1]), axis=-1)
-    return np.where(point_in_polygon(points, vertices), -dist, dist)
+    return np.asarray(np.where(point_in_polygon(points, vertices), -dist, dist),
+                      dtype=np.float64)
 
 
 def rectangle_vertices(cx: float, cy: float, length: float, width: float,

@@ -70,7 +70,7 @@ def field_jacobian(points: FloatArray, ellipses: FloatArray, direction: FloatArr
     ], axis=-2)
     c, s = np.cos(ellipses[..., OMEGA]), np.sin(ellipses[..., OMEGA])
     rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
-    return rot @ js @ np.swapaxes(rot, -1, -2)
+    return np.asarray(rot @ js @ np.swapaxes(rot, -1, -2), dtype=np.float64)
 
 
 def field_axis_rate(points: FloatArray, ellipses: FloatArray, axis_rate_m_s: FloatArray | float,
@@ -134,7 +134,7 @@ def planned_track(start: FloatArray, ellipse: FloatArray, direction: float, mu: 
         n = float(np.hypot(f[0], f[1]))
         return f / n if n > 1e-12 else np.zeros(2)
 
-    steps = int(round(duration_s / dt_s))
+    steps = round(duration_s / dt_s)
     h = speed_m_s * dt_s
     track = np.empty((steps + 1, 2))
     p = np.asarray(start, dtype=np.float64)

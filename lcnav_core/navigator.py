@@ -162,8 +162,8 @@ class Obstacles:
     velocity: FloatArray = field(default_factory=lambda: np.zeros((0, 0, 2)))
 
     def __post_init__(self) -> None:
-        if self.velocity.shape != self.ellipses.shape[:2] + (2,):
-            object.__setattr__(self, "velocity", np.zeros(self.ellipses.shape[:2] + (2,)))
+        if self.velocity.shape != (*self.ellipses.shape[:2], 2):
+            object.__setattr__(self, "velocity", np.zeros((*self.ellipses.shape[:2], 2)))
 
     @staticmethod
     def none(batch: int) -> Obstacles:
@@ -227,9 +227,10 @@ def _choose_obstacle(constrained: BoolArray, d_ro: FloatArray, centres: FloatArr
     key2 = np.where(tie1, line_dist / line_len[:, None], inf)
     best2 = np.min(key2, axis=1, keepdims=True)
     tie2 = tie1 & (key2 <= best2 * (1.0 + 1e-12) + 1e-15)
-    target_dist = np.hypot(centres[..., 0] - target[:, None, 0], centres[..., 1] - target[:, None, 1])
+    target_dist = np.hypot(centres[..., 0] - target[:, None, 0],
+                           centres[..., 1] - target[:, None, 1])
     key3 = np.where(tie2, target_dist, inf)
-    return np.argmin(key3, axis=1).astype(np.int64)
+    return np.asarray(np.argmin(key3, axis=1), dtype=np.int64)
 
 
 def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles,

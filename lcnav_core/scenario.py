@@ -230,11 +230,13 @@ def scenario_from_mapping(data: Any, source: str = "scenario") -> Scenario:
             import difflib
 
             close = difflib.get_close_matches(str(key), _TOP_KEYS, n=1)
-            hint = f" (did you mean '{close[0]}'?)" if close else f" (known: {', '.join(_TOP_KEYS)})"
+            hint = (f" (did you mean '{close[0]}'?)" if close
+                    else f" (known: {', '.join(_TOP_KEYS)})")
             raise LcnavInputError(f"{source}: unknown key '{key}'{hint}")
     for key in ("robot", "target"):
         if key not in data:
-            raise LcnavInputError(f"{source}: missing '{key}' section (add {key}: {{x_m: .., y_m: ..}})")
+            raise LcnavInputError(
+                f"{source}: missing '{key}' section (add {key}: {{x_m: .., y_m: ..}})")
     robot_in = _required(_RobotIn, data["robot"], f"{source}: robot")
     target_in = _required(_TargetIn, data["target"], f"{source}: target")
     if not target_in.radius_m > 0:
@@ -253,7 +255,8 @@ def scenario_from_mapping(data: Any, source: str = "scenario") -> Scenario:
     if (not isinstance(arena, Sequence) or len(arena) != 4
             or not all(_finite_number(v) for v in arena)
             or not (arena[2] > arena[0] and arena[3] > arena[1])):
-        raise LcnavInputError(f"{source}: arena must be [x_min, y_min, x_max, y_max] with max > min")
+        raise LcnavInputError(
+            f"{source}: arena must be [x_min, y_min, x_max, y_max] with max > min")
     timeout = data.get("timeout_s", 120.0)
     if (isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not timeout > 0
             or (isinstance(timeout, int) and not _finite_number(timeout))):
@@ -403,7 +406,8 @@ def _boundary_samples(o: ObstacleSpec, n: int = 48) -> FloatArray:
         v = np.asarray(o.vertices)
         t = np.linspace(0, 1, 8, endpoint=False)
         edges = np.roll(v, -1, axis=0) - v
-        return (v[:, None, :] + t[None, :, None] * edges[:, None, :]).reshape(-1, 2)
+        return np.asarray((v[:, None, :] + t[None, :, None] * edges[:, None, :]).reshape(-1, 2),
+                          dtype=np.float64)
     h, k, a, b, om = o.ellipse
     t = np.linspace(0, 2 * np.pi, n, endpoint=False)
     c, s = math.cos(om), math.sin(om)
@@ -440,7 +444,8 @@ def _overlaps_any(o: ObstacleSpec, mine: FloatArray, placed: list[ObstacleSpec],
     return any(_inside(mine, placed[i]) or _inside(placed_samples[i], o) for i in rest)
 
 
-def _draw_shape(kind: str, oid: int, rng: np.random.Generator, gen: GeneratorParams) -> ObstacleSpec:
+def _draw_shape(kind: str, oid: int, rng: np.random.Generator,
+                gen: GeneratorParams) -> ObstacleSpec:
     x, y = rng.uniform(0, gen.arena_m, size=2)
     a = rng.uniform(*gen.a_range_m)
     tilt = rng.uniform(-math.pi / 2, math.pi / 2)
@@ -458,7 +463,8 @@ def _draw_shape(kind: str, oid: int, rng: np.random.Generator, gen: GeneratorPar
     l1, l2, t = rng.uniform(1.5, 3.0), rng.uniform(1.5, 3.0), 0.3
     local = np.array([[0, 0], [l1, 0], [l1, t], [t, t], [t, l2], [0, l2]])
     c, s = math.cos(tilt), math.sin(tilt)
-    verts = np.stack([x + c * local[:, 0] - s * local[:, 1], y + s * local[:, 0] + c * local[:, 1]], -1)
+    verts = np.stack([x + c * local[:, 0] - s * local[:, 1],
+                      y + s * local[:, 0] + c * local[:, 1]], -1)
     return make_obstacle(oid, "polygon", _PolygonIn(tuple(map(tuple, verts))))
 
 

@@ -67,7 +67,7 @@ class WorldModel:
 
     def at(self, t_s: float) -> tuple[Shapes, FloatArray, FloatArray]:
         """True shapes, surrounding ellipses (B, O, 5) and their velocities (B, O, 2) at t."""
-        velocity = np.zeros(self.truth0.shape[:2] + (2,))
+        velocity = np.zeros((*self.truth0.shape[:2], 2))
         if not self.movers:
             return self.shapes0, self.truth0, velocity
         ellipses = self.shapes0.ellipses.copy()
@@ -110,7 +110,7 @@ def build_crowd(scenario: Scenario, starts: Sequence[Sequence[float]],
     import dataclasses
 
     rows = [dataclasses.replace(scenario, start=tuple(st), target=tuple(tg))  # type: ignore[arg-type]
-            for st, tg in zip(starts, targets)]
+            for st, tg in zip(starts, targets, strict=True)]
     return dataclasses.replace(build_world(rows), crowd=True)
 
 
@@ -307,7 +307,8 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
     final_pose = np.zeros((batch, 3))
     final_metrics: list[dict[str, Any] | None] = [None] * batch
     record_set = set(record)
-    traces: dict[int, dict[str, list[float]]] = {i: {f: [] for f in TRACE_FIELDS} for i in record_set}
+    traces: dict[int, dict[str, list[float]]] = {
+        i: {f: [] for f in TRACE_FIELDS} for i in record_set}
     estimators: dict[int, Any] = {}
     rngs = {i: np.random.default_rng([seeds[i], 1]) for i in range(batch)}
     if perception == "estimated":
@@ -324,7 +325,8 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
         # Exact clearances only where they can lower an episode's minimum (and in the traces).
         exact_below = np.where(np.isin(alive, list(record_set)), np.inf, acc.min_clearance_m)
         obs = observe(world, pose, t, discovered, exact_below=exact_below)
-        shapes, clearance, out_now, discovered = obs.shapes, obs.clearance_m, obs.outcome, obs.discovered
+        shapes, clearance = obs.shapes, obs.clearance_m
+        out_now, discovered = obs.outcome, obs.discovered
         ended = out_now != RUNNING
         acc = acc.observe(pose, clearance)
         if np.any(ended):
@@ -376,19 +378,19 @@ def _estimated(alive: IntArray, pose: FloatArray, t: float, shapes: Shapes, worl
     from lcnav_core import estimation
     from lcnav_core.world import take_scan
 
-    per_robot = []
+    per_robot: list[list[tuple[int, FloatArray, FloatArray]]] = []
     for row, ep in enumerate(alive):
         scan = take_scan(pose[row], t, shapes.take(np.array([row])), world.sensor, rngs[int(ep)])
-        estimators[int(ep)], tracks = estimation.estimator_step(estimators[int(ep)], scan,
-                                                                est_params)
-        per_robot.append([(tr.id, tr.ellipse, tr.velocity_m_s) for tr in tracks])
+        estimators[int(ep)], found = estimation.estimator_step(estimators[int(ep)], scan,
+                                                               est_params)
+        per_robot.append([(tr.id, tr.ellipse, tr.velocity_m_s) for tr in found])
     m = max(1, max(len(r) for r in per_robot))
     ellipses = np.ones((len(alive), m, 5))
     valid = np.zeros((len(alive), m), dtype=bool)
     ids = np.full((len(alive), m), -1, dtype=np.int64)
     vel = np.zeros((len(alive), m, 2))
-    for row, tracks in enumerate(per_robot):
-        for i, (oid, ell, v) in enumerate(tracks):
+    for row, robot_tracks in enumerate(per_robot):
+        for i, (oid, ell, v) in enumerate(robot_tracks):
             ellipses[row, i], valid[row, i], ids[row, i], vel[row, i] = ell, True, oid, v
     return Obstacles(ellipses, valid, ids, vel)
 

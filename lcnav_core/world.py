@@ -93,7 +93,7 @@ class SensorParams:
 
 
 def beam_angles(angle_min_rad: float, angle_increment_rad: float, beams: int) -> FloatArray:
-    return angle_min_rad + np.arange(beams) * angle_increment_rad
+    return np.asarray(angle_min_rad + np.arange(beams) * angle_increment_rad, dtype=np.float64)
 
 
 @dataclass(frozen=True)

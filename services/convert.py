@@ -28,7 +28,7 @@ _NO_COVARIANCE = tuple(tuple(0.0 for _ in range(5)) for _ in range(5))
 
 def scan_to_msg(scan: Scan, tick: int, stamp_s: float, angle_min_rad: float,
                 angle_increment_rad: float) -> msgs.Scan:
-    ranges = tuple(float(r) if h else None for r, h in zip(scan.ranges_m, scan.hit))
+    ranges = tuple(float(r) if h else None for r, h in zip(scan.ranges_m, scan.hit, strict=True))
     return msgs.Scan(stamp_s=stamp_s, seq=0, tick=tick,
                      pose=(float(scan.pose[0]), float(scan.pose[1]), float(scan.pose[2])),
                      angle_min_rad=angle_min_rad, angle_increment_rad=angle_increment_rad,

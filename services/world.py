@@ -228,7 +228,7 @@ def _await_tick(cmds: transport.Subscriber[msgs.CmdVel], tick: int, timeout_s: f
         cmd = cmds.get(timeout_s=min(remaining, 0.25))
         if cmd is not None and cmd.tick == tick:
             return cmd
-        if getattr(stop, "is_set")():
+        if stop.is_set():
             return None
     return None
 
