@@ -1,6 +1,6 @@
 """lcnav's own MAVLink rover simulator: ArduPilot Rover's GUIDED behaviour, served on TCP.
 
-It reproduces what ``/work/shared/MAVLINK_ROVER.md`` records of ArduPilot Rover 4.7, so the
+It reproduces what ``../shared/MAVLINK_ROVER.md`` (beside the checkout) records of ArduPilot Rover 4.7, so the
 bridge can be developed and tested without SITL:
 
 - HEARTBEAT (type 10 GROUND_ROVER, autopilot 3 ARDUPILOTMEGA, sysid 1, custom_mode = mode) at

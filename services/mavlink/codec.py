@@ -16,7 +16,7 @@ What lives here:
 
 Encoding onto bytes uses pymavlink's generated MAVLink 2 object writing into an in-memory buffer
 (the pattern of pymavlink ``examples/mavtest.py``), so tests can check the exact bytes.
-The facts encoded here come from ``/work/shared/MAVLINK_ROVER.md``.
+The facts encoded here come from ``../shared/MAVLINK_ROVER.md`` (beside the checkout).
 """
 
 from __future__ import annotations
