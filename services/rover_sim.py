@@ -1,7 +1,7 @@
 """lcnav's own MAVLink rover simulator: ArduPilot Rover's GUIDED behaviour, served on TCP.
 
-It reproduces what ``../shared/MAVLINK_ROVER.md`` (beside the checkout) records of ArduPilot Rover 4.7, so the
-bridge can be developed and tested without SITL:
+It reproduces what ``../shared/MAVLINK_ROVER.md`` (beside the checkout) records of ArduPilot
+Rover 4.7, so the bridge can be developed and tested without SITL:
 
 - HEARTBEAT (type 10 GROUND_ROVER, autopilot 3 ARDUPILOTMEGA, sysid 1, custom_mode = mode) at
   1 Hz; INITIALISING at boot, then MANUAL; DO_SET_MODE (176) and SET_MODE change mode; modes
