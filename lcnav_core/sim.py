@@ -13,6 +13,7 @@ the distributed stack, whose world service calls these same functions):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -33,6 +34,7 @@ from lcnav_core.world import (
     Shapes,
     limit_command,
     signed_clearance,
+    take_scan,
     unicycle_step,
 )
 
@@ -107,8 +109,6 @@ def build_crowd(scenario: Scenario, starts: Sequence[Sequence[float]],
                 targets: Sequence[Sequence[float]]) -> WorldModel:
     """One world holding several robots (row j = robot j), each with its own start and target;
     every robot sees the others as moving circular obstacles of radius R_R."""
-    import dataclasses
-
     rows = [dataclasses.replace(scenario, start=tuple(st), target=tuple(tg))  # type: ignore[arg-type]
             for st, tg in zip(starts, targets, strict=True)]
     return dataclasses.replace(build_world(rows), crowd=True)
@@ -286,8 +286,6 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
     world = build_world(scenarios)
     batch = world.batch
     per_episode = [params] * batch if isinstance(params, NavigatorParams) else list(params)
-    import dataclasses
-
     base = dataclasses.replace(per_episode[0], adaptive=True, safety=True)
     if len(per_episode) != batch or any(
             dataclasses.replace(p, adaptive=True, safety=True) != base for p in per_episode):
@@ -375,8 +373,7 @@ def _estimated(alive: IntArray, pose: FloatArray, t: float, shapes: Shapes, worl
                estimators: dict[int, Any], rngs: dict[int, np.random.Generator],
                est_params: Any) -> Obstacles:
     """`estimated` perception for every running robot: a simulated scan into its estimator."""
-    from lcnav_core import estimation
-    from lcnav_core.world import take_scan
+    from lcnav_core import estimation  # only `estimated` perception needs it
 
     per_robot: list[list[tuple[int, FloatArray, FloatArray]]] = []
     for row, ep in enumerate(alive):
@@ -416,16 +413,11 @@ def _record(trace: dict[str, list[float]], row: int, t: float, pose: FloatArray,
 
 
 def _params_dict(params: NavigatorParams) -> dict[str, Any]:
-    import dataclasses
-
     return dataclasses.asdict(params)
 
 
 def run_one(scenario: Scenario, seed: int = 0, perception: str = "truth",
             adaptive: bool = True, safety: bool = True, record: bool = True) -> EpisodeResult:
     """`lcnav sim`: one episode in one process, with its trace."""
-    params = scenario.navigator
-    import dataclasses
-
-    params = dataclasses.replace(params, adaptive=adaptive, safety=safety)
+    params = dataclasses.replace(scenario.navigator, adaptive=adaptive, safety=safety)
     return run_episodes([scenario], params, [seed], perception, record=(0,) if record else ())[0]
