@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -33,6 +31,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from tests.services.zenoh_worker import free_port  # noqa: E402
+
+sys.path.insert(0, str(REPO / "benchmarks"))
+from bench_zenoh_relay import machine  # noqa: E402
 
 HOPS = ("scan->cmd_vel", "pose->navigator", "obstacles->navigator", "cmd_vel->world",
         "nav_state->world")
@@ -90,15 +91,6 @@ def describe(s: dict[str, Any]) -> str:
     hops = "  ".join(f"{h} {lat[h]['p50_ms']:.2f}/{lat[h]['p99_ms']:.2f}" for h in HOPS if h in lat)
     return (f"outcome {s['outcome']}, ticks {s['metrics']['ticks']}, missed {s['missed_ticks']}, "
             f"stale stops {s['stale_stops']}, wall {s['wall_s']:.1f} s; p50/p99 ms: {hops}")
-
-
-def machine() -> str:
-    try:
-        load = "load average " + " ".join(f"{v:.2f}" for v in os.getloadavg())
-    except OSError:
-        load = "load unknown"
-    return (f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
-            f"{platform.python_version()}, {platform.system()} {platform.release()}, {load}")
 
 
 def main() -> int:

@@ -26,8 +26,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -159,49 +157,8 @@ def sim_rate(scenario: str) -> float:
 
 def relay_rate(seconds: float) -> float:
     """Round trips/s of bench_zenoh_relay's ring, its relay processes started from its file."""
-    import zenoh
-
-    from services import transport as tr
-
-    port = free_port()
-    with tr.open_session(tr.make_config(connect=[f"tcp/127.0.0.1:{port}"])) as s:
-        procs = [subprocess.Popen([sys.executable, bench_zenoh_relay.__file__, "--relay",
-                                   str(port), a, b], stdin=subprocess.PIPE)
-                 for a, b in (("bench/ab", "bench/bc"), ("bench/bc", "bench/ca"))]
-        try:
-            got = threading.Event()
-            s.declare_subscriber("bench/ca", lambda _s: got.set())
-            pub = s.declare_publisher("bench/ab",
-                                      congestion_control=zenoh.CongestionControl.BLOCK)
-            seen: set[str] = set()
-            ready = threading.Event()
-
-            def on_alive(sample: zenoh.Sample) -> None:
-                seen.add(str(sample.key_expr))
-                if len(seen) == 2:
-                    ready.set()
-
-            s.liveliness().declare_subscriber("bench/alive/**", on_alive, history=True)
-            if not ready.wait(30):
-                raise SystemExit("relays did not come up in 30 s")
-            payload = b"x" * 64
-            while True:  # warm-up: the whole ring is connected
-                got.clear()
-                pub.put(payload)
-                if got.wait(0.5):
-                    break
-            n, t0 = 0, time.perf_counter()
-            while time.perf_counter() - t0 < seconds:
-                got.clear()
-                pub.put(payload)
-                if not got.wait(5):
-                    raise SystemExit("a round trip was lost")
-                n += 1
-            return n / (time.perf_counter() - t0)
-        finally:
-            for p in procs:
-                p.stdin.close()  # type: ignore[union-attr]
-                p.wait(15)
+    with bench_zenoh_relay.ring() as measure:
+        return measure(seconds)
 
 
 def profiled_stack(directory: Path) -> Path:
@@ -241,15 +198,6 @@ def per_tick(profile: dict[str, Any], ticks: int, period_s: float) -> dict[str, 
     return row
 
 
-def machine() -> str:
-    try:
-        load = "load average " + " ".join(f"{v:.2f}" for v in os.getloadavg())
-    except OSError:
-        load = "load unknown"
-    return (f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
-            f"{platform.python_version()}, {platform.system()} {platform.release()}, {load}")
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--profile-as" in argv:  # we are a service of a profiled stack
@@ -266,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--relay-seconds", type=float, default=3.0)
     args = ap.parse_args(argv)
-    print(machine(), flush=True)
+    print(bench_zenoh_relay.machine(), flush=True)
     stack_rates: list[float] = []
     e2e_rates: list[float] = []
     sim_rates: list[float] = []
@@ -305,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     print("  " + f"{'service':10s}" + "".join(f"{c:>10s}" for c in cols))
     for name, rs in rows.items():
         print("  " + f"{name:10s}" + "".join(f"{med(r[c] for r in rs):10.3f}" for c in cols))
-    print(machine())
+    print(bench_zenoh_relay.machine())
     return 0
 
 
