@@ -266,8 +266,8 @@ def run_up(args: argparse.Namespace) -> int:
     stack = Stack(chosen, values, common, out, args.robot)
     t_wall = time.monotonic()
     with transport.open_node(cfg, args.robot, "launcher") as node:
-        result_sub = node.subscribe("result")
         results = {r: node.subscribe("result", robot=r) for r in robots}
+        result_sub = results[args.robot]  # the main robot's: summary.json's top level
         first_pose: list[float] = []  # wall time of tick 0: the loop's rate excludes start-up
         pose_sub = node.subscribe(
             "pose",

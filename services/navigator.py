@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from lcnav_core.navigator import NavigatorState, navigator_step
+from lcnav_core.navigator import NavigatorState, Obstacles, navigator_step
 from services import convert, topics, transport
 from services import messages as msgs
 from services.service import parse, service_parser, stop_event
@@ -92,10 +92,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             pose_arr = np.array([[pose.x_m, pose.y_m, pose.theta_rad]])
             target = np.array([[goal.x_m, goal.y_m, goal.radius_m]])
-            view = convert.obstacles_to_core(obstacles) if obstacles is not None else None
-            if view is None:
-                view = convert.obstacles_to_core(msgs.Obstacles(stamp_s=0.0, seq=0, tick=tick,
-                                                                source="truth", tracks=()))
+            view = (convert.obstacles_to_core(obstacles) if obstacles is not None
+                    else Obstacles.none(1))
             command, new_state, trace = navigator_step(state, pose_arr, view, target, params)
             if stop_reason:
                 command = np.zeros((1, 2))  # never drive blind; keep the old state

@@ -14,6 +14,7 @@ obstacles through its sensor.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -54,7 +55,6 @@ class RobotIO:
     missed: int = 0
     stale_stops: int = 0
     outcome: int = RUNNING
-    ended_tick: int = -1
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -217,11 +217,10 @@ def _finish(r: RobotIO, pose: np.ndarray, tick: int, dt: float, lockstep: bool,
                                        r.stale_stops))
     if r.outcome == RUNNING:
         r.outcome = -1  # published as stopped; never again
-    r.ended_tick = tick
 
 
 def _await_tick(cmds: transport.Subscriber[msgs.CmdVel], tick: int, timeout_s: float,
-                stop: object) -> msgs.CmdVel | None:
+                stop: threading.Event) -> msgs.CmdVel | None:
     """The command answering `tick`; older ones are skipped (a late answer to a missed tick)."""
     deadline = time.monotonic() + timeout_s
     while (remaining := deadline - time.monotonic()) > 0:
