@@ -45,21 +45,27 @@ def truth_obstacles(truth: FloatArray, ids: NDArray[np.int64], velocity: FloatAr
     return Obstacles(ellipses=truth, valid=discovered, ids=ids, velocity=velocity)
 
 
-def obstacles_from_tracks(tracks: Sequence[tuple[int, Sequence[float], Sequence[float]]],
-                          ) -> Obstacles:
-    """A batch-of-one `Obstacles` from (id, ellipse (5,), velocity (2,)) tuples, in order.
+Vector = Sequence[float] | FloatArray
+Track = tuple[int, Vector, Vector]  # (id, ellipse (5,), velocity (2,))
+
+
+def obstacles_from_tracks(per_robot: Sequence[Sequence[Track]]) -> Obstacles:
+    """`Obstacles` (B = len(per_robot)) from each robot's (id, ellipse, velocity) tracks, in
+    order, padded to the longest list.
 
     This is the one conversion used by the in-process estimator path and by the navigator
     service decoding an `obstacles` message, so both hand the navigator identical arrays.
     """
-    m = max(len(tracks), 1)
-    ellipses = np.ones((1, m, 5))
-    valid = np.zeros((1, m), dtype=bool)
-    ids = np.full((1, m), -1, dtype=np.int64)
-    vel = np.zeros((1, m, 2))
-    for i, (oid, ellipse, v) in enumerate(tracks):
-        ellipses[0, i] = ellipse
-        valid[0, i] = True
-        ids[0, i] = oid
-        vel[0, i] = v
+    b = len(per_robot)
+    m = max([1, *(len(tracks) for tracks in per_robot)])
+    ellipses = np.ones((b, m, 5))
+    valid = np.zeros((b, m), dtype=bool)
+    ids = np.full((b, m), -1, dtype=np.int64)
+    vel = np.zeros((b, m, 2))
+    for row, tracks in enumerate(per_robot):
+        for i, (oid, ellipse, v) in enumerate(tracks):
+            ellipses[row, i] = ellipse
+            valid[row, i] = True
+            ids[row, i] = oid
+            vel[row, i] = v
     return Obstacles(ellipses=ellipses, valid=valid, ids=ids, velocity=vel)

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.navigator import NavigatorParams, NavigatorState, Obstacles, Trace, navigator_step
-from lcnav_core.perception import discover, truth_obstacles
+from lcnav_core.perception import Track, discover, obstacles_from_tracks, truth_obstacles
 from lcnav_core.scenario import Scenario
 from lcnav_core.world import (
     Motion,
@@ -375,21 +375,13 @@ def _estimated(alive: IntArray, pose: FloatArray, t: float, shapes: Shapes, worl
     """`estimated` perception for every running robot: a simulated scan into its estimator."""
     from lcnav_core import estimation  # only `estimated` perception needs it
 
-    per_robot: list[list[tuple[int, FloatArray, FloatArray]]] = []
+    per_robot: list[list[Track]] = []
     for row, ep in enumerate(alive):
         scan = take_scan(pose[row], t, shapes.take(np.array([row])), world.sensor, rngs[int(ep)])
         estimators[int(ep)], found = estimation.estimator_step(estimators[int(ep)], scan,
                                                                est_params)
         per_robot.append([(tr.id, tr.ellipse, tr.velocity_m_s) for tr in found])
-    m = max(1, max(len(r) for r in per_robot))
-    ellipses = np.ones((len(alive), m, 5))
-    valid = np.zeros((len(alive), m), dtype=bool)
-    ids = np.full((len(alive), m), -1, dtype=np.int64)
-    vel = np.zeros((len(alive), m, 2))
-    for row, robot_tracks in enumerate(per_robot):
-        for i, (oid, ell, v) in enumerate(robot_tracks):
-            ellipses[row, i], valid[row, i], ids[row, i], vel[row, i] = ell, True, oid, v
-    return Obstacles(ellipses, valid, ids, vel)
+    return obstacles_from_tracks(per_robot)
 
 
 def _record(trace: dict[str, list[float]], row: int, t: float, pose: FloatArray, tr: Trace,

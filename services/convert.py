@@ -58,7 +58,7 @@ def track_msg(oid: int, ellipse: Any, velocity: Any, n_points: int = 0, last_see
 
 def obstacles_to_core(msg: msgs.Obstacles) -> Obstacles:
     """The navigator's arrays (B = 1) of an obstacles message, in message order."""
-    return obstacles_from_tracks([(t.id, t.ellipse, (t.vx_m_s, t.vy_m_s)) for t in msg.tracks])
+    return obstacles_from_tracks([[(t.id, t.ellipse, (t.vx_m_s, t.vy_m_s)) for t in msg.tracks]])
 
 
 def truth_msg(scenario: Scenario, truth: np.ndarray, velocity: np.ndarray,
