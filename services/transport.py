@@ -44,7 +44,11 @@ faults=FaultInjection(...))`` sets it explicitly.
 
 Threading: Zenoh delivers samples on its own threads. Subscriber callbacks here only decode,
 count and store under a lock; they never raise (a malformed payload is a counted drop with a
-reason). Ages use ``time.monotonic()``.
+reason). Ages use ``time.monotonic()``. Order is kept per subscriber, not across them:
+zenoh-python runs each subscriber's Python callback on a thread of its own, so two topics
+published in order by one process may be handed over in either order. Nothing in lcnav relies
+on cross-topic order (lockstep matches messages by tick; the logger records through a single
+subscriber).
 """
 
 from __future__ import annotations

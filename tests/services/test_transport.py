@@ -93,6 +93,10 @@ def test_three_processes_pub_sub_liveliness_and_malformed_drops() -> None:
             # links from the sink: the mesh is complete from here.
             assert len(list(node.session.info.peers_zid())) == 2
             st = stats.wait_for(timeout_s=20.0)
+            # Each subscriber has its own delivery thread (zenoh-python runs a Python callback
+            # on a thread per subscriber), so order holds within a topic, not across topics:
+            # the echo's stats may be handed over before its last commands. Wait by count.
+            cmds.wait_for(count=n, timeout_s=10.0)
             got = cmds.drain()
             # The source never talks to the sink directly: a tick can only arrive via the
             # echo, so a complete stream proves the source-echo link the gossip created.
