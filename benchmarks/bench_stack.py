@@ -123,9 +123,9 @@ def profiled(target: str, out: Path, argv: list[str]) -> int:
 # The measurements.
 
 
-def up(scenario: str, out: Path, stack: Path | None = None) -> dict[str, Any]:
+def up(scenario: str, out: Path, stack: Path | None = None, video: bool = False) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "lcnav.cli", "up", scenario, "--lockstep", "--out", str(out),
-           "--port", str(free_port()), "--no-video", "--quiet"]
+           "--port", str(free_port()), *([] if video else ["--no-video"]), "--quiet"]
     if stack is not None:
         cmd += ["--stack", str(stack)]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)

@@ -13,19 +13,21 @@
 # speed after 0.5 s and asks HOLD 1.5 s later; bridge down -> ArduPilot's own 3 s guided
 # timeout stops the rover (the bridge restarts and reconnects); world down -> the run is over.
 services:
+  # First, so that it stops last: it renders the log the logger writes (no subscriber on
+  # the bus) and finishes once the logger has closed the file.
+  - name: renderer
+    module: services.renderer
+    grace_s: 300
+    args: [--out, "{out}/video.mp4", --from-log, "{out}/log.mcap", --mode, realtime]
+    when: video
+    restart: restart
+    nice: 10
   - name: logger
     module: services.logger
     args: [--out, "{out}/log.mcap"]
     when: always
     restart: restart
     nice: 5
-  - name: renderer
-    module: services.renderer
-    grace_s: 300
-    args: [--out, "{out}/video.mp4"]
-    when: video
-    restart: restart
-    nice: 10
   - name: estimator
     module: services.estimator
     args: [--scenario, "{scenario}", --mode, realtime]

@@ -22,20 +22,22 @@
 # (log.1.mcap, ...) and the old one stays readable. The world is the robot: if it dies the run
 # is over, so its policy is stop.
 services:
+  # First, so that it stops last: it renders the log the logger writes (no subscriber on
+  # the bus) and finishes once the logger has closed the file.
+  - name: renderer
+    module: services.renderer
+    args: [--out, "{out}/video.mp4", --from-log, "{out}/log.mcap", --mode, "{mode}"]
+    when: video
+    restart: restart
+    nice: 10
+    grace_s: 300  # in lockstep it draws the whole log after the run
+    idle: true  # draws only on CPU time the loop and the logger leave
   - name: logger
     module: services.logger
     args: [--out, "{out}/log.mcap"]
     when: always
     restart: restart
     nice: 5
-  - name: renderer
-    module: services.renderer
-    args: [--out, "{out}/video.mp4"]
-    when: video
-    restart: restart
-    nice: 10
-    grace_s: 300  # a lockstep run outpaces drawing: the backlog is encoded after the run
-    idle: true  # draws only on CPU time the loop and the logger leave
   - name: estimator
     module: services.estimator
     args: [--scenario, "{scenario}", --mode, "{mode}"]

@@ -157,8 +157,9 @@ class Stack:
         return fatal
 
     def stop(self) -> dict[str, int | None]:
-        """Stop the children one by one in reverse start order: the world first, the logger
-        last, so what the producers sent before they exited still reaches the recorders.
+        """Stop the children one by one in reverse start order: the world first, then the
+        logger, so what the producers sent before they exited still reaches the recorder, and
+        the renderer (first in the stack file) last, as it renders the file the logger closes.
         Each gets SIGTERM, then SIGKILL after its service's grace period (the renderer's is
         long: it finishes encoding its backlog)."""
         grace = {s.key: s.grace_s for s in self.specs}
@@ -214,7 +215,10 @@ def run_up(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("log.mcap", "video.mp4", "summary.json"):
+    # A previous run's files must not be taken for this one's (the live renderer reads
+    # log.mcap and the segments log.1.mcap, ... a restarted logger adds).
+    segments = [p.name for p in out.glob("log.*.mcap")]
+    for stale in ("log.mcap", "video.mp4", "summary.json", *segments):
         (out / stale).unlink(missing_ok=True)
     vehicle = vehicle_stack(args, scenario, out)
     if vehicle is not None:
@@ -315,7 +319,7 @@ def run_up(args: argparse.Namespace) -> int:
         finally:
             signal.signal(signal.SIGINT, previous)
             if video and not args.quiet:
-                print("lcnav up: stopping the stack; the renderer finishes video.mp4 first",
+                print("lcnav up: stopping the stack; the renderer finishes video.mp4 last",
                       file=sys.stderr)
             codes = stack.stop()
     wall = time.monotonic() - t_wall

@@ -1,98 +1,26 @@
 """`lcnav render LOG.mcap -o FILE`: the top-down video of a recorded run.
 
-Reads the log front to back (a truncated log renders up to where it ends, and says so),
-folds the messages into snapshots exactly as the live renderer service does
-(`services.render.sequence.FrameSequencer`) and encodes an H.264 MP4.
+The work is `services.render.from_log.render_log`, which the live renderer service runs too
+(on the log as it is being written): a truncated log renders up to where it ends, and says so.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
-from lcnav_core.errors import LcnavInputError
-from services.render.frame import FOLDED, SnapshotBuilder
-from services.render.replay import LogReport, read_log
-from services.render.sequence import FrameSequencer
-from services.render.video import FrameClock, VideoWriter
+from services.render.from_log import RenderResult, render_log
+from services.render.video import DEFAULT_PRESET, PRESETS
 
 __all__ = ["RenderResult", "register", "render_log"]
 
 
-@dataclass
-class RenderResult:
-    """What `render_log` wrote: frame count, the sim-time span, and what was missing."""
-
-    out: Path
-    frames: int
-    t_first_s: float | None
-    t_last_s: float | None
-    report: LogReport
-    missing: list[str] = field(default_factory=list)
-
-
-def render_log(mcap_path: str | Path, out: str | Path, fps: float = 20, size: int = 800,
-               follow: bool = False, speed: float = 1.0, robot: str | None = None,
-               progress: bool = True, preset: str = "superfast") -> RenderResult:
-    """Render the run recorded in `mcap_path` into the MP4 `out` (size x size pixels, `fps`
-    frames per second of video, `speed` seconds of sim time per second of video).
-
-    Works on a truncated log: it renders what was read and lists what is missing in
-    `RenderResult.missing` (also printed to stderr). Raises LcnavInputError when the log holds
-    no pose at all (nothing to draw).
-    """
-    if size % 2 or size < 64:
-        raise LcnavInputError(f"--size must be an even number of pixels >= 64, got {size}")
-    out = Path(out)
-    report = LogReport(Path(mcap_path))
-    clock = FrameClock(fps, speed)
-    seq = FrameSequencer(SnapshotBuilder(), clock, size, size, follow=follow)
-    total = Path(mcap_path).stat().st_size if Path(mcap_path).is_file() else 0
-    bar = tqdm(total=total, unit="B", unit_scale=True, desc=f"render {Path(mcap_path).name}",
-               disable=not progress, file=sys.stderr)
-    t_first = t_last = None
-    # The file is only created once there is something to draw: a log without poses must
-    # not leave an empty, unplayable MP4 behind.
-    writer: VideoWriter | None = None
-    try:
-        for _robot, name, msg in read_log(mcap_path, robot, FOLDED, report, bar.update):
-            seq.push(name, msg)
-            for t, img in seq.due():
-                if writer is None:
-                    writer = VideoWriter(out, size, size, fps, preset=preset, background=True)
-                writer.write(img)
-                t_first = t if t_first is None else t_first
-                t_last = t
-        for t, img in seq.flush():
-            if writer is None:
-                writer = VideoWriter(out, size, size, fps, preset=preset, background=True)
-            writer.write(img)
-            t_first = t if t_first is None else t_first
-            t_last = t
-    finally:
-        bar.close()
-        if writer is not None:
-            writer.close()
-    if writer is None:
-        raise LcnavInputError(
-            f"{mcap_path}: no pose message for robot {robot or '(any)'} in the log, so there is "
-            f"nothing to draw (topics read: {', '.join(sorted(report.per_topic)) or 'none'}"
-            + (f"; {report.truncated}" if report.truncated else "") + ")")
-    missing = report.missing()
-    if seq.builder.late:
-        missing.append(f"{seq.builder.late} message(s) were logged more than "
-                       f"{seq.lag_s:g} s of sim time after their stamp and drawn late")
-    return RenderResult(out, writer.frames, t_first, t_last, report, missing)
-
-
 def _run(args: argparse.Namespace) -> int:
     result = render_log(args.log, args.out, fps=args.fps, size=args.size, follow=args.follow,
-                        speed=args.speed, robot=args.robot, progress=not args.quiet)
+                        speed=args.speed, robot=args.robot, progress=not args.quiet,
+                        preset=args.preset)
     span = ("" if result.t_first_s is None else
             f", sim time {result.t_first_s:.2f}-{result.t_last_s:.2f} s")
     print(f"wrote {result.out}: {result.frames} frames{span}")
@@ -117,6 +45,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0,
                    help="seconds of sim time per second of video (1.0)")
     p.add_argument("--robot", default=None, help="robot to draw (default: the first in the log)")
+    p.add_argument("--preset", choices=PRESETS, default=DEFAULT_PRESET,
+                   help=f"libx264 preset: the default {DEFAULT_PRESET} is the fastest; "
+                   "superfast and slower give smaller files")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
     return p

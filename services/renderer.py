@@ -1,7 +1,16 @@
-"""lcnav-renderer: the live top-down video of a run, from the bus, into an MP4.
+"""lcnav-renderer: the live top-down video of a run, into an MP4.
 
-Subscribes ``lcnav/<robot>/**``. Zenoh's callback only decodes, validates and queues (a
-malformed payload is a counted drop); a worker thread folds the messages by stamp
+Two sources. With ``--from-log DIR/log.mcap`` (what `lcnav up` uses) it follows the MCAP file
+the logger is writing (and the segments a restarted logger adds), with exactly the code of
+`lcnav render` (`services.render.from_log.render_log`), so the live video *is* the offline rendering
+of the run's log; it adds no subscriber to the bus, so the publishers pay nothing for it, and
+on SIGTERM it finishes once the logger has closed the file (the launcher stops it last). In
+real time it draws as the log grows; in lockstep (``--mode lockstep``) it waits for the end
+of the run and then draws, so that the loop runs at full speed.
+
+Without ``--from-log`` it subscribes ``lcnav/<robot>/**`` (to watch a stack logged
+elsewhere). Zenoh's callback only decodes, validates and queues (a malformed payload is a
+counted drop); a worker thread folds the messages by stamp
 (`services.render.sequence.FrameSequencer`, the same code as `lcnav render`) and draws and
 encodes the frames. The queue is unbounded on purpose: in lockstep the world does not wait
 for the renderer, so when drawing falls behind the renderer lags (the backlog is reported
@@ -30,8 +39,9 @@ from services import messages as msgs
 from services import topics
 from services import transport as tr
 from services.render.frame import FOLDED, NavGeometry, SnapshotBuilder
-from services.render.sequence import FrameSequencer
-from services.render.video import FrameClock, VideoWriter
+from services.render.from_log import RenderResult, render_log
+from services.render.sequence import LAG_S, FrameSequencer
+from services.render.video import DEFAULT_PRESET, PRESETS, FrameClock, VideoWriter
 from services.service import parse, service_parser, stop_event
 
 SERVICE = "renderer"
@@ -42,7 +52,7 @@ class LiveRenderer:
     """Callback side (`on_sample`, Zenoh's threads) and worker side (`run`, one thread)."""
 
     def __init__(self, node: tr.Node, out: Path, sequencer: FrameSequencer, fps: float,
-                 preset: str = "superfast") -> None:
+                 preset: str = DEFAULT_PRESET) -> None:
         self.node = node
         self.out = out
         self.seq = sequencer
@@ -104,8 +114,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--size", type=int, default=800, help="frame width = height, pixels (800)")
     p.add_argument("--speed", type=float, default=1.0, help="sim seconds per video second (1)")
     p.add_argument("--follow", action="store_true", help="centre the view on the robot")
-    p.add_argument("--lag-s", type=float, default=0.5,
-                   help="sim-time wait for late topics before a frame is drawn (0.5 s)")
+    p.add_argument("--lag-s", type=float, default=LAG_S,
+                   help=f"sim-time wait for late topics before a frame is drawn ({LAG_S:g} s)")
+    p.add_argument("--preset", choices=PRESETS, default=DEFAULT_PRESET,
+                   help=f"libx264 preset: faster or smaller files ({DEFAULT_PRESET})")
+    p.add_argument("--from-log", type=Path, default=None, metavar="MCAP",
+                   help="follow this log as the logger writes it (and its later segments "
+                   "NAME.1.mcap, ...) instead of subscribing to the bus")
     args: argparse.Namespace
     try:
         args, scenario = parse(p, argv)
@@ -117,13 +132,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"lcnav-renderer: {exc}", file=sys.stderr)
         return 2
     assert scenario is not None
+    if args.from_log is not None:
+        return _follow_log(args, cfg)
     geometry = NavGeometry.from_params(scenario.navigator)
     builder = SnapshotBuilder(geometry)
     sequencer = FrameSequencer(builder, clock, args.size, args.size, follow=args.follow,
                                lag_s=args.lag_s)
     stop = stop_event()
     with tr.open_node(cfg, args.robot, SERVICE) as node:
-        live = LiveRenderer(node, args.out, sequencer, args.fps)
+        live = LiveRenderer(node, args.out, sequencer, args.fps, args.preset)
         worker = threading.Thread(target=live.run, name="renderer worker", daemon=True)
         worker.start()
         sub = node.session.declare_subscriber(topics.robot_pattern(args.robot), live.on_sample)
@@ -145,6 +162,49 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     late = f", {builder.late} message(s) arrived late" if builder.late else ""
     print(f"lcnav-renderer: wrote {args.out}: {live.writer.frames} frames{late}", flush=True)
+    return 0
+
+
+def _follow_log(args: argparse.Namespace, cfg: zenoh.Config) -> int:
+    """`--from-log`: render the log as it grows, in a worker thread; the main thread keeps the
+    node's liveliness and stats."""
+    stop = stop_event()
+    outcome: list[RenderResult | BaseException] = []
+
+    def work() -> None:
+        if args.mode == "lockstep":
+            # Lockstep runs as fast as the CPU allows, so any drawing meanwhile slows it (even
+            # under SCHED_IDLE: ~10 % measured, caches and memory bandwidth) and cannot keep up
+            # anyway: draw the log once the loop is over. The video is ready about as soon.
+            stop.wait()
+        try:
+            outcome.append(render_log(args.from_log, args.out, fps=args.fps, size=args.size,
+                                      follow=args.follow, speed=args.speed, robot=args.robot,
+                                      progress=False, preset=args.preset,
+                                      stopping=stop.is_set))
+        except BaseException as exc:  # reported below
+            outcome.append(exc)
+
+    with tr.open_node(cfg, args.robot, SERVICE) as node:
+        worker = threading.Thread(target=work, name="renderer worker", daemon=True)
+        worker.start()
+        node.declare_alive()
+        print(f"lcnav-renderer: drawing {args.from_log} (robot {args.robot}) into {args.out}",
+              flush=True)
+        while not stop.wait(tr.Node.STATS_PERIOD_S) and worker.is_alive():
+            node.publish_stats(time.time())
+        worker.join()
+        node.publish_stats(time.time(), force=True)
+    result = outcome[0] if outcome else RuntimeError("the worker ended without a result")
+    if isinstance(result, LcnavInputError):  # no pose in the log: the run never started
+        print(f"lcnav-renderer: {result}; no video written", file=sys.stderr)
+        return 0
+    if isinstance(result, BaseException):
+        print(f"lcnav-renderer: rendering failed: {result!r}", file=sys.stderr)
+        return 1
+    for line in result.missing:
+        print(f"lcnav-renderer: warning: {line}", file=sys.stderr)
+    print(f"lcnav-renderer: wrote {args.out}: {result.frames} frames", flush=True)
     return 0
 
 

@@ -202,6 +202,7 @@ class SnapshotBuilder:
         self.keep_scan = scan
         self._queue: list[tuple[float, int, int, str, Any]] = []
         self._arrival = 0
+        self._goal_key: tuple[float, float, float] | None = None
         self._t = -math.inf
         self.late = 0
         self._state = Snapshot(t_s=-math.inf, bounds=bounds, geometry=self.geometry)
@@ -214,6 +215,13 @@ class SnapshotBuilder:
         """Queue one decoded message of topic `name` for folding."""
         if name not in FOLDED or (name == "scan" and not self.keep_scan):
             return
+        if name == "goal":
+            # The world repeats the goal at 1 Hz for late joiners, stamped when it was set: a
+            # repeat changes nothing and is not a late message.
+            key = (msg.x_m, msg.y_m, msg.radius_m)
+            if key == self._goal_key:
+                return
+            self._goal_key = key
         stamp = float(msg.stamp_s)
         if stamp < self._t - STAMP_TOLERANCE_S:
             self.late += 1
@@ -475,6 +483,17 @@ def _fill_ellipse(img: Image, e: Sequence[float], view: View, colour: tuple[int,
     cv2.ellipse(img, centre, axes, angle, 0, 360, colour, thickness, cv2.LINE_AA, SHIFT)
 
 
+def _outline_ellipse(img: Image, e: Sequence[float], view: View,
+                     colour: tuple[int, int, int]) -> None:
+    """A 2-pixel anti-aliased outline as two 1-pixel ones, 1 px apart: OpenCV's thick
+    anti-aliased ellipse costs 7x its thin one (60 vs 8 us at 800x800), and the estimates
+    change every frame, so this is most of the drawing budget otherwise."""
+    centre, axes, angle = _ellipse_args(e, view)
+    outer = (axes[0] + _ONE, axes[1] + _ONE)
+    for ax in (axes, outer):
+        cv2.ellipse(img, centre, ax, angle, 0, 360, colour, 1, cv2.LINE_AA, SHIFT)
+
+
 def _ellipse_points(e: Sequence[float], n: int = 72) -> FloatArray:
     t = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
     c, s = math.cos(e[4]), math.sin(e[4])
@@ -533,7 +552,7 @@ def _draw_dynamic(img: Image, s: Snapshot, view: View, style: Style,
     # Estimated ellipses outlined, with their ids.
     if s.estimated is not None:
         for t in s.estimated.tracks:
-            _fill_ellipse(img, t.ellipse, view, style.estimated, thickness=2)
+            _outline_ellipse(img, t.ellipse, view, style.estimated)
             c = world_to_pixel([t.ellipse[0], t.ellipse[1]], view)
             cv2.putText(img, str(t.id), (int(c[0]) - 4, int(c[1]) + 4),
                         cv2.FONT_HERSHEY_SIMPLEX, style.font_scale, style.estimated, 1,

@@ -5,15 +5,22 @@ with JSON payloads, plus Foxglove ``/viz/...`` channels that are derived data an
 here. The file is read front to back with mcap's non-seeking reader, so a log cut short by a
 crash (no summary, no footer, a partial last record) yields everything before the cut; the
 cut is reported in `LogReport`, never raised.
+
+A log that the logger is still writing can be read too (`read_log(..., writer_done=...)`,
+`read_segments`): reads wait for the bytes to arrive, so the live renderer follows the run
+from the file the logger writes, at its own pace, without one more subscriber on the bus.
 """
 
 from __future__ import annotations
 
+import itertools
 import struct
+import time
 import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
@@ -22,7 +29,7 @@ from lcnav_core.errors import LcnavInputError
 from services import messages as msgs
 from services import topics
 
-__all__ = ["LogReport", "read_log"]
+__all__ = ["GrowingFile", "LogReport", "read_log", "read_segments"]
 
 
 @dataclass
@@ -56,9 +63,41 @@ class LogReport:
         return out
 
 
+class GrowingFile:
+    """A binary file another process is appending to, read as a stream: `read(n)` waits until
+    n bytes are there, and returns short (what there is) only once `writer_done()` is true.
+
+    mcap's stream reader asks for exact record lengths, so a record the logger has only half
+    flushed is simply waited for instead of being taken for a truncated file."""
+
+    def __init__(self, f: BinaryIO, writer_done: Callable[[], bool], poll_s: float = 0.05) -> None:
+        self._f = f
+        self._writer_done = writer_done
+        self._poll_s = poll_s
+
+    def read(self, n: int = -1) -> bytes:
+        if n < 0:
+            raise ValueError("GrowingFile.read needs a length")
+        parts, need = [], n
+        while need > 0:
+            data = self._f.read(need)
+            if data:
+                parts.append(data)
+                need -= len(data)
+            elif self._writer_done():
+                break
+            else:
+                time.sleep(self._poll_s)
+        return b"".join(parts)
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+
 def read_log(path: str | Path, robot: str | None = None,
              names: tuple[str, ...] | None = None, report: LogReport | None = None,
              progress: Callable[[int], None] | None = None,
+             writer_done: Callable[[], bool] | None = None,
              ) -> Iterator[tuple[str, str, msgs.Message]]:
     """Yield (robot, topic name, decoded message) in log order from the MCAP at `path`.
 
@@ -66,6 +105,9 @@ def read_log(path: str | Path, robot: str | None = None,
     precisely, the first robot any lcnav message is seen for). `names`: only these topic names
     (decoding is skipped for the others, which is most of the cost). `report` is filled in as
     reading goes; `progress(bytes)` is called with the bytes consumed since the last call.
+    `writer_done`: the file is still being written; reading waits for more data until the
+    file's footer, or until `writer_done()` returns True (what is then incomplete counts as a
+    truncation, as for a crashed logger).
     """
     p = Path(path)
     if not p.is_file():
@@ -75,7 +117,8 @@ def read_log(path: str | Path, robot: str | None = None,
     rep.bytes_total = p.stat().st_size
     parsed: dict[int, topics.TopicRef | None] = {}
     with p.open("rb") as f:
-        reader = NonSeekingReader(f, validate_crcs=False)
+        stream: BinaryIO | GrowingFile = f if writer_done is None else GrowingFile(f, writer_done)
+        reader = NonSeekingReader(stream, validate_crcs=False)  # type: ignore[arg-type]
         last_pos = 0
         try:
             # log_time_order=False: the default sorts the whole file in memory first, which
@@ -127,5 +170,46 @@ def read_log(path: str | Path, robot: str | None = None,
                 "`lcnav log recover` rewrites the readable part as a clean file")
         finally:
             rep.bytes_read = f.tell()
+            rep.bytes_total = max(rep.bytes_total, rep.bytes_read)
             if progress is not None and rep.bytes_read > last_pos:
                 progress(rep.bytes_read - last_pos)
+
+
+def read_segments(first: str | Path, stopping: Callable[[], bool], robot: str,
+                  names: tuple[str, ...] | None = None, report: LogReport | None = None,
+                  idle_end_s: float = 2.0, poll_s: float = 0.05,
+                  ) -> Iterator[tuple[str, str, msgs.Message]]:
+    """Follow a log while the logger writes it: `read_log` over ``first`` and then each later
+    segment (a restarted logger starts ``log.1.mcap``, ...; services.logger.segment_path),
+    waiting for data as it comes. `robot`: whose topics.
+
+    Waits for ``first`` to appear. The log ends at a segment's footer (the logger closed it:
+    the run is over), or once `stopping()` is true and the file has not grown for `idle_end_s`
+    seconds. A segment without a footer whose next segment appears was cut by a logger that
+    died; what it holds is read, then the next one (`report.truncated` says what was cut).
+    """
+    first = Path(first)
+    rep = report if report is not None else LogReport(first)
+    for n in itertools.count():
+        path = first if n == 0 else first.with_name(f"{first.stem}.{n}{first.suffix}")
+        nxt = first.with_name(f"{first.stem}.{n + 1}{first.suffix}")
+        while not path.exists():
+            if stopping():
+                return
+            time.sleep(poll_s)
+        size, grown_t = -1, time.monotonic()
+
+        def done(path: Path = path, nxt: Path = nxt) -> bool:
+            nonlocal size, grown_t
+            now_size = path.stat().st_size
+            if now_size != size:
+                size, grown_t = now_size, time.monotonic()
+            if nxt.exists():
+                return True
+            return stopping() and time.monotonic() - grown_t >= idle_end_s
+
+        rep.path, earlier, rep.truncated = path, rep.truncated, None
+        yield from read_log(path, robot, names, rep, writer_done=done)
+        cut, rep.truncated = rep.truncated, "; ".join(filter(None, (earlier, rep.truncated)))
+        if not cut or not nxt.exists():
+            return  # the footer (the logger closed the file: the run is over), or the stop

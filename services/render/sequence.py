@@ -19,7 +19,13 @@ from services import messages as msgs
 from services.render.frame import FrameCache, SnapshotBuilder, Style, render_frame, view_for
 from services.render.video import FrameClock
 
-__all__ = ["FrameSequencer"]
+__all__ = ["LAG_S", "FrameSequencer"]
+
+LAG_S = 10.0
+"""Sim seconds a frame waits for late messages. Generous on purpose: the logger receives each
+publisher on its own link, and in lockstep (sim time many times faster than wall time) one
+link was seen to lag another by 2.6 s of sim time under load; in real time it only delays
+the live video, never the loop. Holding 10 s of messages costs a few thousand small objects."""
 
 
 class FrameSequencer:
@@ -28,7 +34,7 @@ class FrameSequencer:
 
     def __init__(self, builder: SnapshotBuilder, clock: FrameClock, width_px: int,
                  height_px: int, follow: bool = False, style: Style | None = None,
-                 lag_s: float = 0.5) -> None:
+                 lag_s: float = LAG_S) -> None:
         self.builder = builder
         self.clock = clock
         self.width_px, self.height_px = width_px, height_px

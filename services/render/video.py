@@ -20,7 +20,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["FrameClock", "VideoWriter"]
+__all__ = ["DEFAULT_PRESET", "PRESETS", "FrameClock", "VideoWriter"]
+
+DEFAULT_PRESET = "ultrafast"
+PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow")
+"""libx264's presets, fastest first (smaller files the further down)."""
 
 
 class FrameClock:
@@ -55,17 +59,24 @@ class FrameClock:
 class VideoWriter:
     """Writes BGR uint8 frames (H, W, 3) to an H.264 MP4 (yuv420p, constant frame rate).
 
-    Width and height must be even (yuv420p subsamples chroma by 2). `preset` and `crf` are
-    libx264's; "superfast" keeps offline rendering well above real time on two cores while the
-    flat-coloured frames stay sharp. With `background=True` the colour conversion and encoding
-    run in a thread fed by a bounded queue (`write` blocks when it is full, never drops): the
-    GIL is released while x264 encodes, so drawing and encoding overlap on two cores. Use as a
-    context manager, or call `close()`: the file is only playable once the encoder has been
-    flushed and the container closed.
+    Width and height must be even (yuv420p subsamples chroma by 2). `preset`, `crf` and
+    `threads` are libx264's. The default "ultrafast" encodes an 800x800 frame in ~1.6 ms on
+    one core here ("superfast" ~2.8 ms for files ~40 % smaller); the flat-coloured frames stay
+    sharp. One x264 thread by default: it leaves the other core to the drawing (22x against
+    20x real time with x264's own count), and every writer turns the same frames into the
+    same bits whatever the machine.
+
+    With `background=True` the colour conversion and encoding run in a thread fed by a bounded
+    queue (`write` blocks when it is full, never drops). x264 runs without the GIL, so drawing
+    and encoding overlap on two cores; the frame is handed to PyAV without a copy, as the copy
+    would hold the GIL. (An encoder child process was tried, fed through a pipe or through
+    shared memory: its start-up, ~0.25 s, and the extra copies made a 30 s run slower, 17-19x
+    against 23x.) Use as a context manager, or call `close()`: the file is only playable once
+    the encoder has been flushed and the container closed.
     """
 
     def __init__(self, path: str | Path, width_px: int, height_px: int, fps: float = 20.0,
-                 crf: int = 23, preset: str = "superfast", threads: int = 0,
+                 crf: int = 23, preset: str = DEFAULT_PRESET, threads: int = 1,
                  background: bool = False, queue_frames: int = 8) -> None:
         if width_px % 2 or height_px % 2:
             raise ValueError(f"H.264 yuv420p needs an even frame size, got "
@@ -110,7 +121,9 @@ class VideoWriter:
     def _encode(self, image_bgr: NDArray[np.uint8]) -> None:
         # OpenCV's BGR -> I420 is several times faster than letting swscale do it.
         yuv = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2YUV_I420)
-        frame = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
+        # Wraps the array, no copy: from_ndarray's copy holds the GIL ~0.4 ms a frame, which
+        # the drawing thread then waits for. x264 copies the picture in before encode returns.
+        frame = av.VideoFrame.from_numpy_buffer(yuv, format="yuv420p")
         frame.pts = self._encoded
         self._encoded += 1
         for packet in self._stream.encode(frame):

@@ -107,13 +107,14 @@ class Run:
                 os.kill(pid, signal.SIGKILL)
 
 
-def up(scenario: str | Path, out: Path, *flags: str, port: int | None = None) -> Run:
-    """Start ``lcnav up SCENARIO --out OUT --port P --no-video --quiet FLAGS``."""
+def up(scenario: str | Path, out: Path, *flags: str, port: int | None = None,
+       video: bool = False) -> Run:
+    """Start ``lcnav up SCENARIO --out OUT --port P [--no-video] --quiet FLAGS``."""
     port = port or free_port()
     out.mkdir(parents=True, exist_ok=True)
     console = out.parent / f"{out.name}.console.txt"
     argv = [sys.executable, "-m", "lcnav.cli", "up", str(scenario), "--out", str(out),
-            "--port", str(port), "--no-video", "--quiet", *flags]
+            "--port", str(port), *([] if video else ["--no-video"]), "--quiet", *flags]
     with open(console, "wb") as fh:
         proc = subprocess.Popen(argv, cwd=REPO, stdout=fh, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL)
@@ -121,9 +122,9 @@ def up(scenario: str | Path, out: Path, *flags: str, port: int | None = None) ->
 
 
 @contextlib.contextmanager
-def running(scenario: str | Path, out: Path, *flags: str) -> Iterator[Run]:
+def running(scenario: str | Path, out: Path, *flags: str, video: bool = False) -> Iterator[Run]:
     """`up` that never leaves a process behind, whatever the test does."""
-    run = up(scenario, out, *flags)
+    run = up(scenario, out, *flags, video=video)
     try:
         yield run
     finally:
