@@ -18,7 +18,8 @@ services:
   - name: renderer
     module: services.renderer
     grace_s: 300
-    args: [--out, "{out}/video.mp4", --from-log, "{out}/log.mcap", --mode, realtime]
+    args: [--out, "{out}/video.mp4", --from-log, "{out}/log.mcap", --scenario,
+           "{scenario}", --mode, realtime]
     when: video
     restart: restart
     nice: 10

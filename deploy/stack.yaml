@@ -26,7 +26,8 @@ services:
   # the bus) and finishes once the logger has closed the file.
   - name: renderer
     module: services.renderer
-    args: [--out, "{out}/video.mp4", --from-log, "{out}/log.mcap", --mode, "{mode}"]
+    args: [--out, "{out}/video.mp4", --from-log, "{out}/log.mcap", --scenario,
+           "{scenario}", --mode, "{mode}"]
     when: video
     restart: restart
     nice: 10

@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from lcnav_core.scenario import load_scenario
+from services.render.frame import NavGeometry
 from services.render.from_log import RenderResult, render_log
 from services.render.video import DEFAULT_PRESET, PRESETS
 
@@ -18,9 +20,12 @@ __all__ = ["RenderResult", "register", "render_log"]
 
 
 def _run(args: argparse.Namespace) -> int:
+    geometry = None
+    if args.scenario is not None:
+        geometry = NavGeometry.from_params(load_scenario(args.scenario).navigator)
     result = render_log(args.log, args.out, fps=args.fps, size=args.size, follow=args.follow,
                         speed=args.speed, robot=args.robot, progress=not args.quiet,
-                        preset=args.preset)
+                        preset=args.preset, geometry=geometry)
     span = ("" if result.t_first_s is None else
             f", sim time {result.t_first_s:.2f}-{result.t_last_s:.2f} s")
     print(f"wrote {result.out}: {result.frames} frames{span}")
@@ -48,6 +53,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=PRESETS, default=DEFAULT_PRESET,
                    help=f"libx264 preset: the default {DEFAULT_PRESET} is the fastest; "
                    "superfast and slower give smaller files")
+    p.add_argument("--scenario", default=None,
+                   help="the run's scenario (file or shipped name): its navigator section sizes "
+                   "the drawn ellipses of influence and limit cycles (default: SPEC's values; "
+                   "lcnav up's video uses the run's scenario)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
     return p

@@ -162,13 +162,13 @@ def unicycle_step(pose: FloatArray, command: FloatArray, dt_s: float) -> FloatAr
     x, y, th = pose[:, 0], pose[:, 1], pose[:, 2]
     v, w = command[:, 0], command[:, 1]
     dth = w * dt_s
-    straight = np.abs(dth) < 1e-9
-    safe_w = np.where(straight, 1.0, w)
-    # Second-order series near w = 0 keeps the arc formula continuous.
-    sx = np.where(straight, v * dt_s * (np.cos(th) - 0.5 * dth * np.sin(th)),
-                  v / safe_w * (np.sin(th + dth) - np.sin(th)))
-    sy = np.where(straight, v * dt_s * (np.sin(th) + 0.5 * dth * np.cos(th)),
-                  -v / safe_w * (np.cos(th + dth) - np.cos(th)))
+    # The chord of the arc, v dt sinc(dth/2) along the mid heading: the same as
+    # (v/w)(sin(th + dth) - sin th, cos th - cos(th + dth)) but without its cancellation,
+    # which for |dth| ~ 1e-9 costs 1e-9 m (hypothesis found it), and with no branch at w = 0.
+    chord = v * dt_s * np.sinc(dth / (2.0 * np.pi))
+    mid = th + 0.5 * dth
+    sx = chord * np.cos(mid)
+    sy = chord * np.sin(mid)
     return np.stack([x + sx, y + sy, wrap_angle(th + dth)], axis=-1)
 
 

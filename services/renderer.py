@@ -132,9 +132,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"lcnav-renderer: {exc}", file=sys.stderr)
         return 2
     assert scenario is not None
-    if args.from_log is not None:
-        return _follow_log(args, cfg)
     geometry = NavGeometry.from_params(scenario.navigator)
+    if args.from_log is not None:
+        return _follow_log(args, cfg, geometry)
     builder = SnapshotBuilder(geometry)
     sequencer = FrameSequencer(builder, clock, args.size, args.size, follow=args.follow,
                                lag_s=args.lag_s)
@@ -165,7 +165,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-def _follow_log(args: argparse.Namespace, cfg: zenoh.Config) -> int:
+def _follow_log(args: argparse.Namespace, cfg: zenoh.Config, geometry: NavGeometry) -> int:
     """`--from-log`: render the log as it grows, in a worker thread; the main thread keeps the
     node's liveliness and stats."""
     stop = stop_event()
@@ -181,7 +181,7 @@ def _follow_log(args: argparse.Namespace, cfg: zenoh.Config) -> int:
             outcome.append(render_log(args.from_log, args.out, fps=args.fps, size=args.size,
                                       follow=args.follow, speed=args.speed, robot=args.robot,
                                       progress=False, preset=args.preset,
-                                      stopping=stop.is_set))
+                                      stopping=stop.is_set, geometry=geometry))
         except BaseException as exc:  # reported below
             outcome.append(exc)
 

@@ -1,6 +1,7 @@
 """Top-down rendering of lcnav runs: frames drawn with OpenCV (`frame`), encoded to H.264 MP4
-with PyAV (`video`), and the fold from messages to frames shared by the live renderer service
-and `lcnav render` (`replay`)."""
+with PyAV (`video`), the fold from messages to frames (`sequence`), reading a log whole or
+while it is written (`replay`), and the log-to-video job that `lcnav render` and the live
+renderer service both run (`from_log`)."""
 
 from services.render.frame import (
     FrameCache,

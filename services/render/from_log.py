@@ -8,14 +8,16 @@ follows it while the logger writes it; folds the messages into snapshots
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+from numpy.typing import NDArray
 from tqdm import tqdm
 
 from lcnav_core.errors import LcnavInputError
-from services.render.frame import FOLDED, SnapshotBuilder
+from services.render.frame import FOLDED, NavGeometry, SnapshotBuilder
 from services.render.replay import LogReport, read_log, read_segments
 from services.render.sequence import FrameSequencer
 from services.render.video import DEFAULT_PRESET, FrameClock, VideoWriter
@@ -38,7 +40,8 @@ class RenderResult:
 def render_log(mcap_path: str | Path, out: str | Path, fps: float = 20, size: int = 800,
                follow: bool = False, speed: float = 1.0, robot: str | None = None,
                progress: bool = True, preset: str = DEFAULT_PRESET,
-               stopping: Callable[[], bool] | None = None) -> RenderResult:
+               stopping: Callable[[], bool] | None = None,
+               geometry: NavGeometry | None = None) -> RenderResult:
     """Render the run recorded in `mcap_path` into the MP4 `out` (size x size pixels, `fps`
     frames per second of video, `speed` seconds of sim time per second of video).
 
@@ -48,14 +51,15 @@ def render_log(mcap_path: str | Path, out: str | Path, fps: float = 20, size: in
 
     `stopping` (with `robot`): the log is still being written (the live renderer); follow it
     and its later segments (`services.render.replay.read_segments`) until the logger has
-    finished and `stopping()` is true.
+    finished and `stopping()` is true. `geometry`: the navigator's constructions to draw
+    (ellipses of influence, limit cycles), from the run's scenario; default SPEC's values.
     """
     if size % 2 or size < 64:
         raise LcnavInputError(f"--size must be an even number of pixels >= 64, got {size}")
     out = Path(out)
     report = LogReport(Path(mcap_path))
     clock = FrameClock(fps, speed)
-    seq = FrameSequencer(SnapshotBuilder(), clock, size, size, follow=follow)
+    seq = FrameSequencer(SnapshotBuilder(geometry), clock, size, size, follow=follow)
     total = Path(mcap_path).stat().st_size if Path(mcap_path).is_file() else 0
     bar = tqdm(total=total, unit="B", unit_scale=True, desc=f"render {Path(mcap_path).name}",
                disable=not progress, file=sys.stderr)
@@ -65,20 +69,18 @@ def render_log(mcap_path: str | Path, out: str | Path, fps: float = 20, size: in
         if robot is None:
             raise ValueError("following a log that is being written needs the robot's name")
         messages = read_segments(mcap_path, stopping, robot, FOLDED, report)
+    def frames() -> Iterator[tuple[float, NDArray[np.uint8]]]:
+        for _robot, name, msg in messages:
+            seq.push(name, msg)
+            yield from seq.due()
+        yield from seq.flush()
+
     t_first = t_last = None
     # The file is only created once there is something to draw: a log without poses must
     # not leave an empty, unplayable MP4 behind.
     writer: VideoWriter | None = None
     try:
-        for _robot, name, msg in messages:
-            seq.push(name, msg)
-            for t, img in seq.due():
-                if writer is None:
-                    writer = VideoWriter(out, size, size, fps, preset=preset, background=True)
-                writer.write(img)
-                t_first = t if t_first is None else t_first
-                t_last = t
-        for t, img in seq.flush():
+        for t, img in frames():
             if writer is None:
                 writer = VideoWriter(out, size, size, fps, preset=preset, background=True)
             writer.write(img)

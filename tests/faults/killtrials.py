@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import av
 import numpy as np
 
 from lcnav import logtools
@@ -141,6 +142,8 @@ class TrialResult:
     lost_last_s: int | None = None  # recorded, kill - 1 s <= stamp < kill, in no segment
     lost_after: int | None = None  # recorded, stamp >= kill, in no segment (downtime)
     recorded_old: int | None = None
+    video_frames: int | None = None  # decoded from video.mp4, when the trial rendered
+    grid_frames: int | None = None  # 20 fps grid instants, first pose to last stamp
 
     @property
     def outcome(self) -> str:
@@ -209,7 +212,9 @@ def run_trial(trial: Trial, root: Path) -> TrialResult:
     flags = ["--realtime", "--perception", trial.perception, "--seed", str(trial.seed)]
     if trial.loss or trial.delay_ms:
         flags += ["--inject-loss", str(trial.loss), "--inject-delay-ms", str(trial.delay_ms)]
-    run = up(scenario, out, *flags)
+    # The logger trial also renders: the live renderer must follow the killed logger's cut
+    # segment into the restarted one's.
+    run = up(scenario, out, *flags, video=trial.service == "logger")
     recorded: dict[tuple[str, int], float] = {}  # (topic, seq) -> stamp_s
     kill_t = victim = restarted = None
     try:
@@ -235,6 +240,8 @@ def run_trial(trial: Trial, root: Path) -> TrialResult:
     segs = _segments(out)
     res.segments = [p.name for p in segs]
     logs = [read_segment(p) for p in segs]
+    if (out / "video.mp4").exists():
+        _video_account(res, out / "video.mp4", segs)
     poses_all = sorted({p.tick: p for log in logs for p in _poses(log)}.values(),
                        key=lambda p: p.tick)
     tick = np.array([p.tick for p in poses_all])
@@ -257,6 +264,18 @@ def run_trial(trial: Trial, root: Path) -> TrialResult:
     else:
         _logger_account(res, logs, recorded, kill_t)
     return res
+
+
+def _video_account(res: TrialResult, video: Path, segments: list[Path]) -> None:
+    from services.render.frame import FOLDED
+    from services.render.replay import read_log
+    from services.render.video import FrameClock
+
+    with av.open(str(video)) as c:
+        res.video_frames = sum(1 for _ in c.decode(video=0))
+    stamps = [(n, m.stamp_s) for seg in segments for _, n, m in read_log(seg, "r1", FOLDED)]
+    first = min(t for n, t in stamps if n == "pose")
+    res.grid_frames = FrameClock(20.0).count(first, max(t for _, t in stamps))
 
 
 def _logger_account(res: TrialResult, logs: list[list[Logged]],

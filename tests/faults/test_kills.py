@@ -14,6 +14,8 @@ blocks of three and picks the tick of the kill) and one run under injected loss 
   again afterwards;
 * logger: the killed segment holds every message the test's own subscriber received with a stamp
   older than kill - 1 s (no pose seq gap), and the next segment holds every later pose to the end;
+  the live renderer (on for this trial) followed both segments: video.mp4 has one frame per
+  20 fps grid instant from the first pose to the last logged stamp;
 * loss 0.1 / delay 20 ms: the injected drops in summary.json are a binomial sample of the asked
   probability (within 4 sigma), and each hop's median latency includes the delay.
 """
@@ -92,6 +94,8 @@ def _check_segments(r: TrialResult, why: str) -> None:
     assert r.lost_old == 0, f"{r.lost_old} messages older than kill - 1 s are in no segment; {why}"
     assert r.pose_gap_before == [], why
     assert r.next_segment_ok, "the restarted logger's segment misses later poses: " + why
+    # the live video went on from the cut segment into the next: one frame per grid instant
+    assert r.video_frames is not None and r.video_frames == r.grid_frames > 100, why
 
 
 def _check_injection(r: TrialResult, why: str) -> None:

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from lcnav.render_cmd import render_log
-from services.render.frame import FOLDED
+from lcnav_core.scenario import load_scenario
+from services.render.frame import FOLDED, NavGeometry
 from services.render.replay import read_log
 from services.render.video import FrameClock
 from tests.stack.stackrun import running, small_scenario
@@ -28,7 +29,8 @@ def _frames(path: Path) -> tuple[list[np.ndarray], str, str, int, int]:
 
 def test_up_leaves_a_video_equal_to_the_rendered_log(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    with running(small_scenario(tmp_path), out, "--lockstep", video=True) as run:
+    scenario = small_scenario(tmp_path)
+    with running(scenario, out, "--lockstep", video=True) as run:
         assert run.wait() == 0, run.text()
         summary = run.summary()
     assert summary["files"]["video"] == str(out / "video.mp4")
@@ -37,7 +39,9 @@ def test_up_leaves_a_video_equal_to_the_rendered_log(tmp_path: Path) -> None:
     # one frame per 50 ms of sim time from the first pose to the last message drawn
     stamps = [m.stamp_s for _, _, m in read_log(out / "log.mcap", "r1", FOLDED)]
     assert len(live) == FrameClock(20.0).count(0.0, max(stamps)) > 100
-    offline = render_log(out / "log.mcap", tmp_path / "offline.mp4", progress=False)
+    geometry = NavGeometry.from_params(load_scenario(scenario).navigator)
+    offline = render_log(out / "log.mcap", tmp_path / "offline.mp4", progress=False,
+                         geometry=geometry)
     assert offline.missing == []
     again, *_ = _frames(tmp_path / "offline.mp4")
     assert len(again) == len(live)
