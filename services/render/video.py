@@ -122,7 +122,8 @@ class VideoWriter:
         # OpenCV's BGR -> I420 is several times faster than letting swscale do it.
         yuv = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2YUV_I420)
         # Wraps the array, no copy: from_ndarray's copy holds the GIL ~0.4 ms a frame, which
-        # the drawing thread then waits for. x264 copies the picture in before encode returns.
+        # the drawing thread then waits for. `yuv` is new each frame and never written again,
+        # so the encoder may hold on to it (look-ahead presets do) for as long as it likes.
         frame = av.VideoFrame.from_numpy_buffer(yuv, format="yuv420p")
         frame.pts = self._encoded
         self._encoded += 1
