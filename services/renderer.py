@@ -33,6 +33,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import zenoh
+from mcap.writer import MCAP0_MAGIC
 
 from lcnav_core.errors import LcnavInputError
 from services import messages as msgs
@@ -165,6 +166,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def _closed_log(path: Path) -> bool:
+    """Does the file end with MCAP's closing magic (the logger finished it)?"""
+    try:
+        with path.open("rb") as f:
+            f.seek(-len(MCAP0_MAGIC), 2)
+            return f.read() == MCAP0_MAGIC
+    except OSError:  # not there yet, or shorter than the magic
+        return False
+
+
 def _follow_log(args: argparse.Namespace, cfg: zenoh.Config, geometry: NavGeometry) -> int:
     """`--from-log`: render the log as it grows, in a worker thread; the main thread keeps the
     node's liveliness and stats."""
@@ -175,8 +186,10 @@ def _follow_log(args: argparse.Namespace, cfg: zenoh.Config, geometry: NavGeomet
         if args.mode == "lockstep":
             # Lockstep runs as fast as the CPU allows, so any drawing meanwhile slows it (even
             # under SCHED_IDLE: ~10 % measured, caches and memory bandwidth) and cannot keep up
-            # anyway: draw the log once the loop is over. The video is ready about as soon.
-            stop.wait()
+            # anyway: draw the log once the loop is over (the stop, or a log already closed).
+            # The video is ready about as soon.
+            while not stop.wait(0.2) and not _closed_log(args.from_log):
+                pass
         try:
             outcome.append(render_log(args.from_log, args.out, fps=args.fps, size=args.size,
                                       follow=args.follow, speed=args.speed, robot=args.robot,

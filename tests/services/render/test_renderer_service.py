@@ -61,3 +61,20 @@ def test_live_video_equals_offline(recorded_run, tmp_path: Path) -> None:  # typ
     live, offline = _decoded(live_mp4), _decoded(offline_mp4)
     assert len(live) == len(offline) == 161
     assert all(np.array_equal(a, b) for a, b in zip(live, offline, strict=True))
+
+
+def test_from_log_on_a_closed_log_ends_by_itself(recorded_run, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """`--from-log` in lockstep mode waits for the run to end, and a log the logger has already
+    closed means it has: the renderer draws it and exits without being signalled."""
+    items = [(n, x) for n, x in recorded_run[2] if x.stamp_s <= 3.0]
+    log = write_mcap(tmp_path / "log.mcap", items)
+    out = tmp_path / "live.mp4"
+    proc = subprocess.run([sys.executable, "-m", "services.renderer", "--connect",
+                           f"tcp/127.0.0.1:{_free_port()}", "--from-log", str(log), "--out",
+                           str(out), "--size", "320", "--mode", "lockstep"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    render_log(log, tmp_path / "offline.mp4", size=320, progress=False)
+    live, offline = _decoded(out), _decoded(tmp_path / "offline.mp4")
+    assert len(live) == len(offline) == 61
+    assert all(np.array_equal(a, b) for a, b in zip(live, offline, strict=True))
