@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -21,6 +22,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -156,7 +158,8 @@ class Stack:
                 self.start(spec)
         return fatal
 
-    def stop(self) -> dict[str, int | None]:
+    def stop(self, waiters: Mapping[str, Callable[[subprocess.Popen[bytes], float], None]]
+             | None = None) -> dict[str, int | None]:
         """Stop the children one by one in reverse start order: the world first, then the
         logger, so what the producers sent before they exited still reaches the recorder, and
         the renderer (first in the stack file) last, as it renders the file the logger closes.
@@ -168,11 +171,39 @@ class Stack:
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
             try:
-                p.wait(timeout=grace.get(name, 8.0))
+                # a waiter (the renderer's progress bar) returns once p has exited, or raises
+                # TimeoutExpired after the grace period, as p.wait does
+                (waiters or {}).get(name, _wait)(p, grace.get(name, 8.0))
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
         return {n: p.returncode for n, p in self.procs.items()}
+
+
+def _video_progress(stats: Mapping[str, Any], frames: int | None,
+                    proc: subprocess.Popen[bytes], timeout_s: float) -> None:
+    """Wait for the renderer to exit (TimeoutExpired after `timeout_s`), with a bar of the
+    frames it has written (its stats/renderer, once a second) out of the run's `frames`."""
+    from tqdm import tqdm
+
+    deadline = time.monotonic() + timeout_s
+    with tqdm(total=frames, unit="frame", desc="video.mp4", file=sys.stderr) as bar:
+        while True:
+            try:
+                proc.wait(timeout=0.2)
+            except subprocess.TimeoutExpired:
+                if time.monotonic() >= deadline:
+                    raise
+            st = stats.get("renderer")
+            if st is not None:
+                bar.n = int(st.published.get("video_frames", 0))
+                bar.refresh()
+            if proc.returncode is not None:
+                return
+
+
+def _wait(proc: subprocess.Popen[bytes], timeout_s: float) -> None:
+    proc.wait(timeout=timeout_s)
 
 
 def vehicle_stack(args: argparse.Namespace, scenario: Any, out: Path) -> tuple[
@@ -318,10 +349,15 @@ def run_up(args: argparse.Namespace) -> int:
             loop_s = None
         finally:
             signal.signal(signal.SIGINT, previous)
+            waiters = {}
             if video and not args.quiet:
                 print("lcnav up: stopping the stack; the renderer finishes video.mp4 last",
                       file=sys.stderr)
-            codes = stack.stop()
+                from services.render.video import FrameClock  # av and cv2: only when needed
+
+                frames = None if result is None else FrameClock(20.0).count(0.0, result.duration_s)
+                waiters["renderer"] = functools.partial(_video_progress, stats, frames)
+            codes = stack.stop(waiters)
     wall = time.monotonic() - t_wall
     summary = build_summary(result, stats, codes, scenario, args, wall, video, out,
                             dict(stack.restarts), loop_s)

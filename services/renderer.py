@@ -166,6 +166,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def _frame_written(counters: tr._Counters, n: int) -> None:
+    """Progress in stats/renderer (``published["video_frames"]``): lcnav up's bar reads it."""
+    with counters.lock:
+        counters.published["video_frames"] = n
+
+
 def _closed_log(path: Path) -> bool:
     """Does the file end with MCAP's closing magic (the logger finished it)?"""
     try:
@@ -182,7 +188,7 @@ def _follow_log(args: argparse.Namespace, cfg: zenoh.Config, geometry: NavGeomet
     stop = stop_event()
     outcome: list[RenderResult | BaseException] = []
 
-    def work() -> None:
+    def work(counters: tr._Counters) -> None:
         if args.mode == "lockstep":
             # Lockstep runs as fast as the CPU allows, so any drawing meanwhile slows it (even
             # under SCHED_IDLE: ~10 % measured, caches and memory bandwidth) and cannot keep up
@@ -194,19 +200,21 @@ def _follow_log(args: argparse.Namespace, cfg: zenoh.Config, geometry: NavGeomet
             outcome.append(render_log(args.from_log, args.out, fps=args.fps, size=args.size,
                                       follow=args.follow, speed=args.speed, robot=args.robot,
                                       progress=False, preset=args.preset,
-                                      stopping=stop.is_set, geometry=geometry))
+                                      stopping=stop.is_set, geometry=geometry,
+                                      on_frame=lambda n: _frame_written(counters, n)))
         except BaseException as exc:  # reported below
             outcome.append(exc)
 
     with tr.open_node(cfg, args.robot, SERVICE) as node:
-        worker = threading.Thread(target=work, name="renderer worker", daemon=True)
+        worker = threading.Thread(target=work, args=(node.counters,), name="renderer worker",
+                                  daemon=True)
         worker.start()
         node.declare_alive()
         print(f"lcnav-renderer: drawing {args.from_log} (robot {args.robot}) into {args.out}",
               flush=True)
-        while not stop.wait(tr.Node.STATS_PERIOD_S) and worker.is_alive():
+        while worker.is_alive():  # after the stop too: it is when lockstep draws
+            worker.join(tr.Node.STATS_PERIOD_S)
             node.publish_stats(time.time())
-        worker.join()
         node.publish_stats(time.time(), force=True)
     result = outcome[0] if outcome else RuntimeError("the worker ended without a result")
     if isinstance(result, LcnavInputError):  # no pose in the log: the run never started

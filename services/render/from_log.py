@@ -41,7 +41,8 @@ def render_log(mcap_path: str | Path, out: str | Path, fps: float = 20, size: in
                follow: bool = False, speed: float = 1.0, robot: str | None = None,
                progress: bool = True, preset: str = DEFAULT_PRESET,
                stopping: Callable[[], bool] | None = None,
-               geometry: NavGeometry | None = None) -> RenderResult:
+               geometry: NavGeometry | None = None,
+               on_frame: Callable[[int], None] | None = None) -> RenderResult:
     """Render the run recorded in `mcap_path` into the MP4 `out` (size x size pixels, `fps`
     frames per second of video, `speed` seconds of sim time per second of video).
 
@@ -53,6 +54,7 @@ def render_log(mcap_path: str | Path, out: str | Path, fps: float = 20, size: in
     and its later segments (`services.render.replay.read_segments`) until the logger has
     finished and `stopping()` is true. `geometry`: the navigator's constructions to draw
     (ellipses of influence, limit cycles), from the run's scenario; default SPEC's values.
+    `on_frame(n)` is called after the n-th frame is written (progress).
     """
     if size % 2 or size < 64:
         raise LcnavInputError(f"--size must be an even number of pixels >= 64, got {size}")
@@ -86,6 +88,8 @@ def render_log(mcap_path: str | Path, out: str | Path, fps: float = 20, size: in
             writer.write(img)
             t_first = t if t_first is None else t_first
             t_last = t
+            if on_frame is not None:
+                on_frame(writer.frames)
     finally:
         bar.close()
         if writer is not None:

@@ -39,6 +39,8 @@ def test_up_leaves_a_video_equal_to_the_rendered_log(tmp_path: Path) -> None:
     # one frame per 50 ms of sim time from the first pose to the last message drawn
     stamps = [m.stamp_s for _, _, m in read_log(out / "log.mcap", "r1", FOLDED)]
     assert len(live) == FrameClock(20.0).count(0.0, max(stamps)) > 100
+    # the renderer's progress counter (lcnav up's video bar) ends at the frames written
+    assert summary["services"]["renderer"]["published"]["video_frames"] == len(live)
     geometry = NavGeometry.from_params(load_scenario(scenario).navigator)
     offline = render_log(out / "log.mcap", tmp_path / "offline.mp4", progress=False,
                          geometry=geometry)
