@@ -248,9 +248,10 @@ def run_up(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     # A previous run's files must not be taken for this one's (the live renderer reads
     # log.mcap and the segments log.1.mcap, ... a restarted logger adds).
-    segments = [p.name for p in out.glob("log.*.mcap")]
-    for stale in ("log.mcap", "video.mp4", "summary.json", *segments):
-        (out / stale).unlink(missing_ok=True)
+    from services.segments import existing_segments
+
+    for stale in (*existing_segments(out / "log.mcap"), out / "video.mp4", out / "summary.json"):
+        stale.unlink(missing_ok=True)
     vehicle = vehicle_stack(args, scenario, out)
     if vehicle is not None:
         scenario = vehicle[1]

@@ -59,6 +59,7 @@ from lcnav_core.errors import LcnavInputError
 from services import messages as msgs
 from services import topics
 from services import transport as tr
+from services.segments import segment_path
 
 SERVICE = "logger"
 CHUNK_SIZE = 64 * 1024
@@ -91,16 +92,6 @@ class LoggerParams:
         if self.trail_points < 2:
             raise LcnavInputError("logger config: trail_points must be >= 2")
 
-
-def segment_path(out: Path) -> Path:
-    """``out`` if free, else the first free ``stem.N.mcap`` (N = 1, 2, ...)."""
-    if not out.exists():
-        return out
-    stem, suffix = out.stem, out.suffix or ".mcap"
-    n = 1
-    while (candidate := out.with_name(f"{stem}.{n}{suffix}")).exists():
-        n += 1
-    return candidate
 
 
 # ---------------------------------------------------------------------------------------------

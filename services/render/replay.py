@@ -28,6 +28,7 @@ from mcap.reader import NonSeekingReader
 from lcnav_core.errors import LcnavInputError
 from services import messages as msgs
 from services import topics
+from services.segments import segment_name
 
 __all__ = ["GrowingFile", "LogReport", "read_log", "read_segments"]
 
@@ -180,7 +181,7 @@ def read_segments(first: str | Path, stopping: Callable[[], bool], robot: str,
                   idle_end_s: float = 2.0, poll_s: float = 0.05,
                   ) -> Iterator[tuple[str, str, msgs.Message]]:
     """Follow a log while the logger writes it: `read_log` over ``first`` and then each later
-    segment (a restarted logger starts ``log.1.mcap``, ...; services.logger.segment_path),
+    segment (a restarted logger starts ``log.1.mcap``, ...; services.segments),
     waiting for data as it comes. `robot`: whose topics.
 
     Waits for ``first`` to appear. The log ends at a segment's footer (the logger closed it:
@@ -191,8 +192,7 @@ def read_segments(first: str | Path, stopping: Callable[[], bool], robot: str,
     first = Path(first)
     rep = report if report is not None else LogReport(first)
     for n in itertools.count():
-        path = first if n == 0 else first.with_name(f"{first.stem}.{n}{first.suffix}")
-        nxt = first.with_name(f"{first.stem}.{n + 1}{first.suffix}")
+        path, nxt = segment_name(first, n), segment_name(first, n + 1)
         while not path.exists():
             if stopping():
                 return
