@@ -14,6 +14,7 @@ import argparse
 import contextlib
 import dataclasses
 import functools
+import importlib
 import json
 import math
 import os
@@ -263,6 +264,10 @@ def run_up(args: argparse.Namespace) -> int:
               args.perception == "estimated") or (s.when == "video" and video)]
     if video and not any(s.when == "video" for s in chosen):
         video = False
+    if any(s.when == "estimated" for s in chosen):
+        # the estimator's compiled kernels: built into numba's on-disk cache here, once per
+        # install, rather than in the estimator process while the world waits on it
+        importlib.import_module("lcnav_core.estimation")
     robots = [args.robot] if args.robots == 1 else [f"r{i + 1}" for i in range(args.robots)]
     if len(robots) > 1:
         if vehicle is not None:

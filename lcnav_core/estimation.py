@@ -38,6 +38,7 @@ from typing import Any, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from lcnav_core import estimation_kernels as kernels
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.scan import Scan
 
@@ -46,12 +47,8 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 _HALF_PI = 0.5 * math.pi
-_SQRT2 = math.sqrt(2.0)
 #: Filter state per track: h, k, A, B, Omega, vx, vy.
 N_STATE = 7
-#: Grid keys pack (track row, cell x, cell y) into one int64: 21 bits per cell coordinate.
-_CELL_BITS = 21
-_CELL_OFFSET = 1 << (_CELL_BITS - 1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -327,142 +324,17 @@ def initial_state() -> EstimatorState:
 # --------------------------------------------------------------------------------------------
 # Speed notes
 # --------------------------------------------------------------------------------------------
-# One step handles ~10 tracks and ~30 hits, so nearly every numpy call works on a few dozen
-# numbers and costs its fixed overhead (~0.3-2 us), not its arithmetic. The step is therefore
-# written as a short, fixed sequence of batched calls over all hits / segments / tracks
-# (no per-segment or per-track loops on the common path; the rare paths, a segment matching
-# two tracks or a merge, keep their loops). Every arithmetic expression is the one of the
-# reference implementation, in the same order, so results are bit-identical to it (checked on
-# recorded scan sequences, see benchmarks/bench_estimator.py's notes). The batched LAPACK
-# kernels are called through numpy's gufuncs (`numpy.linalg._umath_linalg`) when available:
-# they are what `numpy.linalg.solve/eig/eigh` call, minus ~5-10 us of argument checking
-# each, with the same error behaviour (singular -> LinAlgError).
-
-_EYE3 = _ro(np.eye(3))
-_EYE5 = _ro(np.eye(5))
-_EYE7 = _ro(np.eye(N_STATE))
-#: Halir-Flusser's constraint matrix C1^-1 applied to the reduced scatter: rows (2, 1, 0)
-#: scaled by (1/2, -1, 1/2).
-_MC_ROWS = _ro(np.array([2, 1, 0]))
-_MC_SCALE = _ro(np.array([[0.5], [-1.0], [0.5]]))
-
-try:  # the gufuncs behind numpy.linalg (present in numpy >= 1.8; private, hence the fallback)
-    from numpy.linalg import _umath_linalg as _gufuncs
-
-    _HAVE_GUFUNCS = all(hasattr(_gufuncs, n) for n in ("solve", "eig", "eigh_lo"))
-except ImportError:  # pragma: no cover - depends on the numpy build
-    _HAVE_GUFUNCS = False
+# One step handles ~10 tracks, ~30 hits and ~1,600 stored points: batched numpy spent its
+# time in per-call overhead (~500 calls, 0.74 ms a step). The stages are therefore compiled
+# loops (`lcnav_core.estimation_kernels`, one call per stage); what stays here is the
+# bookkeeping between them and the rare paths (a segment matching two tracks, merges, new
+# tracks). Arrays handed to the kernels must be C-contiguous float64 / int64 / bool, which is
+# what every producer below makes (a kernel refuses anything else with a TypeError).
 
 
-def _raise_singular(err: str, flag: int) -> None:
-    raise np.linalg.LinAlgError("Singular matrix")
-
-
-def _raise_nonconvergence(err: str, flag: int) -> None:
-    raise np.linalg.LinAlgError("Eigenvalues did not converge")
-
-
-def _solve(a: FloatArray, b: FloatArray) -> FloatArray:
-    """`numpy.linalg.solve` for stacked (..., n, n) and (..., n, k) float64 arrays."""
-    if not _HAVE_GUFUNCS:
-        return np.asarray(np.linalg.solve(a, b), np.float64)
-    with np.errstate(
-        call=_raise_singular, invalid="call", over="ignore", divide="ignore", under="ignore"
-    ):
-        out: FloatArray = _gufuncs.solve(a, b, signature="dd->d")
-    return out
-
-
-def _eig(a: FloatArray) -> tuple[NDArray[np.complex128], NDArray[np.complex128]]:
-    """`numpy.linalg.eig` of stacked finite float64 (..., n, n), always complex results."""
-    if not _HAVE_GUFUNCS:
-        w, v = np.linalg.eig(a)
-        return w.astype(np.complex128), v.astype(np.complex128)
-    with np.errstate(
-        call=_raise_nonconvergence, invalid="call", over="ignore", divide="ignore",
-        under="ignore",
-    ):
-        w, v = _gufuncs.eig(a, signature="d->DD")
-    return w, v
-
-
-def _eigh(a: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """`numpy.linalg.eigh` (lower triangle) of stacked float64 (..., n, n)."""
-    if not _HAVE_GUFUNCS:
-        w, v = np.linalg.eigh(a)
-        return w, v
-    with np.errstate(
-        call=_raise_nonconvergence, invalid="call", over="ignore", divide="ignore",
-        under="ignore",
-    ):
-        w, v = _gufuncs.eigh_lo(a, signature="d->dd")
-    return w, v
-
-
-# --------------------------------------------------------------------------------------------
-# Small geometry helpers (TODO(geometry): use lcnav_core.geometry once it exists; it did not
-# when this was written, and these are batched, which the estimator's speed depends on)
-# --------------------------------------------------------------------------------------------
-
-
-def _wrap_half_pi(angle: FloatArray) -> FloatArray:
-    """Angle modulo pi into [-pi/2, pi/2) (an ellipse's tilt, or a tilt difference)."""
-    return np.asarray(angle - math.pi * np.floor((angle + _HALF_PI) / math.pi), np.float64)
-
-
-def _wrap_pi(angle: FloatArray) -> FloatArray:
-    """Angle into [-pi, pi) (beam angle differences)."""
-    return np.asarray(angle - 2.0 * math.pi * np.floor((angle + math.pi) / (2.0 * math.pi)))
-
-
-def _normalised_radius2(ell: FloatArray, pts: FloatArray) -> FloatArray:
-    """(p - c)^T Q (p - c) for ellipses `ell` (..., 5) and points `pts` (..., 2), broadcast:
-    1 on the boundary, < 1 inside."""
-    c = np.cos(ell[..., 4])
-    s = np.sin(ell[..., 4])
-    dx = pts[..., 0] - ell[..., 0]
-    dy = pts[..., 1] - ell[..., 1]
-    xl = (c * dx + s * dy) / ell[..., 2]
-    yl = (c * dy - s * dx) / ell[..., 3]
-    return np.asarray(xl * xl + yl * yl)
-
-
-def _conic_to_ellipse(conic: FloatArray) -> tuple[FloatArray, BoolArray]:
-    """General conic `a x^2 + b xy + c y^2 + d x + e y + f = 0`, rows of (T, 6) -> ellipses
-    (T, 5) and a mask of rows that really are real, non-degenerate ellipses.
-
-    Uses SPEC §0's corrected inversion: the centred form is scaled to the paper's
-    `a'(x-h)^2 + b'(y-k)^2 + c'(x-h)(y-k) = 1`, Omega = 0.5 atan2(-c', b' - a'), and the
-    semi-axes come from the eigenvalues of [[a', c'/2], [c'/2, b']] (the small one as
-    det/large, which is free of cancellation for thin ellipses). Invalid rows hold finite
-    filler (1, 1 axes).
-    """
-    a, b, c, d, e, f = conic.T
-    det = 4.0 * a * c - b * b
-    scale2 = a * a + b * b + c * c
-    ok = det > 1e-12 * scale2
-    det_s = np.where(ok, det, 1.0)
-    h = (b * e - 2.0 * c * d) / det_s
-    k = (b * d - 2.0 * a * e) / det_s
-    g = -(a * h * h + b * h * k + c * k * k + d * h + e * k + f)
-    ok &= np.abs(g) > 1e-300
-    g_s = np.where(ok, g, 1.0)
-    qa, qb, qc = a / g_s, c / g_s, b / g_s  # paper's a', b' (y^2), c' (cross term)
-    tr = qa + qb
-    disc = np.hypot(qa - qb, qc)
-    l_big = 0.5 * (tr + disc)
-    ok &= l_big > 0.0
-    l_big_s = np.where(ok, l_big, 1.0)
-    l_small = (qa * qb - 0.25 * qc * qc) / l_big_s
-    ok &= l_small > 0.0
-    ok &= np.isfinite(h) & np.isfinite(k) & np.isfinite(l_small) & np.isfinite(l_big)
-    ell = np.empty((conic.shape[0], 5))
-    ell[:, 0] = np.where(ok, h, 0.0)
-    ell[:, 1] = np.where(ok, k, 0.0)
-    ell[:, 2] = 1.0 / np.sqrt(np.where(ok, l_small, 1.0))
-    ell[:, 3] = 1.0 / np.sqrt(np.where(ok, l_big_s, 1.0))
-    ell[:, 4] = _wrap_half_pi(0.5 * np.arctan2(-qc, qb - qa))
-    return ell, np.asarray(ok)
+def _c(a: NDArray[Any]) -> NDArray[Any]:
+    """`a` as a C-contiguous array (a no-op for the arrays this module makes itself)."""
+    return a if a.flags.c_contiguous else np.ascontiguousarray(a)
 
 
 # --------------------------------------------------------------------------------------------
@@ -470,23 +342,18 @@ def _conic_to_ellipse(conic: FloatArray) -> tuple[FloatArray, BoolArray]:
 # --------------------------------------------------------------------------------------------
 
 
-def _hits(scan: Scan) -> tuple[IntArray, FloatArray, FloatArray, FloatArray]:
+def _hits(scan: Scan, params: EstimatorParams) -> tuple[
+    IntArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray
+]:  # fmt: skip
     """The scan's hits, shared by the point and the clustering stages: (beam indices (K,),
-    ranges r (K,) m, r cos(a), r sin(a) (K,) m, a the beam's world angle)."""
-    beams = np.flatnonzero(scan.hit)
-    r = scan.ranges_m[beams]
-    a = scan.pose[2] + scan.angles_rad[beams]
-    return beams, r, r * np.cos(a), r * np.sin(a)
-
-
-def _points_of(
-    scan: Scan, r: FloatArray, rc: FloatArray, rs: FloatArray, params: EstimatorParams
-) -> tuple[FloatArray, FloatArray]:
-    pts = np.empty((r.shape[0], 2))
-    pts[:, 0] = scan.pose[0] + rc
-    pts[:, 1] = scan.pose[1] + rs
-    var = scan.sigma_m**2 + (r * params.angular_sigma_rad) ** 2
-    return pts, np.asarray(var, np.float64)
+    ranges r (K,) m, r cos(a), r sin(a) (K,) m with a the beam's world angle, world points
+    (K, 2) m, variances (K,) m^2)."""
+    out: tuple[IntArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
+    out = kernels.scan_hits(
+        _c(scan.pose), _c(scan.angles_rad), _c(scan.ranges_m), _c(scan.hit),
+        float(scan.sigma_m), params.angular_sigma_rad,
+    )  # fmt: skip
+    return out
 
 
 def scan_points(scan: Scan, params: EstimatorParams) -> tuple[FloatArray, FloatArray, IntArray]:
@@ -497,9 +364,8 @@ def scan_points(scan: Scan, params: EstimatorParams) -> tuple[FloatArray, FloatA
     beam direction, which grows with the range r. `Scan` has already refused NaN and inf, so
     everything here is finite.
     """
-    beams, r, rc, rs = _hits(scan)
-    pts, var = _points_of(scan, r, rc, rs, params)
-    return pts, var, beams.astype(np.int64)
+    beams, _, _, _, pts, var = _hits(scan, params)
+    return pts, var, beams
 
 
 def carved_points(scan: Scan, pts: FloatArray, params: EstimatorParams) -> BoolArray:
@@ -513,33 +379,11 @@ def carved_points(scan: Scan, pts: FloatArray, params: EstimatorParams) -> BoolA
     obstacle while its neighbour still hits it, so the stored points there survive.
     Returns (N,) bool.
     """
-    ang = scan.angles_rad
-    n_beams = ang.shape[0]
-    if n_beams < 2 or pts.shape[0] == 0:
-        return np.zeros(pts.shape[0], bool)
-    dx = pts[:, 0] - scan.pose[0]
-    dy = pts[:, 1] - scan.pose[1]
-    rp = np.hypot(dx, dy)
-    bearing = _wrap_pi(np.arctan2(dy, dx) - scan.pose[2])
-    order = np.argsort(ang, kind="stable")
-    sorted_ang = ang[order]
-    # the median beam step (np.median, without its overhead: the middle of the sorted steps)
-    steps = np.sort(sorted_ang[1:] - sorted_ang[:-1])
-    mid = steps.shape[0] // 2
-    step = float(steps[mid]) if steps.shape[0] % 2 else float((steps[mid - 1] + steps[mid]) / 2)
-    j = np.searchsorted(sorted_ang, bearing)
-    lo = order[(j - 1) % n_beams]
-    hi = order[j % n_beams]
-    # the bracketing pair must be neighbours (not the two ends of a partial field of view)
-    span = np.abs(_wrap_pi(ang[hi] - ang[lo]))
-    reach = rp + params.carve_margin_m
-    ranges = scan.ranges_m
-    return np.asarray(
-        (span <= 1.5 * step)
-        & (reach < scan.range_max_m)
-        & (ranges[lo] > reach)
-        & (ranges[hi] > reach)
-    )
+    out: BoolArray = kernels.carved(
+        _c(scan.pose), _c(scan.angles_rad), _c(scan.ranges_m), float(scan.range_max_m),
+        _c(np.asarray(pts, np.float64)), params.carve_margin_m,
+    )  # fmt: skip
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -567,40 +411,12 @@ def _segments(
 ) -> tuple[IntArray, IntArray]:
     """The segments of `cluster_points` as (order (K,), bounds (S + 1,)): segment i is
     `order[bounds[i]:bounds[i + 1]]`. x, y are the hits relative to the sensor (m)."""
-    n_hits = beams.shape[0]
-    if n_hits == 0:
-        return np.zeros(0, np.int64), np.zeros(1, np.int64)
-    full = _is_full_circle(scan.angles_rad)
-    # Pair j joins hit j and hit j+1 (pair K-1 joins K-1 and 0 when the scan is a full circle).
-    nxt = np.arange(1, n_hits + 1)
-    nxt[-1] = 0
-    beam_ang = scan.angles_rad[beams]
-    beams_n = beams[nxt]
-    r_n = r[nxt]
-    dphi = np.abs(_wrap_pi(beam_ang[nxt] - beam_ang))
-    gap = np.hypot(x[nxt] - x, y[nxt] - y)
-    lam = params.breakpoint_lambda_rad
-    ok_angle = dphi < lam
-    thresh = np.minimum(r, r_n) * np.sin(dphi) / np.sin(np.where(ok_angle, lam - dphi, 1.0))
-    thresh = thresh + params.breakpoint_sigma_mult * scan.sigma_m
-    missing = (beams_n - beams - 1) % scan.angles_rad.shape[0]
-    brk = ~ok_angle | (gap > thresh) | (missing > params.max_missing_beams)
-    if not full or n_hits == 1:
-        brk[-1] = True  # the last hit does not neighbour the first
-    cut = np.flatnonzero(brk)  # a segment ends at each cut
-    if cut.shape[0] == 0:
-        # a closed loop of returns (the robot is surrounded): one segment
-        return np.arange(n_hits, dtype=np.int64), np.array([0, n_hits], np.int64)
-    # rotate so the sweep starts right after a break: the wrap-straddling segment is whole
-    start = (int(cut[-1]) + 1) % n_hits
-    order = np.arange(start, start + n_hits, dtype=np.int64)
-    if start:
-        order %= n_hits
-    bounds = np.empty(cut.shape[0] + 1, np.int64)
-    bounds[0] = 0
-    # positions in `order` where segments end (cut is sorted; rotating keeps it sorted)
-    bounds[1:] = np.sort((cut - start) % n_hits) + 1
-    return order, bounds
+    out: tuple[IntArray, IntArray] = kernels.segments(
+        _c(scan.angles_rad), beams, r, x, y, _is_full_circle(scan.angles_rad),
+        params.breakpoint_lambda_rad, params.breakpoint_sigma_mult, float(scan.sigma_m),
+        params.max_missing_beams,
+    )  # fmt: skip
+    return out
 
 
 def cluster_points(scan: Scan, params: EstimatorParams) -> list[IntArray]:
@@ -614,7 +430,7 @@ def cluster_points(scan: Scan, params: EstimatorParams) -> list[IntArray]:
     and first hits are neighbours too, so an object straddling beam 0 is one segment (its
     indices run ..., K-1, 0, 1, ...).
     """
-    beams, r, rc, rs = _hits(scan)
+    beams, r, rc, rs, _, _ = _hits(scan, params)
     order, bounds = _segments(scan, beams, r, rc, rs, params)
     b = bounds.tolist()
     return [order[b[i] : b[i + 1]] for i in range(len(b) - 1)]
@@ -645,116 +461,12 @@ def fit_ellipses(
     ellipse through its corners, with semi-minor at least `min_minor_axis_m`. Always a
     finite ellipse with A >= B >= min_minor_axis_m, never an exception.
     """
-    n_t = pts.shape[0]
-    mask = weights > 0.0
-    wsum = weights.sum(axis=1)
-    n = mask.sum(axis=1)
-    mean = (weights[:, None, :] @ pts)[:, 0, :] / wsum[:, None]
-    q = np.where(mask[..., None], pts - mean[:, None, :], 0.0)
-    qq = q * q  # squared radii as qq_x + qq_y: a reduction over an axis of 2 costs ~10x more
-    rms = np.sqrt(np.sum(weights * (qq[..., 0] + qq[..., 1]), axis=1) / wsum)
-    tiny = rms <= 1e-12
-    s = np.where(tiny, 1.0, rms)
-    u = q / s[:, None, None]
-
-    # one weighted scatter matrix of the design [x^2, xy, y^2, x, y, 1] (T, 6, 6): one matmul
-    # instead of many small reductions
-    ux, uy = u[..., 0], u[..., 1]
-    design = np.empty((*ux.shape, 6))
-    design[..., 0] = ux * ux
-    design[..., 1] = ux * uy
-    design[..., 2] = uy * uy
-    design[..., 3:5] = u
-    design[..., 5] = mask
-    scatter = np.swapaxes(weights[..., None] * design, 1, 2) @ design
-    s1 = scatter[:, :3, :3]
-    s2 = scatter[:, :3, 3:]
-    s3 = scatter[:, 3:, 3:]
-
-    # principal axes: the collinearity test and the fallback box
-    cov = s3[:, :2, :2] / wsum[:, None, None]
-    evals, evecs = _eigh(cov)  # ascending: column 1 is the major axis
-    std = np.sqrt(np.maximum(evals, 0.0)) * rms[:, None]
-    minor_std = std[:, 0]
-    degenerate = (
-        tiny
-        | (n < 5)
-        | (minor_std < params.collinear_thickness_m)
-        | (minor_std < params.collinear_ratio * std[:, 1])
-    )
-
-    # Halir-Flusser on the normalised points; degenerate rows get identity systems so that
-    # one bad track cannot make the batched solve raise (their results are discarded below)
-    s3 = np.where(degenerate[:, None, None], _EYE3, s3)
-    tmat = -_solve(s3, np.swapaxes(s2, 1, 2))
-    m = s1 + s2 @ tmat
-    mc = m[:, _MC_ROWS, :] * _MC_SCALE
-    finite = np.isfinite(mc).all(axis=(1, 2))
-    degenerate |= ~finite
-    mc = np.where(degenerate[:, None, None], _EYE3, mc)
-    ev, vec = _eig(mc)
-    vr = vec.real
-    vv = vr * vr
-    cond = (4.0 * vr[:, 0, :] * vr[:, 2, :] - vr[:, 1, :] ** 2) / (vv[:, 0] + vv[:, 1] + vv[:, 2])
-    # complex eigenpairs are not fits (a no-op where every eigenvalue is real)
-    is_real = np.abs(ev.imag) <= 1e-9 * (np.abs(ev) + 1e-300)
-    cond = np.where(is_real, cond, -np.inf)
-    best = np.argmax(cond, axis=1)
-    rows = np.arange(n_t)
-    a1 = vr[rows, :, best]
-    a2 = (tmat @ a1[..., None])[..., 0]
-    ell_u, ok = _conic_to_ellipse(np.concatenate([a1, a2], axis=1))
-    ok &= cond[rows, best] > 0.0
-
-    uu = u * u
-    radius_u = np.sqrt(np.where(mask, uu[..., 0] + uu[..., 1], 0.0).max(axis=1))
-
-    # reject conics that extrapolate far beyond the points (too little curvature seen)
-    lim = params.fit_max_extent_ratio * np.maximum(radius_u, 1e-12)
-    ok &= ~degenerate & (ell_u[:, 2] <= lim) & (np.hypot(ell_u[:, 0], ell_u[:, 1]) <= lim)
-
-    out = np.empty((n_t, 5))
-    out[:, 0:2] = mean + s[:, None] * ell_u[:, 0:2]
-    out[:, 2:4] = s[:, None] * ell_u[:, 2:4]
-    out[:, 4] = ell_u[:, 4]
-    if not ok.all():
-        box = _box_fallback(u, mask, mean, s, rms, evecs, params)
-        out = np.where(ok[:, None], out, box)
-    out[:, 3] = np.maximum(out[:, 3], params.min_minor_axis_m)
-    out[:, 2] = np.maximum(out[:, 2], out[:, 3])
-    return out, ~ok
-
-
-def _box_fallback(
-    u: FloatArray,
-    mask: BoolArray,
-    mean: FloatArray,
-    s: FloatArray,
-    rms: FloatArray,
-    evecs: FloatArray,
-    params: EstimatorParams,
-) -> FloatArray:
-    """`fit_ellipses`' fallback (T, 5): the principal-axis box of the normalised points u
-    (T, P, 2), as the ellipse through its corners."""
-    e_major = evecs[:, :, 1]
-    # (T, 2, P): minor, major coordinates (reduced along the last axis: contiguous, fast)
-    proj = np.swapaxes(evecs, 1, 2) @ np.swapaxes(u, 1, 2)
-    hi = np.where(mask[:, None, :], proj, -np.inf).max(axis=2)  # (T, 2): minor, major
-    lo = np.where(mask[:, None, :], proj, np.inf).min(axis=2)
-    mid = 0.5 * (hi + lo)  # (T, 2): cv, cu
-    ext = 0.5 * (hi - lo) * rms[:, None]  # (T, 2): ey, ex
-    ex = ext[:, 1]
-    ey = ext[:, 0]
-    centre = mean + s[:, None] * (mid[:, 1:2] * e_major + mid[:, 0:1] * evecs[:, :, 0])
-    b_box = np.maximum(_SQRT2 * ey, params.min_minor_axis_m)
-    # the ellipse of semi-minor b_box through the box corners (ey <= b_box / sqrt 2 here)
-    a_box = np.maximum(ex / np.sqrt(1.0 - (ey / b_box) ** 2), b_box)
-    box = np.empty((u.shape[0], 5))
-    box[:, 0:2] = centre
-    box[:, 2] = a_box
-    box[:, 3] = b_box
-    box[:, 4] = _wrap_half_pi(np.arctan2(e_major[:, 1], e_major[:, 0]))
-    return box
+    out: tuple[FloatArray, BoolArray] = kernels.fit_ellipses(
+        _c(np.asarray(pts, np.float64)), _c(np.asarray(weights, np.float64)),
+        params.min_minor_axis_m, params.collinear_thickness_m, params.collinear_ratio,
+        params.fit_max_extent_ratio,
+    )  # fmt: skip
+    return out
 
 
 def fit_ellipse(
@@ -799,87 +511,39 @@ def surround_ellipses(
     Both axes are scaled by max(1, max normalised radius of the points), so the farthest
     point lands on the boundary, then `margin_m` is added to both. Returns (T, 5).
     """
-    scale = _min_scale_to_contain(ell, pts, mask)
+    ell = _c(np.asarray(ell, np.float64))
+    scale = kernels.min_scale_to_contain(
+        ell, _c(np.asarray(pts, np.float64)), _c(np.asarray(mask, bool))
+    )
     out: FloatArray = ell.copy()
     out[:, 2:4] = ell[:, 2:4] * scale[:, None] + margin_m
     return out
 
 
-def _min_scale_to_contain(ell: FloatArray, pts: FloatArray, mask: BoolArray) -> FloatArray:
-    rho2 = np.where(mask, _normalised_radius2(ell[:, None, :], pts), 0.0)
-    return np.asarray(np.sqrt(np.maximum(rho2.max(axis=1, initial=0.0), 1.0)))
-
-
 # --------------------------------------------------------------------------------------------
 # 5. Filter
 # --------------------------------------------------------------------------------------------
-
-
-def _meas_noise(
-    z: FloatArray, params: EstimatorParams, centre_extra_var: FloatArray | None = None
-) -> FloatArray:
-    """Diagonal measurement covariance (T, 5, 5) for measured ellipses z (T, 5).
-
-    `centre_extra_var` (T,) m^2 is added to the centre's variance: while a surrounding
-    ellipse grows (more of the obstacle comes into view) its centre moves without the
-    obstacle moving, and that shift must not be read as velocity.
-    """
-    ecc = np.maximum(1.0 - z[:, 3] / z[:, 2], 0.05)
-    var = np.empty((z.shape[0], 5))
-    var[:, 0:2] = params.meas_center_sigma_m**2
-    if centre_extra_var is not None:
-        var[:, 0:2] += centre_extra_var[:, None]
-    var[:, 2:4] = params.meas_axis_sigma_m**2
-    var[:, 4] = (params.meas_omega_sigma_rad / ecc) ** 2
-    # diag(var): the variances are positive and finite, so var * I is exact
-    return var[:, :, None] * _EYE5
+# A Kalman filter on (h, k, A, B, Omega, vx, vy) per track, written out in
+# `estimation_kernels` (`predict`, `_kf_update`): constant-velocity centre, random-walk
+# shape. The measurement is the state's first five components, so H = [I 0]; the filter is
+# "extended" only in the angle: the Omega innovation is wrapped modulo pi, and the
+# measurement is taken in whichever of its two names, (A, B, O) or (B, A, O + pi/2), lies
+# closer (Mahalanobis) to the prediction, so a near circle swapping its axes is no jump.
+# Joseph form keeps P symmetric positive definite. The measurement noise is diagonal:
+# meas_center_sigma_m^2 (+ the growth term) on the centre, meas_axis_sigma_m^2 on the axes,
+# and (meas_omega_sigma_rad / max(1 - B/A, 0.05))^2 on Omega (a near circle's tilt is not
+# observed).
 
 
 def _predict(
     x: FloatArray, P: FloatArray, dt: float, params: EstimatorParams
 ) -> tuple[FloatArray, FloatArray]:
     """Constant-velocity centre, random-walk shape, over dt seconds (batched over tracks)."""
-    if dt == 0.0 or x.shape[0] == 0:
-        return x.copy(), P.copy()
-    F = np.eye(N_STATE)
-    F[0, 5] = F[1, 6] = dt
-    Ft = F.T
-    xn = x @ Ft
-    qa = params.proc_accel_m2_s3
-    qc = params.proc_center_m2_s * dt + qa * dt**3 / 3.0
-    qx = qa * dt**2 / 2.0
-    qv = qa * dt
-    qs = params.proc_axis_m2_s * dt
-    # fmt: off
-    Q = np.array([
-        [qc, 0.0, 0.0, 0.0, 0.0, qx, 0.0],
-        [0.0, qc, 0.0, 0.0, 0.0, 0.0, qx],
-        [0.0, 0.0, qs, 0.0, 0.0, 0.0, 0.0],
-        [0.0, 0.0, 0.0, qs, 0.0, 0.0, 0.0],
-        [0.0, 0.0, 0.0, 0.0, params.proc_omega_rad2_s * dt, 0.0, 0.0],
-        [qx, 0.0, 0.0, 0.0, 0.0, qv, 0.0],
-        [0.0, qx, 0.0, 0.0, 0.0, 0.0, qv],
-    ])
-    # fmt: on
-    Pn = F @ P @ Ft + Q
-    return xn, Pn
-
-
-_SWAP = np.array([0, 1, 3, 2, 4, 5, 6])
-_SWAP5 = _ro(_SWAP[:5].copy())
-_SWAP.setflags(write=False)
-
-
-def _normalise(x: FloatArray, P: FloatArray) -> None:
-    """In place: Omega into [-pi/2, pi/2); where B > A swap the axes and turn Omega by pi/2,
-    permuting the covariance alike (the same ellipse, the other name)."""
-    swap = x[:, 3] > x[:, 2]
-    if swap.any():
-        xs = x[swap][:, _SWAP]
-        xs[:, 4] += _HALF_PI
-        x[swap] = xs
-        P[swap] = P[swap][:, _SWAP][:, :, _SWAP]
-    x[:, 4] = _wrap_half_pi(x[:, 4])
+    out: tuple[FloatArray, FloatArray] = kernels.predict(
+        _c(x), _c(P), dt, params.proc_center_m2_s, params.proc_accel_m2_s3,
+        params.proc_axis_m2_s, params.proc_omega_rad2_s,
+    )  # fmt: skip
+    return out
 
 
 def _update(
@@ -891,60 +555,25 @@ def _update(
 ) -> tuple[FloatArray, FloatArray]:
     """Kalman update of rows x (U, 7), P (U, 7, 7) with measured ellipses z (U, 5).
 
-    The measurement is the state's first five components, so H = [I 0]; the filter is
-    "extended" only in the angle: the Omega innovation is wrapped modulo pi, and the
-    measurement is taken in whichever of its two names, (A, B, O) or (B, A, O + pi/2), lies
-    closer (Mahalanobis) to the prediction, so a near circle swapping its axes is no jump.
-    Joseph form keeps P symmetric positive definite. `centre_extra_var`: see `_meas_noise`.
+    `centre_extra_var` (U,) m^2 is added to the centre's measurement variance: while a
+    surrounding ellipse grows (more of the obstacle comes into view) its centre moves without
+    the obstacle moving, and that shift must not be read as velocity. Returns new arrays.
     """
-    n = z.shape[0]
-    R = _meas_noise(z, params, centre_extra_var)
-    S = P[:, :5, :5] + R
-    # both names of the measurement in one batch: rows [0, n) as given, [n, 2n) swapped
-    y2 = np.empty((2 * n, 5))
-    y2[:n] = z
-    y2[n:] = z[:, _SWAP5]
-    y2[n:, 4] += _HALF_PI
-    y2 -= np.concatenate([x[:, :5], x[:, :5]])
-    y2[:, 4] = _wrap_half_pi(y2[:, 4])
-    S2 = np.concatenate([S, S])
-    m2 = np.einsum("ti,ti->t", y2, _solve(S2, y2[..., None])[..., 0])
-    # the swapped name only when strictly closer (a non-finite distance counts as inf)
-    m_given = m2[:n]
-    take_swapped = m2[n:] < np.where(m_given < np.inf, m_given, np.inf)
-    best_y = np.where(take_swapped[:, None], y2[n:], y2[:n])
-    K = np.swapaxes(_solve(S, P[:, :5, :]), 1, 2)  # P H^T S^-1, (U, 7, 5)
-    xn = x + np.einsum("tij,tj->ti", K, best_y)
-    IKH = np.empty(P.shape)
-    IKH[...] = _EYE7
-    IKH[:, :, :5] -= K
-    Pn = IKH @ P @ np.swapaxes(IKH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
-    Pn = 0.5 * (Pn + np.swapaxes(Pn, 1, 2))
-    _normalise(xn, Pn)
+    xn = np.array(x, np.float64, order="C")
+    Pn = np.array(P, np.float64, order="C")
+    extra = np.zeros(xn.shape[0]) if centre_extra_var is None else _c(centre_extra_var)
+    failed = kernels.kf_update(
+        xn, Pn, _c(np.asarray(z, np.float64)), extra, params.meas_center_sigma_m,
+        params.meas_axis_sigma_m, params.meas_omega_sigma_rad,
+    )  # fmt: skip
+    if failed:
+        raise np.linalg.LinAlgError("estimator: singular innovation covariance")
     return xn, Pn
-
-
-def _init_cov(z: FloatArray, params: EstimatorParams) -> FloatArray:
-    P = np.zeros((z.shape[0], N_STATE, N_STATE))
-    P[:, :5, :5] = _meas_noise(z, params)
-    P[:, 5, 5] = P[:, 6, 6] = params.init_velocity_sigma_m_s**2
-    return P
 
 
 # --------------------------------------------------------------------------------------------
 # 6. The step
 # --------------------------------------------------------------------------------------------
-
-
-def _gate_rho2(
-    x: FloatArray, P: FloatArray, pts: FloatArray, params: EstimatorParams
-) -> FloatArray:
-    """Normalised radius^2 (K, T) of points in each track's inflated gate ellipse."""
-    sigma = np.minimum(np.sqrt(P[:, 0, 0] + P[:, 1, 1]), params.gate_sigma_max_m)
-    grow = params.gate_margin_m + params.gate_sigma_mult * sigma
-    gate = x[:, :5].copy()
-    gate[:, 2:4] += grow[:, None]
-    return _normalised_radius2(gate[None, :, :], pts[:, None, :])
 
 
 def _bridges(seg_pts: FloatArray, j: int, ratio: float) -> bool:
@@ -966,31 +595,19 @@ def _associate(
     params: EstimatorParams,
 ) -> tuple[IntArray, int, list[tuple[int, int]]]:
     """Rows for the scan's points: existing rows 0..T-1, new rows T.. (one per unmatched
-    segment, in segment order), and pairs of existing rows to merge. Segments are given as
-    `_segments` returns them; all segments are matched at once, only a segment that matches
-    several tracks is looked at point by point."""
-    n_tracks = x.shape[0]
-    n_seg = bounds.shape[0] - 1
-    row = np.empty(pts.shape[0], np.int64)
+    segment, in segment order), and pairs of existing rows to merge.
+
+    A segment matches a track when enough of its points lie in the track's gate (its
+    ellipse grown by a margin and its centre's capped uncertainty, see `EstimatorParams`).
+    All segments are matched at once (`estimation_kernels.associate`); only a segment that
+    matches several tracks is looked at point by point here: each point goes to the track in
+    whose gate it lies deepest, and the tracks merge where the points bridge them."""
+    row, n_new, rho2, matched, n_match = kernels.associate(
+        pts, order, bounds, _c(x), _c(P), params.gate_margin_m, params.gate_sigma_mult,
+        params.gate_sigma_max_m, params.gate_min_fraction,
+    )  # fmt: skip
     merges: list[tuple[int, int]] = []
-    if n_seg == 0:
-        return row, 0, merges
-    lens = bounds[1:] - bounds[:-1]
-    if n_tracks == 0:
-        row[order] = np.repeat(np.arange(n_seg, dtype=np.int64), lens)
-        return row, n_seg, merges
-    rho2 = _gate_rho2(x, P, pts, params)
-    inside = rho2 <= 1.0
-    counts = np.add.reduceat(inside[order], bounds[:-1], axis=0, dtype=np.int64)  # (S, T)
-    need = np.maximum(np.ceil(params.gate_min_fraction * lens), 1.0)
-    matched = counts >= need[:, None]
-    n_match = matched.sum(axis=1)
-    unmatched = n_match == 0
-    new_no = np.cumsum(unmatched)
-    n_new = int(new_no[-1])
-    seg_row = np.where(unmatched, n_tracks - 1 + new_no, np.argmax(matched, axis=1))
-    row[order] = np.repeat(seg_row, lens)
-    if n_match.max() > 1:
+    if n_match.shape[0] and n_match.max() > 1:
         b = bounds.tolist()
         for i in np.flatnonzero(n_match > 1).tolist():
             seg = order[b[i] : b[i + 1]]
@@ -1002,7 +619,7 @@ def _associate(
                 if _bridges(seg_pts, j, params.bridge_gap_ratio):
                     a, c = int(choice[j - 1]), int(choice[j])
                     merges.append((min(a, c), max(a, c)))
-    return row, n_new, merges
+    return row, int(n_new), merges
 
 
 def _thin(
@@ -1016,38 +633,8 @@ def _thin(
     the oldest first; their rows; the per-row cell sizes, doubled for tracks that still
     exceed the cap so the next scans thin them coarser).
     """
-    n_rows = cell.shape[0]
-    n = rows.shape[0]
-    if n == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), cell
-    cell_pt = cell[rows]
-    cx = np.floor(xy[:, 0] / cell_pt).astype(np.int64) + _CELL_OFFSET
-    cy = np.floor(xy[:, 1] / cell_pt).astype(np.int64) + _CELL_OFFSET
-    mask = (1 << _CELL_BITS) - 1
-    key = (rows << (2 * _CELL_BITS)) | ((cx & mask) << _CELL_BITS) | (cy & mask)
-    # the last occurrence of each key: the end of its run in a stable sort
-    perm = np.argsort(key, kind="stable")
-    sk = key[perm]
-    last = np.empty(n, bool)
-    np.not_equal(sk[1:], sk[:-1], out=last[:-1])
-    last[-1] = True
-    keep = perm[last]
-    # group by track, oldest first: one sort of (row, index) packed in an int64
-    packed = rows[keep] * n + keep
-    packed.sort()
-    kept_rows = packed // n
-    keep = packed - kept_rows * n
-    counts = np.bincount(kept_rows, minlength=n_rows)
-    over = counts > cap
-    if over.any():
-        new_cell = np.where(over, 2.0 * cell, cell)
-        # rank from the newest within each track (kept indices are grouped by row)
-        ends = np.cumsum(counts)
-        rank_from_end = ends[kept_rows] - 1 - np.arange(keep.shape[0])
-        sel = rank_from_end < cap
-        keep, kept_rows = keep[sel], kept_rows[sel]
-        return keep, kept_rows, new_cell
-    return keep, kept_rows, cell
+    out: tuple[IntArray, IntArray, FloatArray] = kernels.thin(rows, xy, _c(cell), cap)
+    return out
 
 
 def estimator_step(
@@ -1109,8 +696,7 @@ def estimator_step(
             pt_rows, pt_xy, pt_var, pt_t = pt_rows[kept], pt_xy[kept], pt_var[kept], pt_t[kept]
 
     # -- perceive and associate
-    beams, r, rc, rs = _hits(scan)
-    new_pts, new_var = _points_of(scan, r, rc, rs, params)
+    beams, r, rc, rs, new_pts, new_var = _hits(scan, params)
     seg_order, seg_bounds = _segments(scan, beams, r, rc, rs, params)
     new_rows, n_new, merges = _associate(new_pts, seg_order, seg_bounds, x, P, params)
 
@@ -1140,55 +726,16 @@ def estimator_step(
     upd = np.flatnonzero(seen)
     if upd.shape[0]:
         last_seen[upd] = t
-        ends = np.cumsum(counts)
-        sel = seen[all_rows]
-        sel_rows = all_rows[sel]
-        slot = np.cumsum(seen) - 1  # row -> position in upd
-        rank = np.flatnonzero(sel) - (ends - counts)[sel_rows]
-        n_upd = upd.shape[0]
-        pad = np.zeros((n_upd, int(counts[upd].max()), 2))
-        w = np.zeros(pad.shape[:2])
-        at = (slot[sel_rows], rank)
-        pad[at] = all_xy[sel]
-        w[at] = 1.0 / all_var[sel]
-        w /= w.max(axis=1, keepdims=True)  # conditioning only; the fit is scale-free in w
-        pmask = w > 0.0
-        raw, _ = fit_ellipses(pad, w, params)
-        z = surround_ellipses(raw, pad, pmask, params.surround_margin_m)
-        if fresh_track is None:
-            is_new = None
-            old_sel = upd
-            z_old = z
-            pad_old, pmask_old = pad, pmask
-        else:
-            is_new = fresh_track[upd]
-            old = ~is_new
-            old_sel = upd[old]
-            z_old = z[old]
-            pad_old, pmask_old = pad[old], pmask[old]
-        if old_sel.shape[0]:
-            # bounded shrink against the prediction (axes compared by size: A >= B in both)
-            prior_ax = x[old_sel, 2:4]
-            floor_ax = prior_ax - params.shrink_step_m
-            growth = np.sum(np.maximum(z_old[:, 2:4] - prior_ax, 0.0), axis=1)
-            z_old[:, 2:4] = np.maximum(z_old[:, 2:4], floor_ax)
-            xo, Po = _update(
-                x[old_sel], P[old_sel], z_old, params, (params.meas_growth_gain * growth) ** 2
-            )
-            # projection: the posterior must still surround every point and not shrink more
-            # than a step (the filter alone would lag behind a growing estimate)
-            xo[:, 2:4] = np.maximum(xo[:, 2:4], floor_ax)
-            sc = _min_scale_to_contain(xo[:, :5], pad_old, pmask_old)
-            grow = sc > 1.0
-            if grow.any():
-                xo[grow, 2:4] = xo[grow, 2:4] * sc[grow, None] + params.surround_margin_m
-            x[old_sel], P[old_sel] = xo, Po
-        if is_new is not None and is_new.any():
-            new_sel = upd[is_new]
-            z_new = z[is_new]
-            x[new_sel, :5] = z_new
-            x[new_sel, 5:] = 0.0
-            P[new_sel] = _init_cov(z_new, params)
+        is_new = np.zeros(upd.shape[0], bool) if fresh_track is None else fresh_track[upd]
+        failed = kernels.fit_and_filter(
+            x, P, upd, is_new, all_xy, all_var, np.cumsum(counts) - counts, counts,
+            params.min_minor_axis_m, params.collinear_thickness_m, params.collinear_ratio,
+            params.fit_max_extent_ratio, params.surround_margin_m, params.shrink_step_m,
+            params.meas_center_sigma_m, params.meas_axis_sigma_m, params.meas_omega_sigma_rad,
+            params.meas_growth_gain, params.init_velocity_sigma_m_s,
+        )  # fmt: skip
+        if failed:  # P + R is positive definite unless P holds NaN: a bug, not bad input
+            raise np.linalg.LinAlgError("estimator: singular innovation covariance")
 
     # -- motion classification: speed well above its uncertainty and above a floor
     if n_rows:

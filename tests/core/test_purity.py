@@ -1,4 +1,4 @@
-"""lcnav_core depends on the standard library, numpy and pyyaml only: importing every core
+"""lcnav_core depends on the standard library, numpy, numba and pyyaml only: importing every core
 module in a fresh interpreter loads none of the service-side packages."""
 
 from __future__ import annotations
