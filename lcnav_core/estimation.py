@@ -337,6 +337,18 @@ def _c(a: NDArray[Any]) -> NDArray[Any]:
     return a if a.flags.c_contiguous else np.ascontiguousarray(a)
 
 
+def _f64(a: ArrayLike) -> FloatArray:
+    """A caller's array as C-contiguous float64 (a no-op when it already is)."""
+    return np.ascontiguousarray(a, np.float64)
+
+
+def _scan_arrays(scan: Scan) -> tuple[FloatArray, FloatArray, FloatArray, BoolArray]:
+    """(pose, angles, ranges, hit) of a scan in the kernels' types: a Scan built by hand may
+    hold integers or float32."""
+    return (_f64(scan.pose), _f64(scan.angles_rad), _f64(scan.ranges_m),
+            np.ascontiguousarray(scan.hit, np.bool_))  # fmt: skip
+
+
 # --------------------------------------------------------------------------------------------
 # 1. Points
 # --------------------------------------------------------------------------------------------
@@ -349,10 +361,7 @@ def _hits(scan: Scan, params: EstimatorParams) -> tuple[
     ranges r (K,) m, r cos(a), r sin(a) (K,) m with a the beam's world angle, world points
     (K, 2) m, variances (K,) m^2)."""
     out: tuple[IntArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
-    out = kernels.scan_hits(
-        _c(scan.pose), _c(scan.angles_rad), _c(scan.ranges_m), _c(scan.hit),
-        float(scan.sigma_m), params.angular_sigma_rad,
-    )  # fmt: skip
+    out = kernels.scan_hits(*_scan_arrays(scan), float(scan.sigma_m), params.angular_sigma_rad)
     return out
 
 
@@ -379,10 +388,10 @@ def carved_points(scan: Scan, pts: FloatArray, params: EstimatorParams) -> BoolA
     obstacle while its neighbour still hits it, so the stored points there survive.
     Returns (N,) bool.
     """
+    pose, angles, ranges, _ = _scan_arrays(scan)
     out: BoolArray = kernels.carved(
-        _c(scan.pose), _c(scan.angles_rad), _c(scan.ranges_m), float(scan.range_max_m),
-        _c(np.asarray(pts, np.float64)), params.carve_margin_m,
-    )  # fmt: skip
+        pose, angles, ranges, float(scan.range_max_m), _f64(pts), params.carve_margin_m
+    )
     return out
 
 
@@ -412,7 +421,7 @@ def _segments(
     """The segments of `cluster_points` as (order (K,), bounds (S + 1,)): segment i is
     `order[bounds[i]:bounds[i + 1]]`. x, y are the hits relative to the sensor (m)."""
     out: tuple[IntArray, IntArray] = kernels.segments(
-        _c(scan.angles_rad), beams, r, x, y, _is_full_circle(scan.angles_rad),
+        _f64(scan.angles_rad), beams, r, x, y, _is_full_circle(scan.angles_rad),
         params.breakpoint_lambda_rad, params.breakpoint_sigma_mult, float(scan.sigma_m),
         params.max_missing_beams,
     )  # fmt: skip
@@ -462,7 +471,7 @@ def fit_ellipses(
     finite ellipse with A >= B >= min_minor_axis_m, never an exception.
     """
     out: tuple[FloatArray, BoolArray] = kernels.fit_ellipses(
-        _c(np.asarray(pts, np.float64)), _c(np.asarray(weights, np.float64)),
+        _f64(pts), _f64(weights),
         params.min_minor_axis_m, params.collinear_thickness_m, params.collinear_ratio,
         params.fit_max_extent_ratio,
     )  # fmt: skip
@@ -511,10 +520,8 @@ def surround_ellipses(
     Both axes are scaled by max(1, max normalised radius of the points), so the farthest
     point lands on the boundary, then `margin_m` is added to both. Returns (T, 5).
     """
-    ell = _c(np.asarray(ell, np.float64))
-    scale = kernels.min_scale_to_contain(
-        ell, _c(np.asarray(pts, np.float64)), _c(np.asarray(mask, bool))
-    )
+    ell = _f64(ell)
+    scale = kernels.min_scale_to_contain(ell, _f64(pts), np.ascontiguousarray(mask, np.bool_))
     out: FloatArray = ell.copy()
     out[:, 2:4] = ell[:, 2:4] * scale[:, None] + margin_m
     return out
@@ -561,9 +568,9 @@ def _update(
     """
     xn = np.array(x, np.float64, order="C")
     Pn = np.array(P, np.float64, order="C")
-    extra = np.zeros(xn.shape[0]) if centre_extra_var is None else _c(centre_extra_var)
+    extra = np.zeros(xn.shape[0]) if centre_extra_var is None else _f64(centre_extra_var)
     failed = kernels.kf_update(
-        xn, Pn, _c(np.asarray(z, np.float64)), extra, params.meas_center_sigma_m,
+        xn, Pn, _f64(z), extra, params.meas_center_sigma_m,
         params.meas_axis_sigma_m, params.meas_omega_sigma_rad,
     )  # fmt: skip
     if failed:

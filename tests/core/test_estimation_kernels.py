@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from lcnav_core import estimation as E  # noqa: N812 (short names for the modules under test)
 from lcnav_core import estimation_kernels as K  # noqa: N812
+from lcnav_core.scan import Scan
 
 PARAMS = E.EstimatorParams()
 seeds = st.integers(0, 2**32 - 1)
@@ -181,3 +182,17 @@ def test_kernels_refuse_arrays_of_the_wrong_type_instead_of_recompiling():
     with pytest.raises(TypeError):
         K.thin(np.zeros(3, np.int32), np.zeros((3, 2)), np.ones(1), 5)
     assert len(K.thin.signatures) == 1
+
+
+def test_a_hand_built_scan_of_other_dtypes_gives_the_same_step():
+    ang32 = np.linspace(-math.pi, math.pi, 64, endpoint=False).astype(np.float32)
+    ranges32 = np.where(np.abs(ang32) < 0.4, 2.0, 4.0).astype(np.float32)
+    hit = ranges32 < 4.0
+    f64 = Scan(0.0, np.zeros(3), ang32.astype(np.float64), ranges32.astype(np.float64), hit,
+               4.0, 0.01)
+    # integer pose, float32 beams, a strided mask: what a caller may well hand in
+    mixed = Scan(0.0, np.zeros(3, np.int64), ang32, ranges32, np.repeat(hit, 2)[::2], 4.0, 0.01)
+    a = E.estimator_step(E.initial_state(), f64, PARAMS)[1]
+    b = E.estimator_step(E.initial_state(), mixed, PARAMS)[1]
+    assert len(a) == len(b) == 1
+    np.testing.assert_array_equal(a[0].ellipse, b[0].ellipse)
