@@ -15,6 +15,7 @@ import os
 import platform
 import time
 
+import numba
 import numpy as np
 
 from lcnav_core import estimation as est
@@ -96,7 +97,7 @@ def main() -> None:
     t = np.asarray(times)
     print(
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-        f"Python {platform.python_version()}, numpy {np.__version__}"
+        f"Python {platform.python_version()}, numpy {np.__version__}, numba {numba.__version__}"
     )
     print(
         f"estimator_step, {N_BEAMS} beams, tracks {min(n_tracks)}..{max(n_tracks)}, "
