@@ -629,6 +629,35 @@ def _associate(
     return row, int(n_new), merges
 
 
+def _merge_swallows_sensor(
+    pair: tuple[int, int],
+    pose: FloatArray,
+    pt_rows: IntArray,
+    pt_xy: FloatArray,
+    pt_var: FloatArray,
+    new_rows: IntArray,
+    new_pts: FloatArray,
+    new_var: FloatArray,
+    params: EstimatorParams,
+) -> bool:
+    """Would merging the two tracks of `pair` give a surrounding ellipse that holds the
+    sensor? The sensor stands in free space, so such a merge is wrong: two obstacles that a
+    scan sees as one continuous surface (in a corner between them) are not one convex blob,
+    and a robot inside the ellipse it avoids has no limit cycle between it and the obstacles
+    (it drove into the second one in the traces, see the README). The merge is then
+    refused and the segment's points stay split between the two tracks."""
+    old = (pt_rows == pair[0]) | (pt_rows == pair[1])
+    new = (new_rows == pair[0]) | (new_rows == pair[1])
+    pts = np.concatenate([pt_xy[old], new_pts[new]])
+    var = np.concatenate([pt_var[old], new_var[new]])
+    w = 1.0 / var
+    ell, _ = fit_ellipses(pts[None], (w / w.max())[None], params)
+    held = surround_ellipses(ell, pts[None], np.ones((1, pts.shape[0]), bool),
+                             params.surround_margin_m)  # fmt: skip
+    growth = kernels.min_scale_to_contain(held, _f64(pose[None, None, :2]), np.ones((1, 1), bool))
+    return bool(growth[0] <= 1.0)  # the ellipse needs no growth to hold the sensor: inside
+
+
 def _thin(
     rows: IntArray, xy: FloatArray, cell: FloatArray, cap: int
 ) -> tuple[IntArray, IntArray, FloatArray]:
@@ -706,6 +735,9 @@ def estimator_step(
     beams, r, rc, rs, new_pts, new_var = _hits(scan, params)
     seg_order, seg_bounds = _segments(scan, beams, r, rc, rs, params)
     new_rows, n_new, merges = _associate(new_pts, seg_order, seg_bounds, x, P, params)
+    if merges:
+        merges = [m for m in merges if not _merge_swallows_sensor(
+            m, scan.pose, pt_rows, pt_xy, pt_var, new_rows, new_pts, new_var, params)]
 
     if merges or n_new:
         (

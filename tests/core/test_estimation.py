@@ -381,6 +381,35 @@ def test_same_inputs_give_bit_identical_outputs():
     assert s1.pt_xy.tobytes() == s2.pt_xy.tobytes()
 
 
+# The robot's first second of episode 677 of the estimated protocol (`lcnav bench
+# --perception estimated`), turning in place in the corner between two obstacles: from the
+# corner the scan sees one continuous surface from one to the other, and merging their
+# tracks made a surrounding ellipse that held the robot, which then drove into one of them.
+CORNER_POSES = [
+    (1.002, 2.041, -0.945), (0.978, 2.071, -0.845), (0.951, 2.098, -0.745),
+    (0.927, 2.118, -0.645), (0.905, 2.133, -0.545), (0.887, 2.142, -0.445),
+    (0.873, 2.148, -0.345), (0.863, 2.151, -0.245), (0.856, 2.153, -0.145),
+    (0.853, 2.153, -0.045), (0.855, 2.153, 0.055), (0.861, 2.154, 0.155),
+    (0.871, 2.156, 0.255), (0.885, 2.16, 0.355), (0.901, 2.167, 0.455),
+    (0.919, 2.177, 0.555), (0.937, 2.189, 0.655), (0.957, 2.206, 0.755),
+    (0.977, 2.227, 0.855), (0.997, 2.253, 0.955), (1.016, 2.283, 1.055),
+    (1.033, 2.316, 1.155), (1.047, 2.353, 1.255),
+]  # fmt: skip
+CORNER_ELLIPSES = [(2.532, 2.331, 1.289, 0.805, -1.064), (1.671, 0.943, 0.783, 0.310, 0.089)]
+
+
+@pytest.mark.parametrize("seed", range(10))  # without the veto, seeds 0, 5 and 6 merged
+def test_no_merge_makes_an_ellipse_that_holds_the_sensor(seed):
+    rng = np.random.default_rng(seed)
+    state = E.initial_state()
+    for i, pose in enumerate(CORNER_POSES):
+        scan, _ = make_scan(pose, CORNER_ELLIPSES, 0.05 * i, rng)
+        state, tracks = E.estimator_step(state, scan, PARAMS)
+        for tr in tracks:
+            assert level(tr.ellipse, np.array([pose[:2]]))[0] > 1.0, (i, tr.id)
+    assert len(tracks) == 2
+
+
 def test_state_is_immutable_and_time_must_not_go_back():
     scan, _ = make_scan((0, 0, 0), [(2.0, 0.0, 0.5, 0.4, 0.0)], t=1.0)
     state, _ = E.estimator_step(E.initial_state(), scan, PARAMS)
