@@ -137,6 +137,17 @@ def _solve_in_place(a: Any, b: Any) -> bool:
 
 
 @_helper
+def _matmul(a: Any, b: Any) -> Any:
+    """a @ b for small matrices (numba's @ would need SciPy's BLAS)."""
+    out = np.zeros((a.shape[0], b.shape[1]))
+    for i in range(a.shape[0]):
+        for j in range(b.shape[1]):
+            for ll in range(a.shape[1]):
+                out[i, j] += a[i, ll] * b[ll, j]
+    return out
+
+
+@_helper
 def _eigh2(a: float, b: float, c: float) -> tuple[float, float, float, float]:
     """Eigen-decomposition of the symmetric [[a, b], [b, c]]: (small eigenvalue, large
     eigenvalue, cos t, sin t) with (cos t, sin t) the large one's unit eigenvector and
@@ -573,13 +584,7 @@ def _fit_one(xy: Any, w: Any, min_minor: float, thickness: float, ratio: float,
         for j in range(3):
             for kk in range(3):
                 tmat[j, kk] = -tmat[j, kk]
-        m = scatter[:3, :3].copy()
-        for j in range(3):
-            for kk in range(3):
-                acc = 0.0
-                for ll in range(3):
-                    acc += scatter[j, 3 + ll] * tmat[ll, kk]
-                m[j, kk] += acc
+        m = scatter[:3, :3] + _matmul(scatter[:3, 3:], tmat)
         mc = np.empty((3, 3))
         for kk in range(3):  # C1^-1 M: rows (2, 1, 0) scaled by (1/2, -1, 1/2)
             mc[0, kk] = 0.5 * m[2, kk]
@@ -780,22 +785,11 @@ def _kf_update(x: Any, P: Any, z: Any, extra: float, c_sigma: float, ax_sigma: f
     for i in range(7):
         for j in range(5):
             ikh[i, j] -= K[i, j]
-    tmp = np.empty((7, 7))
+    Pn = _matmul(_matmul(ikh, P), ikh.T)
     for i in range(7):
         for j in range(7):
-            acc = 0.0
-            for ll in range(7):
-                acc += ikh[i, ll] * P[ll, j]
-            tmp[i, j] = acc
-    Pn = np.empty((7, 7))
-    for i in range(7):
-        for j in range(7):
-            acc = 0.0
-            for ll in range(7):
-                acc += tmp[i, ll] * ikh[j, ll]
             for ll in range(5):
-                acc += K[i, ll] * rvar[ll] * K[j, ll]
-            Pn[i, j] = acc
+                Pn[i, j] += K[i, ll] * rvar[ll] * K[j, ll]
     for i in range(7):
         for j in range(7):
             P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
