@@ -751,13 +751,10 @@ def estimator_step(
         n_rows = n_old
 
     # -- accumulate points (old then new; thinning groups them by row, oldest first)
-    cat_rows = np.concatenate([pt_rows, new_rows])
-    cat_xy = np.concatenate([pt_xy, new_pts])
-    keep, all_rows, cell = _thin(cat_rows, cat_xy, cell, params.max_points_per_track)
-    all_xy = cat_xy[keep]
-    all_var = np.concatenate([pt_var, new_var])[keep]
-    all_t = np.concatenate([pt_t, np.full(new_pts.shape[0], t)])[keep]
-    counts = np.bincount(all_rows, minlength=n_rows)
+    all_rows, all_xy, all_var, all_t, cell, counts = kernels.accumulate(
+        pt_rows, _c(pt_xy), _c(pt_var), _c(pt_t), new_rows, new_pts, new_var, t, _c(cell),
+        params.max_points_per_track,
+    )  # fmt: skip
 
     # -- fit, surround, filter the tracks that got points this scan
     seen = np.zeros(n_rows, bool)
@@ -777,16 +774,10 @@ def estimator_step(
             raise np.linalg.LinAlgError("estimator: singular innovation covariance")
 
     # -- motion classification: speed well above its uncertainty and above a floor
-    if n_rows:
-        vx, vy = x[:, 5], x[:, 6]
-        pxx, pxy, pyy = P[:, 5, 5], P[:, 5, 6], P[:, 6, 6]
-        det = pxx * pyy - pxy**2
-        chi = (vx**2 * pyy - 2 * vx * vy * pxy + vy**2 * pxx) / np.maximum(det, 1e-300)
-        significant = (np.hypot(vx, vy) > params.moving_speed_min_m_s) & (
-            chi > params.moving_chi2
-        )
-        since = np.where(significant, np.minimum(since, t), np.inf)
-        moving = (t - since) >= params.moving_confirm_s
+    since, moving = kernels.classify_motion(
+        x, P, _c(since), t, params.moving_speed_min_m_s, params.moving_chi2,
+        params.moving_confirm_s,
+    )  # fmt: skip
 
     new_state = EstimatorState(
         t_s=t,

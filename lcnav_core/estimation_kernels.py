@@ -355,7 +355,14 @@ def carved(pose: Any, angles: Any, ranges: Any, range_max: float, pts: Any,
         dy = pts[i, 1] - pose[1]
         rp = math.hypot(dx, dy)
         bearing = wrap_pi(math.atan2(dy, dx) - pose[2])
-        j = np.searchsorted(sorted_ang, bearing)
+        # searchsorted(sorted_ang, bearing), started from the uniform-spacing guess: the
+        # two walks make it exact for any spacing, and short for the usual uniform beams
+        guess = (bearing - sorted_ang[0]) / step if step > 0.0 else 0.0
+        j = 0 if not guess > 0.0 else (n_beams if guess >= n_beams else math.ceil(guess))
+        while j > 0 and sorted_ang[j - 1] >= bearing:
+            j -= 1
+        while j < n_beams and sorted_ang[j] < bearing:
+            j += 1
         lo = order[(j - 1) % n_beams]
         hi = order[j % n_beams]
         # the bracketing pair must be neighbours (not the two ends of a partial field of view)
@@ -417,10 +424,9 @@ def associate(pts: Any, order: Any, bounds: Any, x: Any, P: Any, gate_margin: fl
     return row, n_new, rho2, matched, n_match
 
 
-@_kernel(_tuple((I1W, I1W, F1W))(I1, F2, F1, _i8))
-def thin(rows: Any, xy: Any, cell: Any, cap: int) -> Any:
-    """The points to keep of a track store (see `estimation._thin`): (indices into the input,
-    grouped by row, oldest first; their rows; the per-row cells, doubled where still over)."""
+@_helper
+def _thin(rows: Any, xy: Any, cell: Any, cap: int) -> Any:
+    """See `thin`."""
     n_rows = cell.shape[0]
     n = rows.shape[0]
     if n == 0:
@@ -475,6 +481,43 @@ def thin(rows: Any, xy: Any, cell: Any, cap: int) -> Any:
     for i in range(keep.shape[0]):
         kept_rows[i] = rows[keep[i]]
     return keep, kept_rows, new_cell
+
+
+@_kernel(_tuple((I1W, I1W, F1W))(I1, F2, F1, _i8))
+def thin(rows: Any, xy: Any, cell: Any, cap: int) -> Any:
+    """The points to keep of a track store (see `estimation._thin`): (indices into the input,
+    grouped by row, oldest first; their rows; the per-row cells, doubled where still over)."""
+    return _thin(rows, xy, cell, cap)
+
+
+@_kernel(_tuple((I1W, F2W, F1W, F1W, F1W, I1W))(I1, F2, F1, F1, I1, F2, F1, _f8, F1, _i8))
+def accumulate(pt_rows: Any, pt_xy: Any, pt_var: Any, pt_t: Any, new_rows: Any, new_xy: Any,
+               new_var: Any, t: float, cell: Any, cap: int) -> Any:  # fmt: skip
+    """The point store after a scan: the stored points (rows, xy, variances, times), then the
+    scan's new ones (time t), thinned (`_thin`). Returns (rows, xy, var, t of the kept points,
+    grouped by row, oldest first; the per-row cells; the per-row point counts)."""
+    n_old = pt_rows.shape[0]
+    n = n_old + new_rows.shape[0]
+    rows = np.empty(n, np.int64)
+    xy = np.empty((n, 2))
+    rows[:n_old] = pt_rows
+    rows[n_old:] = new_rows
+    xy[:n_old] = pt_xy
+    xy[n_old:] = new_xy
+    keep, kept_rows, new_cell = _thin(rows, xy, cell, cap)
+    m = keep.shape[0]
+    out_xy = np.empty((m, 2))
+    out_var = np.empty(m)
+    out_t = np.empty(m)
+    counts = np.zeros(cell.shape[0], np.int64)
+    for j in range(m):
+        i = keep[j]
+        out_xy[j, 0] = xy[i, 0]
+        out_xy[j, 1] = xy[i, 1]
+        out_var[j] = pt_var[i] if i < n_old else new_var[i - n_old]
+        out_t[j] = pt_t[i] if i < n_old else t
+        counts[kept_rows[j]] += 1
+    return kept_rows, out_xy, out_var, out_t, new_cell, counts
 
 
 # --------------------------------------------------------------------------------------------
@@ -687,6 +730,26 @@ def min_scale_to_contain(ell: Any, pts: Any, mask: Any) -> Any:
 # --------------------------------------------------------------------------------------------
 # Filter
 # --------------------------------------------------------------------------------------------
+
+
+@_kernel(_tuple((F1W, B1W))(F2, F3, F1, _f8, _f8, _f8, _f8))
+def classify_motion(x: Any, P: Any, since: Any, t: float, speed_min: float, chi2_min: float,
+                    confirm_s: float) -> Any:  # fmt: skip
+    """Which tracks move: speed above `speed_min` and v^T P_v^-1 v above `chi2_min`, without a
+    break for `confirm_s`. Returns (since when each velocity has been significant (inf: not
+    now), moving)."""
+    n = x.shape[0]
+    since_out = np.empty(n)
+    moving = np.empty(n, np.bool_)
+    for r in range(n):
+        vx, vy = x[r, 5], x[r, 6]
+        pxx, pxy, pyy = P[r, 5, 5], P[r, 5, 6], P[r, 6, 6]
+        det = pxx * pyy - pxy**2
+        chi = (vx**2 * pyy - 2 * vx * vy * pxy + vy**2 * pxx) / max(det, 1e-300)
+        significant = math.hypot(vx, vy) > speed_min and chi > chi2_min
+        since_out[r] = min(since[r], t) if significant else np.inf
+        moving[r] = (t - since_out[r]) >= confirm_s
+    return since_out, moving
 
 
 @_kernel(_tuple((F2W, F3W))(F2, F3, _f8, _f8, _f8, _f8, _f8))

@@ -196,3 +196,40 @@ def test_a_hand_built_scan_of_other_dtypes_gives_the_same_step():
     b = E.estimator_step(E.initial_state(), mixed, PARAMS)[1]
     assert len(a) == len(b) == 1
     np.testing.assert_array_equal(a[0].ellipse, b[0].ellipse)
+
+
+def wrap_pi(a):
+    return a - 2 * math.pi * np.floor((a + math.pi) / (2 * math.pi))
+
+
+def reference_carved(scan, pts, margin):
+    """The carving rule with numpy's searchsorted and median (see `carved_points`)."""
+    ang, n = scan.angles_rad, scan.angles_rad.shape[0]
+    dx, dy = pts[:, 0] - scan.pose[0], pts[:, 1] - scan.pose[1]
+    reach = np.hypot(dx, dy) + margin
+    bearing = wrap_pi(np.arctan2(dy, dx) - scan.pose[2])
+    order = np.argsort(ang, kind="stable")
+    step = np.median(np.diff(ang[order]))
+    j = np.searchsorted(ang[order], bearing)
+    lo, hi = order[(j - 1) % n], order[j % n]
+    span = np.abs(wrap_pi(ang[hi] - ang[lo]))
+    r = scan.ranges_m
+    return (span <= 1.5 * step) & (reach < scan.range_max_m) & (r[lo] > reach) & (r[hi] > reach)
+
+
+@settings(max_examples=200, deadline=None)
+@given(seeds, st.integers(2, 40), st.booleans(), st.booleans())
+def test_carving_matches_the_rule_for_any_beam_layout(seed, n, uniform, shuffled):
+    rng = np.random.default_rng(seed)
+    if uniform:  # a full circle or a partial field of view, evenly spaced
+        ang = np.linspace(-rng.uniform(0.5, math.pi), rng.uniform(0.5, math.pi), n,
+                          endpoint=False)
+    else:
+        ang = np.sort(rng.uniform(-math.pi, math.pi, n))
+    if shuffled:
+        ang = rng.permutation(ang)
+    ranges = rng.uniform(0.2, 4.0, n)
+    scan = Scan(0.0, rng.uniform(-1, 1, 3), ang, ranges, ranges < 3.5, 4.0, 0.01)
+    pts = rng.uniform(-4, 4, (50, 2))
+    np.testing.assert_array_equal(E.carved_points(scan, pts, PARAMS),
+                                  reference_carved(scan, pts, PARAMS.carve_margin_m))
