@@ -473,7 +473,8 @@ class Publisher(Generic[M]):
     @property
     def matched(self) -> bool:
         """True when at least one subscriber matches this publisher's key expression."""
-        return bool(self._pub.matching_status)
+        # `matching_status` is a MatchingStatus object, always truthy: the answer is its flag
+        return bool(self._pub.matching_status.matching)
 
     def wait_matched(self, timeout_s: float) -> None:
         """Block until a subscriber matches, or raise TransportError after ``timeout_s``."""
@@ -483,7 +484,7 @@ class Publisher(Generic[M]):
             lambda status: event.set() if status.matching else None
         )
         try:
-            while not self._pub.matching_status:
+            while not self.matched:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise TransportError(

@@ -150,6 +150,20 @@ def test_token_appears_and_disappears_between_sessions() -> None:
     assert seen[-1][0] == "lcnav/t3/alive/worker"
 
 
+def test_matched_is_false_until_a_subscriber_exists() -> None:
+    # zenoh's MatchingStatus object is always truthy: `matched` must read its flag, or
+    # wait_matched returns at once and the first message goes to nobody
+    port = free_port()
+    with tr.open_node(_cfg(port), "t6", "pub") as a, tr.open_node(_cfg(port), "t6", "sub") as b:
+        pub = a.publisher("goal")
+        assert pub.matched is False
+        with pytest.raises(tr.TransportError, match=r"no subscriber for lcnav/t6/goal"):
+            pub.wait_matched(0.3)
+        b.subscribe("goal")
+        pub.wait_matched(10.0)
+        assert pub.matched is True
+
+
 def test_subscriber_latest_age_stale_and_wrong_type_publish() -> None:
     port = free_port()
     with tr.open_node(_cfg(port), "t4", "pub") as a, tr.open_node(_cfg(port), "t4", "sub") as b:
