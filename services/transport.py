@@ -867,8 +867,8 @@ def alive_services(session: zenoh.Session, robot: str, timeout_s: float = 1.0) -
 # `python -m services.transport --router`: a Zenoh router from the Python package itself.
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run a Zenoh router (``--router``) or a peer that prints which lcnav services are alive."""
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m services.transport``."""
     p = argparse.ArgumentParser(
         prog="python -m services.transport",
         description="Run a Zenoh router from the eclipse-zenoh Python package, or list the "
@@ -879,7 +879,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--zenoh-config", type=Path, default=None)
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT")
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run a Zenoh router (``--router``) or a peer that prints which lcnav services are alive."""
+    args = build_parser().parse_args(argv)
     if args.router:
         if args.zenoh_config is None:
             cfg = make_config(
