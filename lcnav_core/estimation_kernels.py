@@ -717,13 +717,7 @@ def min_scale_to_contain(ell: Any, pts: Any, mask: Any) -> Any:
     """Per row, the axis factor (>= 1) that makes ell (T, 5) hold its masked points (T, P, 2)."""
     out = np.empty(ell.shape[0])
     for t in range(ell.shape[0]):
-        rho2 = 1.0
-        for i in range(pts.shape[1]):
-            if mask[t, i]:
-                rho2 = max(rho2, _normalised_radius2(ell[t, 0], ell[t, 1], ell[t, 2],
-                                                     ell[t, 3], ell[t, 4], pts[t, i, 0],
-                                                     pts[t, i, 1]))  # fmt: skip
-        out[t] = math.sqrt(rho2)
+        out[t] = _min_scale_to_contain(ell[t], pts[t][mask[t]])
     return out
 
 
