@@ -74,6 +74,26 @@ class NavigatorParams:
     # lcnav_core.limit_cycle: the printed eqs 7-8 are only tangent to circles)
     jump_centre_m: float = 0.15  # avoided ellipse centre moving more than this in a tick
     jump_axis_m: float = 0.15  # ... or an axis changing more than this: a set-point jump
+    # -- the vehicle the navigator plans for (copied from the scenario's robot) --------------
+    vehicle_kind: Literal["unicycle", "ackermann"] = "unicycle"
+    r_min_m: float = 0.0  # ackermann: minimum turning radius, |w| <= |v| / r_min
+    accel_max_m_s2: float = 0.0  # speeding up; 0 = unlimited
+    decel_max_m_s2: float = 0.0  # braking; 0 = unlimited
+    alpha_max_rad_s2: float = 0.0  # |dw/dt|; 0 = unlimited
+    command_timeout_s: float = 0.0  # how long the vehicle keeps the last command when the
+    # commands stop (the MAVLink bridge's --cmd-timeout): the braking margin adds v * this
+    # -- lcnav's additions to the printed method (method = "paper" turns them all off) -------
+    method: Literal["lcnav", "paper"] = "lcnav"
+    safety_filter: bool = True  # the safety layer on (v, w) (lcnav_core.safety)
+    filter_lookahead_m: float = 0.15  # l: the barrier's look-ahead point p + l (cos, sin)
+    filter_margin_m: float = 0.03  # clearance the safety layer keeps beyond R_R
+    filter_gamma_1_s: float = 4.0  # barrier decay rate: dh/dt >= -gamma h
+    filter_w_weight: float = 0.25  # c in (v - v_nom)^2 + c (w - w_nom)^2
+    filter_range_m: float = 1.0  # scan points nearer than this enter the layer
+    group_gaps: bool = True  # obstacles closer than 2 (R_R + Margin) are avoided as one
+    switch_dwell_s: float = 0.5  # the avoided obstacle is kept at least this long
+    target_yield: bool = True  # a target inside an EI: avoid only if the path meets the
+    # obstacle grown by R_R + filter_margin (attraction wins otherwise)
 
     def __post_init__(self) -> None:
         positive = ("dt_s", "robot_radius_m", "v_max_m_s", "w_max_rad_s", "k_p_1_s",
@@ -95,9 +115,32 @@ class NavigatorParams:
         if self.cycle_field not in ("elliptic", "paper"):
             raise LcnavInputError(
                 f"navigator.cycle_field must be 'elliptic' or 'paper', got {self.cycle_field!r}")
+        if self.vehicle_kind not in ("unicycle", "ackermann"):
+            raise LcnavInputError("navigator.vehicle_kind must be 'unicycle' or 'ackermann', "
+                                  f"got {self.vehicle_kind!r}")
+        if self.vehicle_kind == "ackermann" and not self.r_min_m > 0:
+            raise LcnavInputError("navigator.r_min_m must be positive for an ackermann vehicle")
+        if self.method not in ("lcnav", "paper"):
+            raise LcnavInputError(
+                f"navigator.method must be 'lcnav' or 'paper', got {self.method!r}")
+        for name in ("r_min_m", "accel_max_m_s2", "decel_max_m_s2", "alpha_max_rad_s2",
+                     "command_timeout_s", "filter_lookahead_m", "filter_margin_m",
+                     "filter_range_m", "switch_dwell_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise LcnavInputError(f"navigator.{name} must be >= 0, got {value}")
+        for name in ("filter_gamma_1_s", "filter_w_weight"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise LcnavInputError(f"navigator.{name} must be a positive number, got {value}")
         if self.safety_scope not in ("deepest", "avoided"):
             raise LcnavInputError(
                 f"navigator.safety_scope must be 'deepest' or 'avoided', got {self.safety_scope!r}")
+
+    @property
+    def lcnav(self) -> bool:
+        """lcnav's additions (safety layer, groups, dwell, target yield) are in use."""
+        return self.method == "lcnav"
 
     @property
     def influence_m(self) -> float:

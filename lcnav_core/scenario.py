@@ -132,6 +132,9 @@ class _RobotIn:
     w_max_rad_s: float = 2.0
     accel_max_m_s2: float = 0.0
     alpha_max_rad_s2: float = 0.0
+    kind: str = "unicycle"
+    r_min_m: float = 0.0
+    decel_max_m_s2: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -250,6 +253,8 @@ def scenario_from_mapping(data: Any, source: str = "scenario") -> Scenario:
     nav_data.setdefault("robot_radius_m", robot.radius_m)
     nav_data.setdefault("v_max_m_s", robot.v_max_m_s)
     nav_data.setdefault("w_max_rad_s", robot.w_max_rad_s)
+    for key, value in vehicle_navigator_fields(robot).items():
+        nav_data.setdefault(key, value)
     navigator = from_mapping(NavigatorParams, nav_data, f"{source}: navigator")
     arena = data.get("arena", (0.0, 0.0, 20.0, 20.0))
     if (not isinstance(arena, Sequence) or len(arena) != 4
@@ -290,6 +295,23 @@ def scenario_from_mapping(data: Any, source: str = "scenario") -> Scenario:
         target=(target_in.x_m, target_in.y_m, target_in.radius_m),
         obstacles=tuple(obstacles), arena=tuple(float(v) for v in arena),  # type: ignore[arg-type]
         timeout_s=float(timeout), robot=robot, sensor=sensor, navigator=navigator)
+
+
+def vehicle_navigator_fields(robot: RobotParams) -> dict[str, Any]:
+    """The NavigatorParams fields that describe the vehicle, from the scenario's robot: the
+    navigator plans within the limits the plant applies."""
+    return {"vehicle_kind": robot.kind, "r_min_m": robot.r_min_m,
+            "accel_max_m_s2": robot.accel_max_m_s2, "decel_max_m_s2": robot.decel_max_m_s2,
+            "alpha_max_rad_s2": robot.alpha_max_rad_s2}
+
+
+def robot_for(navigator: NavigatorParams) -> RobotParams:
+    """The robot (plant) matching a navigator's vehicle fields (for generated scenarios)."""
+    return RobotParams(radius_m=navigator.robot_radius_m, v_max_m_s=navigator.v_max_m_s,
+                       w_max_rad_s=navigator.w_max_rad_s, kind=navigator.vehicle_kind,
+                       r_min_m=navigator.r_min_m, accel_max_m_s2=navigator.accel_max_m_s2,
+                       decel_max_m_s2=navigator.decel_max_m_s2,
+                       alpha_max_rad_s2=navigator.alpha_max_rad_s2)
 
 
 def shipped_scenarios() -> list[str]:
@@ -506,5 +528,4 @@ def random_scenario(rng: np.random.Generator, gen: GeneratorParams = GeneratorPa
         name=name, start=(float(start_xy[0]), float(start_xy[1]), float(heading)),
         target=(float(target_xy[0]), float(target_xy[1]), 0.2), obstacles=tuple(obstacles),
         arena=(0.0, 0.0, side, side), navigator=navigator,
-        robot=RobotParams(radius_m=navigator.robot_radius_m, v_max_m_s=navigator.v_max_m_s,
-                          w_max_rad_s=navigator.w_max_rad_s))
+        robot=robot_for(navigator))

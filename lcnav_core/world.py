@@ -29,23 +29,46 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 
+VEHICLE_KINDS = ("unicycle", "ackermann")
+
+
 @dataclass(frozen=True)
 class RobotParams:
-    """The robot disc and its actuator limits."""
+    """The robot disc and its vehicle model: the limits a real vehicle applies to a command.
+
+    `unicycle` (differential drive): |v| <= v_max, |w| <= w_max, and optional rate limits.
+    `ackermann` (car-like): the same, plus a minimum turning radius, |w| <= |v| / r_min, so it
+    cannot turn in place. Speed grows at most at `accel_max` and shrinks at most at
+    `decel_max` (0 for either: no limit; SPEC §1 makes rate limits optional).
+    """
 
     radius_m: float = 0.3  # R_R
     v_max_m_s: float = 1.0
     w_max_rad_s: float = 2.0
-    accel_max_m_s2: float = 0.0  # |dv/dt| limit; 0 = none (SPEC: rate limits optional)
+    accel_max_m_s2: float = 0.0  # |v| growing: |dv/dt| limit; 0 = none
     alpha_max_rad_s2: float = 0.0  # |dw/dt| limit; 0 = none
+    kind: str = "unicycle"  # VEHICLE_KINDS
+    r_min_m: float = 0.0  # ackermann: minimum turning radius (> 0 required); unicycle: 0
+    decel_max_m_s2: float = 0.0  # |v| shrinking (braking): |dv/dt| limit; 0 = none
 
     def __post_init__(self) -> None:
         for name in ("radius_m", "v_max_m_s", "w_max_rad_s"):
             if not getattr(self, name) > 0:
                 raise LcnavInputError(f"robot.{name} must be positive, got {getattr(self, name)}")
-        for name in ("accel_max_m_s2", "alpha_max_rad_s2"):
+        for name in ("accel_max_m_s2", "alpha_max_rad_s2", "decel_max_m_s2", "r_min_m"):
             if not getattr(self, name) >= 0:
                 raise LcnavInputError(f"robot.{name} must be >= 0 (0 = no limit)")
+        if self.kind not in VEHICLE_KINDS:
+            raise LcnavInputError(
+                f"robot.kind must be one of {', '.join(VEHICLE_KINDS)}, got {self.kind!r}")
+        if self.kind == "ackermann" and not self.r_min_m > 0:
+            raise LcnavInputError("robot.r_min_m must be positive for an ackermann robot "
+                                  "(its minimum turning radius, e.g. 0.9)")
+
+    @property
+    def curvature_max_1_m(self) -> float:
+        """The largest |w / v| the vehicle can drive (inf for a unicycle)."""
+        return 1.0 / self.r_min_m if self.kind == "ackermann" else math.inf
 
 
 @dataclass(frozen=True)
@@ -174,16 +197,48 @@ def unicycle_step(pose: FloatArray, command: FloatArray, dt_s: float) -> FloatAr
 
 def limit_command(command: FloatArray, previous: FloatArray, robot: RobotParams,
                   dt_s: float) -> FloatArray:
-    """Saturate (v, w) and apply the optional actuator rate limits."""
+    """What the vehicle does with a command (B, 2): saturate (v, w) to the box, slew v at
+    `accel_max` (speeding up) or `decel_max` (slowing down), slew w at `alpha_max`, then, for
+    an ackermann robot, bound the turn rate by the speed: |w| <= |v| / r_min."""
     v = np.clip(command[:, 0], -robot.v_max_m_s, robot.v_max_m_s)
     w = np.clip(command[:, 1], -robot.w_max_rad_s, robot.w_max_rad_s)
-    if robot.accel_max_m_s2 > 0:
-        dv = robot.accel_max_m_s2 * dt_s
-        v = np.clip(v, previous[:, 0] - dv, previous[:, 0] + dv)
+    v = slew_speed(v, previous[:, 0], robot, dt_s)
     if robot.alpha_max_rad_s2 > 0:
         dw = robot.alpha_max_rad_s2 * dt_s
         w = np.clip(w, previous[:, 1] - dw, previous[:, 1] + dw)
+    if robot.kind == "ackermann":
+        bound = np.abs(v) / robot.r_min_m
+        w = np.clip(w, -bound, bound)
     return np.stack([v, w], axis=-1)
+
+
+def slew_speed(v: FloatArray, v_prev: FloatArray, robot: RobotParams, dt_s: float) -> FloatArray:
+    """v limited to what the speed can reach from v_prev in dt: |v| grows by at most
+    accel_max dt and shrinks by at most decel_max dt (0: unlimited). Through zero, the
+    braking part is limited by decel_max and the rest by accel_max."""
+    lo, hi = speed_bounds(v_prev, robot.accel_max_m_s2, robot.decel_max_m_s2, dt_s)
+    return np.clip(v, lo, hi)
+
+
+def speed_bounds(v_prev: FloatArray, accel_m_s2: float, decel_m_s2: float,
+                 dt_s: float) -> tuple[FloatArray, FloatArray]:
+    """The interval [lo, hi] of speeds reachable from v_prev (B,) in dt (see `slew_speed`)."""
+    up = accel_m_s2 * dt_s if accel_m_s2 > 0 else math.inf
+    down = decel_m_s2 * dt_s if decel_m_s2 > 0 else math.inf
+    hi = np.where(v_prev >= 0, v_prev + up, _through_zero(-v_prev, down, up))
+    lo = np.where(v_prev <= 0, v_prev - up, -_through_zero(v_prev, down, up))
+    return lo, hi
+
+
+def _through_zero(speed: FloatArray, down: float, up: float) -> FloatArray:
+    """The furthest signed speed reached in one tick from |speed| (> 0) in the opposite
+    direction: brake by `down`; if that stops the vehicle within the tick, accelerate the other
+    way for the rest of the tick at the `up` budget."""
+    if not math.isfinite(down):
+        return np.full(np.shape(speed), up)
+    left = np.clip(1.0 - speed / down, 0.0, 1.0)  # fraction of the tick left after stopping
+    gained = np.where(left > 0, left * up if math.isfinite(up) else math.inf, 0.0)
+    return np.where(speed >= down, down - speed, gained)
 
 
 def _nearest_ellipse_distance(points: FloatArray, shapes: Shapes,
