@@ -3,12 +3,14 @@
     .venv/bin/python benchmarks/bench_navigator.py [--repeat 5]
 
 The state is taken from the middle of the default scenario's run (avoidance active), so the
-step does the whole limit-cycle computation. Medians of repeated timings.
+step does the whole limit-cycle computation. Medians of repeated timings, for the printed
+method (`paper`) and for lcnav's (safety layer, groups, movers, dwell), with their ratio.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import statistics
@@ -48,13 +50,25 @@ def main() -> None:
         view = obs.truth_view(world)
         state = NavigatorState.initial(batch, v0_m_s=trace["v"][k - 1])
         n = max(20, 2000 // batch)
-        def step(state=state, pose=pose, view=view, targets=world.targets):  # type: ignore[no-untyped-def]
-            return navigator_step(state, pose, view, targets, scenario.navigator)
+        medians = {}
+        for method in ("paper", "lcnav"):
+            params = dataclasses.replace(scenario.navigator, method=method)
+            # One tick first: lcnav's groups are cached in the state between ticks, as in a run.
+            warm = navigator_step(state, pose, view, world.targets, params)[1]
+            warm = dataclasses.replace(warm, **{f: getattr(state, f) for f in (
+                "controller", "avoided_id", "direction", "phase", "growth_m", "avoided_ellipse",
+                "target", "v_applied", "w_applied", "g_v", "g_w", "amp_v", "amp_w", "started",
+                "held_s")})
 
-        runs = [timed(step, n) for _ in range(args.repeat)]
-        med = statistics.median(runs)
-        print(f"batch {batch:5d}: {1e6 * med:9.1f} us per step, {1e6 * med / batch:7.2f} us "
-              f"per robot, {batch / med:10.0f} robot-steps/s")
+            def step(state=warm, pose=pose, view=view, targets=world.targets,  # type: ignore[no-untyped-def]
+                     params=params):
+                return navigator_step(state, pose, view, targets, params)
+
+            medians[method] = statistics.median(timed(step, n) for _ in range(args.repeat))
+        for method, med in medians.items():
+            print(f"batch {batch:5d} {method:5s}: {1e6 * med:9.1f} us per step, "
+                  f"{1e6 * med / batch:7.2f} us per robot, {batch / med:10.0f} robot-steps/s")
+        print(f"batch {batch:5d} lcnav / paper: {medians['lcnav'] / medians['paper']:.2f}")
 
 
 if __name__ == "__main__":

@@ -22,13 +22,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, TypeVar, cast
+from typing import Any, cast
 
-import numba
 import numpy as np
 from numba import types
 
-_F = TypeVar("_F", bound=Callable[..., Any])
+from lcnav_core.kernels import B1, B1W, B2, B2W, F1, F1W, F2, F2W, F3, F3W, I1, I1W
+from lcnav_core.kernels import helper as _helper
+from lcnav_core.kernels import kernel as _kernel
 
 _HALF_PI = 0.5 * math.pi
 _TWO_PI = 2.0 * math.pi
@@ -39,34 +40,7 @@ _CELL_OFFSET = 1 << (_CELL_BITS - 1)
 _CELL_MASK = (1 << _CELL_BITS) - 1
 
 _f8, _i8, _b1 = types.float64, types.int64, types.boolean
-
-
-def _arr(dtype: Any, ndim: int, *, readonly: bool = True) -> Any:
-    return types.Array(dtype, ndim, "C", readonly=readonly)
-
-
-F1, F2, F3 = _arr(_f8, 1), _arr(_f8, 2), _arr(_f8, 3)
-I1, B1, B2 = _arr(_i8, 1), _arr(_b1, 1), _arr(_b1, 2)
-F1W, F2W, F3W = (_arr(_f8, n, readonly=False) for n in (1, 2, 3))
-I1W = _arr(_i8, 1, readonly=False)
-B1W, B2W = (_arr(_b1, n, readonly=False) for n in (1, 2))
 _tuple = cast(Callable[..., Any], types.Tuple)
-
-
-def _kernel(signature: Any) -> Callable[[_F], _F]:
-    """numba.njit with an explicit signature (eager), the on-disk cache, and numpy's float
-    error model (x / 0 is inf or nan, as in numpy, not ZeroDivisionError)."""
-
-    def wrap(fn: _F) -> _F:
-        return cast(_F, numba.njit(signature, cache=True, nogil=True, error_model="numpy")(fn))
-
-    return wrap
-
-
-def _helper(fn: _F) -> _F:
-    """A function called only from kernels: compiled for the types they call it with, as
-    part of their compilation."""
-    return cast(_F, numba.njit(cache=True, nogil=True, error_model="numpy")(fn))
 
 
 # --------------------------------------------------------------------------------------------

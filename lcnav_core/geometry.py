@@ -132,6 +132,35 @@ def point_ellipse_distance(points: FloatArray, ellipses: FloatArray,
     `tolerance` (8 steps give ~1e-13 m up to A/B = 5, 16 up to A/B = 20; at most `iterations`;
     the tests check it against dense sampling).
     """
+    tx, ty, px, py, a, b = _closest_on_quadrant(points, ellipses, iterations, tolerance)
+    dist = np.hypot(px - a * tx, py - b * ty)
+    inside = (px / a) ** 2 + (py / b) ** 2 < 1.0
+    return np.asarray(np.where(inside, -dist, dist), dtype=np.float64)
+
+
+def point_ellipse_normal(points: FloatArray, ellipses: FloatArray,
+                         iterations: int = 24, tolerance: float = 1e-15,
+                         ) -> tuple[FloatArray, FloatArray]:
+    """Signed distance (as `point_ellipse_distance`) and the unit outward normal (..., 2) of
+    the ellipse at the closest boundary point: the gradient of the signed distance, inside
+    and outside alike (for a convex set, d(p + s) >= d(p) + n . s outside)."""
+    tx, ty, px, py, a, b = _closest_on_quadrant(points, ellipses, iterations, tolerance)
+    dist = np.hypot(px - a * tx, py - b * ty)
+    inside = (px / a) ** 2 + (py / b) ** 2 < 1.0
+    ps = to_principal(points, ellipses)
+    # Gradient of x^2/a^2 + y^2/b^2 at the closest point (a tx, b ty), back in the quadrant
+    # of the point.
+    gx = np.where(ps[..., 0] < 0, -tx / a, tx / a)
+    gy = np.where(ps[..., 1] < 0, -ty / b, ty / b)
+    norm = np.maximum(np.hypot(gx, gy), 1e-300)
+    normal = from_principal(np.stack([gx / norm, gy / norm], axis=-1), ellipses)
+    return np.asarray(np.where(inside, -dist, dist), dtype=np.float64), normal
+
+
+def _closest_on_quadrant(points: FloatArray, ellipses: FloatArray, iterations: int,
+                         tolerance: float) -> tuple[FloatArray, ...]:
+    """The evolute iteration of `point_ellipse_distance` in the first quadrant of the
+    principal frame: (tx, ty) with the closest point (a tx, b ty), and |px|, |py|, a, b."""
     ps = to_principal(points, ellipses)
     px, py = np.abs(ps[..., 0]), np.abs(ps[..., 1])
     a, b = ellipses[..., A], ellipses[..., B]
@@ -159,9 +188,7 @@ def point_ellipse_distance(points: FloatArray, ellipses: FloatArray,
         tx, ty = nx, ny
         if not np.any(active):
             break
-    dist = np.hypot(px - a * tx, py - b * ty)
-    inside = (px / a) ** 2 + (py / b) ** 2 < 1.0
-    return np.asarray(np.where(inside, -dist, dist), dtype=np.float64)
+    return tx, ty, px, py, a, b
 
 
 def ray_ellipse(origins: FloatArray, directions: FloatArray, ellipses: FloatArray) -> FloatArray:

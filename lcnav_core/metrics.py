@@ -8,13 +8,15 @@ switch of the method).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from lcnav_core.navigator import EVENT_NAMES
+from lcnav_core.navigator import EVENT_NAMES, EVENT_OBSTACLE
+from lcnav_core.safety import FILTER_BRAKE, INTERVENTIONS
 
 FloatArray = NDArray[np.float64]
 _EVENT_BITS = tuple(EVENT_NAMES)
@@ -33,14 +35,29 @@ class MetricsAccumulator:
     ticks: NDArray[np.int64]
     last_command: FloatArray  # (B, 2)
     last_xy: FloatArray  # (B, 2); NaN before the first observation
+    # The safety layer (lcnav_core.safety): ticks it changed the command for an obstacle, of
+    # them the ticks it braked with no safe speed, and the sums of |dv|, |dw| it applied.
+    interventions: NDArray[np.int64]
+    brakes: NDArray[np.int64]
+    filter_dv: FloatArray
+    filter_dw: FloatArray
+    filter_violations: NDArray[np.int64]  # eq 17 broken by the layer (the method's held)
+    # Obstacle switches in the last `window` ticks (a ring, one column per tick) and the most
+    # seen in any such window: the chattering figure (window = 1 s of ticks).
+    switch_ring: NDArray[np.int64]  # (B, window)
+    max_switches_window: NDArray[np.int64]
 
     @staticmethod
-    def zeros(batch: int) -> MetricsAccumulator:
+    def zeros(batch: int, window_ticks: int = 20) -> MetricsAccumulator:
         z = np.zeros(batch)
+        zi = np.zeros(batch, dtype=np.int64)
         return MetricsAccumulator(z, z.copy(), z.copy(), np.full(batch, np.inf),
                                   np.zeros((batch, len(_EVENT_BITS)), dtype=np.int64),
-                                  np.zeros(batch, dtype=np.int64), np.zeros(batch, dtype=np.int64),
-                                  np.full((batch, 2), np.nan), np.full((batch, 2), np.nan))
+                                  zi.copy(), zi.copy(),
+                                  np.full((batch, 2), np.nan), np.full((batch, 2), np.nan),
+                                  zi.copy(), zi.copy(), z.copy(), z.copy(), zi.copy(),
+                                  np.zeros((batch, max(1, window_ticks)), dtype=np.int64),
+                                  zi.copy())
 
     def take(self, index: NDArray[np.int64]) -> MetricsAccumulator:
         return MetricsAccumulator(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
@@ -50,23 +67,43 @@ class MetricsAccumulator:
         xy = pose[:, :2]
         step = np.hypot(*(xy - self.last_xy).T)
         path = self.path_m + np.where(np.isnan(step), 0.0, step)
-        return MetricsAccumulator(self.i_v, self.i_w, path,
-                                  np.minimum(self.min_clearance_m, clearance), self.events,
-                                  self.violations, self.ticks, self.last_command, xy.copy())
+        return dataclasses.replace(self, path_m=path,
+                                   min_clearance_m=np.minimum(self.min_clearance_m, clearance),
+                                   last_xy=xy.copy())
 
     def command(self, command: FloatArray, events: NDArray[np.int64],
-                stability_ok: NDArray[np.bool_]) -> MetricsAccumulator:
+                stability_ok: NDArray[np.bool_], filter_code: NDArray[np.int64] | None = None,
+                unfiltered: FloatArray | None = None,
+                filter_ok: NDArray[np.bool_] | None = None) -> MetricsAccumulator:
         """Account for the command (B, 2) applied on a tick, its switch-event bits and its
-        stability-monitor verdict (navigator.Trace.events, .stability_ok)."""
+        stability-monitor verdict (navigator.Trace.events, .stability_ok); optionally what
+        the safety layer did (Trace.filter_code, the command before it (B, 2), and
+        Trace.filter_stability_ok)."""
         diff = np.abs(command - self.last_command)
         diff = np.where(np.isnan(diff), 0.0, diff)
         bits = np.array(_EVENT_BITS, dtype=np.int64)
         fired = (events[:, None] & bits[None, :]) != 0
         violation = ~stability_ok & (events == 0)
-        return MetricsAccumulator(self.i_v + diff[:, 0], self.i_w + diff[:, 1], self.path_m,
-                                  self.min_clearance_m, self.events + fired,
-                                  self.violations + violation, self.ticks + 1, command.copy(),
-                                  self.last_xy)
+        ring = np.roll(self.switch_ring, 1, axis=1)
+        ring[:, 0] = (events & EVENT_OBSTACLE) != 0
+        changes: dict[str, Any] = {}
+        if filter_code is not None:
+            acted = np.isin(filter_code, INTERVENTIONS)
+            changes["interventions"] = self.interventions + acted
+            changes["brakes"] = self.brakes + (filter_code == FILTER_BRAKE)
+        if unfiltered is not None:
+            change = np.abs(command - unfiltered)
+            changes["filter_dv"] = self.filter_dv + change[:, 0]
+            changes["filter_dw"] = self.filter_dw + change[:, 1]
+        if filter_ok is not None:
+            changes["filter_violations"] = self.filter_violations + (
+                stability_ok & ~filter_ok & (events == 0))
+        return dataclasses.replace(
+            self, i_v=self.i_v + diff[:, 0], i_w=self.i_w + diff[:, 1],
+            events=self.events + fired, violations=self.violations + violation,
+            ticks=self.ticks + 1, last_command=command.copy(), switch_ring=ring,
+            max_switches_window=np.maximum(self.max_switches_window, np.sum(ring, axis=1)),
+            **changes)
 
     def summary(self, row: int, t_s: float, reached: bool, collided: bool) -> dict[str, Any]:
         """The `metrics` object of result.json for one episode."""
@@ -82,6 +119,14 @@ class MetricsAccumulator:
             "events": {EVENT_NAMES[b]: int(self.events[row, i]) for i, b in enumerate(_EVENT_BITS)},
             "stability_violations": int(self.violations[row]),
             "ticks": int(self.ticks[row]),
+            "interventions": int(self.interventions[row]),
+            "intervention_fraction": (float(self.interventions[row] / self.ticks[row])
+                                      if self.ticks[row] else 0.0),
+            "filter_brakes": int(self.brakes[row]),
+            "filter_dv_sum": float(self.filter_dv[row]),
+            "filter_dw_sum": float(self.filter_dw[row]),
+            "filter_stability_violations": int(self.filter_violations[row]),
+            "max_obstacle_switches_1s": int(self.max_switches_window[row]),
             "duration_s": float(t_s),
         }
 

@@ -8,6 +8,7 @@ simulator, `lcnav bench` and the navigator service all call this function.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -16,8 +17,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcnav_core.errors import LcnavInputError
-from lcnav_core.geometry import radius_towards, segment_intersects_ellipse, wrap_angle
+from lcnav_core.geometry import (
+    ellipse_level,
+    radius_towards,
+    segment_intersects_ellipse,
+    wrap_angle,
+)
+from lcnav_core.grouping import GroupCache, apply_groups, update_groups
 from lcnav_core.limit_cycle import desired_heading_and_rate
+from lcnav_core.safety import FilterLimits, safety_filter
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -93,7 +101,9 @@ class NavigatorParams:
     group_gaps: bool = True  # obstacles closer than 2 (R_R + Margin) are avoided as one
     switch_dwell_s: float = 0.5  # the avoided obstacle is kept at least this long
     target_yield: bool = True  # a target inside an EI: avoid only if the path meets the
-    # obstacle grown by R_R + filter_margin (attraction wins otherwise)
+    # obstacle grown by R_R (attraction wins otherwise)
+    mover_horizon_s: float = 2.0  # a moving obstacle is chosen and circled as the ellipse
+    # swept by its next mover_horizon_s of motion, passed behind (0: as static, SPEC)
 
     def __post_init__(self) -> None:
         positive = ("dt_s", "robot_radius_m", "v_max_m_s", "w_max_rad_s", "k_p_1_s",
@@ -125,7 +135,7 @@ class NavigatorParams:
                 f"navigator.method must be 'lcnav' or 'paper', got {self.method!r}")
         for name in ("r_min_m", "accel_max_m_s2", "decel_max_m_s2", "alpha_max_rad_s2",
                      "command_timeout_s", "filter_lookahead_m", "filter_margin_m",
-                     "filter_range_m", "switch_dwell_s"):
+                     "filter_range_m", "switch_dwell_s", "mover_horizon_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise LcnavInputError(f"navigator.{name} must be >= 0, got {value}")
@@ -166,6 +176,8 @@ class NavigatorState:
     amp_v: FloatArray  # |A_u| of the event the current G decays from
     amp_w: FloatArray
     started: BoolArray  # False before the first tick (no previous command to continue)
+    held_s: FloatArray  # how long the avoided obstacle has been the avoided one (dwell)
+    groups: GroupCache  # the groups of close obstacles, measured again only on a change
 
     @staticmethod
     def initial(batch: int, v0_m_s: FloatArray | float = 0.0,
@@ -183,12 +195,15 @@ class NavigatorState:
             v_applied=np.broadcast_to(np.asarray(v0_m_s, dtype=np.float64), (batch,)).copy(),
             w_applied=np.broadcast_to(np.asarray(w0_rad_s, dtype=np.float64), (batch,)).copy(),
             g_v=zeros.copy(), g_w=zeros.copy(), amp_v=zeros.copy(), amp_w=zeros.copy(),
-            started=np.zeros(batch, dtype=bool),
+            started=np.zeros(batch, dtype=bool), held_s=zeros.copy(),
+            groups=GroupCache.empty(batch),
         )
 
     def take(self, index: IntArray) -> NavigatorState:
         """The state of a subset of robots (for compacting a batch)."""
-        return NavigatorState(**{f: getattr(self, f)[index] for f in self.__dataclass_fields__})
+        fields = {f: getattr(self, f) for f in self.__dataclass_fields__}
+        return NavigatorState(**{f: (v.take(index) if isinstance(v, GroupCache) else v[index])
+                                 for f, v in fields.items()})
 
 
 @dataclass(frozen=True)
@@ -239,6 +254,11 @@ class Trace:
     events: IntArray  # EVENT_* bits
     stability_ok: BoolArray  # K_p > -G_w / theta_e (eq 17)
     delta_m: FloatArray  # deepest penetration into an ellipse of influence
+    v_unfiltered: FloatArray  # the method's command (eq 9 + G, saturated) before the
+    w_unfiltered: FloatArray  # safety layer; v, w above are what was applied
+    filter_code: IntArray  # lcnav_core.safety.FILTER_*: what the safety layer did
+    h_min_m: FloatArray  # the safety layer's smallest barrier value (inf: nothing near)
+    filter_stability_ok: BoolArray  # eq 17 with the applied w - w_nominal in place of G_w
 
 
 def influence_ellipses(ellipses: FloatArray, params: NavigatorParams) -> FloatArray:
@@ -276,16 +296,54 @@ def _choose_obstacle(constrained: BoolArray, d_ro: FloatArray, centres: FloatArr
     return np.asarray(np.argmin(key3, axis=1), dtype=np.int64)
 
 
+def swept_ellipses(ellipses: FloatArray, velocity: FloatArray, horizon_s: float,
+                   ) -> tuple[FloatArray, BoolArray]:
+    """Moving obstacles (speed > 1 cm/s) as the ellipse swept by the next `horizon_s` of
+    their motion: centred half-way, the axis along the velocity grown by half the travel;
+    and which ones moved. Static ones unchanged."""
+    speed = np.hypot(velocity[..., 0], velocity[..., 1])
+    moving = speed > 0.01
+    if not np.any(moving):
+        return ellipses, moving
+    half = 0.5 * speed * horizon_s
+    heading = np.arctan2(velocity[..., 1], velocity[..., 0])
+    # The obstacle's extent along and across its heading (its support function).
+    rel = heading - ellipses[..., 4]
+    along = np.hypot(ellipses[..., 2] * np.cos(rel), ellipses[..., 3] * np.sin(rel))
+    across = np.hypot(ellipses[..., 2] * np.sin(rel), ellipses[..., 3] * np.cos(rel))
+    a, b = along + half, across
+    swept = np.stack([ellipses[..., 0] + 0.5 * velocity[..., 0] * horizon_s,
+                      ellipses[..., 1] + 0.5 * velocity[..., 1] * horizon_s,
+                      np.maximum(a, b), np.minimum(a, b),
+                      np.where(a >= b, heading, heading + 0.5 * math.pi)], axis=-1)
+    return np.where(moving[..., None], swept, ellipses), moving
+
+
+def filter_limits(params: NavigatorParams) -> FilterLimits:
+    """The safety layer's constants from the navigator's parameters."""
+    curvature = 1.0 / params.r_min_m if params.vehicle_kind == "ackermann" else math.inf
+    return FilterLimits(
+        dt_s=params.dt_s, radius_m=params.robot_radius_m, margin_m=params.filter_margin_m,
+        gamma_1_s=params.filter_gamma_1_s, w_weight=params.filter_w_weight,
+        v_max_m_s=params.v_max_m_s, w_max_rad_s=params.w_max_rad_s,
+        curvature_max_1_m=curvature, accel_max_m_s2=params.accel_max_m_s2,
+        decel_max_m_s2=params.decel_max_m_s2, alpha_max_rad_s2=params.alpha_max_rad_s2,
+        command_timeout_s=params.command_timeout_s, scan_range_m=params.filter_range_m)
+
+
 def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles,
                    target: FloatArray, params: NavigatorParams,
                    modes: tuple[BoolArray, BoolArray] | None = None,
+                   scan_points: FloatArray | None = None, scan_valid: BoolArray | None = None,
                    ) -> tuple[FloatArray, NavigatorState, Trace]:
-    """One control tick (SPEC §3 steps 1-15) for a batch of robots.
+    """One control tick (SPEC §3 steps 1-15, then lcnav's safety layer) for a batch of robots.
 
     `pose` (B, 3) is (x_m, y_m, theta_rad); `target` (B, 3) is (x_m, y_m, radius_m).
     `modes`, when given, is (adaptive (B,), safety (B,)): per-robot switches that replace
     `params.adaptive` and `params.safety`, so that `lcnav bench` runs its paired modes in one
-    batch. Returns the applied command (B, 2) as (v_m_s, w_rad_s), the new state and the trace.
+    batch. `scan_points` (B, K, 2) with `scan_valid` (B, K): the last scan's hits in the world
+    frame, which the safety layer checks near the robot. Returns the applied command (B, 2) as
+    (v_m_s, w_rad_s), the new state and the trace.
     """
     batch = pose.shape[0]
     rows = np.arange(batch)
@@ -294,12 +352,43 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     goal = target[:, :2]
     to_goal = goal - p
     d_target = np.hypot(to_goal[:, 0], to_goal[:, 1])
-    reached = (d_target > 0.0) & (d_target <= target[:, 2])
+    # lcnav: a target reached where the robot stands is reached (SPEC's 0 < d excludes d = 0).
+    reached = ((d_target > 0.0) | params.lcnav) & (d_target <= target[:, 2])
+
+    # lcnav: obstacles closer than 2 (R_R + Margin) are chosen and circled as one group
+    # (lcnav_core.grouping); the safety mode and the safety layer still see each of them.
+    perceived = obstacles
+    groups = state.groups
+    if params.lcnav and params.group_gaps and obstacles.ellipses.shape[1] > 1:
+        groups = update_groups(groups, obstacles.ellipses, obstacles.valid, obstacles.ids,
+                               obstacles.velocity, 2.0 * params.influence_m)
+        grouped = apply_groups(groups, obstacles.ellipses, obstacles.valid, obstacles.ids, p,
+                               goal, params.influence_m)
+        if grouped[0] is not obstacles.ellipses:
+            obstacles = Obstacles(*grouped, velocity=obstacles.velocity)
+
+    moving = np.zeros(obstacles.valid.shape, dtype=bool)
+    if params.lcnav and params.mover_horizon_s > 0:
+        swept, moving = swept_ellipses(obstacles.ellipses, obstacles.velocity,
+                                       params.mover_horizon_s)
+        obstacles = dataclasses.replace(obstacles, ellipses=swept)
 
     # Steps 1-3: ellipses of influence, constrained obstacles, action selection.
     ei = influence_ellipses(obstacles.ellipses, params)
     valid = obstacles.valid
     constrained = valid & segment_intersects_ellipse(p[:, None, :], goal[:, None, :], ei)
+    target_inside = ellipse_level(goal[:, None, :], ei) <= 1.0
+    if params.lcnav and params.target_yield and np.any(target_inside & constrained):
+        # A target inside an EI: the method's hierarchy intends attraction whenever the
+        # obstacle does not stand on the way, so such an obstacle constrains only if the
+        # straight path, up to where the target is reached (R_T short of it), meets the
+        # obstacle grown by the robot's radius (the safety layer keeps its margin).
+        core = np.array(obstacles.ellipses, dtype=np.float64, copy=True)
+        core[..., 2:4] += params.robot_radius_m
+        short = np.clip(1.0 - target[:, 2] / np.maximum(d_target, 1e-12), 0.0, 1.0)
+        arrive = p + short[:, None] * to_goal
+        blocking = segment_intersects_ellipse(p[:, None, :], arrive[:, None, :], core)
+        constrained &= ~target_inside | blocking
     avoiding = np.any(constrained, axis=1) & ~reached
 
     # Step 4: the obstacle to avoid, re-chosen every tick. With `inside_first` (choice), when
@@ -318,6 +407,16 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     if params.inside_first:
         deepest = np.argmax(np.where(inside, delta_all, -np.inf), axis=1)
         chosen = np.where(np.any(inside, axis=1), deepest, chosen)
+    was_avoiding = state.started & (state.controller == AVOIDANCE)
+    if params.lcnav and params.switch_dwell_s > 0:
+        # Hysteresis: the avoided obstacle is kept for at least switch_dwell_s while it is
+        # still perceived, so the choice cannot chatter between neighbours (at most
+        # 1 / dwell switches a second); the safety layer guards the others meanwhile.
+        held = valid & (obstacles.ids == state.avoided_id[:, None]) & (state.avoided_id[:, None]
+                                                                       >= 0)
+        keep = avoiding & was_avoiding & np.any(held, axis=1) & (
+            state.held_s < params.switch_dwell_s - 1e-9)
+        chosen = np.where(keep, np.argmax(held, axis=1), chosen)
     chosen_ellipse = obstacles.ellipses[rows, chosen]
     chosen_ei = ei[rows, chosen]
     chosen_id = np.where(avoiding, obstacles.ids[rows, chosen], -1)
@@ -332,8 +431,17 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     y_o = u[:, 0] * rp[:, 1] - u[:, 1] * rp[:, 0]
 
     # Step 6: direction, with the anti-deadlock memory while avoidance goes on.
-    was_avoiding = state.started & (state.controller == AVOIDANCE)
     fresh_direction = np.where(y_o >= 0.0, 1, -1).astype(np.int64)
+    if params.lcnav and params.mover_horizon_s > 0:
+        # A mover is passed behind: on the side of the decision frame its velocity leaves
+        # (clockwise passes on the left of the line obstacle -> target, Y_O > 0).
+        # Only a mover crossing the way (its heading over 30 degrees off the line) has a
+        # "behind"; one coming head-on or going away is passed by the position rule.
+        v_chosen = obstacles.velocity[rows, chosen]
+        speed = np.maximum(np.hypot(v_chosen[:, 0], v_chosen[:, 1]), 1e-12)
+        behind = -(u[:, 0] * v_chosen[:, 1] - u[:, 1] * v_chosen[:, 0]) / speed  # Y_O of -v
+        fresh_direction = np.where(moving[rows, chosen] & (np.abs(behind) > 0.5),
+                                   np.where(behind >= 0.0, 1, -1), fresh_direction)
     direction = np.where(avoiding, np.where(was_avoiding, state.direction, fresh_direction), 0)
 
     # Step 7: phase; repulsive is kept for as long as the same obstacle is avoided.
@@ -386,6 +494,12 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     # Step 13: safety mode: T from the penetration delta = D_OE - D_RO.
     if params.safety_scope == "deepest":
         delta = np.max(delta_all, axis=1)
+        if perceived is not obstacles:  # the members' own ellipses, not their group's
+            ei_raw = influence_ellipses(perceived.ellipses, params)
+            rel_raw = p[:, None, :] - perceived.ellipses[..., :2]
+            delta = np.max(np.where(perceived.valid, radius_towards(p[:, None, :], ei_raw)
+                                    - np.hypot(rel_raw[..., 0], rel_raw[..., 1]), -np.inf),
+                           axis=1)
     else:
         delta = np.where(avoiding, delta_all[rows, chosen], -np.inf)
     adaptive_on, safety_on = modes if modes is not None else (
@@ -412,9 +526,24 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     v = np.clip(v_nom + g_v, -params.v_max_m_s, params.v_max_m_s)
     w = np.clip(w_nom + g_w, -params.w_max_rad_s, params.w_max_rad_s)
 
-    # Step 14: stability monitor (eqs 15-17).
+    # lcnav's safety layer: the closest command to (v, w) that can still stop short of
+    # every known obstacle (lcnav_core.safety).
+    v_method, w_method = v, w
+    if params.lcnav and params.safety_filter:
+        filtered = safety_filter(pose, np.stack([v, w], axis=-1),
+                                 np.stack([state.v_applied, state.w_applied], axis=-1),
+                                 perceived.ellipses, perceived.valid, perceived.velocity,
+                                 filter_limits(params), scan_points, scan_valid)
+        v, w = filtered.command[:, 0], filtered.command[:, 1]
+        filter_code, h_min = filtered.code, filtered.h_min_m
+    else:
+        filter_code, h_min = np.zeros(batch, dtype=np.int64), np.full(batch, np.inf)
+
+    # Step 14: stability monitor (eqs 15-17); the layer's own effect on eq 17 apart.
     lyapunov = 0.5 * theta_e**2
     stability_ok = (theta_e == 0.0) | (params.k_p_1_s * theta_e**2 + g_w * theta_e > 0.0)
+    filter_stability_ok = (theta_e == 0.0) | (
+        params.k_p_1_s * theta_e**2 + (w - w_nom) * theta_e > 0.0)
 
     new_state = NavigatorState(
         controller=controller.astype(np.int64),
@@ -426,6 +555,9 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         target=goal.copy(),
         v_applied=v, w_applied=w, g_v=g_v, g_w=g_w, amp_v=amp_v, amp_w=amp_w,
         started=np.ones(batch, dtype=bool),
+        held_s=np.where(avoiding & was_avoiding & (chosen_id == state.avoided_id),
+                        state.held_s + params.dt_s, 0.0),
+        groups=groups,
     )
     trace = Trace(
         v_nominal=v_nom, w_nominal=w_nom, v=v, w=w, g_v=g_v, g_w=g_w, t_s=horizon,
@@ -434,6 +566,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         avoided_index=np.where(avoiding, chosen, -1).astype(np.int64),
         direction=direction.astype(np.int64), phase=phase.astype(np.int64),
         cycle_axes=np.where(avoiding[:, None], cycle[:, 2:4], 0.0), events=events,
-        stability_ok=stability_ok, delta_m=delta,
+        stability_ok=stability_ok, delta_m=delta, v_unfiltered=v_method, w_unfiltered=w_method,
+        filter_code=filter_code, h_min_m=h_min, filter_stability_ok=filter_stability_ok,
     )
     return np.stack([v, w], axis=-1), new_state, trace

@@ -41,8 +41,11 @@ from lcnav_core.world import (
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-OUTCOMES = ("running", "reached", "collision", "timeout")
-RUNNING, REACHED, COLLISION, TIMEOUT = range(4)
+OUTCOMES = ("running", "reached", "collision", "timeout", "struck_while_stopped")
+RUNNING, REACHED, COLLISION, TIMEOUT, STRUCK = range(5)
+# STRUCK: contact while the robot stood still (its last actuated speed 0). A still disc does
+# not move (turning in place leaves it where it is), so something moved into it: a mover's
+# collision, counted apart from the robot's own.
 
 
 @dataclass(frozen=True)
@@ -192,14 +195,19 @@ def build_world(scenarios: Sequence[Scenario]) -> WorldModel:
 
 
 def outcome_of(pose: FloatArray, clearance: FloatArray, targets: FloatArray, t_s: float,
-               timeout_s: float) -> IntArray:
-    """RUNNING / REACHED / COLLISION / TIMEOUT for poses (B, 3) at time t."""
+               timeout_s: float, stopped: NDArray[np.bool_] | None = None) -> IntArray:
+    """RUNNING / REACHED / COLLISION / TIMEOUT / STRUCK for poses (B, 3) at time t.
+
+    A target is reached at d <= R_T, d = 0 included (SPEC writes 0 < d; a robot started on
+    its target has reached it). `stopped` (B,): the robot's last actuated speed was 0, so a
+    contact now is STRUCK (a mover ran into it), not the robot's collision."""
     d = np.hypot(targets[:, 0] - pose[:, 0], targets[:, 1] - pose[:, 1])
-    reached = (d > 0.0) & (d <= targets[:, 2])
+    reached = d <= targets[:, 2]
     out = np.full(pose.shape[0], RUNNING, dtype=np.int64)
     out = np.where(t_s >= timeout_s - 1e-9, TIMEOUT, out)
     out = np.where(reached, REACHED, out)
-    return np.where(clearance <= 0.0, COLLISION, out)
+    hit = COLLISION if stopped is None else np.where(stopped, STRUCK, COLLISION)
+    return np.where(clearance <= 0.0, hit, out)
 
 
 @dataclass(frozen=True)
@@ -226,8 +234,9 @@ class Observation:
 def observe(world: WorldModel, pose: FloatArray, t_s: float, discovered: NDArray[np.bool_],
             actuated: FloatArray | None = None,
             exact_below: FloatArray | None = None) -> Observation:
-    """Steps 1-2 and discovery. In a crowd, `actuated` (B, 2) are the robots' current
-    commands, which give their velocities as obstacles of the others. `exact_below` (B,):
+    """Steps 1-2 and discovery. `actuated` (B, 2) are the robots' current commands: in a
+    crowd they give the robots' velocities as obstacles of the others, and a contact while
+    the speed is 0 is STRUCK (see `outcome_of`). `exact_below` (B,):
     see `signed_clearance` (the clearance is exact only where it is below)."""
     shapes, truth, velocity = world.at(t_s)
     truth_ids, truth_valid = world.truth_ids, world.truth_valid
@@ -237,7 +246,8 @@ def observe(world: WorldModel, pose: FloatArray, t_s: float, discovered: NDArray
                                                          moving)
         truth_valid = np.concatenate([truth_valid, ~np.eye(world.batch, dtype=bool)], axis=1)
     clearance = signed_clearance(pose, shapes, world.robot, exact_below)
-    outcome = outcome_of(pose, clearance, world.targets, t_s, world.timeout_s)
+    stopped = None if actuated is None else actuated[:, 0] == 0.0
+    outcome = outcome_of(pose, clearance, world.targets, t_s, world.timeout_s, stopped)
     discovered = discover(pose, truth, truth_valid, discovered, world.sensor.range_max_m)
     return Observation(shapes, truth, velocity, clearance, outcome, discovered, truth_ids)
 
@@ -252,7 +262,8 @@ def integrate(pose: FloatArray, command: FloatArray, previous: FloatArray, robot
 TRACE_FIELDS = ("t_s", "x_m", "y_m", "theta_rad", "v_nominal", "w_nominal", "v", "w", "g_v", "g_w",
                 "T_s", "V", "theta_d", "theta_d_dot", "theta_e", "controller", "avoided_id",
                 "direction", "phase", "events", "stability_ok", "clearance_m", "delta_m",
-                "cycle_a_m", "cycle_b_m")
+                "cycle_a_m", "cycle_b_m", "v_unfiltered", "w_unfiltered", "filter_code",
+                "h_min_m")
 
 
 @dataclass
@@ -299,7 +310,7 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
     actuated = np.zeros((batch, 2))
     state = NavigatorState.initial(batch)
     discovered = world.initial_discovered()
-    acc = MetricsAccumulator.zeros(batch)
+    acc = MetricsAccumulator.zeros(batch, max(1, round(1.0 / params.dt_s)))
     alive = np.arange(batch)  # original episode index of each row still running
     outcome = np.full(batch, RUNNING, dtype=np.int64)
     final_pose = np.zeros((batch, 3))
@@ -322,7 +333,7 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
         t = tick * dt
         # Exact clearances only where they can lower an episode's minimum (and in the traces).
         exact_below = np.where(np.isin(alive, list(record_set)), np.inf, acc.min_clearance_m)
-        obs = observe(world, pose, t, discovered, exact_below=exact_below)
+        obs = observe(world, pose, t, discovered, actuated=actuated, exact_below=exact_below)
         shapes, clearance = obs.shapes, obs.clearance_m
         out_now, discovered = obs.outcome, obs.discovered
         ended = out_now != RUNNING
@@ -333,7 +344,7 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
                 outcome[ep] = out_now[row]
                 final_pose[ep] = pose[row]
                 final_metrics[ep] = acc.summary(int(row), t, int(out_now[row]) == REACHED,
-                                                   int(out_now[row]) == COLLISION)
+                                                   int(out_now[row]) in (COLLISION, STRUCK))
             if progress:
                 progress(int(np.sum(ended)))
             keep = np.nonzero(~ended)[0]
@@ -345,14 +356,19 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
             if not alive.size:
                 break
 
+        scan_points = scan_valid = None
         if perception == "truth":
             seen = obs.truth_view(world)
         else:
-            seen = _estimated(alive, pose, t, shapes, world, estimators, rngs, est_params)
+            seen, scan_points, scan_valid = _estimated(alive, pose, t, shapes, world, estimators,
+                                                       rngs, est_params)
 
         command, state, trace = navigator_step(state, pose, seen, world.targets, params,
-                                               (adaptive[alive], safety[alive]))
-        acc = acc.command(command, trace.events, trace.stability_ok)
+                                               (adaptive[alive], safety[alive]),
+                                               scan_points, scan_valid)
+        acc = acc.command(command, trace.events, trace.stability_ok, trace.filter_code,
+                          np.stack([trace.v_unfiltered, trace.w_unfiltered], axis=-1),
+                          trace.filter_stability_ok)
         for row in np.nonzero(np.isin(alive, list(record_set)))[0] if record_set else ():
             _record(traces[int(alive[row])], int(row), t, pose, trace, clearance)
         pose, actuated = integrate(pose, command, actuated, world.robot, dt)
@@ -371,17 +387,29 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
 
 def _estimated(alive: IntArray, pose: FloatArray, t: float, shapes: Shapes, world: WorldModel,
                estimators: dict[int, Any], rngs: dict[int, np.random.Generator],
-               est_params: Any) -> Obstacles:
-    """`estimated` perception for every running robot: a simulated scan into its estimator."""
+               est_params: Any) -> tuple[Obstacles, FloatArray, NDArray[np.bool_]]:
+    """`estimated` perception for every running robot: a simulated scan into its estimator.
+    Also the scans' hits in the world frame (B, N, 2) and their mask, for the safety layer."""
     from lcnav_core import estimation  # only `estimated` perception needs it
 
     per_robot: list[list[Track]] = []
+    points = np.zeros((alive.size, world.sensor.beams, 2))
+    hits = np.zeros((alive.size, world.sensor.beams), dtype=bool)
     for row, ep in enumerate(alive):
         scan = take_scan(pose[row], t, shapes.take(np.array([row])), world.sensor, rngs[int(ep)])
         estimators[int(ep)], found = estimation.estimator_step(estimators[int(ep)], scan,
                                                                est_params)
         per_robot.append([(tr.id, tr.ellipse, tr.velocity_m_s) for tr in found])
-    return obstacles_from_tracks(per_robot)
+        points[row], hits[row] = scan_world_points(scan)
+    return obstacles_from_tracks(per_robot), points, hits
+
+
+def scan_world_points(scan: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """A scan's beams as world points (N, 2) and which of them hit something (N,)."""
+    a = scan.pose[2] + scan.angles_rad
+    r = scan.ranges_m
+    pts = np.stack([scan.pose[0] + r * np.cos(a), scan.pose[1] + r * np.sin(a)], axis=-1)
+    return pts, np.asarray(scan.hit, dtype=bool)
 
 
 def _record(trace: dict[str, list[float]], row: int, t: float, pose: FloatArray, tr: Trace,
@@ -396,6 +424,8 @@ def _record(trace: dict[str, list[float]], row: int, t: float, pose: FloatArray,
         "events": tr.events[row], "stability_ok": tr.stability_ok[row],
         "clearance_m": clearance[row], "delta_m": tr.delta_m[row],
         "cycle_a_m": tr.cycle_axes[row, 0], "cycle_b_m": tr.cycle_axes[row, 1],
+        "v_unfiltered": tr.v_unfiltered[row], "w_unfiltered": tr.w_unfiltered[row],
+        "filter_code": tr.filter_code[row], "h_min_m": tr.h_min_m[row],
     }
     for key, value in values.items():
         v = float(value) if not isinstance(value, (bool, np.bool_)) else bool(value)
@@ -406,6 +436,51 @@ def _record(trace: dict[str, list[float]], row: int, t: float, pose: FloatArray,
 
 def _params_dict(params: NavigatorParams) -> dict[str, Any]:
     return dataclasses.asdict(params)
+
+
+def run_crowd(scenario: Scenario, robots: int, seed: int = 0,
+              params: NavigatorParams | None = None) -> list[EpisodeResult]:
+    """Several robots in ONE world (the crowd test of `lcnav up crowd --robots N`, in one
+    process, truth perception): starts and targets from `crowd_placement`, each robot sees
+    the others as moving circles. A robot whose episode ended stops where it is and stays an
+    obstacle of the others. One EpisodeResult per robot."""
+    from lcnav_core.scenario import crowd_placement
+
+    params = params or scenario.navigator
+    starts, targets = crowd_placement(scenario, robots)
+    world = build_crowd(scenario, starts, targets)
+    n, dt = world.batch, params.dt_s
+    pose, actuated = world.starts.copy(), np.zeros((n, 2))
+    state = NavigatorState.initial(n)
+    discovered = world.initial_discovered()
+    acc = MetricsAccumulator.zeros(n, max(1, round(1.0 / dt)))
+    outcome = np.full(n, RUNNING, dtype=np.int64)
+    metrics: list[dict[str, Any] | None] = [None] * n
+    final = np.zeros((n, 3))
+    tick = 0
+    while np.any(outcome == RUNNING):
+        t = tick * dt
+        obs = observe(world, pose, t, discovered, actuated)
+        discovered = obs.discovered
+        running = outcome == RUNNING
+        acc = acc.observe(pose, np.where(running, obs.clearance_m, np.inf))
+        for j in np.nonzero(running & (obs.outcome != RUNNING))[0]:
+            outcome[j] = obs.outcome[j]
+            final[j] = pose[j]
+            metrics[j] = acc.summary(int(j), t, int(outcome[j]) == REACHED,
+                                     int(outcome[j]) in (COLLISION, STRUCK))
+        running = outcome == RUNNING
+        command, state, trace = navigator_step(state, pose, obs.truth_view(world),
+                                               world.targets, params)
+        command = np.where(running[:, None], command, 0.0)
+        acc = acc.command(command, trace.events, trace.stability_ok, trace.filter_code,
+                          np.stack([trace.v_unfiltered, trace.w_unfiltered], axis=-1),
+                          trace.filter_stability_ok)
+        pose, actuated = integrate(pose, command, actuated, world.robot, dt)
+        tick += 1
+    return [EpisodeResult(outcome=OUTCOMES[int(outcome[j])], metrics=metrics[j] or {},
+                          final_pose=[float(v) for v in final[j]], seed=seed,
+                          params=_params_dict(params)) for j in range(n)]
 
 
 def run_one(scenario: Scenario, seed: int = 0, perception: str = "truth",

@@ -3,11 +3,13 @@ expected outcomes: reached, no collision, the side the direction rule says, clea
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
 import pytest
 
+from lcnav_core.grouping import GROUP_ID_BASE
 from lcnav_core.navigator import AVOIDANCE
 from lcnav_core.scenario import Scenario, scenario_from_mapping
 from lcnav_core.sim import run_one
@@ -20,6 +22,11 @@ def scenario(obstacles: list[dict[str, Any]], start: tuple[float, float, float] 
         "robot": {"x_m": start[0], "y_m": start[1], "theta_rad": start[2]},
         "target": {"x_m": target[0], "y_m": target[1], "radius_m": 0.2},
         "obstacles": obstacles}, "test.yaml")
+
+
+def paper(s: Scenario) -> Scenario:
+    """The same scenario under the printed method (NavigatorParams.method = paper)."""
+    return dataclasses.replace(s, navigator=dataclasses.replace(s.navigator, method="paper"))
 
 
 def run(s: Scenario, **kwargs: Any) -> tuple[Any, dict[str, np.ndarray]]:
@@ -61,11 +68,19 @@ def test_overlapping_obstacles() -> None:
         {"ellipse": {"x_m": 6.0, "y_m": 0.5, "a_m": 1.2, "b_m": 0.6, "omega_rad": 0.5}},
         {"ellipse": {"x_m": 6.5, "y_m": -0.6, "a_m": 1.2, "b_m": 0.6, "omega_rad": -0.5}},
     ])
-    result, tr = run(s)
+    # The printed method switches between the two (SPEC §3.4: re-chosen every tick) ...
+    result, tr = run(paper(s))
     assert_safe_arrival(result, tr, s)
     avoided = set(tr["avoided_id"][tr["controller"] == AVOIDANCE].astype(int))
     assert avoided == {0, 1}
     assert result.metrics["events"]["obstacle_switch"] >= 1
+    # ... lcnav avoids them as one group (their gap is under 2 (R_R + Margin)) once both
+    # are in sight.
+    result, tr = run(s)
+    assert_safe_arrival(result, tr, s)
+    avoided = tr["avoided_id"][tr["controller"] == AVOIDANCE].astype(int)
+    assert avoided[-1] == GROUP_ID_BASE + 0 and set(avoided) <= {0, 1, GROUP_ID_BASE}
+    assert result.metrics["events"]["obstacle_switch"] <= 1
 
 
 def test_u_shaped_trap_is_solved_by_the_direction_memory() -> None:
@@ -79,7 +94,12 @@ def test_u_shaped_trap_is_solved_by_the_direction_memory() -> None:
         {"ellipse": {"x_m": 5.5, "y_m": 1.8, "a_m": 1.5, "b_m": 0.3, "omega_rad": 0.0}},
         {"ellipse": {"x_m": 5.5, "y_m": -1.8, "a_m": 1.5, "b_m": 0.3, "omega_rad": 0.0}},
     ])
+    # lcnav sees the U as one group and goes round it without entering.
     result, tr = run(s)
+    assert_safe_arrival(result, tr, s)
+    assert not np.any((tr["x_m"] > 4.5) & (tr["x_m"] < 6.5) & (np.abs(tr["y_m"]) < 1.0))
+    # The printed method enters the U; the memory gets it out.
+    result, tr = run(paper(s))
     assert_safe_arrival(result, tr, s)
     avoiding = tr["controller"] == AVOIDANCE
     ids = tr["avoided_id"][avoiding].astype(int)
@@ -130,10 +150,13 @@ def test_moving_obstacle_head_on() -> None:
     not asserted here.)"""
     s = scenario([{"circle": {"x_m": 10.0, "y_m": 0.3, "radius_m": 0.6},
                    "motion": {"velocity_m_s": [-0.3, 0.0]}}])
-    result, tr = run(s)
-    assert_safe_arrival(result, tr, s)
-    assert np.count_nonzero(tr["controller"] == AVOIDANCE) > 20
-    assert set(tr["direction"][tr["controller"] == AVOIDANCE]) == {-1}
+    for method in (paper(s), s):
+        result, tr = run(method)
+        assert_safe_arrival(result, tr, s)
+        assert np.count_nonzero(tr["controller"] == AVOIDANCE) > 20
+        # The printed rule (robot below the line obstacle -> target) and lcnav's "pass
+        # behind a mover" (its velocity, -x, leaves the same side) agree here.
+        assert set(tr["direction"][tr["controller"] == AVOIDANCE]) == {-1}
 
 
 def test_empty_world_is_a_straight_run() -> None:

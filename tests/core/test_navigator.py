@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import pytest
@@ -85,27 +86,51 @@ def test_direction_is_clockwise_iff_robot_left_of_obstacle_target_line(
 
 
 def test_direction_memory_kept_through_obstacle_change_and_dropped_after() -> None:
+    """SPEC §3.4 and §3.6 as printed (method paper: the obstacle is re-chosen every tick;
+    lcnav would hold the first one for switch_dwell_s, see test_dwell_holds_the_choice)."""
+    _direction_memory(dataclasses.replace(P, method="paper"))
+
+
+def test_dwell_holds_the_choice() -> None:
+    """lcnav keeps the avoided obstacle for switch_dwell_s (10 ticks) before a closer one
+    may take over; the switch then fires its event."""
     state = NavigatorState.initial(1)
     _, state, tr = step(state, (0.0, 0.3, 0.0), obstacles(CIRCLE))
+    other = (2.0, 0.5, 0.5, 0.5, 0.0)
+    for k in range(1, 13):
+        _, state, tr = step(state, (0.0, 0.3, 0.0), obstacles(CIRCLE, other, ids=(0, 7)))
+        if k <= 10:
+            assert tr.avoided_id[0] == 0 and not tr.events[0] & EVENT_OBSTACLE, k
+        else:
+            assert tr.avoided_id[0] == 7 and tr.events[0] & EVENT_OBSTACLE, k
+            break
+
+
+def _direction_memory(params: NavigatorParams) -> None:
+    def step_p(*args: Any) -> tuple[np.ndarray, NavigatorState, Trace]:
+        return step(*args, params=params)
+
+    state = NavigatorState.initial(1)
+    _, state, tr = step_p(state, (0.0, 0.3, 0.0), obstacles(CIRCLE))
     assert (tr.controller[0], tr.direction[0], tr.avoided_id[0]) == (AVOIDANCE, 1, 0)
     # The robot crosses to the other side: a fresh rule would say -1; the memory keeps +1.
-    _, state, tr = step(state, (0.0, -0.3, 0.0), obstacles(CIRCLE))
+    _, state, tr = step_p(state, (0.0, -0.3, 0.0), obstacles(CIRCLE))
     assert tr.direction[0] == 1
     # A closer obstacle (id 7) becomes the avoided one; fresh it would be -1 too.
     other = (2.0, 0.5, 0.5, 0.5, 0.0)
-    _, _, fresh = step(NavigatorState.initial(1), (0.0, -0.3, 0.0),
+    _, _, fresh = step_p(NavigatorState.initial(1), (0.0, -0.3, 0.0),
                                  obstacles(CIRCLE, other, ids=(0, 7)))
     assert (fresh.avoided_id[0], fresh.direction[0]) == (7, -1)
-    _, state, tr = step(state, (0.0, -0.3, 0.0), obstacles(CIRCLE, other, ids=(0, 7)))
+    _, state, tr = step_p(state, (0.0, -0.3, 0.0), obstacles(CIRCLE, other, ids=(0, 7)))
     assert tr.avoided_id[0] == 7
     assert tr.direction[0] == 1
     assert tr.events[0] & EVENT_OBSTACLE
     # Avoidance ends (nothing on the way): the memory is dropped ...
-    _, state, tr = step(state, (0.0, -0.3, 0.0), obstacles())
+    _, state, tr = step_p(state, (0.0, -0.3, 0.0), obstacles())
     assert (tr.controller[0], tr.direction[0]) == (ATTRACTION, 0)
     assert tr.events[0] & EVENT_CONTROLLER
     # ... so the next avoidance takes the rule afresh.
-    _, state, tr = step(state, (0.0, -0.3, 0.0), obstacles(CIRCLE))
+    _, state, tr = step_p(state, (0.0, -0.3, 0.0), obstacles(CIRCLE))
     assert (tr.controller[0], tr.direction[0]) == (AVOIDANCE, -1)
 
 

@@ -1,0 +1,243 @@
+"""The safety layer's compiled kernel (`lcnav_core.safety` states the method).
+
+Why compiled: the filter is a handful of scalar operations per robot and obstacle; numpy
+spent its fixed cost per call on arrays of one robot and doubled the navigator's step. One
+loop per robot does the same arithmetic in microseconds, and, being per robot, a robot's
+result does not depend on the rest of the batch (a lone robot equals itself in a batch).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import types
+
+from lcnav_core.kernels import B2, F1, F1W, F2, F2W, F3, I1W
+from lcnav_core.kernels import helper as _helper
+from lcnav_core.kernels import kernel as _kernel
+
+# Indices into the constants vector (safety.FilterLimits.vector()).
+DT, RADIUS, MARGIN, GAMMA, W_WEIGHT, V_MAX, W_MAX, KAPPA, ACCEL, DECEL, ALPHA, T_CMD, RANGE = (
+    range(13))
+N_CONSTANTS = 13
+NONE, VEHICLE, ELLIPSE, SCAN, BRAKE = range(5)
+
+
+@_helper
+def through_zero(speed: float, down: float, up: float) -> float:
+    """See lcnav_core.world._through_zero (the same rule, for one robot)."""
+    if not math.isfinite(down):
+        return up
+    if speed >= down:
+        return down - speed
+    left = min(max(1.0 - speed / down, 0.0), 1.0)
+    if left <= 0.0:
+        return 0.0
+    return left * up if math.isfinite(up) else math.inf
+
+
+@_helper
+def braking(v: float, t_cmd: float, decel: float) -> float:
+    """b(v) = |v| t_cmd + v^2 / (2 decel) (decel 0: no braking distance)."""
+    s = abs(v)
+    return s * t_cmd + (s * s / (2.0 * decel) if decel > 0.0 else 0.0)
+
+
+@_helper
+def closest_normal(px0: float, py0: float, e0: float, e1: float, a: float, b: float,
+                   om: float) -> tuple[float, float, float]:
+    """Signed distance from (px0, py0) to the ellipse (e0, e1, a, b, om) and the outward
+    normal at the closest point (the evolute iteration of geometry.point_ellipse_distance)."""
+    c, s = math.cos(om), math.sin(om)
+    dx, dy = px0 - e0, py0 - e1
+    ux, uy = c * dx + s * dy, -s * dx + c * dy
+    px, py = abs(ux), abs(uy)
+    c2 = a * a - b * b
+    tx = ty = 0.7071067811865476
+    for step in range(24):
+        ex = c2 * tx**3 / a
+        ey = -c2 * ty**3 / b
+        rx, ry = a * tx - ex, b * ty - ey
+        qx, qy = px - ex, py - ey
+        ratio = math.hypot(rx, ry) / max(math.hypot(qx, qy), 1e-300)
+        nx = min(max((qx * ratio + ex) / a, 0.0), 1.0)
+        ny = min(max((qy * ratio + ey) / b, 0.0), 1.0)
+        norm = math.hypot(nx, ny)
+        if norm > 0.0:
+            nx, ny = nx / norm, ny / norm
+        else:
+            nx, ny = tx, ty
+        done = step >= 5 and abs(nx - tx) + abs(ny - ty) <= 1e-15
+        tx, ty = nx, ny
+        if done:
+            break
+    dist = math.hypot(px - a * tx, py - b * ty)
+    if (px / a) ** 2 + (py / b) ** 2 < 1.0:
+        dist = -dist
+    gx = -tx / a if ux < 0 else tx / a
+    gy = -ty / b if uy < 0 else ty / b
+    gn = max(math.hypot(gx, gy), 1e-300)
+    gx, gy = gx / gn, gy / gn
+    return dist, c * gx - s * gy, s * gx + c * gy
+
+
+@_helper
+def safe_interval(c0: float, beta: float, decel: float) -> tuple[float, float]:
+    """The v with c0 + beta v - v^2 / (2 decel) >= 0 (decel 0: linear); lo > hi if none."""
+    if decel > 0.0:
+        disc = beta * beta + 2.0 * c0 / decel
+        if disc < 0.0:
+            return math.inf, -math.inf
+        root = math.sqrt(disc)
+        return decel * (beta - root), decel * (beta + root)
+    if beta > 0.0:
+        return -c0 / beta, math.inf
+    if beta < 0.0:
+        return -math.inf, -c0 / beta
+    return (-math.inf, math.inf) if c0 >= 0.0 else (math.inf, -math.inf)
+
+
+@_helper
+def turn_rate(v: float, w: float, kappa: float) -> float:
+    if not math.isfinite(kappa):
+        return w
+    bound = kappa * abs(v)
+    return min(max(w, -bound), bound)
+
+
+@_helper
+def best_in_half(lo: float, hi: float, v_nom: float, w_nom: float, w_ref: float, sign: float,
+                 kappa: float, weight: float) -> tuple[float, float, float]:
+    """The least-cost (v, w, cost) with v in [lo, hi] (one half); cost inf if empty."""
+    if not lo <= hi:
+        return 0.0, 0.0, math.inf
+    best_v, best_w, best_c = 0.0, 0.0, math.inf
+    n = 5 if math.isfinite(kappa) else 3
+    for i in range(n):
+        if i == 0:
+            v = min(max(v_nom, lo), hi)
+        elif i == 1:
+            v = lo
+        elif i == 2:
+            v = hi
+        elif i == 3:
+            sigma = 1.0 if w_ref > 0 else (-1.0 if w_ref < 0 else 0.0)
+            v = min(max((v_nom + weight * sigma * kappa * sign * w_nom)
+                        / (1.0 + weight * kappa * kappa), lo), hi)
+        else:
+            v = min(max(sign * abs(w_ref) / kappa, lo), hi)
+        if not math.isfinite(v):
+            v = 0.0
+        w = turn_rate(v, w_ref, kappa)
+        cost = (v - v_nom) ** 2 + weight * (w - w_nom) ** 2
+        if cost < best_c:
+            best_v, best_w, best_c = v, w, cost
+    return best_v, best_w, best_c
+
+
+@_helper
+def solve(v_lo: float, v_hi: float, lo_f: float, hi_f: float, lo_r: float, hi_r: float,
+          v_nom: float, w_nom: float, w_ref: float, kappa: float,
+          weight: float) -> tuple[float, float, bool]:
+    vf, wf, cf = best_in_half(max(max(v_lo, 0.0), lo_f), min(v_hi, hi_f), v_nom, w_nom, w_ref,
+                              1.0, kappa, weight)
+    vr, wr, cr = best_in_half(max(v_lo, lo_r), min(min(v_hi, 0.0), hi_r), v_nom, w_nom, w_ref,
+                              -1.0, kappa, weight)
+    if cf <= cr:
+        return vf, wf, math.isfinite(cf)
+    return vr, wr, True
+
+
+@_helper
+def add_barrier(bounds: np.ndarray, dist: float, nx: float, ny: float, ex: float, ey: float,
+                vox: float, voy: float, b_prev: float, k: np.ndarray) -> None:
+    """Narrow bounds = (lo_f, hi_f, lo_r, hi_r) by one obstacle's barrier condition."""
+    g_dt = k[GAMMA] * k[DT]
+    kk = nx * ex + ny * ey
+    c0 = (g_dt * (dist - k[RADIUS] - k[MARGIN]) + (1.0 - g_dt) * b_prev
+          - k[DT] * (nx * vox + ny * voy))
+    lo, hi = safe_interval(c0, k[DT] * kk - k[T_CMD], k[DECEL])
+    bounds[0] = max(bounds[0], lo)
+    bounds[1] = min(bounds[1], hi)
+    lo, hi = safe_interval(c0, k[DT] * kk + k[T_CMD], k[DECEL])
+    bounds[2] = max(bounds[2], lo)
+    bounds[3] = min(bounds[3], hi)
+
+
+@_kernel(types.void(F2, F2, F2, F3, B2, F3, F3, B2, F1, F2W, I1W, F1W))
+def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
+                  ellipses: np.ndarray, valid: np.ndarray, velocity: np.ndarray,
+                  points: np.ndarray, point_valid: np.ndarray, k: np.ndarray,
+                  out: np.ndarray, code: np.ndarray, h_min: np.ndarray) -> None:
+    """The safety layer for every robot: writes the command (B, 2), the FILTER_* code and the
+    smallest barrier value after the command."""
+    dt = k[DT]
+    up = k[ACCEL] * dt if k[ACCEL] > 0 else math.inf
+    down = k[DECEL] * dt if k[DECEL] > 0 else math.inf
+    reach_b = braking(k[V_MAX], k[T_CMD], k[DECEL])
+    ell = np.empty(4)
+    both = np.empty(4)
+    for r in range(pose.shape[0]):
+        px, py, th = pose[r, 0], pose[r, 1], pose[r, 2]
+        v_nom, w_nom = command[r, 0], command[r, 1]
+        v_prev, w_prev = previous[r, 0], previous[r, 1]
+        v_hi = v_prev + up if v_prev >= 0 else through_zero(-v_prev, down, up)
+        v_lo = v_prev - up if v_prev <= 0 else -through_zero(v_prev, down, up)
+        v_lo = min(max(v_lo, -k[V_MAX]), k[V_MAX])
+        v_hi = min(max(v_hi, -k[V_MAX]), k[V_MAX])
+        w_lo, w_hi = -k[W_MAX], k[W_MAX]
+        if k[ALPHA] > 0:
+            w_lo = max(w_lo, w_prev - k[ALPHA] * dt)
+            w_hi = min(w_hi, w_prev + k[ALPHA] * dt)
+        w_ref = min(max(w_nom, w_lo), w_hi)
+        mid = th + 0.5 * dt * w_ref
+        ex, ey = math.cos(mid), math.sin(mid)
+        b_prev = braking(v_prev, k[T_CMD], k[DECEL])
+        ell[0], ell[1], ell[2], ell[3] = -math.inf, math.inf, -math.inf, math.inf
+        d_min = math.inf
+        for j in range(ellipses.shape[1]):
+            if not valid[r, j]:
+                continue
+            e0, e1, a, b, om = (ellipses[r, j, 0], ellipses[r, j, 1], ellipses[r, j, 2],
+                                ellipses[r, j, 3], ellipses[r, j, 4])
+            vox, voy = velocity[r, j, 0], velocity[r, j, 1]
+            lower = math.hypot(px - e0, py - e1) - a - k[RADIUS] - k[MARGIN]
+            reach = (dt * (k[V_MAX] + math.hypot(vox, voy)) + reach_b) / (k[GAMMA] * dt)
+            if lower > reach:
+                continue
+            dist, nx, ny = closest_normal(px, py, e0, e1, a, b, om)
+            if dist < 0.0:
+                continue  # holds the robot's centre: a wrong estimate, the scan guards
+            d_min = min(d_min, dist)
+            add_barrier(ell, dist, nx, ny, ex, ey, vox, voy, b_prev, k)
+        both[0], both[1], both[2], both[3] = ell[0], ell[1], ell[2], ell[3]
+        for j in range(points.shape[1]):
+            if not point_valid[r, j]:
+                continue
+            dx, dy = px - points[r, j, 0], py - points[r, j, 1]
+            dist = math.hypot(dx, dy)
+            if dist > k[RANGE] or dist <= 0.0:
+                continue
+            d_min = min(d_min, dist)
+            add_barrier(both, dist, dx / dist, dy / dist, ex, ey, 0.0, 0.0, b_prev, k)
+        kappa, weight = k[KAPPA], k[W_WEIGHT]
+        inf = math.inf
+        v_veh, w_veh, _ = solve(v_lo, v_hi, -inf, inf, -inf, inf, v_nom, w_nom, w_ref, kappa,
+                                weight)
+        v, w, feasible = solve(v_lo, v_hi, both[0], both[1], both[2], both[3], v_nom, w_nom,
+                               w_ref, kappa, weight)
+        if not feasible:
+            v = min(max(0.0, v_lo), v_hi)  # no safe speed: brake as hard as possible
+            w = turn_rate(v, w_ref, kappa)
+            code[r] = BRAKE
+        elif v != v_veh or w != w_veh:
+            v_ell, _, _ = solve(v_lo, v_hi, ell[0], ell[1], ell[2], ell[3], v_nom, w_nom,
+                                w_ref, kappa, weight)
+            code[r] = ELLIPSE if v_ell != v_veh else SCAN
+        elif v_veh != v_nom or w_veh != w_nom:
+            code[r] = VEHICLE
+        else:
+            code[r] = NONE
+        out[r, 0], out[r, 1] = v, w
+        h_min[r] = d_min - k[RADIUS] - k[MARGIN] - braking(v, k[T_CMD], k[DECEL])
