@@ -81,6 +81,8 @@ def test_braking_vehicle_stops_short_even_if_commands_stop() -> None:
     top = 0.0
     for _ in range(300):
         out = safety_filter(pose, np.array([[1.0, 0.0]]), prev, e, valid, vel, lim)
+        np.testing.assert_allclose(limit_command(out.command, prev, robot, lim.dt_s),
+                                   out.command, atol=1e-12)  # the vehicle can do it
         pose, prev = unicycle_step(pose, out.command, lim.dt_s), out.command
         v = float(prev[0, 0])
         top = max(top, v)
