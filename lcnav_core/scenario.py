@@ -18,11 +18,16 @@ A scenario file (see `lcnav_core/scenarios/default.yaml`)::
         motion: {waypoints: [[0, 0], [1, 0]], speed_m_s: 0.2}   # offsets of the shape
 
 Every error names the file, the field and the fix; unknown keys get a "did you mean".
+Numbers are read as YAML 1.2 (and JSON) read them (`1e-3` is a float), and a scenario must be
+physically sensible (`validate_scenario`): sizes within the arena, speeds at most 100 m/s, at
+most 4096 beams, a timeout of at most a day, the robot and the target in the arena and clear
+of every obstacle.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -40,6 +45,7 @@ from lcnav_core.geometry import (
     ellipse_level,
     enclosing_ellipse,
     normalise_ellipse,
+    point_ellipse_distance,
     point_polygon_distance,
     rectangle_vertices,
 )
@@ -269,6 +275,9 @@ def scenario_from_mapping(data: Any, source: str = "scenario") -> Scenario:
     raw_obstacles = data.get("obstacles") or []
     if not isinstance(raw_obstacles, Sequence) or isinstance(raw_obstacles, str):
         raise LcnavInputError(f"{source}: obstacles must be a list")
+    if len(raw_obstacles) > MAX_OBSTACLES:
+        raise LcnavInputError(f"{source}: obstacles has {len(raw_obstacles)} entries; at most "
+                              f"{MAX_OBSTACLES} are allowed (split the scene, or merge shapes)")
     obstacles = []
     used_ids: set[int] = set()
     for i, item in enumerate(raw_obstacles):
@@ -286,15 +295,196 @@ def scenario_from_mapping(data: Any, source: str = "scenario") -> Scenario:
         if isinstance(oid, bool) or not isinstance(oid, int) or oid < 0 or oid in used_ids:
             raise LcnavInputError(f"{where}: id must be a unique non-negative integer")
         used_ids.add(oid)
+        # Counted before the points are converted and fitted (the enclosing ellipse is
+        # iterative): a list of a million vertices is refused at once, not after minutes.
+        _check_point_count(item[kind], "vertices", f"{where}.{kind}")
+        _check_point_count(item.get("motion"), "waypoints", f"{where}.motion")
         spec = _required(_SHAPE_IN[kind], item[kind], f"{where}.{kind}")
         motion = _motion(item["motion"], f"{where}.motion") if "motion" in item else Motion()
         obstacles.append(make_obstacle(oid, kind, spec, motion, f"{where}.{kind}"))
-    return Scenario(
+    return validate_scenario(Scenario(
         name=str(data.get("name", Path(source).stem)),
         start=(robot_in.x_m, robot_in.y_m, robot_in.theta_rad),
         target=(target_in.x_m, target_in.y_m, target_in.radius_m),
         obstacles=tuple(obstacles), arena=tuple(float(v) for v in arena),  # type: ignore[arg-type]
-        timeout_s=float(timeout), robot=robot, sensor=sensor, navigator=navigator)
+        timeout_s=float(timeout), robot=robot, sensor=sensor, navigator=navigator), source)
+
+
+# -- physical ranges and placement ----------------------------------------------------------
+# Bounds a real ground robot and its scene never come near, so that nothing absurd (a circle
+# at 1e300 m, v_max 1e30 m/s, 1e8 beams, a timeout of 30 years) runs silently into NaN, a
+# MemoryError or a run that never ends.
+
+MAX_SPEED_M_S = 100.0  # every linear speed (robot, navigator, obstacle motion)
+MAX_TURN_RATE_RAD_S = 100.0  # every angular speed
+MAX_ACCEL = 1000.0  # m/s^2 and rad/s^2 (about 100 g)
+MAX_RATE_1_S = 1000.0  # gains in 1/s (k_p_1_s, filter_gamma_1_s)
+MAX_FACTOR = 1000.0  # dimensionless parameters (mu, safety_p, filter_w_weight, ...)
+MAX_BEAMS = 4096
+MAX_TIMEOUT_S = 86_400.0  # one day
+DT_RANGE_S = (1e-3, 1.0)  # the control period
+MAX_TICKS = 2_000_000  # timeout_s / dt_s: a day at the default 20 Hz fits
+MAX_ARENA_SIDE_M = 10_000.0
+MAX_COORDINATE_M = 1e6  # |x|, |y| of the arena's corners
+MIN_SIZE_M = 1e-3  # robot and target radius, obstacle thickness
+MIN_LENGTH_LIMIT_M = 100.0  # a parameter in metres (sensor range, margins) may exceed a small
+# arena's diagonal up to this: a 4 m lidar in a 2 m x 2 m box is not absurd
+MIN_MAGNITUDE = 1e-9  # a parameter is 0 or at least this: a denormal margin_m (5e-324) made
+# 0/0 in the safety mode
+MAX_OBSTACLES = 1000
+MAX_POINTS = 1000  # polygon vertices, motion waypoints
+
+
+def _check_point_count(section: Any, key: str, where: str) -> None:
+    if isinstance(section, Mapping):
+        points = section.get(key)
+        if isinstance(points, Sequence) and len(points) > MAX_POINTS:
+            raise LcnavInputError(f"{where}.{key}: {len(points)} points; at most {MAX_POINTS} "
+                                  "are allowed (simplify the shape or the path)")
+
+
+def _unit_limit(name: str, length_m: float) -> tuple[float, str]:
+    """The largest sensible |value| of a parameter, from the unit its name carries."""
+    if name.endswith(("_m_s2", "_rad_s2")):
+        return MAX_ACCEL, "an acceleration"
+    if name.endswith("_m_s"):
+        return MAX_SPEED_M_S, "a speed in m/s"
+    if name.endswith("_rad_s"):
+        return MAX_TURN_RATE_RAD_S, "a turn rate in rad/s"
+    if name.endswith("_1_s"):
+        return MAX_RATE_1_S, "a rate in 1/s"
+    if name.endswith("_s"):
+        return MAX_TIMEOUT_S, "a duration in seconds (at most a day)"
+    if name.endswith("_m"):
+        return length_m, "a length in metres within the arena's diagonal (or 100 m)"
+    if name.endswith("_rad"):
+        return 2 * math.pi, "an angle in radians"
+    return MAX_FACTOR, "a factor"
+
+
+def _check_ranges(params: Any, section: str, source: str, diagonal_m: float) -> None:
+    """Every number of a parameter dataclass finite and within the bound of its unit."""
+    length_m = max(diagonal_m, MIN_LENGTH_LIMIT_M)
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            continue
+        limit, what = ((MAX_BEAMS, "a number of beams") if f.name == "beams"
+                       else _unit_limit(f.name, length_m))
+        # abs() of an int is exact (math.isfinite(10**400) would overflow)
+        if not ((isinstance(value, int) or math.isfinite(value)) and abs(value) <= limit):
+            raise LcnavInputError(
+                f"{source}: {section}.{f.name} is {_show(value)}; it is {what}, so at most "
+                f"{limit:g} (give a value in [0, {limit:g}])")
+        if 0 < abs(value) < MIN_MAGNITUDE:
+            raise LcnavInputError(
+                f"{source}: {section}.{f.name} is {_show(value)}, below any physical precision; "
+                f"give 0 or a value of at least {MIN_MAGNITUDE:g}")
+
+
+def _show(value: float) -> str:
+    """A number for a message: an integer of hundreds of digits cannot even be printed."""
+    if isinstance(value, int):
+        return str(value) if value.bit_length() <= 64 else "a huge integer"
+    return f"{value:g}"
+
+
+def _obstacle_distance(o: ObstacleSpec, point: FloatArray) -> float:
+    """Signed distance from a point to the true shape of an obstacle (negative inside)."""
+    if o.is_polygon:
+        return float(point_polygon_distance(point, np.asarray(o.vertices)))
+    return float(point_ellipse_distance(point, np.asarray(o.ellipse)))
+
+
+def _inside_shape(o: ObstacleSpec, point: FloatArray) -> bool:
+    if o.is_polygon:
+        return bool(point_polygon_distance(point, np.asarray(o.vertices)) <= 0.0)
+    return bool(ellipse_level(point, np.asarray(o.ellipse)) <= 1.0)
+
+
+def validate_scenario(s: Scenario, source: str = "scenario") -> Scenario:
+    """`s` if it is physically sensible, else `LcnavInputError` naming `source`, the field
+    and the fix. The rules (README "Scenarios"): every number finite; the arena at most
+    10 km a side; the robot's, the target's and the obstacles' sizes between 1 mm and the
+    arena's diagonal, other lengths (sensor range, margins) at most the diagonal or 100 m;
+    speeds <= 100 m/s, turn rates <= 100 rad/s, accelerations <= 1000; at most 4096 beams;
+    0 < timeout_s <= 86400 and at most 2e6 ticks; dt_s in [0.001, 1] s; the robot's and the
+    target's centres in the arena; the robot disc clear of every obstacle (not touching) and
+    the target's centre outside every obstacle; every obstacle reaching into the arena."""
+    x0, y0, x1, y1 = s.arena
+    if not all(math.isfinite(v) and abs(v) <= MAX_COORDINATE_M for v in s.arena):
+        raise LcnavInputError(f"{source}: arena {list(s.arena)} is beyond +-{MAX_COORDINATE_M:g}"
+                              " m; give the arena in local metres")
+    if not (0 < x1 - x0 <= MAX_ARENA_SIDE_M and 0 < y1 - y0 <= MAX_ARENA_SIDE_M):
+        raise LcnavInputError(f"{source}: arena {list(s.arena)} must have sides of at most "
+                              f"{MAX_ARENA_SIDE_M:g} m with max > min")
+    diagonal = math.hypot(x1 - x0, y1 - y0)
+    if not (math.isfinite(s.timeout_s) and 0 < s.timeout_s <= MAX_TIMEOUT_S):
+        raise LcnavInputError(f"{source}: timeout_s is {s.timeout_s:g}; give a positive number "
+                              f"of seconds, at most {MAX_TIMEOUT_S:g} (a day)")
+    _check_ranges(s.robot, "robot", source, diagonal)
+    _check_ranges(s.sensor, "sensor", source, diagonal)
+    _check_ranges(s.navigator, "navigator", source, diagonal)
+    dt = s.navigator.dt_s
+    if not DT_RANGE_S[0] <= dt <= DT_RANGE_S[1]:
+        raise LcnavInputError(f"{source}: navigator.dt_s is {dt:g}; the control period must be "
+                              f"in [{DT_RANGE_S[0]:g}, {DT_RANGE_S[1]:g}] s")
+    if s.timeout_s / dt > MAX_TICKS:
+        raise LcnavInputError(
+            f"{source}: timeout_s / navigator.dt_s is {s.timeout_s / dt:.3g} ticks; at most "
+            f"{MAX_TICKS:g} (shorten timeout_s or lengthen dt_s)")
+    for name, value in (("robot.radius_m", s.robot.radius_m), ("target.radius_m", s.target[2])):
+        if not MIN_SIZE_M <= value <= diagonal:
+            raise LcnavInputError(f"{source}: {name} is {value:g}; give a radius in "
+                                  f"[{MIN_SIZE_M:g}, {diagonal:.4g}] m (the arena's diagonal)")
+    for name, (x, y) in (("robot", s.start[:2]), ("target", s.target[:2])):
+        if not (math.isfinite(x) and math.isfinite(y) and x0 <= x <= x1 and y0 <= y <= y1):
+            raise LcnavInputError(
+                f"{source}: {name} (x_m, y_m) = ({x:g}, {y:g}) is outside the arena "
+                f"{list(s.arena)}; move the {name} inside or enlarge the arena")
+    if not all(math.isfinite(v) for v in s.start):
+        raise LcnavInputError(f"{source}: robot.theta_rad must be a finite angle in radians")
+    start, target = np.asarray(s.start[:2]), np.asarray(s.target[:2])
+    for i, o in enumerate(s.obstacles):
+        where = f"{source}: obstacles[{i}].{o.kind}"
+        h, k, a, b, _ = o.ellipse
+        if not (math.isfinite(h) and math.isfinite(k) and b >= 0.5 * MIN_SIZE_M
+                and a <= diagonal):
+            raise LcnavInputError(
+                f"{where}: its ellipse's semi-axes are {a:.4g} x {b:.4g} m; an obstacle must be "
+                f"at least {MIN_SIZE_M:g} m thick and at most the arena's diagonal "
+                f"({diagonal:.4g} m) long")
+        gap = math.hypot(max(x0 - h, 0.0, h - x1), max(y0 - k, 0.0, k - y1))
+        if gap > a:
+            raise LcnavInputError(
+                f"{where}: centred at ({h:.6g}, {k:.6g}), it lies outside the arena "
+                f"{list(s.arena)}; move it into the arena or enlarge the arena")
+        _check_motion(o.motion, f"{source}: obstacles[{i}].motion", diagonal)
+        clearance = _obstacle_distance(o, start) - s.robot.radius_m
+        if not clearance > 0.0:
+            raise LcnavInputError(
+                f"{source}: robot at ({s.start[0]:g}, {s.start[1]:g}) with radius_m "
+                f"{s.robot.radius_m:g} overlaps or touches obstacles[{i}] ({o.kind}, clearance "
+                f"{clearance:.3g} m); move the robot or the obstacle apart")
+        if _inside_shape(o, target):
+            raise LcnavInputError(
+                f"{source}: target at ({s.target[0]:g}, {s.target[1]:g}) is inside "
+                f"obstacles[{i}] ({o.kind}) and could never be reached; move the target out")
+    return s
+
+
+def _check_motion(m: Motion, where: str, diagonal_m: float) -> None:
+    speed = (math.hypot(*m.velocity_m_s) if m.kind == "velocity"
+             else m.speed_m_s if m.kind == "waypoints" else 0.0)
+    if not (math.isfinite(speed) and speed <= MAX_SPEED_M_S):
+        field_name = "velocity_m_s" if m.kind == "velocity" else "speed_m_s"
+        raise LcnavInputError(f"{where}.{field_name}: speed {speed:g} m/s; at most "
+                              f"{MAX_SPEED_M_S:g} m/s")
+    for j, (dx, dy) in enumerate(m.waypoints):
+        if not (math.isfinite(dx) and math.isfinite(dy) and math.hypot(dx, dy) <= diagonal_m):
+            raise LcnavInputError(
+                f"{where}.waypoints[{j}]: offset ({dx:g}, {dy:g}) m is farther than the arena's "
+                f"diagonal {diagonal_m:.4g} m; give offsets of the shape within the arena")
 
 
 def vehicle_navigator_fields(robot: RobotParams) -> dict[str, Any]:
@@ -320,15 +510,97 @@ def shipped_scenarios() -> list[str]:
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml"))
 
 
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    """A scenario from a YAML file, or by the name of a shipped one (`default`, ...)."""
+MAX_FILE_BYTES = 16 * 1024 * 1024
+
+
+@functools.cache
+def _yaml12_loader() -> Any:
+    """PyYAML's safe loader with the YAML 1.2 core schema's scalars, as JSON reads them too.
+
+    PyYAML implements YAML 1.1, where `1e-3` and `1e300` are strings (a float needs a dot and
+    a signed exponent), `010` is octal, `1:30` is 90 and `yes` is true. Here numbers are
+    `[-+]?[0-9]+`, `0o17`, `0x1F` and `[-+]?(.5|1|1.5)([eE][-+]?[0-9]+)?`, `.inf`, `.nan`;
+    booleans only true/false; null ~, null or nothing. Anything else stays a string (and the
+    field that wanted a number says so)."""
+    import re
+
     import yaml
 
+    class Yaml12Loader(yaml.SafeLoader):
+        pass
+
+    Yaml12Loader.yaml_implicit_resolvers = {
+        k: [(tag, rx) for tag, rx in v if tag == "tag:yaml.org,2002:merge"]
+        for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+    resolvers = (  # in order: an int is tried before a float (both patterns match "1")
+        ("bool", r"true|True|TRUE|false|False|FALSE", "tTfF"),
+        ("int", r"[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+", "-+0123456789"),
+        ("float", r"[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?"
+                  r"|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN)", "-+0123456789."),
+        ("null", r"~|null|Null|NULL|", ["~", "n", "N", ""]),
+    )
+    for tag, pattern, first in resolvers:
+        Yaml12Loader.add_implicit_resolver(f"tag:yaml.org,2002:{tag}",
+                                           re.compile(f"^(?:{pattern})$"), list(first))
+
+    def scalar(kind: str, convert: Any) -> Any:
+        def construct(loader: Any, node: Any) -> Any:
+            text = str(loader.construct_scalar(node))
+            try:
+                return convert(text)
+            except (ValueError, OverflowError) as exc:  # an explicit !!int "x", 5000 digits
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"{text[:40]!r} is not {kind} ({exc})", node.start_mark) from None
+        return construct
+
+    def to_int(text: str) -> int:
+        base = {"0o": 8, "0x": 16}.get(text[:2].lower(), 10)
+        return int(text[2:] if base != 10 else text, base)
+
+    def to_float(text: str) -> float:
+        low = text.lower()
+        if low.lstrip("+-") == ".inf":
+            return -math.inf if low.startswith("-") else math.inf
+        return math.nan if low == ".nan" else float(text)
+
+    def to_bool(text: str) -> bool:
+        if text.lower() not in ("true", "false"):
+            raise ValueError("only true or false")
+        return text.lower() == "true"
+
+    Yaml12Loader.add_constructor("tag:yaml.org,2002:int", scalar("an integer", to_int))
+    Yaml12Loader.add_constructor("tag:yaml.org,2002:float", scalar("a number", to_float))
+    Yaml12Loader.add_constructor("tag:yaml.org,2002:bool", scalar("a boolean", to_bool))
+
+    def no_timestamp(text: str) -> None:  # not in YAML 1.2's core schema, nor in a scenario
+        raise ValueError("a scenario holds no dates")
+
+    Yaml12Loader.add_constructor("tag:yaml.org,2002:timestamp", scalar("a value", no_timestamp))
+    return Yaml12Loader
+
+
+def parse_scenario_text(text: str, source: str) -> Any:
+    """The mapping in a scenario file's text (YAML 1.2 or JSON); errors name `source`."""
+    import yaml
+
+    try:
+        return yaml.load(text, Loader=_yaml12_loader())  # a SafeLoader subclass: no objects
+    except yaml.YAMLError as exc:
+        raise LcnavInputError(f"{source}: not valid YAML ({exc})") from exc
+    except RecursionError:
+        raise LcnavInputError(f"{source}: YAML nested too deeply to read") from None
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A scenario from a YAML (or JSON) file, or by the name of a shipped one (`default`)."""
     path = Path(name_or_path)
-    if path.suffix in (".yaml", ".yml") or path.exists():
+    if path.suffix in (".yaml", ".yml", ".json") or path.exists():
         if not path.is_file():
             raise LcnavInputError(f"scenario file {path} does not exist (check the path, or give "
                                   f"a shipped name: {', '.join(shipped_scenarios())})")
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise LcnavInputError(f"{path}: {path.stat().st_size} bytes; a scenario file is at "
+                                  f"most {MAX_FILE_BYTES} bytes (is this the right file?)")
         try:
             text = path.read_text(encoding="utf-8")
         except UnicodeDecodeError as exc:
@@ -342,13 +614,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
                                   f"{', '.join(shipped_scenarios())}")
         text = resource.read_text(encoding="utf-8")
         source = f"{name_or_path}.yaml"
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise LcnavInputError(f"{source}: not valid YAML ({exc})") from exc
-    except RecursionError:
-        raise LcnavInputError(f"{source}: YAML nested too deeply to read") from None
-    return scenario_from_mapping(data, source)
+    return scenario_from_mapping(parse_scenario_text(text, source), source)
 
 
 def scenario_to_mapping(s: Scenario) -> dict[str, Any]:

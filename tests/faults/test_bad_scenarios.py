@@ -14,9 +14,13 @@ field, that field (one of the keys on its path); no other exception type, ever.
 from __future__ import annotations
 
 import copy
+import json
 import math
+import os
 import random
 import re
+import subprocess
+import sys
 from collections import Counter
 from importlib import resources
 from pathlib import Path
@@ -31,6 +35,8 @@ from hypothesis import strategies as st
 from lcnav_core import scenario as sc
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.scenario import Scenario, load_scenario, scenario_from_mapping
+
+REPO = Path(__file__).resolve().parents[2]
 
 DEFAULT_TEXT = (resources.files("lcnav_core") / "scenarios" / "default.yaml").read_text("utf-8")
 DEFAULT = yaml.safe_load(DEFAULT_TEXT)
@@ -372,3 +378,142 @@ def test_generated_yaml_documents(doc: Any, tmp_path: Path) -> None:
     tally = Tally()
     check("generated", lambda: load_scenario(path), str(path), [], tally, doc)
     tally.assert_clean(1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Issue 13, item 5: each finding, as a file a user would write. Every one of these was accepted
+# (or misread) before the validation of physical ranges and placement.
+
+
+def _default_with(**changes: Any) -> dict[str, Any]:
+    """The default scenario with `section.key` (or top-level `key`) values replaced; the key
+    `obstacles[3].circle.x_m` style is spelled `obstacles__3__circle__x_m`."""
+    d = copy.deepcopy(DEFAULT)
+    for path, value in changes.items():
+        keys: list[Any] = [int(k) if k.isdigit() else k for k in path.split("__")]
+        parent = d
+        for k in keys[:-1]:
+            parent = parent[k]
+        parent[keys[-1]] = value
+    return d
+
+
+def _refusal(tmp_path: Path, data: dict[str, Any] | str) -> tuple[Path, str]:
+    path = tmp_path / "bad.yaml"
+    path.write_text(data if isinstance(data, str) else yaml.safe_dump(data), "utf-8")
+    with pytest.raises(LcnavInputError) as info:
+        load_scenario(path)
+    return path, str(info.value)
+
+
+# (case, changes, what the message must name, the fix it must give)
+FINDINGS: list[tuple[str, dict[str, Any], str, str]] = [
+    ("circle at 1e300 m", {"obstacles__3__circle__x_m": 1e300}, "obstacles[3].circle",
+     "move it into the arena"),
+    ("v_max 1e30 m/s", {"robot__v_max_m_s": 1e30}, "robot.v_max_m_s", "at most 100"),
+    ("w_max 1e30 rad/s", {"robot__w_max_rad_s": 1e30}, "robot.w_max_rad_s", "at most 100"),
+    ("timeout_s 1e9", {"timeout_s": 1e9}, "timeout_s", "at most 86400"),
+    ("1e8 beams", {"sensor__beams": 10**8}, "sensor.beams", "at most 4096"),
+    ("10**400 beams", {"sensor__beams": 10**400}, "sensor.beams", "at most 4096"),
+    ("sensor range 1e300 m", {"sensor__range_max_m": 1e300}, "sensor.range_max_m",
+     "within the arena's diagonal"),
+    ("ellipse of 1e6 m", {"obstacles__0__ellipse__a_m": 1e6}, "obstacles[0].ellipse",
+     "at most the arena's diagonal"),
+    ("ellipse 1e-9 m thin", {"obstacles__0__ellipse__b_m": 1e-9}, "obstacles[0].ellipse",
+     "at least 0.001 m thick"),
+    ("robot outside the arena", {"robot__x_m": -5.0}, "robot", "move the robot inside"),
+    ("target outside the arena", {"target__y_m": 25.0}, "target", "move the target inside"),
+    ("target inside a circle", {"target__x_m": 13.0, "target__y_m": 12.6}, "obstacles[3]",
+     "move the target out"),
+    ("target inside the L-shaped wall", {"target__x_m": 6.1, "target__y_m": 13.0},
+     "obstacles[5]", "move the target out"),
+    ("robot overlapping a circle", {"robot__x_m": 13.0, "robot__y_m": 11.7}, "obstacles[3]",
+     "move the robot or the obstacle apart"),
+    ("robot inside the rectangle", {"robot__x_m": 15.6, "robot__y_m": 15.0}, "obstacles[4]",
+     "move the robot or the obstacle apart"),
+    ("control period of 1 microsecond", {"navigator": {"dt_s": 1e-6}}, "navigator.dt_s",
+     "must be in [0.001, 1]"),
+    ("a day at 1 kHz", {"navigator": {"dt_s": 1e-3}, "timeout_s": 86400}, "timeout_s",
+     "shorten timeout_s or lengthen dt_s"),
+    ("obstacle speeding at 1e6 m/s",
+     {"obstacles__3__motion": {"velocity_m_s": [1e6, 0.0]}}, "obstacles[3].motion",
+     "at most 100 m/s"),
+    ("ackermann turning radius 1e9 m",
+     {"robot__kind": "ackermann", "robot__r_min_m": 1e9}, "robot.r_min_m",
+     "within the arena's diagonal"),
+    ("braking at 1e9 m/s^2", {"robot__decel_max_m_s2": 1e9}, "robot.decel_max_m_s2",
+     "at most 1000"),
+    ("a denormal margin (NaN in the safety mode)", {"navigator": {"margin_m": 5e-324}},
+     "navigator.margin_m", "give 0 or a value of at least 1e-09"),
+]
+
+
+@pytest.mark.parametrize(("changes", "field", "fix"), [f[1:] for f in FINDINGS],
+                         ids=[f[0] for f in FINDINGS])
+def test_absurd_or_misplaced_scenarios_are_refused(tmp_path: Path, changes: dict[str, Any],
+                                                   field: str, fix: str) -> None:
+    path, message = _refusal(tmp_path, _default_with(**changes))
+    assert message.startswith(f"{path}: "), message
+    assert field in message and fix in message, message
+
+
+def test_ackermann_without_a_turning_radius_names_it(tmp_path: Path) -> None:
+    _, message = _refusal(tmp_path, _default_with(robot__kind="ackermann"))
+    assert "robot.r_min_m must be positive" in message, message
+
+
+def test_yaml_1_2_and_json_numbers_are_numbers(tmp_path: Path) -> None:
+    """`1e-3` is a number in YAML 1.2 and JSON; PyYAML's YAML 1.1 read it as a string."""
+    text = (DEFAULT_TEXT.replace("sigma_m: 0.01", "sigma_m: 1e-3")
+            .replace("timeout_s: 120", "timeout_s: 12e1")
+            .replace("range_max_m: 4.0", "range_max_m: 4E+0"))
+    path = tmp_path / "exp.yaml"
+    path.write_text(text, "utf-8")
+    s = load_scenario(path)
+    assert (s.sensor.sigma_m, s.timeout_s, s.sensor.range_max_m) == (0.001, 120.0, 4.0)
+    as_json = tmp_path / "default.json"
+    as_json.write_text(json.dumps(_default_with(sensor__sigma_m=2e-3, timeout_s=1e2)), "utf-8")
+    assert "2e-3" not in as_json.read_text() and "0.002" in as_json.read_text()
+    as_json.write_text(as_json.read_text().replace("0.002", "2e-3").replace("100.0", "1e2"))
+    s = load_scenario(as_json)
+    assert (s.sensor.sigma_m, s.timeout_s) == (0.002, 100.0)
+    assert s.obstacles == load_scenario("default").obstacles
+
+
+def test_1e300_is_a_number_refused_for_its_range(tmp_path: Path) -> None:
+    """Read as a number, then refused for what it is (not "expected a number")."""
+    _, message = _refusal(tmp_path, DEFAULT_TEXT.replace("x_m: 13.0", "x_m: 1e300"))
+    assert "expected a number" not in message and "obstacles[3].circle" in message, message
+    assert "outside the arena" in message, message
+
+
+def test_yaml_1_1_only_numbers_are_not_numbers(tmp_path: Path) -> None:
+    """YAML 1.1's sexagesimal `1:30` (90) and `1_0` (10) are strings in YAML 1.2: the field
+    that wanted a number says so; `010` is ten, not octal eight."""
+    for literal in ("1:30", "1_0"):
+        _, message = _refusal(tmp_path, DEFAULT_TEXT.replace("timeout_s: 120",
+                                                             f"timeout_s: {literal}"))
+        assert "timeout_s" in message and "positive number" in message, message
+    path = tmp_path / "octal.yaml"
+    path.write_text(DEFAULT_TEXT.replace("timeout_s: 120", "timeout_s: 010"), "utf-8")
+    assert load_scenario(path).timeout_s == 10.0
+
+
+def _lcnav(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, "-m", "lcnav.cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("command", ["sim", "up"])
+def test_cli_prints_the_error_and_exits_2(tmp_path: Path, command: str) -> None:
+    """`lcnav sim|up bad.yaml`: one line on stderr naming the file, the field and the fix;
+    exit 2; no traceback (1e8 beams used to end in a MemoryError)."""
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(_default_with(sensor__beams=10**8)), "utf-8")
+    done = _lcnav(command, str(bad), "--out", str(tmp_path / "out"), cwd=tmp_path)
+    assert done.returncode == 2, (done.stdout, done.stderr)
+    assert "Traceback" not in done.stderr + done.stdout
+    assert done.stderr.strip() == (f"lcnav: error: {bad}: sensor.beams is 100000000; it is a "
+                                   "number of beams, so at most 4096 (give a value in [0, 4096])")
+    assert not (tmp_path / "out" / "result.json").exists()

@@ -40,8 +40,10 @@ obstacles:
 """
 
 ENDLESS_SCENARIO = SMALL_SCENARIO.replace("name: small", "name: endless").replace(
-    "timeout_s: 30", "timeout_s: 100000").replace("x_m: 8.0, y_m: 7.5", "x_m: 100000.0, y_m: 7.5")
-"""The small scenario with a target out of reach: the run goes on until it is stopped."""
+    "arena: [0, 0, 10, 10]", "arena: [0, 0, 10000, 10]").replace(
+    "timeout_s: 30", "timeout_s: 86400").replace("x_m: 8.0, y_m: 7.5", "x_m: 9990.0, y_m: 7.5")
+"""The small scenario with its target 10 km away (the longest arena side and timeout a scenario
+may have): the run goes on for hours, until it is stopped."""
 
 RUN_TIMEOUT_S = 240.0
 """Generous: a loaded 2-core machine may run the stack several times slower than idle."""
