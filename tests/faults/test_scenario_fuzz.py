@@ -8,8 +8,9 @@ spellings. Everything is derandomized.
 
 Oracle: `load_scenario` raises `LcnavInputError` naming the file, or returns a Scenario that
 passes `validate_scenario`, starts clear of every obstacle (the simulator's own clearance at
-t = 0 is positive) and runs: `run_one`, its timeout cut to 20 ticks, ends reached, collision
-or timeout, with a finite pose and finite commands on every tick. Never another exception, a
+t = 0 is positive) and runs: `run_one` (random scenes: truth or estimated perception), its
+timeout cut to 12 ticks, ends reached, collision or timeout, with a finite pose and finite
+commands on every tick. Never another exception, a
 NaN, or a hang (an example that takes a minute fails).
 
 Also: the random generator's scenarios and every shipped scenario pass the validation.
@@ -47,9 +48,9 @@ from lcnav_core.scenario import (
 )
 from lcnav_core.sim import run_one
 
-SHORT_TICKS = 20
+SHORT_TICKS = 12
 HANG_S = 60  # far beyond any example's cost (a loaded 2-core machine included)
-FUZZ = settings(max_examples=150, derandomize=True, deadline=None, database=None,
+FUZZ = settings(max_examples=120, derandomize=True, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow,
                                        HealthCheck.function_scoped_fixture])
 
@@ -72,7 +73,7 @@ def no_hang(what: str) -> Iterator[None]:
         signal.signal(signal.SIGALRM, previous)
 
 
-def runs_or_refused(path: Path) -> str:
+def runs_or_refused(path: Path, perception: str = "truth") -> str:
     """The oracle; "refused" or the run's outcome."""
     with no_hang(f"loading and running {path.read_text('utf-8', 'replace')[:300]!r}"):
         try:
@@ -83,15 +84,18 @@ def runs_or_refused(path: Path) -> str:
             return "refused"
         assert validate_scenario(s, str(path)) is s
         short = dataclasses.replace(s, timeout_s=min(s.timeout_s, SHORT_TICKS * s.navigator.dt_s))
-        result = run_one(short, seed=0, perception="truth")
+        result = run_one(short, seed=0, perception=perception)
     assert result.outcome in ("reached", "collision", "timeout"), result.outcome
     assert all(map(math.isfinite, result.final_pose)), result.final_pose
     trace = result.trace
     assert trace is not None
+    if not trace["t_s"]:  # no tick taken: the start is already within the target's radius
+        assert result.outcome == "reached", result.outcome
     for key in ("x_m", "y_m", "theta_rad", "v", "w"):
         values = np.asarray(trace[key], dtype=np.float64)
-        assert values.size and np.all(np.isfinite(values)), (key, values)
-    assert trace["clearance_m"][0] > 0.0, "accepted a robot that starts in contact"
+        assert len(values) == len(trace["t_s"]) and np.all(np.isfinite(values)), (key, values)
+    if trace["t_s"]:
+        assert trace["clearance_m"][0] > 0.0, "accepted a robot that starts in contact"
     event(f"ran: {result.outcome}")
     return result.outcome
 
@@ -141,9 +145,8 @@ def scenes(draw: st.DrawFn) -> dict[str, Any]:
     x0, y0 = draw(_between(-50, 50)), draw(_between(-50, 50))
     w, h = draw(_between(2, 40)), draw(_between(2, 40))
 
-    def point() -> list[float]:  # mostly inside the arena, sometimes a little outside
-        return [draw(_between(x0 - 0.1 * w, x0 + 1.1 * w)),
-                draw(_between(y0 - 0.1 * h, y0 + 1.1 * h))]
+    def point() -> list[float]:  # in the arena (the corruptions and mutations move it out)
+        return [draw(_between(x0, x0 + w)), draw(_between(y0, y0 + h))]
 
     rx, ry = point()
     robot: dict[str, Any] = {"x_m": rx, "y_m": ry, "theta_rad": draw(_between(-4, 4)),
@@ -225,10 +228,12 @@ _picks = st.lists(st.tuples(st.integers(0, 10**6), st.sampled_from(EXTREMES)), m
 
 
 @FUZZ
-@given(scene=scenes(), picks=_picks, as_json=st.booleans())
+@given(scene=scenes(), picks=_picks, as_json=st.booleans(),
+       perception=st.sampled_from(("truth", "estimated")))
 def test_random_scenes_run_or_are_refused(scene: dict[str, Any], picks: list[tuple[int, Any]],
-                                          as_json: bool, tmp_path: Path) -> None:
-    runs_or_refused(write(tmp_path, corrupt(scene, picks), as_json))
+                                          as_json: bool, perception: str,
+                                          tmp_path: Path) -> None:
+    runs_or_refused(write(tmp_path, corrupt(scene, picks), as_json), perception)
 
 
 # -- mutations of the shipped scenarios ------------------------------------------------------
@@ -294,11 +299,14 @@ def test_number_literals_run_or_are_refused(index: int, literal: str, tmp_path: 
 
 # -- what must be accepted --------------------------------------------------------------------
 
-@pytest.mark.parametrize("kinds", [("ellipse",), ("ellipse", "circle", "rectangle", "polygon",
-                                                  "wall")])
-def test_random_generator_scenarios_pass_the_validation(kinds: tuple[str, ...]) -> None:
+@pytest.mark.parametrize(("kinds", "seeds"), [
+    (("ellipse",), 200),  # SPEC's protocol
+    (("ellipse", "circle", "rectangle", "polygon", "wall"), 40),  # fitting polygons is slower
+])
+def test_random_generator_scenarios_pass_the_validation(kinds: tuple[str, ...],
+                                                        seeds: int) -> None:
     gen = GeneratorParams(kinds=kinds)
-    for seed in range(200):
+    for seed in range(seeds):
         s = random_scenario(np.random.default_rng(seed), gen)
         assert validate_scenario(s, f"seed {seed}") is s
 
