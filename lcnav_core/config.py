@@ -98,7 +98,11 @@ def from_mapping(cls: type[T], data: Any, where: str = "config") -> T:
     except LcnavInputError as exc:
         if str(exc).startswith(where):
             raise
-        # A range check in __post_init__ names the field, not the file: add where it was.
+        # A range check in __post_init__ names the field, not the file: add where it was,
+        # once ("f.yaml: robot.v_max_m_s ...", not "f.yaml: robot: robot.v_max_m_s ...").
+        source, _, section = where.rpartition(": ")
+        if source and str(exc).startswith(f"{section}."):
+            raise LcnavInputError(f"{source}: {exc}") from exc
         raise LcnavInputError(f"{where}: {exc}") from exc
     except (TypeError, ValueError) as exc:
         raise LcnavInputError(f"{where}: {exc}") from exc
