@@ -397,8 +397,9 @@ def _obstacle_distance(o: ObstacleSpec, point: FloatArray) -> float:
 
 
 def _inside_shape(o: ObstacleSpec, point: FloatArray) -> bool:
+    """On or inside the true shape (the ellipse level is exact where the distance iterates)."""
     if o.is_polygon:
-        return bool(point_polygon_distance(point, np.asarray(o.vertices)) <= 0.0)
+        return _obstacle_distance(o, point) <= 0.0
     return bool(ellipse_level(point, np.asarray(o.ellipse)) <= 1.0)
 
 
