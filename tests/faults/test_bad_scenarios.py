@@ -517,3 +517,23 @@ def test_cli_prints_the_error_and_exits_2(tmp_path: Path, command: str) -> None:
     assert done.stderr.strip() == (f"lcnav: error: {bad}: sensor.beams is 100000000; it is a "
                                    "number of beams, so at most 4096 (give a value in [0, 4096])")
     assert not (tmp_path / "out" / "result.json").exists()
+
+
+def test_oversized_inputs_are_refused_before_any_work(tmp_path: Path) -> None:
+    """A 17 MB file, 1001 obstacles, a polygon of 1e5 vertices: refused by their size (the
+    enclosing ellipse of 1e5 vertices would iterate for minutes)."""
+    huge = tmp_path / "huge.yaml"
+    with huge.open("wb") as f:
+        f.truncate(17 * 1024 * 1024)  # sparse: no disk used
+    with pytest.raises(LcnavInputError, match=r"huge\.yaml: 17825792 bytes; a scenario file is at "
+                                              r"most 16777216 bytes"):
+        load_scenario(huge)
+    many = _default_with(obstacles=[{"circle": {"x_m": 10, "y_m": 10, "radius_m": 0.1}}] * 1001)
+    _, message = _refusal(tmp_path, many)
+    assert "obstacles has 1001 entries; at most 1000" in message, message
+    ring = [[10 + 5 * math.cos(t), 10 + 5 * math.sin(t)]
+            for t in np.linspace(0, 2 * math.pi, 100_000, endpoint=False)]
+    d = _default_with(obstacles=[{"polygon": {"vertices": ring}}])
+    with pytest.raises(LcnavInputError, match=r"obstacles\[0\]\.polygon\.vertices: 100000 points; "
+                                              "at most 1000"):
+        scenario_from_mapping(d, "ring.yaml")
