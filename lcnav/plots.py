@@ -185,6 +185,35 @@ def plot_clearance(trace: Trace, path: str | Path) -> Path:
     return _save(fig, path)
 
 
+def plot_safety(trace: Trace, path: str | Path) -> Path:
+    """The safety layer over time: the method's speed and the applied one (the gap is the
+    layer's intervention, shaded where it acted for an obstacle), and its smallest barrier
+    value h_min (clearance beyond margin and stopping distance; 0 = at the limit)."""
+    t = _column(trace, "t_s")
+    v, vu = _column(trace, "v"), _column(trace, "v_unfiltered")
+    code = _column(trace, "filter_code")
+    h = _column(trace, "h_min_m")
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, layout="constrained")
+    ax1.plot(t, vu, color="tab:gray", lw=1.0, label="v of the method (before the layer)")
+    ax1.plot(t, v, color="tab:blue", lw=1.2, label="v applied")
+    acted = np.isin(code, (2, 3, 4))  # lcnav_core.safety.INTERVENTIONS
+    if acted.any():
+        ax1.fill_between(t, vu, v, where=acted, color="tab:orange", alpha=0.4,
+                         label=f"intervention ({100 * acted.mean():.1f} % of ticks)")
+    ax1.set_ylabel("v (m/s)")
+    ax1.set_title("Safety layer: speed before and after it")
+    ax1.legend(fontsize=8)
+    ax1.grid(alpha=0.3)
+    near = np.isfinite(h) & (np.abs(h) < 1e8)
+    ax2.plot(t[near], h[near], ".", ms=2, color="tab:purple", label="h_min (nothing near: none)")
+    ax2.axhline(0.0, color="tab:red", lw=1.0, label="barrier limit")
+    ax2.set_xlabel("time (s)")
+    ax2.set_ylabel("h_min (m)")
+    ax2.legend(fontsize=8)
+    ax2.grid(alpha=0.3)
+    return _save(fig, path)
+
+
 @dataclass(frozen=True)
 class SceneShapes:
     """What a top-down figure draws: true shapes, target and (if known) the arena."""

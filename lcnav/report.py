@@ -33,6 +33,7 @@ from lcnav import plots
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.geometry import point_ellipse_distance, point_polygon_distance
 from lcnav_core.navigator import CONTROLLER_NAMES, EVENT_NAMES, PHASE_NAMES
+from lcnav_core.safety import FILTER_NAMES
 from lcnav_core.sim import TRACE_FIELDS
 
 __all__ = ["Report", "make_report", "register", "trace_from_log"]
@@ -76,9 +77,12 @@ def trace_from_log(path: str | Path, robot: str | None = None,
     truths: dict[int, Any] = {}
     estimated: dict[int, Any] = {}
     first_truth = None
-    for _robot, name, m in read_log(path, robot, ("pose", "nav_state", "truth", "obstacles"),
-                                    rep):
-        if name == "pose":
+    safety: dict[int, float] = {}
+    for _robot, name, m in read_log(path, robot, ("pose", "nav_state", "truth", "obstacles",
+                                                  "safety"), rep):
+        if name == "safety":
+            safety[m.tick] = m.h_min_m if m.h_min_m is not None else math.inf
+        elif name == "pose":
             poses[m.tick] = m
         elif name == "nav_state":
             navs.append(m)
@@ -111,6 +115,9 @@ def trace_from_log(path: str | Path, robot: str | None = None,
             "stability_ok": float(nav.stability_ok),
             "clearance_m": _clearance(pose.x_m, pose.y_m, last_truth, robot_radius_m),
             "delta_m": math.nan, "cycle_a_m": math.nan, "cycle_b_m": math.nan,
+            "v_unfiltered": nav.v_unfiltered_m_s, "w_unfiltered": nav.w_unfiltered_rad_s,
+            "filter_code": float(_index(FILTER_NAMES, nav.filter)),
+            "h_min_m": safety.get(nav.tick, math.nan),
         }
         for k, v in row.items():
             trace[k].append(float(v))
@@ -193,6 +200,8 @@ def _run_figures(out: Path, trace: Mapping[str, Sequence[float]], scene: Any,
     rep.figures["commands"] = plots.plot_commands({"run": trace}, out / "commands.png")
     rep.figures["adaptive"] = plots.plot_adaptive(trace, out / "adaptive.png")
     rep.figures["lyapunov"] = plots.plot_lyapunov(trace, out / "lyapunov.png")
+    if "filter_code" in trace and len(trace["filter_code"]) == len(trace["t_s"]):
+        rep.figures["safety"] = plots.plot_safety(trace, out / "safety.png")
     if np.any(np.isfinite(np.asarray(trace["clearance_m"], dtype=float))):
         rep.figures["clearance"] = plots.plot_clearance(trace, out / "clearance.png")
     else:

@@ -400,16 +400,9 @@ def _estimated(alive: IntArray, pose: FloatArray, t: float, shapes: Shapes, worl
         estimators[int(ep)], found = estimation.estimator_step(estimators[int(ep)], scan,
                                                                est_params)
         per_robot.append([(tr.id, tr.ellipse, tr.velocity_m_s) for tr in found])
-        points[row], hits[row] = scan_world_points(scan)
+        pts = scan.points_world()
+        points[row, :len(pts)], hits[row, :len(pts)] = pts, True
     return obstacles_from_tracks(per_robot), points, hits
-
-
-def scan_world_points(scan: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """A scan's beams as world points (N, 2) and which of them hit something (N,)."""
-    a = scan.pose[2] + scan.angles_rad
-    r = scan.ranges_m
-    pts = np.stack([scan.pose[0] + r * np.cos(a), scan.pose[1] + r * np.sin(a)], axis=-1)
-    return pts, np.asarray(scan.hit, dtype=bool)
 
 
 def _record(trace: dict[str, list[float]], row: int, t: float, pose: FloatArray, tr: Trace,

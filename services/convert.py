@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.navigator import (
     CONTROLLER_NAMES,
     PHASE_NAMES,
@@ -18,6 +19,7 @@ from lcnav_core.navigator import (
     event_names,
 )
 from lcnav_core.perception import obstacles_from_tracks
+from lcnav_core.safety import FILTER_NAMES, INTERVENTIONS
 from lcnav_core.scan import Scan
 from lcnav_core.scenario import Scenario
 from lcnav_core.world import beam_angles
@@ -88,7 +90,42 @@ def nav_state_msg(trace: Trace, tick: int, stamp_s: float, stop_reason: str = ""
         v_m_s=float(trace.v[0]), w_rad_s=float(trace.w[0]), G_v=float(trace.g_v[0]),
         G_w=float(trace.g_w[0]), T_s=float(trace.t_s[0]), V=float(trace.lyapunov[0]),
         stability_ok=bool(trace.stability_ok[0]),
-        events=tuple(event_names(int(trace.events[0]))), stop_reason=stop_reason)
+        events=tuple(event_names(int(trace.events[0]))), stop_reason=stop_reason,
+        v_unfiltered_m_s=float(trace.v_unfiltered[0]),
+        w_unfiltered_rad_s=float(trace.w_unfiltered[0]),
+        filter=FILTER_NAMES[int(trace.filter_code[0])],  # type: ignore[arg-type]
+        filter_stability_ok=bool(trace.filter_stability_ok[0]))
+
+
+def safety_msg(trace: Trace, command: np.ndarray, tick: int, stamp_s: float) -> msgs.SafetyState:
+    """Row 0 of a navigator trace's safety-layer fields, with the command (1, 2) sent."""
+    v, w = float(command[0, 0]), float(command[0, 1])
+    vu, wu = float(trace.v_unfiltered[0]), float(trace.w_unfiltered[0])
+    code = int(trace.filter_code[0])
+    h = float(trace.h_min_m[0])
+    return msgs.SafetyState(
+        stamp_s=stamp_s, seq=0, tick=tick, v_unfiltered_m_s=vu, w_unfiltered_rad_s=wu,
+        v_m_s=v, w_rad_s=w, dv_m_s=v - vu, dw_rad_s=w - wu,
+        filter=FILTER_NAMES[code], intervened=code in INTERVENTIONS,  # type: ignore[arg-type]
+        h_min_m=h if np.isfinite(h) else None)
+
+
+def filter_code(name: str) -> int:
+    """A NavState's `filter` name back to lcnav_core.safety's FILTER_* code."""
+    return FILTER_NAMES.index(name) if name in FILTER_NAMES else 0
+
+
+def account_command(acc: MetricsAccumulator, command: np.ndarray,
+                    state: msgs.NavState | None) -> MetricsAccumulator:
+    """A world's metrics for one robot's applied command (1, 2) and the navigator's state of
+    that tick (None: no state came; the command is a stop)."""
+    if state is None:
+        return acc.command(command, np.zeros(1, dtype=np.int64), np.ones(1, dtype=bool),
+                           np.zeros(1, dtype=np.int64), command, np.ones(1, dtype=bool))
+    return acc.command(command, np.array([event_bits(state.events)]),
+                       np.array([state.stability_ok]), np.array([filter_code(state.filter)]),
+                       np.array([[state.v_unfiltered_m_s, state.w_unfiltered_rad_s]]),
+                       np.array([state.filter_stability_ok]))
 
 
 def event_bits(names: tuple[str, ...]) -> int:

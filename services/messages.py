@@ -50,6 +50,7 @@ __all__ = [
     "NavState",
     "Obstacles",
     "Pose",
+    "SafetyState",
     "Scan",
     "ServiceStats",
     "Track",
@@ -793,6 +794,7 @@ class CmdVel(Message):
 
 Controller = Literal["attraction", "avoidance", "reached", "stopped"]
 Phase = Literal["attractive", "repulsive", "none"]
+FilterKind = Literal["none", "vehicle", "ellipse", "scan", "brake"]  # safety.FILTER_NAMES
 
 
 @dataclass(frozen=True)
@@ -824,11 +826,42 @@ class NavState(Message):
     stability_ok: bool
     events: tuple[str, ...] = ()
     stop_reason: str = ""
+    # The safety layer (lcnav_core.safety): the method's command before it, and what it did.
+    v_unfiltered_m_s: float = 0.0
+    w_unfiltered_rad_s: float = 0.0
+    filter: FilterKind = "none"
+    filter_stability_ok: bool = True  # eq 17 with the layer's change in place of G_w
+
+
+@dataclass(frozen=True)
+class SafetyState(Message):
+    """The safety layer on one tick (lcnav_core.safety): the method's command (v, w before
+    the layer), the applied one, by how much the layer changed them, what made it act
+    (`filter`: none, vehicle limits, an ellipse, a raw scan point, or braking with no safe
+    speed) and the smallest barrier value h_min (m; clearance beyond margin and stopping
+    distance; None when nothing is near)."""
+
+    SCHEMA: ClassVar[str] = "lcnav.SafetyState"
+    VERSION: ClassVar[int] = 1
+
+    stamp_s: float
+    seq: int
+    tick: int
+    v_unfiltered_m_s: float
+    w_unfiltered_rad_s: float
+    v_m_s: float
+    w_rad_s: float
+    dv_m_s: float
+    dw_rad_s: float
+    filter: FilterKind
+    intervened: bool
+    h_min_m: float | None = None
 
 
 #: Event kinds the world publishes today; ``WorldEvent.kind`` accepts any lower-case identifier
 #: so a new kind does not need a schema version.
-KNOWN_EVENT_KINDS = ("collision", "reached", "timeout", "started", "stopped_stale", "miss")
+KNOWN_EVENT_KINDS = ("collision", "reached", "timeout", "started", "stopped_stale", "miss",
+                     "struck_while_stopped")
 
 
 @dataclass(frozen=True)
@@ -894,7 +927,7 @@ class RunResult(Message):
 
     stamp_s: float
     seq: int
-    outcome: Literal["reached", "collision", "timeout", "stopped"]
+    outcome: Literal["reached", "collision", "timeout", "stopped", "struck_while_stopped"]
     I_v: NonNeg
     I_w: NonNeg
     time_to_target_s: NonNeg | None
@@ -909,6 +942,12 @@ class RunResult(Message):
     events: dict[str, Annotated[int, Ge(0)]] = field(default_factory=dict)
     missed_ticks: Annotated[int, Ge(0)] = 0
     stale_stops: Annotated[int, Ge(0)] = 0
+    # The safety layer and the chattering figure (lcnav_core.metrics).
+    interventions: Annotated[int, Ge(0)] = 0
+    intervention_fraction: NonNeg = 0.0
+    filter_brakes: Annotated[int, Ge(0)] = 0
+    filter_stability_violations: Annotated[int, Ge(0)] = 0
+    max_obstacle_switches_1s: Annotated[int, Ge(0)] = 0
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
@@ -922,6 +961,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         Goal,
         CmdVel,
         NavState,
+        SafetyState,
         WorldEvent,
         VehicleStatus,
         ServiceStats,

@@ -1,9 +1,10 @@
 """`lcnav-navigator`: the reactive navigator (SPEC §3) as a process.
 
-Lockstep: for each tick k it waits until it holds both the pose and the obstacles of tick k,
-steps lcnav_core's navigator and publishes nav_state then cmd_vel (tick k). Real time: it steps
-on every new pose with the latest obstacles; when the obstacles or the pose go stale it
-commands a stop instead of driving blind (nav_state.stop_reason says why).
+Lockstep: for each tick k it waits until it holds both the pose and the obstacles of tick k
+(and, with estimated obstacles, the scan of tick k, which the safety layer checks near the
+robot), steps lcnav_core's navigator and publishes nav_state, safety then cmd_vel (tick k).
+Real time: it steps on every new pose with the latest obstacles and scan; when the obstacles go
+stale it commands a stop instead of driving blind (nav_state.stop_reason says why).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                  safety=not args.no_safety)
     stop = stop_event()
     lockstep = args.mode == "lockstep"
-    inbox: queue.Queue[msgs.Pose | msgs.Obstacles | msgs.Goal] = queue.Queue()
+    inbox: queue.Queue[msgs.Pose | msgs.Obstacles | msgs.Goal | msgs.Scan] = queue.Queue()
     obstacles_stale = topics.TOPICS["obstacles"].stale_s or 0.5
 
     with transport.open_node(transport.config_from_args(args), args.robot, "navigator") as node:
@@ -41,12 +42,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         goal_sub = node.subscribe("goal", callback=inbox.put)
         node.subscribe("pose", callback=inbox.put)
         obstacles_sub = node.subscribe("obstacles", callback=inbox.put)
+        scan_sub = node.subscribe("scan", callback=inbox.put)
         cmd_pub = node.publisher("cmd_vel")
         state_pub = node.publisher("nav_state")
+        safety_pub = node.publisher("safety")
         node.declare_alive()
         state = NavigatorState.initial(1)
         poses: dict[int, msgs.Pose] = {}
         seen: dict[int, msgs.Obstacles] = {}
+        scans: dict[int, msgs.Scan] = {}
         while not stop.is_set():
             try:
                 item = inbox.get(timeout=0.2)
@@ -65,15 +69,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                 poses[item.tick] = item
             elif isinstance(item, msgs.Obstacles):
                 seen[item.tick] = item
+            elif isinstance(item, msgs.Scan):
+                scans[item.tick] = item
             goal = goal_sub.latest
             if goal is None:
                 continue
             if lockstep:
-                ready = sorted(set(poses) & set(seen))
+                ready = sorted(k for k in set(poses) & set(seen)
+                               if seen[k].source == "truth" or k in scans)
                 if not ready:
                     continue
                 tick = ready[-1]
                 pose, obstacles = poses[tick], seen[tick]
+                scan = scans.get(tick)
                 stop_reason = ""
             else:
                 if not isinstance(item, msgs.Pose):
@@ -86,21 +94,31 @@ def main(argv: Sequence[str] | None = None) -> int:
                     obstacles = None
                 stop_reason = "" if obstacles is not None else (
                     f"obstacles stale (none newer than {obstacles_stale:g} s)")
+                scan = scan_sub.fresh()
             # Forget what is older than the tick served: a late message never drives the robot.
             poses = {k: v for k, v in poses.items() if k > tick}
             seen = {k: v for k, v in seen.items() if k > tick}
+            scans = {k: v for k, v in scans.items() if k > tick}
 
             pose_arr = np.array([[pose.x_m, pose.y_m, pose.theta_rad]])
             target = np.array([[goal.x_m, goal.y_m, goal.radius_m]])
             view = (convert.obstacles_to_core(obstacles) if obstacles is not None
                     else Obstacles.none(1))
-            command, new_state, trace = navigator_step(state, pose_arr, view, target, params)
+            # The raw scan guards what estimated ellipses miss (truth ellipses hold the shapes,
+            # and `lcnav sim` gives none there: the lockstep run stays equal to it).
+            points = valid = None
+            if scan is not None and obstacles is not None and obstacles.source == "estimated":
+                points = convert.scan_from_msg(scan, scenario.sensor.sigma_m).points_world()[None]
+                valid = np.ones(points.shape[:2], dtype=bool)
+            command, new_state, trace = navigator_step(state, pose_arr, view, target, params,
+                                                       scan_points=points, scan_valid=valid)
             if stop_reason:
                 command = np.zeros((1, 2))  # never drive blind; keep the old state
             else:
                 state = new_state
             stamp = pose.stamp_s
             state_pub.publish(convert.nav_state_msg(trace, tick, stamp, stop_reason))
+            safety_pub.publish(convert.safety_msg(trace, command, tick, stamp))
             cmd_pub.publish(msgs.CmdVel(stamp_s=stamp, seq=0, tick=tick,
                                         v_m_s=float(command[0, 0]), w_rad_s=float(command[0, 1])))
             node.publish_stats(time.time())

@@ -78,6 +78,7 @@ TOPICS: dict[str, TopicSpec] = {
         # A command older than 0.3 s (6 ticks) means stop: SPEC §5 real-time mode.
         TopicSpec("cmd_vel", msg.CmdVel, 20.0, stale_s=0.3),
         TopicSpec("nav_state", msg.NavState, 20.0, stale_s=1.0),
+        TopicSpec("safety", msg.SafetyState, 20.0, stale_s=1.0),
         TopicSpec("events", msg.WorldEvent, None, stale_s=None),
         TopicSpec("vehicle_status", msg.VehicleStatus, 2.0, stale_s=2.0),
         TopicSpec("result", msg.RunResult, None, stale_s=None),

@@ -168,9 +168,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 state = (_nav_state_for(r.nav_states, cmd.tick,
                                         args.cmd_timeout if lockstep else 0.0)
                          if cmd is not None else None)
-                events = np.array([convert.event_bits(state.events) if state else 0])
-                ok = np.array([state.stability_ok if state else True])
-                r.acc = r.acc.command(command[j:j + 1], events, ok)
+                r.acc = convert.account_command(r.acc, command[j:j + 1], state)
             if not lockstep:
                 if (remaining := deadline - time.monotonic()) > 0:
                     stop.wait(remaining)  # every robot answered early: hold the tick grid

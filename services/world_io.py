@@ -47,7 +47,8 @@ def publish_perception(pub: Mapping[str, Publisher[Any]], scenario: Scenario, wo
 def run_result(acc: MetricsAccumulator, outcome: str, t_s: float, pose: np.ndarray, seed: int,
                stamp_s: float, missed_ticks: int = 0, stale_stops: int = 0) -> msgs.RunResult:
     """The RunResult of batch row 0 (``outcome``: reached, collision, timeout or stopped)."""
-    summary = acc.summary(0, t_s, outcome == "reached", outcome == "collision")
+    summary = acc.summary(0, t_s, outcome == "reached",
+                          outcome in ("collision", "struck_while_stopped"))
     return msgs.RunResult(
         stamp_s=stamp_s, seq=0, outcome=outcome,  # type: ignore[arg-type]
         I_v=summary["I_v"], I_w=summary["I_w"], time_to_target_s=summary["time_to_target_s"],
@@ -55,4 +56,6 @@ def run_result(acc: MetricsAccumulator, outcome: str, t_s: float, pose: np.ndarr
         collisions=summary["collisions"], stability_violations=summary["stability_violations"],
         ticks=summary["ticks"], duration_s=t_s,
         final_pose=tuple(float(v) for v in pose),  # type: ignore[arg-type]
-        seed=seed, events=summary["events"], missed_ticks=missed_ticks, stale_stops=stale_stops)
+        seed=seed, events=summary["events"], missed_ticks=missed_ticks, stale_stops=stale_stops,
+        **{k: summary[k] for k in ("interventions", "intervention_fraction", "filter_brakes",
+                                   "filter_stability_violations", "max_obstacle_switches_1s")})

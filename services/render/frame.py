@@ -271,7 +271,7 @@ class SnapshotBuilder:
         if name == "goal":
             return replace(s, goal=msg)
         if name == "events":
-            if msg.kind == "collision" and s.collision_t_s is None:
+            if msg.kind in ("collision", "struck_while_stopped") and s.collision_t_s is None:
                 s = replace(s, collision_t_s=msg.stamp_s)
             return replace(s, last_world_event=(msg.stamp_s, msg.kind, msg.detail))
         # nav_state
@@ -669,6 +669,9 @@ def _draw_hud(img: Image, s: Snapshot, style: Style) -> None:
             f"phase {nav.phase}" + (f"  obstacle {nav.avoided_id}" if nav.avoided_id >= 0 else ""),
             f"direction {direction.get(nav.direction, '?')}",
         ]
+        if nav.filter != "none":  # the safety layer changed the command (lcnav_core.safety)
+            lines.append(f"safety {nav.filter}: dv {_fmt(nav.v_m_s - nav.v_unfiltered_m_s)} "
+                         f"dw {_fmt(nav.w_rad_s - nav.w_unfiltered_rad_s, digits=2)}")
         if nav.stop_reason:
             lines.append(f"stop: {nav.stop_reason}")
     font, scale = cv2.FONT_HERSHEY_SIMPLEX, style.font_scale
