@@ -17,7 +17,7 @@ from lcnav_core.sim import run_one
 from tests.services.render.runlog import run_messages, write_mcap
 
 PNG = b"\x89PNG\r\n\x1a\n"
-RUN_FIGURES = {"commands", "adaptive", "lyapunov", "clearance", "trajectory"}
+RUN_FIGURES = {"commands", "adaptive", "lyapunov", "clearance", "trajectory", "safety"}
 
 
 @pytest.fixture(scope="module")
