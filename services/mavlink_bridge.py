@@ -2,29 +2,47 @@
 
 cmd_vel (m/s, rad/s CCW) goes to the autopilot as guided speed + turn-rate setpoints at
 --rate; the autopilot's telemetry comes back as `pose` (ENU relative to its EKF origin,
-tick = a counter of poses published) and `vehicle_status` (2 Hz and on every change). All
+tick = a counter of poses published), `vehicle_status` (2 Hz and on every change) and
+`vehicle_limits` (the vehicle's own limits from its parameters, services/mavlink/params.py;
+1 Hz once read, so a late or restarted navigator gets them). All
 the behaviour (waiting for the EKF, GUIDED/OFFBOARD, arming only with --arm, the stale-command
 failsafe: zero speed after --cmd-timeout, HOLD after --hold-after more; a mode change by
 someone else stops the commanding for good; reconnecting) is VehicleLink's. SIGTERM sends a
 zero setpoint, then closes the link.
+
+Its log (stdout, `DIR/mavlink.log` under `lcnav up`) has one line per stage (connected,
+heartbeat, telemetry rates, parameters read, EKF, mode, arming, first setpoint) and per
+failsafe, with the wall time and the seconds since the bridge started.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import astuple
+from datetime import datetime
 from pathlib import Path
 
 from lcnav_core.errors import LcnavInputError
 from services import messages as msgs
 from services import transport
 from services.mavlink import codec
+from services.mavlink import params as vparams
 from services.mavlink.link import LinkParams, LinkStatus, PoseSample, VehicleLink
 from services.service import service_parser, stop_event
 
 STATUS_PERIOD_S = 0.5
+#: vehicle_limits is repeated this often, s (topics.py: it never goes stale).
+LIMITS_PERIOD_S = 1.0
+
+
+def log(t0: float, t: float, text: str) -> None:
+    """One line of the bridge's log: wall time, seconds since start, what happened. Flushed
+    at once: stdout is a file under `lcnav up`, and a killed bridge must leave its story."""
+    wall = datetime.now().strftime("%H:%M:%S.%f")[:-3]
+    print(f"{wall} +{t - t0:8.3f} s  {text}", flush=True)
 
 
 def _status_msg(st: LinkStatus) -> msgs.VehicleStatus:
@@ -55,6 +73,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="s of zero-speed setpoints before asking for HOLD")
     parser.add_argument("--pose-rate", type=float, default=30.0,
                         help="highest pose publishing rate, Hz (telemetry arrives at 25-40 Hz)")
+    parser.add_argument("--param-timeout", type=float, default=5.0,
+                        help="s to read the vehicle's parameters; the unanswered ones take "
+                        "their defaults (said in the log and in vehicle_limits.fallbacks)")
+    parser.add_argument("--wp-speed", type=float, default=2.0,
+                        help="m/s: the speed limit assumed when WP_SPEED (PX4: RO_SPEED_LIM) "
+                        "cannot be read")
+    parser.add_argument("--braking-factor", type=float, default=vparams.DEFAULT_BRAKING_FACTOR,
+                        help="braking assumed = the vehicle's deceleration parameter x this "
+                        "(SITL braked at ~0.8 of ATC_ACCEL_MAX); in (0, 1]")
     args = parser.parse_args(argv)
     if not 10.0 <= args.rate <= 20.0:
         raise LcnavInputError(f"--rate {args.rate:g}: use 10-20 Hz setpoints")
@@ -65,11 +92,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         except OSError as e:
             raise LcnavInputError(f"--signing-key {args.signing_key}: {e.strerror}") from e
         key = codec.signing_key_from_bytes(content, where=f"signing key file {args.signing_key}")
+    specs = vparams.params_for(args.autopilot, args.wp_speed)
+    if not 0 < args.braking_factor <= 1:
+        raise LcnavInputError(f"--braking-factor {args.braking_factor:g}: use a value in (0, 1]")
     params = LinkParams(connection=args.url, autopilot=args.autopilot,
                         setpoint_rate_hz=args.rate, command_timeout_s=args.cmd_timeout,
-                        hold_timeout_s=args.hold_after, signing_key=key)
+                        hold_timeout_s=args.hold_after, signing_key=key,
+                        param_names=tuple(p.name for p in specs),
+                        param_timeout_s=args.param_timeout)
     stop = stop_event()
     link = VehicleLink(params)
+    t0 = time.monotonic()  # the link's clock
+    log(t0, t0, f"lcnav-mavlink: {args.autopilot} at {args.url}, setpoints {args.rate:g} Hz, "
+        f"command timeout {args.cmd_timeout:g} s, HOLD after {args.hold_after:g} s more"
+        + (", arming once the EKF is ready" if args.arm else ", not arming (no --arm)"))
     min_gap_s = 1.0 / args.pose_rate
     latest: list[PoseSample] = []
     wake = threading.Event()
@@ -77,6 +113,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     with transport.open_node(transport.config_from_args(args), args.robot, "mavlink") as node:
         pose_pub = node.publisher("pose")
         status_pub = node.publisher("vehicle_status")
+        limits_pub = node.publisher("vehicle_limits")
+        limits: msgs.VehicleLimits | None = None
+        limits_at = -1.0
 
         def on_pose(sample: PoseSample) -> None:
             # The link's thread only hands the sample over: a Zenoh put may block (congestion
@@ -100,6 +139,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             while not stop.is_set():
                 wake.wait(0.05)
                 wake.clear()
+                for t, text in link.drain_log():
+                    log(t0, t, text)
+                if limits is None:
+                    done, read, _ = link.params()
+                    if done:
+                        limits = vparams.derive_limits(
+                            args.autopilot, read, wp_speed_default_m_s=args.wp_speed,
+                            command_timeout_s=args.cmd_timeout,
+                            braking_factor=args.braking_factor,
+                            missing_reason=f"not answered in {args.param_timeout:g} s")
+                        log(t0, time.monotonic(), "vehicle limits: " + vparams.describe(limits))
+                if limits is not None and time.monotonic() - limits_at >= LIMITS_PERIOD_S:
+                    limits_at = time.monotonic()
+                    limits_pub.publish(dataclasses.replace(limits, stamp_s=time.time()))
                 sample = latest[0] if latest else None
                 if sample is not None and sample.stamp_s - last_pose_s >= min_gap_s:
                     last_pose_s, p = sample.stamp_s, sample.pose
@@ -120,6 +173,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             deadline = time.monotonic() + 3.0 / args.rate
             while link.status().setpoints_sent == before and time.monotonic() < deadline:
                 time.sleep(0.005)
+            for t, text in link.drain_log():
+                log(t0, t, text)
+            log(t0, time.monotonic(), "stopping: zero setpoint sent, closing the link")
         node.publish_stats(time.time(), force=True)
     return 0
 

@@ -55,6 +55,7 @@ __all__ = [
     "Track",
     "Truth",
     "TruthObstacle",
+    "VehicleLimits",
     "VehicleStatus",
     "WorldEvent",
     "decode_any",
@@ -911,6 +912,41 @@ class RunResult(Message):
     stale_stops: Annotated[int, Ge(0)] = 0
 
 
+@dataclass(frozen=True)
+class VehicleLimits(Message):
+    """What the vehicle can do, read from its autopilot's parameters by the MAVLink bridge
+    (services/mavlink/params.py says which parameter gives which field); the navigator and its
+    safety layer plan with it. Published before the run starts and repeated (1 Hz) so a late
+    or restarted subscriber gets it.
+
+    ``kinematic``: "unicycle" (skid-steer, omni: turns in place) or "ackermann" (car-like,
+    |w| <= |v| / r_min_m; r_min_m is 0 for a unicycle). Speeds m/s, rates rad/s, accelerations
+    m/s^2, rad/s^2; 0 for lateral_accel, accel and alpha means "no limit". ``decel_max_m_s2``
+    is the braking the vehicle is assumed to achieve (the parameter times
+    ``braking_factor``). ``command_timeout_s``: the bridge's --cmd-timeout, how long the
+    vehicle keeps the last command when commands stop. ``params``: every parameter's value
+    as used (read, or the default). ``fallbacks``: parameter -> why its default was used."""
+
+    SCHEMA: ClassVar[str] = "lcnav.VehicleLimits"
+    VERSION: ClassVar[int] = 1
+
+    stamp_s: float
+    seq: int
+    autopilot: Literal["ardupilot", "px4"]
+    kinematic: Literal["unicycle", "ackermann"]
+    r_min_m: NonNeg
+    v_max_m_s: Positive
+    w_max_rad_s: Positive
+    lateral_accel_max_m_s2: NonNeg
+    accel_max_m_s2: NonNeg
+    decel_max_m_s2: Positive
+    alpha_max_rad_s2: NonNeg
+    command_timeout_s: Positive
+    braking_factor: Positive
+    params: dict[str, float] = field(default_factory=dict)
+    fallbacks: dict[str, str] = field(default_factory=dict)
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.SCHEMA: cls
     for cls in (
@@ -926,6 +962,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         VehicleStatus,
         ServiceStats,
         RunResult,
+        VehicleLimits,
     )
 }
 """Schema name -> message class."""

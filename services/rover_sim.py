@@ -1,7 +1,17 @@
 """lcnav's own MAVLink rover simulator: ArduPilot Rover's GUIDED behaviour, served on TCP.
 
 It reproduces what ``../shared/MAVLINK_ROVER.md`` (beside the checkout) records of ArduPilot
-Rover 4.7, so the bridge can be developed and tested without SITL:
+Rover 4.7 and its SITL ``rover`` model with rover.parm, so the bridge can be developed and
+tested without SITL. By default it behaves like that SITL: car-like (Ackermann) with a 0.9 m
+turning radius, WP_SPEED 5 m/s, speed slew 1 m/s^2 and ~0.8 m/s^2 of braking, 20-60 ms
+actuator delay; only the EKF is quicker (2 s instead of ~40 s; ``--ekf-delay``).
+
+- Like SITL it waits for its first client on the first port (SERIAL0) before it simulates
+  anything (the EKF timeline counts from that connection), and only then listens on the
+  extra ports.
+- Parameters: PARAM_REQUEST_READ (by name or index) and PARAM_REQUEST_LIST answered with
+  PARAM_VALUE, with ArduPilot's names and the values of the simulated vehicle (rover.parm's
+  where it sets them: WP_SPEED 5, CRUISE_SPEED 5, ...; skid-steer: SERVO1/3_FUNCTION 73/74).
 
 - HEARTBEAT (type 10 GROUND_ROVER, autopilot 3 ARDUPILOTMEGA, sysid 1, custom_mode = mode) at
   1 Hz; INITIALISING at boot, then MANUAL; DO_SET_MODE (176) and SET_MODE change mode; modes
@@ -18,8 +28,10 @@ Rover 4.7, so the bridge can be developed and tested without SITL:
   rules and silent drops; the 3000 ms guided timeout ("target not received last 3secs,
   stopping"; the vehicle stays GUIDED and armed); NAV_SET_YAW_SPEED -> ACK 3;
   DO_CHANGE_SPEED -> ACK 4.
-- Vehicle response: speed slew ATC_ACCEL_MAX, turn-rate limit / slew, lateral-acceleration
-  limit, an actuator delay, an Ackermann model (cannot turn in place, tracks ~95 % of the asked
+- Vehicle response: speed slew ATC_ACCEL_MAX, braking at ATC_DECEL_MAX (ATC_ACCEL_MAX when 0)
+  times the braking efficiency SITL showed (~0.8), turn-rate limit / slew,
+  lateral-acceleration limit, an actuator delay drawn in 20-60 ms (seeded, never reordering
+  setpoints), an Ackermann model (cannot turn in place, tracks ~95 % of the asked
   rate) or a skid-steer one; kinematic integration at a fixed physics rate.
 - Optional MAVLink 2 signing: then every unsigned message (except RADIO_STATUS, as ArduPilot)
   is rejected and counted.
@@ -37,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import random
 import select
 import socket
 import threading
@@ -95,14 +108,21 @@ class RoverParams:
 
     Attributes:
         frame: "ackermann" (car steering, no turn in place) or "skid" (skid-steer).
-        wp_speed_m_s: maximum guided speed [WP_SPEED], m/s.
-        accel_max_m_s2: speed slew, both ways [ATC_ACCEL_MAX, ATC_DECEL_MAX = 0], m/s^2.
+        wp_speed_m_s: maximum guided speed [WP_SPEED; rover.parm sets 5], m/s.
+        accel_max_m_s2: speed slew when speeding up [ATC_ACCEL_MAX], m/s^2.
+        decel_max_m_s2: speed slew when slowing [ATC_DECEL_MAX; 0 = ATC_ACCEL_MAX], m/s^2.
+        braking_efficiency: fraction of that slew the vehicle achieves when slowing (SITL
+            braked at ~0.8 m/s^2 with ATC_DECEL_MAX 0 and ATC_ACCEL_MAX 1).
         turn_rate_max_rad_s: turn-rate limit [ATC_STR_RAT_MAX 120 deg/s], rad/s.
         turn_accel_max_rad_s2: turn-rate slew [ATC_STR_ACC_MAX 120 deg/s^2], rad/s^2.
         turn_max_g: lateral acceleration limit [ATC_TURN_MAX_G], in g (9.80665 m/s^2).
         min_turn_radius_m: Ackermann only: tightest turn, m (bounds |w| by |v|/R).
         ackermann_rate_tracking: Ackermann only: fraction of the asked turn rate achieved.
-        actuator_delay_s: time from a setpoint's arrival to the actuators acting on it, s.
+        actuator_delay_s: time from a setpoint's arrival to the actuators acting on it, s
+            (the middle of the drawn range).
+        actuator_jitter_s: the delay is drawn uniformly in delay +- this (SITL: 20-60 ms), s.
+        seed: seed of the actuator-delay draws.
+        silent_params: parameter names never answered (for tests of the bridge's defaults).
         physics_hz: fixed integration and scheduling rate [SCHED_LOOP_RATE], Hz.
         init_s: time spent in INITIALISING after boot, s.
         origin_delay_s: time after boot at which the EKF origin is set, s.
@@ -114,14 +134,19 @@ class RoverParams:
     """
 
     frame: Literal["ackermann", "skid"] = "ackermann"
-    wp_speed_m_s: float = 2.0
+    wp_speed_m_s: float = 5.0
     accel_max_m_s2: float = 1.0
+    decel_max_m_s2: float = 0.0
+    braking_efficiency: float = 0.8
     turn_rate_max_rad_s: float = math.radians(120.0)
     turn_accel_max_rad_s2: float = math.radians(120.0)
     turn_max_g: float = 0.6
     min_turn_radius_m: float = 0.9
     ackermann_rate_tracking: float = 0.95
     actuator_delay_s: float = 0.04
+    actuator_jitter_s: float = 0.02
+    seed: int = 0
+    silent_params: tuple[str, ...] = ()
     physics_hz: float = 50.0
     init_s: float = 0.2
     origin_delay_s: float = 1.0
@@ -142,7 +167,8 @@ class RoverParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise LcnavInputError(f"RoverParams.{name} = {value!r}: must be positive")
-        for name in ("actuator_delay_s", "init_s", "origin_delay_s", "ekf_delay_s"):
+        for name in ("actuator_delay_s", "init_s", "origin_delay_s", "ekf_delay_s",
+                     "decel_max_m_s2", "actuator_jitter_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise LcnavInputError(f"RoverParams.{name} = {value!r}: must be >= 0 s")
@@ -153,6 +179,12 @@ class RoverParams:
             )
         if not 0 < self.ackermann_rate_tracking <= 1:
             raise LcnavInputError("RoverParams.ackermann_rate_tracking must be in (0, 1]")
+        if not 0 < self.braking_efficiency <= 1:
+            raise LcnavInputError("RoverParams.braking_efficiency must be in (0, 1]")
+        if self.actuator_jitter_s > self.actuator_delay_s:
+            raise LcnavInputError(
+                f"actuator_jitter_s ({self.actuator_jitter_s}) > actuator_delay_s "
+                f"({self.actuator_delay_s}): a delay cannot be negative; lower the jitter")
 
     @property
     def dt_s(self) -> float:
@@ -163,6 +195,39 @@ class RoverParams:
     def lateral_accel_max_m_s2(self) -> float:
         """Lateral acceleration limit, m/s^2."""
         return self.turn_max_g * 9.80665
+
+    @property
+    def braking_m_s2(self) -> float:
+        """Deceleration achieved when slowing, m/s^2."""
+        slew = self.decel_max_m_s2 if self.decel_max_m_s2 > 0 else self.accel_max_m_s2
+        return slew * self.braking_efficiency
+
+    def parameters(self) -> dict[str, tuple[float, int]]:
+        """The parameters served over MAVLink: ArduPilot name -> (value, MAV_PARAM_TYPE), with
+        the values this vehicle simulates (rover.parm's where it sets them)."""
+        real, i8, i16 = codec.MAV_PARAM_TYPE_REAL32, codec.MAV_PARAM_TYPE_INT8, \
+            codec.MAV_PARAM_TYPE_INT16
+        skid = self.frame == "skid"
+        return {
+            "SYSID_THISMAV": (float(SYSID), i16),
+            "FRAME_CLASS": (1.0, i8),  # rover
+            "FRAME_TYPE": (0.0, i8),  # not an omni frame
+            "SERVO1_FUNCTION": (73.0 if skid else 26.0, i16),  # throttle left / steering
+            "SERVO3_FUNCTION": (74.0 if skid else 70.0, i16),  # throttle right / throttle
+            "TURN_RADIUS": (self.min_turn_radius_m, real),
+            "WP_SPEED": (self.wp_speed_m_s, real),
+            "CRUISE_SPEED": (self.wp_speed_m_s, real),  # rover.parm: 5, as WP_SPEED
+            "CRUISE_THROTTLE": (30.0, i8),
+            "WP_RADIUS": (3.0, real),
+            "ATC_STR_RAT_MAX": (math.degrees(self.turn_rate_max_rad_s), real),
+            "ATC_STR_ACC_MAX": (math.degrees(self.turn_accel_max_rad_s2), real),
+            "ATC_TURN_MAX_G": (self.turn_max_g, real),
+            "ATC_ACCEL_MAX": (self.accel_max_m_s2, real),
+            "ATC_DECEL_MAX": (self.decel_max_m_s2, real),
+            "ATC_SPEED_P": (0.1, real),
+            "ATC_STR_RAT_FF": (0.75, real),
+            "SCHED_LOOP_RATE": (self.physics_hz, i16),
+        }
 
 
 # --- pure vehicle physics ------------------------------------------------------------------------
@@ -202,18 +267,29 @@ def turn_rate_limit(speed_m_s: float, params: RoverParams) -> float:
     return lim
 
 
+def _slew_speed(speed: float, target: float, params: RoverParams) -> float:
+    dt = params.dt_s
+    slowing = speed != 0.0 and (target * speed < 0.0 or abs(target) < abs(speed))
+    if not slowing:
+        return speed + _clamp(target - speed, params.accel_max_m_s2 * dt)
+    step = params.braking_m_s2 * dt
+    floor = abs(target) if target * speed >= 0.0 else 0.0  # through zero: stop first
+    return math.copysign(max(floor, abs(speed) - step), speed)
+
+
 def step_vehicle(
     state: VehicleState, speed_d_m_s: float, yaw_rate_d_rad_s: float, params: RoverParams
 ) -> VehicleState:
     """Advance the vehicle by one physics step towards a desired speed and yaw rate (NED).
 
-    Speed slews at ``accel_max``; the yaw-rate target is clipped by :func:`turn_rate_limit`
+    Speed slews at ``accel_max`` when speeding up and at ``braking_m_s2`` when slowing (to
+    zero first when the sign changes); the yaw-rate target is clipped by :func:`turn_rate_limit`
     (Ackermann also scaled by its tracking fraction), slewed at ``turn_accel_max``, and clipped
     again at the new speed (steering geometry binds instantly). Position integrates with the
     mid-step heading.
     """
     dt = params.dt_s
-    speed = state.speed_m_s + _clamp(speed_d_m_s - state.speed_m_s, params.accel_max_m_s2 * dt)
+    speed = _slew_speed(state.speed_m_s, speed_d_m_s, params)
     gain = params.ackermann_rate_tracking if params.frame == "ackermann" else 1.0
     lim = turn_rate_limit(speed, params)
     target_rate = _clamp(yaw_rate_d_rad_s, lim) * gain
@@ -373,8 +449,9 @@ class RoverSim:
     Mutating, but deterministic in its inputs; no I/O.
     """
 
-    def __init__(self, params: RoverParams, t0: float) -> None:
+    def __init__(self, params: RoverParams, t0: float, *, booted: bool = True) -> None:
         self.params = params
+        self.booted = booted
         self.t0 = t0
         self.t_physics = t0
         self.state = VehicleState()
@@ -393,13 +470,23 @@ class RoverSim:
         self._next_heartbeat = t0
         self._outbox = Outbox()
         self._text_id = 0
+        self._rng = random.Random(params.seed)
+        self._param_table = params.parameters()
+        self._param_names = list(self._param_table)
+
+    def boot(self, now: float) -> None:
+        """Start the vehicle's clock (SITL starts simulating when its first client connects):
+        the INITIALISING time, the EKF timeline and the physics all count from ``now``."""
+        self.booted = True
+        self.t0 = self.t_physics = self._next_heartbeat = now
+        self._next_due.clear()
 
     # -- timeline ----------------------------------------------------------------------------------
     def has_origin(self, now: float) -> bool:
-        return now - self.t0 >= self.params.origin_delay_s
+        return self.booted and now - self.t0 >= self.params.origin_delay_s
 
     def ekf_ready(self, now: float) -> bool:
-        return now - self.t0 >= self.params.ekf_delay_s
+        return self.booted and now - self.t0 >= self.params.ekf_delay_s
 
     def ekf_flags(self, now: float) -> int:
         if self.ekf_ready(now):
@@ -428,7 +515,11 @@ class RoverSim:
 
     def _set_target(self, now: float, target: GuidedTarget) -> None:
         self.target = target
-        self._pending.append((now + self.params.actuator_delay_s, target))
+        p = self.params
+        delay = p.actuator_delay_s + self._rng.uniform(-p.actuator_jitter_s, p.actuator_jitter_s)
+        # A later setpoint never acts before an earlier one (the actuators see them in order).
+        acts = max(now + delay, self._pending[-1][0] if self._pending else -math.inf)
+        self._pending.append((acts, target))
 
     def set_mode(self, mode: int, now: float) -> int:
         """Change mode as Rover does; returns a MAV_RESULT (0 accepted, 4 failed)."""
@@ -495,6 +586,11 @@ class RoverSim:
                 else 4
             )
             out.reply.append(mavlink2.MAVLink_command_ack_message(11, result))
+        elif kind == "PARAM_REQUEST_READ":
+            self._param_read(msg, out)
+        elif kind == "PARAM_REQUEST_LIST":
+            for index in range(len(self._param_names)):
+                self._param_value(index, out)
         elif kind == "REQUEST_DATA_STREAM":
             rate = float(msg.req_message_rate) if msg.start_stop else 0.0
             rate = min(rate, self.params.physics_hz)
@@ -504,6 +600,25 @@ class RoverSim:
                     self.group_rate_hz[group] = rate
         out.broadcast.extend(self._take_broadcast().broadcast)
         return out
+
+    def _param_read(self, msg: MavMessage, out: Outbox) -> None:
+        index = int(msg.param_index)
+        if index < 0:  # by name
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+            name = name.split("\x00", 1)[0]
+            if name not in self._param_table:
+                return  # an unknown name gets no answer, as on ArduPilot
+            index = self._param_names.index(name)
+        if index < len(self._param_names):
+            self._param_value(index, out)
+
+    def _param_value(self, index: int, out: Outbox) -> None:
+        name = self._param_names[index]
+        if name in self.params.silent_params:
+            return
+        value, ptype = self._param_table[name]
+        out.reply.append(codec.param_value_message(
+            name, value, param_type=ptype, count=len(self._param_names), index=index))
 
     def _apply(self, decision: Decision, now: float) -> None:
         if decision.statustext:
@@ -679,14 +794,26 @@ class RoverSim:
 class _Channel:
     """One listening TCP port (a SITL SERIALn): at most one client at a time."""
 
-    def __init__(self, host: str, port: int, signing_key: bytes | None) -> None:
-        self.listener = socket.create_server((host, port), reuse_port=False)
+    def __init__(self, host: str, port: int, signing_key: bytes | None, listen: bool) -> None:
+        # Bound at once (the port is ours and known), listening maybe later: SITL opens its
+        # extra ports only once SERIAL0 has a client, and refuses connections before.
+        self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.listener.bind((host, port))
         self.listener.setblocking(False)
+        self.listening = False
+        if listen:
+            self.listen()
         self.port: int = self.listener.getsockname()[1]
         self.signing_key = signing_key
         self.client: socket.socket | None = None
         self.mav: Any = None
         self.sink = codec.ByteSink()
+
+    def listen(self) -> None:
+        if not self.listening:
+            self.listener.listen(1)
+            self.listening = True
 
     def accept(self, now_wall_s: float) -> None:
         sock, _ = self.listener.accept()
@@ -721,6 +848,9 @@ class _Channel:
 class RoverServer:
     """Serves a :class:`RoverSim` on TCP ports of ``host``, one client per port.
 
+    Like SITL, nothing is simulated until the first client connects to the first port; then
+    the vehicle boots (its EKF timeline starts) and the other ports start listening.
+
     ``run()`` blocks; ``start()`` runs it on a daemon thread (tests). The vehicle and counters
     are guarded by ``lock`` so a test can read them or act as the pilot (``pilot_set_mode``).
     Fault injection for tests: ``freeze`` (stop reading and sending, socket left open, like a
@@ -737,8 +867,10 @@ class RoverServer:
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.clock = clock
-        self.sim = RoverSim(params, clock())
-        self.channels = [_Channel(host, p, signing_key) for p in ports]
+        self.sim = RoverSim(params, clock(), booted=False)
+        self.channels = [_Channel(host, p, signing_key, listen=i == 0)
+                         for i, p in enumerate(ports)]
+        self.booted = threading.Event()
         self.lock = threading.Lock()
         self.frozen = False
         self.bad_packets = 0
@@ -781,7 +913,10 @@ class RoverServer:
             socks: list[socket.socket] = []
             if not self.frozen:  # a frozen autopilot reads nothing (and must not spin on it)
                 for ch in self.channels:
-                    socks.append(ch.client if ch.client is not None else ch.listener)
+                    if ch.client is not None:
+                        socks.append(ch.client)
+                    elif ch.listening:
+                        socks.append(ch.listener)
             timeout = max(0.0, next_tick - self.clock())
             readable, _, _ = select.select(socks, [], [], min(timeout, dt))
             with self.lock:
@@ -789,7 +924,9 @@ class RoverServer:
                     for ch in self.channels:
                         self._service(ch, readable)
                 now = self.clock()
-                if now >= next_tick:
+                if not self.sim.booted:
+                    next_tick = now
+                elif now >= next_tick:
                     next_tick = next_tick + dt if now - next_tick < dt else now + dt
                     out = self.sim.due(now)
                     if not self.frozen:
@@ -798,8 +935,13 @@ class RoverServer:
 
     def _service(self, ch: _Channel, readable: list[socket.socket]) -> None:
         if ch.client is None:
-            if ch.listener in readable:
+            if ch.listening and ch.listener in readable:
                 ch.accept(time.time())
+                if not self.sim.booted:
+                    self.sim.boot(self.clock())
+                    for other in self.channels:
+                        other.listen()
+                    self.booted.set()
             return
         if ch.client not in readable:
             return
@@ -856,7 +998,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--ekf-delay",
         type=float,
         default=2.0,
-        help="s until the EKF is ready and arming allowed (real SITL: ~40 s)",
+        help="s from the first client until the EKF is ready and arming allowed (default 2; "
+        "real SITL: ~40 s)",
     )
     ap.add_argument(
         "--origin-delay",
@@ -864,7 +1007,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=None,
         help="s until the EKF origin exists (default: half of --ekf-delay; SITL ~20)",
     )
-    ap.add_argument("--wp-speed", type=float, default=2.0, help="WP_SPEED, m/s")
+    ap.add_argument("--wp-speed", type=float, default=5.0,
+                    help="WP_SPEED, m/s (default 5, as SITL's rover.parm)")
+    ap.add_argument("--turn-radius", type=float, default=0.9,
+                    help="TURN_RADIUS, m: the Ackermann rover's tightest turn (default 0.9)")
+    ap.add_argument("--braking-efficiency", type=float, default=0.8,
+                    help="fraction of ATC_ACCEL_MAX achieved when braking (SITL: ~0.8)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the actuator-delay draws")
+    ap.add_argument("--silent-param", action="append", default=[], metavar="NAME",
+                    help="never answer this parameter (to test a companion's defaults)")
     ap.add_argument("--physics-hz", type=float, default=50.0)
     ap.add_argument(
         "--signing-key",
@@ -877,6 +1028,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     params = RoverParams(
         frame=args.frame,
         wp_speed_m_s=args.wp_speed,
+        min_turn_radius_m=args.turn_radius,
+        braking_efficiency=args.braking_efficiency,
+        seed=args.seed,
+        silent_params=tuple(args.silent_param),
         ekf_delay_s=args.ekf_delay,
         origin_delay_s=origin,
         physics_hz=args.physics_hz,
@@ -885,7 +1040,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     server = RoverServer(
         params, host=args.host, ports=[args.port, *args.extra_port], signing_key=key
     )
-    print(f"lcnav-rover-sim: {params.frame} rover on {args.host}:{server.ports}", flush=True)
+    print(f"lcnav-rover-sim: {params.frame} rover on {args.host}:{server.ports}; waiting for "
+          f"a client on {server.ports[0]} before simulating (EKF ready "
+          f"{params.ekf_delay_s:g} s after it connects)", flush=True)
     try:
         server.run()
     except KeyboardInterrupt:

@@ -80,6 +80,9 @@ TOPICS: dict[str, TopicSpec] = {
         TopicSpec("nav_state", msg.NavState, 20.0, stale_s=1.0),
         TopicSpec("events", msg.WorldEvent, None, stale_s=None),
         TopicSpec("vehicle_status", msg.VehicleStatus, 2.0, stale_s=2.0),
+        # Re-published at 1 Hz by the bridge: a late or restarted navigator gets it; it holds
+        # until replaced (the vehicle's parameters do not expire).
+        TopicSpec("vehicle_limits", msg.VehicleLimits, 1.0, stale_s=None),
         TopicSpec("result", msg.RunResult, None, stale_s=None),
     )
 }

@@ -10,6 +10,8 @@ What lives here:
   north) -> ``x_enu = y_ned``, ``y_enu = x_ned``, ``theta = wrap(pi/2 - yaw)``,
   ``w = -yawspeed``, signed forward speed = NED velocity projected on the heading;
 - mode tables as data (ArduPilot Rover from ``mavutil.mode_mapping_rover``, PX4 main/sub modes);
+- parameters: PARAM_REQUEST_READ / PARAM_REQUEST_LIST and PARAM_VALUE (ArduPilot sends a
+  parameter's value cast to float; PX4 sends integer parameters byte for byte in the float);
 - the two autopilot strategies behind one interface, :class:`ArduPilotRover` and
   :class:`PX4Rover`: which messages to request, how to read EKF readiness, how to change mode,
   arm, encode a setpoint, and which mode means "hold".
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import struct
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -77,6 +80,20 @@ MSG_ID_GLOBAL_POSITION_INT = 33
 MSG_ID_EKF_STATUS_REPORT = 193
 MSG_ID_ESTIMATOR_STATUS = 230
 MSG_ID_HOME_POSITION = 242
+
+MAV_PARAM_TYPE_UINT8 = 1
+MAV_PARAM_TYPE_INT8 = 2
+MAV_PARAM_TYPE_UINT16 = 3
+MAV_PARAM_TYPE_INT16 = 4
+MAV_PARAM_TYPE_UINT32 = 5
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
+_INTEGER_PARAM_TYPES = {
+    MAV_PARAM_TYPE_UINT8: "<B", MAV_PARAM_TYPE_INT8: "<b", MAV_PARAM_TYPE_UINT16: "<H",
+    MAV_PARAM_TYPE_INT16: "<h", MAV_PARAM_TYPE_UINT32: "<I", MAV_PARAM_TYPE_INT32: "<i",
+}  # fmt: skip
+#: A parameter id is at most 16 characters (MAVLink char[16], no terminator when full).
+PARAM_ID_MAX_CHARS = 16
 
 MAV_RESULT_NAMES: Mapping[int, str] = MappingProxyType(
     {
@@ -275,6 +292,64 @@ def heartbeat(type_: int = MAV_TYPE_ONBOARD_CONTROLLER) -> MavMessage:
     return mavlink2.MAVLink_heartbeat_message(type_, MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
 
 
+# --- parameters -----------------------------------------------------------------------------------
+
+
+def param_request_read(name: str, *, target_system: int, target_component: int) -> MavMessage:
+    """PARAM_REQUEST_READ for one parameter by name (param_index -1: the name is used)."""
+    raw = name.encode("ascii")
+    if not 0 < len(raw) <= PARAM_ID_MAX_CHARS:
+        raise LcnavInputError(
+            f"parameter name {name!r}: must be 1-{PARAM_ID_MAX_CHARS} ASCII characters"
+        )
+    return mavlink2.MAVLink_param_request_read_message(target_system, target_component, raw, -1)
+
+
+def param_request_list(*, target_system: int, target_component: int) -> MavMessage:
+    """PARAM_REQUEST_LIST: the vehicle answers with every parameter as PARAM_VALUE."""
+    return mavlink2.MAVLink_param_request_list_message(target_system, target_component)
+
+
+def param_value_message(
+    name: str, value: float, *, param_type: int, count: int, index: int, bytewise: bool = False
+) -> MavMessage:
+    """PARAM_VALUE as an autopilot sends it (``bytewise``: PX4's integer encoding)."""
+    return mavlink2.MAVLink_param_value_message(
+        name.encode("ascii"), encode_param_value(value, param_type, bytewise=bytewise),
+        param_type, count, index,
+    )  # fmt: skip
+
+
+def encode_param_value(value: float, param_type: int, *, bytewise: bool = False) -> float:
+    """The float a PARAM_VALUE carries for ``value``: a cast (ArduPilot), or for an integer
+    type with ``bytewise`` its bytes reinterpreted as a float32 (PX4)."""
+    fmt = _INTEGER_PARAM_TYPES.get(param_type)
+    if not bytewise or fmt is None:
+        return float(value)
+    raw = struct.pack(fmt, int(value)).ljust(4, b"\x00")
+    return float(struct.unpack("<f", raw)[0])
+
+
+def decode_param_value(msg: MavMessage, *, bytewise: bool = False) -> tuple[str, float]:
+    """``(name, value)`` of a PARAM_VALUE. ArduPilot casts every value to float32; PX4 puts
+    integer parameters byte for byte in the float field (``bytewise``). A float32 value comes
+    back with the 7 significant digits it holds (0.9, not 0.8999999761581421)."""
+    raw_id = msg.param_id
+    name = raw_id if isinstance(raw_id, str) else raw_id.decode("ascii", "replace")
+    name = name.split("\x00", 1)[0]
+    ptype = int(msg.param_type)
+    fmt = _INTEGER_PARAM_TYPES.get(ptype)
+    raw = float(msg.param_value)
+    if fmt is not None and bytewise:
+        size = struct.calcsize(fmt)
+        value = float(struct.unpack(fmt, struct.pack("<f", raw)[:size])[0])
+    elif fmt is not None:
+        value = float(round(raw))
+    else:
+        value = float(f"{raw:.7g}") if math.isfinite(raw) else raw
+    return name, value
+
+
 # --- telemetry ------------------------------------------------------------------------------------
 
 
@@ -455,6 +530,8 @@ class AutopilotStrategy(ABC):
     hold_mode: ClassVar[str]
     #: PX4 OFFBOARD only engages if setpoints are already streaming when it is requested.
     stream_before_mode_switch: ClassVar[bool]
+    #: PX4 sends integer parameters byte for byte in PARAM_VALUE's float; ArduPilot casts.
+    param_bytewise: ClassVar[bool] = False
 
     @abstractmethod
     def mode_name(self, heartbeat_msg: MavMessage) -> str:
@@ -558,6 +635,7 @@ class PX4Rover(AutopilotStrategy):
     guided_mode = "OFFBOARD"
     hold_mode = "LOITER"  # PX4 rovers hold position in AUTO.LOITER ("Hold" in QGC)
     stream_before_mode_switch = True
+    param_bytewise = True
 
     def mode_name(self, heartbeat_msg: MavMessage) -> str:
         return px4_mode_name(int(heartbeat_msg.custom_mode))

@@ -5,10 +5,12 @@ Two layers:
 - :class:`LinkLogic` is the companion's whole behaviour as a state machine with time passed
   in: ``on_message(msg, now)``, ``set_command(v, w, stamp, now)``, ``poll(now) -> messages to
   send``. It waits for the vehicle, asks for telemetry rates, waits for the EKF, switches to
-  GUIDED (OFFBOARD on PX4, streaming first), arms only when asked, streams setpoints from a
+  GUIDED (OFFBOARD on PX4, streaming first), arms only when asked, reads the vehicle's
+  parameters (PARAM_REQUEST_READ, retried, with a deadline), streams setpoints from a
   monotonic rate keeper, and runs the failsafes (stale command -> zero speed -> HOLD; someone
-  else changed the mode -> stop commanding and never switch back unasked). No I/O, so tests
-  drive it with a fake clock.
+  else changed the mode -> stop commanding and never switch back unasked). Every stage and
+  failsafe goes into ``log`` with its time, for the operator. No I/O, so tests drive it with
+  a fake clock.
 - :class:`VehicleLink` owns the transport (``tcp:HOST:PORT``, ``udpin:HOST:PORT``,
   ``udpout:HOST:PORT``, ``udp:`` = ``udpin:``, serial ``/dev/ttyUSB0,57600``), MAVLink 2
   parsing/encoding/signing and a thread running the loop: select on the socket until the next
@@ -90,6 +92,10 @@ class LinkParams:
         signing_key: 32-byte MAVLink 2 secret key, or None for no signing. With a key, our
             messages are signed and unsigned incoming messages are rejected and counted.
         signing_link_id: the link id put in our signatures (0-255).
+        param_names: parameters to read once the vehicle is heard (PARAM_REQUEST_READ, asked
+            again every ``retry_s`` until answered).
+        param_timeout_s: after this long from the first request, the unanswered parameters
+            are given up (their defaults apply: services/mavlink/params.py), s.
     """
 
     connection: str
@@ -111,6 +117,8 @@ class LinkParams:
     source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER
     signing_key: bytes | None = field(default=None, repr=False)
     signing_link_id: int = 1
+    param_names: tuple[str, ...] = ()
+    param_timeout_s: float = 5.0
 
     def __post_init__(self) -> None:
         parse_connection(self.connection)  # fail early on a bad string
@@ -126,7 +134,7 @@ class LinkParams:
             )
         for name in (
             "heartbeat_period_s", "command_timeout_s", "hold_timeout_s", "link_timeout_s",
-            "pose_timeout_s", "retry_s",
+            "pose_timeout_s", "retry_s", "param_timeout_s",
         ):  # fmt: skip
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -284,15 +292,32 @@ class LinkLogic:
         self._att_s = 0.0
         self.pose: PoseSample | None = None
         self._send_now = False
+        #: (link-clock time, text) of every stage and failsafe, oldest first (bounded).
+        self.log: deque[tuple[float, str]] = deque(maxlen=1000)
+        self._now = now
+        self.param_values: dict[str, float] = {}
+        self.param_pending: set[str] = set(params.param_names)
+        self.params_done = not params.param_names
+        self.params_since: float | None = None
+        self.last_param_s = -math.inf
+        self._sent_first_setpoint = False
+        self._sent_first_command = False
+
+    def stage(self, text: str) -> None:
+        """Record a stage for the operator's log (not shown as the status text)."""
+        self.log.append((self._now, text))
 
     # -- inputs --------------------------------------------------------------------------------
     def note(self, text: str) -> None:
         """Record a link event for the status (and the operator)."""
         self.statustext = f"lcnav: {text}"
         self.texts.append(self.statustext)
+        self.log.append((self._now, text))
 
     def on_connected(self, now: float, first: bool) -> None:
+        self._now = now
         self.connected = True
+        self.stage("connected" if first else "connected again")
         if not first:
             self.reconnects += 1
         # A new connection may be a restarted autopilot: ask for the rates again.
@@ -301,6 +326,7 @@ class LinkLogic:
         self.hb_keeper.next_s = now
 
     def on_disconnected(self, now: float, why: str) -> None:
+        self._now = now
         if self.connected:
             self.note(f"link lost ({why}); reconnecting")
         self.connected = False
@@ -313,6 +339,7 @@ class LinkLogic:
             raise LcnavInputError(
                 f"command v={v_m_s!r} m/s, w={w_rad_s!r} rad/s: must be finite numbers"
             )
+        self._now = now
         self.command = _Command(float(v_m_s), float(w_rad_s), float(stamp_s), now)
         if self.p.send_on_command:
             self._send_now = True
@@ -340,6 +367,7 @@ class LinkLogic:
             self.bad_packets += 1
 
     def on_message(self, msg: MavMessage, now: float) -> None:
+        self._now = now
         kind = msg.get_type()
         if kind == "BAD_DATA":
             self.on_bad_data(str(getattr(msg, "reason", "")))
@@ -360,17 +388,54 @@ class LinkLogic:
             if text is not None:
                 self.statustext = text
                 self.texts.append(text)
+                self.stage(f"vehicle says: {text}")
         elif kind == "COMMAND_ACK":
             self._on_ack(int(msg.command), int(msg.result))
+        elif kind == "PARAM_VALUE":
+            self._on_param(msg, now)
         else:
             ready = self.strategy.ekf_ready(msg)
             if ready is not None:
+                if ready != self.ekf_ready:
+                    self.stage(f"EKF {'ready' if ready else 'not ready'} (flags "
+                               f"0x{int(msg.flags):x})")  # fmt: skip
                 self.ekf_ready = ready
+
+    def _on_param(self, msg: MavMessage, now: float) -> None:
+        name, value = codec.decode_param_value(msg, bytewise=self.strategy.param_bytewise)
+        if name not in self.param_pending:
+            return  # a parameter we did not ask for (another GCS's list), or a repeat
+        self.param_pending.discard(name)
+        self.param_values[name] = value
+        if not self.param_pending and not self.params_done:
+            self.params_done = True
+            took = now - (self.params_since if self.params_since is not None else now)
+            self.stage(f"parameters read ({len(self.param_values)} in {took:.2f} s): "
+                       + ", ".join(f"{k}={v:g}" for k, v in self.param_values.items()))
+
+    def _read_params(self, now: float, out: list[MavMessage], ts: int, tc: int) -> None:
+        if self.params_done:
+            return
+        if self.params_since is None:
+            self.params_since = now
+            self.stage(f"reading {len(self.param_pending)} parameters: "
+                       + ", ".join(self.p.param_names))
+        if now - self.params_since >= self.p.param_timeout_s:
+            self.params_done = True
+            self.note(f"parameters not answered in {self.p.param_timeout_s:g} s: "
+                      f"{', '.join(sorted(self.param_pending))} (their defaults apply)")
+            return
+        if now - self.last_param_s >= self.p.retry_s:
+            self.last_param_s = now
+            out.extend(codec.param_request_read(name, target_system=ts, target_component=tc)
+                       for name in sorted(self.param_pending))  # fmt: skip
 
     def _update_pose(self) -> None:
         if self._local is None or self._att is None:
             return
         newer = self._local if self._local_s >= self._att_s else self._att
+        if self.pose is None:
+            self.stage("first pose (LOCAL_POSITION_NED + ATTITUDE)")
         self.pose = PoseSample(
             codec.pose_from_messages(self._local, self._att),
             max(self._local_s, self._att_s),
@@ -383,15 +448,24 @@ class LinkLogic:
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if self.target is None:
             self.target = src
+            self.stage(f"heartbeat: system {src[0]} component {src[1]}, type {int(msg.type)}, "
+                       f"autopilot {int(msg.autopilot)}")
         elif src != self.target:
             return
+        if self.last_hb_s is not None and now - self.last_hb_s > self.p.link_timeout_s:
+            self.stage(f"heartbeat again after {now - self.last_hb_s:.1f} s")
         self.last_hb_s = now
-        self.armed = self.strategy.armed(msg)
+        armed = self.strategy.armed(msg)
+        if armed != self.armed:
+            self.stage("armed" if armed else "disarmed")
+        self.armed = armed
         try:
             mode = self.strategy.mode_name(msg)
         except codec.MavlinkModeError:
             mode = f"UNKNOWN({int(msg.custom_mode)})"
         prev, self.mode = self.mode, mode
+        if mode != prev:
+            self.stage(f"mode {mode}" if not prev else f"mode {prev} -> {mode}")
         if self.armed and self.arm_wanted:
             self.arm_wanted = None  # one-shot: never re-arm after someone else disarms
         if self.arm_wanted is False and not self.armed:
@@ -419,6 +493,8 @@ class LinkLogic:
                 self.interval_pending.discard(mid)
                 if result != 0:
                     self.note(f"telemetry rate for message {mid} {name}; using the default rate")
+                else:
+                    self.stage(f"telemetry rate for message {mid} accepted")
         elif command == codec.MAV_CMD_DO_SET_MODE and result != 0:
             self.note(f"mode change {name}")
         elif command == codec.MAV_CMD_COMPONENT_ARM_DISARM and result != 0:
@@ -458,6 +534,7 @@ class LinkLogic:
 
     def poll(self, now: float) -> list[MavMessage]:
         """Everything due to be sent at ``now`` (possibly nothing)."""
+        self._now = now
         out: list[MavMessage] = []
         if not self.connected:
             return out  # nothing queued while disconnected
@@ -466,7 +543,11 @@ class LinkLogic:
         if self.target is None or not self.link_alive(now):
             return out
         ts, tc = self.target
+        self._read_params(now, out, ts, tc)
         if self.interval_pending and now - self.last_interval_s >= self.p.retry_s:
+            if self.last_interval_s == -math.inf:
+                self.stage(f"asking for telemetry at {self.p.telemetry_rate_hz:g} Hz "
+                           "(ATTITUDE, LOCAL_POSITION_NED)")
             self.last_interval_s = now
             out.extend(
                 m
@@ -495,6 +576,7 @@ class LinkLogic:
                 or (self.stream_since is not None and now - self.stream_since >= 0.5)
             )
             if pre_stream_ok:
+                self.stage(f"asking for {desired}")
                 self.mode_request = (desired, now)
                 out.append(self.strategy.set_mode_command(desired, target_system=ts,
                                                           target_component=tc))  # fmt: skip
@@ -513,6 +595,8 @@ class LinkLogic:
             return
         self.arm_tries += 1
         self.last_arm_s = now
+        self.stage(f"asking to {'arm' if self.arm_wanted else 'disarm'} (attempt "
+                   f"{self.arm_tries} of {self.p.arm_attempts})")
         out.append(self.strategy.arm_command(self.arm_wanted, target_system=ts,
                                              target_component=tc))  # fmt: skip
 
@@ -525,9 +609,15 @@ class LinkLogic:
             self.sp_keeper.rephase(now)
         elif not self.sp_keeper.due(now):
             return []
+        if not self._sent_first_setpoint:
+            self._sent_first_setpoint = True
+            self.stage(f"first setpoint sent ({self.p.setpoint_rate_hz:g} Hz stream)")
         if self.fresh(now):
             assert self.command is not None
             v, w = self.command.v_m_s, self.command.w_rad_s
+            if not self._sent_first_command and (v != 0.0 or w != 0.0):
+                self._sent_first_command = True
+                self.stage(f"first setpoint from a command: v {v:.3f} m/s, w {w:.3f} rad/s")
             if self.failsafe != "none":
                 self.note("commands are back")
             self.failsafe, self.zero_since = "none", None
@@ -801,6 +891,19 @@ class VehicleLink:
     def pose(self) -> PoseSample | None:
         with self.lock:
             return self.logic.pose
+
+    def drain_log(self) -> list[tuple[float, str]]:
+        """The stages and failsafes logged since the last call, oldest first."""
+        with self.lock:
+            out = list(self.logic.log)
+            self.logic.log.clear()
+            return out
+
+    def params(self) -> tuple[bool, dict[str, float], set[str]]:
+        """(reading finished, values read, names not answered)."""
+        with self.lock:
+            lg = self.logic
+            return lg.params_done, dict(lg.param_values), set(lg.param_pending)
 
     def texts(self) -> list[str]:
         """Recent STATUSTEXTs and link notes, oldest first."""

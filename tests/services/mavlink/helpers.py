@@ -14,8 +14,9 @@ from services.rover_sim import RoverParams, RoverServer
 
 T = TypeVar("T")
 
-#: Short EKF timeline so tests do not wait SITL's ~40 s.
-FAST = RoverParams(frame="skid", ekf_delay_s=0.4, origin_delay_s=0.2, init_s=0.05)
+#: Short EKF timeline so tests do not wait SITL's ~40 s; WP_SPEED 2 (the link tests' speeds).
+FAST = RoverParams(frame="skid", wp_speed_m_s=2.0, ekf_delay_s=0.4, origin_delay_s=0.2,
+                   init_s=0.05)
 
 
 def wait_for(cond: Callable[[], T], timeout_s: float, what: str, poll_s: float = 0.01) -> T:

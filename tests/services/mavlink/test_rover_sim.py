@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 from collections.abc import Iterator
 
@@ -12,9 +11,12 @@ from pymavlink.dialects.v20 import ardupilotmega as m2
 
 from lcnav_core.errors import LcnavInputError
 from services.mavlink import codec
+from services.mavlink.codec import MavMessage
 from services.rover_sim import (
+    GuidedTarget,
     RoverParams,
     RoverServer,
+    RoverSim,
     VehicleState,
     main,
     step_vehicle,
@@ -22,8 +24,8 @@ from services.rover_sim import (
 )
 from tests.services.mavlink.helpers import FAST, RawClient, running_sim, texts, wait_for
 
-SKID = RoverParams(frame="skid", actuator_delay_s=0.0)
-ACK = RoverParams(frame="ackermann", actuator_delay_s=0.0)
+SKID = RoverParams(frame="skid", actuator_delay_s=0.0, actuator_jitter_s=0.0)
+ACK = RoverParams(frame="ackermann", actuator_delay_s=0.0, actuator_jitter_s=0.0)
 
 
 def _run(state: VehicleState, v: float, r: float, p: RoverParams, seconds: float) -> VehicleState:
@@ -41,6 +43,61 @@ def test_speed_slews_at_accel_max() -> None:
     assert s.north_m == pytest.approx(0.5)  # a t^2 / 2
     s = _run(s, 2.0, 0.0, SKID, 1.5)
     assert s.speed_m_s == pytest.approx(2.0)  # then holds the target
+
+
+def test_braking_is_slower_than_the_slew_as_on_sitl() -> None:
+    """SITL braked at ~0.8 m/s^2 with ATC_DECEL_MAX 0 and ATC_ACCEL_MAX 1: from 1 m/s, stopped
+    after 1.25 s having covered v^2 / (2 * 0.8) = 0.625 m."""
+    assert SKID.braking_m_s2 == pytest.approx(0.8)
+    s = _run(VehicleState(speed_m_s=1.0), 0.0, 0.0, SKID, 1.0)
+    assert s.speed_m_s == pytest.approx(0.2)
+    s = _run(s, 0.0, 0.0, SKID, 0.26)
+    assert s.speed_m_s == 0.0  # stops at zero, does not reverse
+    assert s.north_m == pytest.approx(1.0 / (2 * 0.8), abs=1e-4)  # within the last step
+    # Reversing brakes to zero at the braking rate, then speeds up at ATC_ACCEL_MAX.
+    s = _run(VehicleState(speed_m_s=0.8), -1.0, 0.0, SKID, 1.0)
+    assert s.speed_m_s == pytest.approx(0.0, abs=1e-12)
+    s = _run(s, -1.0, 0.0, SKID, 0.5)
+    assert s.speed_m_s == pytest.approx(-0.5)
+    # ATC_DECEL_MAX, when set, replaces ATC_ACCEL_MAX for braking.
+    assert dataclasses.replace(SKID, decel_max_m_s2=2.0).braking_m_s2 == pytest.approx(1.6)
+
+
+def test_ackermann_curvature_bound_as_on_sitl() -> None:
+    """SITL's rover, asked 2 rad/s at 0.9-1 m/s, turned at most ~1.05 rad/s: |w| <= v / 0.9,
+    tracked to 95 %."""
+    for v in (0.9, 1.0):
+        s = _run(VehicleState(speed_m_s=v), v, 2.0, ACK, 3.0)
+        assert s.yaw_rate_rad_s == pytest.approx(0.95 * v / 0.9)
+        assert s.yaw_rate_rad_s <= 1.06
+
+
+def test_sitl_like_defaults() -> None:
+    p = RoverParams()
+    assert (p.frame, p.min_turn_radius_m, p.wp_speed_m_s, p.accel_max_m_s2) == (
+        "ackermann", 0.9, 5.0, 1.0)
+    assert p.braking_m_s2 == pytest.approx(0.8)
+    assert p.actuator_delay_s - p.actuator_jitter_s == pytest.approx(0.02)
+    assert p.actuator_delay_s + p.actuator_jitter_s == pytest.approx(0.06)
+    table = p.parameters()
+    assert table["WP_SPEED"][0] == 5.0 and table["TURN_RADIUS"][0] == 0.9
+    assert table["ATC_STR_RAT_MAX"][0] == pytest.approx(120.0)
+    assert (table["SERVO1_FUNCTION"][0], table["SERVO3_FUNCTION"][0]) == (26.0, 70.0)
+    skid = RoverParams(frame="skid").parameters()
+    assert (skid["SERVO1_FUNCTION"][0], skid["SERVO3_FUNCTION"][0]) == (73.0, 74.0)
+
+
+def test_actuator_delay_drawn_in_range_and_in_order() -> None:
+    """Each guided target acts 20-60 ms after it arrived, and never before an earlier one."""
+    sim = RoverSim(RoverParams(seed=3), 0.0)
+    for i in range(200):
+        sim._set_target(i * 0.005, GuidedTarget("rate", speed_m_s=float(i)))
+    acts = [t for t, _ in sim._pending]
+    delays = [t - i * 0.005 for i, t in enumerate(acts)]
+    assert acts == sorted(acts)
+    assert all(d >= 0.02 - 1e-12 for d in delays)
+    assert max(d for d in delays) <= 0.06 + 1e-12
+    assert len({round(d, 6) for d in delays}) > 50  # drawn, not constant
 
 
 def test_turn_rate_limit_and_slew() -> None:
@@ -80,6 +137,10 @@ def test_kinematics_circle() -> None:
 
 
 def test_params_are_validated() -> None:
+    with pytest.raises(LcnavInputError, match="jitter"):
+        RoverParams(actuator_delay_s=0.01, actuator_jitter_s=0.02)
+    with pytest.raises(LcnavInputError, match="braking_efficiency"):
+        RoverParams(braking_efficiency=0.0)
     with pytest.raises(LcnavInputError, match="frame"):
         RoverParams(frame="tank")  # type: ignore[arg-type]
     with pytest.raises(LcnavInputError, match="origin_delay_s"):
@@ -119,19 +180,86 @@ def _sp(v: float, r_ned: float, frame: int = 8, mask: int = 0x05C7, vy: float = 
     )
 
 
-def test_heartbeat_identity_and_boot_modes() -> None:
-    """1 Hz HEARTBEAT as Rover: type 10, autopilot 3, sysid 1; INITIALISING, then MANUAL."""
+def _beats(sim: RoverSim, seconds: float) -> list[tuple[float, MavMessage]]:
+    """Drive the pure simulator on its own 50 Hz schedule: (sim time, message) sent."""
+    out = []
+    for k in range(round(seconds * sim.params.physics_hz) + 1):
+        t = sim.t0 + k * sim.params.dt_s
+        out += [(t - sim.t0, m) for m in sim.due(t)]
+    return out
+
+
+def test_heartbeat_schedule_and_boot_modes() -> None:
+    """1 Hz HEARTBEAT on the simulator's own clock: INITIALISING for init_s, then MANUAL."""
+    sim = RoverSim(dataclasses.replace(FAST, init_s=1.5), 100.0)
+    beats = [(t, m.custom_mode) for t, m in _beats(sim, 4.0) if m.get_type() == "HEARTBEAT"]
+    assert [t for t, _ in beats] == pytest.approx([0.0, 1.0, 2.0, 3.0, 4.0])
+    assert [mode for _, mode in beats] == [16, 16, 0, 0, 0]
+
+
+def test_heartbeat_identity_over_tcp() -> None:
+    """Type 10, autopilot 3, sysid 1; INITIALISING first, then MANUAL."""
     with running_sim(dataclasses.replace(FAST, init_s=1.5)) as sim:
         c = RawClient(sim.ports[0])
-        beats: list[tuple[float, int]] = []
-        while not beats or beats[-1][1] != 0:
+        modes: list[int] = []
+        while not modes or modes[-1] != 0:
             hb = c.wait_msg(lambda m: m.get_type() == "HEARTBEAT", 2.5, "HEARTBEAT")
             assert (hb.type, hb.autopilot, hb.get_srcSystem()) == (10, 3, 1)
-            beats.append((sim.clock() - sim.sim.t0, hb.custom_mode))
-        assert [m for _, m in beats[:-1]] == [16] * (len(beats) - 1) and len(beats) >= 2
-        assert beats[-1][0] >= 1.5  # MANUAL only after init_s
-        gaps = [b[0] - a[0] for a, b in itertools.pairwise(beats)]
-        assert all(0.8 < g < 1.2 for g in gaps)  # 1 Hz
+            modes.append(int(hb.custom_mode))
+        assert modes[0] == 16 and set(modes[:-1]) == {16}
+        c.close()
+
+
+def test_waits_for_its_first_client_before_simulating() -> None:
+    """As SITL: no simulation, no EKF timeline and no extra port before a client connects to
+    the first port; the EKF delay counts from that connection."""
+    with running_sim(dataclasses.replace(FAST, ekf_delay_s=0.4), n_ports=2) as sim:
+        with pytest.raises(OSError):
+            RawClient(sim.ports[1]).close()  # SERIAL1 not open yet
+        assert not sim.booted.is_set() and not sim.sim.ekf_ready(sim.clock() + 100.0)
+        c = RawClient(sim.ports[0])
+        wait_for(sim.booted.is_set, 2.0, "the simulator booting on its first client")
+        booted_at = sim.sim.t0
+        gcs = RawClient(sim.ports[1])  # now listening
+        gcs.wait_msg(lambda m: m.get_type() == "HEARTBEAT", 2.0, "HEARTBEAT on SERIAL1")
+        _ready(sim)
+        assert sim.sim.ekf_ready(booted_at + 0.401) and not sim.sim.ekf_ready(booted_at + 0.39)
+        gcs.close()
+        c.close()
+
+
+def test_parameters_by_name_index_and_list(sim: RoverServer, client: RawClient) -> None:
+    table = sim.sim.params.parameters()
+    client.send(codec.param_request_read("TURN_RADIUS", target_system=1, target_component=1))
+    m = client.wait_msg(lambda m: m.get_type() == "PARAM_VALUE", 2.0, "PARAM_VALUE")
+    assert codec.decode_param_value(m) == ("TURN_RADIUS", 0.9)
+    assert (m.param_type, m.param_count) == (codec.MAV_PARAM_TYPE_REAL32, len(table))
+    client.send(m2.MAVLink_param_request_read_message(1, 1, b"", m.param_index))  # by index
+    again = client.wait_msg(lambda m: m.get_type() == "PARAM_VALUE", 2.0, "PARAM_VALUE")
+    assert codec.decode_param_value(again)[0] == "TURN_RADIUS"
+    client.send(codec.param_request_read("NO_SUCH_PARAM", target_system=1, target_component=1))
+    seen = client.marker()
+    assert not any(x.get_type() == "PARAM_VALUE" for x in seen)  # unknown: no answer
+    client.send(codec.param_request_list(target_system=1, target_component=1))
+    values = {}
+    while len(values) < len(table):
+        x = client.wait_msg(lambda m: m.get_type() == "PARAM_VALUE", 2.0, "PARAM_VALUE list")
+        name, value = codec.decode_param_value(x)
+        values[name] = value
+    assert values["WP_SPEED"] == 2.0  # FAST's; the default is rover.parm's 5
+    assert values["SERVO1_FUNCTION"] == 73.0 and values["ATC_DECEL_MAX"] == 0.0
+    assert values == {k: pytest.approx(v) for k, (v, _) in table.items()}
+
+
+def test_silent_parameter_is_never_answered() -> None:
+    with running_sim(dataclasses.replace(FAST, silent_params=("TURN_RADIUS",))) as sim:
+        c = RawClient(sim.ports[0])
+        c.send(codec.param_request_read("TURN_RADIUS", target_system=1, target_component=1))
+        c.send(codec.param_request_read("WP_SPEED", target_system=1, target_component=1))
+        m = c.wait_msg(lambda m: m.get_type() == "PARAM_VALUE", 2.0, "PARAM_VALUE")
+        assert codec.decode_param_value(m)[0] == "WP_SPEED"
+        seen = c.marker()
+        assert not any(x.get_type() == "PARAM_VALUE" for x in seen)
         c.close()
 
 
@@ -172,12 +300,23 @@ def test_message_intervals(sim: RoverServer, client: RawClient) -> None:
     assert client.command(511, 30, 1e6 / 40)[0] == 0  # 40 Hz accepted
     assert client.command(511, 30, 1e6 / 50)[0] == 2  # 50 Hz DENIED
     assert client.command(511, 32, 1e6 / 25)[0] == 0
+    assert sim.sim._rate_hz(30) == 40.0 and sim.sim._rate_hz(32) == 25.0
     client.inbox.clear()
-    t0 = sim.clock()
     wait_for(lambda: (client.pump(), sum(m.get_type() == "ATTITUDE" for m in client.inbox))[1]
-             >= 40, 3.0, "40 ATTITUDE messages")  # fmt: skip
-    rate = 40 / (sim.clock() - t0)
-    assert 30.0 < rate < 46.0
+             >= 40, 5.0, "40 ATTITUDE messages")  # fmt: skip
+
+
+def test_message_interval_schedule_on_the_sim_clock() -> None:
+    """40 Hz and 25 Hz asked, served from the 50 Hz loop: 40 and 25 messages per second of the
+    simulator's own time (its schedule keeps phase, it does not drift)."""
+    sim = RoverSim(FAST, 0.0)
+    for mid, rate in ((30, 40.0), (32, 25.0)):
+        cmd = codec.command_long(511, mid, 1e6 / rate, target_system=1, target_component=1)
+        assert sim.handle(cmd, 0.0).reply[0].result == 0
+    sent = [(t, m.get_type()) for t, m in _beats(sim, 3.0)]
+    in_last_two_s = [kind for t, kind in sent if 1.0 <= t < 3.0]  # LOCAL_POSITION_NED: origin
+    assert in_last_two_s.count("ATTITUDE") == 80
+    assert in_last_two_s.count("LOCAL_POSITION_NED") == 50
 
 
 def test_default_one_hz_and_request_data_stream(sim: RoverServer, client: RawClient) -> None:
@@ -337,7 +476,7 @@ def test_guided_timeout(sim: RoverServer, client: RawClient) -> None:
 
 
 def test_actuator_delay() -> None:
-    p = dataclasses.replace(FAST, actuator_delay_s=0.3)
+    p = dataclasses.replace(FAST, actuator_delay_s=0.3, actuator_jitter_s=0.0)
     with running_sim(p) as sim:
         c = RawClient(sim.ports[0])
         _guided_armed(sim, c)
@@ -375,8 +514,9 @@ def test_garbage_and_truncated_frames_to_sim_are_counted(sim: RoverServer,
 def test_signing_sim_rejects_unsigned() -> None:
     key = codec.signing_key_from_passphrase("lcnav-test")
     with running_sim(signing_key=key) as sim:
+        bad = RawClient(sim.ports[0])  # the first client boots the simulator
+        wait_for(sim.booted.is_set, 2.0, "the simulator booting")
         _ready(sim)
-        bad = RawClient(sim.ports[0])
         bad.send(codec.command_long(176, 1, 15, target_system=1, target_component=1))
         bad.send(_sp(1.0, 0.0))
         wait_for(lambda: sim.rejected_unsigned >= 2, 2.0, "unsigned messages rejected")
