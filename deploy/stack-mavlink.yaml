@@ -5,9 +5,11 @@
 # publishes perception, collisions and metrics, never a pose. Real time only.
 #
 # Placeholders as in stack.yaml, plus: url (the MAVLink connection), autopilot (ardupilot |
-# px4), bridge_flags (--arm, --signing-key FILE). {scenario} is the derived scenario the
-# launcher writes into the run directory: the navigator's v_max/w_max clipped to what the
-# rover can follow (WP_SPEED, ATC_STR_RAT_MAX, ATC_TURN_MAX_G).
+# px4), bridge_flags (--wp-speed, --arm, --signing-key FILE). The navigator plans with the
+# vehicle's own limits: the bridge reads its parameters (TURN_RADIUS, WP_SPEED, ATC_*, ...)
+# and publishes vehicle_limits; --vehicle-limits makes the navigator wait for them before it
+# commands any motion. The launcher records the navigator's resulting parameters in
+# DIR/scenario-vehicle.yaml.
 #
 # Failures end safe: navigator or estimator down -> no fresh cmd_vel -> the bridge sends zero
 # speed after 0.5 s and asks HOLD 1.5 s later; bridge down -> ArduPilot's own 3 s guided
@@ -36,7 +38,7 @@ services:
     restart: restart
   - name: navigator
     module: services.navigator
-    args: [--scenario, "{scenario}", --mode, realtime, "{nav_flags}"]
+    args: [--scenario, "{scenario}", --mode, realtime, --vehicle-limits, "{nav_flags}"]
     when: always
     restart: restart
   - name: mavlink

@@ -209,33 +209,43 @@ def _wait(proc: subprocess.Popen[bytes], timeout_s: float) -> None:
 
 def vehicle_stack(args: argparse.Namespace, scenario: Any, out: Path) -> tuple[
         Path, Any, dict[str, str]] | None:
-    """MAVLink mode (`--vehicle mavlink:URL`): the stack file, the derived scenario (navigator
-    limits clipped to what the rover can follow, written to DIR/scenario-vehicle.yaml for the
-    navigator and the world) and the extra placeholders; None without --vehicle."""
+    """MAVLink mode (`--vehicle mavlink:URL`): the stack file, the scenario and the extra
+    placeholders; None without --vehicle. The navigator's limits come from the vehicle at run
+    time (the bridge's vehicle_limits); `write_vehicle_scenario` records them."""
     if not args.vehicle:
         if args.arm:
             raise LcnavInputError("--arm needs --vehicle mavlink:URL")
         return None
-    from lcnav_core.placement import RoverLimits, navigator_limits
-    from lcnav_core.scenario import scenario_to_mapping
-
     kind, _, url = args.vehicle.partition(":")
     if kind != "mavlink" or not url:
         raise LcnavInputError(f"--vehicle {args.vehicle!r}: use mavlink:URL, e.g. "
                               "mavlink:tcp:127.0.0.1:5760 (SITL) or mavlink:/dev/ttyUSB0,57600")
-    v, w = navigator_limits(scenario.navigator.v_max_m_s, scenario.navigator.w_max_rad_s,
-                            RoverLimits(wp_speed_m_s=args.wp_speed))
-    derived = dataclasses.replace(
-        scenario.with_navigator(v_max_m_s=v, w_max_rad_s=w),
-        robot=dataclasses.replace(scenario.robot, v_max_m_s=v, w_max_rad_s=w))
-    path = (out / "scenario-vehicle.yaml").resolve()
-    path.write_text(yaml.safe_dump(scenario_to_mapping(derived), sort_keys=False))
-    flags = ["--arm"] if args.arm else []
+    if not args.wp_speed > 0:
+        raise LcnavInputError(f"--wp-speed {args.wp_speed:g}: must be a positive speed in m/s")
+    flags = ["--wp-speed", repr(args.wp_speed)] + (["--arm"] if args.arm else [])
     if args.signing_key:
         flags += ["--signing-key", str(Path(args.signing_key).resolve())]
-    return MAVLINK_STACK_FILE, derived, {"scenario": str(path), "mode": "realtime", "url": url,
-                                         "autopilot": args.autopilot,
-                                         "bridge_flags": " ".join(flags)}
+    (out / "scenario-vehicle.yaml").unlink(missing_ok=True)  # a previous run's record
+    return MAVLINK_STACK_FILE, scenario, {"mode": "realtime", "url": url,
+                                          "autopilot": args.autopilot,
+                                          "bridge_flags": " ".join(flags)}
+
+
+def write_vehicle_scenario(scenario: Any, limits: Any, path: Path) -> Any:
+    """The scenario as the navigator plans it for the vehicle of `limits` (a vehicle_limits
+    message), written to `path` (DIR/scenario-vehicle.yaml) as a record; returns it."""
+    from lcnav_core.scenario import scenario_to_mapping
+    from services.convert import navigator_params_for
+
+    nav = navigator_params_for(scenario.navigator, limits)
+    robot = dataclasses.replace(scenario.robot, v_max_m_s=nav.v_max_m_s,
+                                w_max_rad_s=nav.w_max_rad_s, kind=nav.vehicle_kind,
+                                r_min_m=nav.r_min_m, accel_max_m_s2=nav.accel_max_m_s2,
+                                decel_max_m_s2=nav.decel_max_m_s2,
+                                alpha_max_rad_s2=nav.alpha_max_rad_s2)
+    derived = dataclasses.replace(scenario, navigator=nav, robot=robot)
+    path.write_text(yaml.safe_dump(scenario_to_mapping(derived), sort_keys=False))
+    return derived
 
 
 def run_up(args: argparse.Namespace) -> int:
@@ -309,12 +319,26 @@ def run_up(args: argparse.Namespace) -> int:
     with transport.open_node(cfg, args.robot, "launcher") as node:
         results = {r: node.subscribe("result", robot=r) for r in robots}
         result_sub = results[args.robot]  # the main robot's: summary.json's top level
-        first_pose: list[float] = []  # wall time of tick 0: the loop's rate excludes start-up
+        # Wall time the run starts: the loop's rate excludes start-up. Tick 0's pose; in
+        # MAVLink mode, the world's "started" event (the bridge publishes poses from the start,
+        # through the EKF wait and arming; the run starts when the scenario is placed around
+        # the armed vehicle).
+        first_pose: list[float] = []
+        mavlink_mode = vehicle is not None
         pose_sub = node.subscribe(
-            "pose",
-            callback=lambda m: first_pose.append(time.monotonic()) if not first_pose else None)
+            "pose", callback=lambda m: first_pose.append(time.monotonic())
+            if not first_pose and not mavlink_mode else None)
         nav_sub = node.subscribe("nav_state")
         goal_sub = node.subscribe("goal")  # MAVLink mode places the target around the vehicle
+        run_clock: Any = None
+        limits_sub: Any = None
+        planned = scenario  # MAVLink mode: replaced by the scenario planned for the vehicle
+        if mavlink_mode:
+            run_clock = node.subscribe("clock")
+            node.subscribe("events", callback=lambda m: first_pose.append(time.monotonic())
+                           if m.kind == "started" and not first_pose else None)
+            limits_sub = node.subscribe("vehicle_limits")
+        limits_seen = None
         for spec in chosen:
             node.subscribe(f"stats/{spec.name}", robot=spec.robot,
                            callback=lambda m, n=spec.key: stats.__setitem__(n, m))
@@ -335,11 +359,18 @@ def run_up(args: argparse.Namespace) -> int:
                     with contextlib.suppress(transport.TransportError):
                         result = result_sub.wait_for(timeout_s=0.2)
                     pose, nav = pose_sub.latest, nav_sub.latest
-                    if pose is not None:
+                    if limits_sub is not None and limits_sub.latest is not None \
+                            and limits_seen is None:
+                        limits_seen = limits_sub.latest
+                        planned = write_vehicle_scenario(scenario, limits_seen,
+                                                         out / "scenario-vehicle.yaml")
+                    if pose is not None and (run_clock is None or first_pose):
                         goal = goal_sub.latest
                         tx, ty = (goal.x_m, goal.y_m) if goal else scenario.target[:2]
                         d = math.hypot(tx - pose.x_m, ty - pose.y_m)
-                        bar.n = round(pose.tick * scenario.navigator.dt_s, 1)
+                        sim_t = (pose.tick * scenario.navigator.dt_s if run_clock is None
+                                 else run_clock.latest.t_s if run_clock.latest else 0.0)
+                        bar.n = round(sim_t, 1)
                         bar.set_postfix_str(f"d={d:.2f} m {nav.controller if nav else ''}")
                     failed = stack.supervise(time.monotonic())
                     if failed and result is None:
@@ -365,10 +396,11 @@ def run_up(args: argparse.Namespace) -> int:
                 waiters["renderer"] = functools.partial(_video_progress, stats, frames)
             codes = stack.stop(waiters)
     wall = time.monotonic() - t_wall
-    summary = build_summary(result, stats, codes, scenario, args, wall, video, out,
-                            dict(stack.restarts), loop_s)
+    summary = build_summary(result, stats, codes, planned if limits_seen else scenario, args,
+                            wall, video, out, dict(stack.restarts), loop_s)
     if vehicle is not None:
-        summary |= {"mode": "mavlink", "vehicle": args.vehicle}
+        summary |= {"mode": "mavlink", "vehicle": args.vehicle,
+                    "vehicle_limits": vehicle_limits_summary(limits_seen)}
     if len(robots) > 1:
         summary["robots"] = {r: dataclasses.asdict(sub.latest) if sub.latest else None
                              for r, sub in results.items()}
@@ -383,6 +415,18 @@ def run_up(args: argparse.Namespace) -> int:
     if interrupted:
         return EXIT["interrupted"]
     return EXIT.get(summary["outcome"], 2)
+
+
+def vehicle_limits_summary(limits: Any) -> dict[str, Any]:
+    """summary.json's `vehicle_limits`: the bridge's message without stamp and seq, or why
+    there is none."""
+    if limits is None:
+        return {"received": False,
+                "note": "the bridge published no vehicle_limits (see mavlink.log): the "
+                        "navigator commanded no motion"}
+    d = dataclasses.asdict(limits)
+    del d["stamp_s"], d["seq"]
+    return {"received": True, **d}
 
 
 def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | None],
@@ -489,7 +533,8 @@ def register(subparsers: Any) -> None:
     mav.add_argument("--arm", action="store_true", help="let the bridge arm the vehicle")
     mav.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
     mav.add_argument("--wp-speed", type=float, default=2.0,
-                     help="the autopilot's WP_SPEED, m/s: the navigator's v_max is capped by it")
+                     help="m/s: the speed limit assumed when the vehicle's WP_SPEED cannot be "
+                     "read (the navigator's v_max is capped by the vehicle's)")
     mav.add_argument("--signing-key", default=None, metavar="FILE",
                      help="MAVLink 2 signing key file for the bridge")
     up.set_defaults(func=run_up)

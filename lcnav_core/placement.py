@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.geometry import normalise_ellipse, wrap_angle
+from lcnav_core.navigator import NavigatorParams
 from lcnav_core.scenario import ObstacleSpec, Scenario
 from lcnav_core.world import Motion
 
@@ -165,3 +166,51 @@ def navigator_limits(v_max_m_s: float, w_max_rad_s: float,
     v = min(float(v_max_m_s), rover.wp_speed_m_s)
     w = min(float(w_max_rad_s), rover.turn_rate_max_rad_s, rover.lateral_accel_max_m_s2 / v)
     return v, w
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    """A vehicle's own limits as its autopilot reports them (MAVLink mode: the bridge's
+    ``vehicle_limits`` message; services/convert.py builds this from it).
+
+    Attributes:
+        kind: "unicycle" (turns in place) or "ackermann" (|w| <= |v| / r_min_m).
+        r_min_m: minimum turning radius, m (ackermann; 0 for a unicycle).
+        v_max_m_s: the autopilot's speed ceiling, m/s.
+        w_max_rad_s: its turn-rate limit, rad/s.
+        lateral_accel_max_m_s2: lateral acceleration limit, m/s^2 (0: none).
+        accel_max_m_s2, decel_max_m_s2: speeding up / braking, m/s^2 (0: unlimited).
+        alpha_max_rad_s2: turn-rate slew, rad/s^2 (0: unlimited).
+        command_timeout_s: how long the vehicle keeps the last command once commands stop, s.
+    """
+
+    kind: str
+    r_min_m: float
+    v_max_m_s: float
+    w_max_rad_s: float
+    lateral_accel_max_m_s2: float
+    accel_max_m_s2: float
+    decel_max_m_s2: float
+    alpha_max_rad_s2: float
+    command_timeout_s: float
+
+
+def navigator_for_vehicle(params: NavigatorParams, vehicle: VehicleModel) -> NavigatorParams:
+    """The navigator's parameters for a real vehicle: its kinematic model, turning radius,
+    accelerations and command timeout replace the scenario's; ``v_max`` and ``w_max`` are
+    only ever lowered. ``w_max`` is the turn rate the vehicle reaches at the navigator's top
+    speed: ``min(scenario, turn-rate limit, lateral accel / v_max, v_max / r_min (ackermann))``
+    (the same rule as :func:`navigator_limits`, with the vehicle's values)."""
+    v = min(params.v_max_m_s, vehicle.v_max_m_s)
+    w = min(params.w_max_rad_s, vehicle.w_max_rad_s)
+    if vehicle.lateral_accel_max_m_s2 > 0:
+        w = min(w, vehicle.lateral_accel_max_m_s2 / v)
+    ackermann = vehicle.kind == "ackermann"
+    if ackermann:
+        w = min(w, v / vehicle.r_min_m)
+    return dataclasses.replace(
+        params, v_max_m_s=v, w_max_rad_s=w,
+        vehicle_kind="ackermann" if ackermann else "unicycle",
+        r_min_m=vehicle.r_min_m if ackermann else 0.0,
+        accel_max_m_s2=vehicle.accel_max_m_s2, decel_max_m_s2=vehicle.decel_max_m_s2,
+        alpha_max_rad_s2=vehicle.alpha_max_rad_s2, command_timeout_s=vehicle.command_timeout_s)

@@ -13,11 +13,13 @@ import numpy as np
 from lcnav_core.navigator import (
     CONTROLLER_NAMES,
     PHASE_NAMES,
+    NavigatorParams,
     Obstacles,
     Trace,
     event_names,
 )
 from lcnav_core.perception import obstacles_from_tracks
+from lcnav_core.placement import VehicleModel, navigator_for_vehicle
 from lcnav_core.scan import Scan
 from lcnav_core.scenario import Scenario
 from lcnav_core.world import beam_angles
@@ -96,3 +98,20 @@ def event_bits(names: tuple[str, ...]) -> int:
 
     by_name = {v: k for k, v in EVENT_NAMES.items()}
     return sum(by_name.get(n, 0) for n in names)
+
+
+def vehicle_model(limits: msgs.VehicleLimits) -> VehicleModel:
+    """The core's vehicle model from the bridge's vehicle_limits message."""
+    return VehicleModel(kind=limits.kinematic, r_min_m=limits.r_min_m,
+                        v_max_m_s=limits.v_max_m_s, w_max_rad_s=limits.w_max_rad_s,
+                        lateral_accel_max_m_s2=limits.lateral_accel_max_m_s2,
+                        accel_max_m_s2=limits.accel_max_m_s2,
+                        decel_max_m_s2=limits.decel_max_m_s2,
+                        alpha_max_rad_s2=limits.alpha_max_rad_s2,
+                        command_timeout_s=limits.command_timeout_s)
+
+
+def navigator_params_for(params: NavigatorParams, limits: msgs.VehicleLimits) -> NavigatorParams:
+    """The navigator's parameters planned for the vehicle of ``limits`` (never faster or
+    turning harder than ``params``: lcnav_core.placement.navigator_for_vehicle)."""
+    return navigator_for_vehicle(params, vehicle_model(limits))

@@ -39,9 +39,11 @@ LIMITS_PERIOD_S = 1.0
 
 
 def log(t0: float, t: float, text: str) -> None:
-    """One line of the bridge's log: wall time, seconds since start, what happened. Flushed
-    at once: stdout is a file under `lcnav up`, and a killed bridge must leave its story."""
-    wall = datetime.now().strftime("%H:%M:%S.%f")[:-3]
+    """One line of the bridge's log: the wall time of the event (``t`` on the monotonic clock
+    the link uses), seconds since start, what happened. Flushed at once: stdout is a file under
+    `lcnav up`, and a killed bridge must leave its story."""
+    when = datetime.fromtimestamp(time.time() - (time.monotonic() - t))
+    wall = when.strftime("%H:%M:%S.%f")[:-3]
     print(f"{wall} +{t - t0:8.3f} s  {text}", flush=True)
 
 

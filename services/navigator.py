@@ -4,6 +4,11 @@ Lockstep: for each tick k it waits until it holds both the pose and the obstacle
 steps lcnav_core's navigator and publishes nav_state then cmd_vel (tick k). Real time: it steps
 on every new pose with the latest obstacles; when the obstacles or the pose go stale it
 commands a stop instead of driving blind (nav_state.stop_reason says why).
+
+MAVLink mode (`--vehicle-limits`): the vehicle's own limits come from the bridge's
+`vehicle_limits` message; the navigator plans with them (kinematic model, turning radius,
+accelerations, the bridge's command timeout; v_max and w_max only ever lowered:
+lcnav_core.placement.navigator_for_vehicle) and commands no motion before it has them.
 """
 
 from __future__ import annotations
@@ -26,10 +31,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = service_parser("navigator", __doc__.split("\n\n")[0])
     parser.add_argument("--no-af", action="store_true", help="turn the adaptive function off")
     parser.add_argument("--no-safety", action="store_true", help="turn the safety mode off")
+    parser.add_argument("--vehicle-limits", action="store_true",
+                        help="MAVLink mode: plan with the vehicle's limits (the bridge's "
+                        "vehicle_limits message) and command no motion before they arrive")
     args, scenario = parse(parser, argv)
     assert scenario is not None
-    params = dataclasses.replace(scenario.navigator, adaptive=not args.no_af,
-                                 safety=not args.no_safety)
+    base = dataclasses.replace(scenario.navigator, adaptive=not args.no_af,
+                               safety=not args.no_safety)
+    params = base
     stop = stop_event()
     lockstep = args.mode == "lockstep"
     inbox: queue.Queue[msgs.Pose | msgs.Obstacles | msgs.Goal] = queue.Queue()
@@ -43,6 +52,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         obstacles_sub = node.subscribe("obstacles", callback=inbox.put)
         cmd_pub = node.publisher("cmd_vel")
         state_pub = node.publisher("nav_state")
+        limits_sub = node.subscribe("vehicle_limits") if args.vehicle_limits else None
+        applied: msgs.VehicleLimits | None = None
         node.declare_alive()
         state = NavigatorState.initial(1)
         poses: dict[int, msgs.Pose] = {}
@@ -86,6 +97,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                     obstacles = None
                 stop_reason = "" if obstacles is not None else (
                     f"obstacles stale (none newer than {obstacles_stale:g} s)")
+            if limits_sub is not None:
+                limits = limits_sub.latest
+                if limits is not None and (applied is None or dataclasses.astuple(limits)[2:]
+                                           != dataclasses.astuple(applied)[2:]):
+                    params, applied = convert.navigator_params_for(base, limits), limits
+                    print(f"vehicle limits: {limits.kinematic}, r_min {params.r_min_m:g} m, "
+                          f"v_max {params.v_max_m_s:g} m/s, w_max {params.w_max_rad_s:.4g} "
+                          f"rad/s, accel {params.accel_max_m_s2:g}, decel "
+                          f"{params.decel_max_m_s2:g} m/s^2, command timeout "
+                          f"{params.command_timeout_s:g} s", flush=True)
+                if applied is None and not stop_reason:
+                    stop_reason = "waiting for the vehicle's limits (vehicle_limits)"
             # Forget what is older than the tick served: a late message never drives the robot.
             poses = {k: v for k, v in poses.items() if k > tick}
             seen = {k: v for k, v in seen.items() if k > tick}

@@ -917,7 +917,8 @@ class RoverServer:
                         socks.append(ch.client)
                     elif ch.listening:
                         socks.append(ch.listener)
-            timeout = max(0.0, next_tick - self.clock())
+            # Before the first client there is nothing to simulate: just wait for it.
+            timeout = max(0.0, next_tick - self.clock()) if self.sim.booted else dt
             readable, _, _ = select.select(socks, [], [], min(timeout, dt))
             with self.lock:
                 if not self.frozen:

@@ -302,6 +302,7 @@ class LinkLogic:
         self.last_param_s = -math.inf
         self._sent_first_setpoint = False
         self._sent_first_command = False
+        self._had_command = False
 
     def stage(self, text: str) -> None:
         """Record a stage for the operator's log (not shown as the status text)."""
@@ -619,13 +620,15 @@ class LinkLogic:
                 self._sent_first_command = True
                 self.stage(f"first setpoint from a command: v {v:.3f} m/s, w {w:.3f} rad/s")
             if self.failsafe != "none":
-                self.note("commands are back")
+                self.note("commands are back" if self._had_command else "first command")
             self.failsafe, self.zero_since = "none", None
+            self._had_command = True
         else:
             v, w = 0.0, 0.0
             if self.failsafe == "none":
                 self.failsafe, self.zero_since = "zero", now
-                self.note("command source silent: sending zero speed")
+                self.note("command source silent: sending zero speed" if self._had_command
+                          else "no command yet: sending zero speed")
             elif (
                 self.failsafe == "zero"
                 and self.zero_since is not None

@@ -208,7 +208,8 @@ class SnapshotBuilder:
         self._state = Snapshot(t_s=-math.inf, bounds=bounds, geometry=self.geometry)
         self._trail: list[TrailPoint] = []
         self._events: list[tuple[float, tuple[str, ...]]] = []
-        self.first_stamp_s: float | None = None  # of the first pose: where frames start
+        self.first_stamp_s: float | None = None  # of the first pose
+        self.goal_stamp_s: float | None = None  # of the first goal
         self.last_stamp_s = -math.inf
 
     def push(self, name: str, msg: msgs.Message) -> None:
@@ -227,9 +228,21 @@ class SnapshotBuilder:
             self.late += 1
         if name == "pose" and (self.first_stamp_s is None or stamp < self.first_stamp_s):
             self.first_stamp_s = stamp
+        if name == "goal" and self.goal_stamp_s is None:
+            self.goal_stamp_s = stamp
         self.last_stamp_s = max(self.last_stamp_s, stamp)
         heapq.heappush(self._queue, (stamp, _PRIORITY[name], self._arrival, name, msg))
         self._arrival += 1
+
+    @property
+    def start_stamp_s(self) -> float | None:
+        """Where frames start: the first pose, or the goal if it came later. A simulated world
+        sets its goal at t = 0, so that is its first pose; in MAVLink mode the bridge publishes
+        the vehicle's pose from the start (the EKF wait included) and the world sets the goal
+        when it places the scenario, armed: the video starts with the run."""
+        if self.first_stamp_s is None or self.goal_stamp_s is None:
+            return None
+        return max(self.first_stamp_s, self.goal_stamp_s)
 
     @property
     def pending(self) -> int:

@@ -1,7 +1,8 @@
 """From a stream of messages to the frames of a video, in order: shared by the live renderer
 service and `lcnav render`, which is what makes their frames the same.
 
-Frames sit on the global grid `t = i * period` (`FrameClock`), starting at the first pose.
+Frames sit on the global grid `t = i * period` (`FrameClock`), starting at the run's start
+(`SnapshotBuilder.start_stamp_s`: the first pose, or the goal when it comes later).
 A frame at `t` is drawn once every message stamped at or before `t` has had a chance to
 arrive: when some message stamped later than `t + lag_s` has been seen (the watermark), or
 when the stream ends (`flush`). Messages are folded by stamp, not by arrival, so the order in
@@ -48,8 +49,8 @@ class FrameSequencer:
     def push(self, name: str, msg: msgs.Message) -> None:
         """One decoded message of topic `name` (``"pose"``, ``"nav_state"``, ...)."""
         self.builder.push(name, msg)
-        if self._next is None and self.builder.first_stamp_s is not None:
-            self._next = self.clock.first_index(self.builder.first_stamp_s)
+        if self._next is None and self.builder.start_stamp_s is not None:
+            self._next = self.clock.first_index(self.builder.start_stamp_s)
 
     def next_instant(self) -> float | None:
         """Sim time of the next frame to draw (None before the first pose)."""
@@ -60,7 +61,10 @@ class FrameSequencer:
         yield from self._upto(self.builder.last_stamp_s - self.lag_s)
 
     def flush(self) -> Iterator[tuple[float, NDArray[np.uint8]]]:
-        """Every remaining frame up to the latest stamp seen (end of the stream)."""
+        """Every remaining frame up to the latest stamp seen (end of the stream). A stream with
+        poses and no goal is drawn from its first pose."""
+        if self._next is None and self.builder.first_stamp_s is not None:
+            self._next = self.clock.first_index(self.builder.first_stamp_s)
         yield from self._upto(self.builder.last_stamp_s)
 
     def _upto(self, t_end_s: float) -> Iterator[tuple[float, NDArray[np.uint8]]]:
