@@ -395,6 +395,9 @@ def run_up(args: argparse.Namespace) -> int:
                 frames = None if result is None else FrameClock(20.0).count(0.0, result.duration_s)
                 waiters["renderer"] = functools.partial(_video_progress, stats, frames)
             codes = stack.stop(waiters)
+    if limits_seen is None and limits_sub is not None and limits_sub.latest is not None:
+        limits_seen = limits_sub.latest  # arrived after the loop's last look (an interrupt)
+        planned = write_vehicle_scenario(scenario, limits_seen, out / "scenario-vehicle.yaml")
     wall = time.monotonic() - t_wall
     summary = build_summary(result, stats, codes, planned if limits_seen else scenario, args,
                             wall, video, out, dict(stack.restarts), loop_s)

@@ -1,4 +1,4 @@
-"""Placing a scenario around a real vehicle, and the navigator limits a rover can follow.
+"""Placing a scenario around a real vehicle, and the navigator's parameters for that vehicle.
 
 MAVLink mode (``lcnav up SCENARIO --vehicle mavlink:URL``): the autopilot owns the motion and
 its pose is relative to its EKF origin, wherever that is. The scenario's virtual obstacles and
@@ -28,8 +28,6 @@ from lcnav_core.world import Motion
 
 FloatArray = NDArray[np.float64]
 
-#: Standard gravity, m/s^2 (ArduPilot's ATC_TURN_MAX_G is in these units).
-G_M_S2 = 9.80665
 
 
 @dataclass(frozen=True)
@@ -130,45 +128,6 @@ def place_scenario(scenario: Scenario, vehicle_pose: Sequence[float]) -> Scenari
 
 
 @dataclass(frozen=True)
-class RoverLimits:
-    """What an autopilot-driven rover can follow (ArduPilot names in brackets).
-
-    Attributes:
-        wp_speed_m_s: the autopilot's speed ceiling in guided mode [WP_SPEED], m/s.
-        turn_rate_max_rad_s: turn-rate limit [ATC_STR_RAT_MAX, 120 deg/s], rad/s.
-        turn_max_g: lateral acceleration limit [ATC_TURN_MAX_G], in g (9.80665 m/s^2).
-    """
-
-    wp_speed_m_s: float = 2.0
-    turn_rate_max_rad_s: float = math.radians(120.0)
-    turn_max_g: float = 0.6
-
-    def __post_init__(self) -> None:
-        for name in ("wp_speed_m_s", "turn_rate_max_rad_s", "turn_max_g"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise LcnavInputError(f"rover limits: {name} must be positive, got {value!r}")
-
-    @property
-    def lateral_accel_max_m_s2(self) -> float:
-        return self.turn_max_g * G_M_S2
-
-
-def navigator_limits(v_max_m_s: float, w_max_rad_s: float,
-                     rover: RoverLimits) -> tuple[float, float]:
-    """The navigator's (v_max_m_s, w_max_rad_s) clipped to what the rover can follow.
-
-    ``v_max <= WP_SPEED`` (the autopilot clamps faster speeds, which would make the
-    navigator's model of its own commands wrong) and ``w_max <= min(ATC_STR_RAT_MAX,
-    lateral accel / v_max)``: the navigator's one turn-rate bound must hold at its top speed,
-    where the lateral-acceleration limit is tightest. Never raises a limit.
-    """
-    v = min(float(v_max_m_s), rover.wp_speed_m_s)
-    w = min(float(w_max_rad_s), rover.turn_rate_max_rad_s, rover.lateral_accel_max_m_s2 / v)
-    return v, w
-
-
-@dataclass(frozen=True)
 class VehicleModel:
     """A vehicle's own limits as its autopilot reports them (MAVLink mode: the bridge's
     ``vehicle_limits`` message; services/convert.py builds this from it).
@@ -199,8 +158,10 @@ def navigator_for_vehicle(params: NavigatorParams, vehicle: VehicleModel) -> Nav
     """The navigator's parameters for a real vehicle: its kinematic model, turning radius,
     accelerations and command timeout replace the scenario's; ``v_max`` and ``w_max`` are
     only ever lowered. ``w_max`` is the turn rate the vehicle reaches at the navigator's top
-    speed: ``min(scenario, turn-rate limit, lateral accel / v_max, v_max / r_min (ackermann))``
-    (the same rule as :func:`navigator_limits`, with the vehicle's values)."""
+    speed: ``min(scenario, turn-rate limit, lateral accel / v_max, v_max / r_min (ackermann))``:
+    the one turn-rate bound must hold at top speed, where the lateral-acceleration limit is
+    tightest. ``v_max`` stays within the autopilot's ceiling (it clamps faster speeds, which
+    would make the navigator's model of its own commands wrong)."""
     v = min(params.v_max_m_s, vehicle.v_max_m_s)
     w = min(params.w_max_rad_s, vehicle.w_max_rad_s)
     if vehicle.lateral_accel_max_m_s2 > 0:

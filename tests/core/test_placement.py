@@ -18,9 +18,10 @@ from hypothesis import strategies as st
 
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.geometry import ellipse_level, wrap_angle
+from lcnav_core.navigator import NavigatorParams
 from lcnav_core.placement import (
-    RoverLimits,
-    navigator_limits,
+    VehicleModel,
+    navigator_for_vehicle,
     place_scenario,
     transform_between,
 )
@@ -139,17 +140,22 @@ def test_the_placed_scenario_round_trips_through_yaml_form() -> None:
     assert x0 <= -7.0 <= x1 and y0 <= 12.0 <= y1
 
 
-def test_navigator_limits_follow_the_rover() -> None:
-    ardupilot = RoverLimits()  # WP_SPEED 2, ATC_STR_RAT_MAX 120 deg/s, ATC_TURN_MAX_G 0.6
-    assert navigator_limits(1.0, 2.0, ardupilot) == (1.0, 2.0)  # already within
-    assert navigator_limits(3.0, 2.0, ardupilot) == (2.0, 2.0)  # clamped to WP_SPEED
-    v, w = navigator_limits(1.5, 5.0, ardupilot)
-    assert (v, w) == (1.5, pytest.approx(math.radians(120)))  # the turn-rate limit
-    fast = dataclasses.replace(ardupilot, wp_speed_m_s=4.0)
-    v, w = navigator_limits(4.0, 5.0, fast)
-    assert w == pytest.approx(0.6 * 9.80665 / 4.0)  # lateral acceleration at top speed
-    assert v * w <= fast.lateral_accel_max_m_s2 + 1e-12
-    with pytest.raises(LcnavInputError, match="wp_speed_m_s"):
-        RoverLimits(wp_speed_m_s=0.0)
+def test_navigator_for_vehicle_lowers_limits_and_takes_the_vehicle_model() -> None:
+    """w_max is what the vehicle turns at the navigator's top speed; nothing is raised."""
+    car = VehicleModel(kind="ackermann", r_min_m=0.9, v_max_m_s=5.0,
+                       w_max_rad_s=math.radians(120), lateral_accel_max_m_s2=0.6 * 9.80665,
+                       accel_max_m_s2=1.0, decel_max_m_s2=0.8, alpha_max_rad_s2=2.0,
+                       command_timeout_s=0.5)
+    nav = navigator_for_vehicle(NavigatorParams(v_max_m_s=1.0, w_max_rad_s=2.0), car)
+    assert (nav.v_max_m_s, nav.w_max_rad_s) == (1.0, pytest.approx(1.0 / 0.9))  # v / R binds
+    assert (nav.vehicle_kind, nav.r_min_m, nav.decel_max_m_s2, nav.command_timeout_s) == (
+        "ackermann", 0.9, 0.8, 0.5)
+    skid = dataclasses.replace(car, kind="unicycle", r_min_m=0.0, v_max_m_s=2.0)
+    nav = navigator_for_vehicle(NavigatorParams(v_max_m_s=3.0, w_max_rad_s=5.0), skid)
+    assert (nav.v_max_m_s, nav.w_max_rad_s) == (2.0, pytest.approx(math.radians(120)))
+    fast = dataclasses.replace(skid, v_max_m_s=4.0)
+    nav = navigator_for_vehicle(NavigatorParams(v_max_m_s=4.0, w_max_rad_s=5.0), fast)
+    assert nav.w_max_rad_s == pytest.approx(0.6 * 9.80665 / 4.0)  # lateral accel at top speed
+    assert (nav.vehicle_kind, nav.r_min_m) == ("unicycle", 0.0)
     with pytest.raises(LcnavInputError, match="finite"):
         transform_between((0.0, 0.0, 0.0), (math.nan, 0.0, 0.0))

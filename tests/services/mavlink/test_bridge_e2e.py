@@ -475,9 +475,11 @@ def test_a_killed_navigator_stops_the_rover_short_of_every_obstacle(
         vehicle: Vehicle, tmp_path: Path) -> None:
     """SIGKILL to the navigator at the worst moment of the approach: just after the rover came
     closest to being unable to stop (the free distance straight ahead minus the stopping
-    distance at its speed, at its minimum). From the kill to standstill (a restarted navigator
-    is held with SIGSTOP meanwhile, so the failsafe alone acts: the last command for
-    --cmd-timeout, then zero speed) the rover must not touch any obstacle. Measured on the
+    distance at its speed, at its minimum; detected one pose late, ~40 ms, when that margin
+    has grown again: the state is physically the same, the straight-ahead margin is not,
+    as the heading sweeps past an obstacle's edge). From the kill to standstill (a restarted
+    navigator is held with SIGSTOP meanwhile, so the failsafe alone acts: the last command
+    for --cmd-timeout, then zero speed) the rover must not touch any obstacle. Measured on the
     vehicle's true poses (the GCS port) against the placed scenario's obstacles."""
     up = start_up(tmp_path, APPROACH, f"tcp:127.0.0.1:{vehicle.port}")
     w = Watcher(vehicle.extra_port, up)
