@@ -161,3 +161,24 @@ def test_planned_track_appears_when_avoidance_starts(recorded_run) -> None:  # t
     dx, dy = track[-1, 0] - h, track[-1, 1] - k
     xs, ys = math.cos(om) * dx + math.sin(om) * dy, -math.sin(om) * dx + math.cos(om) * dy
     assert (xs / a) ** 2 + (ys / bb) ** 2 == pytest.approx(1.0, abs=0.05)
+
+
+def test_frames_start_with_the_run_not_with_the_first_pose() -> None:
+    """MAVLink mode: the bridge publishes the vehicle's pose from its start (through the EKF
+    wait); the world sets the goal when it places the scenario. Frames start at the goal.
+    A simulated world's goal is stamped 0, so there the first pose starts the frames."""
+    clock = FrameClock(20.0)
+    seq = FrameSequencer(SnapshotBuilder(), clock, 64, 64)
+    for i in range(200):  # 10 s of poses before the run
+        seq.push("pose", _pose(0.0, 0.0, t=1000.0 + 0.05 * i))
+    assert seq.next_instant() is None  # no goal yet: no frame
+    seq.push("goal", m.Goal(stamp_s=1010.0, seq=0, x_m=5.0, y_m=5.0, radius_m=0.2))
+    assert seq.next_instant() == pytest.approx(1010.0)
+    sim = FrameSequencer(SnapshotBuilder(), clock, 64, 64)
+    sim.push("goal", m.Goal(stamp_s=0.0, seq=0, x_m=5.0, y_m=5.0, radius_m=0.2))
+    sim.push("pose", _pose(0.0, 0.0, t=0.0))
+    assert sim.next_instant() == 0.0
+    poses_only = FrameSequencer(SnapshotBuilder(), clock, 64, 64)  # a log without its goal
+    poses_only.push("pose", _pose(0.0, 0.0, t=2.0))
+    poses_only.push("pose", _pose(0.0, 0.0, t=2.1))
+    assert [t for t, _ in poses_only.flush()] == pytest.approx([2.0, 2.05, 2.1])
