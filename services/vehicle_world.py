@@ -2,8 +2,9 @@
 metrics of the scenario's virtual obstacles around a real (or SITL) vehicle.
 
 The autopilot owns the motion and the MAVLink bridge publishes its pose; this service never
-publishes a pose. It waits for the bridge's pose (and, by default, for the vehicle to be armed),
-places the scenario rigidly so that its start pose is the vehicle's pose
+publishes a pose. It waits for the bridge's pose and the vehicle's limits (vehicle_limits: the
+navigator plans with them) and, by default, for the vehicle to be armed; then it places the
+scenario rigidly so that its start pose is the vehicle's pose
 (lcnav_core.placement), then on the wall clock at the scenario's rate observes the world
 around the latest pose (collision / reached / timeout) and publishes clock (mode "mavlink"),
 truth, scan, obstacles (truth perception), goal and events, and the final result. A pose
@@ -38,6 +39,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "alive before the run starts")
     parser.add_argument("--no-wait-armed", action="store_true",
                         help="start at the first pose instead of when the vehicle is armed")
+    parser.add_argument("--no-wait-limits", action="store_true",
+                        help="start without the bridge's vehicle_limits (the navigator, which "
+                        "needs them to drive, may still be waiting)")
     parser.add_argument("--placed-out", type=Path, default=None,
                         help="write the placed scenario (world-frame YAML) to this file")
     args, scenario = parse(parser, argv)
@@ -51,16 +55,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                ("clock", "truth", "scan", "obstacles", "goal", "events", "result")}
         poses = node.subscribe("pose")
         status = node.subscribe("vehicle_status")
+        limits = node.subscribe("vehicle_limits")
         nav_states = node.subscribe("nav_state", queue_size=256)
         cmds = node.subscribe("cmd_vel", callback=lambda m: _latency(node, m))
         node.declare_alive()
         wanted = [s for s in args.wait_for.split(",") if s]
         if wanted:
             node.wait_for_alive(wanted, timeout_s=30.0)
-        print("waiting for the vehicle's pose" + ("" if args.no_wait_armed else
-              " and for it to be armed"), flush=True)
+        print("waiting for the vehicle's pose" + ("" if args.no_wait_limits else ", its limits")
+              + ("" if args.no_wait_armed else " and for it to be armed"), flush=True)
         while not stop.is_set() and (poses.fresh() is None or not (
-                args.no_wait_armed or ((st := status.fresh()) is not None and st.armed))):
+                args.no_wait_armed or ((st := status.fresh()) is not None and st.armed))
+                or not (args.no_wait_limits or limits.latest is not None)):
             stop.wait(0.05)
         if stop.is_set():
             return 0
