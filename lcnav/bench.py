@@ -147,6 +147,17 @@ def summarise(results: dict[str, list[EpisodeResult]], wall_s: float) -> dict[st
             "min_clearance_m": distribution([r.metrics["min_clearance_m"] for r in rs]),
             "stability_violations": distribution([r.metrics["stability_violations"] for r in rs]),
             "events": events,
+            # A mover running into a robot that had stopped: counted apart, not a collision.
+            "struck_while_stopped_rate": outcomes.count("struck_while_stopped") / n,
+            # The safety layer: the fraction of ticks it changed the command for an obstacle.
+            "intervention_fraction": distribution([r.metrics.get("intervention_fraction", 0.0)
+                                                   for r in rs]),
+            "ticks_with_intervention": sum(r.metrics.get("interventions", 0) for r in rs)
+            / max(1, sum(r.metrics["ticks"] for r in rs)),
+            "filter_stability_violations": sum(r.metrics.get("filter_stability_violations", 0)
+                                               for r in rs),
+            "max_obstacle_switches_1s": max((r.metrics.get("max_obstacle_switches_1s", 0)
+                                             for r in rs), default=0),
             "collided_episodes": [i for i, r in enumerate(rs) if r.outcome == "collision"][:50],
             "timed_out_episodes": [i for i, r in enumerate(rs) if r.outcome == "timeout"][:50],
         }
@@ -179,15 +190,18 @@ def markdown_table(summary: dict[str, Any]) -> str:
         f"seed {summary.get('seed')}; wall {summary['wall_s']:.2f} s on {summary.get('machine')}",
         "",
         "| mode | success | collision | timeout | I_v mean | I_v median | I_w mean | I_w median "
-        "| time to target mean (s) | min clearance median (m) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| time to target mean (s) | min clearance median (m) | ticks with intervention "
+        "| max obstacle switches in 1 s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for mode, m in summary["modes"].items():
         lines.append(
             f"| {mode} | {_fmt(m['success_rate'], True)} | {_fmt(m['collision_rate'], True)} | "
             f"{_fmt(m['timeout_rate'], True)} | {_fmt(m['I_v']['mean'])} | "
             f"{_fmt(m['I_v']['median'])} | {_fmt(m['I_w']['mean'])} | {_fmt(m['I_w']['median'])} | "
-            f"{_fmt(m['time_to_target_s']['mean'])} | {_fmt(m['min_clearance_m']['median'])} |")
+            f"{_fmt(m['time_to_target_s']['mean'])} | {_fmt(m['min_clearance_m']['median'])} | "
+            f"{_fmt(m.get('ticks_with_intervention'), True)} | "
+            f"{m.get('max_obstacle_switches_1s', '-')} |")
     for mode, g in summary.get("gains_by_mode", {}).items():
         lines.append("")
         lines.append(
