@@ -13,12 +13,12 @@ import os
 import platform
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from lcnav import distributed
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.metrics import distribution
 from lcnav_core.navigator import NavigatorParams
@@ -69,11 +69,15 @@ def _run_chunk(args: tuple[list[tuple[str, int]], dict[str, NavigatorParams], in
 def run_protocol(episodes: int = 1000, obstacles: int = 10, seed: int = 0,
                  modes: Sequence[str] = ("noaf", "af", "af+sm"), workers: int | None = None,
                  perception: str = "truth", kinds: tuple[str, ...] = ("ellipse",),
-                 chunk: int | None = None, progress: Any = None,
+                 chunk: int | None = None, progress: Any = None, cluster: str | None = None,
                  ) -> tuple[dict[str, Any], dict[str, list[EpisodeResult]]]:
-    """Run the protocol; returns (the bench.json mapping, per-mode episode results)."""
+    """Run the protocol; returns (the bench.json mapping, per-mode episode results).
+
+    `workers`: in this process (1), or an embedded Dask cluster of that many worker
+    processes (default one per core); `cluster`: the address of a running Dask scheduler
+    (lcnav.distributed). The results do not depend on either, nor on `chunk`.
+    """
     t0 = time.perf_counter()
-    workers = workers or min(os.cpu_count() or 1, 8)
     # The modes are paired on the same scenarios and differ only in two switches, so they run
     # in one batch: fewer, larger numpy calls, and one slow tail per chunk instead of one per
     # mode and chunk (a timed-out episode runs 2400 ticks with a nearly empty batch). Jobs
@@ -81,11 +85,6 @@ def run_protocol(episodes: int = 1000, obstacles: int = 10, seed: int = 0,
     jobs = [(mode, i) for i in range(episodes) for mode in modes]
     base = NavigatorParams()
     mode_params = {mode: dataclasses.replace(base, **MODES[mode]) for mode in modes}
-    # Big chunks amortise numpy's per-call cost; estimated perception is a per-robot loop, so
-    # small chunks there only buy a smoother progress bar.
-    size = chunk or (max(1, -(-len(jobs) // workers)) if perception == "truth" else 75)
-    tasks = [(jobs[first:first + size], mode_params, obstacles, seed, tuple(kinds), perception)
-             for first in range(0, len(jobs), size)]
     results: dict[str, list[EpisodeResult | None]] = {m: [None] * episodes for m in modes}
 
     def collect(part: list[tuple[str, int]], res: list[EpisodeResult]) -> None:
@@ -94,18 +93,22 @@ def run_protocol(episodes: int = 1000, obstacles: int = 10, seed: int = 0,
         if progress:
             progress(len(res))
 
-    if workers <= 1:
-        for t in tasks:
-            collect(*_run_chunk(t))
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for fut in as_completed([pool.submit(_run_chunk, t) for t in tasks]):
-                collect(*fut.result())
+    prepare = distributed.warm_kernels if perception == "estimated" else None
+    with distributed.open_engine(workers, cluster, prepare) as engine:
+        # Big chunks amortise numpy's per-call cost; estimated perception is a per-robot loop,
+        # so small chunks there only buy a smoother progress bar.
+        size = chunk or (max(1, -(-len(jobs) // engine.workers)) if perception == "truth"
+                         else 75)
+        tasks = [(jobs[first:first + size], mode_params, obstacles, seed, tuple(kinds),
+                  perception) for first in range(0, len(jobs), size)]
+        for _, (part, res) in engine.run(_run_chunk, tasks):
+            collect(part, res)
+        workers, where = engine.workers, engine.where
     wall = time.perf_counter() - t0
     complete = {m: [r for r in rs if r is not None] for m, rs in results.items()}
     summary = summarise(complete, wall)
     summary.update(episodes=episodes, obstacles=obstacles, seed=seed, perception=perception,
-                   kinds=list(kinds), workers=workers, machine=machine_note())
+                   kinds=list(kinds), workers=workers, executor=where, machine=machine_note())
     return summary, complete
 
 
@@ -220,8 +223,9 @@ def write_outputs(out_dir: Path, summary: dict[str, Any],
 
 def plot_bench(out_dir: Path, episodes: dict[str, list[dict[str, Any]]],
                traces: dict[str, Any]) -> list[Path]:
-    """The protocol's plots: I distributions per mode; v, w for scenario 0 with and without
-    the adaptive function; G and T under safety mode; V over time."""
+    """The protocol's plots: I distributions per mode (log axes); af against noaf on each
+    scenario (paired.png); v, w for scenario 0 with and without the adaptive function; G and
+    T under safety mode; V over time."""
     from lcnav import plots
 
     paths = []
@@ -230,6 +234,15 @@ def plot_bench(out_dir: Path, episodes: dict[str, list[dict[str, Any]]],
     p = out_dir / "distributions.png"
     plots.plot_distributions(per_mode, p)
     paths.append(p)
+    if "noaf" in episodes and "af" in episodes:
+        both = [(b, a) for b, a in zip(episodes["noaf"], episodes["af"], strict=True)
+                if b["outcome"] == a["outcome"] == "reached"]
+        if both:
+            p = out_dir / "paired.png"
+            plots.plot_paired({"scenarios": {k: ([b[k] for b, _ in both],
+                                                        [a[k] for _, a in both])
+                                                    for k in ("I_v", "I_w")}}, p)
+            paths.append(p)
     if traces:
         p = out_dir / "commands.png"
         plots.plot_commands({m: t for m, t in traces.items() if m in ("noaf", "af")} or traces, p)

@@ -4,6 +4,7 @@
     lcnav bench             the Monte-Carlo protocol           -> DIR/bench.json, bench.md, *.png
     lcnav up [SCENARIO]     the multi-process stack over Zenoh -> DIR/log.mcap, summary.json,
                                                                  video.mp4
+    lcnav sweep SPEC.yaml   parameter sweeps (grid/random)     -> DIR/sweep.parquet, .csv, *.png
     lcnav scenarios         list the shipped scenarios
     lcnav log info|recover, lcnav render, lcnav report   (review tools)
 """
@@ -81,7 +82,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         summary, results = bench.run_protocol(
             episodes=args.episodes, obstacles=args.obstacles, seed=args.seed, modes=modes,
             workers=args.workers, perception=args.perception, kinds=kinds,
-            progress=bar.update)
+            progress=bar.update, cluster=args.cluster)
     out = Path(args.out)
     written = bench.write_outputs(out, summary, results)
     print(bench.markdown_table(summary))
@@ -131,7 +132,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help="comma-separated: noaf (no adaptive function), af, af+sm (with "
                        "safety mode); default all three")
     bench.add_argument("--workers", type=_positive_int, default=None,
-                       help="worker processes (default: one per core)")
+                       help="worker processes of the embedded Dask cluster on 127.0.0.1 "
+                       "(default: one per core); 1 runs in this process")
+    bench.add_argument("--cluster", default=None, metavar="tcp://HOST:PORT",
+                       help="run the chunks of episodes on a running Dask scheduler instead "
+                       "(`dask scheduler`, `dask worker`); results are identical")
     bench.add_argument("--perception", choices=("truth", "estimated"), default="truth")
     bench.add_argument("--shapes", default="ellipse",
                        help="obstacle shapes drawn in turn: ellipse, circle, rectangle, polygon "
@@ -145,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     # Subcommands that live with the code they drive; each module registers its own parser.
     for module in ("lcnav.launcher", "lcnav.logtools", "lcnav.render_cmd", "lcnav.report",
-                   "lcnav.bench_perception"):
+                   "lcnav.bench_perception", "lcnav.sweep"):
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as exc:

@@ -40,6 +40,9 @@ __all__ = [
     "plot_distributions",
     "plot_estimator_error",
     "plot_lyapunov",
+    "plot_paired",
+    "plot_pareto",
+    "plot_sensitivity",
     "plot_trajectory",
     "scene_shapes",
 ]
@@ -301,11 +304,24 @@ def plot_trajectory(trace: Trace, scene: Any, path: str | Path,
     return _save(fig, path)
 
 
+def _log_bins(values: FloatArray, n: int = 30) -> FloatArray:
+    """Log-spaced bin edges over the positive values (the smoothness figures have heavy
+    tails: a few runs at 100x the median; linear bins put nearly every run in the first)."""
+    pos = values[values > 0]
+    if pos.size == 0:
+        return np.array([1e-3, 1.0])
+    lo, hi = float(pos.min()), float(pos.max())
+    if hi <= lo:
+        lo, hi = lo / 1.5, hi * 1.5
+    return np.geomspace(lo, hi, n + 1)
+
+
 def plot_distributions(per_mode: Mapping[str, Mapping[str, Sequence[float | None]]],
                        path: str | Path, metrics: Sequence[str] = ("I_v", "I_w")) -> Path:
     """Distributions of the smoothness indicators per mode: one row per metric, a box plot
-    (median, quartiles, means as diamonds) next to overlaid histograms. None entries (e.g.
-    runs that did not reach the target) are dropped and the count shown."""
+    (median, quartiles, means as diamonds) next to overlaid histograms, both on log axes
+    (log-spaced bins). None entries (e.g. runs that did not reach the target) are dropped and
+    the count shown; zeros cannot be drawn on a log axis and are counted in the legend."""
     if not per_mode:
         raise LcnavInputError("plot_distributions needs at least one mode")
     modes = list(per_mode)
@@ -321,23 +337,167 @@ def plot_distributions(per_mode: Mapping[str, Mapping[str, Sequence[float | None
             data.append(arr[np.isfinite(arr)])
         ax_box, ax_hist = axes[row]
         labels = [f"{m}\n(n={d.size})" for m, d in zip(modes, data, strict=True)]
-        nonempty = [d if d.size else np.array([np.nan]) for d in data]
+        nonempty = [d[d > 0] if np.any(d > 0) else np.array([np.nan]) for d in data]
         ax_box.boxplot(nonempty, tick_labels=labels, showmeans=True, showfliers=True,
-                       meanprops={"marker": "D", "markerfacecolor": "white"})
-        ax_box.set_ylabel(metric)
+                       meanprops={"marker": "D", "markerfacecolor": "white"},
+                       flierprops={"markersize": 3, "alpha": 0.5})
+        ax_box.set_yscale("log")
+        ax_box.set_ylabel(f"{metric} (log)")
         ax_box.set_title(f"{metric} per mode (box: quartiles, line: median, ◇: mean)")
-        ax_box.grid(alpha=0.3, axis="y")
+        ax_box.grid(alpha=0.3, axis="y", which="both")
         every = np.concatenate([d for d in data if d.size]) if any(d.size for d in data) else \
-            np.array([0.0, 1.0])
-        bins = np.histogram_bin_edges(every, bins=min(30, max(5, every.size // 8)))
+            np.array([1.0])
+        bins = _log_bins(every, min(40, max(8, every.size // 10)))
         for i, (mode, d) in enumerate(zip(modes, data, strict=True)):
             if d.size:
-                ax_hist.hist(d, bins=bins, histtype="step", lw=1.6, color=f"C{i}",
-                             label=f"{mode}: median {np.median(d):.3g}")
-        ax_hist.set_xlabel(metric)
+                zeros = int(np.sum(d <= 0))
+                note = f", {zeros} at 0" if zeros else ""
+                ax_hist.hist(d[d > 0], bins=bins, histtype="step", lw=1.6, color=f"C{i}",
+                             label=f"{mode}: median {np.median(d):.3g}{note}")
+        ax_hist.set_xscale("log")
+        ax_hist.set_xlabel(f"{metric} (log scale)")
         ax_hist.set_ylabel("runs")
         ax_hist.legend(fontsize=8)
-        ax_hist.grid(alpha=0.3)
+        ax_hist.grid(alpha=0.3, which="both")
+    return _save(fig, path)
+
+
+def plot_paired(pairs: Mapping[str, Mapping[str, tuple[Sequence[float], Sequence[float]]]],
+                path: str | Path, x_label: str = "noaf", y_label: str = "af",
+                title_note: str = "") -> Path:
+    """Per scenario, paired: each point is one scene, its figure without the adaptive
+    function (x) against with it (y), on log axes; below the diagonal, af was smoother there.
+    `pairs`: group label (e.g. a family) -> metric -> (x values, y values), one entry per
+    scene where both runs reached the target."""
+    if not pairs:
+        raise LcnavInputError("plot_paired needs at least one group of pairs")
+    metrics = list(next(iter(pairs.values())))
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5.6 * len(metrics), 5.2),
+                             layout="constrained", squeeze=False)
+    for col, metric in enumerate(metrics):
+        ax = axes[0][col]
+        lo, hi = np.inf, 0.0
+        for i, (group, series) in enumerate(pairs.items()):
+            x = np.asarray(series[metric][0], dtype=np.float64)
+            y = np.asarray(series[metric][1], dtype=np.float64)
+            ok = (x > 0) & (y > 0) & np.isfinite(x) & np.isfinite(y)
+            x, y = x[ok], y[ok]
+            if not x.size:
+                continue
+            better = float(np.mean(y < x))
+            ratio = float(np.median(y / x))
+            ax.scatter(x, y, s=7, alpha=0.45, color=f"C{i}", lw=0,
+                       label=f"{group}: n={x.size}, {y_label} smoother on {100 * better:.0f} %, "
+                       f"median ratio {ratio:.2f}")
+            lo, hi = min(lo, float(x.min()), float(y.min())), max(hi, float(x.max()),
+                                                               float(y.max()))
+        if hi > 0:
+            ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, ls="--", label="same (y = x)")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"{metric} with {x_label} (log)")
+        ax.set_ylabel(f"{metric} with {y_label}, same scene (log)")
+        ax.set_title(f"{metric}: {y_label} against {x_label}, per scenario"
+                     + (f"\n({title_note})" if title_note else ""), fontsize=10)
+        ax.legend(fontsize=7, loc="upper left")
+        ax.grid(alpha=0.3, which="both")
+    return _save(fig, path)
+
+
+def pareto_front(points: Sequence[tuple[float, float]], maximise_y: bool) -> list[int]:
+    """Indices of the non-dominated points, sorted by x: lower x is better, and higher y
+    (maximise_y) or lower y. Of identical points only the first is kept."""
+    sign = -1.0 if maximise_y else 1.0
+    order = sorted(range(len(points)), key=lambda k: (points[k][0], sign * points[k][1]))
+    front: list[int] = []
+    best = math.inf
+    for k in order:
+        y = sign * points[k][1]
+        if y < best:  # better than every point at a lower or equal x
+            front.append(k)
+            best = y
+    return front
+
+
+MODE_MARKERS = {"noaf": "s", "af": "o", "af+sm": "^"}
+
+
+def plot_pareto(summary: Sequence[Mapping[str, Any]], path: str | Path,
+                smoothness: str = "I_w_median") -> Path:
+    """A sweep's trade-offs: smoothness (x, lower is smoother) against success (left, higher
+    is better) and collisions (right, lower is better). A point is a setting under one mode
+    on one family (colour per family, marker per mode); the line joins each family's Pareto
+    front, whose points are labelled with their setting number (see sweep.md)."""
+    if not summary:
+        raise LcnavInputError("plot_pareto needs at least one summary row")
+    families = list(dict.fromkeys(str(r["family"]) for r in summary))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.4), layout="constrained")
+    for ax, (ycol, maximise, ylabel) in zip(axes, (
+            ("success_rate", True, "success rate (higher is better)"),
+            ("collision_rate", False, "collision rate (lower is better)")), strict=True):
+        for i, fam in enumerate(families):
+            rows = [r for r in summary if r["family"] == fam and r[smoothness] is not None]
+            if not rows:
+                continue
+            for mode in dict.fromkeys(str(r["mode"]) for r in rows):
+                sel = [r for r in rows if r["mode"] == mode]
+                ax.scatter([r[smoothness] for r in sel], [r[ycol] for r in sel], s=28,
+                           color=f"C{i}", marker=MODE_MARKERS.get(mode, "D"), alpha=0.55,
+                           label=f"{fam}, {mode}")
+            pts = [(float(r[smoothness]), float(r[ycol])) for r in rows]
+            front = pareto_front(pts, maximise)
+            fx = [pts[k][0] for k in front]
+            fy = [pts[k][1] for k in front]
+            ax.step(fx, fy, where="post", color=f"C{i}", lw=1.4, alpha=0.9)
+            for k in front:
+                r = rows[k]
+                ax.annotate(f"{r['setting']} {r['mode']}", pts[k], fontsize=7,
+                            xytext=(3, 3), textcoords="offset points", color=f"C{i}")
+        ax.set_xlabel(f"{smoothness.replace('_', ' ')} over reached runs (lower is smoother)")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    axes[0].set_title("Smoothness against success; line: Pareto front per family")
+    axes[1].set_title("Smoothness against collisions; line: Pareto front per family")
+    axes[1].legend(fontsize=7, ncol=2, loc="best")
+    return _save(fig, path)
+
+
+def plot_sensitivity(summary: Sequence[Mapping[str, Any]], parameters: Sequence[str],
+                     path: str | Path,
+                     metrics: Sequence[str] = ("success_rate", "collision_rate",
+                                               "I_w_median")) -> Path:
+    """Per swept parameter (columns) and figure (rows): the figure against the parameter's
+    value, averaged over the settings of the other parameters; one line per family and mode
+    (colour per family, marker per mode). Random-search settings give scattered points."""
+    if not summary or not parameters:
+        raise LcnavInputError("plot_sensitivity needs summary rows and at least one parameter")
+    families = list(dict.fromkeys(str(r["family"]) for r in summary))
+    modes = list(dict.fromkeys(str(r["mode"]) for r in summary))
+    fig, axes = plt.subplots(len(metrics), len(parameters),
+                             figsize=(4.6 * len(parameters), 2.9 * len(metrics)),
+                             layout="constrained", squeeze=False)
+    for col, param in enumerate(parameters):
+        for row, metric in enumerate(metrics):
+            ax = axes[row][col]
+            for i, fam in enumerate(families):
+                for mode in modes:
+                    by_value: dict[Any, list[float]] = {}
+                    for r in summary:
+                        if r["family"] == fam and r["mode"] == mode and r[metric] is not None:
+                            by_value.setdefault(r[param], []).append(float(r[metric]))
+                    if not by_value:
+                        continue
+                    xs = sorted(by_value)
+                    ys = [float(np.mean(by_value[x])) for x in xs]
+                    ax.plot(xs, ys, color=f"C{i}", marker=MODE_MARKERS.get(mode, "D"),
+                            ms=4, lw=1.0, alpha=0.8, label=f"{fam}, {mode}")
+            if row == len(metrics) - 1:
+                ax.set_xlabel(param)
+            if col == 0:
+                ax.set_ylabel(metric.replace("_", " "))
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle("Sensitivity: each figure against one parameter, averaged over the others")
     return _save(fig, path)
 
 
