@@ -304,6 +304,18 @@ def plot_trajectory(trace: Trace, scene: Any, path: str | Path,
     return _save(fig, path)
 
 
+def _log_axis(ax: Any, which: str = "x") -> None:
+    """A log axis labelled in plain numbers at 1, 2, 5 x 10^k (matplotlib's default labels
+    every minor tick as 2x10^0, 3x10^0, ... and they overlap on a short range)."""
+    from matplotlib import ticker
+
+    axis = ax.xaxis if which == "x" else ax.yaxis
+    (ax.set_xscale if which == "x" else ax.set_yscale)("log")
+    axis.set_major_locator(ticker.LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    axis.set_minor_formatter(ticker.NullFormatter())
+
+
 def _log_bins(values: FloatArray, n: int = 30) -> FloatArray:
     """Log-spaced bin edges over the positive values (the smoothness figures have heavy
     tails: a few runs at 100x the median; linear bins put nearly every run in the first)."""
@@ -341,7 +353,7 @@ def plot_distributions(per_mode: Mapping[str, Mapping[str, Sequence[float | None
         ax_box.boxplot(nonempty, tick_labels=labels, showmeans=True, showfliers=True,
                        meanprops={"marker": "D", "markerfacecolor": "white"},
                        flierprops={"markersize": 3, "alpha": 0.5})
-        ax_box.set_yscale("log")
+        _log_axis(ax_box, "y")
         ax_box.set_ylabel(f"{metric} (log)")
         ax_box.set_title(f"{metric} per mode (box: quartiles, line: median, ◇: mean)")
         ax_box.grid(alpha=0.3, axis="y", which="both")
@@ -354,7 +366,7 @@ def plot_distributions(per_mode: Mapping[str, Mapping[str, Sequence[float | None
                 note = f", {zeros} at 0" if zeros else ""
                 ax_hist.hist(d[d > 0], bins=bins, histtype="step", lw=1.6, color=f"C{i}",
                              label=f"{mode}: median {np.median(d):.3g}{note}")
-        ax_hist.set_xscale("log")
+        _log_axis(ax_hist, "x")
         ax_hist.set_xlabel(f"{metric} (log scale)")
         ax_hist.set_ylabel("runs")
         ax_hist.legend(fontsize=8)
@@ -393,8 +405,8 @@ def plot_paired(pairs: Mapping[str, Mapping[str, tuple[Sequence[float], Sequence
                                                                float(y.max()))
         if hi > 0:
             ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, ls="--", label="same (y = x)")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
+        _log_axis(ax, "x")
+        _log_axis(ax, "y")
         ax.set_xlabel(f"{metric} with {x_label} (log)")
         ax.set_ylabel(f"{metric} with {y_label}, same scene (log)")
         ax.set_title(f"{metric}: {y_label} against {x_label}, per scenario"

@@ -451,7 +451,8 @@ def plan(spec: SweepSpec, cells_dir: Path) -> tuple[list[Chunk], dict[str, Any],
         for first in range(0, len(missing), spec.chunk_episodes):
             todo.append(Chunk(cell.key, cell.family.generator_name, cell.family.generator,
                               cell.seed, tuple(missing[first:first + spec.chunk_episodes]),
-                              spec.modes, cell.setting.navigator, cell.setting.estimator,
+                              spec.modes, cell.setting.navigator,
+                              cell.setting.estimator if cell.perception == "estimated" else None,
                               cell.perception))
     return todo, finished, reused
 
