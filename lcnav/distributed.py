@@ -155,7 +155,30 @@ def open_engine(workers: int | None = None, cluster: str | None = None,
 
     # Loopback only, no dashboard; one thread per worker process (the episodes are numpy and
     # numba code that holds the GIL most of the time, so threads would not add throughput).
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None, scheduler_port=0) as local, \
-            Client(local, set_as_default=False) as client:
+    # The scheduler serves its health routes over HTTP even without a dashboard: on
+    # 127.0.0.1 and a free port (not 8787, which another cluster may hold).
+    with _workers_ignore_sigint():
+        local = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                             host="127.0.0.1", dashboard_address=None, scheduler_port=0,
+                             scheduler_kwargs={"dashboard": False,
+                                               "dashboard_address": "127.0.0.1:0"})
+    with local, Client(local, set_as_default=False) as client:
         yield Engine(workers=n, cluster=local.scheduler_address, client=client, _local=local)
+
+
+@contextlib.contextmanager
+def _workers_ignore_sigint() -> Iterator[None]:
+    """Start worker processes with SIGINT ignored (they inherit it): a Ctrl-C in the terminal
+    reaches the whole process group, and it is this process that should stop the run and
+    shut the cluster down, not every worker dying on its own with a traceback."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)

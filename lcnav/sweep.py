@@ -233,7 +233,7 @@ def spec_from_mapping(data: Any, where: str = "sweep") -> SweepSpec:
                               "navigator.FIELD / estimator.FIELD to values")
     axes = tuple(_parse_axis(k, v, spec.search, f"{where}.parameters.{k}")
                  for k, v in params.items())
-    est = from_mapping(_params_classes()["estimator"], estimator, f"{where}.estimator")
+    est: Any = from_mapping(_params_classes()["estimator"], estimator, f"{where}.estimator")
     spec = dataclasses.replace(spec, parameters=axes, estimator=est)
     settings(spec)  # every combination must be a valid parameter set: fail before running
     return spec
@@ -497,10 +497,9 @@ def run_sweep(spec: SweepSpec, out_dir: Path, workers: int | None = None,
     computed = 0
     where = "nothing to run"
     if todo:
-        prepare = None
-        if "estimated" in spec.perception:
-            from lcnav.distributed import warm_kernels as prepare
         from lcnav import distributed
+
+        prepare = distributed.warm_kernels if "estimated" in spec.perception else None
 
         with distributed.open_engine(workers, cluster, prepare) as engine:
             where = engine.where
@@ -554,8 +553,8 @@ def assemble(spec: SweepSpec, finished: Mapping[str, Any]) -> Any:
         t = finished.get(cell.key)
         if t is None:
             raise RuntimeError(f"sweep cell {cell.key} has no results")
-        order = sorted(range(len(t)), key=lambda r: (t["episode"][r].as_py(),
-                                                     mode_rank[t["mode"][r].as_py()]))
+        episode, mode = t.column("episode").to_pylist(), t.column("mode").to_pylist()
+        order = sorted(range(len(t)), key=lambda r: (episode[r], mode_rank[mode[r]]))
         t = t.take(pa.array(order, pa.int64()))
         runs = list(zip(t.column("episode").to_pylist(), t.column("mode").to_pylist(),
                         strict=True))
@@ -708,7 +707,8 @@ def _paired_series(run: SweepRun) -> dict[str, dict[str, tuple[list[float], list
     for key, r in index.items():
         if key[5] != "noaf":
             continue
-        o = index[(*key[:5], "af")]
+        same_scene_af = (*key[:5], "af")
+        o = index[same_scene_af]
         if e["outcome"][r] != "reached" or e["outcome"][o] != "reached":
             continue
         fam = out.setdefault(str(key[1]), {"I_v": ([], []), "I_w": ([], [])})

@@ -298,7 +298,7 @@ def cluster() -> Iterator[tuple[str, object]]:
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
     procs = [_start(["scheduler", "--host", "127.0.0.1", "--port", str(port),
-                     "--no-dashboard"])]
+                     "--no-dashboard", "--dashboard-address", "127.0.0.1:0"])]
     try:
         procs += [_worker(address), _worker(address)]
         with Client(address, timeout=60, set_as_default=False) as client:
