@@ -239,9 +239,9 @@ def plot_bench(out_dir: Path, episodes: dict[str, list[dict[str, Any]]],
                 if b["outcome"] == a["outcome"] == "reached"]
         if both:
             p = out_dir / "paired.png"
-            plots.plot_paired({"scenarios": {k: ([b[k] for b, _ in both],
-                                                        [a[k] for _, a in both])
-                                                    for k in ("I_v", "I_w")}}, p)
+            series = {k: ([b[k] for b, _ in both], [a[k] for _, a in both])
+                      for k in ("I_v", "I_w")}
+            plots.plot_paired({"scenarios": series}, p)
             paths.append(p)
     if traces:
         p = out_dir / "commands.png"

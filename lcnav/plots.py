@@ -306,12 +306,17 @@ def plot_trajectory(trace: Trace, scene: Any, path: str | Path,
 
 def _log_axis(ax: Any, which: str = "x") -> None:
     """A log axis labelled in plain numbers at 1, 2, 5 x 10^k (matplotlib's default labels
-    every minor tick as 2x10^0, 3x10^0, ... and they overlap on a short range)."""
+    every minor tick as 2x10^0, 3x10^0, ... and they overlap on a short range). Call it
+    after drawing: the data's range picks the labels."""
     from matplotlib import ticker
 
     axis = ax.xaxis if which == "x" else ax.yaxis
     (ax.set_xscale if which == "x" else ax.set_yscale)("log")
-    axis.set_major_locator(ticker.LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    lo, hi = ax.get_xlim() if which == "x" else ax.get_ylim()
+    decades = math.log10(hi / lo) if lo > 0 and hi > lo else 1.0
+    # Over many decades 1-2-5 labels run into each other: label the powers of ten only.
+    subs = (1.0, 2.0, 5.0) if decades <= 2.5 else (1.0,)
+    axis.set_major_locator(ticker.LogLocator(base=10, subs=subs))
     axis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
     axis.set_minor_formatter(ticker.NullFormatter())
 

@@ -228,8 +228,11 @@ def test_ctrl_c_then_the_same_command_resumes(reference: Path, tmp_path: Path) -
     out = tmp_path / "o"
     cmd = [sys.executable, "-m", "lcnav.cli", "sweep", str(_spec(tmp_path)), "--workers", "1",
            "--out", str(out), "--quiet"]
+    # SIGINT as the default in the child, even where this runs in a background job (whose
+    # shell ignores SIGINT, which a child inherits).
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 60
         while not list((out / "cells").glob("*.parquet")):  # wait for a finished chunk
@@ -251,6 +254,15 @@ def test_ctrl_c_then_the_same_command_resumes(reference: Path, tmp_path: Path) -
     assert f"reusing {done * 3} finished episode runs" in again.stderr
     assert f"{(16 - done) * 3} episode runs computed, {done * 3} reused" in again.stdout
     _same_tables(reference, out)
+
+
+@pytest.mark.slow
+def test_the_embedded_cluster_equals_the_run_in_process(reference: Path, tmp_path: Path) -> None:
+    # The default engine: a LocalCluster of worker processes on 127.0.0.1, started here.
+    assert main(["sweep", str(_spec(tmp_path)), "--workers", "2", "--out", str(tmp_path / "o"),
+                 "--quiet"]) == 0
+    _same_tables(reference, tmp_path / "o")
+    assert "embedded LocalCluster tcp://127.0.0.1:" in (tmp_path / "o" / "sweep.md").read_text()
 
 
 def test_cli_errors_are_plain(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
