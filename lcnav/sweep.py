@@ -430,6 +430,7 @@ def _done_chunks(cells_dir: Path) -> dict[str, list[Path]]:
 def plan(spec: SweepSpec, cells_dir: Path) -> tuple[list[Chunk], dict[str, Any], int]:
     """The chunks still to run, the finished tables by cell key, and their episode count."""
     import pyarrow as pa
+    import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
     done = _done_chunks(cells_dir)
@@ -442,8 +443,12 @@ def plan(spec: SweepSpec, cells_dir: Path) -> tuple[list[Chunk], dict[str, Any],
         parts = []
         for p in done.get(cell.key, []):
             t = pq.read_table(p, schema=schema)
-            parts.append(t)
-            have.update(t.column("episode").to_pylist())
+            # A spec whose `episodes` went down reuses the first ones (and one whose went up
+            # runs only the new ones).
+            t = t.filter(pc.less(t["episode"], spec.episodes))
+            if len(t):
+                parts.append(t)
+                have.update(t.column("episode").to_pylist())
         if parts:
             finished[cell.key] = pa.concat_tables(parts)
             reused += sum(len(t) for t in parts)

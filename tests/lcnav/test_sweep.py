@@ -217,6 +217,17 @@ def test_resume_runs_only_the_missing_chunks(reference: Path, tmp_path: Path) ->
     _same_tables(reference, out)
 
 
+def test_fewer_episodes_reuse_the_first_ones(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    shutil_copy_tree(reference / "cells", out / "cells")
+    run = run_sweep(load_spec(_spec(tmp_path, SMALL.replace("episodes: 4", "episodes: 2"))),
+                    out, workers=1)
+    assert run.computed == 0 and run.reused == 2 * 2 * 2 * 3
+    want = [r for r in pq.read_table(reference / "sweep.parquet").to_pylist()
+            if r["episode"] < 2]
+    assert run.episodes.to_pylist() == want
+
+
 def shutil_copy_tree(src: Path, dst: Path) -> None:
     import shutil
 
