@@ -319,6 +319,24 @@ def swept_ellipses(ellipses: FloatArray, velocity: FloatArray, horizon_s: float,
     return np.where(moving[..., None], swept, ellipses), moving
 
 
+def _with_held_obstacle(obstacles: Obstacles, state: NavigatorState,
+                        dwell_s: float) -> Obstacles:
+    """The obstacles plus, for a robot still within the dwell of its avoided obstacle when
+    that obstacle has left the view (an estimate dropped or merged, a group formed or
+    broken), its last ellipse under its id, so that the choice cannot change more than once
+    per dwell (the safety layer guards the real obstacles meanwhile)."""
+    present = np.any(obstacles.valid & (obstacles.ids == state.avoided_id[:, None]), axis=1)
+    held = (state.started & (state.controller == AVOIDANCE) & (state.avoided_id >= 0)
+            & (state.held_s < dwell_s - 1e-9) & ~present)
+    if not np.any(held):
+        return obstacles
+    return Obstacles(
+        np.concatenate([obstacles.ellipses, state.avoided_ellipse[:, None, :]], axis=1),
+        np.concatenate([obstacles.valid, held[:, None]], axis=1),
+        np.concatenate([obstacles.ids, state.avoided_id[:, None]], axis=1),
+        np.concatenate([obstacles.velocity, np.zeros((held.size, 1, 2))], axis=1))
+
+
 def filter_limits(params: NavigatorParams) -> FilterLimits:
     """The safety layer's constants from the navigator's parameters."""
     curvature = 1.0 / params.r_min_m if params.vehicle_kind == "ackermann" else math.inf
@@ -372,6 +390,11 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         swept, moving = swept_ellipses(obstacles.ellipses, obstacles.velocity,
                                        params.mover_horizon_s)
         obstacles = dataclasses.replace(obstacles, ellipses=swept)
+
+    if params.lcnav and params.switch_dwell_s > 0:
+        obstacles = _with_held_obstacle(obstacles, state, params.switch_dwell_s)
+        if moving.shape != obstacles.valid.shape:  # the held slot is circled as static
+            moving = np.concatenate([moving, np.zeros((moving.shape[0], 1), bool)], axis=1)
 
     # Steps 1-3: ellipses of influence, constrained obstacles, action selection.
     ei = influence_ellipses(obstacles.ellipses, params)
