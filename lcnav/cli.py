@@ -20,7 +20,8 @@ from typing import Any
 
 from lcnav_core.errors import LcnavInputError
 
-EXIT_CODES = {"reached": 0, "collision": 3, "timeout": 4, "interrupted": 130, "error": 2}
+EXIT_CODES = {"reached": 0, "collision": 3, "struck_while_stopped": 3, "timeout": 4,
+              "interrupted": 130, "error": 2}
 
 
 def _positive_int(text: str) -> int:

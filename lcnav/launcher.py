@@ -35,7 +35,8 @@ from lcnav_core.scenario import load_scenario
 
 STACK_FILE = Path(__file__).resolve().parent.parent / "deploy" / "stack.yaml"
 MAVLINK_STACK_FILE = STACK_FILE.with_name("stack-mavlink.yaml")
-EXIT = {"reached": 0, "collision": 3, "timeout": 4, "stopped": 2, "error": 2, "interrupted": 130}
+EXIT = {"reached": 0, "collision": 3, "struck_while_stopped": 3, "timeout": 4, "stopped": 2,
+        "error": 2, "interrupted": 130}
 
 
 @dataclass(frozen=True)
