@@ -43,8 +43,10 @@ def boundary_samples(ellipses: FloatArray, n: int = SAMPLES) -> FloatArray:
                      ellipses[..., 1, None] + s * x + c * y], axis=-1)
 
 
-def pair_gaps(ellipses: FloatArray, valid: BoolArray, gap_m: float) -> BoolArray:
-    """(B, M, M) whether obstacles i != j are closer than gap_m (boundary to boundary).
+def pair_gaps(ellipses: FloatArray, valid: BoolArray, gap_m: float,
+              only: BoolArray | None = None) -> BoolArray:
+    """(B, M, M) whether obstacles i != j are closer than gap_m (boundary to boundary),
+    among the pairs `only` marks (default: all).
 
     Only pairs whose lower bound |ci - cj| - Ai - Aj is under gap_m are measured, by the
     distance from each one's boundary samples to the other ellipse (an overestimate of the
@@ -56,6 +58,8 @@ def pair_gaps(ellipses: FloatArray, valid: BoolArray, gap_m: float) -> BoolArray
     lower = np.hypot(rel[..., 0], rel[..., 1]) - ellipses[:, :, None, 2] - ellipses[:, None, :, 2]
     upper_tri = np.triu(np.ones((m, m), dtype=bool), 1)
     cand = valid[:, :, None] & valid[:, None, :] & upper_tri & (lower < gap_m)
+    if only is not None:  # (B, M, M): measure these pairs only
+        cand &= only
     bi, ii, jj = np.nonzero(cand)
     if bi.size:
         ei, ej = ellipses[bi, ii], ellipses[bi, jj]
@@ -127,12 +131,14 @@ class GroupCache:
     root: BoolArray
     members: BoolArray
     ellipse: FloatArray
+    close: BoolArray  # (B, M, M) the "closer than gap_m" relation between static obstacles
 
     @staticmethod
     def empty(batch: int) -> GroupCache:
         return GroupCache(np.zeros((batch, 0, 5)), np.zeros((batch, 0), bool),
                           np.zeros((batch, 0), np.int64), np.zeros((batch, 0), bool),
-                          np.zeros((batch, 0, 0), bool), np.zeros((batch, 0, 5)))
+                          np.zeros((batch, 0, 0), bool), np.zeros((batch, 0, 5)),
+                          np.zeros((batch, 0, 0), bool))
 
     def take(self, index: IntArray) -> GroupCache:
         return GroupCache(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
@@ -151,7 +157,7 @@ def update_groups(cache: GroupCache, ellipses: FloatArray, valid: BoolArray, ids
         redo = np.ones(b, dtype=bool)
         cache = GroupCache(np.zeros_like(ellipses), np.zeros_like(valid), np.zeros_like(ids),
                            np.zeros((b, m), bool), np.zeros((b, m, m), bool),
-                           np.zeros_like(ellipses))
+                           np.zeros_like(ellipses), np.zeros((b, m, m), bool))
     else:
         moved = np.max(np.abs(ellipses - cache.key), axis=2) > tolerance_m
         redo = np.any((static != cache.key_valid) | (ids != cache.key_ids)
@@ -160,7 +166,12 @@ def update_groups(cache: GroupCache, ellipses: FloatArray, valid: BoolArray, ids
         return cache
     rows = np.nonzero(redo)[0]
     e, st = ellipses[rows], static[rows]
-    close = pair_gaps(e, st, gap_m)
+    # Only pairs with a changed member are measured again (a discovery adds a slot).
+    slot = (st != cache.key_valid[rows]) | (ids[rows] != cache.key_ids[rows]) | (
+        np.max(np.abs(e - cache.key[rows]), axis=2) > tolerance_m)
+    changed = slot[:, :, None] | slot[:, None, :]
+    close = pair_gaps(e, st, gap_m, changed)
+    close |= cache.close[rows] & ~changed & st[:, :, None] & st[:, None, :]
     labels = components(close)
     members = (labels[:, None, :] == np.arange(m)[None, :, None]) & st[:, None, :]
     root = np.sum(members, axis=2) >= 2
@@ -171,9 +182,11 @@ def update_groups(cache: GroupCache, ellipses: FloatArray, valid: BoolArray, ids
         weights = np.repeat(members[gb, gr].astype(np.float64), SAMPLES, axis=1)
         group[gb, gr] = surrounding_ellipse(pts, weights)
     out = GroupCache(cache.key.copy(), cache.key_valid.copy(), cache.key_ids.copy(),
-                     cache.root.copy(), cache.members.copy(), cache.ellipse.copy())
+                     cache.root.copy(), cache.members.copy(), cache.ellipse.copy(),
+                     cache.close.copy())
     out.key[rows], out.key_valid[rows], out.key_ids[rows] = e, st, ids[rows]
     out.root[rows], out.members[rows], out.ellipse[rows] = root, members, group
+    out.close[rows] = close
     return out
 
 

@@ -337,6 +337,22 @@ def _with_held_obstacle(obstacles: Obstacles, state: NavigatorState,
         np.concatenate([obstacles.velocity, np.zeros((held.size, 1, 2))], axis=1))
 
 
+def _deepest_penetration(perceived: Obstacles, view: Obstacles, view_delta: FloatArray,
+                         p: FloatArray, params: NavigatorParams) -> FloatArray:
+    """max delta (B,) over the perceived obstacles, given the deltas of the choice view: only
+    the slots the view changed (groups, swept movers) are measured again."""
+    m = perceived.valid.shape[1]
+    same = (view.valid[:, :m] == perceived.valid) & np.all(
+        view.ellipses[:, :m] == perceived.ellipses, axis=2)
+    delta = np.where(same & perceived.valid, view_delta[:, :m], -np.inf)
+    b, j = np.nonzero(~same & perceived.valid)
+    if b.size:
+        e = influence_ellipses(perceived.ellipses[b, j], params)
+        d = radius_towards(p[b], e) - np.hypot(*(p[b] - e[:, :2]).T)
+        delta[b, j] = d
+    return np.asarray(np.max(delta, axis=1), dtype=np.float64)
+
+
 def filter_limits(params: NavigatorParams) -> FilterLimits:
     """The safety layer's constants from the navigator's parameters."""
     curvature = 1.0 / params.r_min_m if params.vehicle_kind == "ackermann" else math.inf
@@ -518,11 +534,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     if params.safety_scope == "deepest":
         delta = np.max(delta_all, axis=1)
         if perceived is not obstacles:  # the members' own ellipses, not their group's
-            ei_raw = influence_ellipses(perceived.ellipses, params)
-            rel_raw = p[:, None, :] - perceived.ellipses[..., :2]
-            delta = np.max(np.where(perceived.valid, radius_towards(p[:, None, :], ei_raw)
-                                    - np.hypot(rel_raw[..., 0], rel_raw[..., 1]), -np.inf),
-                           axis=1)
+            delta = _deepest_penetration(perceived, obstacles, delta_all, p, params)
     else:
         delta = np.where(avoiding, delta_all[rows, chosen], -np.inf)
     adaptive_on, safety_on = modes if modes is not None else (
