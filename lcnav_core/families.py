@@ -61,6 +61,9 @@ from lcnav_core.world import Motion
 
 FloatArray = NDArray[np.float64]
 
+_NO_POINTS = np.zeros((0, 2))
+_NO_CLEARANCE = np.zeros(0)
+
 FAMILIES = ("random", "clutter", "narrow", "walls", "movers", "near-target", "start-near",
             "ackermann")
 
@@ -242,8 +245,10 @@ class _Placer:
         self.samples.append(_boundary_samples(o))
 
     def fill(self, count: int, draw: Callable[[int], ObstacleSpec], away_ei: FloatArray,
-             clear_points: FloatArray = np.zeros((0, 2)), clear_m: FloatArray = np.zeros(0),
+             clear_points: FloatArray | None = None, clear_m: FloatArray | None = None,
              what: str = "obstacles") -> None:
+        points = _NO_POINTS if clear_points is None else clear_points
+        clear = _NO_CLEARANCE if clear_m is None else clear_m
         target = len(self.obstacles) + count
         attempts = 0
         while len(self.obstacles) < target:
@@ -252,7 +257,7 @@ class _Placer:
                 raise LcnavInputError(f"families: could not place {count} {what} in "
                                       f"{self.max_attempts} attempts; ask for fewer")
             o = draw(len(self.obstacles))
-            if self.fits(o, away_ei, clear_points, clear_m):
+            if self.fits(o, away_ei, points, clear):
                 self.add(o)
 
 
@@ -306,7 +311,7 @@ def _narrow(rng: np.random.Generator, gen: GeneratorParams, fam: FamilyParams,
             axis = bearing + 0.5 * math.pi + rng.uniform(-0.3, 0.3)
             u = np.array([math.cos(axis), math.sin(axis)])
             gap = rng.uniform(*fam.gap_range_m)
-            pair = []
+            pair: list[ObstacleSpec] = []
             for side in (1.0, -1.0):
                 circle = bool(rng.random() < 0.5)
                 along = rng.uniform(*fam.gate_size_range_m)
@@ -314,7 +319,7 @@ def _narrow(rng: np.random.Generator, gen: GeneratorParams, fam: FamilyParams,
                 centre = mid + side * (0.5 * gap + along) * u
                 pair.append(_gate_side(len(placer.obstacles) + len(pair), centre, along, across,
                                        axis, circle))
-            if all(placer.fits(o, ends, np.zeros((0, 2)), np.zeros(0)) for o in pair):
+            if all(placer.fits(o, ends, _NO_POINTS, _NO_CLEARANCE) for o in pair):
                 for o in pair:
                     placer.add(o)
                 mids.append(mid)
@@ -410,7 +415,7 @@ def _movers(rng: np.random.Generator, gen: GeneratorParams, fam: FamilyParams,
                 make_obstacle(len(placer.obstacles), "circle",
                               _CircleIn(float(first[0]), float(first[1]), float(radius))),
                 motion=motion)
-            if placer.fits(o, ends, np.zeros((0, 2)), np.zeros(0)):
+            if placer.fits(o, ends, _NO_POINTS, _NO_CLEARANCE):
                 placer.add(o)
                 break
     return _scenario(name, start, heading, target, placer.obstacles, gen, nav)
@@ -455,7 +460,7 @@ def _near(rng: np.random.Generator, gen: GeneratorParams, fam: FamilyParams,
             raise LcnavInputError("families: could not place the near obstacle")
         d = rng.uniform(lo, hi) + offset
         o = _place_near(near, d, rng, gen, centre, 0)
-        if placer.fits(o, far[None], np.zeros((0, 2)), np.zeros(0)):
+        if placer.fits(o, far[None], _NO_POINTS, _NO_CLEARANCE):
             placer.add(o)
             break
     placer.fill(fam.near_obstacles, lambda oid: _draw_shape("ellipse", oid, rng, gen),
