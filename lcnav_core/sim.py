@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from lcnav_core.dwa import DwaParams, dwa_step
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.navigator import NavigatorParams, NavigatorState, Obstacles, Trace, navigator_step
@@ -274,14 +275,17 @@ Perceiver = Callable[[int, float, FloatArray, FloatArray, FloatArray], Obstacles
 def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequence[NavigatorParams],
                  seeds: Sequence[int], perception: str = "truth", record: Sequence[int] = (),
                  progress: Callable[[int], None] | None = None,
-                 estimator_params: Any = None) -> list[EpisodeResult]:
+                 estimator_params: Any = None,
+                 planner: DwaParams | None = None) -> list[EpisodeResult]:
     """Run a batch of episodes to their outcomes.
 
     `params` is one navigator parameter set, or one per episode differing at most in
     `adaptive` and `safety` (the modes `lcnav bench` pairs, run in one batch). `record` lists
     the episodes whose per-tick trace is kept. `progress(n)` is called with the number of
     episodes that ended on each tick. Finished episodes are dropped from the batch, so the
-    cost follows the episodes still running.
+    cost follows the episodes still running. With `planner`, the dynamic-window baseline
+    (`lcnav_core.dwa`) drives instead of the navigator, through the same world, perception,
+    metrics and outcome checks.
     """
     world = build_world(scenarios)
     batch = world.batch
@@ -350,8 +354,12 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
         else:
             seen = _estimated(alive, pose, t, shapes, world, estimators, rngs, est_params)
 
-        command, state, trace = navigator_step(state, pose, seen, world.targets, params,
-                                               (adaptive[alive], safety[alive]))
+        if planner is None:
+            command, state, trace = navigator_step(state, pose, seen, world.targets, params,
+                                                   (adaptive[alive], safety[alive]))
+        else:
+            command, trace = dwa_step(pose, actuated, seen, world.targets, world.robot, dt,
+                                      planner)
         acc = acc.command(command, trace.events, trace.stability_ok)
         for row in np.nonzero(np.isin(alive, list(record_set)))[0] if record_set else ():
             _record(traces[int(alive[row])], int(row), t, pose, trace, clearance)
