@@ -74,7 +74,8 @@ class DwaParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise LcnavInputError(f"dwa.{name} must be a positive number, got {value}")
-        for name in ("heading_gain", "clearance_gain", "free_gain", "speed_gain", "margin_m", "v_min_m_s"):
+        for name in ("heading_gain", "clearance_gain", "free_gain", "speed_gain", "margin_m",
+                     "v_min_m_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise LcnavInputError(f"dwa.{name} must be >= 0, got {value}")
