@@ -1,8 +1,11 @@
-"""`lcnav bench`: the Monte-Carlo protocol of SPEC §4.
+"""`lcnav bench`: the Monte-Carlo protocol of SPEC §4, and the benchmark families.
 
-N random scenarios, each run under every mode (paired), batched through numpy inside each
-worker and spread over worker processes. Writes `bench.json`, `bench.md`, `episodes.json`
-and PNG plots.
+N scenarios of each family (`lcnav_core.families`; `random` is SPEC §4's protocol), each run
+under every mode (paired), batched through numpy inside each worker and spread over worker
+processes. The modes come from the methods: `lcnav` and `paper` give noaf / af / af+sm with
+`NavigatorParams.method` set, `dwa` the dynamic-window baseline (`lcnav_core.dwa`) on the same
+scenes. Writes `bench.json`, `bench.md`, `episodes.json` and PNG plots (with several
+families: one directory of those per family, and a `bench.json` holding them all).
 """
 
 from __future__ import annotations
@@ -19,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
+from lcnav_core.dwa import DwaParams
 from lcnav_core.errors import LcnavInputError
+from lcnav_core.families import FAMILIES, family_navigator, family_scenario
 from lcnav_core.metrics import distribution
-from lcnav_core.navigator import NavigatorParams
 from lcnav_core.scenario import GeneratorParams, Scenario, random_scenario
 from lcnav_core.sim import EpisodeResult, run_episodes
 
@@ -30,6 +34,8 @@ MODES: dict[str, dict[str, bool]] = {
     "af": {"adaptive": True, "safety": False},
     "af+sm": {"adaptive": True, "safety": True},
 }
+METHODS = ("lcnav", "paper", "dwa")
+DWA_MODE = "dwa"
 
 
 def parse_modes(text: str) -> list[str]:
@@ -42,71 +48,155 @@ def parse_modes(text: str) -> list[str]:
     return modes
 
 
+def parse_methods(text: str) -> list[str]:
+    methods = [m.strip() for m in text.split(",") if m.strip()]
+    for m in methods:
+        if m not in METHODS:
+            raise LcnavInputError(
+                f"--method: unknown method '{m}' (choose from {', '.join(METHODS)})")
+    if not methods or len(set(methods)) != len(methods):
+        raise LcnavInputError("--method: give each method once, e.g. lcnav or lcnav,dwa")
+    return methods
+
+
+@dataclasses.dataclass(frozen=True)
+class ModeSpec:
+    """How one mode of a bench runs: the navigator's switches, or the DWA planner."""
+
+    method: str  # lcnav | paper | dwa
+    changes: dict[str, Any]  # NavigatorParams fields (adaptive, safety, method)
+    planner: DwaParams | None = None
+
+
+def mode_specs(methods: Sequence[str], modes: Sequence[str]) -> dict[str, ModeSpec]:
+    """The bench's modes by name: `noaf`, `af`, `af+sm` for `lcnav` (or for `paper` alone;
+    `paper:af` ... beside `lcnav`) and `dwa`."""
+    out: dict[str, ModeSpec] = {}
+    for method in methods:
+        if method == "dwa":
+            out[DWA_MODE] = ModeSpec("dwa", {}, DwaParams())
+            continue
+        for m in modes:
+            name = f"paper:{m}" if method == "paper" and "lcnav" in methods else m
+            out[name] = ModeSpec(method, {**MODES[m], "method": method})
+    return out
+
+
+def family_stream(family: str) -> int:
+    """The third seed word of a family's scenarios (random and ackermann share the random
+    protocol's two-word streams, so ackermann runs the random scenes)."""
+    return FAMILIES.index(family)
+
+
 def make_scenarios(episodes: int, obstacles: int, seed: int,
-                   kinds: tuple[str, ...] = ("ellipse",)) -> list[Scenario]:
+                   kinds: tuple[str, ...] = ("ellipse",), family: str = "random",
+                   ) -> list[Scenario]:
     """The protocol's scenarios: episode i is drawn from its own stream (seed, i), so a
     scenario does not depend on how many others are drawn."""
-    return [make_scenario(i, obstacles, seed, kinds) for i in range(episodes)]
+    return [make_scenario(i, obstacles, seed, kinds, family) for i in range(episodes)]
 
 
-def make_scenario(i: int, obstacles: int, seed: int, kinds: tuple[str, ...]) -> Scenario:
-    """Episode i's scenario, drawn from its own stream (seed, i)."""
+def make_scenario(i: int, obstacles: int, seed: int, kinds: tuple[str, ...],
+                  family: str = "random") -> Scenario:
+    """Episode i's scenario of a family, drawn from its own stream: (seed, i) for the random
+    protocol (and the ackermann family, its car-like twin), (seed, i, k) for family k.
+    `obstacles` and `kinds` apply to those two."""
     gen = GeneratorParams(obstacles=obstacles, kinds=kinds)
-    return random_scenario(np.random.default_rng([seed, i]), gen, name=f"random-{seed}-{i}")
+    if family == "random":
+        return random_scenario(np.random.default_rng([seed, i]), gen, name=f"random-{seed}-{i}")
+    if family == "ackermann":
+        rng = np.random.default_rng([seed, i])
+    else:
+        rng = np.random.default_rng([seed, i, family_stream(family)])
+    return family_scenario(family, rng, gen=gen, name=f"{family}-{seed}-{i}")
 
 
-def _run_chunk(args: tuple[list[tuple[str, int]], dict[str, NavigatorParams], int, int,
+def _run_chunk(args: tuple[str, list[tuple[str, int]], dict[str, ModeSpec], int, int,
                            tuple[str, ...], str],
-               ) -> tuple[list[tuple[str, int]], list[EpisodeResult]]:
-    """One worker's share: it draws its own scenarios (so generation runs in parallel too)."""
-    part, mode_params, obstacles, seed, kinds, perception = args
-    drawn = {i: make_scenario(i, obstacles, seed, kinds) for i in sorted({i for _, i in part})}
-    record = tuple(k for k, (_, i) in enumerate(part) if i == 0)
-    return part, run_episodes([drawn[i] for _, i in part], [mode_params[m] for m, _ in part],
-                              [seed * 1_000_003 + i for _, i in part], perception, record=record)
+               ) -> tuple[str, list[tuple[str, int]], list[EpisodeResult]]:
+    """One worker's share of one family: it draws its own scenarios (so generation runs in
+    parallel too). Modes of one method share a batch; DWA runs in a batch of its own."""
+    family, part, specs, obstacles, seed, kinds, perception = args
+    drawn = {i: make_scenario(i, obstacles, seed, kinds, family)
+             for i in sorted({i for _, i in part})}
+    base = family_navigator(family)
+    out: list[EpisodeResult | None] = [None] * len(part)
+    for method in dict.fromkeys(specs[m].method for m, _ in part):
+        rows = [k for k, (m, _) in enumerate(part) if specs[m].method == method]
+        jobs = [part[k] for k in rows]
+        planner = specs[jobs[0][0]].planner
+        params = [dataclasses.replace(base, **specs[m].changes) for m, _ in jobs]
+        record = tuple(k for k, (_, i) in enumerate(jobs) if i == 0)
+        res = run_episodes([drawn[i] for _, i in jobs], params,
+                           [seed * 1_000_003 + i for _, i in jobs], perception, record=record,
+                           planner=planner)
+        for k, r in zip(rows, res, strict=True):
+            out[k] = r
+    return family, part, [r for r in out if r is not None]
 
 
 def run_protocol(episodes: int = 1000, obstacles: int = 10, seed: int = 0,
                  modes: Sequence[str] = ("noaf", "af", "af+sm"), workers: int | None = None,
                  perception: str = "truth", kinds: tuple[str, ...] = ("ellipse",),
                  chunk: int | None = None, progress: Any = None,
+                 family: str | Sequence[str] = "random", methods: Sequence[str] = ("lcnav",),
                  ) -> tuple[dict[str, Any], dict[str, list[EpisodeResult]]]:
-    """Run the protocol; returns (the bench.json mapping, per-mode episode results)."""
+    """Run the protocol on one family, or on several (`family` a list); returns (the
+    bench.json mapping, per-mode episode results), the results keyed `family/mode` for
+    several families."""
     t0 = time.perf_counter()
+    families = [family] if isinstance(family, str) else list(family)
     workers = workers or min(os.cpu_count() or 1, 8)
+    specs = mode_specs(methods, modes)
     # The modes are paired on the same scenarios and differ only in two switches, so they run
     # in one batch: fewer, larger numpy calls, and one slow tail per chunk instead of one per
     # mode and chunk (a timed-out episode runs 2400 ticks with a nearly empty batch). Jobs
     # are ordered by scenario so that each worker draws only the scenarios it runs.
-    jobs = [(mode, i) for i in range(episodes) for mode in modes]
-    base = NavigatorParams()
-    mode_params = {mode: dataclasses.replace(base, **MODES[mode]) for mode in modes}
+    jobs = [(mode, i) for i in range(episodes) for mode in specs]
     # Big chunks amortise numpy's per-call cost; estimated perception is a per-robot loop, so
     # small chunks there only buy a smoother progress bar.
     size = chunk or (max(1, -(-len(jobs) // workers)) if perception == "truth" else 75)
-    tasks = [(jobs[first:first + size], mode_params, obstacles, seed, tuple(kinds), perception)
-             for first in range(0, len(jobs), size)]
-    results: dict[str, list[EpisodeResult | None]] = {m: [None] * episodes for m in modes}
+    tasks = [(fam, jobs[first:first + size], specs, obstacles, seed, tuple(kinds), perception)
+             for fam in families for first in range(0, len(jobs), size)]
+    results: dict[str, dict[str, list[EpisodeResult | None]]] = {
+        fam: {m: [None] * episodes for m in specs} for fam in families}
+    walls = dict.fromkeys(families, 0.0)
 
-    def collect(part: list[tuple[str, int]], res: list[EpisodeResult]) -> None:
+    def collect(fam: str, part: list[tuple[str, int]], res: list[EpisodeResult],
+                wall: float) -> None:
         for (mode, i), r in zip(part, res, strict=True):
-            results[mode][i] = r
+            results[fam][mode][i] = r
+        walls[fam] = max(walls[fam], wall)
         if progress:
             progress(len(res))
 
     if workers <= 1:
         for t in tasks:
-            collect(*_run_chunk(t))
+            collect(*_run_chunk(t), time.perf_counter() - t0)
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             for fut in as_completed([pool.submit(_run_chunk, t) for t in tasks]):
-                collect(*fut.result())
+                collect(*fut.result(), time.perf_counter() - t0)
     wall = time.perf_counter() - t0
-    complete = {m: [r for r in rs if r is not None] for m, rs in results.items()}
-    summary = summarise(complete, wall)
-    summary.update(episodes=episodes, obstacles=obstacles, seed=seed, perception=perception,
-                   kinds=list(kinds), workers=workers, machine=machine_note())
-    return summary, complete
+    common = dict(episodes=episodes, obstacles=obstacles, seed=seed, perception=perception,
+                  kinds=list(kinds), workers=workers, machine=machine_note(),
+                  methods=list(methods))
+    per_family: dict[str, dict[str, Any]] = {}
+    complete: dict[str, dict[str, list[EpisodeResult]]] = {}
+    for fam in families:
+        complete[fam] = {m: [r for r in rs if r is not None] for m, rs in results[fam].items()}
+        # With several families in one pool, a family's wall time is when its last chunk
+        # came back.
+        summary = summarise(complete[fam], walls[fam] if len(families) > 1 else wall)
+        summary.update(common, family=fam,
+                       mode_methods={m: spec.method for m, spec in specs.items()})
+        per_family[fam] = summary
+    if len(families) == 1:
+        return per_family[families[0]], complete[families[0]]
+    combined: dict[str, Any] = {"family": ",".join(families), "families": per_family,
+                                "wall_s": wall, **common}
+    flat = {f"{fam}/{m}": rs for fam, by_mode in complete.items() for m, rs in by_mode.items()}
+    return combined, flat
 
 
 def machine_note() -> str:
@@ -152,8 +242,9 @@ def summarise(results: dict[str, list[EpisodeResult]], wall_s: float) -> dict[st
         }
     out: dict[str, Any] = {"modes": modes, "wall_s": wall_s}
     if "noaf" in results:
+        # Gains measure the adaptive function: the DWA baseline has none.
         gains = {m: {k: _gain(results["noaf"], results[m], k) for k in ("I_v", "I_w")}
-                 for m in results if m != "noaf"}
+                 for m in results if m not in ("noaf", DWA_MODE)}
         out["gains_by_mode"] = gains
         if "af" in gains:
             out["gains"] = gains["af"]
@@ -173,9 +264,15 @@ def _fmt(v: Any, pct: bool = False) -> str:
 
 
 def markdown_table(summary: dict[str, Any]) -> str:
+    if "families" in summary:
+        return families_table(summary) + "".join(
+            "\n" + markdown_table(s) for s in summary["families"].values())
     lines = [
-        f"lcnav bench: {summary.get('episodes')} scenarios x {len(summary['modes'])} modes, "
-        f"{summary.get('obstacles')} obstacles, perception {summary.get('perception')}, "
+        f"lcnav bench, family {summary.get('family', 'random')}: {summary.get('episodes')} "
+        f"scenarios x {len(summary['modes'])} modes, " + (
+            f"{summary.get('obstacles')} obstacles, "
+            if summary.get("family", "random") in ("random", "ackermann") else "")
+        + f"perception {summary.get('perception')}, "
         f"seed {summary.get('seed')}; wall {summary['wall_s']:.2f} s on {summary.get('machine')}",
         "",
         "| mode | success | collision | timeout | I_v mean | I_v median | I_w mean | I_w median "
@@ -200,11 +297,41 @@ def markdown_table(summary: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def families_table(summary: dict[str, Any]) -> str:
+    """One line per family and mode: the comparison across families."""
+    lines = [
+        f"lcnav bench, families {summary['family']}: {summary.get('episodes')} scenarios each, "
+        f"perception {summary.get('perception')}, seed {summary.get('seed')}; wall "
+        f"{summary['wall_s']:.2f} s on {summary.get('machine')}",
+        "",
+        "| family | mode | success | collision | timeout | I_v mean | I_w mean "
+        "| time to target mean (s) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for fam, fs in summary["families"].items():
+        for mode, m in fs["modes"].items():
+            lines.append(
+                f"| {fam} | {mode} | {_fmt(m['success_rate'], True)} | "
+                f"{_fmt(m['collision_rate'], True)} | {_fmt(m['timeout_rate'], True)} | "
+                f"{_fmt(m['I_v']['mean'])} | {_fmt(m['I_w']['mean'])} | "
+                f"{_fmt(m['time_to_target_s']['mean'])} |")
+    return "\n".join(lines) + "\n"
+
+
 def write_outputs(out_dir: Path, summary: dict[str, Any],
                   results: dict[str, list[EpisodeResult]]) -> list[Path]:
-    """bench.json, bench.md, episodes.json, traces.json and the PNG plots."""
+    """bench.json, bench.md, episodes.json, traces.json and the PNG plots; with several
+    families, those of each family in DIR/<family>/ and the combined bench.json, bench.md."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
+    if "families" in summary:
+        for fam, fs in summary["families"].items():
+            mine = {k.split("/", 1)[1]: rs for k, rs in results.items()
+                    if k.split("/", 1)[0] == fam}
+            written += write_outputs(out_dir / fam, fs, mine)
+        (out_dir / "bench.json").write_text(json.dumps(summary, indent=2))
+        (out_dir / "bench.md").write_text(markdown_table(summary))
+        return [out_dir / "bench.json", out_dir / "bench.md", *written]
     (out_dir / "bench.json").write_text(json.dumps(summary, indent=2))
     (out_dir / "bench.md").write_text(markdown_table(summary))
     episodes = {mode: [{"outcome": r.outcome, "seed": r.seed, **{k: r.metrics[k] for k in (

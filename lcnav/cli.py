@@ -56,13 +56,26 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from lcnav_core.sim import run_one
 
     scenario = load_scenario(args.scenario)
-    result = run_one(scenario, seed=args.seed, perception=args.perception,
-                     adaptive=not args.no_af, safety=not args.no_safety)
+    if args.method == "dwa":
+        from lcnav_core.dwa import DwaParams
+        from lcnav_core.sim import run_episodes
+
+        planner = DwaParams()
+        result = run_episodes([scenario], scenario.navigator, [args.seed], args.perception,
+                              record=(0,), planner=planner)[0]
+    else:
+        if args.method == "paper":
+            scenario = scenario.with_navigator(method="paper")
+        result = run_one(scenario, seed=args.seed, perception=args.perception,
+                         adaptive=not args.no_af, safety=not args.no_safety)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     payload = dataclasses.asdict(result)
     payload["scenario"] = scenario.name
     payload["perception"] = args.perception
+    payload["method"] = args.method
+    if args.method == "dwa":
+        payload["dwa"] = dataclasses.asdict(planner)
     (out / "result.json").write_text(json.dumps(payload))
     _print_result(payload)
     print(f"wrote {out / 'result.json'}")
@@ -73,20 +86,27 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from lcnav import bench
+    from lcnav_core.families import family_names
 
     modes = bench.parse_modes(args.modes)
+    methods = bench.parse_methods(args.method)
+    families = family_names(args.family)
     kinds = tuple(k.strip() for k in args.shapes.split(",") if k.strip())
-    total = args.episodes * len(modes)
+    total = args.episodes * len(bench.mode_specs(methods, modes)) * len(families)
     with tqdm(total=total, unit="episode", desc="lcnav bench", disable=args.quiet) as bar:
         summary, results = bench.run_protocol(
             episodes=args.episodes, obstacles=args.obstacles, seed=args.seed, modes=modes,
             workers=args.workers, perception=args.perception, kinds=kinds,
-            progress=bar.update)
+            progress=bar.update, family=families[0] if len(families) == 1 else families,
+            methods=methods)
     out = Path(args.out)
     written = bench.write_outputs(out, summary, results)
     print(bench.markdown_table(summary))
-    print(f"{summary['episodes_per_s']:.0f} episodes/s, {summary['robot_steps_per_s']:.0f} "
-          f"robot-steps/s; wrote {', '.join(str(p) for p in written)}")
+    figures = [summary] if "families" not in summary else list(summary["families"].values())
+    episodes_s = sum(f["episodes_per_s"] * f["wall_s"] for f in figures) / summary["wall_s"]
+    steps_s = sum(f["robot_steps"] for f in figures) / summary["wall_s"]
+    print(f"{episodes_s:.0f} episodes/s, {steps_s:.0f} robot-steps/s; wrote "
+          f"{', '.join(str(p) for p in written)}")
     return 0
 
 
@@ -118,12 +138,19 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--perception", choices=("truth", "estimated"), default="truth",
                      help="truth: true ellipses of discovered obstacles; estimated: the "
                      "ellipse estimator on simulated scans (default truth)")
+    sim.add_argument("--method", choices=("lcnav", "paper", "dwa"), default="lcnav",
+                     help="lcnav: the navigator with lcnav's additions (default); paper: the "
+                     "printed method (NavigatorParams.method = paper); dwa: the dynamic-window "
+                     "baseline (lcnav_core.dwa) instead of the navigator (--no-af and "
+                     "--no-safety do not apply)")
     sim.add_argument("--out", default="runs/sim", help="output directory (default runs/sim)")
     sim.set_defaults(func=cmd_sim)
 
     bench = sub.add_parser("bench", help="the Monte-Carlo protocol (SPEC §4)",
-                           description="Run N random scenarios under every mode (paired) and "
-                           "write DIR/bench.json, bench.md, episodes.json and PNG plots.")
+                           description="Run N scenarios of each family under every mode "
+                           "(paired) and write DIR/bench.json, bench.md, episodes.json and PNG "
+                           "plots (several families: DIR/<family>/ each, and DIR/bench.json "
+                           "with a 'families' entry).")
     bench.add_argument("--episodes", type=_positive_int, default=1000)
     bench.add_argument("--obstacles", type=_positive_int, default=10)
     bench.add_argument("--seed", type=int, default=0)
@@ -136,6 +163,19 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--shapes", default="ellipse",
                        help="obstacle shapes drawn in turn: ellipse, circle, rectangle, polygon "
                        "(L-shaped wall), wall (default ellipse, as SPEC §4)")
+    bench.add_argument("--family", default="random",
+                       help="comma-separated scenario families: random (SPEC §4, default), "
+                       "clutter (25 obstacles), narrow (gaps of 0.3-1.2 m on the way), walls "
+                       "(long thin walls, a barrier with one opening, corridors), movers "
+                       "(crossers at 0.2-0.5 m/s), near-target (target 0.3-1 m from a "
+                       "surface), start-near (start 0.1-0.4 m from a surface), ackermann (the "
+                       "random scenes, car-like robot with r_min 0.9 m). --obstacles and "
+                       "--shapes apply to random and ackermann")
+    bench.add_argument("--method", default="lcnav",
+                       help="comma-separated: lcnav (the navigator, modes from --modes; "
+                       "default), paper (the printed method: NavigatorParams.method = paper; "
+                       "modes paper:noaf... beside lcnav), dwa (the dynamic-window baseline, "
+                       "mode dwa), e.g. lcnav,dwa")
     bench.add_argument("--out", default="runs/bench")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
     bench.set_defaults(func=cmd_bench)
