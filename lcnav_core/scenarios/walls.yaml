@@ -7,8 +7,8 @@ robot: {x_m: 1.067, y_m: 1.532, theta_rad: 2.397, radius_m: 0.3, v_max_m_s: 1.0,
 target: {x_m: 18.243, y_m: 17.932, radius_m: 0.2}
 sensor: {beams: 64, range_max_m: 4.0, sigma_m: 0.01}
 obstacles:
-  - rectangle: {x_m: 8.363, y_m: 5.858, length_m: 11.715, width_m: 0.3, angle_rad: -1.571}
-  - rectangle: {x_m: 8.363, y_m: 16.818, length_m: 6.364, width_m: 0.3, angle_rad: -1.571}
+  - rectangle: {x_m: 8.363, y_m: 5.858, length_m: 0.3, width_m: 11.715, angle_rad: 0.0}
+  - rectangle: {x_m: 8.363, y_m: 16.818, length_m: 0.3, width_m: 6.364, angle_rad: 0.0}
   - rectangle: {x_m: 10.335, y_m: 11.565, length_m: 3.642, width_m: 0.3, angle_rad: 0.0}
   - rectangle: {x_m: 10.335, y_m: 13.786, length_m: 3.642, width_m: 0.3, angle_rad: 0.0}
   - rectangle: {x_m: 3.059, y_m: 14.931, length_m: 4.706, width_m: 0.3, angle_rad: 1.385}
