@@ -8,30 +8,39 @@ Each tick, for every robot at once:
    (the whole [-w_max, w_max] without a limit). A car-like vehicle also keeps
    |w| <= |v| / r_min: the turn rates of each speed sample are spread over what that speed
    allows, so every sample is a command the vehicle can follow.
-2. **Predicted arcs.** Each (v, w) sample is held for `horizon_s` (exact unicycle arcs at
-   `steps` instants); the obstacles (the navigator's `Obstacles` ellipses, truth or
-   estimated) move at their known velocities meanwhile.
+2. **Predicted paths.** Each (v, w) sample's path, the arc of curvature w / v (a stop turns
+   in place), at `steps` points up to v_max x `horizon_s` along it (Fox's formulation: the
+   path does not shrink with the speed, so slowing down does not hide an obstacle ahead);
+   the obstacles (the navigator's `Obstacles` ellipses, truth or estimated) move at their
+   known velocities until the robot gets to each point at the sample's speed (capped at the
+   horizon).
 3. **Admissible velocities.** A sample is admissible when the robot can brake to a stop on
-   its arc before the first predicted contact: v^2 / (2 b) + v dt <= the free arc length
+   its path before the first predicted contact: v^2 / (2 b) + v dt <= the free path length
    (b = the vehicle's `decel_max`, or `brake_m_s2` when it states none). A stop is always
    admissible.
 4. **The objective.** Among admissible samples, the least of heading_gain x |angle to the
-   goal| / pi averaged along the arc (0 for an arc through the target disc) + free_gain x
-   (1 - the free arc length / (v_max horizon)) (Fox's "dist": how far the arc runs before
-   an obstacle) + clearance_gain x (1 / min clearance on the free part, capped) + speed_gain
-   x |v_pref - v| / v_max. As in
+   goal| / pi averaged along the path (0 for a path through the target disc) + free_gain x
+   (1 - the free path length / (v_max horizon); 1 for a stop) (Fox's "dist": how far the
+   path runs before an obstacle) + clearance_gain x (1 / min clearance on the free part,
+   capped) + speed_gain x |v_pref - v| / v_max. As in
    PythonRobotics' `dynamic_window_approach` the terms are plain sums; v_pref =
    min(v_max, approach_gain x distance to the goal) instead of v_max, because a constant
    reward for speed makes the robot orbit the target (the issue measured 86 % success for
    PythonRobotics' version, most failures circling the goal), and the heading is averaged
-   along the arc instead of taken at its end, because with w_max x horizon > pi (2 rad/s
-   over 2 s) the end heading of a robot facing away from the goal is as good turning either
-   way, and the choice flipped every tick.
+   along the path instead of taken at its end, because with a 2 m path and w_max 2 rad/s
+   the end heading of a robot facing away from the goal is as good turning either way,
+   and the choice flipped every tick.
+
+Like every DWA, it has local minima: in front of a wall wider than its 2 m look-ahead it
+drives back and forth along the wall until the timeout (a test shows it, and `lcnav bench
+--method dwa` counts them as timeouts).
 
 Distances to the ellipses use a cheap lower bound of the Euclidean distance,
-max((q - 1) / |grad q|, (sqrt(q) - 1) B) with q the ellipse's level (exact at both vertices;
-the convexity of q makes the first term a lower bound), so contact is never missed by the
-approximation, only declared early (by at most ~0.15 m beside thin ellipses).
+max((q - 1) / |grad q|, (sqrt(q) - 1) B) with q the ellipse's level (the convexity of q
+makes the first a lower bound, the gap between homothetic ellipses the second; exact off the
+minor vertex, d (2A + d) / (2 (A + d)) off the major one), so the approximation never misses
+a contact, it only declares one early: within 0.6 m of an ellipse the bound is at least
+about half the true distance, and usually within 5 % of it.
 """
 
 from __future__ import annotations
@@ -54,8 +63,8 @@ FloatArray = NDArray[np.float64]
 class DwaParams:
     """The dynamic-window planner's choices (see the module docstring)."""
 
-    horizon_s: float = 2.0  # how long each (v, w) sample is predicted
-    steps: int = 10  # predicted points per arc (the last at horizon_s)
+    horizon_s: float = 2.0  # look-ahead: paths run v_max x this; moving obstacles this long
+    steps: int = 10  # predicted points per path
     v_samples: int = 6  # speeds across the window
     w_samples: int = 13  # turn rates per speed
     heading_gain: float = 1.0  # on |angle to the goal| / pi, the mean along the arc
@@ -117,16 +126,28 @@ def dynamic_window(v_prev: FloatArray, w_prev: FloatArray, robot: RobotParams, d
     return (np.broadcast_to(v[..., None], w.shape).reshape(b, -1).copy(), w.reshape(b, -1))
 
 
-def predict_arcs(pose: FloatArray, v: FloatArray, w: FloatArray,
-                 params: DwaParams) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Positions (B, S, H, 2), headings (B, S, H) and times (H,) along each sample's arc."""
-    tau = params.horizon_s * np.arange(1, params.steps + 1) / params.steps
-    dth = w[..., None] * tau  # (B, S, H)
-    chord = v[..., None] * tau * np.sinc(dth / (2.0 * np.pi))
-    mid = pose[:, None, None, 2] + 0.5 * dth
+def predict_paths(pose: FloatArray, v: FloatArray, w: FloatArray, robot: RobotParams,
+                  params: DwaParams) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Each sample's path (Fox's curvature arcs, w / v): points (B, S, H, 2) at the path
+    lengths s_h = v_max horizon (h + 1) / H (H = `steps`), headings there (B, S, H), the
+    lengths (H,) and the instants (B, S, H) the robot gets there at its speed (capped at the
+    horizon; for the moving obstacles). The path does not depend on the speed, so slowing
+    down does not make an obstacle ahead vanish from it. A stop turns in place."""
+    length = robot.v_max_m_s * params.horizon_s * np.arange(1, params.steps + 1) / params.steps
+    moving = v > 0.0
+    curvature = np.where(moving, w / np.where(moving, v, 1.0), 0.0)
+    s = np.where(moving[..., None], length, 0.0)  # (B, S, H)
+    dth = curvature[..., None] * s
+    chord = s * np.sinc(dth / (2.0 * np.pi))
+    theta = pose[:, None, None, 2]
+    mid = theta + 0.5 * dth
     xy = np.stack([pose[:, None, None, 0] + chord * np.cos(mid),
                    pose[:, None, None, 1] + chord * np.sin(mid)], axis=-1)
-    return xy, pose[:, None, None, 2] + dth, tau
+    times = params.horizon_s * np.arange(1, params.steps + 1) / params.steps
+    at = np.where(moving[..., None], np.minimum(length / np.where(moving, v, 1.0)[..., None],
+                                                params.horizon_s), times)
+    heading = np.where(moving[..., None], theta + dth, theta + w[..., None] * times)
+    return xy, heading, length, at
 
 
 def nearest_obstacles(pose: FloatArray, obstacles: Obstacles, k: int, reach_m: float,
@@ -148,15 +169,17 @@ def nearest_obstacles(pose: FloatArray, obstacles: Obstacles, k: int, reach_m: f
 def distance_lower_bound(points: FloatArray, ellipses: FloatArray) -> FloatArray:
     """A lower bound of the distance from points (..., 2) to ellipses (..., 5) (broadcast),
     -1 for a point inside (only the sign is used there)."""
-    return _lower_bound(points[..., 0], points[..., 1], ellipses)
+    return _lower_bound(points[..., 0], points[..., 1], ellipses[..., 0], ellipses[..., 1],
+                        ellipses)
 
 
-def _lower_bound(px: FloatArray, py: FloatArray, ellipses: FloatArray) -> FloatArray:
-    """`distance_lower_bound` on separate coordinate arrays (contiguous: the planner's hot
-    path, about half the tick)."""
+def _lower_bound(px: FloatArray, py: FloatArray, cx: FloatArray, cy: FloatArray,
+                 ellipses: FloatArray) -> FloatArray:
+    """`distance_lower_bound` on separate coordinate arrays, the centres (cx, cy) apart
+    from the axes and tilt of `ellipses` (the planner's hot path: about half the tick)."""
     c, s = np.cos(ellipses[..., 4]), np.sin(ellipses[..., 4])
     inv_a, inv_b = 1.0 / ellipses[..., 2], 1.0 / ellipses[..., 3]
-    dx, dy = px - ellipses[..., 0], py - ellipses[..., 1]
+    dx, dy = px - cx, py - cy
     u = (c * inv_a) * dx + (s * inv_a) * dy  # principal coordinates over the semi-axes
     v = (c * inv_b) * dy - (s * inv_b) * dx
     q = u * u + v * v
@@ -183,18 +206,21 @@ def dwa_plan(pose: FloatArray, previous: FloatArray, obstacles: Obstacles, targe
     are `previous` (B, 2), heading for `target` (B, 3)."""
     batch = pose.shape[0]
     v, w = dynamic_window(previous[:, 0], previous[:, 1], robot, dt_s, params)
-    xy, heading, tau = predict_arcs(pose, v, w, params)
-    # An obstacle farther than the arcs reach plus the clearance cap changes no cost (its
+    xy, heading, length, at = predict_paths(pose, v, w, robot, params)
+    # An obstacle farther than the paths reach plus the clearance cap changes no cost (its
     # own motion over the horizon included).
     speed = np.hypot(obstacles.velocity[..., 0], obstacles.velocity[..., 1])
     reach_m = ((robot.v_max_m_s + float(np.max(speed, initial=0.0))) * params.horizon_s
                + robot.radius_m + params.clearance_cap_m)
     ell, vel, valid = nearest_obstacles(pose, obstacles, params.max_obstacles, reach_m)
-    # Obstacles at the prediction instants (B, H, K, 5), points against them (B, S, H, K).
-    moved = np.broadcast_to(ell[:, None], (batch, tau.size, *ell.shape[1:])).copy()
-    moved[..., :2] += vel[:, None] * tau[None, :, None, None]
+    # Path points (B, S, H, 1) against the obstacles where they are when the robot gets
+    # there (B, S, H, K).
+    t = at[..., None]
+    shape = ell[:, None, None]
     dist = _lower_bound(np.ascontiguousarray(xy[..., 0])[..., None],
-                        np.ascontiguousarray(xy[..., 1])[..., None], moved[:, None])
+                        np.ascontiguousarray(xy[..., 1])[..., None],
+                        shape[..., 0] + vel[:, None, None, :, 0] * t,
+                        shape[..., 1] + vel[:, None, None, :, 1] * t, shape)
     dist = np.where(valid[:, None, None, :], dist, np.inf)
     clearance = np.min(dist, axis=-1) - robot.radius_m  # (B, S, H)
     now = np.where(valid, distance_lower_bound(pose[:, None, :2], ell), np.inf)
@@ -204,9 +230,8 @@ def dwa_plan(pose: FloatArray, previous: FloatArray, obstacles: Obstacles, targe
     contact = clearance <= np.minimum(params.margin_m, clearance_now - 1e-3)[:, None, None]
     hit = np.any(contact, axis=-1)
     first = np.argmax(contact, axis=-1)
-    # Free arc length: up to the last predicted point before the first contact.
-    before = np.where(first > 0, tau[np.maximum(first - 1, 0)], 0.0)
-    free = np.where(hit, np.abs(v) * before, np.inf)
+    # Free path length: up to the last predicted point before the first contact.
+    free = np.where(hit, np.where(first > 0, length[np.maximum(first - 1, 0)], 0.0), np.inf)
     brake = robot.decel_max_m_s2 if robot.decel_max_m_s2 > 0 else params.brake_m_s2
     stopping = v * v / (2.0 * brake) + np.abs(v) * dt_s
     admissible = stopping <= free + 1e-12
@@ -220,12 +245,12 @@ def dwa_plan(pose: FloatArray, previous: FloatArray, obstacles: Obstacles, targe
     heading_cost = np.where(through, 0.0, heading_cost)
     # Clearance over the free part of the arc (before its first contact; the contact itself
     # is what the free length measures).
-    arc_clear = np.min(np.where(hit[..., None] & (np.arange(tau.size) >= first[..., None]),
+    arc_clear = np.min(np.where(hit[..., None] & (np.arange(length.size) >= first[..., None]),
                                 np.inf, clearance), axis=-1)
     inv = (1.0 / np.clip(arc_clear, params.margin_m + 1e-2, params.clearance_cap_m)
            - 1.0 / params.clearance_cap_m)
-    reach = robot.v_max_m_s * params.horizon_s
-    short = 1.0 - np.minimum(free, reach) / reach
+    # Fox's "dist": how far the path runs free; a stop makes no way, so it gets none.
+    short = 1.0 - np.where(v > 0.0, np.minimum(free, length[-1]), 0.0) / length[-1]
     d_goal = np.hypot(pose[:, 0] - target[:, 0], pose[:, 1] - target[:, 1])
     v_pref = np.minimum(robot.v_max_m_s, params.approach_gain_1_s * d_goal)[:, None]
     speed_cost = np.abs(v_pref - v) / robot.v_max_m_s
