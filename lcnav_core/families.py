@@ -13,7 +13,8 @@ the arena; every family keeps the start disc and the target disc off every obsta
   gate k), plus a few random ellipses away from the gaps.
 - `walls`: a barrier of 0.3 m thick rectangles across the arena between start and target
   with one opening (obstacles 0 and 1), half the time extended into a corridor by two walls
-  (obstacles 2 and 3), plus long thin free walls that leave the opening clear.
+  (obstacles 2 and 3), the arena's own 0.1 m walls (so the opening is the only way through),
+  plus long thin free walls that leave the opening clear.
 - `movers`: circles crossing the start-target segment at 0.2-0.5 m/s, back and forth,
   timed to be at the crossing point when a robot driving the segment at
   `robot_speed_estimate_m_s` (after turning to face the target) gets there.
@@ -81,6 +82,7 @@ class FamilyParams:
     wall_thickness_m: float = 0.3
     corridor_length_range_m: tuple[float, float] = (2.0, 4.0)
     corridor_probability: float = 0.5
+    boundary_thickness_m: float = 0.1  # walls: the arena's own walls
     free_walls: int = 3  # walls: long thin rectangles elsewhere
     movers: int = 3
     mover_speed_range_m_s: tuple[float, float] = (0.2, 0.5)
@@ -341,6 +343,9 @@ def _walls(rng: np.random.Generator, gen: GeneratorParams, fam: FamilyParams,
            nav: NavigatorParams, name: str) -> Scenario:
     start, target, heading = _ends(rng, gen)
     side = gen.arena_m
+    # Clear of the arena's own walls by a robot diameter and more.
+    edge = fam.boundary_thickness_m + 0.6
+    start, target = np.clip(start, edge, side - edge), np.clip(target, edge, side - edge)
     t = fam.wall_thickness_m
     width = rng.uniform(*fam.opening_range_m)
     centre = rng.uniform(0.15 * side + 0.5 * width, 0.85 * side - 0.5 * width)
@@ -359,6 +364,12 @@ def _walls(rng: np.random.Generator, gen: GeneratorParams, fam: FamilyParams,
         sign = 1.0 if rng.random() < 0.5 else -1.0
         b0, b1 = sorted((level + sign * 0.5 * t, level + sign * (0.5 * t + length)))
         parts += [rect(2, lo - t, b0, lo, b1), rect(3, hi, b0, hi + t, b1)]
+    # The arena's own walls: without them the robot goes round the barrier's ends, outside
+    # the arena, and the opening is no test.
+    b = fam.boundary_thickness_m
+    n = len(parts)
+    parts += [_rect(n, 0.0, 0.0, side, b), _rect(n + 1, 0.0, side - b, side, side),
+              _rect(n + 2, 0.0, b, b, side - b), _rect(n + 3, side - b, b, side, side - b)]
     placer = _Placer(side, nav, fam.max_attempts)
     for o in parts:
         placer.add(o)

@@ -90,6 +90,10 @@ def check_walls(s: Scenario, tol: float = 0.0) -> None:
     assert lo - 0.002 - tol <= width <= hi + 0.002 + tol
     # Start and target on opposite sides: every path crosses the barrier.
     assert (s.start[across] - level) * (s.target[across] - level) < 0
+    # The arena is closed by its own walls: the opening is the only way through.
+    edges = np.array([[10.0, 0.05], [10.0, 19.95], [0.05, 10.0], [19.95, 10.0]])
+    for p in edges:
+        assert min(surface_distance(p[None], o)[0] for o in s.obstacles) <= 0.0
     # The opening stays clear of every other wall by 2 m (the corridor walls line it).
     opening = np.zeros((1, 2))
     opening[0, along], opening[0, across] = 0.5 * (t[changes[0] + 1] + t[changes[1]]), level
