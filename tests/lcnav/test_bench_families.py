@@ -26,8 +26,10 @@ def _check_modes(b: dict, modes: set[str], episodes: int) -> None:
         assert m["success_rate"] + m["collision_rate"] + m["timeout_rate"] == pytest.approx(1.0)
 
 
-# lcnav/plots.py's legends warn on long traces (clutter's); the warning is not this test's.
+# lcnav/plots.py's legends warn on long traces (clutter's) and on a mode that reached nothing
+# (a plot with no data); those warnings are the plots' own, not this test's.
 @pytest.mark.filterwarnings("ignore:Creating legend with loc=.best. can be slow")
+@pytest.mark.filterwarnings("ignore:No artists with labels found to put in legend")
 @pytest.mark.parametrize("family", FAMILIES)
 def test_bench_runs_every_family(family: str, tmp_path: Path) -> None:
     assert main(["bench", "--family", family, "--episodes", "3", "--modes", "noaf,af+sm",
