@@ -54,6 +54,7 @@ from numpy.typing import NDArray
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.geometry import wrap_angle
 from lcnav_core.navigator import ATTRACTION, REACHED, Obstacles, Trace
+from lcnav_core.safety import FILTER_NONE
 from lcnav_core.world import RobotParams, speed_bounds
 
 FloatArray = NDArray[np.float64]
@@ -293,5 +294,8 @@ def dwa_step(pose: FloatArray, previous: FloatArray, obstacles: Obstacles, targe
         avoided_id=none, avoided_index=none, direction=np.zeros(batch, dtype=np.int64),
         phase=np.zeros(batch, dtype=np.int64), cycle_axes=np.zeros((batch, 2)),
         events=np.zeros(batch, dtype=np.int64), stability_ok=np.ones(batch, dtype=bool),
-        delta_m=np.full(batch, -np.inf))
+        delta_m=np.full(batch, -np.inf), v_unfiltered=v, w_unfiltered=w,
+        # No safety layer: nothing filtered (the samples are within the vehicle's limits).
+        filter_code=np.full(batch, FILTER_NONE, dtype=np.int64), h_min_m=np.full(batch, np.inf),
+        filter_stability_ok=np.ones(batch, dtype=bool))
     return np.stack([v, w], axis=-1), trace

@@ -208,7 +208,8 @@ class SnapshotBuilder:
         self._state = Snapshot(t_s=-math.inf, bounds=bounds, geometry=self.geometry)
         self._trail: list[TrailPoint] = []
         self._events: list[tuple[float, tuple[str, ...]]] = []
-        self.first_stamp_s: float | None = None  # of the first pose: where frames start
+        self.first_stamp_s: float | None = None  # of the first pose
+        self.goal_stamp_s: float | None = None  # of the first goal
         self.last_stamp_s = -math.inf
 
     def push(self, name: str, msg: msgs.Message) -> None:
@@ -227,9 +228,21 @@ class SnapshotBuilder:
             self.late += 1
         if name == "pose" and (self.first_stamp_s is None or stamp < self.first_stamp_s):
             self.first_stamp_s = stamp
+        if name == "goal" and self.goal_stamp_s is None:
+            self.goal_stamp_s = stamp
         self.last_stamp_s = max(self.last_stamp_s, stamp)
         heapq.heappush(self._queue, (stamp, _PRIORITY[name], self._arrival, name, msg))
         self._arrival += 1
+
+    @property
+    def start_stamp_s(self) -> float | None:
+        """Where frames start: the first pose, or the goal if it came later. A simulated world
+        sets its goal at t = 0, so that is its first pose; in MAVLink mode the bridge publishes
+        the vehicle's pose from the start (the EKF wait included) and the world sets the goal
+        when it places the scenario, armed: the video starts with the run."""
+        if self.first_stamp_s is None or self.goal_stamp_s is None:
+            return None
+        return max(self.first_stamp_s, self.goal_stamp_s)
 
     @property
     def pending(self) -> int:
@@ -271,7 +284,7 @@ class SnapshotBuilder:
         if name == "goal":
             return replace(s, goal=msg)
         if name == "events":
-            if msg.kind == "collision" and s.collision_t_s is None:
+            if msg.kind in ("collision", "struck_while_stopped") and s.collision_t_s is None:
                 s = replace(s, collision_t_s=msg.stamp_s)
             return replace(s, last_world_event=(msg.stamp_s, msg.kind, msg.detail))
         # nav_state
@@ -669,6 +682,9 @@ def _draw_hud(img: Image, s: Snapshot, style: Style) -> None:
             f"phase {nav.phase}" + (f"  obstacle {nav.avoided_id}" if nav.avoided_id >= 0 else ""),
             f"direction {direction.get(nav.direction, '?')}",
         ]
+        if nav.filter != "none":  # the safety layer changed the command (lcnav_core.safety)
+            lines.append(f"safety {nav.filter}: dv {_fmt(nav.v_m_s - nav.v_unfiltered_m_s)} "
+                         f"dw {_fmt(nav.w_rad_s - nav.w_unfiltered_rad_s, digits=2)}")
         if nav.stop_reason:
             lines.append(f"stop: {nav.stop_reason}")
     font, scale = cv2.FONT_HERSHEY_SIMPLEX, style.font_scale

@@ -23,7 +23,9 @@ def _check_modes(b: dict, modes: set[str], episodes: int) -> None:
         for key in MODE_FIELDS:
             assert key in m
         assert m["episodes"] == episodes
-        assert m["success_rate"] + m["collision_rate"] + m["timeout_rate"] == pytest.approx(1.0)
+        # struck_while_stopped: a mover ran into the robot after it had stopped.
+        assert m["success_rate"] + m["collision_rate"] + m["timeout_rate"] + m.get(
+            "struck_while_stopped_rate", 0.0) == pytest.approx(1.0)
 
 
 # lcnav/plots.py's legends warn on long traces (clutter's) and on a mode that reached nothing
@@ -90,7 +92,8 @@ def test_sim_runs_each_shipped_family_scenario(family: str, tmp_path: Path) -> N
     code = main(["sim", family, "--out", str(tmp_path)])
     r = json.loads((tmp_path / "result.json").read_text())
     assert r["scenario"] == family and r["method"] == "lcnav"
-    assert code == {"reached": 0, "collision": 3, "timeout": 4}[r["outcome"]]
+    assert code == {"reached": 0, "collision": 3, "struck_while_stopped": 3, "timeout": 4}[
+        r["outcome"]]
     if family == "ackermann":
         assert r["params"]["vehicle_kind"] == "ackermann" and r["params"]["r_min_m"] == 0.9
 
@@ -99,7 +102,8 @@ def test_sim_method_dwa_and_paper(tmp_path: Path) -> None:
     code = main(["sim", "ackermann", "--method", "dwa", "--out", str(tmp_path / "dwa")])
     r = json.loads((tmp_path / "dwa" / "result.json").read_text())
     assert r["method"] == "dwa" and "horizon_s" in r["dwa"]
-    assert code == {"reached": 0, "collision": 3, "timeout": 4}[r["outcome"]]
+    assert code == {"reached": 0, "collision": 3, "struck_while_stopped": 3, "timeout": 4}[
+        r["outcome"]]
     v, w = np.array(r["trace"]["v"]), np.array(r["trace"]["w"])
     assert len(v) == r["metrics"]["ticks"]
     assert np.all(np.abs(w) <= np.abs(v) / 0.9 + 1e-12)  # the car-like bound, every tick
