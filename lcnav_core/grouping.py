@@ -82,7 +82,7 @@ def components(adjacent: BoolArray) -> IntArray:
         if np.array_equal(new, labels):
             break
         labels = new
-    return labels
+    return np.asarray(labels, dtype=np.int64)
 
 
 def surrounding_ellipse(points: FloatArray, weights: FloatArray) -> FloatArray:

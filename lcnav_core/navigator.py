@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -201,9 +201,11 @@ class NavigatorState:
 
     def take(self, index: IntArray) -> NavigatorState:
         """The state of a subset of robots (for compacting a batch)."""
-        fields = {f: getattr(self, f) for f in self.__dataclass_fields__}
-        return NavigatorState(**{f: (v.take(index) if isinstance(v, GroupCache) else v[index])
-                                 for f, v in fields.items()})
+        taken: dict[str, Any] = {}
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            taken[name] = value.take(index) if isinstance(value, GroupCache) else value[index]
+        return NavigatorState(**taken)
 
 
 @dataclass(frozen=True)
@@ -410,7 +412,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     if params.lcnav and params.switch_dwell_s > 0:
         obstacles = _with_held_obstacle(obstacles, state, params.switch_dwell_s)
         if moving.shape != obstacles.valid.shape:  # the held slot is circled as static
-            moving = np.concatenate([moving, np.zeros((moving.shape[0], 1), bool)], axis=1)
+            moving = np.concatenate([moving, np.zeros_like(moving[:, :1])], axis=1)
 
     # Steps 1-3: ellipses of influence, constrained obstacles, action selection.
     ei = influence_ellipses(obstacles.ellipses, params)

@@ -119,7 +119,8 @@ def safety_filter(pose: FloatArray, command: FloatArray, previous: FloatArray,
     code = np.empty(batch, dtype=np.int64)
     h_min = np.empty(batch)
     f8, b1 = np.float64, np.bool_
-    filter_kernel(*(np.ascontiguousarray(a, t) for a, t in (
-        (pose, f8), (command, f8), (previous, f8), (ellipses, f8), (valid, b1), (velocity, f8),
-        (scan_points, f8), (scan_valid, b1))), lim.vector(), out, code, h_min)
+    c = np.ascontiguousarray
+    filter_kernel(c(pose, f8), c(command, f8), c(previous, f8), c(ellipses, f8), c(valid, b1),
+                  c(velocity, f8), c(scan_points, f8), c(scan_valid, b1), lim.vector(), out,
+                  code, h_min)
     return FilterResult(out, code, h_min)
