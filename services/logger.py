@@ -26,9 +26,15 @@ the kill; ``lcnav log recover`` turns it into a clean indexed file. Data reaches
 cache, not the disk (no fsync): a process kill loses nothing more, a power cut may.
 
 Logging never touches the robot: samples are decoded and written on the logger's own thread;
-Zenoh's callback only enqueues. A payload that fails validation is not written to its typed
-channel; it is counted (``dropped``, reason) and the logger's own ServiceStats, recorded on
-``lcnav/<robot>/stats/logger`` every second and at exit, carry the counts into the file.
+Zenoh's callback only enqueues, within a memory budget (``LoggerParams.queue_max_bytes`` of
+payload, ``QUEUE_MAX`` samples), and never blocks. What is not written is never lost silently:
+a sample refused at the queue (over the budget: reason ``logger queue full``; over its topic's
+size limit, ``too large``) or by the writer (``bad payload``, ``write error``) is counted in the
+logger's ServiceStats (``dropped`` per topic, ``drop_reasons``), recorded on
+``lcnav/<robot>/stats/logger`` every second and at exit, and is accounted for in a gap record on
+the MCAP channel ``lcnav/log/gap`` (``messages.LogGap``: key expression, reason, count, bytes,
+first and last receive time), written at least every ``FLUSH_PERIOD_S`` while drops go on, so
+every message the logger received is either in its channel or in a gap record.
 
 A file that exists is never overwritten: ``--out log.mcap`` becomes ``log.1.mcap``,
 ``log.2.mcap``... (a restarted logger starts a new segment).
@@ -68,6 +74,8 @@ FLUSH_PERIOD_S = 0.25
 """Open chunk closed and file flushed at least this often (s)."""
 QUEUE_MAX = 200_000
 """Samples buffered between Zenoh's thread and the writer before the logger drops (counted)."""
+QUEUE_MAX_BYTES = 64 * 1024 * 1024
+"""Default payload bytes buffered between Zenoh's thread and the writer (LoggerParams)."""
 TRAIL_PERIOD_S = 0.5
 
 
@@ -79,18 +87,23 @@ class LoggerParams:
     margin_m: Margin (m) added to the obstacle axes for the ellipses of influence.
     trail_points: most recent poses kept for the trail (count).
     viz: also write the Foxglove ``/viz/...`` topics.
+    queue_max_bytes: payload bytes the logger buffers before it drops (counted, gap records):
+        its memory bound beyond the process's own.
     """
 
     robot_radius_m: float = 0.3
     margin_m: float = 0.3
     trail_points: int = 2000
     viz: bool = True
+    queue_max_bytes: int = QUEUE_MAX_BYTES
 
     def __post_init__(self) -> None:
         if not (self.robot_radius_m >= 0 and self.margin_m >= 0):
             raise LcnavInputError("logger config: robot_radius_m and margin_m must be >= 0 (m)")
         if self.trail_points < 2:
             raise LcnavInputError("logger config: trail_points must be >= 2")
+        if self.queue_max_bytes < 1:
+            raise LcnavInputError("logger config: queue_max_bytes must be >= 1 (bytes)")
 
 
 
@@ -475,6 +488,12 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._queue: queue.Queue[tuple[str, bytes, int, int] | None] = queue.Queue(QUEUE_MAX)
+        self.max_bytes = params.queue_max_bytes
+        self._queued_bytes = 0  # payload bytes in the queue or being written
+        self._qlock = threading.Lock()
+        # (key expression, reason) -> [count, bytes, first ns, last ns], not yet written
+        self._gaps: dict[tuple[str, str], list[int]] = {}
+        self.gap_records = 0
         self.counters = tr._Counters()
         self._wlock = threading.Lock()
         self._stop = threading.Event()
@@ -487,15 +506,76 @@ class Recorder:
     # Zenoh's thread: enqueue only.
     def on_sample(self, sample: zenoh.Sample) -> None:
         recv_ns = time.time_ns()
+        key = str(sample.key_expr)
+        if not self._admissible(key, len(sample.payload), recv_ns):
+            return  # refused before it is copied out of Zenoh
         ts = sample.timestamp
         pub_ns = int(ts.get_time().timestamp() * 1e9) if ts is not None else recv_ns
-        self.offer(str(sample.key_expr), sample.payload.to_bytes(), recv_ns, pub_ns)
+        self.offer(key, sample.payload.to_bytes(), recv_ns, pub_ns)
+
+    def _admissible(self, key: str, n_bytes: int, recv_ns: int) -> bool:
+        """False (counted, gap record) for a sample over its topic's limit or the budget."""
+        try:
+            limit: int | None = topics.lookup(key).max_bytes
+        except KeyError:
+            limit = None  # the writer counts an unknown topic
+        if limit is not None and n_bytes > limit:
+            self._lost(key, "too large", n_bytes, recv_ns)
+            return False
+        if n_bytes > self.max_bytes:
+            self._lost(key, "queue full", n_bytes, recv_ns)
+            return False
+        return True
 
     def offer(self, key: str, payload: bytes, recv_ns: int, pub_ns: int) -> None:
-        try:
-            self._queue.put_nowait((key, payload, recv_ns, pub_ns))
-        except queue.Full:
-            self.counters.drop(_topic_name(key), "logger queue full")
+        """Queue a sample for the writer, or refuse it (counted, gap record); never blocks."""
+        n = len(payload)
+        if not self._admissible(key, n, recv_ns):
+            return
+        with self._qlock:
+            full = self._queued_bytes + n > self.max_bytes
+            if not full:
+                try:
+                    self._queue.put_nowait((key, payload, recv_ns, pub_ns))
+                    self._queued_bytes += n
+                except queue.Full:
+                    full = True
+        if full:
+            self._lost(key, "queue full", n, recv_ns)
+
+    def _lost(self, key: str, reason: str, n_bytes: int, recv_ns: int,
+              drop_reason: str | None = None) -> None:
+        """Count a sample that will not be written (``drop_reason`` in the stats; default
+        ``<topic>: <reason>``, ``logger queue full`` for the budget) and add it to its
+        pending gap record (``reason``)."""
+        name = _topic_name(key)
+        if drop_reason is None:
+            drop_reason = {"queue full": "logger queue full"}.get(reason, f"{name}: {reason}")
+        self.counters.drop(name, drop_reason)
+        with self._qlock:
+            gap = self._gaps.get((key, reason))
+            if gap is None:
+                self._gaps[(key, reason)] = [1, n_bytes, recv_ns, recv_ns]
+            else:
+                gap[0] += 1
+                gap[1] += n_bytes
+                gap[2] = min(gap[2], recv_ns)
+                gap[3] = max(gap[3], recv_ns)
+
+    def _write_gaps(self) -> None:
+        """Write the pending gap records (one per key expression and reason) on
+        ``lcnav/log/gap``; the caller holds the write lock."""
+        with self._qlock:
+            gaps, self._gaps = self._gaps, {}
+        for (key, reason), (count, n_bytes, first_ns, last_ns) in sorted(gaps.items()):
+            rec = msgs.LogGap(stamp_s=last_ns / 1e9, seq=self.gap_records, topic=key,
+                              reason=reason, count=count, size_bytes=n_bytes,
+                              first_s=first_ns / 1e9, last_s=last_ns / 1e9)
+            cid = self._channel(topics.LOG_GAP_CHANNEL, msgs.LogGap.SCHEMA,
+                                msgs.LogGap.json_schema())
+            self._writer.add_message(cid, log_time=first_ns, publish_time=last_ns,
+                                     data=rec.encode(), sequence=rec.seq)
+            self.gap_records += 1
 
     def _channel(self, topic: str, schema_name: str, schema: dict[str, Any]) -> int:
         cid = self._channels.get(topic)
@@ -517,12 +597,16 @@ class Recorder:
         try:
             ref = topics.parse(key)
         except KeyError:
-            self.counters.drop(name, "unknown topic")
+            self._lost(key, "unknown topic", len(payload), recv_ns, "unknown topic")
             return
         try:
-            m = ref.spec.type.decode(payload)
+            m = ref.spec.decode(payload)
+        except msgs.MessageTooLarge:
+            self._lost(key, "too large", len(payload), recv_ns)
+            return
         except msgs.MessageError as exc:
-            self.counters.drop(name, f"{name}: bad {exc.field or 'payload'}")
+            self._lost(key, "bad payload", len(payload), recv_ns,
+                       f"{name}: bad {exc.field or 'payload'}")
             return
         with self.counters.lock:
             self.counters.received[name] += 1
@@ -568,15 +652,24 @@ class Recorder:
             try:
                 self._write(*item)
             except Exception as exc:  # a bug in one message must not stop the recording
-                self.counters.drop(_topic_name(item[0]), "logger write error")
+                self._lost(item[0], "write error", len(item[1]), item[2], "logger write error")
                 print(
                     f"lcnav-logger: cannot write a message of {item[0]}: {exc!r}", file=sys.stderr
                 )
+            finally:
+                with self._qlock:  # its memory is free once written
+                    self._queued_bytes -= len(item[1])
 
     def _flush_loop(self) -> None:
         while not self._stop.wait(FLUSH_PERIOD_S):
             with self._wlock:
+                self._write_gaps()
                 self._writer.flush()
+
+    def queued_bytes(self) -> int:
+        """Payload bytes queued or being written now (at most ``max_bytes``)."""
+        with self._qlock:
+            return self._queued_bytes
 
     def pending(self) -> int:
         return self._queue.qsize()
@@ -587,6 +680,8 @@ class Recorder:
         self._thread.join()
         self._stop.set()
         self._flusher.join()
+        with self._wlock:
+            self._write_gaps()
         st = self.write_stats()
         with self._wlock:
             self._writer.finish()
@@ -656,7 +751,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     st = rec.close()
     total = sum(st.received.values())
     dropped = sum(st.dropped.values())
-    print(f"lcnav-logger: wrote {total} messages to {path} ({dropped} dropped)", flush=True)
+    print(f"lcnav-logger: wrote {total} messages to {path} ({dropped} dropped"
+          + (f": {dict(st.dropped)}, in {rec.gap_records} gap record(s) on "
+             f"{topics.LOG_GAP_CHANNEL}" if dropped else "") + ")", flush=True)
     return 0
 
 

@@ -45,8 +45,10 @@ __all__ = [
     "Clock",
     "CmdVel",
     "Goal",
+    "LogGap",
     "Message",
     "MessageError",
+    "MessageTooLarge",
     "NavState",
     "Obstacles",
     "Pose",
@@ -79,6 +81,11 @@ class MessageError(ValueError):
         self.problem = problem
         where = f"{schema}.{field_path}" if field_path else schema
         super().__init__(f"{where}: {problem}")
+
+
+class MessageTooLarge(MessageError):
+    """A payload over its topic's size limit (``services/topics.py``: bytes, or items in its
+    list field): refused before it is validated, so a huge message costs its length check."""
 
 
 class _InvalidError(Exception):
@@ -621,6 +628,31 @@ class Message(_Validated):
         }
 
 
+def decode_bounded(
+    cls: type[M],
+    data: bytes | bytearray | memoryview,
+    *,
+    max_bytes: int,
+    max_items: tuple[str, int] | None = None,
+) -> M:
+    """``cls.decode(data)`` within a size limit: raise MessageTooLarge when ``data`` is longer
+    than ``max_bytes`` (before parsing) or when the list field ``max_items[0]`` holds more than
+    ``max_items[1]`` entries (before they are validated, the costly part)."""
+    if len(data) > max_bytes:
+        raise MessageTooLarge(
+            cls.SCHEMA, "", f"payload of {len(data)} bytes is over the limit of {max_bytes} bytes"
+        )
+    obj = _parse(cls.SCHEMA, data)
+    if max_items is not None and isinstance(obj, dict):
+        name, most = max_items
+        items = obj.get(name)
+        if isinstance(items, list) and len(items) > most:
+            raise MessageTooLarge(
+                cls.SCHEMA, name, f"{len(items)} entries, over the limit of {most}"
+            )
+    return cls.from_dict(obj)
+
+
 def _split_tag(schema: str, tag: Any) -> tuple[str, int]:
     if isinstance(tag, str) and "/" in tag:
         name, _, version = tag.rpartition("/")
@@ -911,6 +943,27 @@ class RunResult(Message):
     stale_stops: Annotated[int, Ge(0)] = 0
 
 
+@dataclass(frozen=True)
+class LogGap(Message):
+    """What the logger received and did not write to its channel (MCAP channel
+    ``lcnav/log/gap``, never on the bus): ``count`` messages, ``size_bytes`` of payload, of key
+    expression ``topic``, received between ``first_s`` and ``last_s`` (wall clock, s), for
+    ``reason`` (``queue full``: over the logger's memory budget; ``too large``: over the topic's
+    size limit; ``bad payload``: failed validation; ``unknown topic``; ``write error``)."""
+
+    SCHEMA: ClassVar[str] = "lcnav.LogGap"
+    VERSION: ClassVar[int] = 1
+
+    stamp_s: float
+    seq: int
+    topic: str
+    reason: str
+    count: Annotated[int, Ge(1)]
+    size_bytes: Annotated[int, Ge(0)]
+    first_s: float
+    last_s: float
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.SCHEMA: cls
     for cls in (
@@ -926,6 +979,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         VehicleStatus,
         ServiceStats,
         RunResult,
+        LogGap,
     )
 }
 """Schema name -> message class."""

@@ -12,6 +12,13 @@ Rates follow the SPEC §3 defaults (dt = 0.05 s, i.e. 20 Hz); in lockstep the re
 whatever the slowest service allows, so rates are expectations for real time, not contracts.
 ``stale_s`` is the age after which a consumer must treat the last value as gone (stop the robot,
 publish valid=False); None means the value does not expire (the goal holds until replaced).
+
+Size limits: ``max_bytes`` (payload) and ``max_items`` (entries of the message's list field) bound
+what a receiver accepts; ``TopicSpec.decode`` refuses a larger payload before parsing it, or
+before validating its entries, with ``messages.MessageTooLarge`` (a counted drop, reason
+``<topic>: too large``), so one huge message costs a length check, not seconds of decoding. The
+limits sit well above what the stack sends (64-beam scans of ~1.5 KB; 256 tracks of ~0.9 KB
+each, ~240 KB). Zenoh's own limit, ``WIRE_MAX_BYTES``, is set in every config lcnav makes.
 """
 
 from __future__ import annotations
@@ -24,7 +31,10 @@ from services import messages as msg
 __all__ = [
     "ALIVE_PATTERN",
     "ALL_PATTERN",
+    "LOG_GAP_CHANNEL",
+    "MAX_TRACKS",
     "TOPICS",
+    "WIRE_MAX_BYTES",
     "TopicSpec",
     "alive_key",
     "alive_pattern",
@@ -55,12 +65,37 @@ class TopicSpec:
     rate_hz: float | None
     logged: bool = True
     stale_s: float | None = None
+    max_bytes: int = 64 * 1024
+    """Largest payload a receiver accepts (bytes of encoded JSON)."""
+    max_items: tuple[str, int] | None = None
+    """(list field, most entries) a receiver accepts, e.g. ("tracks", 256)."""
+
+    def decode(self, payload: bytes | bytearray | memoryview) -> msg.Message:
+        """Decode and validate a payload of this topic within its size limits; raise
+        MessageError (MessageTooLarge for a payload over a limit)."""
+        return msg.decode_bounded(
+            self.type, payload, max_bytes=self.max_bytes, max_items=self.max_items
+        )
 
     @property
     def period_s(self) -> float | None:
         """Expected period (s), or None for event-driven topics."""
         return None if self.rate_hz is None else 1.0 / self.rate_hz
 
+
+MAX_TRACKS = 256
+"""Most tracks an obstacles message may hold (the navigator's obstacle set)."""
+MAX_OBSTACLES = 1024
+"""Most obstacles a truth message may hold."""
+MAX_BEAMS = 4096
+"""Most ranges a scan may hold."""
+WIRE_MAX_BYTES = 32 * 1024 * 1024
+"""Zenoh's own limit (``transport/link/rx/max_message_size``, default 1 GiB), set in every
+config lcnav makes and ships: Zenoh drops a larger message before it is reassembled (uncounted:
+Zenoh does not tell). It is far above every topic's ``max_bytes``, so what lies between is
+refused by lcnav's decoders and counted; lcnav's publishers never send over a topic's limit
+(``transport.Publisher`` counts such a message as a drop, reason ``<topic>: too large to
+send``)."""
 
 STATS = "stats"
 """Name prefix of the per-service stats topics (``stats/<service>``)."""
@@ -70,9 +105,13 @@ TOPICS: dict[str, TopicSpec] = {
     for t in (
         TopicSpec("clock", msg.Clock, 20.0, stale_s=0.5),
         TopicSpec("pose", msg.Pose, 20.0, stale_s=0.5),
-        TopicSpec("scan", msg.Scan, 20.0, stale_s=0.5),
-        TopicSpec("truth", msg.Truth, 20.0, stale_s=1.0),
-        TopicSpec("obstacles", msg.Obstacles, 20.0, stale_s=0.5),
+        # 4096 beams (the scenario's bound) of up to 24 characters each
+        TopicSpec("scan", msg.Scan, 20.0, stale_s=0.5, max_bytes=128 * 1024,
+                  max_items=("ranges", MAX_BEAMS)),
+        TopicSpec("truth", msg.Truth, 20.0, stale_s=1.0, max_bytes=1024 * 1024,
+                  max_items=("obstacles", MAX_OBSTACLES)),
+        TopicSpec("obstacles", msg.Obstacles, 20.0, stale_s=0.5, max_bytes=512 * 1024,
+                  max_items=("tracks", MAX_TRACKS)),
         # The goal is republished at 1 Hz so late joiners get it; it never expires.
         TopicSpec("goal", msg.Goal, 1.0, stale_s=None),
         # A command older than 0.3 s (6 ticks) means stop: SPEC §5 real-time mode.
@@ -85,8 +124,12 @@ TOPICS: dict[str, TopicSpec] = {
 }
 """Topic name -> spec, for every fixed topic (the stats topics are matched by ``lookup``)."""
 
-STATS_SPEC = TopicSpec(STATS, msg.ServiceStats, 1.0, stale_s=5.0)
+STATS_SPEC = TopicSpec(STATS, msg.ServiceStats, 1.0, stale_s=5.0, max_bytes=256 * 1024)
 """Spec shared by every ``stats/<service>`` topic (published once a second)."""
+
+LOG_GAP = TopicSpec("log/gap", msg.LogGap, None)
+"""The logger's gap records: an MCAP channel (``LOG_GAP_CHANNEL``), never a bus topic."""
+LOG_GAP_CHANNEL = f"{PREFIX}/log/gap"
 
 
 def check_name(what: str, name: str) -> str:

@@ -226,6 +226,7 @@ def loopback_config(
     _insert(cfg, "connect/exit_on_failure", False)
     _insert(cfg, "connect/retry", _RETRY)
     _insert(cfg, "timestamping/enabled", True)
+    _insert(cfg, "transport/link/rx/max_message_size", topics.WIRE_MAX_BYTES)
     return cfg
 
 
@@ -442,10 +443,13 @@ class Publisher(Generic[M]):
         msg_type: type[M],
         counters: _Counters,
         topic: str,
+        max_bytes: int | None = None,
     ) -> None:
         self.key_expr = key_expr
         self.msg_type = msg_type
         self.topic = topic
+        self.max_bytes = max_bytes
+        """A message that encodes to more is not sent (a counted drop): receivers refuse it."""
         self._counters = counters
         self._seq = 0
         self._lock = threading.Lock()
@@ -457,7 +461,10 @@ class Publisher(Generic[M]):
         )
 
     def publish(self, msg: M) -> M:
-        """Send ``msg`` with the next sequence number; return the message as sent."""
+        """Send ``msg`` with the next sequence number; return the message as sent.
+
+        A message over the topic's ``max_bytes`` is not sent, since every receiver would refuse
+        it: it is counted as a drop (reason ``<topic>: too large to send``)."""
         if not isinstance(msg, self.msg_type):
             raise TypeError(
                 f"{self.key_expr} carries {self.msg_type.SCHEMA}, not {type(msg).__name__}"
@@ -465,7 +472,11 @@ class Publisher(Generic[M]):
         with self._lock:
             sent = dataclasses.replace(msg, seq=self._seq) if msg.seq != self._seq else msg
             self._seq += 1
-            self._pub.put(sent.encode())
+            payload = sent.encode()
+            if self.max_bytes is not None and len(payload) > self.max_bytes:
+                self._counters.drop(self.topic, f"{self.topic}: too large to send")
+                return sent
+            self._pub.put(payload)
         with self._counters.lock:
             self._counters.published[self.topic] += 1
         return sent
@@ -504,7 +515,8 @@ class Subscriber(Generic[M]):
 
     ``queue_size > 0`` also keeps messages in arrival order (``get``/``drain``); when the queue
     is full the oldest is dropped and counted (reason ``<topic>: queue full``). A payload that
-    fails validation is dropped and counted with reason ``<topic>: bad <field>``; the full
+    fails validation is dropped and counted with reason ``<topic>: bad <field>``, one over the
+    topic's size limits (``spec``, from the registry) with ``<topic>: too large``; the full
     error text is kept in ``last_error``. ``callback`` (optional) runs on Zenoh's thread after a
     successful decode; an exception from it is counted (``<topic>: callback error``), logged
     and never propagated into Zenoh.
@@ -525,9 +537,12 @@ class Subscriber(Generic[M]):
         faults: FaultInjection | None = None,
         delay_line: _DelayLine | None = None,
         service: str = "",
+        spec: topics.TopicSpec | None = None,
     ) -> None:
         self.key_expr = key_expr
         self.msg_type = msg_type
+        # decoding within the topic's size limits (registry); without a spec, unbounded
+        self._decode: Callable[[bytes], Any] = spec.decode if spec is not None else msg_type.decode
         self.topic = topic
         self.stale_s = stale_s
         self.last_error: str | None = None
@@ -572,7 +587,11 @@ class Subscriber(Generic[M]):
         """Decode, count, store and call back; never raises."""
         now = time.monotonic()
         try:
-            msg = self.msg_type.decode(payload)
+            msg = self._decode(payload)
+        except msgs.MessageTooLarge as exc:
+            self.last_error = str(exc)
+            self._counters.drop(self.topic, f"{self.topic}: too large")
+            return
         except msgs.MessageError as exc:
             self.last_error = str(exc)
             reason = f"{self.topic}: bad {exc.field}" if exc.field else f"{self.topic}: bad payload"
@@ -728,7 +747,9 @@ class Node:
         """Publisher for registry topic ``name`` (``"pose"``, ``"stats/<service>"``)."""
         key = topics.key(robot or self.robot, name)
         spec = topics.lookup(key)
-        pub: Publisher[Any] = Publisher(self.session, key, spec.type, self.counters, name)
+        pub: Publisher[Any] = Publisher(
+            self.session, key, spec.type, self.counters, name, max_bytes=spec.max_bytes
+        )
         self._closables.append(pub)
         return pub
 
@@ -756,6 +777,7 @@ class Node:
             faults=self.faults,
             delay_line=self._delay_line,
             service=self.service,
+            spec=spec,
         )
         self._closables.append(sub)
         return sub

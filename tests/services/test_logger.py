@@ -141,7 +141,8 @@ def test_logger_round_trip_every_type(tmp_path: Path) -> None:
             for i in range(n):
                 for name, msg in examples(i).items():
                     sent[name].append(pubs[name].publish(msg).encode())
-            node.session.put(topics.key("lg", "pose"), b'{"_schema":"lcnav.Pose/1"}')
+            bad = b'{"_schema":"lcnav.Pose/1"}'
+            node.session.put(topics.key("lg", "pose"), bad)
             # Wait on the data, not on time: the logger publishes its counters once a second.
             stats = node.subscribe("stats/logger")
             stats.wait_for(
@@ -161,12 +162,15 @@ def test_logger_round_trip_every_type(tmp_path: Path) -> None:
         assert summary is not None  # a clean finish writes the index
         got: dict[str, list[bytes]] = {}
         viz: dict[str, list[dict]] = {}
+        gaps: list[m.LogGap] = []
         for schema, channel, msg in reader.iter_messages():
             assert schema is not None and schema.encoding == "jsonschema"
             assert channel.message_encoding == "json"
             body = json.loads(msg.data)
             assert _validate(json.loads(schema.data), body) == [], (channel.topic, body)
-            if channel.topic.startswith("lcnav/"):
+            if channel.topic == topics.LOG_GAP_CHANNEL:
+                gaps.append(m.LogGap.decode(msg.data))
+            elif channel.topic.startswith("lcnav/"):
                 ref = topics.parse(channel.topic)
                 assert json.loads(schema.data) == ref.spec.type.json_schema()
                 ref.spec.type.decode(msg.data)  # decodes and validates
@@ -180,6 +184,9 @@ def test_logger_round_trip_every_type(tmp_path: Path) -> None:
     final = json.loads(got["stats/logger"][-1])
     assert final["dropped"] == {"pose": 1} and final["drop_reasons"] == {"pose: bad stamp_s": 1}
     assert final["received"]["pose"] == n
+    # ... and the message it did not write is accounted for in a gap record
+    assert [(g.topic, g.reason, g.count, g.size_bytes) for g in gaps] == [
+        ("lcnav/lg/pose", "bad payload", 1, len(bad))]
     # Foxglove topics: transform follows the pose, influence ellipse = A,B + R_R + Margin.
     assert len(viz["/viz/lg/tf"]) == n and len(viz["/viz/lg/scan"]) == n
     tf = viz["/viz/lg/tf"][-1]

@@ -30,7 +30,9 @@ def test_stats_topics() -> None:
 
 
 def test_every_message_type_has_exactly_one_topic() -> None:
-    types = [t.type for t in topics.TOPICS.values()] + [topics.STATS_SPEC.type]
+    # LogGap: the logger's own MCAP channel lcnav/log/gap, never on the bus
+    types = [t.type for t in topics.TOPICS.values()] + [topics.STATS_SPEC.type,
+                                                        topics.LOG_GAP.type]
     assert sorted(t.SCHEMA for t in types) == sorted(messages.MESSAGE_TYPES)
 
 
