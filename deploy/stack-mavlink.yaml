@@ -4,6 +4,8 @@
 # places the scenario's virtual obstacles and target around the vehicle's start pose and
 # publishes perception, collisions and metrics, never a pose. Real time only.
 #
+# Keys as in stack.yaml. The bus's access control (`publishes`) makes the bridge the only
+# source of the pose and of vehicle_status: the world here may not put a pose.
 # Placeholders as in stack.yaml, plus: url (the MAVLink connection), autopilot (ardupilot |
 # px4), bridge_flags (--arm, --signing-key FILE). {scenario} is the derived scenario the
 # launcher writes into the run directory: the navigator's v_max/w_max clipped to what the
@@ -17,6 +19,7 @@ services:
   # the bus) and finishes once the logger has closed the file.
   - name: renderer
     module: services.renderer
+    publishes: []
     grace_s: 300
     args: [--out, "{out}/video.mp4", --from-log, "{out}/log.mcap", --scenario,
            "{scenario}", --mode, realtime]
@@ -25,27 +28,32 @@ services:
     nice: 10
   - name: logger
     module: services.logger
+    publishes: []
     args: [--out, "{out}/log.mcap"]
     when: always
     restart: restart
     nice: 5
   - name: estimator
     module: services.estimator
+    publishes: [obstacles]
     args: [--scenario, "{scenario}", --mode, realtime]
     when: estimated
     restart: restart
   - name: navigator
     module: services.navigator
+    publishes: [cmd_vel, nav_state]
     args: [--scenario, "{scenario}", --mode, realtime, "{nav_flags}"]
     when: always
     restart: restart
   - name: mavlink
     module: services.mavlink_bridge
+    publishes: [pose, vehicle_status]
     args: [--url, "{url}", --autopilot, "{autopilot}", "{bridge_flags}"]
     when: always
     restart: restart
   - name: world
     module: services.vehicle_world
+    publishes: [clock, truth, scan, obstacles, goal, events, result]
     args: [--scenario, "{scenario}", --seed, "{seed}", --perception, "{perception}", --rate,
            "{rate}", --wait-for, "{wait_for}", --placed-out, "{out}/scenario-placed.yaml"]
     when: always

@@ -12,6 +12,10 @@
 #   per_robot  one instance per robot with `lcnav up --robots N`
 #   grace_s    after SIGTERM, how long before SIGKILL (default 8 s)
 #   idle       run under Linux SCHED_IDLE: only on CPU time nothing else wants
+#   publishes  the registry topics it puts (services/topics.py): on the run's authenticated
+#              bus (lcnav/bus.py) the router accepts from this process only these (on its
+#              robot), its own stats/<name> and its liveliness token; a topic not listed is
+#              dropped at the router (`lcnav up --open-bus` has no such rules)
 # Services start in this order; the world starts last and waits for the others' liveliness
 # tokens before tick 0.
 #
@@ -26,6 +30,7 @@ services:
   # the bus) and finishes once the logger has closed the file.
   - name: renderer
     module: services.renderer
+    publishes: []
     args: [--out, "{out}/video.mp4", --from-log, "{out}/log.mcap", --scenario,
            "{scenario}", --mode, "{mode}"]
     when: video
@@ -35,24 +40,28 @@ services:
     idle: true  # draws only on CPU time the loop and the logger leave
   - name: logger
     module: services.logger
+    publishes: []
     args: [--out, "{out}/log.mcap"]
     when: always
     restart: restart
     nice: 5
   - name: estimator
     module: services.estimator
+    publishes: [obstacles]
     args: [--scenario, "{scenario}", --mode, "{mode}"]
     when: estimated
     restart: restart
     per_robot: true
   - name: navigator
     module: services.navigator
+    publishes: [cmd_vel, nav_state]
     args: [--scenario, "{scenario}", --mode, "{mode}", "{nav_flags}"]
     when: always
     restart: restart
     per_robot: true
   - name: world
     module: services.world
+    publishes: [clock, pose, truth, scan, obstacles, goal, events, result]
     args: [--scenario, "{scenario}", --mode, "{mode}", --seed, "{seed}", --perception,
            "{perception}", --rate, "{rate}", --wait-for, "{wait_for}", --robots, "{robots}"]
     when: always

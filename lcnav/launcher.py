@@ -50,6 +50,7 @@ class ServiceSpec:
     grace_s: float = 8.0  # after SIGTERM, how long before SIGKILL
     idle: bool = False  # Linux SCHED_IDLE: runs only on CPU time nothing else wants
     robot: str | None = None  # the instance's robot; None: the stack's main robot
+    publishes: tuple[str, ...] = ()  # registry topics it puts: the bus's access control
 
     @property
     def key(self) -> str:
@@ -59,6 +60,8 @@ class ServiceSpec:
 
 def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
     """The services of a stack file, validated."""
+    from services.topics import TOPICS
+
     try:
         data = yaml.safe_load(path.read_text())
     except (OSError, yaml.YAMLError) as exc:
@@ -71,18 +74,23 @@ def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
         if not isinstance(item, dict) or not {"name", "module"} <= set(item):
             raise LcnavInputError(f"{where}: each service needs a name and a module")
         unknown = set(item) - {"name", "module", "args", "when", "restart", "nice", "per_robot",
-                               "grace_s", "idle"}
+                               "grace_s", "idle", "publishes"}
         if unknown:
             raise LcnavInputError(f"{where}: unknown keys {', '.join(sorted(unknown))}")
         if item.get("when", "always") not in ("always", "estimated", "video"):
             raise LcnavInputError(f"{where}: when must be always, estimated or video")
         if item.get("restart", "stop") not in ("stop", "restart"):
             raise LcnavInputError(f"{where}: restart must be stop or restart")
+        publishes = tuple(str(t) for t in item.get("publishes", ()))
+        if bad := [t for t in publishes if t not in TOPICS]:
+            raise LcnavInputError(f"{where}: publishes: {', '.join(bad)} not a topic; "
+                                  f"topics are {', '.join(TOPICS)}")
         specs.append(ServiceSpec(str(item["name"]), str(item["module"]),
                                  tuple(str(a) for a in item.get("args", ())),
                                  item.get("when", "always"), item.get("restart", "stop"),
                                  int(item.get("nice", 0)), bool(item.get("per_robot", False)),
-                                 float(item.get("grace_s", 8.0)), bool(item.get("idle", False))))
+                                 float(item.get("grace_s", 8.0)), bool(item.get("idle", False)),
+                                 publishes=publishes))
     return specs
 
 
@@ -121,6 +129,7 @@ class Stack:
         self.out_dir = out_dir
         self.robot = robot
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.per_service: dict[str, list[str]] = {}  # flags of one process (its bus identity)
         self.restarts: dict[str, int] = {}
         self.died_at: dict[str, float] = {}
 
@@ -129,7 +138,7 @@ class Stack:
     def start(self, spec: ServiceSpec) -> None:
         log = open(self.out_dir / f"{spec.key}.log", "ab")  # noqa: SIM115 - the child owns it
         cmd = [sys.executable, "-m", spec.module, "--robot", spec.robot or self.robot,
-               *self.common, *_expand(spec.args, self.values)]
+               *self.common, *self.per_service.get(spec.key, ()), *_expand(spec.args, self.values)]
         self.procs[spec.key] = subprocess.Popen(
             cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True,  # our Ctrl-C must not reach them before we decide
@@ -298,15 +307,20 @@ def run_up(args: argparse.Namespace) -> int:
               "robots": ",".join(robots) if len(robots) > 1 else ""}
     if vehicle is not None:
         values |= vehicle[2]
-    cfg = transport.make_config(args.zenoh_config,
-                                connect=None if args.zenoh_config else [endpoint])
+    bus = None if args.zenoh_config or args.open_bus else run_bus(out, endpoint, chosen, robots)
+    cfg = bus.router_config if bus else transport.make_config(
+        args.zenoh_config, connect=None if args.zenoh_config else [endpoint])
     result: msgs.RunResult | None = None
     failed: list[str] = []  # services that died with a stop policy: the run ends in error
     interrupted = False
     stats: dict[str, msgs.ServiceStats] = {}
     stack = Stack(chosen, values, common, out, args.robot)
+    if bus is not None:
+        stack.per_service = {s.key: bus.argv(s.key) for s in chosen}
     t_wall = time.monotonic()
-    with transport.open_node(cfg, args.robot, "launcher") as node:
+    with _launcher_node(cfg, args.robot, endpoint) as node:
+        if bus is not None:
+            bus.forget_dictionary()  # the router has read it
         results = {r: node.subscribe("result", robot=r) for r in robots}
         result_sub = results[args.robot]  # the main robot's: summary.json's top level
         first_pose: list[float] = []  # wall time of tick 0: the loop's rate excludes start-up
@@ -383,6 +397,33 @@ def run_up(args: argparse.Namespace) -> int:
     if interrupted:
         return EXIT["interrupted"]
     return EXIT.get(summary["outcome"], 2)
+
+
+@contextlib.contextmanager
+def _launcher_node(cfg: Any, robot: str, endpoint: str) -> Any:
+    """The launcher's node (on the authenticated bus, the router every service connects to);
+    a port held by another process is a plain error, not a traceback."""
+    from services import transport
+
+    with contextlib.ExitStack() as stack:
+        try:
+            node = stack.enter_context(transport.open_node(cfg, robot, "launcher"))
+        except transport.TransportError as exc:
+            raise LcnavInputError(
+                f"cannot open the stack's bus on {endpoint}: {exc}. If the address is in use, "
+                "another process holds the port: leave out --port (a free one is chosen) or "
+                "give another") from exc
+        yield node
+
+
+def run_bus(out: Path, endpoint: str, chosen: list[ServiceSpec], robots: list[str]) -> Any:
+    """The run's authenticated bus (lcnav/bus.py): a user name and password per process in
+    DIR/bus, and the router's access control from the stack file's ``publishes``."""
+    from lcnav.bus import Identity, RunBus
+
+    return RunBus.make(out, endpoint, [
+        Identity(s.key, s.name, s.robot or (robots[0] if len(robots) == 1 else "*"), s.publishes)
+        for s in chosen])
 
 
 def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | None],
@@ -471,7 +512,11 @@ def register(subparsers: Any) -> None:
     up.add_argument("--zenoh-config", type=Path, default=None,
                     help="Zenoh JSON5 config for every process (default: loopback peers)")
     up.add_argument("--port", type=int, default=None,
-                    help="rendezvous port on 127.0.0.1 (default: a free one)")
+                    help="the bus's port on 127.0.0.1 (default: a free one)")
+    up.add_argument("--open-bus", action="store_true",
+                    help="no credentials nor access control: the peer-to-peer mesh of "
+                    "services/transport.py, which any local process can join (default: a router "
+                    "in the launcher admits only this run's processes; DIR/bus)")
     up.add_argument("--start-timeout", type=float, default=30.0,
                     help="seconds to wait for every service to come alive")
     up.add_argument("--no-restart", action="store_true",

@@ -601,7 +601,7 @@ class Recorder:
             return
         try:
             m = ref.spec.decode(payload)
-        except msgs.MessageTooLarge:
+        except msgs.MessageTooLargeError:
             self._lost(key, "too large", len(payload), recv_ns)
             return
         except msgs.MessageError as exc:

@@ -48,7 +48,7 @@ __all__ = [
     "LogGap",
     "Message",
     "MessageError",
-    "MessageTooLarge",
+    "MessageTooLargeError",
     "NavState",
     "Obstacles",
     "Pose",
@@ -83,7 +83,7 @@ class MessageError(ValueError):
         super().__init__(f"{where}: {problem}")
 
 
-class MessageTooLarge(MessageError):
+class MessageTooLargeError(MessageError):
     """A payload over its topic's size limit (``services/topics.py``: bytes, or items in its
     list field): refused before it is validated, so a huge message costs its length check."""
 
@@ -635,11 +635,11 @@ def decode_bounded(
     max_bytes: int,
     max_items: tuple[str, int] | None = None,
 ) -> M:
-    """``cls.decode(data)`` within a size limit: raise MessageTooLarge when ``data`` is longer
+    """``cls.decode(data)`` within a size limit: raise MessageTooLargeError when ``data`` is longer
     than ``max_bytes`` (before parsing) or when the list field ``max_items[0]`` holds more than
     ``max_items[1]`` entries (before they are validated, the costly part)."""
     if len(data) > max_bytes:
-        raise MessageTooLarge(
+        raise MessageTooLargeError(
             cls.SCHEMA, "", f"payload of {len(data)} bytes is over the limit of {max_bytes} bytes"
         )
     obj = _parse(cls.SCHEMA, data)
@@ -647,7 +647,7 @@ def decode_bounded(
         name, most = max_items
         items = obj.get(name)
         if isinstance(items, list) and len(items) > most:
-            raise MessageTooLarge(
+            raise MessageTooLargeError(
                 cls.SCHEMA, name, f"{len(items)} entries, over the limit of {most}"
             )
     return cls.from_dict(obj)

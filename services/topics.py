@@ -15,7 +15,7 @@ publish valid=False); None means the value does not expire (the goal holds until
 
 Size limits: ``max_bytes`` (payload) and ``max_items`` (entries of the message's list field) bound
 what a receiver accepts; ``TopicSpec.decode`` refuses a larger payload before parsing it, or
-before validating its entries, with ``messages.MessageTooLarge`` (a counted drop, reason
+before validating its entries, with ``messages.MessageTooLargeError`` (a counted drop, reason
 ``<topic>: too large``), so one huge message costs a length check, not seconds of decoding. The
 limits sit well above what the stack sends (64-beam scans of ~1.5 KB; 256 tracks of ~0.9 KB
 each, ~240 KB). Zenoh's own limit, ``WIRE_MAX_BYTES``, is set in every config lcnav makes.
@@ -72,7 +72,7 @@ class TopicSpec:
 
     def decode(self, payload: bytes | bytearray | memoryview) -> msg.Message:
         """Decode and validate a payload of this topic within its size limits; raise
-        MessageError (MessageTooLarge for a payload over a limit)."""
+        MessageError (MessageTooLargeError for a payload over a limit)."""
         return msg.decode_bounded(
             self.type, payload, max_bytes=self.max_bytes, max_items=self.max_items
         )

@@ -588,7 +588,7 @@ class Subscriber(Generic[M]):
         now = time.monotonic()
         try:
             msg = self._decode(payload)
-        except msgs.MessageTooLarge as exc:
+        except msgs.MessageTooLargeError as exc:
             self.last_error = str(exc)
             self._counters.drop(self.topic, f"{self.topic}: too large")
             return

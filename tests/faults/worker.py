@@ -9,6 +9,13 @@ Roles (common transport flags as for every service: --zenoh-config, --connect, -
   probe  subscribe to ``pose`` and print one JSON line per pose: ``{"t": monotonic receipt
          time, "tick", "x", "y", "th", "v", "w"}`` (``time.monotonic`` is the same clock in
          every network namespace of the machine). Exits when stdin closes.
+  intrude  a process that is not part of a run trying to drive it and end it: opens a session
+         (again every 0.2 s while opening fails or its ``--zenoh-config`` file does not exist yet),
+         subscribes to ``lcnav/**`` (counting what others put), answers every
+         pose with a command for its tick (``FORGED_V``, ``FORGED_W``) and puts a forged
+         ``result`` (``reached``) every 50 ms. Prints ``{"first_try": monotonic time}`` at once;
+         when stdin closes, prints ``{"opened", "refused", "last_try", "received", "put": {topic:
+         n}, "error"}`` and exits.
 """
 
 from __future__ import annotations
@@ -26,6 +33,8 @@ from services import topics
 from services import transport as tr
 
 PERIOD_S = 0.05
+FORGED_V, FORGED_W = 0.0, 1.2345
+"""An intruder's command: spin on the spot (what the issue's foreign client did)."""
 
 
 def _message(topic: str, marker: int, now: float) -> m.Message:
@@ -65,14 +74,75 @@ def _emit(obj: object) -> None:
     print(json.dumps(obj), flush=True)
 
 
+def _forged_result(now: float) -> m.RunResult:
+    return m.RunResult(stamp_s=now, seq=0, outcome="reached", I_v=0.0, I_w=0.0,
+                       time_to_target_s=0.05, path_length_m=0.0, min_clearance_m=None,
+                       collisions=0, stability_violations=0, ticks=1, duration_s=0.05,
+                       final_pose=(0.0, 0.0, 0.0), seed=0)
+
+
+def intrude(args: argparse.Namespace, done: threading.Event) -> int:
+    cfg_file = args.zenoh_config
+    n = {"opened": 0, "refused": 0, "received": 0}
+    put = {"cmd_vel": 0, "result": 0}
+    error = None
+    lock = threading.Lock()
+    cmd_key = topics.key(args.robot, "cmd_vel")
+    pose_key = topics.key(args.robot, "pose")
+    result_key = topics.key(args.robot, "result")
+    mine = {cmd_key, result_key}
+    session: zenoh.Session | None = None
+
+    def on_any(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if key in mine or session is None:
+            return  # a session hands its own puts to its own subscribers: not received
+        with lock:
+            n["received"] += 1
+        if key == pose_key:
+            tick = m.Pose.decode(sample.payload.to_bytes()).tick
+            session.put(cmd_key, m.CmdVel(stamp_s=time.time(), seq=0, tick=tick,
+                                          v_m_s=FORGED_V, w_rad_s=FORGED_W).encode())
+            with lock:
+                put["cmd_vel"] += 1
+
+    _emit({"first_try": time.monotonic()})
+    while not done.is_set():
+        try:
+            # a peer listens on a private port only: it comes to the run, it does not hold
+            # the run's port (which would keep `lcnav up` from starting)
+            session = zenoh.open(tr.make_config(
+                cfg_file, connect=args.connect,
+                listen=None if cfg_file else [tr.PRIVATE_LISTEN]))
+        except (zenoh.ZError, tr.TransportError) as exc:  # refused, or no config file yet
+            n["refused"] += 1
+            error = str(exc).split(" at ", 1)[0]
+            done.wait(0.2)
+            continue
+        n["opened"] += 1
+        sub = session.declare_subscriber(topics.ALL_PATTERN, on_any)
+        while not done.is_set():
+            session.put(result_key, _forged_result(time.time()).encode())
+            with lock:
+                put["result"] += 1
+            done.wait(PERIOD_S)
+        sub.undeclare()
+        session.close()
+    with lock:  # trying (or connected) until told to stop
+        _emit(n | {"put": put, "error": error, "last_try": time.monotonic()})
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("role", choices=["pub", "probe"])
+    p.add_argument("role", choices=["pub", "probe", "intrude"])
     p.add_argument("--topics", default="cmd_vel")
     p.add_argument("--marker", type=int, default=0)
     tr.add_common_args(p)
     args = p.parse_args()
     done = _stdin_closed()
+    if args.role == "intrude":
+        return intrude(args, done)
     with tr.open_session(tr.config_from_args(args)) as session:
         if args.role == "probe":
             def on_pose(sample: zenoh.Sample) -> None:

@@ -1,9 +1,9 @@
 """Helpers for the stack tests: start `lcnav up` as a real process, watch it over Zenoh, read
 its outputs back, and find (and, on failure, end) the processes of one run.
 
-Every run gets its own OS-chosen rendezvous port; its services are the only processes whose
-command line holds ``tcp/127.0.0.1:<port>`` (the launcher passes ``--connect`` with it), which
-is how a test finds them in /proc without psutil.
+Every run gets its own OS-chosen port; its services are the only processes whose command line
+holds ``tcp/127.0.0.1:<port>`` (the launcher passes ``--connect`` with it), which is how a test
+finds them in /proc without psutil.
 """
 
 from __future__ import annotations
@@ -171,11 +171,23 @@ def wait_until(condition: Callable[[], Any], timeout_s: float, what: str,
         time.sleep(poll_s)
 
 
+def observer_config(out: Path, timeout_s: float = 60.0) -> Path:
+    """The read-only client config `lcnav up` writes for the user's tools (DIR/bus), once it
+    exists (the launcher writes it before it opens its router)."""
+    path = out / "bus" / "observer.json5"
+    wait_until(path.exists, timeout_s, f"{path} (lcnav up writes it at start)")
+    return path
+
+
 @contextlib.contextmanager
 def bus(run: Run, service: str = "stacktest") -> Iterator[tr.Node]:
-    """A Zenoh node of our own on the run's bus. It listens on a private port only, so it
-    never takes the rendezvous port from the launcher."""
-    cfg = tr.make_config(connect=[run.endpoint], listen=[tr.PRIVATE_LISTEN])
+    """A Zenoh node of our own on the run's bus: on the default authenticated bus, a client
+    with the run's read-only observer credentials; with ``--open-bus``, a peer that listens
+    on a private port only, so it never takes the rendezvous port from the launcher."""
+    if "--open-bus" in run.argv:
+        cfg = tr.make_config(connect=[run.endpoint], listen=[tr.PRIVATE_LISTEN])
+    else:
+        cfg = tr.make_config(observer_config(run.out), connect=[run.endpoint])
     with tr.open_node(cfg, "r1", service) as node:
         yield node
 

@@ -67,7 +67,9 @@ def test_malformed_payloads_are_dropped_counted_and_harmless(tmp_path: Path) -> 
             with pytest.raises(msgs.MessageError):
                 cls.decode(blob)
     scenario = small_scenario(tmp_path)
-    with running(scenario, tmp_path / "rt", "--realtime") as run:
+    # --open-bus: on the default authenticated bus only the stack's own services may put these
+    # topics (tests/faults/test_bus_auth.py); here the decoders are the subject
+    with running(scenario, tmp_path / "rt", "--realtime", "--open-bus") as run:
         with bus(run) as node:
             # Data from the world and from the navigator: our links to both are up, and with
             # them their subscriptions, so what we put reaches them.

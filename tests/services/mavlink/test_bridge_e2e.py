@@ -33,6 +33,7 @@ from services import messages as msgs
 from services import transport
 from services.mavlink import codec
 from tests.services.mavlink.helpers import RawClient, wait_for
+from tests.stack.stackrun import observer_config
 
 pytestmark = [pytest.mark.stack, pytest.mark.slow]
 
@@ -216,7 +217,8 @@ def bus() -> Iterator[Any]:
     nodes: list[Any] = []
 
     def open_on(up: Up) -> transport.Node:
-        cfg = transport.make_config(None, connect=[f"tcp/127.0.0.1:{up.zport}"])
+        # the run's read-only identity on its authenticated bus
+        cfg = transport.make_config(observer_config(up.out), connect=[f"tcp/127.0.0.1:{up.zport}"])
         ctx = transport.open_node(cfg, "r1", "e2e")
         node = ctx.__enter__()
         nodes.append(ctx)

@@ -1,0 +1,207 @@
+"""The authenticated bus of one `lcnav up` run: per-run credentials and access control.
+
+By default `lcnav up` does not run the open peer-to-peer mesh of ``services/transport.py``
+(which any local process that reads the port from ``ps`` can join). The launcher's own Zenoh
+session is a **router** on ``tcp/127.0.0.1:<port>`` and every service is a **client** of it:
+
+* **Credentials per run and per service.** Each process of the stack (``navigator``,
+  ``navigator@r2``, ``world``, ...) gets a user name and a random 256-bit password, in its own
+  client config ``DIR/bus/<name>.json5`` (mode 0600, in a 0700 directory), passed to it with
+  ``--zenoh-config``. Zenoh's user/password authentication (``transport/auth/usrpwd``, a
+  challenge answered with an HMAC of the password, which never crosses the socket) admits a
+  client only with a pair from the router's dictionary; the dictionary file is deleted once
+  the router has read it. A client without credentials, or with a wrong password, gets no
+  session ("Unable to connect").
+* **Access control at the router**, derived from the stack file's ``publishes`` lists: a
+  process may put only the topics its service publishes (on its own robot for per-robot
+  services), its own ``stats/<service>`` and its own liveliness token; everything may
+  subscribe. So ``cmd_vel`` is accepted only from the navigator, ``result`` only from the
+  world, and in MAVLink mode the pose and ``vehicle_status`` only from the bridge. A put that
+  no rule allows is dropped at the router (``default_permission: deny``).
+* Clients have no listening socket and connect to nothing but the router, so every message
+  passes the router's checks: there is no direct link to bypass them. The launcher binds the
+  port before it starts any service and holds it for the whole run, so no other process can
+  stand in for the router.
+* ``DIR/bus/observer.json5`` is a read-only identity for your own tools (subscribe, no
+  publishing): ``python -m services.transport --zenoh-config DIR/bus/observer.json5``.
+
+What it guarantees: a process without the run's credential files cannot receive anything
+from the stack nor inject anything into it; and a process with one identity's file can
+publish only what that service publishes. Not covered: processes of the same Unix user can
+read the run directory (mode 0600 keeps other users out, not the owner) and could also ptrace
+the services; loopback traffic is not encrypted (reading it needs root). For several hosts use
+the mutual-TLS deployment of ``deploy/zenoh/secure/``.
+
+The cost is one hop through the router for every message; see README "Security and several
+hosts" for the measured lockstep rate.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from services import topics
+from services import transport as tr
+
+__all__ = ["OBSERVER", "Identity", "RunBus", "access_control"]
+
+OBSERVER = "observer"
+"""The read-only identity written for the user's own tools."""
+
+
+@dataclass(frozen=True)
+class Identity:
+    """One process of the stack as the router sees it.
+
+    name: the user name (the stack's process key: ``navigator``, ``navigator@r2``).
+    service: the node's service name (its ``stats/<service>`` and liveliness token).
+    robot: the robot whose topics it may put (``*``: every robot, e.g. the world).
+    publishes: registry topic names it may put (``stats/<service>`` is always allowed).
+    """
+
+    name: str
+    service: str
+    robot: str
+    publishes: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        if ":" in self.name or not self.name:
+            raise ValueError(f"bus identity {self.name!r}: a user name cannot contain ':'")
+        for t in self.publishes:
+            if t not in topics.TOPICS:
+                raise ValueError(f"bus identity {self.name!r}: {t!r} is not a registry topic")
+
+    @property
+    def put_keys(self) -> list[str]:
+        base = f"{topics.PREFIX}/{self.robot}"
+        return [f"{base}/{t}" for t in self.publishes] + [f"{base}/{topics.STATS}/{self.service}"]
+
+    @property
+    def token_key(self) -> str:
+        return f"{topics.PREFIX}/{self.robot}/alive/{self.service}"
+
+
+def access_control(identities: Sequence[Identity]) -> dict[str, Any]:
+    """The router's ``access_control`` block: everyone may subscribe and receive; each
+    identity may put only its ``put_keys`` and declare only its own liveliness token."""
+    everyone = [i.name for i in identities]
+    rules: list[dict[str, Any]] = [
+        {"id": "subscribe", "permission": "allow", "flows": ["ingress"],
+         "messages": ["declare_subscriber", "declare_liveliness_subscriber",
+                      "liveliness_query"],
+         "key_exprs": [topics.ALL_PATTERN]},
+        # egress: what the router hands on to its clients
+        {"id": "receive", "permission": "allow", "flows": ["egress"],
+         "messages": ["put", "delete", "declare_subscriber", "liveliness_token",
+                      "declare_liveliness_subscriber", "liveliness_query", "reply"],
+         "key_exprs": [topics.ALL_PATTERN]},
+    ]
+    policies: list[dict[str, Any]] = [
+        {"id": "everyone", "rules": ["subscribe", "receive"], "subjects": everyone}]
+    for i in identities:
+        rules.append({"id": f"put {i.name}", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["put"], "key_exprs": i.put_keys})
+        rules.append({"id": f"token {i.name}", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["liveliness_token"], "key_exprs": [i.token_key]})
+        policies.append({"id": f"publish {i.name}", "rules": [f"put {i.name}",
+                                                              f"token {i.name}"],
+                         "subjects": [i.name]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": [{"id": i.name, "usernames": [i.name]} for i in identities],
+        "policies": policies,
+    }
+
+
+def _private_write(path: Path, text: str) -> None:
+    """Write ``path`` readable and writable by the owner only (0600: created so, never wider
+    for a moment), atomically (a reader sees the whole file or none)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        os.fchmod(fh.fileno(), 0o600)  # an existing file keeps its mode through O_CREAT
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def client_config(endpoint: str, user: str, password: str) -> dict[str, Any]:
+    """A service's Zenoh config: a client of the run's router, with its credentials."""
+    return {
+        "mode": "client",
+        # no router, no run: fail at start naming the endpoint rather than run disconnected
+        "connect": {"endpoints": [endpoint], "exit_on_failure": True, "timeout_ms": 10000},
+        "listen": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "timestamping": {"enabled": True},
+        "transport": {
+            "auth": {"usrpwd": {"user": user, "password": password}},
+            "link": {"rx": {"max_message_size": topics.WIRE_MAX_BYTES}},
+        },
+    }
+
+
+@dataclass
+class RunBus:
+    """The credentials and configs of one run (``make`` writes them into ``DIR/bus``)."""
+
+    directory: Path
+    endpoint: str
+    identities: tuple[Identity, ...]
+    router_config: zenoh.Config
+    dictionary: Path
+
+    @classmethod
+    def make(cls, out_dir: Path, endpoint: str, identities: Iterable[Identity]) -> RunBus:
+        """Fresh credentials for ``identities`` (plus the read-only observer): one client
+        config per identity in ``out_dir/bus`` (0600), and the router's config."""
+        ids = [*identities, Identity(OBSERVER, OBSERVER, "*", ())]
+        names = [i.name for i in ids]
+        if len(set(names)) != len(names):
+            raise ValueError(f"bus identities must be unique: {names}")
+        d = out_dir / "bus"
+        d.mkdir(mode=0o700, parents=True, exist_ok=True)
+        d.chmod(0o700)
+        for stale in d.glob("*.json5"):  # a previous run's, now worthless: do not mislead
+            stale.unlink()
+        passwords = {n: secrets.token_urlsafe(32) for n in names}
+        for n, pw in passwords.items():
+            _private_write(d / f"{n}.json5",
+                           json.dumps(client_config(endpoint, n, pw), indent=2) + "\n")
+        dictionary = d / "credentials.txt"
+        _private_write(dictionary, "".join(f"{n}:{pw}\n" for n, pw in passwords.items()))
+        cfg = tr.make_config(listen=[endpoint], connect=[])
+        for key, value in {
+            "mode": "router",
+            "listen/endpoints": [endpoint],
+            "connect/endpoints": [],
+            # the port must be ours: a process holding it first makes the run fail, not join
+            "listen/exit_on_failure": True,
+            "scouting/gossip/enabled": False,
+            "transport/auth/usrpwd": {"user": "launcher", "password": secrets.token_urlsafe(32),
+                                      "dictionary_file": str(dictionary)},
+            "access_control": access_control(ids),
+        }.items():
+            tr._insert(cfg, key, value)
+        return cls(d, endpoint, tuple(ids), cfg, dictionary)
+
+    def config_file(self, name: str) -> Path:
+        """The client config of identity ``name``."""
+        return self.directory / f"{name}.json5"
+
+    def argv(self, name: str) -> list[str]:
+        """The flags that put the service ``name`` on this bus."""
+        return ["--zenoh-config", str(self.config_file(name))]
+
+    def forget_dictionary(self) -> None:
+        """Delete the password dictionary once the router has read it (at session open)."""
+        self.dictionary.unlink(missing_ok=True)
