@@ -329,9 +329,17 @@ def run_up(args: argparse.Namespace) -> int:
             callback=lambda m: first_pose.append(time.monotonic()) if not first_pose else None)
         nav_sub = node.subscribe("nav_state")
         goal_sub = node.subscribe("goal")  # MAVLink mode places the target around the vehicle
+        instances: dict[str, dict[int, msgs.ServiceStats]] = {}  # key -> restarts -> latest
+
+        def on_stats(key: str, m: msgs.ServiceStats) -> None:
+            stats[key] = m
+            # restarts[key] grows before the new process starts: its counters never land on
+            # its predecessor's
+            instances.setdefault(key, {})[stack.restarts.get(key, 0)] = m
+
         for spec in chosen:
             node.subscribe(f"stats/{spec.name}", robot=spec.robot,
-                           callback=lambda m, n=spec.key: stats.__setitem__(n, m))
+                           callback=functools.partial(on_stats, spec.key))
         node.declare_alive()
         previous = signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
@@ -381,6 +389,7 @@ def run_up(args: argparse.Namespace) -> int:
     wall = time.monotonic() - t_wall
     summary = build_summary(result, stats, codes, scenario, args, wall, video, out,
                             dict(stack.restarts), loop_s)
+    account_instances_and_log(summary, instances, out, args.robot, result)
     if vehicle is not None:
         summary |= {"mode": "mavlink", "vehicle": args.vehicle}
     if len(robots) > 1:
@@ -463,6 +472,34 @@ def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | Non
     }
 
 
+def account_instances_and_log(summary: dict[str, Any], instances: dict[str, dict[int, Any]],
+                              out: Path, robot: str, result: Any) -> None:
+    """Add to summary.json what restarts hide: ``services.<name>`` becomes the total over every
+    instance of a restarted service, with ``instances`` listing each one's counts (its last
+    stats); ``log`` says which ticks no log segment holds (lcnav/logtools.py ``continuity``)."""
+    from lcnav import logtools
+
+    for name, by_run in instances.items():
+        entry = summary["services"].get(name)
+        if entry is None or len(by_run) < 2:
+            continue
+        runs = [{"instance": k, "received": s.received, "published": s.published,
+                 "dropped": s.dropped, "drop_reasons": s.drop_reasons}
+                for k, s in sorted(by_run.items())]
+        for field in ("received", "published", "dropped", "drop_reasons"):
+            total: dict[str, int] = {}
+            for r in runs:
+                for k, v in r[field].items():
+                    total[k] = total.get(k, 0) + v
+            entry[field] = total
+        entry["instances"] = runs
+    try:
+        summary["log"] = logtools.continuity(
+            out / "log.mcap", robot, final_tick=result.ticks - 1 if result is not None else None)
+    except FileNotFoundError:
+        summary["log"] = None  # no logger ran
+
+
 def _m(value: float | None) -> str:
     return "-" if value is None else f"{value:.3f} m"
 
@@ -481,6 +518,10 @@ def print_summary(summary: dict[str, Any], out: Path) -> None:
         print(f"  latency {hop}: p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms")
     drops = {n: sum(s["dropped"].values()) for n, s in summary["services"].items()}
     print("  drops per service: " + ", ".join(f"{n} {d}" for n, d in drops.items()))
+    log = summary.get("log")
+    for g in (log or {}).get("missing", ()):
+        print(f"  log: ticks {g['first_tick']}-{g['last_tick']} ({g['ticks']} ticks) are in no "
+              f"segment ({g['where']}); `lcnav log info {out}` says more")
     print(f"wrote {out / 'summary.json'}, {out / 'log.mcap'}"
           + (f", {out / 'video.mp4'}" if summary["files"]["video"] else ""))
 

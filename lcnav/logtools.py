@@ -20,7 +20,7 @@ from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-__all__ = ["info", "recover", "register"]
+__all__ = ["continuity", "info", "recover", "register"]
 
 
 @dataclass
@@ -156,6 +156,108 @@ def info(path: str | Path) -> dict[str, Any]:
     }
 
 
+def continuity(first: str | Path, robot: str | None = None,
+               final_tick: int | None = None) -> dict[str, Any]:
+    """What a run's log segments (``log.mcap``, ``log.1.mcap``, ... as a restarted logger
+    writes them) hold and miss, in ticks of the world's clock.
+
+    ``first`` is the first segment (or the run directory holding ``log.mcap``); ``robot`` the
+    robot whose ``clock`` is the reference (default: the first one in the log); ``final_tick``
+    the run's last tick (default: from the robot's ``result`` in the log: ticks - 1). Returns
+    ``segments`` (per file: messages, whether it was cut, first/last tick and log time, the
+    gap records the logger wrote, per topic and reason) and ``missing``: every range of ticks
+    whose clock is in no segment, with where it lies (before the first segment, inside one,
+    between two, after the last), its length in ticks and in seconds (ticks x dt).
+    """
+    from services.segments import existing_segments
+
+    p = Path(first)
+    if p.is_dir():
+        p = p / "log.mcap"
+    files = existing_segments(p)
+    if not files:
+        raise FileNotFoundError(f"no log segments at {str(p)!r} (expected {p.name}, "
+                                f"{p.stem}.1{p.suffix}, ...)")
+    segments: list[dict[str, Any]] = []
+    held: dict[int, int] = {}  # tick -> index of the first segment holding its clock
+    dt_s = None
+    result_ticks = None
+    for index, path in enumerate(files):
+        scan = _Scan()
+        ticks: set[int] = set()
+        gaps: dict[str, dict[str, int]] = {}
+        n = 0
+        t0 = t1 = None
+        for m in _records(path, scan):
+            n += 1
+            t = m.log_time / 1e9
+            t0 = t if t0 is None else min(t0, t)
+            t1 = t if t1 is None else max(t1, t)
+            ch = scan.channels.get(m.channel_id)
+            if ch is None:
+                continue
+            parts = ch.topic.split("/")
+            try:
+                if ch.topic == "lcnav/log/gap":
+                    g = json.loads(m.data)
+                    by = gaps.setdefault(g["topic"], {})
+                    by[g["reason"]] = by.get(g["reason"], 0) + int(g["count"])
+                elif len(parts) == 3 and parts[0] == "lcnav" and parts[2] in ("clock", "result"):
+                    robot = robot or parts[1]
+                    if parts[1] != robot:
+                        continue
+                    body = json.loads(m.data)
+                    if parts[2] == "clock":
+                        ticks.add(int(body["tick"]))
+                        dt_s = float(body["dt_s"])
+                    else:
+                        result_ticks = int(body["ticks"])
+            except (ValueError, KeyError, TypeError):
+                scan.problems.append(f"unreadable message on {ch.topic}")
+        for k in ticks:
+            held.setdefault(k, index)
+        segments.append({
+            "file": path.name, "messages": n, "truncated": not scan.complete,
+            "first_tick": min(ticks) if ticks else None,
+            "last_tick": max(ticks) if ticks else None,
+            "ticks": len(ticks), "first_s": t0, "last_s": t1, "gap_records": gaps,
+            "problems": scan.problems,
+        })
+    if final_tick is None:
+        final_tick = result_ticks - 1 if result_ticks is not None else max(held, default=-1)
+    missing: list[dict[str, Any]] = []
+    k = 0
+    while k <= final_tick:
+        if k in held:
+            k += 1
+            continue
+        a = k
+        while k <= final_tick and k not in held:
+            k += 1
+        b = k - 1
+        before, after = held.get(a - 1), held.get(b + 1)
+        if before is None:  # a == 0: the range is maximal
+            where = f"before {files[after].name}" if after is not None else "in no segment"
+        elif after is None:
+            where = f"after {files[before].name}"
+        elif before == after:
+            where = f"inside {files[before].name}"
+        else:
+            where = f"between {files[before].name} and {files[after].name}"
+        missing.append({"where": where, "first_tick": a, "last_tick": b, "ticks": b - a + 1,
+                        "seconds": (b - a + 1) * dt_s if dt_s else None})
+    total = sum(g["ticks"] for g in missing)
+    return {
+        "robot": robot,
+        "dt_s": dt_s,
+        "final_tick": final_tick,
+        "segments": segments,
+        "missing": missing,
+        "missing_ticks": total,
+        "missing_s": total * dt_s if dt_s else None,
+    }
+
+
 def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
     """Copy every readable message of ``src`` (possibly truncated) into a clean indexed MCAP
     ``dst`` (same schemas, channels, times). Returns counts and what could not be read."""
@@ -229,7 +331,37 @@ def _print_info(d: dict[str, Any]) -> None:
         print(f"  problem: {problem}")
 
 
+def _print_continuity(c: dict[str, Any]) -> None:
+    names = ", ".join(
+        f"{s['file']} (ticks {s['first_tick']}-{s['last_tick']}"
+        + (", cut: no footer" if s["truncated"] else "") + ")" for s in c["segments"])
+    print(f"{len(c['segments'])} segment(s) of robot {c['robot']}'s run to tick "
+          f"{c['final_tick']}: {names}")
+    if not c["missing"]:
+        print("  every tick's clock is in a segment")
+    for g in c["missing"]:
+        secs = f", {g['seconds']:.2f} s" if g["seconds"] is not None else ""
+        print(f"  missing: ticks {g['first_tick']}-{g['last_tick']} ({g['ticks']} ticks{secs}) "
+              f"{g['where']}")
+    for s in c["segments"]:
+        for topic, reasons in s["gap_records"].items():
+            print(f"  {s['file']}: not written, in gap records: {topic} "
+                  + ", ".join(f"{n} ({r})" for r, n in reasons.items()))
+
+
 def _cmd_info(args: argparse.Namespace) -> int:
+    if Path(args.file).is_dir():  # a run directory: its segments and what they miss
+        from services.segments import existing_segments
+
+        c = continuity(args.file)
+        files = [info(p) for p in existing_segments(Path(args.file) / "log.mcap")]
+        if args.json:
+            print(json.dumps({"continuity": c, "segments": files}, indent=2))
+            return 0
+        _print_continuity(c)
+        for d in files:
+            _print_info(d)
+        return 0
     d = info(args.file)
     if args.json:
         print(json.dumps(d, indent=2))
@@ -254,8 +386,10 @@ def register(subparsers: Any) -> None:
     sets ``func(args) -> int``."""
     log = subparsers.add_parser("log", help="inspect and repair MCAP logs")
     sub = log.add_subparsers(dest="log_command", required=True)
-    pi = sub.add_parser("info", help="topics, counts, rates, time span, drops, damage")
-    pi.add_argument("file", type=Path)
+    pi = sub.add_parser("info", help="topics, counts, rates, time span, drops, damage; for a "
+                        "run directory also which ticks no segment holds")
+    pi.add_argument("file", type=Path, help="an MCAP file, or a run directory (lcnav up --out): "
+                    "its segments log.mcap, log.1.mcap, ... and the ticks missing between them")
     pi.add_argument("--json", action="store_true", help="print the result as JSON")
     pi.set_defaults(func=_cmd_info)
     pr = sub.add_parser("recover", help="rewrite a truncated MCAP as a clean indexed file")

@@ -142,6 +142,9 @@ class TrialResult:
     lost_last_s: int | None = None  # recorded, kill - 1 s <= stamp < kill, in no segment
     lost_after: int | None = None  # recorded, stamp >= kill, in no segment (downtime)
     recorded_old: int | None = None
+    out: Path | None = None  # the run directory
+    clock_recorded: list[int] = field(default_factory=list)  # ticks of the clocks we received
+    clock_missing: list[int] = field(default_factory=list)  # ... that are in no segment
     video_frames: int | None = None  # decoded from video.mp4, when the trial rendered
     grid_frames: int | None = None  # 20 fps grid instants, first pose to last stamp
 
@@ -167,7 +170,8 @@ class TrialResult:
         return out
 
     def as_dict(self) -> dict[str, Any]:
-        d = {k: v for k, v in dataclasses.asdict(self).items() if k not in ("summary", "console")}
+        d = {k: v for k, v in dataclasses.asdict(self).items()
+             if k not in ("summary", "console", "out", "clock_recorded")}
         return d | {"outcome": self.outcome, "collisions": self.collisions,
                     "restarts": self.restarts, "injected": self.injected_drops()}
 
@@ -237,6 +241,7 @@ def run_trial(trial: Trial, root: Path) -> TrialResult:
     finally:
         run.kill()
     res = TrialResult(trial, code, summary, run.text(), kill_t, victim, restarted)
+    res.out = out
     segs = _segments(out)
     res.segments = [p.name for p in segs]
     logs = [read_segment(p) for p in segs]
@@ -291,6 +296,10 @@ def _logger_account(res: TrialResult, logs: list[list[Logged]],
     last = {k for k, s in recorded.items() if kill_t - 1.0 <= s < kill_t}
     after = {k for k, s in recorded.items() if s >= kill_t}
     res.recorded_old = len(old)
+    # one robot, one clock publisher: a clock's seq is its tick
+    res.clock_recorded = sorted(seq for (n, seq) in recorded if n == "clock")
+    res.clock_missing = sorted(seq for (n, seq) in recorded
+                               if n == "clock" and (n, seq) not in held)
     res.lost_old, res.lost_last_s, res.lost_after = (
         len(old - held), len(last - held), len(after - held))
     killed = _poses(logs[0])

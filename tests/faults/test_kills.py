@@ -96,6 +96,41 @@ def _check_segments(r: TrialResult, why: str) -> None:
     assert r.next_segment_ok, "the restarted logger's segment misses later poses: " + why
     # the live video went on from the cut segment into the next: one frame per grid instant
     assert r.video_frames is not None and r.video_frames == r.grid_frames > 100, why
+    _check_continuity(r, why)
+
+
+def _check_continuity(r: TrialResult, why: str) -> None:
+    """summary.json says what the kill lost: each logger instance's counts, and the ticks in
+    no segment (those the test's own subscriber received and no segment holds), in ticks and
+    seconds; `lcnav log info DIR` says the same."""
+    log = r.summary["log"]
+    assert r.clock_missing, "a SIGKILL and a restart lose some ticks: " + why
+    (gap,) = log["missing"]
+    assert gap["where"] == "between log.mcap and log.1.mcap", why
+    lost = set(range(gap["first_tick"], gap["last_tick"] + 1))
+    assert lost & set(r.clock_recorded) == set(r.clock_missing), why
+    assert gap["ticks"] == len(lost) and gap["seconds"] == pytest.approx(len(lost) * PERIOD_S)
+    assert [s["file"] for s in log["segments"]] == ["log.mcap", "log.1.mcap"]
+    assert log["segments"][0]["truncated"] and not log["segments"][1]["truncated"], why
+    logger = r.summary["services"]["logger"]
+    runs = logger["instances"]
+    assert [i["instance"] for i in runs] == [0, 1], why
+    assert all(sum(i["received"].values()) > 0 for i in runs), why
+    for topic, n in logger["received"].items():  # the total is over both instances
+        assert n == sum(i["received"].get(topic, 0) for i in runs), topic
+    text = logtools_text(r)
+    assert (f"missing: ticks {gap['first_tick']}-{gap['last_tick']} ({gap['ticks']} ticks, "
+            f"{gap['seconds']:.2f} s) between log.mcap and log.1.mcap") in text, text
+
+
+def logtools_text(r: TrialResult) -> str:
+    """`lcnav log info RUN_DIR`, run as a user would."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "lcnav.cli", "log", "info", str(r.out)],
+                          capture_output=True, text=True, timeout=120, check=True)
+    return proc.stdout
 
 
 def _check_injection(r: TrialResult, why: str) -> None:
