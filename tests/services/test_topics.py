@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import zenoh
 
@@ -70,3 +72,58 @@ def test_specs_are_consistent() -> None:
         if spec.rate_hz is not None and spec.stale_s is not None:
             # Stale only after several missed periods, else jitter alone would stop the robot.
             assert spec.stale_s >= 2 * spec.period_s  # type: ignore[operator]
+
+
+def _obstacles_payload(n_tracks: int) -> bytes:
+    track = messages.track_from_ellipse(1, [1.0, 2.0, 0.5, 0.25, 0.1], last_seen_s=0.0)
+    return messages.Obstacles(stamp_s=0.0, seq=0, tick=0, source="truth",
+                              tracks=[track] * n_tracks).encode()
+
+
+def test_a_topic_refuses_more_entries_than_its_limit_before_validating_them() -> None:
+    spec = topics.TOPICS["obstacles"]
+    assert spec.max_items == ("tracks", topics.MAX_TRACKS) == ("tracks", 256)
+    assert len(spec.decode(_obstacles_payload(256)).tracks) == 256  # the limit itself passes
+    payload = _obstacles_payload(257)
+    assert len(payload) < spec.max_bytes  # refused by its count, not its size
+    with pytest.raises(messages.MessageTooLargeError, match="257 entries, over the limit") as e:
+        spec.decode(payload)
+    assert e.value.field == "tracks"
+    # the count is checked before the entries are validated: a broken 257th entry is not the
+    # reason given
+    broken = payload.replace(b'"vy_m_s":0.0}]', b'"vy_m_s":"fast"}]')
+    assert broken != payload
+    with pytest.raises(messages.MessageTooLargeError):
+        spec.decode(broken)
+
+
+def test_a_topic_refuses_a_payload_over_its_byte_limit_before_parsing_it() -> None:
+    spec = topics.TOPICS["pose"]
+    junk = b"{" * (spec.max_bytes + 1)  # would be a parse error, were it parsed
+    with pytest.raises(messages.MessageTooLargeError, match=f"over the limit of {spec.max_bytes}"):
+        spec.decode(junk)
+    with pytest.raises(messages.MessageError) as e:  # within the limit: parsed, and refused
+        spec.decode(junk[: spec.max_bytes])
+    assert not isinstance(e.value, messages.MessageTooLargeError)
+
+
+def test_a_publisher_does_not_send_a_message_its_receivers_would_refuse() -> None:
+    from services import transport as tr
+    from tests.services.zenoh_worker import free_port
+
+    cfg = tr.make_config(connect=[f"tcp/127.0.0.1:{free_port()}"])
+    with tr.open_node(cfg, "r1", "world") as node:
+        got = node.subscribe("obstacles", queue_size=10)
+        pub = node.publisher("obstacles")
+        track = messages.track_from_ellipse(1, [1.0, 2.0, 0.5, 0.25, 0.1], last_seen_s=0.0)
+        big = messages.Obstacles(stamp_s=0.0, seq=0, tick=0, source="truth",
+                                 tracks=[track] * 300)
+        small = dataclasses.replace(big, tick=1, tracks=(track,))
+        assert len(big.encode()) < topics.TOPICS["obstacles"].max_bytes  # but 300 tracks
+        pub.max_bytes = len(small.encode()) + 10  # the byte limit on the sending side
+        pub.publish(big)
+        pub.publish(small)
+        assert got.get(timeout_s=10.0).tick == 1  # the one sent; the big one never went out
+        st = node.stats(0.0)
+    assert st.published == {"obstacles": 1}
+    assert st.drop_reasons == {"obstacles: too large to send": 1}  # not refused on receipt

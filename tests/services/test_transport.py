@@ -62,6 +62,18 @@ def test_shipped_configs_load_with_multicast_off(name: str) -> None:
     assert _get(cfg, "listen/endpoints") == ["tcp/127.0.0.1:0"]
 
 
+def test_every_config_lcnav_makes_or_ships_bounds_zenohs_message_size() -> None:
+    from services import topics
+
+    shipped = sorted(tr.REPO_DEPLOY.glob("*.json5")) + sorted(tr.REPO_DEPLOY.glob("secure/*.json5"))
+    assert len(shipped) == 10
+    for cfg in [tr.loopback_config(), *(zenoh.Config.from_file(str(p)) for p in shipped)]:
+        assert _get(cfg, "transport/link/rx/max_message_size") == topics.WIRE_MAX_BYTES
+    # ... and above every topic's own limit, so what lies between is refused and counted
+    assert all(t.max_bytes < topics.WIRE_MAX_BYTES
+               for t in [*topics.TOPICS.values(), topics.STATS_SPEC])
+
+
 def test_missing_config_file_names_it(tmp_path: object) -> None:
     with pytest.raises(tr.TransportError, match=r"nope\.json5.*does not exist"):
         tr.make_config("nope.json5")
