@@ -38,9 +38,14 @@ hosts" for the measured lockstep rate.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import json
 import os
 import secrets
+import signal
+import subprocess
+import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,10 +56,12 @@ import zenoh
 from services import topics
 from services import transport as tr
 
-__all__ = ["OBSERVER", "Identity", "RunBus", "access_control"]
+__all__ = ["LAUNCHER", "OBSERVER", "Identity", "RunBus", "access_control"]
 
 OBSERVER = "observer"
 """The read-only identity written for the user's own tools."""
+LAUNCHER = "launcher"
+"""The launcher's own identity: it subscribes and holds its liveliness token, puts nothing."""
 
 
 @dataclass(frozen=True)
@@ -164,7 +171,8 @@ class RunBus:
     def make(cls, out_dir: Path, endpoint: str, identities: Iterable[Identity]) -> RunBus:
         """Fresh credentials for ``identities`` (plus the read-only observer): one client
         config per identity in ``out_dir/bus`` (0600), and the router's config."""
-        ids = [*identities, Identity(OBSERVER, OBSERVER, "*", ())]
+        ids = [*identities, Identity(LAUNCHER, LAUNCHER, "*", ()),
+               Identity(OBSERVER, OBSERVER, "*", ())]
         names = [i.name for i in ids]
         if len(set(names)) != len(names):
             raise ValueError(f"bus identities must be unique: {names}")
@@ -179,19 +187,22 @@ class RunBus:
                            json.dumps(client_config(endpoint, n, pw), indent=2) + "\n")
         dictionary = d / "credentials.txt"
         _private_write(dictionary, "".join(f"{n}:{pw}\n" for n, pw in passwords.items()))
-        cfg = tr.make_config(listen=[endpoint], connect=[])
-        for key, value in {
+        router = {
             "mode": "router",
-            "listen/endpoints": [endpoint],
-            "connect/endpoints": [],
             # the port must be ours: a process holding it first makes the run fail, not join
-            "listen/exit_on_failure": True,
-            "scouting/gossip/enabled": False,
-            "transport/auth/usrpwd": {"user": "launcher", "password": secrets.token_urlsafe(32),
-                                      "dictionary_file": str(dictionary)},
+            "listen": {"endpoints": [endpoint], "exit_on_failure": True},
+            "connect": {"endpoints": []},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            "timestamping": {"enabled": True},
+            "transport": {
+                "auth": {"usrpwd": {"user": "router", "password": secrets.token_urlsafe(32),
+                                    "dictionary_file": str(dictionary)}},
+                "link": {"rx": {"max_message_size": topics.WIRE_MAX_BYTES}},
+            },
             "access_control": access_control(ids),
-        }.items():
-            tr._insert(cfg, key, value)
+        }
+        _private_write(d / "router.json5", json.dumps(router, indent=2) + "\n")
+        cfg = tr.make_config(d / "router.json5")
         return cls(d, endpoint, tuple(ids), cfg, dictionary)
 
     def config_file(self, name: str) -> Path:
@@ -205,3 +216,23 @@ class RunBus:
     def forget_dictionary(self) -> None:
         """Delete the password dictionary once the router has read it (at session open)."""
         self.dictionary.unlink(missing_ok=True)
+
+    def start_router(self, log: Path) -> subprocess.Popen[bytes]:
+        """The router as a child process (``python -m services.transport --router`` on
+        ``DIR/bus/router.json5``), output into ``log``. A process of its own, not the
+        launcher's session: the router forwards every message of the stack, and in the
+        launcher it would wait for the launcher's Python (its subscribers' callbacks hold the
+        GIL) before forwarding. It dies with the launcher (parent-death signal)."""
+        with open(log, "ab") as fh:
+            return subprocess.Popen(
+                [sys.executable, "-m", "services.transport", "--router", "--zenoh-config",
+                 str(self.directory / "router.json5")],
+                stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                start_new_session=True, preexec_fn=_die_with_parent)
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the parent dies (Linux prctl PR_SET_PDEATHSIG),
+    so a killed launcher does not leave its router holding the bus."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)

@@ -308,7 +308,7 @@ def run_up(args: argparse.Namespace) -> int:
     if vehicle is not None:
         values |= vehicle[2]
     bus = None if args.zenoh_config or args.open_bus else run_bus(out, endpoint, chosen, robots)
-    cfg = bus.router_config if bus else transport.make_config(
+    cfg = transport.make_config(bus.config_file("launcher")) if bus else transport.make_config(
         args.zenoh_config, connect=None if args.zenoh_config else [endpoint])
     result: msgs.RunResult | None = None
     failed: list[str] = []  # services that died with a stop policy: the run ends in error
@@ -318,9 +318,7 @@ def run_up(args: argparse.Namespace) -> int:
     if bus is not None:
         stack.per_service = {s.key: bus.argv(s.key) for s in chosen}
     t_wall = time.monotonic()
-    with _launcher_node(cfg, args.robot, endpoint) as node:
-        if bus is not None:
-            bus.forget_dictionary()  # the router has read it
+    with _launcher_node(cfg, args.robot, endpoint, bus, out) as node:
         results = {r: node.subscribe("result", robot=r) for r in robots}
         result_sub = results[args.robot]  # the main robot's: summary.json's top level
         first_pose: list[float] = []  # wall time of tick 0: the loop's rate excludes start-up
@@ -409,20 +407,38 @@ def run_up(args: argparse.Namespace) -> int:
 
 
 @contextlib.contextmanager
-def _launcher_node(cfg: Any, robot: str, endpoint: str) -> Any:
-    """The launcher's node (on the authenticated bus, the router every service connects to);
-    a port held by another process is a plain error, not a traceback."""
+def _launcher_node(cfg: Any, robot: str, endpoint: str, bus: Any, out: Path) -> Any:
+    """The launcher's node; on the authenticated bus, first the router every service connects
+    to (a child process, stopped after everything else). A port held by another process is a
+    plain error, not a traceback."""
     from services import transport
 
     with contextlib.ExitStack() as stack:
+        if bus is not None:
+            router = bus.start_router(out / "router.log")
+            stack.callback(_stop_router, router)
         try:
             node = stack.enter_context(transport.open_node(cfg, robot, "launcher"))
         except transport.TransportError as exc:
+            why = (out / "router.log").read_text(errors="replace")[-600:] if bus else ""
             raise LcnavInputError(
                 f"cannot open the stack's bus on {endpoint}: {exc}. If the address is in use, "
                 "another process holds the port: leave out --port (a free one is chosen) or "
-                "give another") from exc
+                "give another" + (f". The router said: {why.strip()}" if why.strip() else "")
+            ) from exc
+        if bus is not None:
+            bus.forget_dictionary()  # the router has read it: it just admitted us
         yield node
+
+
+def _stop_router(router: subprocess.Popen[bytes]) -> None:
+    if router.poll() is None:
+        router.send_signal(signal.SIGTERM)
+    try:
+        router.wait(timeout=5.0)
+    except subprocess.TimeoutExpired:
+        router.kill()
+        router.wait()
 
 
 def run_bus(out: Path, endpoint: str, chosen: list[ServiceSpec], robots: list[str]) -> Any:

@@ -241,12 +241,16 @@ def test_credential_files_are_private_and_the_dictionary_is_gone(tmp_path: Path)
     assert (run_bus.directory.stat().st_mode & 0o777) == 0o700
     files = sorted(p.name for p in run_bus.directory.iterdir())
     assert files == sorted([*(f"{s.name}.json5" for s in specs), "observer.json5",
-                            "credentials.txt"])
+                            "launcher.json5", "router.json5", "credentials.txt"])
     for p in run_bus.directory.iterdir():
         assert (p.stat().st_mode & 0o777) == 0o600, p
+    clients = [p for p in run_bus.directory.glob("*.json5") if p.name != "router.json5"]
     passwords = {json.loads(p.read_text())["transport"]["auth"]["usrpwd"]["password"]
-                 for p in run_bus.directory.glob("*.json5")}
-    assert len(passwords) == len(specs) + 1  # one per identity, none shared
+                 for p in clients}
+    assert len(passwords) == len(specs) + 2  # one per identity, none shared
+    # a service's file holds its own password only; the router's holds none of them
+    router_text = (run_bus.directory / "router.json5").read_text()
+    assert not any(pw in router_text for pw in passwords)
     with tr.open_session(run_bus.router_config):
         run_bus.forget_dictionary()
         assert not run_bus.dictionary.exists()
@@ -256,5 +260,5 @@ def test_credential_files_are_private_and_the_dictionary_is_gone(tmp_path: Path)
     # a second run makes new credentials: the first run's are worthless
     again = launcher.run_bus(tmp_path, endpoint, specs, ["r1"])
     new = {json.loads(p.read_text())["transport"]["auth"]["usrpwd"]["password"]
-           for p in again.directory.glob("*.json5")}
+           for p in again.directory.glob("*.json5") if p.name != "router.json5"}
     assert not new & passwords
