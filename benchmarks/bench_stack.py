@@ -123,9 +123,10 @@ def profiled(target: str, out: Path, argv: list[str]) -> int:
 # The measurements.
 
 
-def up(scenario: str, out: Path, stack: Path | None = None, video: bool = False) -> dict[str, Any]:
+def up(scenario: str, out: Path, stack: Path | None = None, video: bool = False,
+       flags: tuple[str, ...] = ()) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "lcnav.cli", "up", scenario, "--lockstep", "--out", str(out),
-           "--port", str(free_port()), *([] if video else ["--no-video"]), "--quiet"]
+           "--port", str(free_port()), *([] if video else ["--no-video"]), "--quiet", *flags]
     if stack is not None:
         cmd += ["--stack", str(stack)]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
@@ -213,6 +214,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("scenario", nargs="?", default="default")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--relay-seconds", type=float, default=3.0)
+    ap.add_argument("--open-bus", action="store_true",
+                    help="run `lcnav up --open-bus` (peer mesh, no credentials) instead of the "
+                    "default authenticated bus (router + clients)")
     args = ap.parse_args(argv)
     print(bench_zenoh_relay.machine(), flush=True)
     stack_rates: list[float] = []
@@ -224,12 +228,13 @@ def main(argv: list[str] | None = None) -> int:
         root = Path(tmp)
         stack_file = profiled_stack(root)
         for i in range(args.repeats):
-            s = up(args.scenario, root / f"up{i}")
+            flags = ("--open-bus",) if args.open_bus else ()
+            s = up(args.scenario, root / f"up{i}", flags=flags)
             stack_rates.append(s["steady_ticks_per_s"])
             e2e_rates.append(s["ticks_per_s"])
             sim_rates.append(sim_rate(args.scenario))
             relay_rates.append(relay_rate(args.relay_seconds))
-            p = up(args.scenario, root / f"prof{i}", stack_file)
+            p = up(args.scenario, root / f"prof{i}", stack_file, flags=flags)
             ticks = p["metrics"]["ticks"]
             for f in sorted((root / f"prof{i}").glob("profile_*.json")):
                 name = f.stem.removeprefix("profile_")

@@ -1,8 +1,10 @@
 """The authenticated bus of one `lcnav up` run: per-run credentials and access control.
 
 By default `lcnav up` does not run the open peer-to-peer mesh of ``services/transport.py``
-(which any local process that reads the port from ``ps`` can join). The launcher's own Zenoh
-session is a **router** on ``tcp/127.0.0.1:<port>`` and every service is a **client** of it:
+(which any local process that reads the port from ``ps`` can join). It starts a Zenoh
+**router** on ``tcp/127.0.0.1:<port>`` (a child process, ``python -m services.transport
+--router`` on ``DIR/bus/router.json5``, that dies with the launcher), and every process of the
+stack, the launcher included, is a **client** of it:
 
 * **Credentials per run and per service.** Each process of the stack (``navigator``,
   ``navigator@r2``, ``world``, ...) gets a user name and a random 256-bit password, in its own
@@ -19,9 +21,9 @@ session is a **router** on ``tcp/127.0.0.1:<port>`` and every service is a **cli
   world, and in MAVLink mode the pose and ``vehicle_status`` only from the bridge. A put that
   no rule allows is dropped at the router (``default_permission: deny``).
 * Clients have no listening socket and connect to nothing but the router, so every message
-  passes the router's checks: there is no direct link to bypass them. The launcher binds the
-  port before it starts any service and holds it for the whole run, so no other process can
-  stand in for the router.
+  passes the router's checks: there is no direct link to bypass them. The router binds the
+  port before any service starts and holds it for the whole run (it exits if the port is
+  taken, and `lcnav up` with it), so no other process can stand in for it.
 * ``DIR/bus/observer.json5`` is a read-only identity for your own tools (subscribe, no
   publishing): ``python -m services.transport --zenoh-config DIR/bus/observer.json5``.
 
@@ -32,8 +34,10 @@ read the run directory (mode 0600 keeps other users out, not the owner) and coul
 the services; loopback traffic is not encrypted (reading it needs root). For several hosts use
 the mutual-TLS deployment of ``deploy/zenoh/secure/``.
 
-The cost is one hop through the router for every message; see README "Security and several
-hosts" for the measured lockstep rate.
+The cost is one hop through the router for every message. The router is not the launcher's
+own session: there it forwarded a message only once the launcher's Python subscribers (pose,
+nav_state, each needing the GIL) had it, and the lockstep rate fell by about a third; as a
+process of its own it costs nothing measurable (README "Security and several hosts").
 """
 
 from __future__ import annotations

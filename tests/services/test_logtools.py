@@ -155,3 +155,61 @@ def test_cli_info_json_and_recover(log_file: Path, tmp_path: Path) -> None:
         text=True,
     )
     assert bad.returncode == 2 and "no MCAP file at 'nope.mcap'" in bad.stdout
+
+
+def _segment(path: Path, ticks: list[int], result_ticks: int | None = None,
+             flood: int = 0) -> None:
+    """A log segment written by the logger's Recorder: the clock of `ticks` (and `flood`
+    samples refused over its budget, which it puts in a gap record)."""
+    params = lg.LoggerParams(viz=False, queue_max_bytes=10_000_000)
+    rec = lg.Recorder(path, params, "r1")
+    t0 = 1_700_000_000_000_000_000
+    for k in ticks:
+        clock = m.Clock(stamp_s=0.05 * k, seq=k, tick=k, t_s=0.05 * k, dt_s=0.05,
+                        mode="lockstep")
+        rec.offer("lcnav/r1/clock", clock.encode(), t0 + k * 50_000_000, t0 + k * 50_000_000)
+    for i in range(flood):  # over the 64 KiB limit of a pose: refused, in a gap record
+        rec.offer("lcnav/r1/pose", b"x" * 70_000, t0 + i, t0 + i)
+    if result_ticks is not None:
+        r = m.RunResult(stamp_s=0.0, seq=0, outcome="reached", I_v=0.0, I_w=0.0,
+                        time_to_target_s=1.0, path_length_m=1.0, min_clearance_m=None,
+                        collisions=0, stability_violations=0, ticks=result_ticks,
+                        duration_s=1.0, final_pose=(0.0, 0.0, 0.0), seed=0)
+        rec.offer("lcnav/r1/result", r.encode(), t0 + 10**12, t0 + 10**12)
+    rec.close()
+
+
+def test_continuity_says_which_ticks_no_segment_holds_and_where(tmp_path: Path) -> None:
+    _segment(tmp_path / "log.mcap", [*range(0, 40), *range(43, 60)], flood=3)
+    _segment(tmp_path / "log.1.mcap", list(range(75, 100)))
+    _segment(tmp_path / "log.2.mcap", list(range(100, 110)), result_ticks=120)
+    c = logtools.continuity(tmp_path)
+    assert (c["robot"], c["dt_s"], c["final_tick"]) == ("r1", 0.05, 119)
+    assert [(g["where"], g["first_tick"], g["last_tick"], g["ticks"]) for g in c["missing"]] == [
+        ("inside log.mcap", 40, 42, 3),
+        ("between log.mcap and log.1.mcap", 60, 74, 15),
+        ("after log.2.mcap", 110, 119, 10),
+    ]
+    assert c["missing"][1]["seconds"] == pytest.approx(15 * 0.05)
+    assert c["missing_ticks"] == 28
+    assert [(s["file"], s["first_tick"], s["last_tick"]) for s in c["segments"]] == [
+        ("log.mcap", 0, 59), ("log.1.mcap", 75, 99), ("log.2.mcap", 100, 109)]
+    assert c["segments"][0]["gap_records"] == {"lcnav/r1/pose": {"too large": 3}}
+    # the run's CLI says the same
+    out = subprocess.run([sys.executable, "-m", "lcnav.cli", "log", "info", str(tmp_path)],
+                         cwd=REPO, capture_output=True, text=True, check=True).stdout
+    assert "missing: ticks 60-74 (15 ticks, 0.75 s) between log.mcap and log.1.mcap" in out
+    assert "log.mcap: not written, in gap records: lcnav/r1/pose 3 (too large)" in out
+    data = json.loads(subprocess.run(
+        [sys.executable, "-m", "lcnav.cli", "log", "info", str(tmp_path), "--json"],
+        cwd=REPO, capture_output=True, text=True, check=True).stdout)
+    assert data["continuity"] == json.loads(json.dumps(c))
+    assert len(data["segments"]) == 3
+
+
+def test_continuity_of_a_complete_log_misses_nothing(tmp_path: Path) -> None:
+    _segment(tmp_path / "log.mcap", list(range(30)), result_ticks=30)
+    c = logtools.continuity(tmp_path / "log.mcap")
+    assert c["missing"] == [] and c["missing_ticks"] == 0 and c["final_tick"] == 29
+    with pytest.raises(FileNotFoundError, match="no log segments"):
+        logtools.continuity(tmp_path / "elsewhere")
