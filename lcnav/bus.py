@@ -36,8 +36,9 @@ the mutual-TLS deployment of ``deploy/zenoh/secure/``.
 
 The cost is one hop through the router for every message. The router is not the launcher's
 own session: there it forwarded a message only once the launcher's Python subscribers (pose,
-nav_state, each needing the GIL) had it, and the lockstep rate fell by about a third; as a
-process of its own it costs nothing measurable (README "Security and several hosts").
+nav_state, each needing the GIL) had it, and the lockstep rate fell from 149 to 83 ticks/s
+(medians against the open mesh on a loaded 2-core machine); as a process of its own, 119
+against 125, within the noise (README "Security and several hosts").
 """
 
 from __future__ import annotations

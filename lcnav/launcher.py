@@ -1,7 +1,8 @@
 """`lcnav up`: start the multi-process stack of `deploy/stack.yaml`, follow the run, stop it.
 
-The launcher opens its own Zenoh session first (so it holds the rendezvous endpoint every
-service connects to), starts the services in the stack file's order, waits for their
+The launcher starts the run's Zenoh router first (on 127.0.0.1, with credentials made for the
+run in DIR/bus and access control from the stack file: lcnav/bus.py; `--open-bus` for the
+open peer mesh), starts the services in the stack file's order, waits for their
 liveliness tokens, shows progress (sim time, distance to target, controller), and ends at the
 world's result or on Ctrl-C. It stops every child (SIGTERM, then SIGKILL after a grace period)
 so no process is left behind, writes `DIR/summary.json`, prints the summary and exits with a
@@ -567,13 +568,15 @@ def register(subparsers: Any) -> None:
     up.add_argument("--stack", default=str(STACK_FILE),
                     help="stack file (default deploy/stack.yaml)")
     up.add_argument("--zenoh-config", type=Path, default=None,
-                    help="Zenoh JSON5 config for every process (default: loopback peers)")
+                    help="Zenoh JSON5 config for every process, e.g. deploy/zenoh/secure/ "
+                    "(default: the run's authenticated bus on 127.0.0.1)")
     up.add_argument("--port", type=int, default=None,
                     help="the bus's port on 127.0.0.1 (default: a free one)")
     up.add_argument("--open-bus", action="store_true",
                     help="no credentials nor access control: the peer-to-peer mesh of "
-                    "services/transport.py, which any local process can join (default: a router "
-                    "in the launcher admits only this run's processes; DIR/bus)")
+                    "services/transport.py, which any local process can join (default: the run's "
+                    "router admits only this run's processes, each with its own credentials in "
+                    "DIR/bus, and lets each publish only its own topics)")
     up.add_argument("--start-timeout", type=float, default=30.0,
                     help="seconds to wait for every service to come alive")
     up.add_argument("--no-restart", action="store_true",

@@ -72,7 +72,10 @@ class LiveRenderer:
         if ref.name not in FOLDED:
             return
         try:
-            m = ref.spec.type.decode(sample.payload.to_bytes())
+            m = ref.spec.decode(sample.payload.to_bytes())  # within the topic's size limits
+        except msgs.MessageTooLargeError:
+            self.node.counters.drop(ref.name, f"{ref.name}: too large")
+            return
         except msgs.MessageError as exc:
             self.node.counters.drop(ref.name, f"{ref.name}: bad {exc.field or 'payload'}")
             return
