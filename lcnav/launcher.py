@@ -23,6 +23,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -417,7 +418,10 @@ def _launcher_node(cfg: Any, robot: str, endpoint: str, bus: Any, out: Path) -> 
     with contextlib.ExitStack() as stack:
         if bus is not None:
             router = bus.start_router(out / "router.log")
-            stack.callback(_stop_router, router)
+            stopping = threading.Event()
+            stack.callback(_stop_router, router, stopping)
+            threading.Thread(target=_watch_router, args=(router, stopping, out), daemon=True,
+                             name="router-watch").start()
         try:
             node = stack.enter_context(transport.open_node(cfg, robot, "launcher"))
         except transport.TransportError as exc:
@@ -432,7 +436,19 @@ def _launcher_node(cfg: Any, robot: str, endpoint: str, bus: Any, out: Path) -> 
         yield node
 
 
-def _stop_router(router: subprocess.Popen[bytes]) -> None:
+def _watch_router(router: subprocess.Popen[bytes], stopping: threading.Event,
+                  out: Path) -> None:
+    """A router that dies mid-run takes the bus with it (the robot stops: no command reaches
+    it): stop the stack as Ctrl-C does, rather than wait for a result that cannot come."""
+    code = router.wait()
+    if not stopping.is_set():
+        print(f"lcnav up: error: the bus's router exited ({code}); stopping the stack. See "
+              f"{out / 'router.log'}", file=sys.stderr)
+        os.kill(os.getpid(), signal.SIGINT)
+
+
+def _stop_router(router: subprocess.Popen[bytes], stopping: threading.Event) -> None:
+    stopping.set()
     if router.poll() is None:
         router.send_signal(signal.SIGTERM)
     try:

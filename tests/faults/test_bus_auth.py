@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import signal
 import subprocess
 import sys
 import threading
@@ -47,7 +49,16 @@ from services import topics
 from services import transport as tr
 from tests.faults.worker import FORGED_V, FORGED_W
 from tests.services.zenoh_worker import REPO, free_port
-from tests.stack.stackrun import read_mcap, up
+from tests.stack.stackrun import (
+    bus,
+    endless_scenario,
+    read_mcap,
+    running,
+    service_name,
+    stack_pids,
+    up,
+    wait_until,
+)
 
 pytestmark = pytest.mark.stack
 
@@ -137,6 +148,22 @@ def test_intruders_get_nothing_drive_nothing_and_cannot_end_the_run(tmp_path: Pa
     control = reports["client, the logger's identity"]
     assert control["received"] > 100 and control["put"]["cmd_vel"] > 100, control
     assert control["put"]["result"] > 0, control
+
+
+def test_a_dead_router_stops_the_stack(tmp_path: Path) -> None:
+    """The router is the bus: if it dies, nothing reaches the robot (it stops), and `lcnav
+    up` stops the stack as on Ctrl-C instead of waiting for a result that cannot come."""
+    scenario = endless_scenario(tmp_path)
+    with running(scenario, tmp_path / "run", "--realtime") as run, bus(run) as node:
+        node.subscribe("pose").wait_for(lambda p: p.tick >= 10, timeout_s=120.0)
+        (router,) = wait_until(lambda: [pid for pid, cmd in stack_pids(str(run.out)).items()
+                                        if service_name(cmd) == "transport"], 30.0, "router")
+        os.kill(router, signal.SIGKILL)
+        code = run.wait()
+        summary = run.summary()
+        assert code == 130 and summary["outcome"] == "interrupted", run.text()
+        assert "the bus's router exited" in run.text()
+        wait_until(lambda: not stack_pids(str(run.out)), 30.0, "every process of the run gone")
 
 
 def test_a_held_port_is_a_clear_error(tmp_path: Path) -> None:
