@@ -511,7 +511,7 @@ class Recorder:
             return  # refused before it is copied out of Zenoh
         ts = sample.timestamp
         pub_ns = int(ts.get_time().timestamp() * 1e9) if ts is not None else recv_ns
-        self.offer(key, sample.payload.to_bytes(), recv_ns, pub_ns)
+        self._enqueue(key, sample.payload.to_bytes(), recv_ns, pub_ns)
 
     def _admissible(self, key: str, n_bytes: int, recv_ns: int) -> bool:
         """False (counted, gap record) for a sample over its topic's limit or the budget."""
@@ -529,9 +529,12 @@ class Recorder:
 
     def offer(self, key: str, payload: bytes, recv_ns: int, pub_ns: int) -> None:
         """Queue a sample for the writer, or refuse it (counted, gap record); never blocks."""
+        if self._admissible(key, len(payload), recv_ns):
+            self._enqueue(key, payload, recv_ns, pub_ns)
+
+    def _enqueue(self, key: str, payload: bytes, recv_ns: int, pub_ns: int) -> None:
+        """Queue an admissible sample within the byte budget, or count it as lost."""
         n = len(payload)
-        if not self._admissible(key, n, recv_ns):
-            return
         with self._qlock:
             full = self._queued_bytes + n > self.max_bytes
             if not full:
