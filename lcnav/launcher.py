@@ -418,10 +418,10 @@ def _launcher_node(cfg: Any, robot: str, endpoint: str, bus: Any, out: Path) -> 
     with contextlib.ExitStack() as stack:
         if bus is not None:
             router = bus.start_router(out / "router.log")
-            stopping = threading.Event()
+            stopping, running = threading.Event(), threading.Event()
             stack.callback(_stop_router, router, stopping)
-            threading.Thread(target=_watch_router, args=(router, stopping, out), daemon=True,
-                             name="router-watch").start()
+            threading.Thread(target=_watch_router, args=(router, running, stopping, out),
+                             daemon=True, name="router-watch").start()
         try:
             node = stack.enter_context(transport.open_node(cfg, robot, "launcher"))
         except transport.TransportError as exc:
@@ -433,15 +433,17 @@ def _launcher_node(cfg: Any, robot: str, endpoint: str, bus: Any, out: Path) -> 
             ) from exc
         if bus is not None:
             bus.forget_dictionary()  # the router has read it: it just admitted us
+            running.set()
         yield node
 
 
-def _watch_router(router: subprocess.Popen[bytes], stopping: threading.Event,
-                  out: Path) -> None:
+def _watch_router(router: subprocess.Popen[bytes], running: threading.Event,
+                  stopping: threading.Event, out: Path) -> None:
     """A router that dies mid-run takes the bus with it (the robot stops: no command reaches
-    it): stop the stack as Ctrl-C does, rather than wait for a result that cannot come."""
+    it): stop the stack as Ctrl-C does, rather than wait for a result that cannot come. (One
+    that dies at start, e.g. on a taken port, makes the launcher's connection fail instead.)"""
     code = router.wait()
-    if not stopping.is_set():
+    if running.is_set() and not stopping.is_set():
         print(f"lcnav up: error: the bus's router exited ({code}); stopping the stack. See "
               f"{out / 'router.log'}", file=sys.stderr)
         os.kill(os.getpid(), signal.SIGINT)

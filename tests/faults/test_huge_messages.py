@@ -14,8 +14,9 @@ registry's limits (``services/topics.py``: 256 tracks, 512 KiB) refuse it before
   flood beyond ``queue_max_bytes`` is refused at the queue, counted per topic, and accounted
   for in gap records, so the file's messages plus the gap records' counts are exactly what
   was offered; the queued bytes never exceed the budget.
-* logger (a real process with a small budget, flooded over Zenoh): every message it received
-  is either in its channel or counted in a gap record, and the flood did overflow.
+* logger (a real process whose budget is smaller than a scan, flooded with poses and scans
+  over Zenoh): every scan is refused, and every message it received is either in its channel
+  or counted in a gap record.
 """
 
 from __future__ import annotations
@@ -170,38 +171,44 @@ def test_a_flood_beyond_the_logger_budget_is_counted_and_in_gap_records(tmp_path
 
 
 def test_a_real_logger_flooded_over_zenoh_loses_nothing_silently(tmp_path: Path) -> None:
+    """Poses and scans as fast as Zenoh takes them, into a real logger whose budget is one
+    byte short of a scan: every scan is refused (whatever the timing), poses are written or
+    refused as the queue allows, and the file accounts for every one of them."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    one = len(_scan(0))
+    one = min(len(_scan(i)) for i in range(200))
     config = tmp_path / "logger.yaml"
-    config.write_text(f"queue_max_bytes: {3 * one}\nviz: false\n")  # three scans in flight
+    config.write_text(f"queue_max_bytes: {one - 1}\nviz: false\n")
     out = tmp_path / "log.mcap"
-    n = 400
+    n = 200
     with tr.open_node(tr.make_config(connect=[endpoint]), "r1", "flood") as node:
         proc = spawn("services.logger", "--out", str(out), "--config", str(config),
                      *tr.common_argv("r1", connect=[endpoint]))
         try:
             node.wait_for_alive(["logger"], timeout_s=60.0)
             stats = node.subscribe("stats/logger")
-            pub = node.publisher("scan")
-            pub.wait_matched(10.0)
-            for i in range(n):  # as fast as Zenoh takes them: far faster than the writer
-                pub.publish(m.Scan.decode(_scan(i)))
-            # every sample reached the logger: written or dropped, nothing in between
-            stats.wait_for(lambda s: s.received.get("scan", 0) + s.dropped.get("scan", 0) == n,
-                           timeout_s=60.0)
+            pubs = {t: node.publisher(t) for t in ("pose", "scan")}
+            for p in pubs.values():
+                p.wait_matched(10.0)
+            for i in range(n):
+                pubs["pose"].publish(_pose(i))
+                pubs["scan"].publish(m.Scan.decode(_scan(i)))
+
+            def accounted(s: m.ServiceStats) -> bool:  # written or dropped, nothing between
+                return all(s.received.get(t, 0) + s.dropped.get(t, 0) == n for t in pubs)
+
+            stats.wait_for(accounted, timeout_s=60.0)
         finally:
             proc.send_signal(signal.SIGTERM)
             rc, err = finish(proc, 30.0)
     assert rc == 0, err[-2000:]
     counts, gaps = _read(out)
-    key = topics.key("r1", "scan")
-    lost = sum(g.count for g in gaps if g.topic == key)
-    assert lost > 0, "the flood did not overflow a three-message budget"
+    lost = {t: sum(g.count for g in gaps if g.topic == topics.key("r1", t)) for t in pubs}
     assert {g.reason for g in gaps} == {"queue full"}
-    assert counts.get(key, 0) + lost == n  # every message in its channel or in a gap record
+    assert counts.get(topics.key("r1", "scan"), 0) == 0 and lost["scan"] == n
+    for t in pubs:  # every message in its channel or in a gap record
+        assert counts.get(topics.key("r1", t), 0) + lost[t] == n, t
     with open(out, "rb") as fh:
         final = json.loads([msg.data for _, ch, msg in make_reader(fh).iter_messages()
                             if ch.topic == topics.stats_key("r1", "logger")][-1])
-    assert final["dropped"] == {"scan": lost}
-    assert final["drop_reasons"] == {"logger queue full": lost}
-
+    assert final["dropped"] == {t: k for t, k in lost.items() if k}
+    assert final["drop_reasons"] == {"logger queue full": sum(lost.values())}
