@@ -54,7 +54,7 @@ services:
     per_robot: true
   - name: navigator
     module: services.navigator
-    publishes: [cmd_vel, nav_state]
+    publishes: [cmd_vel, nav_state, safety]
     args: [--scenario, "{scenario}", --mode, "{mode}", "{nav_flags}"]
     when: always
     restart: restart

@@ -146,9 +146,12 @@ def _private_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def client_config(endpoint: str, user: str, password: str) -> dict[str, Any]:
-    """A service's Zenoh config: a client of the run's router, with its credentials."""
+def client_config(endpoint: str, user: str, password: str,
+                  publishes: Sequence[str] = ()) -> dict[str, Any]:
+    """A service's Zenoh config: a client of the run's router, with its credentials, and the
+    topics it may put (so that ``transport.Node.publisher`` refuses another at once)."""
     return {
+        "metadata": {tr.PUBLISHES_KEY: list(publishes)},
         "mode": "client",
         # no router, no run: fail at start naming the endpoint rather than run disconnected
         "connect": {"endpoints": [endpoint], "exit_on_failure": True, "timeout_ms": 10000},
@@ -187,9 +190,10 @@ class RunBus:
         for stale in d.glob("*.json5"):  # a previous run's, now worthless: do not mislead
             stale.unlink()
         passwords = {n: secrets.token_urlsafe(32) for n in names}
-        for n, pw in passwords.items():
-            _private_write(d / f"{n}.json5",
-                           json.dumps(client_config(endpoint, n, pw), indent=2) + "\n")
+        for i in ids:
+            cfg_text = json.dumps(client_config(endpoint, i.name, passwords[i.name],
+                                                i.publishes), indent=2)
+            _private_write(d / f"{i.name}.json5", cfg_text + "\n")
         dictionary = d / "credentials.txt"
         _private_write(dictionary, "".join(f"{n}:{pw}\n" for n, pw in passwords.items()))
         router = {

@@ -331,6 +331,19 @@ def faults_from_args(args: argparse.Namespace) -> FaultInjection | None:
     return faults if faults.active else None
 
 
+PUBLISHES_KEY = "lcnav_publishes"
+"""Key, in a zenoh.Config's ``metadata``, of the topics the bus lets this process put (the
+per-run configs of ``lcnav up``, lcnav/bus.py): ``Node.publisher`` refuses any other at once
+rather than have the router drop its messages in silence."""
+
+
+def publishes_of(config: zenoh.Config) -> frozenset[str] | None:
+    """The topic names ``config`` says this process may put (None: no such rule)."""
+    meta = json.loads(config.get_json("metadata"))
+    names = meta.get(PUBLISHES_KEY) if isinstance(meta, dict) else None
+    return frozenset(names) if isinstance(names, list) else None
+
+
 def faults_of(config: zenoh.Config) -> FaultInjection | None:
     """The fault injection carried by ``config`` (put there by ``config_from_args``)."""
     meta = json.loads(config.get_json("metadata"))
@@ -731,6 +744,9 @@ class Node:
         self._stats_pub: Publisher[msgs.ServiceStats] | None = None
         self._last_stats_t = -math.inf
         self._token: zenoh.LivelinessToken | None = None
+        self.may_publish: frozenset[str] | None = None
+        """Topics the bus lets this node put besides its stats (None: any; ``open_node``
+        sets it from the config, see ``PUBLISHES_KEY``)."""
 
     def declare_alive(self) -> None:
         """Declare the liveliness token ``lcnav/<robot>/alive/<service>``.
@@ -745,6 +761,12 @@ class Node:
 
     def publisher(self, name: str, robot: str | None = None) -> Publisher[Any]:
         """Publisher for registry topic ``name`` (``"pose"``, ``"stats/<service>"``)."""
+        if (self.may_publish is not None and name not in self.may_publish
+                and not name.startswith(topics.STATS + "/")):
+            raise TransportError(
+                f"{self.service} may not publish {name!r} on this bus: the router would drop "
+                f"its messages. Add {name!r} to the service's `publishes` in the stack file "
+                "(deploy/stack.yaml)")
         key = topics.key(robot or self.robot, name)
         spec = topics.lookup(key)
         pub: Publisher[Any] = Publisher(
@@ -832,6 +854,8 @@ def open_node(
     if faults is None and config is not None:
         faults = faults_of(config)
     with open_session(config) as session, Node(session, robot, service, faults) as node:
+        if config is not None:
+            node.may_publish = publishes_of(config)
         yield node
 
 

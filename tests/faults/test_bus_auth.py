@@ -184,7 +184,8 @@ def test_a_held_port_is_a_clear_error(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------------------------
 # The access-control matrix.
 
-PROBES = ("cmd_vel", "result", "pose", "vehicle_status", "obstacles", "nav_state", "clock")
+PROBES = ("cmd_vel", "result", "pose", "vehicle_status", "obstacles", "nav_state", "clock",
+          "safety", "vehicle_limits")
 
 
 class Delivered:
@@ -242,6 +243,7 @@ def test_only_the_right_service_may_put_each_topic(tmp_path: Path) -> None:
     assert got[topics.key("r1", "obstacles")] == {"world", "estimator"}
     assert got[topics.key("r1", "nav_state")] == {"navigator"}
     assert got[topics.key("r1", "clock")] == {"world"}
+    assert got[topics.key("r1", "safety")] == {"navigator"}
     assert topics.key("r1", "vehicle_status") not in got  # nobody in this stack publishes it
 
 
@@ -249,6 +251,7 @@ def test_mavlink_mode_the_bridge_alone_gives_the_pose_and_status(tmp_path: Path)
     got = _matrix(tmp_path / "mav", launcher.MAVLINK_STACK_FILE, ["r1"])
     assert got[topics.key("r1", "pose")] == {"mavlink"}
     assert got[topics.key("r1", "vehicle_status")] == {"mavlink"}
+    assert got[topics.key("r1", "vehicle_limits")] == {"mavlink"}
     assert got[topics.key("r1", "cmd_vel")] == {"navigator"}
     assert got[topics.key("r1", "result")] == {"world"}
 
@@ -289,3 +292,17 @@ def test_credential_files_are_private_and_the_dictionary_is_gone(tmp_path: Path)
     new = {json.loads(p.read_text())["transport"]["auth"]["usrpwd"]["password"]
            for p in again.directory.glob("*.json5") if p.name != "router.json5"}
     assert not new & passwords
+
+
+def test_a_service_publishing_an_unlisted_topic_fails_at_once(tmp_path: Path) -> None:
+    """A topic missing from a service's `publishes` would be dropped at the router in
+    silence; the service's own node refuses the publisher instead, naming the fix."""
+    specs = launcher.load_stack(launcher.STACK_FILE)
+    run_bus = launcher.run_bus(tmp_path, f"tcp/127.0.0.1:{free_port()}", specs, ["r1"])
+    with tr.open_session(run_bus.router_config):
+        cfg = tr.make_config(run_bus.config_file("navigator"))
+        with tr.open_node(cfg, "r1", "navigator") as node:
+            node.publisher("cmd_vel")  # listed
+            node.publisher("stats/navigator")  # always
+            with pytest.raises(tr.TransportError, match=r"may not publish 'pose'.*publishes"):
+                node.publisher("pose")
