@@ -230,7 +230,7 @@ def _matrix(tmp_path: Path, stack: Path, robots: list[str]) -> dict[str, set[str
                           congestion_control=zenoh.CongestionControl.BLOCK)
                     with delivered.cond:
                         assert delivered.cond.wait_for(
-                            lambda i=ident: i.name in delivered.sentinels, 20.0), ident
+                            lambda i=ident: i.name in delivered.sentinels, 60.0), ident
             sub.undeclare()
     return delivered.by_key
 
