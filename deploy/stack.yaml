@@ -14,8 +14,9 @@
 #   idle       run under Linux SCHED_IDLE: only on CPU time nothing else wants
 #   publishes  the registry topics it puts (services/topics.py): on the run's authenticated
 #              bus (lcnav/bus.py) the router accepts from this process only these (on its
-#              robot), its own stats/<name> and its liveliness token; a topic not listed is
-#              dropped at the router (`lcnav up --open-bus` has no such rules)
+#              robot), its own stats/<name> and its liveliness token; a service declaring a
+#              publisher for a topic not listed fails at start, naming this list (`lcnav up
+#              --open-bus` has no such rules)
 # Services start in this order; the world starts last and waits for the others' liveliness
 # tokens before tick 0.
 #
