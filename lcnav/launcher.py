@@ -1,7 +1,8 @@
 """`lcnav up`: start the multi-process stack of `deploy/stack.yaml`, follow the run, stop it.
 
-The launcher opens its own Zenoh session first (so it holds the rendezvous endpoint every
-service connects to), starts the services in the stack file's order, waits for their
+The launcher starts the run's Zenoh router first (on 127.0.0.1, with credentials made for the
+run in DIR/bus and access control from the stack file: lcnav/bus.py; `--open-bus` for the
+open peer mesh), starts the services in the stack file's order, waits for their
 liveliness tokens, shows progress (sim time, distance to target, controller), and ends at the
 world's result or on Ctrl-C. It stops every child (SIGTERM, then SIGKILL after a grace period)
 so no process is left behind, writes `DIR/summary.json`, prints the summary and exits with a
@@ -22,6 +23,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -51,6 +53,7 @@ class ServiceSpec:
     grace_s: float = 8.0  # after SIGTERM, how long before SIGKILL
     idle: bool = False  # Linux SCHED_IDLE: runs only on CPU time nothing else wants
     robot: str | None = None  # the instance's robot; None: the stack's main robot
+    publishes: tuple[str, ...] = ()  # registry topics it puts: the bus's access control
 
     @property
     def key(self) -> str:
@@ -60,6 +63,8 @@ class ServiceSpec:
 
 def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
     """The services of a stack file, validated."""
+    from services.topics import TOPICS
+
     try:
         data = yaml.safe_load(path.read_text())
     except (OSError, yaml.YAMLError) as exc:
@@ -72,18 +77,23 @@ def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
         if not isinstance(item, dict) or not {"name", "module"} <= set(item):
             raise LcnavInputError(f"{where}: each service needs a name and a module")
         unknown = set(item) - {"name", "module", "args", "when", "restart", "nice", "per_robot",
-                               "grace_s", "idle"}
+                               "grace_s", "idle", "publishes"}
         if unknown:
             raise LcnavInputError(f"{where}: unknown keys {', '.join(sorted(unknown))}")
         if item.get("when", "always") not in ("always", "estimated", "video"):
             raise LcnavInputError(f"{where}: when must be always, estimated or video")
         if item.get("restart", "stop") not in ("stop", "restart"):
             raise LcnavInputError(f"{where}: restart must be stop or restart")
+        publishes = tuple(str(t) for t in item.get("publishes", ()))
+        if bad := [t for t in publishes if t not in TOPICS]:
+            raise LcnavInputError(f"{where}: publishes: {', '.join(bad)} not a topic; "
+                                  f"topics are {', '.join(TOPICS)}")
         specs.append(ServiceSpec(str(item["name"]), str(item["module"]),
                                  tuple(str(a) for a in item.get("args", ())),
                                  item.get("when", "always"), item.get("restart", "stop"),
                                  int(item.get("nice", 0)), bool(item.get("per_robot", False)),
-                                 float(item.get("grace_s", 8.0)), bool(item.get("idle", False))))
+                                 float(item.get("grace_s", 8.0)), bool(item.get("idle", False)),
+                                 publishes=publishes))
     return specs
 
 
@@ -122,6 +132,7 @@ class Stack:
         self.out_dir = out_dir
         self.robot = robot
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.per_service: dict[str, list[str]] = {}  # flags of one process (its bus identity)
         self.restarts: dict[str, int] = {}
         self.died_at: dict[str, float] = {}
 
@@ -130,7 +141,7 @@ class Stack:
     def start(self, spec: ServiceSpec) -> None:
         log = open(self.out_dir / f"{spec.key}.log", "ab")  # noqa: SIM115 - the child owns it
         cmd = [sys.executable, "-m", spec.module, "--robot", spec.robot or self.robot,
-               *self.common, *_expand(spec.args, self.values)]
+               *self.common, *self.per_service.get(spec.key, ()), *_expand(spec.args, self.values)]
         self.procs[spec.key] = subprocess.Popen(
             cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True,  # our Ctrl-C must not reach them before we decide
@@ -309,15 +320,18 @@ def run_up(args: argparse.Namespace) -> int:
               "robots": ",".join(robots) if len(robots) > 1 else ""}
     if vehicle is not None:
         values |= vehicle[2]
-    cfg = transport.make_config(args.zenoh_config,
-                                connect=None if args.zenoh_config else [endpoint])
+    bus = None if args.zenoh_config or args.open_bus else run_bus(out, endpoint, chosen, robots)
+    cfg = transport.make_config(bus.config_file("launcher")) if bus else transport.make_config(
+        args.zenoh_config, connect=None if args.zenoh_config else [endpoint])
     result: msgs.RunResult | None = None
     failed: list[str] = []  # services that died with a stop policy: the run ends in error
     interrupted = False
     stats: dict[str, msgs.ServiceStats] = {}
     stack = Stack(chosen, values, common, out, args.robot)
+    if bus is not None:
+        stack.per_service = {s.key: bus.argv(s.key) for s in chosen}
     t_wall = time.monotonic()
-    with transport.open_node(cfg, args.robot, "launcher") as node:
+    with _launcher_node(cfg, args.robot, endpoint, bus, out) as node:
         results = {r: node.subscribe("result", robot=r) for r in robots}
         result_sub = results[args.robot]  # the main robot's: summary.json's top level
         # Wall time the run starts: the loop's rate excludes start-up. Tick 0's pose; in
@@ -331,6 +345,14 @@ def run_up(args: argparse.Namespace) -> int:
             if not first_pose and not mavlink_mode else None)
         nav_sub = node.subscribe("nav_state")
         goal_sub = node.subscribe("goal")  # MAVLink mode places the target around the vehicle
+        instances: dict[str, dict[int, msgs.ServiceStats]] = {}  # key -> restarts -> latest
+
+        def on_stats(key: str, m: msgs.ServiceStats) -> None:
+            stats[key] = m
+            # restarts[key] grows before the new process starts: its counters never land on
+            # its predecessor's
+            instances.setdefault(key, {})[stack.restarts.get(key, 0)] = m
+
         run_clock: Any = None
         limits_sub: Any = None
         planned = scenario  # MAVLink mode: replaced by the scenario planned for the vehicle
@@ -342,7 +364,7 @@ def run_up(args: argparse.Namespace) -> int:
         limits_seen = None
         for spec in chosen:
             node.subscribe(f"stats/{spec.name}", robot=spec.robot,
-                           callback=lambda m, n=spec.key: stats.__setitem__(n, m))
+                           callback=functools.partial(on_stats, spec.key))
         node.declare_alive()
         previous = signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
@@ -402,6 +424,7 @@ def run_up(args: argparse.Namespace) -> int:
     wall = time.monotonic() - t_wall
     summary = build_summary(result, stats, codes, planned if limits_seen else scenario, args,
                             wall, video, out, dict(stack.restarts), loop_s)
+    account_instances_and_log(summary, instances, out, args.robot, result)
     if vehicle is not None:
         summary |= {"mode": "mavlink", "vehicle": args.vehicle,
                     "vehicle_limits": vehicle_limits_summary(limits_seen)}
@@ -419,6 +442,68 @@ def run_up(args: argparse.Namespace) -> int:
     if interrupted:
         return EXIT["interrupted"]
     return EXIT.get(summary["outcome"], 2)
+
+
+@contextlib.contextmanager
+def _launcher_node(cfg: Any, robot: str, endpoint: str, bus: Any, out: Path) -> Any:
+    """The launcher's node; on the authenticated bus, first the router every service connects
+    to (a child process, stopped after everything else). A port held by another process is a
+    plain error, not a traceback."""
+    from services import transport
+
+    with contextlib.ExitStack() as stack:
+        if bus is not None:
+            router = bus.start_router(out / "router.log")
+            stopping, running = threading.Event(), threading.Event()
+            stack.callback(_stop_router, router, stopping)
+            threading.Thread(target=_watch_router, args=(router, running, stopping, out),
+                             daemon=True, name="router-watch").start()
+        try:
+            node = stack.enter_context(transport.open_node(cfg, robot, "launcher"))
+        except transport.TransportError as exc:
+            why = (out / "router.log").read_text(errors="replace")[-600:] if bus else ""
+            raise LcnavInputError(
+                f"cannot open the stack's bus on {endpoint}: {exc}. If the address is in use, "
+                "another process holds the port: leave out --port (a free one is chosen) or "
+                "give another" + (f". The router said: {why.strip()}" if why.strip() else "")
+            ) from exc
+        if bus is not None:
+            bus.forget_dictionary()  # the router has read it: it just admitted us
+            running.set()
+        yield node
+
+
+def _watch_router(router: subprocess.Popen[bytes], running: threading.Event,
+                  stopping: threading.Event, out: Path) -> None:
+    """A router that dies mid-run takes the bus with it (the robot stops: no command reaches
+    it): stop the stack as Ctrl-C does, rather than wait for a result that cannot come. (One
+    that dies at start, e.g. on a taken port, makes the launcher's connection fail instead.)"""
+    code = router.wait()
+    if running.is_set() and not stopping.is_set():
+        print(f"lcnav up: error: the bus's router exited ({code}); stopping the stack. See "
+              f"{out / 'router.log'}", file=sys.stderr)
+        os.kill(os.getpid(), signal.SIGINT)
+
+
+def _stop_router(router: subprocess.Popen[bytes], stopping: threading.Event) -> None:
+    stopping.set()
+    if router.poll() is None:
+        router.send_signal(signal.SIGTERM)
+    try:
+        router.wait(timeout=5.0)
+    except subprocess.TimeoutExpired:
+        router.kill()
+        router.wait()
+
+
+def run_bus(out: Path, endpoint: str, chosen: list[ServiceSpec], robots: list[str]) -> Any:
+    """The run's authenticated bus (lcnav/bus.py): a user name and password per process in
+    DIR/bus, and the router's access control from the stack file's ``publishes``."""
+    from lcnav.bus import Identity, RunBus
+
+    return RunBus.make(out, endpoint, [
+        Identity(s.key, s.name, s.robot or (robots[0] if len(robots) == 1 else "*"), s.publishes)
+        for s in chosen])
 
 
 def vehicle_limits_summary(limits: Any) -> dict[str, Any]:
@@ -470,6 +555,34 @@ def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | Non
     }
 
 
+def account_instances_and_log(summary: dict[str, Any], instances: dict[str, dict[int, Any]],
+                              out: Path, robot: str, result: Any) -> None:
+    """Add to summary.json what restarts hide: ``services.<name>`` becomes the total over every
+    instance of a restarted service, with ``instances`` listing each one's counts (its last
+    stats); ``log`` says which ticks no log segment holds (lcnav/logtools.py ``continuity``)."""
+    from lcnav import logtools
+
+    for name, by_run in instances.items():
+        entry = summary["services"].get(name)
+        if entry is None or len(by_run) < 2:
+            continue
+        runs = [{"instance": k, "received": s.received, "published": s.published,
+                 "dropped": s.dropped, "drop_reasons": s.drop_reasons}
+                for k, s in sorted(by_run.items())]
+        for field in ("received", "published", "dropped", "drop_reasons"):
+            total: dict[str, int] = {}
+            for r in runs:
+                for k, v in r[field].items():
+                    total[k] = total.get(k, 0) + v
+            entry[field] = total
+        entry["instances"] = runs
+    try:
+        summary["log"] = logtools.continuity(
+            out / "log.mcap", robot, final_tick=result.ticks - 1 if result is not None else None)
+    except FileNotFoundError:
+        summary["log"] = None  # no logger ran
+
+
 def _m(value: float | None) -> str:
     return "-" if value is None else f"{value:.3f} m"
 
@@ -488,6 +601,10 @@ def print_summary(summary: dict[str, Any], out: Path) -> None:
         print(f"  latency {hop}: p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms")
     drops = {n: sum(s["dropped"].values()) for n, s in summary["services"].items()}
     print("  drops per service: " + ", ".join(f"{n} {d}" for n, d in drops.items()))
+    log = summary.get("log")
+    for g in (log or {}).get("missing", ()):
+        print(f"  log: ticks {g['first_tick']}-{g['last_tick']} ({g['ticks']} ticks) are in no "
+              f"segment ({g['where']}); `lcnav log info {out}` says more")
     print(f"wrote {out / 'summary.json'}, {out / 'log.mcap'}"
           + (f", {out / 'video.mp4'}" if summary["files"]["video"] else ""))
 
@@ -517,9 +634,15 @@ def register(subparsers: Any) -> None:
     up.add_argument("--stack", default=str(STACK_FILE),
                     help="stack file (default deploy/stack.yaml)")
     up.add_argument("--zenoh-config", type=Path, default=None,
-                    help="Zenoh JSON5 config for every process (default: loopback peers)")
+                    help="Zenoh JSON5 config for every process, e.g. deploy/zenoh/secure/ "
+                    "(default: the run's authenticated bus on 127.0.0.1)")
     up.add_argument("--port", type=int, default=None,
-                    help="rendezvous port on 127.0.0.1 (default: a free one)")
+                    help="the bus's port on 127.0.0.1 (default: a free one)")
+    up.add_argument("--open-bus", action="store_true",
+                    help="no credentials nor access control: the peer-to-peer mesh of "
+                    "services/transport.py, which any local process can join (default: the run's "
+                    "router admits only this run's processes, each with its own credentials in "
+                    "DIR/bus, and lets each publish only its own topics)")
     up.add_argument("--start-timeout", type=float, default=30.0,
                     help="seconds to wait for every service to come alive")
     up.add_argument("--no-restart", action="store_true",

@@ -226,6 +226,7 @@ def loopback_config(
     _insert(cfg, "connect/exit_on_failure", False)
     _insert(cfg, "connect/retry", _RETRY)
     _insert(cfg, "timestamping/enabled", True)
+    _insert(cfg, "transport/link/rx/max_message_size", topics.WIRE_MAX_BYTES)
     return cfg
 
 
@@ -328,6 +329,19 @@ def faults_from_args(args: argparse.Namespace) -> FaultInjection | None:
         seed=getattr(args, "inject_seed", 0),
     )
     return faults if faults.active else None
+
+
+PUBLISHES_KEY = "lcnav_publishes"
+"""Key, in a zenoh.Config's ``metadata``, of the topics the bus lets this process put (the
+per-run configs of ``lcnav up``, lcnav/bus.py): ``Node.publisher`` refuses any other at once
+rather than have the router drop its messages in silence."""
+
+
+def publishes_of(config: zenoh.Config) -> frozenset[str] | None:
+    """The topic names ``config`` says this process may put (None: no such rule)."""
+    meta = json.loads(config.get_json("metadata"))
+    names = meta.get(PUBLISHES_KEY) if isinstance(meta, dict) else None
+    return frozenset(names) if isinstance(names, list) else None
 
 
 def faults_of(config: zenoh.Config) -> FaultInjection | None:
@@ -442,10 +456,13 @@ class Publisher(Generic[M]):
         msg_type: type[M],
         counters: _Counters,
         topic: str,
+        max_bytes: int | None = None,
     ) -> None:
         self.key_expr = key_expr
         self.msg_type = msg_type
         self.topic = topic
+        self.max_bytes = max_bytes
+        """A message that encodes to more is not sent (a counted drop): receivers refuse it."""
         self._counters = counters
         self._seq = 0
         self._lock = threading.Lock()
@@ -457,7 +474,10 @@ class Publisher(Generic[M]):
         )
 
     def publish(self, msg: M) -> M:
-        """Send ``msg`` with the next sequence number; return the message as sent."""
+        """Send ``msg`` with the next sequence number; return the message as sent.
+
+        A message over the topic's ``max_bytes`` is not sent, since every receiver would refuse
+        it: it is counted as a drop (reason ``<topic>: too large to send``)."""
         if not isinstance(msg, self.msg_type):
             raise TypeError(
                 f"{self.key_expr} carries {self.msg_type.SCHEMA}, not {type(msg).__name__}"
@@ -465,7 +485,11 @@ class Publisher(Generic[M]):
         with self._lock:
             sent = dataclasses.replace(msg, seq=self._seq) if msg.seq != self._seq else msg
             self._seq += 1
-            self._pub.put(sent.encode())
+            payload = sent.encode()
+            if self.max_bytes is not None and len(payload) > self.max_bytes:
+                self._counters.drop(self.topic, f"{self.topic}: too large to send")
+                return sent
+            self._pub.put(payload)
         with self._counters.lock:
             self._counters.published[self.topic] += 1
         return sent
@@ -504,7 +528,8 @@ class Subscriber(Generic[M]):
 
     ``queue_size > 0`` also keeps messages in arrival order (``get``/``drain``); when the queue
     is full the oldest is dropped and counted (reason ``<topic>: queue full``). A payload that
-    fails validation is dropped and counted with reason ``<topic>: bad <field>``; the full
+    fails validation is dropped and counted with reason ``<topic>: bad <field>``, one over the
+    topic's size limits (``spec``, from the registry) with ``<topic>: too large``; the full
     error text is kept in ``last_error``. ``callback`` (optional) runs on Zenoh's thread after a
     successful decode; an exception from it is counted (``<topic>: callback error``), logged
     and never propagated into Zenoh.
@@ -525,9 +550,12 @@ class Subscriber(Generic[M]):
         faults: FaultInjection | None = None,
         delay_line: _DelayLine | None = None,
         service: str = "",
+        spec: topics.TopicSpec | None = None,
     ) -> None:
         self.key_expr = key_expr
         self.msg_type = msg_type
+        # decoding within the topic's size limits (registry); without a spec, unbounded
+        self._decode: Callable[[bytes], Any] = spec.decode if spec is not None else msg_type.decode
         self.topic = topic
         self.stale_s = stale_s
         self.last_error: str | None = None
@@ -572,7 +600,11 @@ class Subscriber(Generic[M]):
         """Decode, count, store and call back; never raises."""
         now = time.monotonic()
         try:
-            msg = self.msg_type.decode(payload)
+            msg = self._decode(payload)
+        except msgs.MessageTooLargeError as exc:
+            self.last_error = str(exc)
+            self._counters.drop(self.topic, f"{self.topic}: too large")
+            return
         except msgs.MessageError as exc:
             self.last_error = str(exc)
             reason = f"{self.topic}: bad {exc.field}" if exc.field else f"{self.topic}: bad payload"
@@ -712,6 +744,9 @@ class Node:
         self._stats_pub: Publisher[msgs.ServiceStats] | None = None
         self._last_stats_t = -math.inf
         self._token: zenoh.LivelinessToken | None = None
+        self.may_publish: frozenset[str] | None = None
+        """Topics the bus lets this node put besides its stats (None: any; ``open_node``
+        sets it from the config, see ``PUBLISHES_KEY``)."""
 
     def declare_alive(self) -> None:
         """Declare the liveliness token ``lcnav/<robot>/alive/<service>``.
@@ -726,9 +761,17 @@ class Node:
 
     def publisher(self, name: str, robot: str | None = None) -> Publisher[Any]:
         """Publisher for registry topic ``name`` (``"pose"``, ``"stats/<service>"``)."""
+        if (self.may_publish is not None and name not in self.may_publish
+                and not name.startswith(topics.STATS + "/")):
+            raise TransportError(
+                f"{self.service} may not publish {name!r} on this bus: the router would drop "
+                f"its messages. Add {name!r} to the service's `publishes` in the stack file "
+                "(deploy/stack.yaml)")
         key = topics.key(robot or self.robot, name)
         spec = topics.lookup(key)
-        pub: Publisher[Any] = Publisher(self.session, key, spec.type, self.counters, name)
+        pub: Publisher[Any] = Publisher(
+            self.session, key, spec.type, self.counters, name, max_bytes=spec.max_bytes
+        )
         self._closables.append(pub)
         return pub
 
@@ -756,6 +799,7 @@ class Node:
             faults=self.faults,
             delay_line=self._delay_line,
             service=self.service,
+            spec=spec,
         )
         self._closables.append(sub)
         return sub
@@ -810,6 +854,8 @@ def open_node(
     if faults is None and config is not None:
         faults = faults_of(config)
     with open_session(config) as session, Node(session, robot, service, faults) as node:
+        if config is not None:
+            node.may_publish = publishes_of(config)
         yield node
 
 
