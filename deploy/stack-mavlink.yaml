@@ -44,6 +44,7 @@ services:
     args: [--url, "{url}", --autopilot, "{autopilot}", "{bridge_flags}"]
     when: always
     restart: restart
+    stop_first: true  # its zero setpoint is the first act of every shutdown
   - name: world
     module: services.vehicle_world
     args: [--scenario, "{scenario}", --seed, "{seed}", --perception, "{perception}", --rate,

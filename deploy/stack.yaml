@@ -12,6 +12,8 @@
 #   per_robot  one instance per robot with `lcnav up --robots N`
 #   grace_s    after SIGTERM, how long before SIGKILL (default 8 s)
 #   idle       run under Linux SCHED_IDLE: only on CPU time nothing else wants
+#   stop_first it commands the vehicle (the simulated world, the MAVLink bridge): every
+#              shutdown stops it before any other service, so a zero command comes first
 # Services start in this order; the world starts last and waits for the others' liveliness
 # tokens before tick 0.
 #
@@ -57,3 +59,4 @@ services:
            "{perception}", --rate, "{rate}", --wait-for, "{wait_for}", --robots, "{robots}"]
     when: always
     restart: stop
+    stop_first: true  # the world is the robot: it stops integrating first

@@ -13,13 +13,15 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
 
 from lcnav_core.errors import LcnavInputError
 
-EXIT_CODES = {"reached": 0, "collision": 3, "timeout": 4, "interrupted": 130, "error": 2}
+EXIT_CODES = {"reached": 0, "collision": 3, "timeout": 4, "interrupted": 130, "error": 2,
+              "broken pipe": 141}
 
 
 def _positive_int(text: str) -> int:
@@ -167,9 +169,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("lcnav: interrupted", file=sys.stderr)
         return EXIT_CODES["interrupted"]
-    except BrokenPipeError:  # output piped into `head` and the like: not an error of ours
-        sys.stderr.close()
-        return 0
+    except BrokenPipeError:  # output piped into `head` and the like: nobody reads us
+        # 141 = 128 + SIGPIPE, what the shell shows for a program the broken pipe ended
+        # (`lcnav up` handles its own: lcnav/shutdown.py). /dev/null in place of the closed
+        # pipe, so the interpreter's final flush does not fail once more.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.dup2(devnull, sys.stderr.fileno())
+        return EXIT_CODES["broken pipe"]
 
 
 if __name__ == "__main__":

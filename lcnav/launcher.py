@@ -30,6 +30,7 @@ from typing import Any
 
 import yaml
 
+from lcnav.shutdown import HURRY_GRACE_S, Shutdown, StopRequested, child_setup
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.scenario import load_scenario
 
@@ -50,6 +51,8 @@ class ServiceSpec:
     grace_s: float = 8.0  # after SIGTERM, how long before SIGKILL
     idle: bool = False  # Linux SCHED_IDLE: runs only on CPU time nothing else wants
     robot: str | None = None  # the instance's robot; None: the stack's main robot
+    stop_first: bool = False  # it commands the vehicle: stopped before any other service
+
 
     @property
     def key(self) -> str:
@@ -71,7 +74,7 @@ def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
         if not isinstance(item, dict) or not {"name", "module"} <= set(item):
             raise LcnavInputError(f"{where}: each service needs a name and a module")
         unknown = set(item) - {"name", "module", "args", "when", "restart", "nice", "per_robot",
-                               "grace_s", "idle"}
+                               "grace_s", "idle", "stop_first"}
         if unknown:
             raise LcnavInputError(f"{where}: unknown keys {', '.join(sorted(unknown))}")
         if item.get("when", "always") not in ("always", "estimated", "video"):
@@ -82,7 +85,8 @@ def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
                                  tuple(str(a) for a in item.get("args", ())),
                                  item.get("when", "always"), item.get("restart", "stop"),
                                  int(item.get("nice", 0)), bool(item.get("per_robot", False)),
-                                 float(item.get("grace_s", 8.0)), bool(item.get("idle", False))))
+                                 float(item.get("grace_s", 8.0)), bool(item.get("idle", False)),
+                                 stop_first=bool(item.get("stop_first", False))))
     return specs
 
 
@@ -126,20 +130,25 @@ class Stack:
 
     MAX_RESTARTS = 5
 
-    def start(self, spec: ServiceSpec) -> None:
+    def start(self, spec: ServiceSpec, shutdown: Shutdown | None = None) -> None:
+        """Start one service. It gets SIGTERM from the kernel if the launcher dies
+        (lcnav/shutdown.py), and a stop request waits until its pid is recorded, so
+        `stop` knows every child."""
         log = open(self.out_dir / f"{spec.key}.log", "ab")  # noqa: SIM115 - the child owns it
         cmd = [sys.executable, "-m", spec.module, "--robot", spec.robot or self.robot,
                *self.common, *_expand(spec.args, self.values)]
-        self.procs[spec.key] = subprocess.Popen(
-            cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            start_new_session=True,  # our Ctrl-C must not reach them before we decide
-            preexec_fn=(lambda s=spec: _lower_priority(s)) if spec.nice or spec.idle else None)
-        log.close()
+        then = (lambda s=spec: _lower_priority(s)) if spec.nice or spec.idle else None
+        with shutdown.deferred() if shutdown is not None else contextlib.nullcontext():
+            self.procs[spec.key] = subprocess.Popen(
+                cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                start_new_session=True,  # our Ctrl-C must not reach them before we decide
+                preexec_fn=child_setup(os.getpid(), then))
+            log.close()
 
     def dead(self) -> list[str]:
         return [n for n, p in self.procs.items() if p.poll() is not None]
 
-    def supervise(self, now: float) -> list[str]:
+    def supervise(self, now: float, shutdown: Shutdown | None = None) -> list[str]:
         """Restart dead services whose policy says so, with exponential backoff (0.5 s,
         1 s, 2 s, ... capped at 5 s, at most MAX_RESTARTS each); return the dead ones whose
         policy is to stop the stack."""
@@ -156,44 +165,66 @@ class Stack:
             if now >= due:
                 self.restarts[spec.key] = n + 1
                 del self.died_at[spec.key]
-                self.start(spec)
+                self.start(spec, shutdown)
         return fatal
 
-    def stop(self, waiters: Mapping[str, Callable[[subprocess.Popen[bytes], float], None]]
-             | None = None) -> dict[str, int | None]:
-        """Stop the children one by one in reverse start order: the world first, then the
-        logger, so what the producers sent before they exited still reaches the recorder, and
-        the renderer (first in the stack file) last, as it renders the file the logger closes.
-        Each gets SIGTERM, then SIGKILL after its service's grace period (the renderer's is
-        long: it finishes encoding its backlog)."""
+    def stop_order(self) -> list[str]:
+        """The services that command the vehicle (`stop_first`: the world in simulation, the
+        MAVLink bridge) first, so the first act of a shutdown is a zero command; then the
+        others in reverse start order: the world before the logger, so what the producers
+        sent before they exited still reaches the recorder, and the renderer (first in the
+        stack file) last, as it renders the file the logger closes."""
+        first = {s.key for s in self.specs if s.stop_first}
+        names = list(reversed(list(self.procs)))
+        return [n for n in names if n in first] + [n for n in names if n not in first]
+
+    def stop(self, waiters: Mapping[str, Waiter] | None = None,
+             hurry: Callable[[], bool] = lambda: False) -> dict[str, int | None]:
+        """Stop the children one by one in `stop_order`. Each gets SIGTERM, then SIGKILL after
+        its service's grace period (the renderer's is long: it finishes encoding its backlog),
+        or after HURRY_GRACE_S once `hurry()` (a second signal). A failure to stop one child
+        never leaves the next one running."""
         grace = {s.key: s.grace_s for s in self.specs}
-        for name in reversed(list(self.procs)):
+        for name in self.stop_order():
             p = self.procs[name]
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
             try:
+                with contextlib.suppress(ProcessLookupError):
+                    if p.poll() is None:
+                        p.send_signal(signal.SIGTERM)
+                start = time.monotonic()
+                budget = grace.get(name, 8.0)
+
+                def expired(start: float = start, budget: float = budget) -> bool:
+                    waited = time.monotonic() - start
+                    return waited >= budget or (hurry() and waited >= HURRY_GRACE_S)
+
                 # a waiter (the renderer's progress bar) returns once p has exited, or raises
-                # TimeoutExpired after the grace period, as p.wait does
-                (waiters or {}).get(name, _wait)(p, grace.get(name, 8.0))
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
+                # TimeoutExpired once expired()
+                (waiters or {}).get(name, _wait)(p, expired)
+            except Exception:  # TimeoutExpired, or a failing waiter: it must not stay
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
         return {n: p.returncode for n, p in self.procs.items()}
 
 
+Waiter = Callable[[subprocess.Popen[bytes], Callable[[], bool]], None]
+"""Waits for a stopping child: returns once it has exited, raises TimeoutExpired once the
+callable (its grace period is over) says so."""
+
+
 def _video_progress(stats: Mapping[str, Any], frames: int | None,
-                    proc: subprocess.Popen[bytes], timeout_s: float) -> None:
-    """Wait for the renderer to exit (TimeoutExpired after `timeout_s`), with a bar of the
+                    proc: subprocess.Popen[bytes], expired: Callable[[], bool]) -> None:
+    """Wait for the renderer to exit (TimeoutExpired once `expired()`), with a bar of the
     frames it has written (its stats/renderer, once a second) out of the run's `frames`."""
     from tqdm import tqdm
 
-    deadline = time.monotonic() + timeout_s
     with tqdm(total=frames, unit="frame", desc="video.mp4", file=sys.stderr) as bar:
         while True:
             try:
                 proc.wait(timeout=0.2)
             except subprocess.TimeoutExpired:
-                if time.monotonic() >= deadline:
+                if expired():
                     raise
             st = stats.get("renderer")
             if st is not None:
@@ -203,8 +234,14 @@ def _video_progress(stats: Mapping[str, Any], frames: int | None,
                 return
 
 
-def _wait(proc: subprocess.Popen[bytes], timeout_s: float) -> None:
-    proc.wait(timeout=timeout_s)
+def _wait(proc: subprocess.Popen[bytes], expired: Callable[[], bool]) -> None:
+    while True:
+        try:
+            proc.wait(timeout=0.05)
+            return
+        except subprocess.TimeoutExpired:
+            if expired():
+                raise
 
 
 def vehicle_stack(args: argparse.Namespace, scenario: Any, out: Path) -> tuple[
@@ -239,6 +276,18 @@ def vehicle_stack(args: argparse.Namespace, scenario: Any, out: Path) -> tuple[
 
 
 def run_up(args: argparse.Namespace) -> int:
+    """`lcnav up`, with every early end (signals, a broken output, an exception) going
+    through one ordered shutdown (lcnav/shutdown.py)."""
+    shutdown = Shutdown()
+    with shutdown.installed():
+        try:
+            return _run_up(args, shutdown)
+        except StopRequested as stop:  # before any service was started: nothing to stop
+            print(f"lcnav up: {stop.reason} before the stack started", file=sys.stderr)
+            return stop.exit_code
+
+
+def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
     from tqdm import tqdm
 
     from services import messages as msgs
@@ -302,7 +351,7 @@ def run_up(args: argparse.Namespace) -> int:
                                 connect=None if args.zenoh_config else [endpoint])
     result: msgs.RunResult | None = None
     failed: list[str] = []  # services that died with a stop policy: the run ends in error
-    interrupted = False
+    error: Exception | None = None  # the launcher's own failure
     stats: dict[str, msgs.ServiceStats] = {}
     stack = Stack(chosen, values, common, out, args.robot)
     t_wall = time.monotonic()
@@ -319,10 +368,9 @@ def run_up(args: argparse.Namespace) -> int:
             node.subscribe(f"stats/{spec.name}", robot=spec.robot,
                            callback=lambda m, n=spec.key: stats.__setitem__(n, m))
         node.declare_alive()
-        previous = signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
             for spec in chosen:
-                stack.start(spec)
+                stack.start(spec, shutdown)
             for robot in robots:
                 transport.wait_for_alive(
                     node.session, robot,
@@ -332,6 +380,7 @@ def run_up(args: argparse.Namespace) -> int:
             with tqdm(total=round(total, 1), unit="s sim", disable=args.quiet,
                       bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s sim {postfix}") as bar:
                 while result is None or any(r.latest is None for r in results.values()):
+                    shutdown.check()  # a broken output; signals raise by themselves
                     with contextlib.suppress(transport.TransportError):
                         result = result_sub.wait_for(timeout_s=0.2)
                     pose, nav = pose_sub.latest, nav_sub.latest
@@ -341,7 +390,7 @@ def run_up(args: argparse.Namespace) -> int:
                         d = math.hypot(tx - pose.x_m, ty - pose.y_m)
                         bar.n = round(pose.tick * scenario.navigator.dt_s, 1)
                         bar.set_postfix_str(f"d={d:.2f} m {nav.controller if nav else ''}")
-                    failed = stack.supervise(time.monotonic())
+                    failed = stack.supervise(time.monotonic(), shutdown)
                     if failed and result is None:
                         break
                 if result is not None:
@@ -350,12 +399,15 @@ def run_up(args: argparse.Namespace) -> int:
             # Let the services publish their final counters before they are stopped.
             time.sleep(0.3)
             loop_s = time.monotonic() - first_pose[0] if first_pose else None
-        except KeyboardInterrupt:
-            interrupted = True
-            loop_s = None
+        except StopRequested:  # the loop so far, for the rate of the ticks it ran
+            loop_s = time.monotonic() - first_pose[0] if first_pose else None
+        except Exception as exc:  # the launcher's own failure: the stack still stops in order
+            error, loop_s = exc, None
+            shutdown.failed(exc, show_traceback=not isinstance(
+                exc, (transport.TransportError, LcnavInputError)))
         finally:
-            signal.signal(signal.SIGINT, previous)
-            waiters = {}
+            shutdown.begin_stop()  # from here on a signal or a broken pipe never interrupts
+            waiters: dict[str, Waiter] = {}
             if video and not args.quiet:
                 print("lcnav up: stopping the stack; the renderer finishes video.mp4 last",
                       file=sys.stderr)
@@ -363,10 +415,15 @@ def run_up(args: argparse.Namespace) -> int:
 
                 frames = None if result is None else FrameClock(20.0).count(0.0, result.duration_s)
                 waiters["renderer"] = functools.partial(_video_progress, stats, frames)
-            codes = stack.stop(waiters)
+            codes = stack.stop(waiters, hurry=shutdown.hurried)
     wall = time.monotonic() - t_wall
-    summary = build_summary(result, stats, codes, scenario, args, wall, video, out,
+    # Stopped early, the world still publishes a result ("stopped"): its metrics describe the
+    # run so far; the outcome stays the launcher's ("interrupted").
+    late = result_sub.latest if result is None else None
+    summary = build_summary(result or late, stats, codes, scenario, args, wall, video, out,
                             dict(stack.restarts), loop_s)
+    if result is None:
+        summary["outcome"] = "interrupted"
     if vehicle is not None:
         summary |= {"mode": "mavlink", "vehicle": args.vehicle}
     if len(robots) > 1:
@@ -374,14 +431,19 @@ def run_up(args: argparse.Namespace) -> int:
                              for r, sub in results.items()}
     if failed and result is None:
         summary |= {"outcome": "error", "failed_services": failed}
+    summary["stopped_by"] = shutdown.reason  # None: the run ended by itself
+    if error is not None:
+        summary |= {"outcome": "error", "launcher_error": f"{type(error).__name__}: {error}"}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print_summary(summary, out)
     if failed and result is None:
         print(f"lcnav up: error: service(s) {', '.join(failed)} exited before the run ended; "
               "see " + ", ".join(str(out / f"{n}.log") for n in failed), file=sys.stderr)
         return EXIT["error"]
-    if interrupted:
-        return EXIT["interrupted"]
+    if error is not None:
+        return EXIT["error"]
+    if shutdown.exit_code is not None and result is None:
+        return shutdown.exit_code  # 130 SIGINT, 143 SIGTERM, 129 SIGHUP, 141 broken pipe
     return EXIT.get(summary["outcome"], 2)
 
 
@@ -433,7 +495,7 @@ def print_summary(summary: dict[str, Any], out: Path) -> None:
     if m.get("I_v") is not None:
         print(f"  I_v {m['I_v']:.4f}  I_w {m['I_w']:.4f}  path {m['path_length_m']:.2f} m  "
               f"min clearance {_m(m['min_clearance_m'])}  ticks {m['ticks']} "
-              f"({summary['ticks_per_s']:.0f}/s)  missed {summary['missed_ticks']}")
+              f"({summary['ticks_per_s'] or 0:.0f}/s)  missed {summary['missed_ticks']}")
     for hop, lat in summary["latency_ms"].items():
         if hop.endswith("->logger") or hop.startswith(("goal", "stats")):
             continue  # every hop is in summary.json; print the control loop's

@@ -120,6 +120,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             deadline = time.monotonic() + 3.0 / args.rate
             while link.status().setpoints_sent == before and time.monotonic() < deadline:
                 time.sleep(0.005)
+            if link.status().setpoints_sent > before:  # the wall time the signal trials read
+                print(f"lcnav-mavlink: zero setpoint sent at wall time {time.time():.6f}",
+                      flush=True)
         node.publish_stats(time.time(), force=True)
     return 0
 

@@ -181,6 +181,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             tick += 1
             node.publish_stats(stamp)
 
+        # No integration after this line: the robot stands still. The signal trials
+        # (benchmarks/bench_signals.py) time a shutdown's zero command from this wall time.
+        print(f"lcnav-world: stopped integrating after tick {tick} at wall time "
+              f"{time.time():.6f}", flush=True)
         for j, r in enumerate(robots):
             if r.outcome == RUNNING:  # stopped from outside before an outcome
                 _finish(r, pose[j], tick, dt, lockstep, args.seed)
