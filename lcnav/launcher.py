@@ -203,7 +203,9 @@ class Stack:
                 (waiters or {}).get(name, _wait)(p, expired)
             except Exception:  # TimeoutExpired, or a failing waiter: it must not stay
                 with contextlib.suppress(ProcessLookupError, PermissionError):
-                    os.killpg(p.pid, signal.SIGKILL)
+                    os.killpg(p.pid, signal.SIGKILL)  # its session: whatever it started too
+                with contextlib.suppress(ProcessLookupError):
+                    p.kill()
                 p.wait()
         return {n: p.returncode for n, p in self.procs.items()}
 
@@ -408,13 +410,17 @@ def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
         finally:
             shutdown.begin_stop()  # from here on a signal or a broken pipe never interrupts
             waiters: dict[str, Waiter] = {}
-            if video and not args.quiet:
-                print("lcnav up: stopping the stack; the renderer finishes video.mp4 last",
-                      file=sys.stderr)
-                from services.render.video import FrameClock  # av and cv2: only when needed
+            try:  # a progress bar must never cost the stop
+                if video and not args.quiet:
+                    print("lcnav up: stopping the stack; the renderer finishes video.mp4 last",
+                          file=sys.stderr)
+                    from services.render.video import FrameClock  # av and cv2: when needed
 
-                frames = None if result is None else FrameClock(20.0).count(0.0, result.duration_s)
-                waiters["renderer"] = functools.partial(_video_progress, stats, frames)
+                    frames = (None if result is None
+                              else FrameClock(20.0).count(0.0, result.duration_s))
+                    waiters["renderer"] = functools.partial(_video_progress, stats, frames)
+            except Exception as exc:
+                print(f"lcnav up: no progress bar for the video ({exc})", file=sys.stderr)
             codes = stack.stop(waiters, hurry=shutdown.hurried)
     wall = time.monotonic() - t_wall
     # Stopped early, the world still publishes a result ("stopped"): its metrics describe the

@@ -17,7 +17,8 @@ Causes, and the exit code each gives when it comes before the run's result:
 Every cause goes through the same path: the launcher stops raising, stops its children in
 order (`Stack.stop`: the services that command the vehicle first, so a zero command is the
 first thing to happen, then the world, the logger, the renderer last), writes summary.json
-and exits. A second signal during the stop shortens every remaining wait to HURRY_GRACE_S.
+and exits. A second signal during the stop (REPEAT_GAP_S or more after the first) shortens
+every remaining wait to HURRY_GRACE_S.
 
 A broken output never interrupts the stop: stdout and stderr are wrapped so that a write to
 a closed pipe or a hung-up terminal is dropped (and asks for the shutdown) instead of raising
@@ -42,6 +43,7 @@ import signal
 import stat
 import sys
 import threading
+import time
 import traceback
 from collections.abc import Callable, Iterator
 from typing import Any, TextIO
@@ -51,6 +53,9 @@ EXIT_BROKEN_PIPE = 128 + signal.SIGPIPE  # 141
 EXIT_ERROR = 2
 HURRY_GRACE_S = 1.0
 """After a second signal, how long each remaining service gets before SIGKILL."""
+REPEAT_GAP_S = 0.5
+"""A signal this soon after the first is the same request, not a second one: `timeout` sends
+SIGTERM to its child and then to its whole process group, so the launcher gets two at once."""
 
 PR_SET_PDEATHSIG = 1
 _BROKEN_ERRNOS = {errno.EPIPE, errno.EIO, errno.ECONNRESET, errno.ENXIO}
@@ -145,15 +150,17 @@ class Shutdown:
         self.exit_code: int | None = None
         self.stopping = False
         self.repeats = 0
+        self._first_s = 0.0
         self._deferred = 0
         self._streams: list[_SafeStream] = []
         self._watched_fds: list[int] = []
 
     # -- causes --------------------------------------------------------------------------------
     def _request(self, reason: str, code: int) -> None:
+        now = time.monotonic()
         if self.reason is None:
-            self.reason, self.exit_code = reason, code
-        else:
+            self.reason, self.exit_code, self._first_s = reason, code, now
+        elif now - self._first_s >= REPEAT_GAP_S:
             self.repeats += 1
 
     def _on_signal(self, signum: int, frame: object) -> None:

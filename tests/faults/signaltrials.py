@@ -52,9 +52,10 @@ HOWS = {
     "TIMEOUT": "under `timeout 600`: SIGTERM to timeout, which forwards it",
     "TERM+KILL": "docker stop: SIGTERM, then SIGKILL mid-shutdown (once the world is gone)",
     "KILL": "SIGKILL to the launcher (the OOM killer): the services must stop by themselves",
+    "ERROR": "an exception in the launcher's loop (injected: FAULTY_LAUNCHER)",
 }
 EXPECTED_EXIT = {"TERM": 143, "HUP": 129, "INT": 130, "PIPE": 141, "INT+PIPE": 130,
-                 "GROUP-TERM": 143, "TIMEOUT": 143, "TERM+KILL": -9, "KILL": -9}
+                 "GROUP-TERM": 143, "TIMEOUT": 143, "TERM+KILL": -9, "KILL": -9, "ERROR": 2}
 SERVICES = {"lockstep": {"logger", "navigator", "world"},
             "realtime": {"logger", "navigator", "world"},
             "mavlink": {"logger", "navigator", "mavlink_bridge", "vehicle_world"}}
@@ -66,6 +67,20 @@ START_TIMEOUT_S = 120.0
 EXIT_TIMEOUT_S = 60.0
 ORPHAN_WAIT_S = 20.0
 WORLD_STOPPED = re.compile(r"stopped integrating after tick \d+ at wall time ([0-9.]+)")
+FAULTY_LAUNCHER = """
+import os, sys
+from pathlib import Path
+from lcnav import launcher
+supervise = launcher.Stack.supervise
+def faulty(self, now, shutdown=None):
+    if Path(os.environ["LCNAV_TEST_FAULT_FILE"]).exists():
+        raise RuntimeError("injected launcher fault")
+    return supervise(self, now, shutdown)
+launcher.Stack.supervise = faulty
+from lcnav.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+"""`lcnav up` whose loop raises once the trial creates the file LCNAV_TEST_FAULT_FILE names."""
 ROVER = RoverParams(frame="skid", ekf_delay_s=0.4, origin_delay_s=0.2, init_s=0.05)
 """The simulator with a short EKF timeline (SITL's is ~40 s)."""
 
@@ -195,13 +210,18 @@ def run_trial(mode: str, how: str, base: Path) -> SignalResult:
                  "mavlink": ["--vehicle", f"mavlink:tcp:127.0.0.1:{rover.port if rover else 0}",
                              "--arm"]}[mode]
         piped = how in ("PIPE", "INT+PIPE")
-        argv = [sys.executable, "-m", "lcnav.cli", "up", str(scenario), "--out", str(out),
-                "--port", str(port), "--no-video", *flags, *([] if piped else ["--quiet"])]
+        fault = base / "raise-now"
+        fault.unlink(missing_ok=True)
+        argv = [sys.executable, *(["-c", FAULTY_LAUNCHER] if how == "ERROR" else
+                                  ["-m", "lcnav.cli"]),
+                "up", str(scenario), "--out", str(out), "--port", str(port), "--no-video",
+                *flags, *([] if piped else ["--quiet"])]
         if how == "TIMEOUT":
             argv = ["timeout", "600", *argv]
         console = base / "console.txt"
         with open(console, "wb") as fh:
             proc = subprocess.Popen(argv, cwd=REPO, stdin=subprocess.DEVNULL,
+                                    env=os.environ | {"LCNAV_TEST_FAULT_FILE": str(fault)},
                                     stdout=subprocess.PIPE if piped else fh,
                                     stderr=subprocess.STDOUT)
         drain = _Drain(proc) if piped else None
@@ -215,7 +235,7 @@ def run_trial(mode: str, how: str, base: Path) -> SignalResult:
             services = wait_until(lambda: _services(endpoint, mode), 30.0,
                                   f"every service of the {mode} stack in /proc")
             t_wall, t_mono = time.time(), time.monotonic()
-            _deliver(how, proc, launcher, services, drain)
+            _deliver(how, proc, launcher, services, drain, fault)
             code = proc.wait(timeout=EXIT_TIMEOUT_S)
             gone = _wait_gone(services)
             res = SignalResult(mode, how, code, _summary(out), "", services, out=out)
@@ -271,7 +291,7 @@ def _wait_driving(mode: str, port: int, rover: RoverRecord | None, drain: _Drain
 
 
 def _deliver(how: str, proc: subprocess.Popen[bytes], launcher: int,
-             services: dict[int, str], drain: _Drain | None) -> None:
+             services: dict[int, str], drain: _Drain | None, fault: Path) -> None:
     if how in ("TERM", "HUP", "INT", "INT+PIPE", "KILL"):
         sig = {"TERM": signal.SIGTERM, "HUP": signal.SIGHUP, "KILL": signal.SIGKILL}.get(
             how, signal.SIGINT)
@@ -285,6 +305,8 @@ def _deliver(how: str, proc: subprocess.Popen[bytes], launcher: int,
                 os.kill(pid, signal.SIGTERM)
     elif how == "TIMEOUT":
         os.kill(proc.pid, signal.SIGTERM)
+    elif how == "ERROR":
+        fault.touch()
     elif how == "TERM+KILL":
         os.kill(launcher, signal.SIGTERM)
         # The grace period ends mid-shutdown: once the first service (the world, or the
