@@ -107,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         args.json.write_text(json.dumps([{
             "mode": r.mode, "how": r.how, "exit_code": r.exit_code, "expected": r.expected_exit,
             "summary": r.summary is not None, "orphans": list(r.orphans.values()),
+            "service_exit_codes": (r.summary or {}).get("exit_codes"),
             "stop_s": r.stop_s, "services_gone_s": r.services_gone_s,
             "nonzero_after_zero": r.nonzero_after_zero, "rover_at_rest": r.rover_at_rest}
             for r in results], indent=1))

@@ -53,7 +53,6 @@ class ServiceSpec:
     robot: str | None = None  # the instance's robot; None: the stack's main robot
     stop_first: bool = False  # it commands the vehicle: stopped before any other service
 
-
     @property
     def key(self) -> str:
         """Process, log file and liveliness name: `navigator`, or `navigator@r2`."""
@@ -423,9 +422,12 @@ def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
                 print(f"lcnav up: no progress bar for the video ({exc})", file=sys.stderr)
             codes = stack.stop(waiters, hurry=shutdown.hurried)
     wall = time.monotonic() - t_wall
-    # Stopped early, the world still publishes a result ("stopped"): its metrics describe the
-    # run so far; the outcome stays the launcher's ("interrupted").
+    # Stopped early, the world still publishes a result: "stopped", whose metrics describe
+    # the run so far (the outcome stays the launcher's, "interrupted"), or, when the run had
+    # ended just before the stop and its result was still on the way, that result.
     late = result_sub.latest if result is None else None
+    if late is not None and late.outcome != "stopped":
+        result = late
     summary = build_summary(result or late, stats, codes, scenario, args, wall, video, out,
                             dict(stack.restarts), loop_s)
     if result is None:

@@ -14,11 +14,12 @@ Causes, and the exit code each gives when it comes before the run's result:
 | the reader of a `| tee` killed)         |      | by the broken pipe would report       |
 | an exception in the launcher            | 2    | an error, as a service dying is       |
 
-Every cause goes through the same path: the launcher stops raising, stops its children in
-order (`Stack.stop`: the services that command the vehicle first, so a zero command is the
-first thing to happen, then the world, the logger, the renderer last), writes summary.json
-and exits. A second signal during the stop (REPEAT_GAP_S or more after the first) shortens
-every remaining wait to HURRY_GRACE_S.
+Every cause goes through the same path: the first one is raised in the launcher's main thread
+(StopRequested, or the exception itself), later ones are only recorded; the launcher stops its
+children in order (`Stack.stop`: the services that command the vehicle first, so a zero
+command is the first thing to happen, then the world, the logger, the renderer last), writes
+summary.json and exits. A second signal during the stop (REPEAT_GAP_S or more after the
+first) shortens every remaining wait to HURRY_GRACE_S.
 
 A broken output never interrupts the stop: stdout and stderr are wrapped so that a write to
 a closed pipe or a hung-up terminal is dropped (and asks for the shutdown) instead of raising

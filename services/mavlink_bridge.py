@@ -120,7 +120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             deadline = time.monotonic() + 3.0 / args.rate
             while link.status().setpoints_sent == before and time.monotonic() < deadline:
                 time.sleep(0.005)
-            if link.status().setpoints_sent > before:  # the wall time the signal trials read
+            if link.status().setpoints_sent > before:  # in mavlink.log: when the stop went out
                 print(f"lcnav-mavlink: zero setpoint sent at wall time {time.time():.6f}",
                       flush=True)
         node.publish_stats(time.time(), force=True)

@@ -228,7 +228,8 @@ def _await_tick(cmds: transport.Subscriber[msgs.CmdVel], tick: int, timeout_s: f
     """The command answering `tick`; older ones are skipped (a late answer to a missed tick)."""
     deadline = time.monotonic() + timeout_s
     while (remaining := deadline - time.monotonic()) > 0:
-        cmd = cmds.get(timeout_s=min(remaining, 0.25))
+        # SIGTERM's handler runs inside this wait, which then resumes: look every 50 ms.
+        cmd = cmds.get(timeout_s=min(remaining, 0.05))
         if cmd is not None and cmd.tick == tick:
             return cmd
         if stop.is_set():
