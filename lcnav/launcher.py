@@ -131,17 +131,21 @@ class Stack:
 
     def start(self, spec: ServiceSpec, shutdown: Shutdown | None = None) -> None:
         """Start one service. It gets SIGTERM from the kernel if the launcher dies
-        (lcnav/shutdown.py), and a stop request waits until its pid is recorded, so
-        `stop` knows every child."""
+        (lcnav/shutdown.py) and watches that its parent is still the launcher
+        (services/service.py: it exits anyway if its clean stop hangs); a stop request
+        waits until its pid is recorded, so `stop` knows every child."""
         log = open(self.out_dir / f"{spec.key}.log", "ab")  # noqa: SIM115 - the child owns it
         cmd = [sys.executable, "-m", spec.module, "--robot", spec.robot or self.robot,
                *self.common, *_expand(spec.args, self.values)]
+        from services.service import LAUNCHER_PID_ENV  # the services' own watch of us
+
         then = (lambda s=spec: _lower_priority(s)) if spec.nice or spec.idle else None
         with shutdown.deferred() if shutdown is not None else contextlib.nullcontext():
             self.procs[spec.key] = subprocess.Popen(
                 cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                 start_new_session=True,  # our Ctrl-C must not reach them before we decide
-                preexec_fn=child_setup(os.getpid(), then))
+                preexec_fn=child_setup(os.getpid(), then),
+                env=os.environ | {LAUNCHER_PID_ENV: str(os.getpid())})
             log.close()
 
     def dead(self) -> list[str]:

@@ -60,6 +60,7 @@ from services import messages as msgs
 from services import topics
 from services import transport as tr
 from services.segments import segment_path
+from services.service import watch_launcher
 
 SERVICE = "logger"
 CHUNK_SIZE = 64 * 1024
@@ -637,6 +638,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    watch_launcher(stop)  # under lcnav up: stop, and exit, once the launcher is gone
     path = segment_path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = Recorder(path, params, args.robot)

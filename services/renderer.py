@@ -108,6 +108,11 @@ class LiveRenderer:
             self.node.counters.published["video_frames"] += 1
 
 
+ORPHAN_RENDER_S = 300.0
+"""Once its launcher is gone, the renderer still finishes the video (it drives nothing): as
+long as the stack file's grace period for it."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = service_parser(SERVICE, __doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=Path("video.mp4"), help="output MP4 file")
@@ -139,7 +144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     builder = SnapshotBuilder(geometry)
     sequencer = FrameSequencer(builder, clock, args.size, args.size, follow=args.follow,
                                lag_s=args.lag_s)
-    stop = stop_event()
+    stop = stop_event(orphan_grace_s=ORPHAN_RENDER_S)
     with tr.open_node(cfg, args.robot, SERVICE) as node:
         live = LiveRenderer(node, args.out, sequencer, args.fps, args.preset)
         worker = threading.Thread(target=live.run, name="renderer worker", daemon=True)
@@ -185,7 +190,7 @@ def _closed_log(path: Path) -> bool:
 def _follow_log(args: argparse.Namespace, cfg: zenoh.Config, geometry: NavGeometry) -> int:
     """`--from-log`: render the log as it grows, in a worker thread; the main thread keeps the
     node's liveliness and stats."""
-    stop = stop_event()
+    stop = stop_event(orphan_grace_s=ORPHAN_RENDER_S)
     outcome: list[RenderResult | BaseException] = []
 
     def work(counters: tr._Counters) -> None:

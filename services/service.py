@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Sequence
 
 from lcnav_core.scenario import Scenario, load_scenario
@@ -39,8 +41,16 @@ def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> tuple[
     return args, scenario
 
 
-def stop_event() -> threading.Event:
-    """An event set by SIGINT or SIGTERM, so a service's loop can end and close its files."""
+LAUNCHER_PID_ENV = "LCNAV_LAUNCHER_PID"
+"""Set by `lcnav up` in its services' environment: the pid of the launcher."""
+ORPHAN_EXIT_S = 5.0
+"""How long a service whose launcher is gone may take over its clean stop before it exits
+anyway."""
+
+
+def stop_event(orphan_grace_s: float = ORPHAN_EXIT_S) -> threading.Event:
+    """An event set by SIGINT or SIGTERM, so a service's loop can end and close its files;
+    under `lcnav up`, also set when the launcher is gone (`watch_launcher`)."""
     stop = threading.Event()
 
     def handler(signum: int, frame: object) -> None:
@@ -48,4 +58,28 @@ def stop_event() -> threading.Event:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    watch_launcher(stop, orphan_grace_s)
     return stop
+
+
+def watch_launcher(stop: threading.Event, grace_s: float = ORPHAN_EXIT_S) -> None:
+    """Under `lcnav up` (LCNAV_LAUNCHER_PID set): once the launcher is no longer our parent
+    (it died, however), set `stop`, and if the clean stop has not ended the process `grace_s`
+    later (hung in a blocked publish, or in closing the Zenoh session with its peers gone at
+    once), exit anyway. The kernel's parent-death signal (lcnav/shutdown.py) normally sets
+    `stop` first; this is the backstop, so no service outlives its launcher by more than
+    `grace_s` plus a poll."""
+    launcher = os.environ.get(LAUNCHER_PID_ENV, "")
+    if not launcher.isdigit():
+        return  # started by hand: nobody to watch
+
+    def watch() -> None:
+        while os.getppid() == int(launcher):
+            time.sleep(0.1)
+        stop.set()
+        time.sleep(grace_s)
+        print(f"{os.path.basename(sys.argv[0])}: the launcher is gone and the clean stop did "
+              f"not end within {grace_s:g} s; exiting", file=sys.stderr, flush=True)
+        os._exit(3)
+
+    threading.Thread(target=watch, name="launcher watch", daemon=True).start()

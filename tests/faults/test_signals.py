@@ -262,3 +262,46 @@ def _running(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+HUNG_SERVICE = """
+import sys, threading, time
+from pathlib import Path
+from services.service import watch_launcher
+stop = threading.Event()
+watch_launcher(stop, grace_s=0.5)
+print("watching", flush=True)
+stop.wait()
+Path(sys.argv[1]).touch()  # asked to stop
+time.sleep(600)  # a clean stop that hangs (a blocked publish, a session close)
+"""
+LAUNCHER_OF_HUNG = """
+import os, subprocess, sys, time
+child = subprocess.Popen([sys.executable, "-c", sys.argv[1], sys.argv[2]], stdout=sys.stdout,
+                         env=os.environ | {"LCNAV_LAUNCHER_PID": str(os.getpid())})
+print(child.pid, flush=True)
+time.sleep(600)
+"""
+
+
+def test_a_service_whose_clean_stop_hangs_still_exits_after_its_launcher(
+        tmp_path: Path) -> None:
+    """The backstop behind the parent-death signal (services/service.py watch_launcher):
+    no parent-death signal here, and a stop that never ends."""
+    asked = tmp_path / "asked-to-stop"
+    parent = subprocess.Popen([sys.executable, "-c", LAUNCHER_OF_HUNG, HUNG_SERVICE, str(asked)],
+                              stdout=subprocess.PIPE,
+                              env=os.environ | {"PYTHONPATH": str(Path(__file__).parents[2])})
+    assert parent.stdout is not None
+    with parent.stdout:
+        child = int(parent.stdout.readline())
+        assert parent.stdout.readline() == b"watching\n"
+    try:
+        assert not asked.exists()
+        parent.kill()
+        parent.wait()
+        wait_until(asked.exists, 30.0, "the service to be asked to stop")
+        wait_until(lambda: not _running(child), 30.0, "the hung service to exit anyway")
+    finally:
+        if _running(child):
+            os.kill(child, signal.SIGKILL)
