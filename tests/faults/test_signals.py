@@ -102,13 +102,10 @@ def test_an_exception_in_the_launcher_stops_the_stack(tmp_path: Path) -> None:
 
 # -- whole runs: the launcher is killed -----------------------------------------------------------
 @pytest.mark.stack
-@pytest.mark.parametrize(("mode", "how"), [
-    ("lockstep", "TERM+KILL"),    # docker stop: the grace period ends mid-shutdown
-    ("realtime", "KILL"),
-])
-def test_services_of_a_killed_launcher_stop_by_themselves(mode: str, how: str,
-                                                          tmp_path: Path) -> None:
-    res = run_trial(mode, how, tmp_path)
+def test_services_of_a_killed_launcher_stop_by_themselves(tmp_path: Path) -> None:
+    # docker stop: SIGTERM, and the grace period ends mid-shutdown (a plain SIGKILL: the
+    # MAVLink test below, and benchmarks/bench_signals.py --hows KILL)
+    res = run_trial("lockstep", "TERM+KILL", tmp_path)
     assert res.exit_code == -signal.SIGKILL, res.describe()
     assert not res.orphans, res.describe()
     assert res.stop_s is not None and res.stop_s >= 0.0, res.describe()
