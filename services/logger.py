@@ -42,7 +42,6 @@ import dataclasses
 import json
 import math
 import queue
-import signal
 import sys
 import threading
 import time
@@ -60,7 +59,7 @@ from services import messages as msgs
 from services import topics
 from services import transport as tr
 from services.segments import segment_path
-from services.service import watch_launcher
+from services.service import set_on_signal, watch_launcher
 
 SERVICE = "logger"
 CHUNK_SIZE = 64 * 1024
@@ -636,8 +635,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"lcnav-logger: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    set_on_signal(stop)  # SIGINT, SIGTERM
     watch_launcher(stop)  # under lcnav up: stop, and exit, once the launcher is gone
     path = segment_path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)

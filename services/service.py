@@ -48,16 +48,24 @@ ORPHAN_EXIT_S = 5.0
 anyway."""
 
 
+def set_on_signal(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set `stop`, from a thread of its own: the handler runs on the main
+    thread between two bytecodes, possibly inside `stop.wait()` while it holds the event's
+    (non-reentrant) lock, and an `Event.set()` right there would wait for that lock for ever
+    (seen: a world hung until SIGKILL, services left behind by a killed launcher)."""
+
+    def handler(signum: int, frame: object) -> None:
+        threading.Thread(target=stop.set, name="stop", daemon=True).start()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
 def stop_event(orphan_grace_s: float = ORPHAN_EXIT_S) -> threading.Event:
     """An event set by SIGINT or SIGTERM, so a service's loop can end and close its files;
     under `lcnav up`, also set when the launcher is gone (`watch_launcher`)."""
     stop = threading.Event()
-
-    def handler(signum: int, frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+    set_on_signal(stop)
     watch_launcher(stop, orphan_grace_s)
     return stop
 

@@ -302,3 +302,26 @@ def test_a_service_whose_clean_stop_hangs_still_exits_after_its_launcher(
     finally:
         if _running(child):
             os.kill(child, signal.SIGKILL)
+
+
+SIGNAL_INSIDE_WAIT = """
+import os, signal, threading
+from services.service import set_on_signal
+stop = threading.Event()
+set_on_signal(stop)
+with stop._cond:  # what stop.wait() holds between its checks
+    os.kill(os.getpid(), signal.SIGTERM)
+    n = sum(range(100000))  # bytecodes: the handler runs here, with the lock held
+assert stop.wait(timeout=20)
+print("stopped", flush=True)
+"""
+
+
+def test_a_stop_signal_inside_stop_wait_does_not_hang() -> None:
+    """A service's SIGTERM handler may run while its main thread holds the stop event's lock
+    (inside `stop.wait()`); setting the event right there used to wait for that lock for
+    ever."""
+    done = subprocess.run([sys.executable, "-c", SIGNAL_INSIDE_WAIT], capture_output=True,
+                          timeout=60, env=os.environ | {
+                              "PYTHONPATH": str(Path(__file__).parents[2])})
+    assert done.returncode == 0 and done.stdout == b"stopped\n", done.stderr.decode()
