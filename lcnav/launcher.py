@@ -1,7 +1,8 @@
 """`lcnav up`: start the multi-process stack of `deploy/stack.yaml`, follow the run, stop it.
 
-The launcher opens its own Zenoh session first (so it holds the rendezvous endpoint every
-service connects to), starts the services in the stack file's order, waits for their
+The launcher starts the run's Zenoh router first (on 127.0.0.1, with credentials made for the
+run in DIR/bus and access control from the stack file: lcnav/bus.py; `--open-bus` for the
+open peer mesh), starts the services in the stack file's order, waits for their
 liveliness tokens, shows progress (sim time, distance to target, controller), and ends at the
 world's result or on Ctrl-C. It stops every child (SIGTERM, then SIGKILL after a grace period)
 so no process is left behind, writes `DIR/summary.json`, prints the summary and exits with a
@@ -22,6 +23,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -36,7 +38,8 @@ from lcnav_core.scenario import load_scenario
 
 STACK_FILE = Path(__file__).resolve().parent.parent / "deploy" / "stack.yaml"
 MAVLINK_STACK_FILE = STACK_FILE.with_name("stack-mavlink.yaml")
-EXIT = {"reached": 0, "collision": 3, "timeout": 4, "stopped": 2, "error": 2, "interrupted": 130}
+EXIT = {"reached": 0, "collision": 3, "struck_while_stopped": 3, "timeout": 4, "stopped": 2,
+        "error": 2, "interrupted": 130}
 
 
 @dataclass(frozen=True)
@@ -52,6 +55,7 @@ class ServiceSpec:
     idle: bool = False  # Linux SCHED_IDLE: runs only on CPU time nothing else wants
     robot: str | None = None  # the instance's robot; None: the stack's main robot
     stop_first: bool = False  # it commands the vehicle: stopped before any other service
+    publishes: tuple[str, ...] = ()  # registry topics it puts: the bus's access control
 
     @property
     def key(self) -> str:
@@ -61,6 +65,8 @@ class ServiceSpec:
 
 def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
     """The services of a stack file, validated."""
+    from services.topics import TOPICS
+
     try:
         data = yaml.safe_load(path.read_text())
     except (OSError, yaml.YAMLError) as exc:
@@ -73,18 +79,23 @@ def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
         if not isinstance(item, dict) or not {"name", "module"} <= set(item):
             raise LcnavInputError(f"{where}: each service needs a name and a module")
         unknown = set(item) - {"name", "module", "args", "when", "restart", "nice", "per_robot",
-                               "grace_s", "idle", "stop_first"}
+                               "grace_s", "idle", "publishes", "stop_first"}
         if unknown:
             raise LcnavInputError(f"{where}: unknown keys {', '.join(sorted(unknown))}")
         if item.get("when", "always") not in ("always", "estimated", "video"):
             raise LcnavInputError(f"{where}: when must be always, estimated or video")
         if item.get("restart", "stop") not in ("stop", "restart"):
             raise LcnavInputError(f"{where}: restart must be stop or restart")
+        publishes = tuple(str(t) for t in item.get("publishes", ()))
+        if bad := [t for t in publishes if t not in TOPICS]:
+            raise LcnavInputError(f"{where}: publishes: {', '.join(bad)} not a topic; "
+                                  f"topics are {', '.join(TOPICS)}")
         specs.append(ServiceSpec(str(item["name"]), str(item["module"]),
                                  tuple(str(a) for a in item.get("args", ())),
                                  item.get("when", "always"), item.get("restart", "stop"),
                                  int(item.get("nice", 0)), bool(item.get("per_robot", False)),
                                  float(item.get("grace_s", 8.0)), bool(item.get("idle", False)),
+                                 publishes=publishes,
                                  stop_first=bool(item.get("stop_first", False))))
     return specs
 
@@ -124,6 +135,7 @@ class Stack:
         self.out_dir = out_dir
         self.robot = robot
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.per_service: dict[str, list[str]] = {}  # flags of one process (its bus identity)
         self.restarts: dict[str, int] = {}
         self.died_at: dict[str, float] = {}
 
@@ -136,7 +148,7 @@ class Stack:
         waits until its pid is recorded, so `stop` knows every child."""
         log = open(self.out_dir / f"{spec.key}.log", "ab")  # noqa: SIM115 - the child owns it
         cmd = [sys.executable, "-m", spec.module, "--robot", spec.robot or self.robot,
-               *self.common, *_expand(spec.args, self.values)]
+               *self.common, *self.per_service.get(spec.key, ()), *_expand(spec.args, self.values)]
         from services.service import LAUNCHER_PID_ENV  # the services' own watch of us
 
         then = (lambda s=spec: _lower_priority(s)) if spec.nice or spec.idle else None
@@ -251,33 +263,43 @@ def _wait(proc: subprocess.Popen[bytes], expired: Callable[[], bool]) -> None:
 
 def vehicle_stack(args: argparse.Namespace, scenario: Any, out: Path) -> tuple[
         Path, Any, dict[str, str]] | None:
-    """MAVLink mode (`--vehicle mavlink:URL`): the stack file, the derived scenario (navigator
-    limits clipped to what the rover can follow, written to DIR/scenario-vehicle.yaml for the
-    navigator and the world) and the extra placeholders; None without --vehicle."""
+    """MAVLink mode (`--vehicle mavlink:URL`): the stack file, the scenario and the extra
+    placeholders; None without --vehicle. The navigator's limits come from the vehicle at run
+    time (the bridge's vehicle_limits); `write_vehicle_scenario` records them."""
     if not args.vehicle:
         if args.arm:
             raise LcnavInputError("--arm needs --vehicle mavlink:URL")
         return None
-    from lcnav_core.placement import RoverLimits, navigator_limits
-    from lcnav_core.scenario import scenario_to_mapping
-
     kind, _, url = args.vehicle.partition(":")
     if kind != "mavlink" or not url:
         raise LcnavInputError(f"--vehicle {args.vehicle!r}: use mavlink:URL, e.g. "
                               "mavlink:tcp:127.0.0.1:5760 (SITL) or mavlink:/dev/ttyUSB0,57600")
-    v, w = navigator_limits(scenario.navigator.v_max_m_s, scenario.navigator.w_max_rad_s,
-                            RoverLimits(wp_speed_m_s=args.wp_speed))
-    derived = dataclasses.replace(
-        scenario.with_navigator(v_max_m_s=v, w_max_rad_s=w),
-        robot=dataclasses.replace(scenario.robot, v_max_m_s=v, w_max_rad_s=w))
-    path = (out / "scenario-vehicle.yaml").resolve()
-    path.write_text(yaml.safe_dump(scenario_to_mapping(derived), sort_keys=False))
-    flags = ["--arm"] if args.arm else []
+    if not args.wp_speed > 0:
+        raise LcnavInputError(f"--wp-speed {args.wp_speed:g}: must be a positive speed in m/s")
+    flags = ["--wp-speed", repr(args.wp_speed)] + (["--arm"] if args.arm else [])
     if args.signing_key:
         flags += ["--signing-key", str(Path(args.signing_key).resolve())]
-    return MAVLINK_STACK_FILE, derived, {"scenario": str(path), "mode": "realtime", "url": url,
-                                         "autopilot": args.autopilot,
-                                         "bridge_flags": " ".join(flags)}
+    (out / "scenario-vehicle.yaml").unlink(missing_ok=True)  # a previous run's record
+    return MAVLINK_STACK_FILE, scenario, {"mode": "realtime", "url": url,
+                                          "autopilot": args.autopilot,
+                                          "bridge_flags": " ".join(flags)}
+
+
+def write_vehicle_scenario(scenario: Any, limits: Any, path: Path) -> Any:
+    """The scenario as the navigator plans it for the vehicle of `limits` (a vehicle_limits
+    message), written to `path` (DIR/scenario-vehicle.yaml) as a record; returns it."""
+    from lcnav_core.scenario import scenario_to_mapping
+    from services.convert import navigator_params_for
+
+    nav = navigator_params_for(scenario.navigator, limits)
+    robot = dataclasses.replace(scenario.robot, v_max_m_s=nav.v_max_m_s,
+                                w_max_rad_s=nav.w_max_rad_s, kind=nav.vehicle_kind,
+                                r_min_m=nav.r_min_m, accel_max_m_s2=nav.accel_max_m_s2,
+                                decel_max_m_s2=nav.decel_max_m_s2,
+                                alpha_max_rad_s2=nav.alpha_max_rad_s2)
+    derived = dataclasses.replace(scenario, navigator=nav, robot=robot)
+    path.write_text(yaml.safe_dump(scenario_to_mapping(derived), sort_keys=False))
+    return derived
 
 
 def run_up(args: argparse.Namespace) -> int:
@@ -352,26 +374,51 @@ def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
               "robots": ",".join(robots) if len(robots) > 1 else ""}
     if vehicle is not None:
         values |= vehicle[2]
-    cfg = transport.make_config(args.zenoh_config,
-                                connect=None if args.zenoh_config else [endpoint])
+    bus = None if args.zenoh_config or args.open_bus else run_bus(out, endpoint, chosen, robots)
+    cfg = transport.make_config(bus.config_file("launcher")) if bus else transport.make_config(
+        args.zenoh_config, connect=None if args.zenoh_config else [endpoint])
     result: msgs.RunResult | None = None
     failed: list[str] = []  # services that died with a stop policy: the run ends in error
     error: Exception | None = None  # the launcher's own failure
     stats: dict[str, msgs.ServiceStats] = {}
     stack = Stack(chosen, values, common, out, args.robot)
+    if bus is not None:
+        stack.per_service = {s.key: bus.argv(s.key) for s in chosen}
     t_wall = time.monotonic()
-    with transport.open_node(cfg, args.robot, "launcher") as node:
+    with _launcher_node(cfg, args.robot, endpoint, bus, out) as node:
         results = {r: node.subscribe("result", robot=r) for r in robots}
         result_sub = results[args.robot]  # the main robot's: summary.json's top level
-        first_pose: list[float] = []  # wall time of tick 0: the loop's rate excludes start-up
+        # Wall time the run starts: the loop's rate excludes start-up. Tick 0's pose; in
+        # MAVLink mode, the world's "started" event (the bridge publishes poses from the start,
+        # through the EKF wait and arming; the run starts when the scenario is placed around
+        # the armed vehicle).
+        first_pose: list[float] = []
+        mavlink_mode = vehicle is not None
         pose_sub = node.subscribe(
-            "pose",
-            callback=lambda m: first_pose.append(time.monotonic()) if not first_pose else None)
+            "pose", callback=lambda m: first_pose.append(time.monotonic())
+            if not first_pose and not mavlink_mode else None)
         nav_sub = node.subscribe("nav_state")
         goal_sub = node.subscribe("goal")  # MAVLink mode places the target around the vehicle
+        instances: dict[str, dict[int, msgs.ServiceStats]] = {}  # key -> restarts -> latest
+
+        def on_stats(key: str, m: msgs.ServiceStats) -> None:
+            stats[key] = m
+            # restarts[key] grows before the new process starts: its counters never land on
+            # its predecessor's
+            instances.setdefault(key, {})[stack.restarts.get(key, 0)] = m
+
+        run_clock: Any = None
+        limits_sub: Any = None
+        planned = scenario  # MAVLink mode: replaced by the scenario planned for the vehicle
+        if mavlink_mode:
+            run_clock = node.subscribe("clock")
+            node.subscribe("events", callback=lambda m: first_pose.append(time.monotonic())
+                           if m.kind == "started" and not first_pose else None)
+            limits_sub = node.subscribe("vehicle_limits")
+        limits_seen = None
         for spec in chosen:
             node.subscribe(f"stats/{spec.name}", robot=spec.robot,
-                           callback=lambda m, n=spec.key: stats.__setitem__(n, m))
+                           callback=functools.partial(on_stats, spec.key))
         node.declare_alive()
         try:
             for spec in chosen:
@@ -389,11 +436,18 @@ def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
                     with contextlib.suppress(transport.TransportError):
                         result = result_sub.wait_for(timeout_s=0.2)
                     pose, nav = pose_sub.latest, nav_sub.latest
-                    if pose is not None:
+                    if limits_sub is not None and limits_sub.latest is not None \
+                            and limits_seen is None:
+                        limits_seen = limits_sub.latest
+                        planned = write_vehicle_scenario(scenario, limits_seen,
+                                                         out / "scenario-vehicle.yaml")
+                    if pose is not None and (run_clock is None or first_pose):
                         goal = goal_sub.latest
                         tx, ty = (goal.x_m, goal.y_m) if goal else scenario.target[:2]
                         d = math.hypot(tx - pose.x_m, ty - pose.y_m)
-                        bar.n = round(pose.tick * scenario.navigator.dt_s, 1)
+                        sim_t = (pose.tick * scenario.navigator.dt_s if run_clock is None
+                                 else run_clock.latest.t_s if run_clock.latest else 0.0)
+                        bar.n = round(sim_t, 1)
                         bar.set_postfix_str(f"d={d:.2f} m {nav.controller if nav else ''}")
                     failed = stack.supervise(time.monotonic(), shutdown)
                     if failed and result is None:
@@ -425,6 +479,9 @@ def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
             except Exception as exc:
                 print(f"lcnav up: no progress bar for the video ({exc})", file=sys.stderr)
             codes = stack.stop(waiters, hurry=shutdown.hurried)
+    if limits_seen is None and limits_sub is not None and limits_sub.latest is not None:
+        limits_seen = limits_sub.latest  # arrived after the loop's last look (an interrupt)
+        planned = write_vehicle_scenario(scenario, limits_seen, out / "scenario-vehicle.yaml")
     wall = time.monotonic() - t_wall
     # Stopped early, the world still publishes a result: "stopped", whose metrics describe
     # the run so far (the outcome stays the launcher's, "interrupted"), or, when the run had
@@ -432,12 +489,14 @@ def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
     late = result_sub.latest if result is None else None
     if late is not None and late.outcome != "stopped":
         result = late
-    summary = build_summary(result or late, stats, codes, scenario, args, wall, video, out,
-                            dict(stack.restarts), loop_s)
+    summary = build_summary(result or late, stats, codes, planned if limits_seen else scenario,
+                            args, wall, video, out, dict(stack.restarts), loop_s)
     if result is None:
         summary["outcome"] = "interrupted"
+    account_instances_and_log(summary, instances, out, args.robot, result)
     if vehicle is not None:
-        summary |= {"mode": "mavlink", "vehicle": args.vehicle}
+        summary |= {"mode": "mavlink", "vehicle": args.vehicle,
+                    "vehicle_limits": vehicle_limits_summary(limits_seen)}
     if len(robots) > 1:
         summary["robots"] = {r: dataclasses.asdict(sub.latest) if sub.latest else None
                              for r, sub in results.items()}
@@ -457,6 +516,80 @@ def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
     if shutdown.exit_code is not None and result is None:
         return shutdown.exit_code  # 130 SIGINT, 143 SIGTERM, 129 SIGHUP, 141 broken pipe
     return EXIT.get(summary["outcome"], 2)
+
+
+@contextlib.contextmanager
+def _launcher_node(cfg: Any, robot: str, endpoint: str, bus: Any, out: Path) -> Any:
+    """The launcher's node; on the authenticated bus, first the router every service connects
+    to (a child process, stopped after everything else). A port held by another process is a
+    plain error, not a traceback."""
+    from services import transport
+
+    with contextlib.ExitStack() as stack:
+        if bus is not None:
+            router = bus.start_router(out / "router.log")
+            stopping, running = threading.Event(), threading.Event()
+            stack.callback(_stop_router, router, stopping)
+            threading.Thread(target=_watch_router, args=(router, running, stopping, out),
+                             daemon=True, name="router-watch").start()
+        try:
+            node = stack.enter_context(transport.open_node(cfg, robot, "launcher"))
+        except transport.TransportError as exc:
+            why = (out / "router.log").read_text(errors="replace")[-600:] if bus else ""
+            raise LcnavInputError(
+                f"cannot open the stack's bus on {endpoint}: {exc}. If the address is in use, "
+                "another process holds the port: leave out --port (a free one is chosen) or "
+                "give another" + (f". The router said: {why.strip()}" if why.strip() else "")
+            ) from exc
+        if bus is not None:
+            bus.forget_dictionary()  # the router has read it: it just admitted us
+            running.set()
+        yield node
+
+
+def _watch_router(router: subprocess.Popen[bytes], running: threading.Event,
+                  stopping: threading.Event, out: Path) -> None:
+    """A router that dies mid-run takes the bus with it (the robot stops: no command reaches
+    it): stop the stack as Ctrl-C does, rather than wait for a result that cannot come. (One
+    that dies at start, e.g. on a taken port, makes the launcher's connection fail instead.)"""
+    code = router.wait()
+    if running.is_set() and not stopping.is_set():
+        print(f"lcnav up: error: the bus's router exited ({code}); stopping the stack. See "
+              f"{out / 'router.log'}", file=sys.stderr)
+        os.kill(os.getpid(), signal.SIGINT)
+
+
+def _stop_router(router: subprocess.Popen[bytes], stopping: threading.Event) -> None:
+    stopping.set()
+    if router.poll() is None:
+        router.send_signal(signal.SIGTERM)
+    try:
+        router.wait(timeout=5.0)
+    except subprocess.TimeoutExpired:
+        router.kill()
+        router.wait()
+
+
+def run_bus(out: Path, endpoint: str, chosen: list[ServiceSpec], robots: list[str]) -> Any:
+    """The run's authenticated bus (lcnav/bus.py): a user name and password per process in
+    DIR/bus, and the router's access control from the stack file's ``publishes``."""
+    from lcnav.bus import Identity, RunBus
+
+    return RunBus.make(out, endpoint, [
+        Identity(s.key, s.name, s.robot or (robots[0] if len(robots) == 1 else "*"), s.publishes)
+        for s in chosen])
+
+
+def vehicle_limits_summary(limits: Any) -> dict[str, Any]:
+    """summary.json's `vehicle_limits`: the bridge's message without stamp and seq, or why
+    there is none."""
+    if limits is None:
+        return {"received": False,
+                "note": "the bridge published no vehicle_limits (see mavlink.log): the "
+                        "navigator commanded no motion"}
+    d = dataclasses.asdict(limits)
+    del d["stamp_s"], d["seq"]
+    return {"received": True, **d}
 
 
 def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | None],
@@ -496,6 +629,34 @@ def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | Non
     }
 
 
+def account_instances_and_log(summary: dict[str, Any], instances: dict[str, dict[int, Any]],
+                              out: Path, robot: str, result: Any) -> None:
+    """Add to summary.json what restarts hide: ``services.<name>`` becomes the total over every
+    instance of a restarted service, with ``instances`` listing each one's counts (its last
+    stats); ``log`` says which ticks no log segment holds (lcnav/logtools.py ``continuity``)."""
+    from lcnav import logtools
+
+    for name, by_run in instances.items():
+        entry = summary["services"].get(name)
+        if entry is None or len(by_run) < 2:
+            continue
+        runs = [{"instance": k, "received": s.received, "published": s.published,
+                 "dropped": s.dropped, "drop_reasons": s.drop_reasons}
+                for k, s in sorted(by_run.items())]
+        for field in ("received", "published", "dropped", "drop_reasons"):
+            total: dict[str, int] = {}
+            for r in runs:
+                for k, v in r[field].items():
+                    total[k] = total.get(k, 0) + v
+            entry[field] = total
+        entry["instances"] = runs
+    try:
+        summary["log"] = logtools.continuity(
+            out / "log.mcap", robot, final_tick=result.ticks - 1 if result is not None else None)
+    except FileNotFoundError:
+        summary["log"] = None  # no logger ran
+
+
 def _m(value: float | None) -> str:
     return "-" if value is None else f"{value:.3f} m"
 
@@ -514,6 +675,10 @@ def print_summary(summary: dict[str, Any], out: Path) -> None:
         print(f"  latency {hop}: p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms")
     drops = {n: sum(s["dropped"].values()) for n, s in summary["services"].items()}
     print("  drops per service: " + ", ".join(f"{n} {d}" for n, d in drops.items()))
+    log = summary.get("log")
+    for g in (log or {}).get("missing", ()):
+        print(f"  log: ticks {g['first_tick']}-{g['last_tick']} ({g['ticks']} ticks) are in no "
+              f"segment ({g['where']}); `lcnav log info {out}` says more")
     print(f"wrote {out / 'summary.json'}, {out / 'log.mcap'}"
           + (f", {out / 'video.mp4'}" if summary["files"]["video"] else ""))
 
@@ -543,9 +708,15 @@ def register(subparsers: Any) -> None:
     up.add_argument("--stack", default=str(STACK_FILE),
                     help="stack file (default deploy/stack.yaml)")
     up.add_argument("--zenoh-config", type=Path, default=None,
-                    help="Zenoh JSON5 config for every process (default: loopback peers)")
+                    help="Zenoh JSON5 config for every process, e.g. deploy/zenoh/secure/ "
+                    "(default: the run's authenticated bus on 127.0.0.1)")
     up.add_argument("--port", type=int, default=None,
-                    help="rendezvous port on 127.0.0.1 (default: a free one)")
+                    help="the bus's port on 127.0.0.1 (default: a free one)")
+    up.add_argument("--open-bus", action="store_true",
+                    help="no credentials nor access control: the peer-to-peer mesh of "
+                    "services/transport.py, which any local process can join (default: the run's "
+                    "router admits only this run's processes, each with its own credentials in "
+                    "DIR/bus, and lets each publish only its own topics)")
     up.add_argument("--start-timeout", type=float, default=30.0,
                     help="seconds to wait for every service to come alive")
     up.add_argument("--no-restart", action="store_true",
@@ -563,7 +734,8 @@ def register(subparsers: Any) -> None:
     mav.add_argument("--arm", action="store_true", help="let the bridge arm the vehicle")
     mav.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
     mav.add_argument("--wp-speed", type=float, default=2.0,
-                     help="the autopilot's WP_SPEED, m/s: the navigator's v_max is capped by it")
+                     help="m/s: the speed limit assumed when the vehicle's WP_SPEED cannot be "
+                     "read (the navigator's v_max is capped by the vehicle's)")
     mav.add_argument("--signing-key", default=None, metavar="FILE",
                      help="MAVLink 2 signing key file for the bridge")
     up.set_defaults(func=run_up)

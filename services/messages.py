@@ -45,16 +45,20 @@ __all__ = [
     "Clock",
     "CmdVel",
     "Goal",
+    "LogGap",
     "Message",
     "MessageError",
+    "MessageTooLargeError",
     "NavState",
     "Obstacles",
     "Pose",
+    "SafetyState",
     "Scan",
     "ServiceStats",
     "Track",
     "Truth",
     "TruthObstacle",
+    "VehicleLimits",
     "VehicleStatus",
     "WorldEvent",
     "decode_any",
@@ -79,6 +83,11 @@ class MessageError(ValueError):
         self.problem = problem
         where = f"{schema}.{field_path}" if field_path else schema
         super().__init__(f"{where}: {problem}")
+
+
+class MessageTooLargeError(MessageError):
+    """A payload over its topic's size limit (``services/topics.py``: bytes, or items in its
+    list field): refused before it is validated, so a huge message costs its length check."""
 
 
 class _InvalidError(Exception):
@@ -621,6 +630,31 @@ class Message(_Validated):
         }
 
 
+def decode_bounded(
+    cls: type[M],
+    data: bytes | bytearray | memoryview,
+    *,
+    max_bytes: int,
+    max_items: tuple[str, int] | None = None,
+) -> M:
+    """``cls.decode(data)`` within a size limit: raise MessageTooLargeError when ``data`` is longer
+    than ``max_bytes`` (before parsing) or when the list field ``max_items[0]`` holds more than
+    ``max_items[1]`` entries (before they are validated, the costly part)."""
+    if len(data) > max_bytes:
+        raise MessageTooLargeError(
+            cls.SCHEMA, "", f"payload of {len(data)} bytes is over the limit of {max_bytes} bytes"
+        )
+    obj = _parse(cls.SCHEMA, data)
+    if max_items is not None and isinstance(obj, dict):
+        name, most = max_items
+        items = obj.get(name)
+        if isinstance(items, list) and len(items) > most:
+            raise MessageTooLargeError(
+                cls.SCHEMA, name, f"{len(items)} entries, over the limit of {most}"
+            )
+    return cls.from_dict(obj)
+
+
 def _split_tag(schema: str, tag: Any) -> tuple[str, int]:
     if isinstance(tag, str) and "/" in tag:
         name, _, version = tag.rpartition("/")
@@ -793,6 +827,7 @@ class CmdVel(Message):
 
 Controller = Literal["attraction", "avoidance", "reached", "stopped"]
 Phase = Literal["attractive", "repulsive", "none"]
+FilterKind = Literal["none", "vehicle", "ellipse", "scan", "brake"]  # safety.FILTER_NAMES
 
 
 @dataclass(frozen=True)
@@ -824,11 +859,42 @@ class NavState(Message):
     stability_ok: bool
     events: tuple[str, ...] = ()
     stop_reason: str = ""
+    # The safety layer (lcnav_core.safety): the method's command before it, and what it did.
+    v_unfiltered_m_s: float = 0.0
+    w_unfiltered_rad_s: float = 0.0
+    filter: FilterKind = "none"
+    filter_stability_ok: bool = True  # eq 17 with the layer's change in place of G_w
+
+
+@dataclass(frozen=True)
+class SafetyState(Message):
+    """The safety layer on one tick (lcnav_core.safety): the method's command (v, w before
+    the layer), the applied one, by how much the layer changed them, what made it act
+    (`filter`: none, vehicle limits, an ellipse, a raw scan point, or braking with no safe
+    speed) and the smallest barrier value h_min (m; clearance beyond margin and stopping
+    distance; None when nothing is near)."""
+
+    SCHEMA: ClassVar[str] = "lcnav.SafetyState"
+    VERSION: ClassVar[int] = 1
+
+    stamp_s: float
+    seq: int
+    tick: int
+    v_unfiltered_m_s: float
+    w_unfiltered_rad_s: float
+    v_m_s: float
+    w_rad_s: float
+    dv_m_s: float
+    dw_rad_s: float
+    filter: FilterKind
+    intervened: bool
+    h_min_m: float | None = None
 
 
 #: Event kinds the world publishes today; ``WorldEvent.kind`` accepts any lower-case identifier
 #: so a new kind does not need a schema version.
-KNOWN_EVENT_KINDS = ("collision", "reached", "timeout", "started", "stopped_stale", "miss")
+KNOWN_EVENT_KINDS = ("collision", "reached", "timeout", "started", "stopped_stale", "miss",
+                     "struck_while_stopped")
 
 
 @dataclass(frozen=True)
@@ -894,7 +960,7 @@ class RunResult(Message):
 
     stamp_s: float
     seq: int
-    outcome: Literal["reached", "collision", "timeout", "stopped"]
+    outcome: Literal["reached", "collision", "timeout", "stopped", "struck_while_stopped"]
     I_v: NonNeg
     I_w: NonNeg
     time_to_target_s: NonNeg | None
@@ -909,6 +975,68 @@ class RunResult(Message):
     events: dict[str, Annotated[int, Ge(0)]] = field(default_factory=dict)
     missed_ticks: Annotated[int, Ge(0)] = 0
     stale_stops: Annotated[int, Ge(0)] = 0
+    # The safety layer and the chattering figure (lcnav_core.metrics).
+    interventions: Annotated[int, Ge(0)] = 0
+    intervention_fraction: NonNeg = 0.0
+    filter_brakes: Annotated[int, Ge(0)] = 0
+    filter_stability_violations: Annotated[int, Ge(0)] = 0
+    max_obstacle_switches_1s: Annotated[int, Ge(0)] = 0
+
+
+@dataclass(frozen=True)
+class VehicleLimits(Message):
+    """What the vehicle can do, read from its autopilot's parameters by the MAVLink bridge
+    (services/mavlink/params.py says which parameter gives which field); the navigator and its
+    safety layer plan with it. Published before the run starts and repeated (1 Hz) so a late
+    or restarted subscriber gets it.
+
+    ``kinematic``: "unicycle" (skid-steer, omni: turns in place) or "ackermann" (car-like,
+    |w| <= |v| / r_min_m; r_min_m is 0 for a unicycle). Speeds m/s, rates rad/s, accelerations
+    m/s^2, rad/s^2; 0 for lateral_accel, accel and alpha means "no limit". ``decel_max_m_s2``
+    is the braking the vehicle is assumed to achieve (the parameter times
+    ``braking_factor``). ``command_timeout_s``: the bridge's --cmd-timeout, how long the
+    vehicle keeps the last command when commands stop. ``params``: every parameter's value
+    as used (read, or the default). ``fallbacks``: parameter -> why its default was used."""
+
+    SCHEMA: ClassVar[str] = "lcnav.VehicleLimits"
+    VERSION: ClassVar[int] = 1
+
+    stamp_s: float
+    seq: int
+    autopilot: Literal["ardupilot", "px4"]
+    kinematic: Literal["unicycle", "ackermann"]
+    r_min_m: NonNeg
+    v_max_m_s: Positive
+    w_max_rad_s: Positive
+    lateral_accel_max_m_s2: NonNeg
+    accel_max_m_s2: NonNeg
+    decel_max_m_s2: Positive
+    alpha_max_rad_s2: NonNeg
+    command_timeout_s: Positive
+    braking_factor: Positive
+    params: dict[str, float] = field(default_factory=dict)
+    fallbacks: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class LogGap(Message):
+    """What the logger received and did not write to its channel (MCAP channel
+    ``lcnav/log/gap``, never on the bus): ``count`` messages, ``size_bytes`` of payload, of key
+    expression ``topic``, received between ``first_s`` and ``last_s`` (wall clock, s), for
+    ``reason`` (``queue full``: over the logger's memory budget; ``too large``: over the topic's
+    size limit; ``bad payload``: failed validation; ``unknown topic``; ``write error``)."""
+
+    SCHEMA: ClassVar[str] = "lcnav.LogGap"
+    VERSION: ClassVar[int] = 1
+
+    stamp_s: float
+    seq: int
+    topic: str
+    reason: str
+    count: Annotated[int, Ge(1)]
+    size_bytes: Annotated[int, Ge(0)]
+    first_s: float
+    last_s: float
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
@@ -922,10 +1050,13 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         Goal,
         CmdVel,
         NavState,
+        SafetyState,
         WorldEvent,
         VehicleStatus,
         ServiceStats,
         RunResult,
+        LogGap,
+        VehicleLimits,
     )
 }
 """Schema name -> message class."""

@@ -39,7 +39,13 @@ from typing import Any
 from services import transport as tr
 from services.rover_sim import GuidedTarget, RoverParams, RoverServer
 from tests.services.zenoh_worker import REPO, free_port
-from tests.stack.stackrun import ENDLESS_SCENARIO, service_name, stack_pids, wait_until
+from tests.stack.stackrun import (
+    ENDLESS_SCENARIO,
+    observer_config,
+    service_name,
+    stack_pids,
+    wait_until,
+)
 
 MODES = ("lockstep", "realtime", "mavlink")
 HOWS = {
@@ -188,8 +194,9 @@ class _Drain:
 
 
 @contextlib.contextmanager
-def _bus(port: int) -> Iterator[tr.Node]:
-    cfg = tr.make_config(connect=[f"tcp/127.0.0.1:{port}"], listen=[tr.PRIVATE_LISTEN])
+def _bus(port: int, out: Path) -> Iterator[tr.Node]:
+    """On the run's authenticated bus, with its read-only observer credentials."""
+    cfg = tr.make_config(observer_config(out), connect=[f"tcp/127.0.0.1:{port}"])
     with tr.open_node(cfg, "r1", "signaltrial") as node:
         yield node
 
@@ -231,7 +238,7 @@ def run_trial(mode: str, how: str, base: Path) -> SignalResult:
             if how == "TIMEOUT":
                 launcher = wait_until(lambda: (_children(proc.pid) or [None])[0], 30.0,
                                       "the launcher under timeout")
-            _wait_driving(mode, port, rover, drain, proc)
+            _wait_driving(mode, port, out, rover, drain, proc)
             services = wait_until(lambda: _services(endpoint, mode), 30.0,
                                   f"every service of the {mode} stack in /proc")
             t_wall, t_mono = time.time(), time.monotonic()
@@ -264,8 +271,8 @@ def _services(endpoint: str, mode: str) -> dict[int, str] | None:
     return found if set(found.values()) >= SERVICES[mode] else None
 
 
-def _wait_driving(mode: str, port: int, rover: RoverRecord | None, drain: _Drain | None,
-                  proc: subprocess.Popen[bytes]) -> None:
+def _wait_driving(mode: str, port: int, out: Path, rover: RoverRecord | None,
+                  drain: _Drain | None, proc: subprocess.Popen[bytes]) -> None:
     deadline = time.monotonic() + START_TIMEOUT_S
 
     def check() -> None:
@@ -281,7 +288,7 @@ def _wait_driving(mode: str, port: int, rover: RoverRecord | None, drain: _Drain
             check()
             time.sleep(0.02)
         return
-    with _bus(port) as node:
+    with _bus(port, out) as node:
         poses = node.subscribe("pose")
         while True:
             check()

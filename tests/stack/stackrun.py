@@ -1,9 +1,9 @@
 """Helpers for the stack tests: start `lcnav up` as a real process, watch it over Zenoh, read
 its outputs back, and find (and, on failure, end) the processes of one run.
 
-Every run gets its own OS-chosen rendezvous port; its services are the only processes whose
-command line holds ``tcp/127.0.0.1:<port>`` (the launcher passes ``--connect`` with it), which
-is how a test finds them in /proc without psutil.
+Every run gets its own OS-chosen port; its services are the only processes whose command line
+holds ``tcp/127.0.0.1:<port>`` (the launcher passes ``--connect`` with it), which is how a test
+finds them in /proc without psutil.
 """
 
 from __future__ import annotations
@@ -40,8 +40,10 @@ obstacles:
 """
 
 ENDLESS_SCENARIO = SMALL_SCENARIO.replace("name: small", "name: endless").replace(
-    "timeout_s: 30", "timeout_s: 100000").replace("x_m: 8.0, y_m: 7.5", "x_m: 100000.0, y_m: 7.5")
-"""The small scenario with a target out of reach: the run goes on until it is stopped."""
+    "arena: [0, 0, 10, 10]", "arena: [0, 0, 10000, 10]").replace(
+    "timeout_s: 30", "timeout_s: 86400").replace("x_m: 8.0, y_m: 7.5", "x_m: 9990.0, y_m: 7.5")
+"""The small scenario with its target 10 km away (the longest arena side and timeout a scenario
+may have): the run goes on for hours, until it is stopped."""
 
 RUN_TIMEOUT_S = 240.0
 """Generous: a loaded 2-core machine may run the stack several times slower than idle."""
@@ -171,11 +173,23 @@ def wait_until(condition: Callable[[], Any], timeout_s: float, what: str,
         time.sleep(poll_s)
 
 
+def observer_config(out: Path, timeout_s: float = 60.0) -> Path:
+    """The read-only client config `lcnav up` writes for the user's tools (DIR/bus), once it
+    exists (the launcher writes it before it opens its router)."""
+    path = out / "bus" / "observer.json5"
+    wait_until(path.exists, timeout_s, f"{path} (lcnav up writes it at start)")
+    return path
+
+
 @contextlib.contextmanager
 def bus(run: Run, service: str = "stacktest") -> Iterator[tr.Node]:
-    """A Zenoh node of our own on the run's bus. It listens on a private port only, so it
-    never takes the rendezvous port from the launcher."""
-    cfg = tr.make_config(connect=[run.endpoint], listen=[tr.PRIVATE_LISTEN])
+    """A Zenoh node of our own on the run's bus: on the default authenticated bus, a client
+    with the run's read-only observer credentials; with ``--open-bus``, a peer that listens
+    on a private port only, so it never takes the rendezvous port from the launcher."""
+    if "--open-bus" in run.argv:
+        cfg = tr.make_config(connect=[run.endpoint], listen=[tr.PRIVATE_LISTEN])
+    else:
+        cfg = tr.make_config(observer_config(run.out), connect=[run.endpoint])
     with tr.open_node(cfg, "r1", service) as node:
         yield node
 
