@@ -179,6 +179,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             tick += 1
             node.publish_stats(stamp)
 
+        # No integration after this line: the robot stands still. The signal trials
+        # (benchmarks/bench_signals.py) time a shutdown's zero command from this wall time.
+        print(f"lcnav-world: stopped integrating after tick {tick} at wall time "
+              f"{time.time():.6f}", flush=True)
         for j, r in enumerate(robots):
             if r.outcome == RUNNING:  # stopped from outside before an outcome
                 _finish(r, pose[j], tick, dt, lockstep, args.seed)
@@ -222,7 +226,8 @@ def _await_tick(cmds: transport.Subscriber[msgs.CmdVel], tick: int, timeout_s: f
     """The command answering `tick`; older ones are skipped (a late answer to a missed tick)."""
     deadline = time.monotonic() + timeout_s
     while (remaining := deadline - time.monotonic()) > 0:
-        cmd = cmds.get(timeout_s=min(remaining, 0.25))
+        # SIGTERM's handler runs inside this wait, which then resumes: look every 50 ms.
+        cmd = cmds.get(timeout_s=min(remaining, 0.05))
         if cmd is not None and cmd.tick == tick:
             return cmd
         if stop.is_set():
