@@ -26,8 +26,8 @@ boxes, their slew rates, and for a car-like vehicle |w| <= |v| / R_min). It only
 changes the speed for an obstacle (the turn rate only for the vehicle's limits), so the
 method's heading, its limit cycles and its smoothness are untouched wherever nothing is
 near, and the intervention is visible as one number per tick. When no speed is safe (an
-obstacle moving into the robot, or an estimate that jumped), it takes the reachable speed that
-breaks the worst condition least: backing away from a mover, or braking to a stop.
+obstacle moving into the robot, or an estimate that jumped), it brakes as hard as the vehicle
+allows.
 
 Guarantee (stated in the README): for static obstacles the filter knows, and a vehicle that
 applies commands within its modelled limits, the robot's disc never comes within `margin`
@@ -55,7 +55,7 @@ FILTER_NONE = sk.NONE  # the nominal command went through
 FILTER_VEHICLE = sk.VEHICLE  # only the vehicle's limits (box, slew, curvature) changed it
 FILTER_ELLIPSE = sk.ELLIPSE  # slowed for an obstacle ellipse
 FILTER_SCAN = sk.SCAN  # slowed for a raw scan point the ellipses missed
-FILTER_BRAKE = sk.BRAKE  # no safe speed: the speed that breaks the worst condition least
+FILTER_BRAKE = sk.BRAKE  # no safe speed: braking as hard as the vehicle allows
 FILTER_NAMES = ("none", "vehicle", "ellipse", "scan", "brake")
 INTERVENTIONS = (FILTER_ELLIPSE, FILTER_SCAN, FILTER_BRAKE)
 

@@ -150,48 +150,19 @@ def solve(v_lo: float, v_hi: float, lo_f: float, hi_f: float, lo_r: float, hi_r:
 
 
 @_helper
-def slack(c0: float, kk: float, v: float, k: np.ndarray) -> float:
-    """How far speed v is inside one barrier's condition (< 0: it breaks it)."""
-    s = 1.0 if v >= 0 else -1.0
-    decel, dt, t_cmd = float(k[DECEL]), float(k[DT]), float(k[T_CMD])
-    quad = v * v / (2.0 * decel) if decel > 0 else 0.0
-    return c0 + (dt * kk - s * t_cmd) * v - quad
-
-
-@_helper
-def least_bad(v_lo: float, v_hi: float, c0s: np.ndarray, kks: np.ndarray, n: int,
-              k: np.ndarray) -> float:
-    """With no safe speed: the reachable speed that breaks the worst condition least (backing
-    away from a mover, or driving on out of its way), among 17 speeds of the box and 0."""
-    best_v, best = min(max(0.0, v_lo), v_hi), -math.inf
-    for i in range(18):
-        v = min(max(0.0, v_lo), v_hi) if i == 17 else v_lo + (v_hi - v_lo) * i / 16.0
-        worst = math.inf
-        for j in range(n):
-            worst = min(worst, slack(c0s[j], kks[j], v, k))
-        if worst > best + 1e-12:
-            best_v, best = v, worst
-    return best_v
-
-
-@_helper
 def add_barrier(bounds: np.ndarray, dist: float, nx: float, ny: float, ex: float, ey: float,
-                vox: float, voy: float, b_prev: float, k: np.ndarray, c0s: np.ndarray,
-                kks: np.ndarray, n: int) -> int:
-    """Narrow bounds = (lo_f, hi_f, lo_r, hi_r) by one obstacle's barrier condition, kept as
-    entry n of (c0s, kks); returns the new count."""
+                vox: float, voy: float, b_prev: float, k: np.ndarray) -> None:
+    """Narrow bounds = (lo_f, hi_f, lo_r, hi_r) by one obstacle's barrier condition."""
     g_dt = k[GAMMA] * k[DT]
     kk = nx * ex + ny * ey
     c0 = (g_dt * (dist - k[RADIUS] - k[MARGIN]) + (1.0 - g_dt) * b_prev
           - k[DT] * (nx * vox + ny * voy))
-    c0s[n], kks[n] = c0, kk
     lo, hi = safe_interval(c0, k[DT] * kk - k[T_CMD], k[DECEL])
     bounds[0] = max(bounds[0], lo)
     bounds[1] = min(bounds[1], hi)
     lo, hi = safe_interval(c0, k[DT] * kk + k[T_CMD], k[DECEL])
     bounds[2] = max(bounds[2], lo)
     bounds[3] = min(bounds[3], hi)
-    return n + 1
 
 
 @_kernel(types.void(F2, F2, F2, F3, B2, F3, F3, B2, F1, F2W, I1W, F1W))
@@ -207,8 +178,6 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
     reach_b = braking(k[V_MAX], k[T_CMD], k[DECEL])
     ell = np.empty(4)
     both = np.empty(4)
-    c0s = np.empty(ellipses.shape[1] + points.shape[1])
-    kks = np.empty(ellipses.shape[1] + points.shape[1])
     for r in range(pose.shape[0]):
         px, py, th = pose[r, 0], pose[r, 1], pose[r, 2]
         v_nom, w_nom = command[r, 0], command[r, 1]
@@ -227,7 +196,6 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
         b_prev = braking(v_prev, k[T_CMD], k[DECEL])
         ell[0], ell[1], ell[2], ell[3] = -math.inf, math.inf, -math.inf, math.inf
         d_min = math.inf
-        n = 0
         for j in range(ellipses.shape[1]):
             if not valid[r, j]:
                 continue
@@ -242,7 +210,7 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
             if dist < 0.0:
                 continue  # holds the robot's centre: a wrong estimate, the scan guards
             d_min = min(d_min, dist)
-            n = add_barrier(ell, dist, nx, ny, ex, ey, vox, voy, b_prev, k, c0s, kks, n)
+            add_barrier(ell, dist, nx, ny, ex, ey, vox, voy, b_prev, k)
         both[0], both[1], both[2], both[3] = ell[0], ell[1], ell[2], ell[3]
         for j in range(points.shape[1]):
             if not point_valid[r, j]:
@@ -252,8 +220,7 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
             if dist > k[RANGE] or dist <= 0.0:
                 continue
             d_min = min(d_min, dist)
-            n = add_barrier(both, dist, dx / dist, dy / dist, ex, ey, 0.0, 0.0, b_prev, k, c0s,
-                            kks, n)
+            add_barrier(both, dist, dx / dist, dy / dist, ex, ey, 0.0, 0.0, b_prev, k)
         kappa, weight = k[KAPPA], k[W_WEIGHT]
         inf = math.inf
         v_veh, w_veh, _ = solve(v_lo, v_hi, -inf, inf, -inf, inf, v_nom, w_nom, w_ref, kappa,
@@ -261,7 +228,7 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
         v, w, feasible = solve(v_lo, v_hi, both[0], both[1], both[2], both[3], v_nom, w_nom,
                                w_ref, kappa, weight)
         if not feasible:
-            v = least_bad(v_lo, v_hi, c0s, kks, n, k)
+            v = min(max(0.0, v_lo), v_hi)  # no safe speed: brake as hard as possible
             w = turn_rate(v, w_ref, kappa)
             code[r] = BRAKE
         elif v != v_veh or w != w_veh:
