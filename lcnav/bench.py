@@ -101,7 +101,12 @@ def make_scenario(i: int, obstacles: int, seed: int, kinds: tuple[str, ...],
     """Episode i's scenario of a family, drawn from its own stream: (seed, i) for the random
     protocol (and the ackermann family, its car-like twin), (seed, i, k) for family k.
     `obstacles` and `kinds` apply to those two."""
-    gen = GeneratorParams(obstacles=obstacles, kinds=kinds)
+    return family_episode(family, GeneratorParams(obstacles=obstacles, kinds=kinds), seed, i)
+
+
+def family_episode(family: str, gen: GeneratorParams, seed: int, i: int) -> Scenario:
+    """Episode i of `family` with seed `seed` and generator `gen` (`lcnav sweep` draws its
+    scenes here too, so a sweep and a bench see the same ones)."""
     if family == "random":
         return random_scenario(np.random.default_rng([seed, i]), gen, name=f"random-{seed}-{i}")
     if family == "ackermann":

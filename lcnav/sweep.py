@@ -38,28 +38,35 @@ from typing import Any, Literal
 
 import numpy as np
 
+from lcnav_core import families
 from lcnav_core.config import _suggest, from_mapping
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.navigator import NavigatorParams
-from lcnav_core.scenario import GeneratorParams, Scenario, random_scenario
+from lcnav_core.scenario import GeneratorParams, Scenario
 from lcnav_core.sim import run_episodes
 
 # Bump when a change to the code changes the episodes' results: old chunk files are then
 # not reused (their key no longer matches).
-RESULTS_VERSION = 1
+RESULTS_VERSION = 2  # 2: the safety layer, groups, dwell and movers of the navigator
 MODE_NAMES = ("noaf", "af", "af+sm")
 
 # --- families -------------------------------------------------------------------------------
 
-# A family generator draws one scenario from its rng, with the family's GeneratorParams.
-FamilyGenerator = Callable[[np.random.Generator, GeneratorParams, str], Scenario]
+# A family generator draws episode i of its family for a seed, with a GeneratorParams.
+FamilyGenerator = Callable[[int, int, GeneratorParams], Scenario]
 
 
-def _random_family(rng: np.random.Generator, gen: GeneratorParams, name: str) -> Scenario:
-    return random_scenario(rng, gen, name=name)
+def _family(family: str) -> FamilyGenerator:
+    def make(seed: int, episode: int, gen: GeneratorParams) -> Scenario:
+        from lcnav.bench import family_episode
+
+        return family_episode(family, gen, seed, episode)
+
+    return make
 
 
-SCENARIO_FAMILIES: dict[str, FamilyGenerator] = {"random": _random_family}
+# The benchmark families of lcnav_core.families, drawn as `lcnav bench --family` draws them.
+SCENARIO_FAMILIES: dict[str, FamilyGenerator] = {f: _family(f) for f in families.FAMILIES}
 
 
 def family_scenario(family: str, generator: GeneratorParams, seed: int, episode: int,
@@ -73,8 +80,7 @@ def family_scenario(family: str, generator: GeneratorParams, seed: int, episode:
         raise LcnavInputError(
             f"unknown scenario family '{family}'{_suggest(family, list(SCENARIO_FAMILIES))}"
         ) from None
-    return make(np.random.default_rng([seed, episode]), generator,
-                f"{family}-{seed}-{episode}")
+    return make(seed, episode, generator)
 
 
 # --- the spec --------------------------------------------------------------------------------
@@ -378,7 +384,9 @@ def run_chunk(chunk: Chunk) -> dict[str, list[Any]]:
         scenario = family_scenario(chunk.family, chunk.generator, chunk.seed, i)
         for mode in chunk.modes:
             scenarios.append(scenario)
-            params.append(dataclasses.replace(chunk.navigator, **MODES[mode]))
+            # The family's vehicle (the car-like one of `ackermann`), as lcnav bench runs it.
+            base = families.family_navigator(chunk.family, chunk.navigator)
+            params.append(dataclasses.replace(base, **MODES[mode]))
             seeds.append(chunk.seed * 1_000_003 + i)  # lcnav bench's noise seed of episode i
             rows.append((i, mode))
     results = run_episodes(scenarios, params, seeds, chunk.perception,
