@@ -13,11 +13,12 @@ chunk_episodes: 25            # scenarios per task
 parameters:                   # navigator.FIELD or estimator.FIELD: a list of values
   navigator.k_p_1_s: [2.0, 4.0, 8.0]     # K_p of eq 9
   navigator.safety_p: [0.25, 0.5, 0.75]  # p of eq 18
-# Scenario families: `family` is the generator (today `random`, SPEC §4's), `generator`
-# overrides its GeneratorParams. Two obstacle densities stand in for two families here.
+# Scenario families (lcnav bench --family's: random, clutter, narrow, walls, movers,
+# near-target, start-near, ackermann): `family` is the generator (default: the name),
+# `generator` overrides its GeneratorParams.
 families:
-  - {name: random-10, family: random, generator: {obstacles: 10}}
-  - {name: random-25, family: random, generator: {obstacles: 25}}
+  - {name: random}
+  - {name: clutter}
 # navigator: {...}            # the base every setting changes (NavigatorParams fields)
 # estimator: {...}            # EstimatorParams fields (estimated perception)
 #
