@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections.abc import Iterator
 
 import pytest
@@ -366,8 +367,10 @@ def test_global_position_int_heading_centidegrees(sim: RoverServer, client: RawC
     client.command(511, 33, 1e6 / 20)
     wait_for(lambda: (client.send(_sp(0.0, 1.0)), abs(sim.sim.state.yaw_rad) > 0.5)[1], 3.0,
              "rover turning")  # fmt: skip
-    client.inbox.clear()
-    m = client.wait_msg(lambda m: m.get_type() == "GLOBAL_POSITION_INT", 2.0, "GPI")
+    # A report sent after this instant (one still in the socket may predate the turn).
+    since_ms = sim.sim.time_boot_ms(time.monotonic())
+    m = client.wait_msg(lambda m: m.get_type() == "GLOBAL_POSITION_INT"
+                        and m.time_boot_ms >= since_ms, 2.0, "GPI")
     yaw_deg = math.degrees(sim.sim.state.yaw_rad) % 360
     assert 0 <= m.hdg < 36000
     assert abs(m.hdg / 100.0 - yaw_deg) < 30.0  # centidegrees, same heading (it keeps turning)
