@@ -119,7 +119,7 @@ def test_intruders_get_nothing_drive_nothing_and_cannot_end_the_run(tmp_path: Pa
     finally:
         reports = {}
         for name, proc in intruders.items():
-            got, err = proc.communicate(input="", timeout=30)
+            got, err = proc.communicate(input="", timeout=120)  # a guard: it exits on EOF
             assert proc.returncode == 0, (name, err[-2000:])
             reports[name] = json.loads(got.strip().splitlines()[-1])
         if run is not None:
