@@ -374,9 +374,7 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
         else:
             command, trace = dwa_step(pose, actuated, seen, world.targets, world.robot, dt,
                                       planner)
-        acc = acc.command(command, trace.events, trace.stability_ok, trace.filter_code,
-                          np.stack([trace.v_unfiltered, trace.w_unfiltered], axis=-1),
-                          trace.filter_stability_ok)
+        acc = acc.command_trace(command, trace)
         for row in np.nonzero(np.isin(alive, list(record_set)))[0] if record_set else ():
             _record(traces[int(alive[row])], int(row), t, pose, trace, clearance)
         pose, actuated = integrate(pose, command, actuated, world.robot, dt)
@@ -474,9 +472,7 @@ def run_crowd(scenario: Scenario, robots: int, seed: int = 0,
         command, state, trace = navigator_step(state, pose, obs.truth_view(world),
                                                world.targets, params)
         command = np.where(running[:, None], command, 0.0)
-        acc = acc.command(command, trace.events, trace.stability_ok, trace.filter_code,
-                          np.stack([trace.v_unfiltered, trace.w_unfiltered], axis=-1),
-                          trace.filter_stability_ok)
+        acc = acc.command_trace(command, trace)
         pose, actuated = integrate(pose, command, actuated, world.robot, dt)
         tick += 1
     return [EpisodeResult(outcome=OUTCOMES[int(outcome[j])], metrics=metrics[j] or {},
