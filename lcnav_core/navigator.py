@@ -9,6 +9,7 @@ simulator, `lcnav bench` and the navigator service all call this function.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -355,6 +356,7 @@ def _deepest_penetration(perceived: Obstacles, view: Obstacles, view_delta: Floa
     return np.asarray(np.max(delta, axis=1), dtype=np.float64)
 
 
+@functools.lru_cache(maxsize=64)
 def filter_limits(params: NavigatorParams) -> FilterLimits:
     """The safety layer's constants from the navigator's parameters."""
     curvature = 1.0 / params.r_min_m if params.vehicle_kind == "ackermann" else math.inf
