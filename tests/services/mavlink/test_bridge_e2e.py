@@ -39,6 +39,7 @@ from lcnav_core.world import signed_clearance
 from services import messages as msgs
 from services import transport
 from services.mavlink import codec
+from tests.services.mavlink.bridgeruns import TURN_TOLERANCE_RAD_S, free_ports, run_scene
 from tests.services.mavlink.helpers import RawClient, wait_for
 from tests.stack.stackrun import observer_config
 
@@ -87,17 +88,6 @@ obstacles:
   - ellipse: {x_m: 9.5, y_m: -0.6, a_m: 1.2, b_m: 0.5, omega_rad: 0.4}
   - rectangle: {x_m: 9.0, y_m: 2.2, length_m: 2.0, width_m: 0.4, angle_rad: 0.0}
 """
-
-
-def free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [int(s.getsockname()[1]) for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def _connectable(port: int) -> bool:
@@ -443,6 +433,33 @@ def test_reaches_the_target_without_collision(vehicle: Vehicle, tmp_path: Path,
           f"{s['metrics']['time_to_target_s']:.2f} s, path {s['metrics']['path_length_m']:.2f} m,"
           f" min clearance {s['metrics']['min_clearance_m']:.3f} m, {s['ticks_per_s']:.1f} "
           "ticks/s")
+
+
+def test_the_car_like_scene_reaches_and_never_asks_the_car_to_turn_tighter_than_it_can(
+        vehicle: Vehicle, tmp_path: Path) -> None:
+    """The shipped `ackermann` scenario (a scene of the safety issue's car-like family: the
+    start faces away from the target, so the car turns round with its 0.9 m radius) through
+    the bridge. A relay between the bridge and the vehicle decodes every setpoint the vehicle
+    receives: none asks for a turn rate above |vx| / R_min (the vehicle's own TURN_RADIUS, as
+    the bridge read it), and the run reaches the target with no collision."""
+    text = (REPO / "lcnav_core" / "scenarios" / "ackermann.yaml").read_text()
+    run = run_scene("ackermann", text, tmp_path, vehicle.port, run_time(vehicle))
+    up_log = (tmp_path / "up.log").read_text(errors="replace")
+    logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
+                     for p in sorted(Path(run.out).glob("*.log")))
+    assert (run.exit_code, run.outcome, run.collisions) == (0, "reached", 0), up_log + logs
+    assert run.r_min_m == pytest.approx(0.9)
+    turns = run.turns
+    # The relay saw the stream: 20 Hz for the run's duration (at least half of it).
+    assert run.duration_s is not None
+    assert turns["moving"] >= 0.5 * 20.0 * run.duration_s, turns
+    assert turns["violations"] == 0, turns
+    assert turns["max_excess_rad_s"] <= TURN_TOLERANCE_RAD_S
+    # Not vacuous: turning round, the car was asked for more than half its tightest curvature.
+    assert turns["max_curvature_1_m"] > 0.5 / 0.9, turns
+    print(f"\n{vehicle.kind}/ackermann: time to target {run.time_to_target_s:.2f} s, min "
+          f"clearance {run.min_clearance_m:.3f} m, {turns['setpoints']} setpoints, largest "
+          f"curvature asked {turns['max_curvature_1_m']:.3f} 1/m (bound {1 / 0.9:.3f})")
 
 
 def test_a_parameter_that_does_not_answer_falls_back_and_says_so(tmp_path: Path) -> None:
