@@ -131,23 +131,43 @@ def _start_rover_sim(tmp_path: Path) -> Vehicle:
     return Vehicle("rover-sim", port, extra, proc, ekf_s=1.0)
 
 
+def _only_loopback() -> list[str]:
+    """The network interfaces of this process's network namespace other than loopback."""
+    return [name for _, name in socket.if_nameindex() if name != "lo"]
+
+
 def _start_sitl(tmp_path: Path) -> Vehicle:
     binary = shutil.which(SITL or "") or SITL
     assert binary and os.access(binary, os.X_OK), f"LCNAV_ARDUROVER={SITL!r} is not executable"
+    # SITL's TCP serial ports listen on every interface (MAVLINK_ROVER.md: no bind address):
+    # started here it would take connections (and arming) from the network. The tests run it
+    # only where loopback is the whole network: a namespace of its own.
+    others = _only_loopback()
+    if others:
+        pytest.fail(f"ArduPilot SITL listens on all interfaces, and this network namespace has "
+                    f"{', '.join(others)} besides lo: run the SITL tests in one with only "
+                    "loopback, e.g. `unshare -rn sh -c 'ip link set lo up; LCNAV_ARDUROVER=... "
+                    "pytest ...'` (or `ip netns exec NS ...`)")
+    defaults = os.environ.get("LCNAV_ARDUROVER_DEFAULTS")
+    if not defaults or not Path(defaults).is_file():
+        pytest.fail(f"LCNAV_ARDUROVER_DEFAULTS={defaults!r}: name ArduPilot's "
+                    "Tools/autotest/default_params/rover.parm (the defaults the tests expect: "
+                    "WP_SPEED 5)")
     # SITL instance N serves SERIAL0 on 5760 + 10 N and SERIAL1 on 5762 + 10 N: a free one.
     instance = next(i for i in range(1, 60)
                     if all(_port_free(5760 + 10 * i + k) for k in (0, 2, 3)))
-    defaults = os.environ.get("LCNAV_ARDUROVER_DEFAULTS")
     cmd = [binary, "--model", "rover", "--speedup", "1", "-I", str(instance),
-           "--home", "-35.363261,149.165230,584,0"] + (["--defaults", defaults] if defaults else [])
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+           "--home", "-35.363261,149.165230,584,0", "--defaults", str(Path(defaults).resolve())]
+    # cwd: a fresh eeprom.bin each time, so every run starts from the default parameters.
+    with open(tmp_path / "sitl.log", "wb") as log:
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT)
     port = 5760 + 10 * instance
     # SITL listens on SERIAL0 at once and starts simulating on its first client: the stack's
     # bridge. Wait for the port to be bound (not connectable: that would be a client).
     wait_for(lambda: proc.poll() is not None or not _port_free(port), 30.0, "SITL listening",
              poll_s=0.2)
-    assert proc.poll() is None, "SITL exited at start"
+    assert proc.poll() is None, "SITL exited at start:\n" + (tmp_path / "sitl.log").read_text(
+        errors="replace")
     return Vehicle("sitl", port, port + 2, proc, ekf_s=60.0)
 
 
