@@ -6,9 +6,10 @@ Run by hand from the repo root (one scene is one `lcnav up` of ~30-60 s plus sta
     .venv/bin/python benchmarks/bench_mavlink_family.py --episodes 20
     .venv/bin/python benchmarks/bench_mavlink_family.py --episodes 3 --json out.json
 
-Scenes: episodes 0 .. N-1 of the ackermann family (exactly the scenes `lcnav bench --family
-ackermann --seed S` runs, by index: lcnav.bench.make_scenario), then the shipped `ackermann`
-scenario and the `default` scenario. Each runs through the real stack: a fresh rover simulator
+Scenes: episodes FIRST .. FIRST+N-1 (``--first``, ``--episodes``) of the ackermann family
+(exactly the scenes `lcnav bench --family ackermann --seed S` runs, by index:
+lcnav.bench.make_scenario), then the shipped `ackermann` scenario and the `default` scenario.
+Each runs through the real stack: a fresh rover simulator
 process (car-like, 0.9 m turning radius, WP_SPEED 5, braking ~0.8 m/s^2, EKF ready
 ``--ekf-delay`` s after the bridge connects), `lcnav up SCENE --vehicle mavlink:... --arm` with
 real Zenoh and real MAVLink over loopback TCP, and a relay between the bridge and the vehicle
@@ -18,7 +19,9 @@ other.
 
 Printed and written (``--json``, default runs/bench-mavlink-family/bench.json): per scene the
 outcome, time to target, min clearance, collisions, path, the run's tick rate, and the
-setpoints against the car's bound |yaw_rate| <= |vx| / R_min (violations, largest excess);
+setpoints against the car's bound |yaw_rate| <= |vx| / R_min (violations, largest excess),
+and the same scene's outcome in `lcnav bench`'s simulation (ideal vehicle: a scene failing
+there too fails by the method, not by the bridge);
 then totals (reached / collision / timeout / error, collisions, time to target and clearance
 p50 / min). Each scene's run directory (mavlink.log, log.mcap, summary.json) is kept under
 ``--out``.
@@ -41,7 +44,9 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from lcnav.bench import make_scenario
+from lcnav_core.families import family_navigator
 from lcnav_core.scenario import load_scenario, scenario_to_mapping
+from lcnav_core.sim import run_episodes
 from tests.services.mavlink.bridgeruns import (
     STARTUP_MARGIN_S,
     SceneRun,
@@ -52,11 +57,24 @@ from tests.services.mavlink.bridgeruns import (
 SHIPPED = ("ackermann", "default")
 
 
-def scenes(episodes: int, seed: int, obstacles: int) -> list[tuple[str, Any]]:
-    """(name, Scenario): the family's episodes by index, then the shipped scenarios."""
+def scenes(first: int, episodes: int, seed: int,
+           obstacles: int) -> list[tuple[str, Any, Any, int]]:
+    """(name, Scenario, the navigator `lcnav bench` runs it with, its seed): the family's
+    episodes by index, then the shipped scenarios."""
     out = [(f"ackermann-{seed}-{i}", make_scenario(i, obstacles, seed, ("ellipse",),
-                                                   "ackermann")) for i in range(episodes)]
-    return out + [(name, load_scenario(name)) for name in SHIPPED]
+                                                   "ackermann"),
+            family_navigator("ackermann"), seed * 1_000_003 + i)
+           for i in range(first, first + episodes)]
+    shipped = [load_scenario(name) for name in SHIPPED]
+    return out + [(s.name, s, s.navigator, 0) for s in shipped]
+
+
+def in_simulation(scenario: Any, navigator: Any, seed: int) -> dict[str, Any]:
+    """The same scene in `lcnav bench`'s simulation (mode af+sm, ideal vehicle): a failure
+    there is the method's, not the bridge's."""
+    r = run_episodes([scenario], navigator, [seed])[0]
+    return {"outcome": r.outcome, "time_to_target_s": r.metrics["time_to_target_s"],
+            "min_clearance_m": r.metrics["min_clearance_m"]}
 
 
 def run_one(name: str, scenario: Any, workdir: Path, ekf_delay_s: float) -> SceneRun:
@@ -76,8 +94,8 @@ def _f(x: float | None, fmt: str = ".2f") -> str:
 
 def table(rows: list[dict[str, Any]]) -> str:
     lines = ["| scene | outcome | time to target s | min clearance m | collisions | path m | "
-             "ticks/s | setpoints | over the turn bound | max excess rad/s |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "ticks/s | setpoints | over the turn bound | max excess rad/s | in simulation |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         t = r["turns"]
         lines.append(
@@ -86,7 +104,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"{_f(r['min_clearance_m'], '.3f')} | {_f(r['collisions'], 'd')} | "
             f"{_f(r['path_length_m'])} | {_f(r['ticks_per_s'], '.1f')} | "
             f"{t.get('setpoints', '-')} | {t.get('violations', '-')} | "
-            f"{_f(t.get('max_excess_rad_s'), '.2g')} |")
+            f"{_f(t.get('max_excess_rad_s'), '.2g')} | {r['simulation']['outcome']} |")
     return "\n".join(lines)
 
 
@@ -104,6 +122,7 @@ def totals(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "collisions": sum(r["collisions"] or 0 for r in rows),
         "turn_bound_violations": sum(r["turns"].get("violations", 0) for r in rows),
         "setpoints": sum(r["turns"].get("setpoints", 0) for r in rows),
+        "reached_in_simulation": sum(r["simulation"]["outcome"] == "reached" for r in rows),
         "time_to_target_s": ({"p50": statistics.median(ttt), "min": min(ttt), "max": max(ttt)}
                              if ttt else None),
         "min_clearance_m": ({"p50": statistics.median(clear), "min": min(clear)}
@@ -118,7 +137,9 @@ def main(argv: list[str] | None = None) -> int:
         "(those of `lcnav bench --family ackermann`), then the shipped ackermann and default "
         "scenarios.", formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=20,
-                    help="how many of the family's episodes (0 .. N-1), default 20")
+                    help="how many of the family's episodes (FIRST .. FIRST+N-1), default 20")
+    ap.add_argument("--first", type=int, default=0,
+                    help="index of the first episode (to continue a run: --first 20), default 0")
     ap.add_argument("--seed", type=int, default=0,
                     help="the family's seed, as `lcnav bench --seed` (default 0)")
     ap.add_argument("--obstacles", type=int, default=10,
@@ -132,9 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None,
                     help="where to write the results (default OUT/bench.json)")
     args = ap.parse_args(argv)
-    if args.episodes < 0:
-        ap.error("--episodes must be >= 0")
-    todo = scenes(args.episodes, args.seed, args.obstacles)
+    if args.episodes < 0 or args.first < 0:
+        ap.error("--episodes and --first must be >= 0")
+    todo = scenes(args.first, args.episodes, args.seed, args.obstacles)
     if args.no_shipped:
         todo = todo[:args.episodes]
     args.out.mkdir(parents=True, exist_ok=True)
@@ -142,18 +163,21 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     t0 = time.time()
     with tqdm(todo, unit="scene", desc="ackermann via MAVLink") as bar:
-        for name, scenario in bar:
+        for name, scenario, navigator, sim_seed in bar:
             bar.set_postfix_str(name)
+            sim = in_simulation(scenario, navigator, sim_seed)
             r = run_one(name, scenario, args.out / name, args.ekf_delay).row()
+            r["simulation"] = sim
             rows.append(r)
             tqdm.write(f"{name}: {r['outcome']}, time to target "
                        f"{_f(r['time_to_target_s'])} s, min clearance "
                        f"{_f(r['min_clearance_m'], '.3f')} m, collisions "
                        f"{_f(r['collisions'], 'd')}, turn-bound violations "
-                       f"{r['turns'].get('violations', '-')}")
+                       f"{r['turns'].get('violations', '-')} (in simulation: "
+                       f"{sim['outcome']})")
             # Written after every scene: an interrupted benchmark keeps what it measured.
             result = {"benchmark": "bench_mavlink_family", "seed": args.seed,
-                      "episodes": args.episodes, "obstacles": args.obstacles,
+                      "first": args.first, "episodes": args.episodes, "obstacles": args.obstacles,
                       "ekf_delay_s": args.ekf_delay, "machine": platform.node(),
                       "started": t0, "wall_s": time.time() - t0, "totals": totals(rows),
                       "scenes": rows}
