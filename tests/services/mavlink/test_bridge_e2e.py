@@ -131,7 +131,7 @@ def _start_rover_sim(tmp_path: Path) -> Vehicle:
     return Vehicle("rover-sim", port, extra, proc, ekf_s=1.0)
 
 
-def _only_loopback() -> list[str]:
+def _interfaces_besides_loopback() -> list[str]:
     """The network interfaces of this process's network namespace other than loopback."""
     return [name for _, name in socket.if_nameindex() if name != "lo"]
 
@@ -142,7 +142,7 @@ def _start_sitl(tmp_path: Path) -> Vehicle:
     # SITL's TCP serial ports listen on every interface (MAVLINK_ROVER.md: no bind address):
     # started here it would take connections (and arming) from the network. The tests run it
     # only where loopback is the whole network: a namespace of its own.
-    others = _only_loopback()
+    others = _interfaces_besides_loopback()
     if others:
         pytest.fail(f"ArduPilot SITL listens on all interfaces, and this network namespace has "
                     f"{', '.join(others)} besides lo: run the SITL tests in one with only "
