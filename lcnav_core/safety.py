@@ -29,6 +29,19 @@ near, and the intervention is visible as one number per tick. When no speed is s
 obstacle moving into the robot, or an estimate that jumped), it brakes as hard as the vehicle
 allows.
 
+A car (|w| <= |v| / R_min) cannot turn in place, so a barrier that holds it at zero speed
+can hold it there for good: at rest by an obstacle on its front left while the method turns
+away from it at full lock, every forward arc touches the obstacle, and the braking term
+counts backing away as approaching too. When a car is held below 0.02 m/s while the method
+asks to move, and could not start that way from rest, the filter moves it off ("escape"):
+the way the method asks if that closes in on nothing (away from what is behind), else the
+other way (backing away from what is ahead), its heading turning the way the method asks, at
+the highest speed (<= v_max / 2) whose whole stopping path - the tick, the command held for
+t_cmd, braking along the same arc - keeps every near obstacle beyond the margin: on a path
+of curvature <= kappa, n . D(s) >= a s - kappa s^2 / 2 (a = n . the direction of motion), so
+the clearance bound is exact arithmetic, not the barrier's linearisation. Not done near a
+moving obstacle (the barrier's rule applies there).
+
 Guarantee (stated in the README): for static obstacles the filter knows, and a vehicle that
 applies commands within its modelled limits, the robot's disc never comes within `margin`
 of them and can always stop short of them, also when its commands stop for t_cmd. Moving
@@ -56,8 +69,9 @@ FILTER_VEHICLE = sk.VEHICLE  # only the vehicle's limits (box, slew, curvature) 
 FILTER_ELLIPSE = sk.ELLIPSE  # slowed for an obstacle ellipse
 FILTER_SCAN = sk.SCAN  # slowed for a raw scan point the ellipses missed
 FILTER_BRAKE = sk.BRAKE  # no safe speed: braking as hard as the vehicle allows
-FILTER_NAMES = ("none", "vehicle", "ellipse", "scan", "brake")
-INTERVENTIONS = (FILTER_ELLIPSE, FILTER_SCAN, FILTER_BRAKE)
+FILTER_ESCAPE = sk.ESCAPE  # a car held at a standstill moves off along a clear stopping path
+FILTER_NAMES = ("none", "vehicle", "ellipse", "scan", "brake", "escape")
+INTERVENTIONS = (FILTER_ELLIPSE, FILTER_SCAN, FILTER_BRAKE, FILTER_ESCAPE)
 
 
 @dataclass(frozen=True)

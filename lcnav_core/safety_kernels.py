@@ -21,7 +21,7 @@ from lcnav_core.kernels import kernel as _kernel
 DT, RADIUS, MARGIN, GAMMA, W_WEIGHT, V_MAX, W_MAX, KAPPA, ACCEL, DECEL, ALPHA, T_CMD, RANGE = (
     range(13))
 N_CONSTANTS = 13
-NONE, VEHICLE, ELLIPSE, SCAN, BRAKE = range(5)
+NONE, VEHICLE, ELLIPSE, SCAN, BRAKE, ESCAPE = range(6)
 
 
 @_helper
@@ -165,6 +165,62 @@ def add_barrier(bounds: np.ndarray, dist: float, nx: float, ny: float, ex: float
     bounds[3] = min(bounds[3], hi)
 
 
+#: A car held below this speed (m/s) while the method asks to drive on is stuck.
+STUCK_V = 0.02
+
+
+@_helper
+def escape_speed(dists: np.ndarray, nx: np.ndarray, ny: np.ndarray, n: int, th: float,
+                 sign: float, cap: float, k: np.ndarray) -> tuple[float, float]:
+    """A car's way out of a standstill: the highest speed u <= cap in direction ``sign``
+    (+1 forward, -1 reverse) whose whole stopping path (this tick, the command held for
+    t_cmd, then braking along the same arc: length L = u (dt + t_cmd) + u^2 / (2 decel))
+    keeps every near obstacle clear of the robot's disc by the margin; and the least
+    clearance beyond the margin along that path.
+
+    By convexity of the distance to an ellipse (or a point), d(p + D) >= d + n . D, and on a
+    path of curvature <= kappa the heading turns by <= kappa s after s metres, so
+    n . D(s) >= a s - kappa s^2 / 2, with a = n . (sign e) the rate of opening straight on.
+    The clearance h0 + a s - kappa s^2 / 2 stays >= 0 on s in [0, L] iff
+    L <= (a + sqrt(a^2 + 2 kappa h0)) / kappa (h0 >= 0). Unlike the barrier's braking term,
+    which counts any motion as approaching, this sees that backing away from what is ahead
+    (or driving away from what is behind) opens the distance."""
+    kappa = k[KAPPA]
+    c, s = sign * math.cos(th), sign * math.sin(th)
+    l_max = math.inf
+    for j in range(n):
+        # Within the margin already (by a rounding or the plant's lag): no closer than now.
+        h0 = max(dists[j] - k[RADIUS] - k[MARGIN], 0.0)
+        a = nx[j] * c + ny[j] * s
+        if h0 == 0.0 and a <= 0.0:
+            return 0.0, dists[j] - k[RADIUS] - k[MARGIN]
+        l_max = min(l_max, (a + math.sqrt(a * a + 2.0 * kappa * h0)) / kappa)
+    tau = k[DT] + k[T_CMD]
+    u = cap
+    if math.isfinite(l_max):
+        if k[DECEL] > 0.0:
+            u = min(u, k[DECEL] * (-tau + math.sqrt(tau * tau + 2.0 * l_max / k[DECEL])))
+        else:
+            u = min(u, l_max / tau)
+    length = u * tau + (u * u / (2.0 * k[DECEL]) if k[DECEL] > 0.0 else 0.0)
+    least = math.inf
+    for j in range(n):
+        a = nx[j] * c + ny[j] * s
+        h0 = dists[j] - k[RADIUS] - k[MARGIN]
+        least = min(least, h0 + min(0.0, a * length - 0.5 * kappa * length * length))
+    return u, least
+
+
+@_helper
+def approaches(nx: np.ndarray, ny: np.ndarray, n: int, th: float, sign: float) -> bool:
+    """Whether moving straight in direction ``sign`` closes in on any near obstacle."""
+    c, s = sign * math.cos(th), sign * math.sin(th)
+    for j in range(n):  # noqa: SIM110 (a compiled loop: numba takes no generator in any())
+        if nx[j] * c + ny[j] * s < 0.0:
+            return True
+    return False
+
+
 @_kernel(types.void(F2, F2, F2, F3, B2, F3, F3, B2, F1, F2W, I1W, F1W))
 def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
                   ellipses: np.ndarray, valid: np.ndarray, velocity: np.ndarray,
@@ -178,6 +234,8 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
     reach_b = braking(k[V_MAX], k[T_CMD], k[DECEL])
     ell = np.empty(4)
     both = np.empty(4)
+    near = ellipses.shape[1] + points.shape[1]
+    near_d, near_x, near_y = np.empty(near), np.empty(near), np.empty(near)
     for r in range(pose.shape[0]):
         px, py, th = pose[r, 0], pose[r, 1], pose[r, 2]
         v_nom, w_nom = command[r, 0], command[r, 1]
@@ -196,6 +254,7 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
         b_prev = braking(v_prev, k[T_CMD], k[DECEL])
         ell[0], ell[1], ell[2], ell[3] = -math.inf, math.inf, -math.inf, math.inf
         d_min = math.inf
+        n_near, moving = 0, False
         for j in range(ellipses.shape[1]):
             if not valid[r, j]:
                 continue
@@ -210,6 +269,9 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
             if dist < 0.0:
                 continue  # holds the robot's centre: a wrong estimate, the scan guards
             d_min = min(d_min, dist)
+            near_d[n_near], near_x[n_near], near_y[n_near] = dist, nx, ny
+            n_near += 1
+            moving = moving or vox != 0.0 or voy != 0.0
             add_barrier(ell, dist, nx, ny, ex, ey, vox, voy, b_prev, k)
         both[0], both[1], both[2], both[3] = ell[0], ell[1], ell[2], ell[3]
         for j in range(points.shape[1]):
@@ -220,6 +282,8 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
             if dist > k[RANGE] or dist <= 0.0:
                 continue
             d_min = min(d_min, dist)
+            near_d[n_near], near_x[n_near], near_y[n_near] = dist, dx / dist, dy / dist
+            n_near += 1
             add_barrier(both, dist, dx / dist, dy / dist, ex, ey, 0.0, 0.0, b_prev, k)
         kappa, weight = k[KAPPA], k[W_WEIGHT]
         inf = math.inf
@@ -239,5 +303,32 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
             code[r] = VEHICLE
         else:
             code[r] = NONE
+        h_r = d_min - k[RADIUS] - k[MARGIN] - braking(v, k[T_CMD], k[DECEL])
+        if (math.isfinite(kappa) and abs(v_nom) > STUCK_V and abs(v) <= STUCK_V
+                and n_near > 0 and not moving):
+            # A car held at a standstill cannot turn in place. Unless it could start the way
+            # the method asks from rest (the barrier with nothing to brake), it moves off
+            # along a stopping path that stays clear: that way if it can (away from what is
+            # behind), else the other way (backing away from what is ahead), its heading
+            # turning the way the method asks.
+            go = 1.0 if v_nom > 0 else -1.0
+            rest = np.empty(4)
+            rest[0], rest[1], rest[2], rest[3] = -math.inf, math.inf, -math.inf, math.inf
+            for j in range(n_near):
+                add_barrier(rest, near_d[j], near_x[j], near_y[j], ex, ey, 0.0, 0.0, 0.0, k)
+            start = min(rest[1], k[V_MAX]) if go > 0 else min(-rest[2], k[V_MAX])
+            if start < 2.0 * k[ACCEL] * dt + STUCK_V:
+                side = 1.0 if w_ref > 0 else -1.0
+                for sign in (go, -go):
+                    if sign == go and approaches(near_x, near_y, n_near, th, go):
+                        continue  # inching on towards what holds it would gain nothing
+                    cap = min(abs(v_nom), 0.5 * k[V_MAX]) if sign == go else 0.5 * k[V_MAX]
+                    u, least = escape_speed(near_d, near_x, near_y, n_near, th, sign, cap, k)
+                    v_esc = min(max(sign * u, v_lo), v_hi)
+                    w_esc = side * kappa * abs(v_esc)
+                    if u > STUCK_V and v_esc * sign > 0.0 and w_lo <= w_esc <= w_hi:
+                        v, w, h_r = v_esc, w_esc, least
+                        code[r] = ESCAPE
+                        break
         out[r, 0], out[r, 1] = v, w
-        h_min[r] = d_min - k[RADIUS] - k[MARGIN] - braking(v, k[T_CMD], k[DECEL])
+        h_min[r] = h_r

@@ -19,6 +19,7 @@ from lcnav_core.navigator import NavigatorParams, NavigatorState, Obstacles, nav
 from lcnav_core.safety import (
     FILTER_BRAKE,
     FILTER_ELLIPSE,
+    FILTER_ESCAPE,
     FILTER_NONE,
     FILTER_SCAN,
     FilterLimits,
@@ -160,7 +161,13 @@ def test_filter_invariants(x: float, y: float, th: float, v_nom: float, w_nom: f
     if kind == "ackermann":
         assert abs(w) <= kappa * abs(v) + 1e-12
     d, n = point_ellipse_normal(pose[:, :2], ellipse[0])
-    if out.code[0] != FILTER_BRAKE and d[0] > 0:
+    if out.code[0] == FILTER_ESCAPE:
+        # A car's way out of a standstill: its whole stopping path stays beyond the margin
+        # (or, already within it, no closer than now).
+        path = stopping_path(pose[0], v, w, lim)
+        clear = point_ellipse_distance(path[:, :2], ellipse[0]) - 0.33
+        assert float(clear.min()) >= min(0.0, d[0] - 0.33) - 1e-9
+    elif out.code[0] != FILTER_BRAKE and d[0] > 0:
         g_dt = lim.gamma_1_s * lim.dt_s
         heading = th + 0.5 * lim.dt_s * float(np.clip(w_nom, -2.0, 2.0))
         if slew:
@@ -175,6 +182,89 @@ def test_filter_invariants(x: float, y: float, th: float, v_nom: float, w_nom: f
         h_now = d[0] - 0.33 - b(v_prev)
         h_next = d[0] + 0.05 * v * k - 0.33 - b(v)
         assert h_next >= (1 - g_dt) * h_now - 1e-9
+
+
+def stopping_path(pose: np.ndarray, v: float, w: float, lim: FilterLimits,
+                  step_m: float = 0.002) -> np.ndarray:
+    """Poses (N, 3) along what a car travels from `pose` on command (v, w): the tick and the
+    command timeout at v, then braking at decel_max along the same arc."""
+    length = abs(v) * (lim.dt_s + lim.command_timeout_s) + (
+        v * v / (2 * lim.decel_max_m_s2) if lim.decel_max_m_s2 else 0.0)
+    s = np.arange(0.0, length + step_m, step_m)
+    curvature = w / v if v else 0.0
+    th = pose[2] + curvature * s * math.copysign(1.0, v)
+    heading = np.where(v > 0, 1.0, -1.0)
+    xs = pose[0] + np.concatenate([[0.0], np.cumsum(heading * np.cos(th[:-1]) * step_m)])
+    ys = pose[1] + np.concatenate([[0.0], np.cumsum(heading * np.sin(th[:-1]) * step_m)])
+    return np.stack([xs, ys, th], axis=1)
+
+
+CAR = dict(curvature_max_1_m=1.0 / 0.9, w_max_rad_s=1.0 / 0.9, accel_max_m_s2=1.0,
+           decel_max_m_s2=0.8, alpha_max_rad_s2=2.0944, command_timeout_s=0.5)
+
+
+def _circle_at(bearing_rad: float, clearance_m: float, radius_m: float = 0.5) -> tuple[float, ...]:
+    """A circle whose surface is R_R + `clearance_m` from the origin, at `bearing_rad`."""
+    d = 0.3 + clearance_m + radius_m
+    return (d * math.cos(bearing_rad), d * math.sin(bearing_rad), radius_m, radius_m, 0.0)
+
+
+def test_a_car_held_by_what_is_ahead_backs_away_along_a_clear_path() -> None:
+    """At rest 0.031 m from a circle on its front left, the method turning away at full
+    lock: every forward arc closes in, so the car backs away, steering so that its heading
+    turns the way the method asks (clockwise), within |w| <= |v| / R_min."""
+    lim = limits(**CAR)
+    circle = _circle_at(0.8, 0.031)
+    e, valid, vel = one(circle)
+    pose = np.array([[0.0, 0.0, 0.0]])
+    out = safety_filter(pose, np.array([[0.5, -1.1]]), np.zeros((1, 2)), e, valid, vel, lim)
+    v, w = out.command[0]
+    assert out.code[0] == FILTER_ESCAPE
+    assert v == pytest.approx(-0.05)  # backing off from rest at ATC_ACCEL_MAX 1 m/s^2
+    assert w < 0 and abs(w) <= abs(v) / 0.9 + 1e-12
+    clear = point_ellipse_distance(stopping_path(pose[0], v, w, lim)[:, :2], e[0]) - 0.33
+    assert float(clear.min()) >= 0.0
+    assert out.h_min_m[0] >= 0.0
+    # Without the escape the barrier holds it: the unicycle turns in place instead.
+    uni = safety_filter(pose, np.array([[0.5, -1.1]]), np.zeros((1, 2)), e, valid, vel,
+                        limits(**{**CAR, "curvature_max_1_m": math.inf, "w_max_rad_s": 2.0}))
+    assert uni.code[0] != FILTER_ESCAPE and abs(uni.command[0, 0]) < 0.02
+
+
+def test_a_car_held_by_what_is_behind_drives_away_from_it() -> None:
+    """Reversed up to a circle behind it, the method now asking to go forward slowly: the
+    car drives forward (away from it), not backwards."""
+    lim = limits(**CAR)
+    e, valid, vel = one(_circle_at(math.pi - 0.3, 0.031))
+    out = safety_filter(np.array([[0.0, 0.0, 0.0]]), np.array([[0.1, 1.1]]), np.zeros((1, 2)),
+                        e, valid, vel, lim)
+    v, w = out.command[0]
+    assert out.code[0] == FILTER_ESCAPE and v > 0 and 0 < w <= v / 0.9 + 1e-12
+
+
+def test_a_car_stuck_at_an_obstacle_turns_out_of_it_without_touching() -> None:
+    """Closed loop on the car plant, the method's command held at (0.5, -1.1) as it was in
+    the standstill the bridge benchmark found: forward and backward arcs in turn (a
+    multi-point turn) until the circle is off the car's bow; the disc never comes within the
+    margin."""
+    lim = limits(**CAR)
+    car = RobotParams(kind="ackermann", r_min_m=0.9, accel_max_m_s2=1.0, decel_max_m_s2=0.8,
+                      alpha_max_rad_s2=2.0944, w_max_rad_s=1.0 / 0.9)
+    e, valid, vel = one(_circle_at(0.8, 0.031))
+    pose, prev = np.array([[0.0, 0.0, 0.0]]), np.zeros((1, 2))
+    escapes, least = 0, math.inf
+    for _ in range(400):
+        out = safety_filter(pose, np.array([[0.5, -1.1]]), prev, e, valid, vel, lim)
+        escapes += int(out.code[0] == FILTER_ESCAPE)
+        actuated = limit_command(out.command, prev, car, lim.dt_s)
+        np.testing.assert_allclose(actuated, out.command, atol=1e-9)  # the car can do it
+        pose, prev = unicycle_step(pose, actuated, lim.dt_s), actuated
+        least = min(least, float(point_ellipse_distance(pose[:, :2], e[0])[0]) - 0.3)
+    bearing = math.atan2(e[0, 0, 1] - pose[0, 1], e[0, 0, 0] - pose[0, 0]) - pose[0, 2]
+    assert escapes > 0
+    assert least >= 0.03 - 1e-9  # never within the margin
+    assert math.cos(bearing) < 0.3  # the circle is abeam or behind: the way ahead is open
+    assert float(prev[0, 0]) > 0.3  # and the car drives on
 
 
 # -- vehicle models -------------------------------------------------------------------------
