@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import signal
 import statistics
 import sys
 import time
@@ -130,6 +131,10 @@ def totals(rows: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="bench_mavlink_family.py",
@@ -153,6 +158,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None,
                     help="where to write the results (default OUT/bench.json)")
     args = ap.parse_args(argv)
+    # SIGTERM (and SIGINT, which a shell's background job ignores) end the benchmark through
+    # the same cleanup as Ctrl-C: the scene's stack and rover simulator are stopped.
+    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, _interrupt)
     if args.episodes < 0 or args.first < 0:
         ap.error("--episodes and --first must be >= 0")
     todo = scenes(args.first, args.episodes, args.seed, args.obstacles)

@@ -236,6 +236,10 @@ def run_scene(scene: str, scenario_yaml: str, workdir: Path, vehicle_port: int,
         proc.send_signal(signal.SIGINT)
         text, _ = proc.communicate(timeout=60)
         error = f"error: lcnav up did not end in {run_timeout_s:g} s"
+    except BaseException:  # interrupted: stop the stack as Ctrl-C does, never leave it driving
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=60)
+        raise
     finally:
         tap.close()
     wall = time.monotonic() - t0
