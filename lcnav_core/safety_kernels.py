@@ -187,7 +187,8 @@ def escape_speed(dists: np.ndarray, nx: np.ndarray, ny: np.ndarray, n: int, th: 
     (or driving away from what is behind) opens the distance."""
     kappa = k[KAPPA]
     c, s = sign * math.cos(th), sign * math.sin(th)
-    l_max = math.inf
+    # Beyond the scan range a point is not seen: the path stays within what is looked at.
+    l_max = k[RANGE] - k[RADIUS] - k[MARGIN]
     for j in range(n):
         # Within the margin already (by a rounding or the plant's lag): no closer than now.
         h0 = max(dists[j] - k[RADIUS] - k[MARGIN], 0.0)
@@ -196,12 +197,12 @@ def escape_speed(dists: np.ndarray, nx: np.ndarray, ny: np.ndarray, n: int, th: 
             return 0.0, dists[j] - k[RADIUS] - k[MARGIN]
         l_max = min(l_max, (a + math.sqrt(a * a + 2.0 * kappa * h0)) / kappa)
     tau = k[DT] + k[T_CMD]
-    u = cap
-    if math.isfinite(l_max):
-        if k[DECEL] > 0.0:
-            u = min(u, k[DECEL] * (-tau + math.sqrt(tau * tau + 2.0 * l_max / k[DECEL])))
-        else:
-            u = min(u, l_max / tau)
+    if l_max <= 0.0:
+        return 0.0, 0.0
+    if k[DECEL] > 0.0:
+        u = min(cap, k[DECEL] * (-tau + math.sqrt(tau * tau + 2.0 * l_max / k[DECEL])))
+    else:
+        u = min(cap, l_max / tau)
     length = u * tau + (u * u / (2.0 * k[DECEL]) if k[DECEL] > 0.0 else 0.0)
     least = math.inf
     for j in range(n):
