@@ -106,7 +106,8 @@ class FilterResult:
 
     command: FloatArray  # (B, 2) (v_m_s, w_rad_s)
     code: IntArray  # FILTER_*
-    h_min_m: FloatArray  # smallest barrier value after the command (inf: nothing near)
+    h_min_m: FloatArray  # smallest barrier value after the command (inf: nothing near;
+    # escape: the least clearance beyond the margin along the stopping path)
 
 
 def safety_filter(pose: FloatArray, command: FloatArray, previous: FloatArray,
