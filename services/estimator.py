@@ -2,51 +2,59 @@
 
 Each scan becomes an estimator step (lcnav_core.estimation) and one `obstacles` message for
 the same tick, with source "estimated". Lockstep or real time makes no difference here: it
-answers every scan in order.
+answers every scan in order; a scan it cannot use (e.g. older than the last one) is a counted
+drop.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 
 from lcnav_core import estimation
 from lcnav_core.errors import LcnavInputError
 from services import convert, transport
 from services import messages as msgs
+from services.runner import NodeBase, Outputs, Received, Subscription, run_node
 from services.service import parse, service_parser, stop_event
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = service_parser("estimator", __doc__.split("\n\n")[0])
-    args, scenario = parse(parser, argv)
-    assert scenario is not None
-    params = estimation.EstimatorParams()
-    sigma = scenario.sensor.sigma_m
-    stop = stop_event()
-    with transport.open_node(transport.config_from_args(args), args.robot, "estimator") as node:
-        scans = node.subscribe("scan", queue_size=1024)
-        out = node.publisher("obstacles")
-        node.declare_alive()
-        state = estimation.initial_state()
-        while not stop.is_set():
-            msg = scans.get(timeout_s=0.2)
-            if msg is None:
-                node.publish_stats(time.time())
-                continue
+class EstimatorNode(NodeBase):
+    """The estimator service's logic (services/runner.py): scans in, obstacles out.
+
+    ``sigma_m``: the scans' range noise, m; ``params``: the estimator's parameters."""
+
+    service = "estimator"
+    subscriptions = (Subscription("scan"),)
+    publications = (("obstacles", None),)
+
+    def __init__(self, sigma_m: float,
+                 params: estimation.EstimatorParams | None = None) -> None:
+        self.sigma_m = sigma_m
+        self.params = params if params is not None else estimation.EstimatorParams()
+        self.state = estimation.initial_state()
+
+    def step(self, now_s: float, inputs: Sequence[Received]) -> Outputs:
+        out = Outputs()
+        for r in inputs:
+            msg: msgs.Scan = r.msg
             try:
-                scan = convert.scan_from_msg(msg, sigma)
-                state, tracks = estimation.estimator_step(state, scan, params)
+                scan = convert.scan_from_msg(msg, self.sigma_m)
+                self.state, tracks = estimation.estimator_step(self.state, scan, self.params)
             except LcnavInputError as exc:  # e.g. a scan older than the last one
-                node.counters.drop("scan", f"scan: {exc}"[:120])
+                out.drops.append(("scan", f"scan: {exc}"[:120]))
                 continue
-            out.publish(msgs.Obstacles(
+            out.publish("obstacles", msgs.Obstacles(
                 stamp_s=msg.stamp_s, seq=0, tick=msg.tick, source="estimated",
                 tracks=tuple(convert.track_msg(t.id, t.ellipse, t.velocity_m_s, t.n_points,
                                                t.last_seen_s, t.covariance) for t in tracks)))
-            node.publish_stats(time.time())
-        node.publish_stats(time.time(), force=True)
-    return 0
+        return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args, scenario = parse(service_parser("estimator", __doc__.split("\n\n")[0]), argv)
+    assert scenario is not None
+    node = EstimatorNode(scenario.sensor.sigma_m)
+    return run_node(node, transport.config_from_args(args), args.robot, stop_event())
 
 
 if __name__ == "__main__":

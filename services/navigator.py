@@ -4,7 +4,10 @@ Lockstep: for each tick k it waits until it holds both the pose and the obstacle
 (and, with estimated obstacles, the scan of tick k, which the safety layer checks near the
 robot), steps lcnav_core's navigator and publishes nav_state, safety then cmd_vel (tick k).
 Real time: it steps on every new pose with the latest obstacles and scan; when the obstacles go
-stale it commands a stop instead of driving blind (nav_state.stop_reason says why).
+stale it commands a stop instead of driving blind (nav_state.stop_reason says why), and when
+the poses stop (none newer than pose's stale timeout) it commands a stop once (cmd_vel and
+nav_state of tick -1, stop_reason "pose stale ..."), then waits for a pose: the consumer's own
+command timeout (the world's, the MAVLink bridge's) holds the stop from there.
 
 MAVLink mode (`--vehicle-limits`): the vehicle's own limits come from the bridge's
 `vehicle_limits` message; the navigator plans with them (kinematic model, turning radius,
@@ -14,18 +17,198 @@ lcnav_core.placement.navigator_for_vehicle) and commands no motion before it has
 
 from __future__ import annotations
 
-import contextlib
+import argparse
 import dataclasses
-import queue
-import time
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
-from lcnav_core.navigator import NavigatorState, Obstacles, navigator_step
+from lcnav_core.navigator import NavigatorParams, NavigatorState, Obstacles, navigator_step
+from lcnav_core.scenario import Scenario
 from services import convert, topics, transport
 from services import messages as msgs
+from services.runner import NodeBase, Outputs, Received, Subscription, run_node
 from services.service import parse, service_parser, stop_event
+
+
+def _stamp_free(m: msgs.Message) -> dict[str, object]:
+    """A message's content without its stamp and sequence number."""
+    return {k: v for k, v in m.to_dict().items() if k not in ("stamp_s", "seq")}
+
+
+def stop_state(tick: int, stamp_s: float, reason: str) -> msgs.NavState:
+    """The nav_state of a stop commanded without a navigator step (no pose to step from)."""
+    return msgs.NavState(
+        stamp_s=stamp_s, seq=0, tick=tick, controller="stopped", avoided_id=-1, direction=0,
+        phase="none", theta_d_rad=0.0, theta_e_rad=0.0, v_nominal_m_s=0.0, w_nominal_rad_s=0.0,
+        v_m_s=0.0, w_rad_s=0.0, G_v=0.0, G_w=0.0, T_s=0.0, V=0.0, stability_ok=True,
+        stop_reason=reason)
+
+
+class NavigatorNode(NodeBase):
+    """The navigator service's logic, without transport or clock (services/runner.py).
+
+    ``params``: the navigator's parameters (in MAVLink mode the base the vehicle's limits
+    tighten); ``sigma_m``: the range noise of the scans (their points guard the robot under
+    estimated perception); ``lockstep``: match inputs by tick, else serve the newest pose with
+    fresh inputs; ``vehicle_limits``: plan with the bridge's vehicle_limits, no motion before.
+    """
+
+    service = "navigator"
+    publications = (("nav_state", None), ("safety", None), ("cmd_vel", None))
+
+    def __init__(self, params: NavigatorParams, sigma_m: float, *, lockstep: bool,
+                 vehicle_limits: bool = False) -> None:
+        self.base = self.params = params
+        self.sigma_m = sigma_m
+        self.lockstep = lockstep
+        self.wants_limits = vehicle_limits
+        # The goal also wakes the node: it may arrive after the pose and obstacles of tick 0
+        # (another topic, another Zenoh thread), and then nothing else would answer tick 0.
+        self.subscriptions = tuple(Subscription(t) for t in (
+            "goal", "pose", "obstacles", "scan", *(("vehicle_limits",) if vehicle_limits else ())))
+        self.obstacles_stale_s = topics.TOPICS["obstacles"].stale_s or 0.5
+        self.scan_stale_s = topics.TOPICS["scan"].stale_s or 0.5
+        self.pose_stale_s = topics.TOPICS["pose"].stale_s or 0.5
+        self.state = NavigatorState.initial(1)
+        self.goal: msgs.Goal | None = None
+        self.limits: msgs.VehicleLimits | None = None
+        self.applied: msgs.VehicleLimits | None = None
+        self.by_tick: dict[str, dict[int, msgs.Message]] = {"pose": {}, "obstacles": {},
+                                                            "scan": {}}
+        self.latest: dict[str, Received] = {}
+        self.pose_stop_sent = False
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, scenario: Scenario) -> NavigatorNode:
+        params = dataclasses.replace(scenario.navigator, adaptive=not args.no_af,
+                                     safety=not args.no_safety)
+        return cls(params, scenario.sensor.sigma_m, lockstep=args.mode == "lockstep",
+                   vehicle_limits=args.vehicle_limits)
+
+    def step(self, now_s: float, inputs: Sequence[Received]) -> Outputs:
+        out = Outputs()
+        if self.lockstep:
+            for r in inputs:  # one at a time: each input may complete a tick
+                self._take(r)
+                self._serve_lockstep(out)
+            return out
+        for r in inputs:
+            self._take(r)
+        poses = [r for r in inputs if r.topic == "pose"]
+        if poses:
+            # Serve the newest pose only: after falling behind (load, a pause) a backlog of
+            # old poses must not be answered one by one, each answer already late.
+            self.pose_stop_sent = False
+            self._serve_realtime(now_s, poses[-1].msg, out)
+        elif "pose" in self.latest and not self.pose_stop_sent and (
+                now_s - self.latest["pose"].arrived_s > self.pose_stale_s):
+            self._stop_on_stale_pose(now_s, out)
+        if "pose" in self.latest and not self.pose_stop_sent:
+            out.wake_at_s = self.latest["pose"].arrived_s + self.pose_stale_s + 1e-3
+        return out
+
+    def _take(self, r: Received) -> None:
+        if r.topic == "goal":
+            self.goal = r.msg
+        elif r.topic == "vehicle_limits":
+            self.limits = r.msg
+        else:
+            self.latest[r.topic] = r
+            if self.lockstep:
+                self.by_tick[r.topic][r.msg.tick] = r.msg
+
+    def _serve_lockstep(self, out: Outputs) -> None:
+        if self.goal is None:
+            return
+        poses, seen, scans = (self.by_tick[k] for k in ("pose", "obstacles", "scan"))
+        ready = sorted(k for k in set(poses) & set(seen)
+                       if seen[k].source == "truth" or k in scans)  # type: ignore[attr-defined]
+        if not ready:
+            return
+        tick = ready[-1]
+        self._serve(tick, poses[tick], seen[tick], scans.get(tick), "", out)  # type: ignore[arg-type]
+
+    def _serve_realtime(self, now_s: float, pose: msgs.Pose, out: Outputs) -> None:
+        if self.goal is None:
+            return
+        obstacles = self._fresh("obstacles", now_s, self.obstacles_stale_s)
+        # Stale by arrival, or by stamp (the wall time of the scan they come from): a set held
+        # up on the way must not pass for fresh.
+        if obstacles is not None and now_s - obstacles.stamp_s > self.obstacles_stale_s:
+            obstacles = None
+        stop_reason = "" if obstacles is not None else (
+            f"obstacles stale (none newer than {self.obstacles_stale_s:g} s)")
+        self._serve(pose.tick, pose, obstacles, self._fresh("scan", now_s, self.scan_stale_s),
+                    stop_reason, out)
+
+    def _fresh(self, topic: str, now_s: float, stale_s: float) -> Any:
+        r = self.latest.get(topic)
+        return r.msg if r is not None and now_s - r.arrived_s <= stale_s else None
+
+    def _stop_on_stale_pose(self, now_s: float, out: Outputs) -> None:
+        """No pose newer than its stale timeout: command a stop once (no drive on a lost
+        position); the next pose re-arms it."""
+        self.pose_stop_sent = True
+        reason = f"pose stale (none newer than {self.pose_stale_s:g} s)"
+        out.publish("nav_state", stop_state(-1, now_s, reason))
+        out.publish("cmd_vel", msgs.CmdVel(stamp_s=now_s, seq=0, tick=-1, v_m_s=0.0,
+                                           w_rad_s=0.0))
+
+    def _apply_limits(self, out: Outputs) -> str:
+        """Plan with the vehicle's latest limits; the stop reason while none came ("")."""
+        limits = self.limits
+        if limits is not None and (self.applied is None
+                                   or _stamp_free(limits) != _stamp_free(self.applied)):
+            p = self.params = convert.navigator_params_for(self.base, limits)
+            self.applied = limits
+            out.log.append(
+                f"vehicle limits: {limits.kinematic}, r_min {p.r_min_m:g} m, v_max "
+                f"{p.v_max_m_s:g} m/s, w_max {p.w_max_rad_s:.4g} rad/s, accel "
+                f"{p.accel_max_m_s2:g}, decel {p.decel_max_m_s2:g} m/s^2, command timeout "
+                f"{p.command_timeout_s:g} s")
+        return "" if self.applied is not None else (
+            "waiting for the vehicle's limits (vehicle_limits)")
+
+    def _serve(self, tick: int, pose: msgs.Pose, obstacles: msgs.Obstacles | None,
+               scan: msgs.Scan | None, stop_reason: str, out: Outputs) -> None:
+        """One navigator step answering ``tick``; a stop (old state kept) if ``stop_reason``."""
+        assert self.goal is not None
+        if self.wants_limits:
+            waiting = self._apply_limits(out)
+            stop_reason = stop_reason or waiting
+        # Forget what is older than the tick served: a late message never drives the robot.
+        for k in self.by_tick:
+            self.by_tick[k] = {t: m for t, m in self.by_tick[k].items() if t > tick}
+        command, new_state, trace = self._navigate(pose, obstacles, scan)
+        if stop_reason:
+            command = np.zeros((1, 2))  # never drive blind; keep the old state
+        else:
+            self.state = new_state
+        stamp = pose.stamp_s
+        out.publish("nav_state", convert.nav_state_msg(trace, tick, stamp, stop_reason))
+        out.publish("safety", convert.safety_msg(trace, command, tick, stamp))
+        out.publish("cmd_vel", msgs.CmdVel(stamp_s=stamp, seq=0, tick=tick,
+                                           v_m_s=float(command[0, 0]),
+                                           w_rad_s=float(command[0, 1])))
+
+    def _navigate(self, pose: msgs.Pose, obstacles: msgs.Obstacles | None,
+                  scan: msgs.Scan | None) -> tuple[np.ndarray, NavigatorState, object]:
+        """lcnav_core's navigator step on the messages (batch of one)."""
+        assert self.goal is not None
+        pose_arr = np.array([[pose.x_m, pose.y_m, pose.theta_rad]])
+        target = np.array([[self.goal.x_m, self.goal.y_m, self.goal.radius_m]])
+        view = (convert.obstacles_to_core(obstacles) if obstacles is not None
+                else Obstacles.none(1))
+        # The raw scan guards what estimated ellipses miss (truth ellipses hold the shapes,
+        # and `lcnav sim` gives none there: the lockstep run stays equal to it).
+        points = valid = None
+        if scan is not None and obstacles is not None and obstacles.source == "estimated":
+            points = convert.scan_from_msg(scan, self.sigma_m).points_world()[None]
+            valid = np.ones(points.shape[:2], dtype=bool)
+        return navigator_step(self.state, pose_arr, view, target, self.params,
+                              scan_points=points, scan_valid=valid)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -37,116 +220,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "vehicle_limits message) and command no motion before they arrive")
     args, scenario = parse(parser, argv)
     assert scenario is not None
-    base = dataclasses.replace(scenario.navigator, adaptive=not args.no_af,
-                               safety=not args.no_safety)
-    params = base
-    stop = stop_event()
-    lockstep = args.mode == "lockstep"
-    inbox: queue.Queue[msgs.Pose | msgs.Obstacles | msgs.Goal | msgs.Scan] = queue.Queue()
-    obstacles_stale = topics.TOPICS["obstacles"].stale_s or 0.5
-
-    with transport.open_node(transport.config_from_args(args), args.robot, "navigator") as node:
-        # The goal also wakes the loop: it may arrive after the pose and obstacles of tick 0
-        # (another topic, another Zenoh thread), and then nothing else would answer tick 0.
-        goal_sub = node.subscribe("goal", callback=inbox.put)
-        node.subscribe("pose", callback=inbox.put)
-        obstacles_sub = node.subscribe("obstacles", callback=inbox.put)
-        scan_sub = node.subscribe("scan", callback=inbox.put)
-        cmd_pub = node.publisher("cmd_vel")
-        state_pub = node.publisher("nav_state")
-        safety_pub = node.publisher("safety")
-        limits_sub = node.subscribe("vehicle_limits") if args.vehicle_limits else None
-        applied: msgs.VehicleLimits | None = None
-        node.declare_alive()
-        state = NavigatorState.initial(1)
-        poses: dict[int, msgs.Pose] = {}
-        seen: dict[int, msgs.Obstacles] = {}
-        scans: dict[int, msgs.Scan] = {}
-        while not stop.is_set():
-            try:
-                item = inbox.get(timeout=0.2)
-            except queue.Empty:
-                node.publish_stats(time.time())
-                continue
-            if not lockstep:
-                # Serve the newest pose only: after falling behind (load, a pause) a backlog of
-                # old poses must not be answered one by one, each answer already late.
-                with contextlib.suppress(queue.Empty):
-                    while True:
-                        newer = inbox.get_nowait()
-                        if isinstance(newer, msgs.Pose) or not isinstance(item, msgs.Pose):
-                            item = newer
-            if isinstance(item, msgs.Pose):
-                poses[item.tick] = item
-            elif isinstance(item, msgs.Obstacles):
-                seen[item.tick] = item
-            elif isinstance(item, msgs.Scan):
-                scans[item.tick] = item
-            goal = goal_sub.latest
-            if goal is None:
-                continue
-            if lockstep:
-                ready = sorted(k for k in set(poses) & set(seen)
-                               if seen[k].source == "truth" or k in scans)
-                if not ready:
-                    continue
-                tick = ready[-1]
-                pose, obstacles = poses[tick], seen[tick]
-                scan = scans.get(tick)
-                stop_reason = ""
-            else:
-                if not isinstance(item, msgs.Pose):
-                    continue
-                tick, pose = item.tick, item
-                obstacles = obstacles_sub.fresh()
-                # Stale by arrival, or by stamp (the wall time of the scan they come from): a
-                # set held up on the way must not pass for fresh.
-                if obstacles is not None and time.time() - obstacles.stamp_s > obstacles_stale:
-                    obstacles = None
-                stop_reason = "" if obstacles is not None else (
-                    f"obstacles stale (none newer than {obstacles_stale:g} s)")
-                scan = scan_sub.fresh()
-            if limits_sub is not None:
-                limits = limits_sub.latest
-                if limits is not None and (applied is None or dataclasses.astuple(limits)[2:]
-                                           != dataclasses.astuple(applied)[2:]):
-                    params, applied = convert.navigator_params_for(base, limits), limits
-                    print(f"vehicle limits: {limits.kinematic}, r_min {params.r_min_m:g} m, "
-                          f"v_max {params.v_max_m_s:g} m/s, w_max {params.w_max_rad_s:.4g} "
-                          f"rad/s, accel {params.accel_max_m_s2:g}, decel "
-                          f"{params.decel_max_m_s2:g} m/s^2, command timeout "
-                          f"{params.command_timeout_s:g} s", flush=True)
-                if applied is None and not stop_reason:
-                    stop_reason = "waiting for the vehicle's limits (vehicle_limits)"
-            # Forget what is older than the tick served: a late message never drives the robot.
-            poses = {k: v for k, v in poses.items() if k > tick}
-            seen = {k: v for k, v in seen.items() if k > tick}
-            scans = {k: v for k, v in scans.items() if k > tick}
-
-            pose_arr = np.array([[pose.x_m, pose.y_m, pose.theta_rad]])
-            target = np.array([[goal.x_m, goal.y_m, goal.radius_m]])
-            view = (convert.obstacles_to_core(obstacles) if obstacles is not None
-                    else Obstacles.none(1))
-            # The raw scan guards what estimated ellipses miss (truth ellipses hold the shapes,
-            # and `lcnav sim` gives none there: the lockstep run stays equal to it).
-            points = valid = None
-            if scan is not None and obstacles is not None and obstacles.source == "estimated":
-                points = convert.scan_from_msg(scan, scenario.sensor.sigma_m).points_world()[None]
-                valid = np.ones(points.shape[:2], dtype=bool)
-            command, new_state, trace = navigator_step(state, pose_arr, view, target, params,
-                                                       scan_points=points, scan_valid=valid)
-            if stop_reason:
-                command = np.zeros((1, 2))  # never drive blind; keep the old state
-            else:
-                state = new_state
-            stamp = pose.stamp_s
-            state_pub.publish(convert.nav_state_msg(trace, tick, stamp, stop_reason))
-            safety_pub.publish(convert.safety_msg(trace, command, tick, stamp))
-            cmd_pub.publish(msgs.CmdVel(stamp_s=stamp, seq=0, tick=tick,
-                                        v_m_s=float(command[0, 0]), w_rad_s=float(command[0, 1])))
-            node.publish_stats(time.time())
-        node.publish_stats(time.time(), force=True)
-    return 0
+    node = NavigatorNode.from_args(args, scenario)
+    return run_node(node, transport.config_from_args(args), args.robot, stop_event())
 
 
 if __name__ == "__main__":

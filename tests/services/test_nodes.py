@@ -1,0 +1,190 @@
+"""The service nodes' logic in process, without Zenoh (services/runner.py): each node is fed
+made-up inputs at made-up times, and what it publishes is checked against lcnav_core's own
+functions (the oracle) and the failsafes the services promise (a stale pose or stale obstacles
+command a stop, a late lockstep input never drives, a missed tick stops the robot)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lcnav_core.navigator import NavigatorParams, NavigatorState, navigator_step
+from lcnav_core.perception import obstacles_from_tracks
+from lcnav_core.scenario import load_scenario
+from services import convert
+from services import messages as msgs
+from services.estimator import EstimatorNode
+from services.navigator import NavigatorNode
+from services.runner import Outputs, Received
+
+REPO = Path(__file__).resolve().parents[2]
+PARAMS = NavigatorParams()
+ELLIPSE = (2.0, 0.3, 0.6, 0.4, 0.2)
+
+
+def pose(tick: int, stamp_s: float, x_m: float = 0.0) -> msgs.Pose:
+    return msgs.Pose(stamp_s=stamp_s, seq=0, tick=tick, x_m=x_m, y_m=0.0, theta_rad=0.1,
+                     v_m_s=0.0, w_rad_s=0.0)
+
+
+def obstacles(tick: int, stamp_s: float, source: str = "truth") -> msgs.Obstacles:
+    track = convert.track_msg(7, ELLIPSE, (0.0, 0.0), last_seen_s=stamp_s)
+    return msgs.Obstacles(stamp_s=stamp_s, seq=0, tick=tick, source=source,  # type: ignore[arg-type]
+                          tracks=(track,))
+
+
+GOAL = msgs.Goal(stamp_s=0.0, seq=0, x_m=5.0, y_m=0.0, radius_m=0.2)
+
+
+def feed(node: NavigatorNode, now_s: float, *items: tuple[str, msgs.Message]) -> Outputs:
+    return node.step(now_s, [Received(t, m, now_s) for t, m in items])
+
+
+def core_command(state: NavigatorState, x_m: float = 0.0) -> tuple[np.ndarray, NavigatorState]:
+    """What lcnav_core's navigator commands at pose (x_m, 0, 0.1) among the one ellipse."""
+    view = obstacles_from_tracks([[(7, ELLIPSE, (0.0, 0.0))]])
+    command, new_state, _ = navigator_step(state, np.array([[x_m, 0.0, 0.1]]), view,
+                                           np.array([[5.0, 0.0, 0.2]]), PARAMS)
+    return command, new_state
+
+
+def test_lockstep_answers_a_tick_once_pose_obstacles_and_goal_are_there() -> None:
+    node = NavigatorNode(PARAMS, 0.01, lockstep=True)
+    assert feed(node, 0.0, ("pose", pose(0, 0.0)), ("obstacles", obstacles(0, 0.0))).messages == []
+    out = feed(node, 0.0, ("goal", GOAL))  # the goal, last, still completes tick 0
+    assert [t for t, _, _ in out.messages] == ["nav_state", "safety", "cmd_vel"]
+    want, state = core_command(NavigatorState.initial(1))
+    (cmd,) = out.of("cmd_vel")
+    assert (cmd.tick, cmd.stamp_s, cmd.v_m_s, cmd.w_rad_s) == (0, 0.0, want[0, 0], want[0, 1])
+    assert out.of("nav_state")[0].stop_reason == ""
+    # Tick 1 is answered from the state tick 0 left (the core's own sequence).
+    out = feed(node, 9.0, ("obstacles", obstacles(1, 0.05)), ("pose", pose(1, 0.05, 0.01)))
+    want, _ = core_command(state, 0.01)
+    (cmd,) = out.of("cmd_vel")
+    assert (cmd.tick, cmd.v_m_s, cmd.w_rad_s) == (1, want[0, 0], want[0, 1])
+
+
+def test_lockstep_miss_a_late_input_never_drives() -> None:
+    """Tick 1's obstacles never come (lost): no answer for tick 1; tick 2 is answered; tick 1's
+    obstacles arriving after that are forgotten, not served as if fresh."""
+    node = NavigatorNode(PARAMS, 0.01, lockstep=True)
+    feed(node, 0.0, ("goal", GOAL), ("pose", pose(0, 0.0)), ("obstacles", obstacles(0, 0.0)))
+    assert feed(node, 0.1, ("pose", pose(1, 0.05))).messages == []
+    out = feed(node, 0.2, ("pose", pose(2, 0.1)), ("obstacles", obstacles(2, 0.1)))
+    assert [c.tick for c in out.of("cmd_vel")] == [2]
+    assert feed(node, 0.3, ("obstacles", obstacles(1, 0.05))).messages == []
+
+
+def test_lockstep_estimated_obstacles_wait_for_the_scan_of_their_tick() -> None:
+    sensor = load_scenario("default").sensor
+    node = NavigatorNode(PARAMS, sensor.sigma_m, lockstep=True)
+    scan = msgs.Scan(stamp_s=0.0, seq=0, tick=0, pose=(0.0, 0.0, 0.1), angle_min_rad=-1.0,
+                     angle_increment_rad=0.5, range_max_m=5.0, ranges=(None, 1.5, None, 2.0, None))
+    assert feed(node, 0.0, ("goal", GOAL), ("pose", pose(0, 0.0)),
+                ("obstacles", obstacles(0, 0.0, "estimated"))).messages == []
+    out = feed(node, 0.0, ("scan", scan))
+    assert [c.tick for c in out.of("cmd_vel")] == [0]
+
+
+def test_realtime_stale_obstacles_command_a_stop_and_keep_the_state() -> None:
+    node = NavigatorNode(PARAMS, 0.01, lockstep=False)
+    feed(node, 100.0, ("goal", GOAL), ("obstacles", obstacles(0, 100.0)))
+    fresh = feed(node, 100.2, ("pose", pose(0, 100.2)))
+    want, _ = core_command(NavigatorState.initial(1))
+    assert fresh.of("cmd_vel")[0].v_m_s == want[0, 0] > 0
+    state_after_drive = node.state
+    # 0.6 s later the obstacles (arrived at 100.0) are older than their 0.5 s stale timeout.
+    out = feed(node, 100.6, ("pose", pose(1, 100.6)))
+    (cmd,) = out.of("cmd_vel")
+    (state,) = out.of("nav_state")
+    assert (cmd.v_m_s, cmd.w_rad_s) == (0.0, 0.0)
+    assert state.controller == "stopped" and state.stop_reason.startswith("obstacles stale")
+    assert node.state is state_after_drive, "a stop does not advance the navigator's state"
+
+
+def test_realtime_obstacles_stale_by_stamp_though_just_arrived() -> None:
+    """A set held up on the way (stamped 0.8 s ago, arrived now) is stale too."""
+    node = NavigatorNode(PARAMS, 0.01, lockstep=False)
+    out = feed(node, 100.0, ("goal", GOAL), ("obstacles", obstacles(0, 99.2)),
+               ("pose", pose(0, 100.0)))
+    assert out.of("cmd_vel")[0].v_m_s == 0.0
+    assert out.of("nav_state")[0].stop_reason.startswith("obstacles stale")
+
+
+def test_realtime_stale_pose_commands_one_stop_and_a_pose_rearms_it() -> None:
+    node = NavigatorNode(PARAMS, 0.01, lockstep=False)
+    out = feed(node, 100.0, ("goal", GOAL), ("obstacles", obstacles(0, 100.0)),
+               ("pose", pose(0, 100.0)))
+    assert out.of("cmd_vel")[0].v_m_s > 0
+    assert out.wake_at_s is not None and 100.5 < out.wake_at_s < 100.6
+    assert node.step(100.4, []).messages == [], "0.4 s: the pose is still fresh"
+    out = node.step(100.51, [])
+    (cmd,) = out.of("cmd_vel")
+    (state,) = out.of("nav_state")
+    assert (cmd.tick, cmd.v_m_s, cmd.w_rad_s, cmd.stamp_s) == (-1, 0.0, 0.0, 100.51)
+    assert state.controller == "stopped" and state.stop_reason.startswith("pose stale")
+    assert out.wake_at_s is None, "one stop per outage: nothing more to wake for"
+    assert node.step(101.5, []).messages == []
+    out = feed(node, 102.0, ("obstacles", obstacles(1, 102.0)), ("pose", pose(1, 102.0)))
+    assert out.of("cmd_vel")[0].tick == 1 and out.of("cmd_vel")[0].v_m_s > 0
+    assert node.step(102.6, []).of("cmd_vel")[0].tick == -1, "the next outage stops again"
+
+
+def test_realtime_serves_only_the_newest_of_a_backlog_of_poses() -> None:
+    node = NavigatorNode(PARAMS, 0.01, lockstep=False)
+    out = feed(node, 100.0, ("goal", GOAL), ("obstacles", obstacles(0, 100.0)),
+               ("pose", pose(3, 99.9)), ("pose", pose(4, 99.95)), ("pose", pose(5, 100.0)))
+    assert [c.tick for c in out.of("cmd_vel")] == [5]
+
+
+def _limits(v_max_m_s: float) -> msgs.VehicleLimits:
+    return msgs.VehicleLimits(
+        stamp_s=100.0, seq=0, autopilot="ardupilot", kinematic="unicycle", r_min_m=0.0,
+        v_max_m_s=v_max_m_s, w_max_rad_s=1.0, lateral_accel_max_m_s2=0.0, accel_max_m_s2=0.0,
+        decel_max_m_s2=2.0, alpha_max_rad_s2=0.0, command_timeout_s=0.5, braking_factor=1.0)
+
+
+def test_vehicle_limits_no_motion_before_them_then_planned_with() -> None:
+    node = NavigatorNode(PARAMS, 0.01, lockstep=False, vehicle_limits=True)
+    out = feed(node, 100.0, ("goal", GOAL), ("obstacles", obstacles(0, 100.0)),
+               ("pose", pose(0, 100.0)))
+    assert out.of("cmd_vel")[0].v_m_s == 0.0
+    assert out.of("nav_state")[0].stop_reason.startswith("waiting for the vehicle's limits")
+    out = feed(node, 100.05, ("vehicle_limits", _limits(0.3)), ("pose", pose(1, 100.05)))
+    assert node.params.v_max_m_s == 0.3 and out.log and out.log[0].startswith("vehicle limits")
+    assert 0 < out.of("cmd_vel")[0].v_m_s <= 0.3
+    # The same limits again (a new stamp) are not applied again.
+    out = feed(node, 100.1, ("vehicle_limits", dataclasses.replace(_limits(0.3), stamp_s=101.0)),
+               ("pose", pose(2, 100.1)))
+    assert out.log == []
+
+
+def test_estimator_node_answers_each_scan_and_counts_a_bad_one() -> None:
+    sensor = load_scenario("default").sensor
+    node = EstimatorNode(sensor.sigma_m)
+    ranges = tuple(None if abs(i - 20) > 4 else 2.0 for i in range(41))
+    scans = [msgs.Scan(stamp_s=t, seq=0, tick=k, pose=(0.0, 0.0, 0.0), angle_min_rad=-1.0,
+                       angle_increment_rad=0.05, range_max_m=5.0, ranges=ranges)
+             for k, t in ((0, 0.0), (1, 0.05))]
+    out = node.step(0.0, [Received("scan", s, 0.0) for s in scans])
+    assert [(o.tick, o.source) for o in out.of("obstacles")] == [(0, "estimated"),
+                                                                 (1, "estimated")]
+    assert len(out.of("obstacles")[1].tracks) >= 1
+    out = node.step(0.1, [Received("scan", scans[0], 0.1)])  # older than the last one
+    assert out.messages == [] and len(out.drops) == 1 and out.drops[0][0] == "scan"
+
+
+@pytest.mark.parametrize("node", [NavigatorNode(PARAMS, 0.01, lockstep=True),
+                                  EstimatorNode(0.01)])
+def test_nodes_declare_only_what_the_stack_file_lets_them_publish(node: object) -> None:
+    import yaml
+
+    from services.runner import Node
+
+    n: Node = node  # type: ignore[assignment]
+    stack = yaml.safe_load((REPO / "deploy" / "stack.yaml").read_text())
+    allowed = {s["name"]: set(s["publishes"]) for s in stack["services"]}
+    assert {t for t, _ in n.publications} <= allowed[n.service]
