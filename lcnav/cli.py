@@ -7,6 +7,7 @@
     lcnav sweep SPEC.yaml   parameter sweeps (grid/random)     -> DIR/sweep.parquet, .csv, *.png
     lcnav scenarios         list the shipped scenarios
     lcnav log info|recover, lcnav render, lcnav report   (review tools)
+    lcnav replay LOG.mcap   a log's inputs through a node, outputs diffed with the log
 """
 
 from __future__ import annotations
@@ -192,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     # Subcommands that live with the code they drive; each module registers its own parser.
     for module in ("lcnav.launcher", "lcnav.logtools", "lcnav.render_cmd", "lcnav.report",
-                   "lcnav.bench_perception", "lcnav.sweep"):
+                   "lcnav.bench_perception", "lcnav.sweep", "lcnav.replay"):
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as exc:
