@@ -17,13 +17,14 @@ failsafe, with the wall time and the seconds since the bridge started.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
-import threading
+import math
 import time
-from collections.abc import Sequence
-from dataclasses import astuple
+from collections.abc import Callable, Sequence
 from datetime import datetime
 from pathlib import Path
+from typing import Any, Protocol
 
 from lcnav_core.errors import LcnavInputError
 from services import messages as msgs
@@ -31,6 +32,7 @@ from services import transport
 from services.mavlink import codec
 from services.mavlink import params as vparams
 from services.mavlink.link import LinkParams, LinkStatus, PoseSample, VehicleLink
+from services.runner import IDLE_S, NodeBase, Outputs, Received, Subscription, run_node
 from services.service import service_parser, stop_event
 
 STATUS_PERIOD_S = 0.5
@@ -38,27 +40,172 @@ STATUS_PERIOD_S = 0.5
 LIMITS_PERIOD_S = 1.0
 
 
-def log(t0: float, t: float, text: str) -> None:
-    """One line of the bridge's log: the wall time of the event (``t`` on the monotonic clock
-    the link uses), seconds since start, what happened. Flushed at once: stdout is a file under
-    `lcnav up`, and a killed bridge must leave its story."""
-    when = datetime.fromtimestamp(time.time() - (time.monotonic() - t))
-    wall = when.strftime("%H:%M:%S.%f")[:-3]
-    print(f"{wall} +{t - t0:8.3f} s  {text}", flush=True)
+def log_line(t0: float, t: float, text: str, wall_s: float) -> str:
+    """One line of the bridge's log: the wall time of the event (``wall_s``; ``t`` on the
+    monotonic clock the link uses), seconds since start, what happened. The runner prints it
+    flushed at once: stdout is a file under `lcnav up`, and a killed bridge must leave its
+    story."""
+    wall = datetime.fromtimestamp(wall_s).strftime("%H:%M:%S.%f")[:-3]
+    return f"{wall} +{t - t0:8.3f} s  {text}"
 
 
-def _status_msg(st: LinkStatus) -> msgs.VehicleStatus:
+def _status_msg(st: LinkStatus, stamp_s: float) -> msgs.VehicleStatus:
     return msgs.VehicleStatus(
-        stamp_s=time.time(), seq=0, autopilot=st.autopilot,  # type: ignore[arg-type]
+        stamp_s=stamp_s, seq=0, autopilot=st.autopilot,  # type: ignore[arg-type]
         mode=st.mode, armed=st.armed, ekf_ready=st.ekf_ready, link_alive=st.link_alive,
         valid=st.valid, statustext=st.statustext[:200], commanding=st.commanding)
 
 
+def _content(m: msgs.Message) -> dict[str, object]:
+    """Everything but stamp and seq."""
+    return {k: v for k, v in m.to_dict().items() if k not in ("stamp_s", "seq")}
+
+
 def _changed(a: msgs.VehicleStatus | None, b: msgs.VehicleStatus) -> bool:
-    return a is None or astuple(a)[2:] != astuple(b)[2:]  # everything but stamp and seq
+    return a is None or _content(a) != _content(b)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+class Link(Protocol):
+    """What the bridge node uses of services.mavlink.link.VehicleLink (a fake in tests)."""
+
+    on_pose: Callable[[PoseSample], None] | None
+
+    def set_command(self, v_m_s: float, w_rad_s: float, stamp_s: float) -> None: ...
+
+    def arm(self) -> None: ...
+
+    def status(self) -> LinkStatus: ...
+
+    def drain_log(self) -> list[tuple[float, str]]: ...
+
+    def params(self) -> tuple[bool, dict[str, float], set[str]]: ...
+
+    def __enter__(self) -> Any: ...
+
+    def __exit__(self, *exc: object) -> None: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class BridgeSettings:
+    """The bridge's flags (see --help): autopilot, url, setpoint rate (Hz), command timeout
+    (s), HOLD after (s), highest pose rate (Hz), parameter read timeout (s), the assumed
+    WP_SPEED (m/s), the braking factor, and whether to arm."""
+
+    autopilot: str = "ardupilot"
+    url: str = "tcp:127.0.0.1:5760"
+    rate_hz: float = 20.0
+    cmd_timeout_s: float = 0.5
+    hold_after_s: float = 1.5
+    pose_rate_hz: float = 30.0
+    param_timeout_s: float = 5.0
+    wp_speed_m_s: float = 2.0
+    braking_factor: float = vparams.DEFAULT_BRAKING_FACTOR
+    arm: bool = False
+
+
+class BridgeNode(NodeBase):
+    """The bridge's logic around a link (services/runner.py): cmd_vel to the link; the link's
+    poses, status and the vehicle's limits to the bus; on stop a zero command that no later
+    cmd_vel overwrites. ``mono``: the link's clock (its log times, the pose rate limit)."""
+
+    service = "mavlink"
+    subscriptions = (Subscription("cmd_vel"),)
+    publications = (("pose", None), ("vehicle_status", None), ("vehicle_limits", None))
+
+    def __init__(self, link: Link, settings: BridgeSettings, *,
+                 clock: Callable[[], float] = time.time,
+                 mono: Callable[[], float] = time.monotonic) -> None:
+        self.link, self.settings, self.clock, self.mono = link, settings, clock, mono
+        self.t0 = mono()
+        self.limits: msgs.VehicleLimits | None = None
+        self.limits_at = self.sent_at = self.last_pose_s = -math.inf
+        self.sent: msgs.VehicleStatus | None = None
+        self.tick = 0
+        self.stopping = False
+
+    def attach(self, post: Callable[[Received], None]) -> Any:
+        # The link's thread only hands the sample over: a Zenoh put may block (congestion
+        # control BLOCK) and must never delay the setpoint stream.
+        self.link.on_pose = lambda sample: post(Received("", sample, self.clock()))
+        return self.link
+
+    def _log(self, t: float, text: str, now_s: float) -> str:
+        return log_line(self.t0, t, text, now_s - (self.mono() - t))
+
+    def start(self, now_s: float) -> Outputs:
+        s = self.settings
+        out = Outputs(wake_at_s=now_s + IDLE_S)
+        out.log.append(self._log(self.t0, (
+            f"lcnav-mavlink: {s.autopilot} at {s.url}, setpoints {s.rate_hz:g} Hz, command "
+            f"timeout {s.cmd_timeout_s:g} s, HOLD after {s.hold_after_s:g} s more"
+            + (", arming once the EKF is ready" if s.arm else ", not arming (no --arm)")), now_s))
+        if s.arm:
+            self.link.arm()
+        return out
+
+    def step(self, now_s: float, inputs: Sequence[Received]) -> Outputs:
+        out = Outputs(wake_at_s=now_s + IDLE_S)
+        samples = [r for r in inputs if r.topic == ""]
+        for r in inputs:
+            if r.topic == "cmd_vel" and not self.stopping:
+                # once stopping, the zero setpoint must not be overwritten
+                self.link.set_command(r.msg.v_m_s, r.msg.w_rad_s, r.msg.stamp_s)
+        out.log += [self._log(t, text, now_s) for t, text in self.link.drain_log()]
+        self._limits(now_s, out)
+        if samples:
+            self._pose(samples[-1].msg, now_s, out)
+        st = _status_msg(self.link.status(), now_s)
+        if _changed(self.sent, st) or self.mono() - self.sent_at >= STATUS_PERIOD_S:
+            self.sent, self.sent_at = st, self.mono()
+            out.publish("vehicle_status", st)
+        return out
+
+    def _limits(self, now_s: float, out: Outputs) -> None:
+        """The vehicle's limits once its parameters are read, then every LIMITS_PERIOD_S."""
+        s = self.settings
+        if self.limits is None:
+            done, read, _ = self.link.params()
+            if not done:
+                return
+            self.limits = vparams.derive_limits(
+                s.autopilot, read, wp_speed_default_m_s=s.wp_speed_m_s,
+                command_timeout_s=s.cmd_timeout_s, braking_factor=s.braking_factor,
+                missing_reason=f"not answered in {s.param_timeout_s:g} s")
+            out.log.append(self._log(self.mono(), "vehicle limits: "
+                                     + vparams.describe(self.limits), now_s))
+        if self.mono() - self.limits_at >= LIMITS_PERIOD_S:
+            self.limits_at = self.mono()
+            out.publish("vehicle_limits", type(self.limits).from_dict(
+                {**self.limits.to_dict(), "stamp_s": now_s}))
+
+    def _pose(self, sample: PoseSample, now_s: float, out: Outputs) -> None:
+        """The newest telemetry pose, at most ``pose_rate_hz``, stamped with the wall time
+        its telemetry arrived."""
+        if sample.stamp_s - self.last_pose_s < 1.0 / self.settings.pose_rate_hz:
+            return
+        self.last_pose_s, p = sample.stamp_s, sample.pose
+        wall = now_s - (self.mono() - sample.stamp_s)
+        out.publish("pose", msgs.Pose(stamp_s=wall, seq=0, tick=self.tick, x_m=p.x_m,
+                                      y_m=p.y_m, theta_rad=p.theta_rad, v_m_s=p.v_m_s,
+                                      w_rad_s=p.w_rad_s))
+        self.tick += 1
+
+    def finish(self, now_s: float, wait: Callable[[float], None] = time.sleep) -> Outputs:
+        """Clean stop: one zero setpoint out (if we are streaming), then the link closes."""
+        self.stopping = True
+        before = self.link.status().setpoints_sent
+        self.link.on_pose = None
+        self.link.set_command(0.0, 0.0, now_s)
+        deadline = self.mono() + 3.0 / self.settings.rate_hz
+        while self.link.status().setpoints_sent == before and self.mono() < deadline:
+            wait(0.005)
+        out = Outputs(log=[self._log(t, text, now_s) for t, text in self.link.drain_log()])
+        out.log.append(self._log(self.mono(), "stopping: zero setpoint sent, closing the link",
+                                 now_s))
+        return out
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = service_parser("mavlink", __doc__.split("\n\n")[0], scenario=False)
     parser.add_argument("--url", default="tcp:127.0.0.1:5760",
                         help="autopilot connection as pymavlink takes it: tcp:HOST:PORT, "
@@ -84,7 +231,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--braking-factor", type=float, default=vparams.DEFAULT_BRAKING_FACTOR,
                         help="braking assumed = the vehicle's deceleration parameter x this "
                         "(SITL braked at ~0.8 of ATC_ACCEL_MAX); in (0, 1]")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def link_from_args(args: argparse.Namespace) -> tuple[VehicleLink, BridgeSettings]:
+    """The link and the settings the flags ask for; LcnavInputError on a bad flag."""
     if not 10.0 <= args.rate <= 20.0:
         raise LcnavInputError(f"--rate {args.rate:g}: use 10-20 Hz setpoints")
     key = None
@@ -102,84 +253,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                         hold_timeout_s=args.hold_after, signing_key=key,
                         param_names=tuple(p.name for p in specs),
                         param_timeout_s=args.param_timeout)
+    return VehicleLink(params), BridgeSettings(
+        autopilot=args.autopilot, url=args.url, rate_hz=args.rate,
+        cmd_timeout_s=args.cmd_timeout, hold_after_s=args.hold_after,
+        pose_rate_hz=args.pose_rate, param_timeout_s=args.param_timeout,
+        wp_speed_m_s=args.wp_speed, braking_factor=args.braking_factor, arm=args.arm)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    link, settings = link_from_args(args)
     stop = stop_event()
-    link = VehicleLink(params)
-    t0 = time.monotonic()  # the link's clock
-    log(t0, t0, f"lcnav-mavlink: {args.autopilot} at {args.url}, setpoints {args.rate:g} Hz, "
-        f"command timeout {args.cmd_timeout:g} s, HOLD after {args.hold_after:g} s more"
-        + (", arming once the EKF is ready" if args.arm else ", not arming (no --arm)"))
-    min_gap_s = 1.0 / args.pose_rate
-    latest: list[PoseSample] = []
-    wake = threading.Event()
-
-    with transport.open_node(transport.config_from_args(args), args.robot, "mavlink") as node:
-        pose_pub = node.publisher("pose")
-        status_pub = node.publisher("vehicle_status")
-        limits_pub = node.publisher("vehicle_limits")
-        limits: msgs.VehicleLimits | None = None
-        limits_at = -1.0
-
-        def on_pose(sample: PoseSample) -> None:
-            # The link's thread only hands the sample over: a Zenoh put may block (congestion
-            # control BLOCK) and must never delay the setpoint stream.
-            latest[:] = [sample]
-            wake.set()
-
-        def on_cmd(m: msgs.CmdVel) -> None:  # Zenoh's thread
-            if not stop.is_set():  # once stopping, the zero setpoint must not be overwritten
-                link.set_command(m.v_m_s, m.w_rad_s, m.stamp_s)
-
-        link.on_pose = on_pose
-        with link:
-            node.subscribe("cmd_vel", callback=on_cmd)
-            node.declare_alive()
-            if args.arm:
-                link.arm()
-            sent: msgs.VehicleStatus | None = None
-            sent_at = last_pose_s = -1.0
-            tick = 0
-            while not stop.is_set():
-                wake.wait(0.05)
-                wake.clear()
-                for t, text in link.drain_log():
-                    log(t0, t, text)
-                if limits is None:
-                    done, read, _ = link.params()
-                    if done:
-                        limits = vparams.derive_limits(
-                            args.autopilot, read, wp_speed_default_m_s=args.wp_speed,
-                            command_timeout_s=args.cmd_timeout,
-                            braking_factor=args.braking_factor,
-                            missing_reason=f"not answered in {args.param_timeout:g} s")
-                        log(t0, time.monotonic(), "vehicle limits: " + vparams.describe(limits))
-                if limits is not None and time.monotonic() - limits_at >= LIMITS_PERIOD_S:
-                    limits_at = time.monotonic()
-                    limits_pub.publish(dataclasses.replace(limits, stamp_s=time.time()))
-                sample = latest[0] if latest else None
-                if sample is not None and sample.stamp_s - last_pose_s >= min_gap_s:
-                    last_pose_s, p = sample.stamp_s, sample.pose
-                    wall = time.time() - (time.monotonic() - sample.stamp_s)  # when it arrived
-                    pose_pub.publish(msgs.Pose(stamp_s=wall, seq=0, tick=tick, x_m=p.x_m,
-                                               y_m=p.y_m, theta_rad=p.theta_rad,
-                                               v_m_s=p.v_m_s, w_rad_s=p.w_rad_s))
-                    tick += 1
-                st = _status_msg(link.status())
-                now = time.monotonic()
-                if _changed(sent, st) or now - sent_at >= STATUS_PERIOD_S:
-                    sent, sent_at = status_pub.publish(st), now
-                node.publish_stats(time.time())
-            # Clean stop: one zero setpoint out (if we are streaming), then close.
-            before = link.status().setpoints_sent
-            link.on_pose = None
-            link.set_command(0.0, 0.0, time.time())
-            deadline = time.monotonic() + 3.0 / args.rate
-            while link.status().setpoints_sent == before and time.monotonic() < deadline:
-                time.sleep(0.005)
-            for t, text in link.drain_log():
-                log(t0, t, text)
-            log(t0, time.monotonic(), "stopping: zero setpoint sent, closing the link")
-        node.publish_stats(time.time(), force=True)
-    return 0
+    node = BridgeNode(link, settings)
+    return run_node(node, transport.config_from_args(args), args.robot, stop)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -17,6 +18,9 @@ from lcnav_core.scenario import load_scenario
 from services import convert
 from services import messages as msgs
 from services.estimator import EstimatorNode
+from services.mavlink.codec import EnuPose
+from services.mavlink.link import LinkStatus, PoseSample
+from services.mavlink_bridge import BridgeNode, BridgeSettings
 from services.navigator import NavigatorNode
 from services.runner import Outputs, Received
 
@@ -188,3 +192,125 @@ def test_nodes_declare_only_what_the_stack_file_lets_them_publish(node: object) 
     stack = yaml.safe_load((REPO / "deploy" / "stack.yaml").read_text())
     allowed = {s["name"]: set(s["publishes"]) for s in stack["services"]}
     assert {t for t, _ in n.publications} <= allowed[n.service]
+
+
+# ---------------------------------------------------------------------------------------------
+# The MAVLink bridge node, around a fake link (the link's own failsafes, zero speed after the
+# command timeout and HOLD after more, are LinkLogic's: tests/services/mavlink/test_link.py).
+
+
+class FakeLink:
+    """The part of VehicleLink the bridge node uses; a set_command counts as a setpoint sent
+    unless ``sending`` is off (a link that no longer streams)."""
+
+    def __init__(self) -> None:
+        self.on_pose: Any = None
+        self.commands: list[tuple[float, float, float]] = []
+        self.sending = True
+        self.setpoints = 0
+        self.params_done = False
+        self.mode = "GUIDED"
+        self.log: list[tuple[float, str]] = []
+
+    def set_command(self, v_m_s: float, w_rad_s: float, stamp_s: float) -> None:
+        self.commands.append((v_m_s, w_rad_s, stamp_s))
+        self.setpoints += int(self.sending)
+
+    def arm(self) -> None:
+        self.log.append((0.0, "arming"))
+
+    def status(self) -> LinkStatus:
+        return LinkStatus(autopilot="ardupilot", mode=self.mode, armed=True, ekf_ready=True,
+                          link_alive=True, valid=True, statustext="", commanding=True,
+                          setpoints_sent=self.setpoints)
+
+    def drain_log(self) -> list[tuple[float, str]]:
+        out, self.log = self.log, []
+        return out
+
+    def params(self) -> tuple[bool, dict[str, float], set[str]]:
+        return self.params_done, {}, set()
+
+    def __enter__(self) -> FakeLink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+
+class Mono:
+    """A hand-driven monotonic clock."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, dt: float) -> None:
+        self.t += dt
+
+
+def bridge(**settings: Any) -> tuple[BridgeNode, FakeLink, Mono]:
+    link, mono = FakeLink(), Mono()
+    return BridgeNode(link, BridgeSettings(**settings), mono=mono), link, mono
+
+
+def cmd(v: float, stamp_s: float) -> Received:
+    return Received("cmd_vel", msgs.CmdVel(stamp_s=stamp_s, seq=0, tick=-1, v_m_s=v,
+                                           w_rad_s=0.1), stamp_s)
+
+
+def test_bridge_forwards_commands_and_on_stop_sends_zero_that_no_command_overwrites() -> None:
+    node, link, mono = bridge()
+    node.start(1000.0)
+    node.step(1000.0, [cmd(0.5, 999.99)])
+    assert link.commands == [(0.5, 0.1, 999.99)]
+    out = node.finish(1000.1, wait=mono.sleep)
+    assert link.commands[-1] == (0.0, 0.0, 1000.1) and link.on_pose is None
+    assert mono.t == 0.0, "the zero setpoint went out at once: no wait"
+    assert out.log[-1].endswith("stopping: zero setpoint sent, closing the link")
+    node.step(1000.2, [cmd(0.7, 1000.2)])  # a command racing the stop
+    assert link.commands[-1] == (0.0, 0.0, 1000.1)
+
+
+def test_bridge_stop_waits_at_most_three_setpoint_periods_for_the_zero_setpoint() -> None:
+    node, link, mono = bridge(rate_hz=20.0)
+    link.sending = False  # e.g. not streaming (not in GUIDED): nothing will go out
+    node.finish(1000.0, wait=mono.sleep)
+    assert link.commands == [(0.0, 0.0, 1000.0)]
+    assert 3 / 20 <= mono.t < 3 / 20 + 0.01
+
+
+def test_bridge_publishes_poses_at_most_at_the_pose_rate() -> None:
+    node, _, mono = bridge(pose_rate_hz=30.0)
+    published = []
+    for k in range(5):  # telemetry at 40 Hz
+        mono.t = 0.025 * k
+        sample = PoseSample(pose=EnuPose(x_m=float(k), y_m=0.0, theta_rad=0.0, v_m_s=0.0,
+                                         w_rad_s=0.0), stamp_s=mono.t, time_boot_ms=25 * k)
+        published += node.step(1000.0 + mono.t, [Received("", sample, 1000.0 + mono.t)]).of("pose")
+    assert [(p.tick, p.x_m) for p in published] == [(0, 0.0), (1, 2.0), (2, 4.0)]
+    assert [p.stamp_s for p in published] == [1000.0, 1000.05, 1000.1]
+
+
+def test_bridge_limits_once_read_then_every_second_and_status_on_change() -> None:
+    node, link, mono = bridge()
+    out = node.step(1000.0, [])
+    assert out.of("vehicle_limits") == [] and len(out.of("vehicle_status")) == 1
+    link.params_done = True
+    mono.t = 0.1
+    out = node.step(1000.1, [])
+    (limits,) = out.of("vehicle_limits")
+    assert limits.stamp_s == 1000.1 and limits.command_timeout_s == 0.5
+    assert any("vehicle limits: " in line for line in out.log)
+    assert out.of("vehicle_status") == [], "unchanged status: only every 0.5 s"
+    mono.t = 0.7
+    out = node.step(1000.7, [])
+    assert out.of("vehicle_limits") == [] and len(out.of("vehicle_status")) == 1
+    link.mode = "HOLD"
+    mono.t = 0.75
+    out = node.step(1000.75, [])
+    assert [s.mode for s in out.of("vehicle_status")] == ["HOLD"], "a change: at once"
+    mono.t = 1.1
+    assert len(node.step(1001.1, []).of("vehicle_limits")) == 1
