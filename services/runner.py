@@ -79,6 +79,11 @@ class Outputs:
     def publish(self, topic: str, msg: msgs.Message, robot: str | None = None) -> None:
         self.messages.append((topic, robot, msg))
 
+    def publishers(self, robot: str | None = None) -> _Publishers:
+        """``topic -> publisher`` whose ``publish`` adds to these outputs (for helpers written
+        against transport publishers, such as services.world_io)."""
+        return _Publishers(self, robot)
+
     def of(self, topic: str) -> list[Any]:
         """The messages of ``topic`` (tests, replay)."""
         return [m for t, _, m in self.messages if t == topic]
@@ -94,6 +99,23 @@ class Outputs:
             self.wake_at_s = (other.wake_at_s if self.wake_at_s is None
                               else min(self.wake_at_s, other.wake_at_s))
         return self
+
+
+class _Publisher:
+    def __init__(self, out: Outputs, topic: str, robot: str | None) -> None:
+        self.out, self.topic, self.robot = out, topic, robot
+
+    def publish(self, msg: msgs.Message) -> msgs.Message:
+        self.out.publish(self.topic, msg, self.robot)
+        return msg
+
+
+class _Publishers:
+    def __init__(self, out: Outputs, robot: str | None) -> None:
+        self.out, self.robot = out, robot
+
+    def __getitem__(self, topic: str) -> _Publisher:
+        return _Publisher(self.out, topic, self.robot)
 
 
 class Node(Protocol):

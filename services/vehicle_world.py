@@ -13,23 +13,204 @@ older than its stale timeout means no perception that tick, so the navigator sto
 
 from __future__ import annotations
 
-import time
+import argparse
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
 
 from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.placement import place_scenario
-from lcnav_core.scenario import scenario_to_mapping
-from lcnav_core.sim import OUTCOMES, RUNNING, build_world, observe
-from services import convert, transport, world_io
+from lcnav_core.scenario import Scenario, scenario_to_mapping
+from lcnav_core.sim import OUTCOMES, RUNNING, WorldModel, build_world, observe
+from services import convert, topics, transport, world_io
 from services import messages as msgs
+from services.runner import IDLE_S, NodeBase, Outputs, Received, Subscription, run_node
 from services.service import parse, service_parser, stop_event
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+@dataclasses.dataclass(frozen=True)
+class VehicleWorldSettings:
+    """The vehicle world's flags (see --help): sensor noise seed, perception, tick period (s),
+    whether to wait for the vehicle to be armed and for its limits, where to write the placed
+    scenario, the services to wait for."""
+
+    seed: int = 0
+    perception: str = "truth"
+    period_s: float = 0.05
+    wait_armed: bool = True
+    wait_limits: bool = True
+    placed_out: Path | None = None
+    wait_for: tuple[str, ...] = ()
+
+
+class VehicleWorldNode(NodeBase):
+    """The vehicle world's logic (services/runner.py): it waits for the vehicle (pose, limits,
+    armed), places the scenario at its pose, then every period observes the world around the
+    latest fresh pose and publishes what the navigator perceives; a stale pose publishes no
+    perception (the navigator's obstacles go stale: it stops)."""
+
+    service = "world"
+    subscriptions = tuple(Subscription(t) for t in
+                          ("pose", "vehicle_status", "vehicle_limits", "nav_state", "cmd_vel"))
+    publications = tuple((t, None) for t in
+                         ("clock", "truth", "scan", "obstacles", "goal", "events", "result"))
+    linger_s = 30.0  # stay on the bus so late subscribers see the result
+
+    def __init__(self, scenario: Scenario, settings: VehicleWorldSettings, robot: str) -> None:
+        self.scenario, self.settings = scenario, settings
+        self.wait_for = tuple((robot, s) for s in settings.wait_for)
+        self.rng = np.random.default_rng([settings.seed, 1])
+        self.latest: dict[str, Received] = {}
+        self.nav_states: list[msgs.NavState] = []
+        self.world: WorldModel | None = None  # placed: running
+        self.finished = False
+
+    def start(self, now_s: float) -> Outputs:
+        s = self.settings
+        return Outputs(wake_at_s=now_s + IDLE_S, log=[
+            "waiting for the vehicle's pose" + ("" if not s.wait_limits else ", its limits")
+            + ("" if not s.wait_armed else " and for it to be armed")])
+
+    def _fresh(self, topic: str, now_s: float) -> Any:
+        r = self.latest.get(topic)
+        stale_s = topics.TOPICS[topic].stale_s
+        if r is None or (stale_s is not None and now_s - r.arrived_s > stale_s):
+            return None
+        return r.msg
+
+    def step(self, now_s: float, inputs: Sequence[Received]) -> Outputs:
+        out = Outputs()
+        for r in inputs:
+            self.latest[r.topic] = r
+            if r.topic == "nav_state":
+                self.nav_states.append(r.msg)
+            elif r.topic == "cmd_vel":
+                # Telemetry arrival at the bridge -> command back here (the navigator stamps
+                # its command with the pose's stamp; both this host's wall clock on loopback).
+                out.latency_ms.append(("pose->cmd_vel", 1e3 * (r.arrived_s - r.msg.stamp_s)))
+        if self.finished:
+            return out
+        if self.world is None:
+            if not self._vehicle_ready(now_s):
+                out.wake_at_s = now_s + IDLE_S
+                return out
+            self._place(now_s, out)
+        if now_s >= self.deadline:
+            self._tick(now_s, out)
+            self._schedule(now_s)
+        out.wake_at_s = None if out.done else self.deadline
+        return out
+
+    def _vehicle_ready(self, now_s: float) -> bool:
+        s = self.settings
+        status = self._fresh("vehicle_status", now_s)
+        return (self._fresh("pose", now_s) is not None
+                and (not s.wait_armed or (status is not None and status.armed))
+                and (not s.wait_limits or "vehicle_limits" in self.latest))
+
+    def _place(self, now_s: float, out: Outputs) -> None:
+        """The scenario placed at the vehicle's pose; the run starts."""
+        start: msgs.Pose = self.latest["pose"].msg
+        sc = self.scenario = place_scenario(self.scenario, (start.x_m, start.y_m,
+                                                            start.theta_rad))
+        if self.settings.placed_out is not None:
+            out.files.append((self.settings.placed_out,
+                              yaml.safe_dump(scenario_to_mapping(sc))))
+        out.log.append(f"placed {sc.name} at the vehicle's pose ({start.x_m:.2f}, "
+                       f"{start.y_m:.2f}, {start.theta_rad:.3f}); target {sc.target}")
+        self.world = build_world([sc])
+        self.goal = msgs.Goal(stamp_s=now_s, seq=0, x_m=sc.target[0], y_m=sc.target[1],
+                              radius_m=sc.target[2])
+        self.discovered = np.zeros(self.world.truth_valid.shape, dtype=bool)
+        self.acc = MetricsAccumulator.zeros(1)
+        self.missed = self.stale_stops = self.pose_stale = 0
+        self.outcome, self.tick = RUNNING, 0
+        self.pose_arr = np.array([[start.x_m, start.y_m, start.theta_rad]])
+        self.nav_states.clear()
+        out.publish("events", msgs.WorldEvent(
+            stamp_s=now_s, seq=0, tick=0, kind="started",
+            detail=f"{sc.name} placed at ({start.x_m:.3f}, {start.y_m:.3f}, "
+                   f"{start.theta_rad:.4f})"))
+        self.t0 = self.deadline = now_s
+
+    def _schedule(self, now_s: float) -> None:
+        period = self.settings.period_s
+        self.deadline += period
+        if now_s - self.deadline > period:  # a scheduling hiccup: skip ahead
+            self.missed += 1
+            self.deadline = now_s + period
+
+    def _tick(self, now_s: float, out: Outputs) -> None:
+        """One tick: perception around the latest fresh pose, the command's metrics."""
+        assert self.world is not None
+        t = now_s - self.t0
+        pose = self._fresh("pose", now_s)
+        if pose is None:  # no perception without a pose: the navigator stops
+            self.pose_stale += 1
+            if self.pose_stale == 1:
+                out.publish("events", msgs.WorldEvent(stamp_s=now_s, seq=0, tick=self.tick,
+                                                      kind="stopped_stale",
+                                                      detail="vehicle pose stale"))
+        else:
+            self.pose_stale = 0
+            self.pose_arr = np.array([[pose.x_m, pose.y_m, pose.theta_rad]])
+            if not self._perceive(t, now_s, out):
+                self._final(now_s, out)
+                return
+        cmd = self._fresh("cmd_vel", now_s)
+        if cmd is None and self.tick > 0:
+            self.stale_stops += 1
+        states, self.nav_states = self.nav_states, []  # the navigator steps per pose
+        bits = 0
+        for s in states:
+            bits |= convert.event_bits(s.events)
+        ok = np.array([all(s.stability_ok for s in states)])
+        command = (np.array([[cmd.v_m_s, cmd.w_rad_s]]) if cmd is not None
+                   else np.zeros((1, 2)))
+        self.acc = self.acc.command(command, np.array([bits]), ok)
+        self.tick += 1
+
+    def _perceive(self, t: float, now_s: float, out: Outputs) -> bool:
+        """Observe the world at the vehicle's pose and publish the perception; False once the
+        run has an outcome (collision, reached, timeout)."""
+        assert self.world is not None
+        obs = observe(self.world, self.pose_arr, t, self.discovered)
+        self.discovered = obs.discovered
+        self.acc = self.acc.observe(self.pose_arr, obs.clearance_m)
+        self.outcome = int(obs.outcome[0])
+        if self.outcome != RUNNING:
+            return False
+        if self.tick % 20 == 0:
+            out.publish("goal", self.goal)
+        out.publish("clock", msgs.Clock(stamp_s=now_s, seq=0, tick=self.tick, t_s=t,
+                                        dt_s=self.settings.period_s, mode="mavlink"))
+        world_io.publish_perception(out.publishers(), self.scenario, self.world, obs,  # type: ignore[arg-type]
+                                    self.pose_arr[0], t, self.tick, now_s,
+                                    self.settings.perception, self.rng)
+        return True
+
+    def _final(self, now_s: float, out: Outputs) -> None:
+        """The outcome (or "stopped") and the RunResult; the run is over."""
+        t = now_s - self.t0
+        name = OUTCOMES[self.outcome] if self.outcome != RUNNING else "stopped"
+        out.publish("events", msgs.WorldEvent(stamp_s=now_s, seq=0, tick=self.tick, kind=name))
+        out.publish("result", world_io.run_result(self.acc, name, t, self.pose_arr[0],
+                                                  self.settings.seed, now_s, self.missed,
+                                                  self.stale_stops))
+        self.finished = out.done = True
+
+    def finish(self, now_s: float) -> Outputs:
+        out = Outputs()
+        if self.world is not None and not self.finished:  # stopped from outside
+            self._final(now_s, out)
+        return out
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = service_parser("vehicle-world", __doc__.split("\n\n")[0])
     parser.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     parser.add_argument("--perception", choices=("truth", "estimated"), default="truth")
@@ -44,110 +225,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "needs them to drive, may still be waiting)")
     parser.add_argument("--placed-out", type=Path, default=None,
                         help="write the placed scenario (world-frame YAML) to this file")
-    args, scenario = parse(parser, argv)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args, scenario = parse(build_parser(), argv)
     assert scenario is not None
-    stop = stop_event()
-    period = 1.0 / args.rate if args.rate else scenario.navigator.dt_s
-    rng = np.random.default_rng([args.seed, 1])
-
-    with transport.open_node(transport.config_from_args(args), args.robot, "world") as node:
-        pub = {name: node.publisher(name) for name in
-               ("clock", "truth", "scan", "obstacles", "goal", "events", "result")}
-        poses = node.subscribe("pose")
-        status = node.subscribe("vehicle_status")
-        limits = node.subscribe("vehicle_limits")
-        nav_states = node.subscribe("nav_state", queue_size=256)
-        cmds = node.subscribe("cmd_vel", callback=lambda m: _latency(node, m))
-        node.declare_alive()
-        wanted = [s for s in args.wait_for.split(",") if s]
-        if wanted:
-            node.wait_for_alive(wanted, timeout_s=30.0)
-        print("waiting for the vehicle's pose" + ("" if args.no_wait_limits else ", its limits")
-              + ("" if args.no_wait_armed else " and for it to be armed"), flush=True)
-        while not stop.is_set() and (poses.fresh() is None or not (
-                args.no_wait_armed or ((st := status.fresh()) is not None and st.armed))
-                or not (args.no_wait_limits or limits.latest is not None)):
-            stop.wait(0.05)
-        if stop.is_set():
-            return 0
-        start = poses.latest
-        assert start is not None
-        scenario = place_scenario(scenario, (start.x_m, start.y_m, start.theta_rad))
-        if args.placed_out is not None:
-            args.placed_out.write_text(yaml.safe_dump(scenario_to_mapping(scenario)))
-        print(f"placed {scenario.name} at the vehicle's pose ({start.x_m:.2f}, "
-              f"{start.y_m:.2f}, {start.theta_rad:.3f}); target {scenario.target}", flush=True)
-        world = build_world([scenario])
-        goal = msgs.Goal(stamp_s=time.time(), seq=0, x_m=scenario.target[0],
-                         y_m=scenario.target[1], radius_m=scenario.target[2])
-        discovered = np.zeros(world.truth_valid.shape, dtype=bool)
-        acc = MetricsAccumulator.zeros(1)
-        missed = stale_stops = pose_stale = 0
-        outcome, tick = RUNNING, 0
-        pose_arr = np.array([[start.x_m, start.y_m, start.theta_rad]])
-        pub["events"].publish(msgs.WorldEvent(
-            stamp_s=time.time(), seq=0, tick=0, kind="started",
-            detail=f"{scenario.name} placed at ({start.x_m:.3f}, {start.y_m:.3f}, "
-                   f"{start.theta_rad:.4f})"))
-        t0 = deadline = time.monotonic()
-        while not stop.is_set():
-            t, stamp = time.monotonic() - t0, time.time()
-            pose = poses.fresh()
-            if pose is None:  # no perception without a pose: the navigator stops
-                pose_stale += 1
-                if pose_stale == 1:
-                    pub["events"].publish(msgs.WorldEvent(stamp_s=stamp, seq=0, tick=tick,
-                                                          kind="stopped_stale",
-                                                          detail="vehicle pose stale"))
-            else:
-                pose_stale = 0
-                pose_arr = np.array([[pose.x_m, pose.y_m, pose.theta_rad]])
-                obs = observe(world, pose_arr, t, discovered)
-                discovered = obs.discovered
-                acc = acc.observe(pose_arr, obs.clearance_m)
-                outcome = int(obs.outcome[0])
-                if outcome != RUNNING:
-                    break
-                if tick % 20 == 0:
-                    pub["goal"].publish(goal)
-                pub["clock"].publish(msgs.Clock(stamp_s=stamp, seq=0, tick=tick, t_s=t,
-                                                dt_s=period, mode="mavlink"))
-                world_io.publish_perception(pub, scenario, world, obs, pose_arr[0], t, tick,
-                                            stamp, args.perception, rng)
-            cmd = cmds.fresh()
-            if cmd is None and tick > 0:
-                stale_stops += 1
-            states = nav_states.drain()  # the navigator steps per pose, faster than us
-            bits = 0
-            for s in states:
-                bits |= convert.event_bits(s.events)
-            events = np.array([bits])
-            ok = np.array([all(s.stability_ok for s in states)])
-            command = np.array([[cmd.v_m_s, cmd.w_rad_s]]) if cmd is not None else np.zeros((1, 2))
-            acc = acc.command(command, events, ok)
-            tick += 1
-            node.publish_stats(stamp)
-            deadline += period
-            if time.monotonic() - deadline > period:  # a scheduling hiccup: skip ahead
-                missed += 1
-                deadline = time.monotonic() + period
-            stop.wait(max(0.0, deadline - time.monotonic()))
-
-        t, stamp = time.monotonic() - t0, time.time()
-        name = OUTCOMES[outcome] if outcome != RUNNING else "stopped"
-        pub["events"].publish(msgs.WorldEvent(stamp_s=stamp, seq=0, tick=tick, kind=name))
-        pub["result"].publish(world_io.run_result(acc, name, t, pose_arr[0], args.seed, stamp,
-                                                  missed, stale_stops))
-        node.publish_stats(stamp, force=True)
-        stop.wait(timeout=30.0)  # stay on the bus so late subscribers see the result
-    return 0
-
-
-def _latency(node: transport.Node, cmd: msgs.CmdVel) -> None:
-    """Telemetry arrival at the bridge -> command back here (the navigator stamps its command
-    with the pose's stamp; both are this host's wall clock on loopback)."""
-    with node.counters.lock:
-        node.counters.add_latency("pose->cmd_vel", 1e3 * (time.time() - cmd.stamp_s))
+    settings = VehicleWorldSettings(
+        seed=args.seed, perception=args.perception,
+        period_s=1.0 / args.rate if args.rate else scenario.navigator.dt_s,
+        wait_armed=not args.no_wait_armed, wait_limits=not args.no_wait_limits,
+        placed_out=args.placed_out, wait_for=tuple(s for s in args.wait_for.split(",") if s))
+    node = VehicleWorldNode(scenario, settings, args.robot)
+    return run_node(node, transport.config_from_args(args), args.robot, stop_event())
 
 
 if __name__ == "__main__":

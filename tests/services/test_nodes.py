@@ -23,6 +23,7 @@ from services.mavlink.link import LinkStatus, PoseSample
 from services.mavlink_bridge import BridgeNode, BridgeSettings
 from services.navigator import NavigatorNode
 from services.runner import Outputs, Received
+from services.vehicle_world import VehicleWorldNode, VehicleWorldSettings
 
 REPO = Path(__file__).resolve().parents[2]
 PARAMS = NavigatorParams()
@@ -314,3 +315,43 @@ def test_bridge_limits_once_read_then_every_second_and_status_on_change() -> Non
     assert [s.mode for s in out.of("vehicle_status")] == ["HOLD"], "a change: at once"
     mono.t = 1.1
     assert len(node.step(1001.1, []).of("vehicle_limits")) == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# The vehicle world (MAVLink mode).
+
+
+def _status(armed: bool) -> msgs.VehicleStatus:
+    return msgs.VehicleStatus(stamp_s=0.0, seq=0, autopilot="ardupilot", mode="GUIDED",
+                              armed=armed, ekf_ready=True, link_alive=True, valid=True,
+                              statustext="", commanding=False)
+
+
+def test_vehicle_world_waits_places_then_a_stale_pose_stops_perception() -> None:
+    scenario = load_scenario("default")
+    node = VehicleWorldNode(scenario, VehicleWorldSettings(period_s=0.05), "r1")
+    assert "armed" in node.start(100.0).log[0]
+    vehicle = msgs.Pose(stamp_s=100.0, seq=0, tick=0, x_m=50.0, y_m=-20.0, theta_rad=1.0,
+                        v_m_s=0.0, w_rad_s=0.0)
+    assert node.step(100.0, [Received("pose", vehicle, 100.0),
+                             Received("vehicle_status", _status(False), 100.0)]).messages == []
+    assert node.step(100.01, [Received("vehicle_status", _status(True), 100.01)]).messages == []
+    out = node.step(100.02, [Received("vehicle_limits", _limits(0.5), 100.02)])
+    assert [m.kind for m in out.of("events")] == ["started"]
+    assert set(t for t, _, _ in out.messages) == {"events", "goal", "clock", "truth", "scan",
+                                                  "obstacles"}
+    assert node.scenario.start == pytest.approx((50.0, -20.0, 1.0)), "placed at the vehicle"
+    assert out.of("scan")[0].pose == pytest.approx((50.0, -20.0, 1.0))
+    assert out.wake_at_s == pytest.approx(100.07)
+    assert node.step(100.05, []).messages == [], "before the next tick"
+    # No pose since 100.0: stale (0.5 s) at 100.55; one stopped_stale event, no perception.
+    out = node.step(100.56, [])
+    assert [(m.kind, m.detail) for m in out.of("events")] == [("stopped_stale",
+                                                               "vehicle pose stale")]
+    assert out.of("scan") == out.of("clock") == []
+    assert node.step(100.62, []).messages == [], "stale still: said once"
+    out = node.finish(101.0)
+    (result,) = out.of("result")
+    assert result.outcome == "stopped" and [m.kind for m in out.of("events")] == ["stopped"]
+    assert result.stale_stops == 2, "ticks after the first without a fresh command"
+    assert node.finish(101.1).messages == [], "the result goes out once"
