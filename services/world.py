@@ -14,10 +14,10 @@ obstacles through its sensor.
 
 from __future__ import annotations
 
-import threading
-import time
+import argparse
+import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -26,38 +26,280 @@ from lcnav_core.scenario import Scenario, crowd_placement
 from lcnav_core.sim import (
     OUTCOMES,
     RUNNING,
-    Observation,
-    WorldModel,
     build_crowd,
     build_world,
     integrate,
     observe,
 )
-from services import convert, transport
+from services import convert, topics, transport
 from services import messages as msgs
+from services.runner import NodeBase, Outputs, Received, Subscription, run_node
 from services.service import parse, service_parser, stop_event
 from services.world_io import publish_perception, run_result
 
 TOPICS_OUT = ("clock", "pose", "truth", "scan", "obstacles", "goal", "events", "result")
 
 
-@dataclass
-class RobotIO:
-    """One robot's topics and running figures inside the world."""
+@dataclasses.dataclass(frozen=True)
+class WorldSettings:
+    """The world's flags (see --help): robots, sensor noise seed, perception, lockstep or real
+    time, the real-time tick period (s), the lockstep command timeout (s), the services to
+    wait for as (robot, service)."""
+
+    robots: tuple[str, ...] = ("r1",)
+    seed: int = 0
+    perception: str = "truth"
+    lockstep: bool = True
+    period_s: float = 0.05
+    cmd_timeout_s: float = 2.0
+    wait_for: tuple[tuple[str, str], ...] = ()
+
+
+@dataclasses.dataclass
+class RobotState:
+    """One robot's inputs and running figures inside the world."""
 
     name: str
-    pub: dict[str, transport.Publisher[msgs.Message]]
-    cmds: transport.Subscriber[msgs.CmdVel]
-    nav_states: transport.Subscriber[msgs.NavState]
     goal: msgs.Goal
     rng: np.random.Generator
-    acc: MetricsAccumulator = field(default_factory=lambda: MetricsAccumulator.zeros(1))
+    acc: MetricsAccumulator = dataclasses.field(
+        default_factory=lambda: MetricsAccumulator.zeros(1))
     missed: int = 0
     stale_stops: int = 0
     outcome: int = RUNNING
+    finished: bool = False  # its outcome (or "stopped") and result are published
+    cmds: dict[int, Received] = dataclasses.field(default_factory=dict)
+    latest_cmd: Received | None = None
+    nav_states: dict[int, msgs.NavState] = dataclasses.field(default_factory=dict)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+class WorldNode(NodeBase):
+    """The world's logic (services/runner.py): per tick k it observes, publishes, collects
+    the command answering tick k (lockstep: each robot's, or a miss after ``cmd_timeout_s``;
+    real time: the latest fresh one at the tick's deadline on the wall-clock grid) and steps
+    the world."""
+
+    service = "world"
+    linger_s = 30.0  # stay on the bus until stopped so late subscribers see the result
+
+    def __init__(self, scenario: Scenario, settings: WorldSettings) -> None:
+        self.scenario, self.settings = scenario, settings
+        names = settings.robots
+        if len(names) == 1:
+            self.world, targets = build_world([scenario]), [scenario.target]
+        else:
+            starts, targets = crowd_placement(scenario, len(names))
+            self.world = build_crowd(scenario, starts, targets)
+        self.robots = [RobotState(
+            name=r, goal=msgs.Goal(stamp_s=0.0, seq=0, x_m=targets[j][0], y_m=targets[j][1],
+                                   radius_m=targets[j][2]),
+            # Robot 0 draws from the stream lcnav_core.sim uses, so a lone robot matches it.
+            rng=np.random.default_rng([settings.seed, 1] if j == 0 else [settings.seed, 1, j]))
+            for j, r in enumerate(names)]
+        self.subscriptions = tuple(Subscription(t, robot=r) for r in names
+                                   for t in ("cmd_vel", "nav_state"))
+        self.publications = tuple((t, r) for r in names for t in TOPICS_OUT)
+        self.wait_for = settings.wait_for
+        self.cmd_stale_s = topics.TOPICS["cmd_vel"].stale_s or 0.3
+        self.dt = scenario.navigator.dt_s
+        self.done = False
+
+    # -- the simulation: one method per tick, the rest is messages and scheduling ----------
+
+    def _simulate(self, commands: list[tuple[np.ndarray, msgs.NavState | None]] | None) -> None:
+        """Account each robot's command of the tick and step the world (``None``: reset to
+        tick 0), then observe it; robots whose run ends get their outcome."""
+        if commands is None:
+            self.pose = self.world.starts.copy()
+            self.actuated = np.zeros((len(self.robots), 2))
+            self.discovered = self.world.initial_discovered()
+            self.tick = 0
+        else:
+            command = np.zeros((len(self.robots), 2))
+            for j in self.active:
+                command[j] = commands[j][0][0]
+                r = self.robots[j]
+                r.acc = convert.account_command(r.acc, command[j:j + 1], commands[j][1])
+            self.pose, self.actuated = integrate(self.pose, command, self.actuated,
+                                                 self.world.robot, self.dt)
+            self.tick += 1
+        t = self.tick * self.dt
+        self.obs = observe(self.world, self.pose, t, self.discovered, self.actuated)
+        self.discovered = self.obs.discovered
+        for j, r in enumerate(self.robots):
+            if r.outcome == RUNNING and not r.finished:
+                r.acc = r.acc.observe(self.pose[j:j + 1], self.obs.clearance_m[j:j + 1])
+                r.outcome = int(self.obs.outcome[j])
+
+    # -- per tick ------------------------------------------------------------------------------
+
+    def _stamp(self, now_s: float) -> float:
+        return self.tick * self.dt if self.settings.lockstep else now_s
+
+    def _begin_tick(self, now_s: float, out: Outputs) -> None:
+        """After the simulation: results of robots that ended, tick k published; or the end."""
+        for j, r in enumerate(self.robots):
+            if not r.finished and r.outcome != RUNNING:
+                self._finish_robot(j, now_s, out)
+        self.active = [j for j, r in enumerate(self.robots) if not r.finished]
+        if not self.active:
+            self._end(now_s, out)
+            return
+        stamp = self._stamp(now_s)
+        for j in self.active:
+            self._publish_tick(j, stamp, out.publishers(self.robots[j].name))
+        self.sent_s = now_s
+        for r in self.robots:  # a late answer to an earlier tick never drives
+            r.cmds = {k: c for k, c in r.cmds.items() if k >= self.tick}
+            r.nav_states = {k: s for k, s in r.nav_states.items() if k >= self.tick}
+
+    def _publish_tick(self, j: int, stamp: float, pub: Any) -> None:
+        """Everything robot j's navigator and the observers need for tick k."""
+        r, tick, t = self.robots[j], self.tick, self.tick * self.dt
+        if tick % 20 == 0:  # 1 Hz, so late joiners get it
+            pub["goal"].publish(r.goal)
+        mode = "lockstep" if self.settings.lockstep else "realtime"
+        pub["clock"].publish(msgs.Clock(stamp_s=stamp, seq=0, tick=tick, t_s=t, dt_s=self.dt,
+                                        mode=mode))
+        pub["pose"].publish(msgs.Pose(
+            stamp_s=stamp, seq=0, tick=tick, x_m=float(self.pose[j, 0]),
+            y_m=float(self.pose[j, 1]), theta_rad=float(self.pose[j, 2]),
+            v_m_s=float(self.actuated[j, 0]), w_rad_s=float(self.actuated[j, 1])))
+        # Static truth is republished at 1 Hz for late joiners; moving truth every tick.
+        publish_perception(pub, self.scenario, self.world, self.obs, self.pose[j], t, tick,
+                           stamp, self.settings.perception, r.rng, row=j,
+                           with_truth=bool(self.world.movers) or tick % 20 == 0)
+
+    def _answered(self, now_s: float) -> bool:
+        """Lockstep: every robot has its command of tick k and the navigator's state of it,
+        or has waited ``cmd_timeout_s`` for them. Real time: the tick's deadline is past."""
+        if not self.settings.lockstep:
+            return now_s >= self.deadline(self.tick)
+        timeout = self.settings.cmd_timeout_s
+        for j in self.active:
+            r = self.robots[j]
+            cmd = r.cmds.get(self.tick)
+            if cmd is None and now_s < self.sent_s + timeout:
+                return False
+            # The state is published just before the command, but Zenoh may hand the two
+            # topics over on different threads: wait as long for it, so the metrics stay
+            # those of `lcnav sim` even under load.
+            if (cmd is not None and self.tick not in r.nav_states
+                    and now_s < cmd.arrived_s + timeout):
+                return False
+        return True
+
+    def deadline(self, tick: int) -> float:
+        """Real time: when tick ``tick``'s command is taken (the wall-clock tick grid)."""
+        return self.t0 + (tick + 1) * self.settings.period_s
+
+    def _wake_at(self) -> float | None:
+        if self.done:
+            return None
+        if not self.settings.lockstep:
+            return self.deadline(self.tick)
+        timeout, times = self.settings.cmd_timeout_s, []
+        for j in self.active:
+            r = self.robots[j]
+            cmd = r.cmds.get(self.tick)
+            times.append(self.sent_s + timeout if cmd is None else cmd.arrived_s + timeout)
+        return min(times)
+
+    def _commands(self, now_s: float, out: Outputs) -> list[tuple[np.ndarray,
+                                                                   msgs.NavState | None]]:
+        """Each robot's command of tick k (a stop if none) and the navigator's state of it."""
+        commands: list[tuple[np.ndarray, msgs.NavState | None]] = []
+        stamp = self._stamp(now_s)
+        for r in self.robots:
+            got = r.cmds.get(self.tick) if self.settings.lockstep else self._fresh_cmd(r, now_s)
+            if got is None and not r.finished:
+                if self.settings.lockstep:
+                    r.missed += 1
+                    out.publish("events", msgs.WorldEvent(stamp_s=stamp, seq=0, tick=self.tick,
+                                                          kind="miss"), r.name)
+                elif self.tick > 0:
+                    r.stale_stops += 1
+            cmd: msgs.CmdVel | None = got.msg if got is not None else None
+            command = (np.array([[cmd.v_m_s, cmd.w_rad_s]]) if cmd is not None
+                       else np.zeros((1, 2)))
+            commands.append((command, r.nav_states.get(cmd.tick) if cmd is not None else None))
+        if not self.settings.lockstep and now_s - self.deadline(self.tick) > \
+                self.settings.period_s:  # a scheduling hiccup
+            for j in self.active:
+                self.robots[j].missed += 1
+        return commands
+
+    def _fresh_cmd(self, r: RobotState, now_s: float) -> Received | None:
+        """Real time: the newest command, if within cmd_vel's stale timeout by arrival and by
+        stamp (a command held up on the way answers an old pose; its stamp is that pose's
+        wall time)."""
+        c = r.latest_cmd
+        if c is None or now_s - c.arrived_s > self.cmd_stale_s:
+            return None
+        return c if now_s - c.msg.stamp_s <= self.cmd_stale_s else None
+
+    # -- the node ------------------------------------------------------------------------------
+
+    def start(self, now_s: float) -> Outputs:
+        out = Outputs()
+        self.t0 = now_s
+        for r in self.robots:
+            out.publish("events", msgs.WorldEvent(stamp_s=0.0, seq=0, tick=0, kind="started",
+                                                  detail=self.scenario.name), r.name)
+        self._simulate(None)
+        self._begin_tick(now_s, out)
+        out.wake_at_s = self._wake_at()
+        return out
+
+    def step(self, now_s: float, inputs: Sequence[Received]) -> Outputs:
+        out = Outputs()
+        by_name = {r.name: r for r in self.robots}
+        for item in inputs:
+            r = by_name[item.robot]
+            if item.topic == "nav_state":
+                r.nav_states[item.msg.tick] = item.msg
+                continue
+            r.cmds[item.msg.tick], r.latest_cmd = item, item
+            if item.msg.tick == self.tick and not self.done:
+                out.latency_ms.append(("scan->cmd_vel", 1e3 * (item.arrived_s - self.sent_s)))
+        # Real time behind schedule: tick after tick without waiting, each taking the newest
+        # command there is; lockstep: one tick per complete set of answers.
+        while not self.done and self._answered(now_s):
+            self._simulate(self._commands(now_s, out))
+            self._begin_tick(now_s, out)
+        out.wake_at_s = self._wake_at()
+        out.done = self.done
+        return out
+
+    def _finish_robot(self, j: int, now_s: float, out: Outputs) -> None:
+        """Publish robot j's outcome ("stopped" if it has none) and its RunResult."""
+        r = self.robots[j]
+        t, stamp = self.tick * self.dt, self._stamp(now_s)
+        name = OUTCOMES[r.outcome] if r.outcome != RUNNING else "stopped"
+        out.publish("events", msgs.WorldEvent(stamp_s=stamp, seq=0, tick=self.tick, kind=name),
+                    r.name)
+        out.publish("result", run_result(r.acc, name, t, self.pose[j], self.settings.seed,
+                                         stamp, r.missed, r.stale_stops), r.name)
+        r.finished = True
+
+    def _end(self, now_s: float, out: Outputs) -> None:
+        # No integration after this: the robot stands still. The signal trials
+        # (benchmarks/bench_signals.py) time a shutdown's zero command from this wall time.
+        out.log.append(f"lcnav-world: stopped integrating after tick {self.tick} at wall time "
+                       f"{now_s:.6f}")
+        for j, r in enumerate(self.robots):
+            if not r.finished:  # stopped from outside before an outcome
+                self._finish_robot(j, now_s, out)
+        self.done = out.done = True
+
+    def finish(self, now_s: float) -> Outputs:
+        out = Outputs()
+        if not self.done:
+            self._end(now_s, out)
+        return out
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = service_parser("world", __doc__.split("\n\n")[0])
     parser.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     parser.add_argument("--perception", choices=("truth", "estimated"), default="truth",
@@ -72,189 +314,26 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "alive before tick 0, as SERVICE or ROBOT/SERVICE")
     parser.add_argument("--cmd-timeout", type=float, default=2.0,
                         help="lockstep: seconds to wait for the command of a tick (a miss)")
-    args, scenario = parse(parser, argv)
+    return parser
+
+
+def settings_from_args(args: argparse.Namespace, scenario: Scenario) -> WorldSettings:
+    wait_for = []
+    for entry in filter(None, args.wait_for.split(",")):
+        robot, _, service = entry.rpartition("/")
+        wait_for.append((robot or args.robot, service))
+    return WorldSettings(
+        robots=tuple(r for r in args.robots.split(",") if r) or (args.robot,), seed=args.seed,
+        perception=args.perception, lockstep=args.mode == "lockstep",
+        period_s=1.0 / args.rate if args.rate else scenario.navigator.dt_s,
+        cmd_timeout_s=args.cmd_timeout, wait_for=tuple(wait_for))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args, scenario = parse(build_parser(), argv)
     assert scenario is not None
-    stop = stop_event()
-    names = [r for r in args.robots.split(",") if r] or [args.robot]
-    if len(names) == 1:
-        world = build_world([scenario])
-        targets = [scenario.target]
-    else:
-        starts, targets = crowd_placement(scenario, len(names))
-        world = build_crowd(scenario, starts, targets)
-    dt = scenario.navigator.dt_s
-    period = 1.0 / args.rate if args.rate else dt
-    lockstep = args.mode == "lockstep"
-
-    with transport.open_node(transport.config_from_args(args), args.robot, "world") as node:
-        robots = [RobotIO(
-            name=r, pub={t: node.publisher(t, robot=r) for t in TOPICS_OUT},
-            cmds=node.subscribe("cmd_vel", robot=r, queue_size=256),
-            nav_states=node.subscribe("nav_state", robot=r, queue_size=256),
-            goal=msgs.Goal(stamp_s=0.0, seq=0, x_m=targets[j][0], y_m=targets[j][1],
-                           radius_m=targets[j][2]),
-            # Robot 0 draws from the stream lcnav_core.sim uses, so a lone robot matches it.
-            rng=np.random.default_rng([args.seed, 1] if j == 0 else [args.seed, 1, j]))
-            for j, r in enumerate(names)]
-        node.declare_alive()
-        for entry in filter(None, args.wait_for.split(",")):
-            robot, _, service = entry.rpartition("/")
-            transport.wait_for_alive(node.session, robot or args.robot, [service], 30.0)
-
-        pose = world.starts.copy()
-        actuated = np.zeros((len(robots), 2))
-        discovered = world.initial_discovered()
-        tick = 0
-        t0_wall = time.monotonic()
-        for r in robots:
-            r.pub["events"].publish(msgs.WorldEvent(stamp_s=0.0, seq=0, tick=0, kind="started",
-                                                    detail=scenario.name))
-        while not stop.is_set():
-            t = tick * dt
-            stamp = t if lockstep else time.time()
-            obs = observe(world, pose, t, discovered, actuated)
-            discovered = obs.discovered
-            active = []
-            for j, r in enumerate(robots):
-                if r.outcome != RUNNING:
-                    continue
-                r.acc = r.acc.observe(pose[j:j + 1], obs.clearance_m[j:j + 1])
-                r.outcome = int(obs.outcome[j])
-                if r.outcome != RUNNING:
-                    _finish(r, pose[j], tick, dt, lockstep, args.seed)
-                else:
-                    active.append(j)
-            if not active:
-                break
-            for j in active:
-                _publish_tick(robots[j], j, tick, t, stamp, pose, actuated, obs, world, scenario,
-                              args.mode, args.perception)
-            sent_wall = time.monotonic()
-
-            command = np.zeros((len(robots), 2))
-            deadline = t0_wall + (tick + 1) * period
-            for j in active:
-                r = robots[j]
-                if lockstep:
-                    cmd = _await_tick(r.cmds, tick, args.cmd_timeout, stop)
-                    if cmd is None:
-                        r.missed += 1
-                        r.pub["events"].publish(msgs.WorldEvent(stamp_s=stamp, seq=0, tick=tick,
-                                                                kind="miss"))
-                    else:
-                        _latency(node, "scan->cmd_vel", time.monotonic() - sent_wall)
-                else:
-                    remaining = deadline - time.monotonic()
-                    if remaining > 0:
-                        try:
-                            r.cmds.wait_for(lambda m, k=tick: m.tick == k, timeout_s=remaining)
-                            _latency(node, "scan->cmd_vel", time.monotonic() - sent_wall)
-                        except transport.TransportError:
-                            pass  # no answer this tick: the last fresh command, or a stop
-                    # Behind schedule there is no wait: the commands that arrived meanwhile
-                    # still count. The newest drives, if within cmd_vel's stale timeout.
-                    r.cmds.drain()
-                    cmd = r.cmds.fresh()
-                    # Fresh on arrival is not enough: a command held up on the way (a stalled
-                    # link, a backlog) answers an old pose. Its stamp is that pose's wall time.
-                    if cmd is not None and time.time() - cmd.stamp_s > (r.cmds.stale_s or 0.3):
-                        cmd = None
-                    if cmd is None and tick > 0:
-                        r.stale_stops += 1
-                if cmd is not None:
-                    command[j] = (cmd.v_m_s, cmd.w_rad_s)
-                # Lockstep waits as long as for the command, so the metrics stay those of
-                # `lcnav sim` even under load; real time takes what is there.
-                state = (_nav_state_for(r.nav_states, cmd.tick,
-                                        args.cmd_timeout if lockstep else 0.0)
-                         if cmd is not None else None)
-                r.acc = convert.account_command(r.acc, command[j:j + 1], state)
-            if not lockstep:
-                if (remaining := deadline - time.monotonic()) > 0:
-                    stop.wait(remaining)  # every robot answered early: hold the tick grid
-                if time.monotonic() - deadline > period:  # a scheduling hiccup
-                    for j in active:
-                        robots[j].missed += 1
-            pose, actuated = integrate(pose, command, actuated, world.robot, dt)
-            tick += 1
-            node.publish_stats(stamp)
-
-        # No integration after this line: the robot stands still. The signal trials
-        # (benchmarks/bench_signals.py) time a shutdown's zero command from this wall time.
-        print(f"lcnav-world: stopped integrating after tick {tick} at wall time "
-              f"{time.time():.6f}", flush=True)
-        for j, r in enumerate(robots):
-            if r.outcome == RUNNING:  # stopped from outside before an outcome
-                _finish(r, pose[j], tick, dt, lockstep, args.seed)
-        node.publish_stats(time.time(), force=True)
-        # Stay on the bus until stopped so late subscribers (the launcher) can see the result.
-        stop.wait(timeout=30.0)
-    return 0
-
-
-def _publish_tick(r: RobotIO, j: int, tick: int, t: float, stamp: float, pose: np.ndarray,
-                  actuated: np.ndarray, obs: Observation, world: WorldModel, scenario: Scenario,
-                  mode: str, perception: str) -> None:
-    """Everything robot j's navigator and the observers need for tick k."""
-    if tick % 20 == 0:  # 1 Hz, so late joiners get it
-        r.pub["goal"].publish(r.goal)
-    r.pub["clock"].publish(msgs.Clock(stamp_s=stamp, seq=0, tick=tick, t_s=t,
-                                      dt_s=world.dt_s, mode=mode))  # type: ignore[arg-type]
-    r.pub["pose"].publish(msgs.Pose(
-        stamp_s=stamp, seq=0, tick=tick, x_m=float(pose[j, 0]), y_m=float(pose[j, 1]),
-        theta_rad=float(pose[j, 2]), v_m_s=float(actuated[j, 0]), w_rad_s=float(actuated[j, 1])))
-    # Static truth is republished at 1 Hz for late joiners; moving truth every tick.
-    publish_perception(r.pub, scenario, world, obs, pose[j], t, tick, stamp, perception, r.rng,
-                       row=j, with_truth=bool(world.movers) or tick % 20 == 0)
-
-
-def _finish(r: RobotIO, pose: np.ndarray, tick: int, dt: float, lockstep: bool,
-            seed: int) -> None:
-    """Publish robot r's outcome and its RunResult."""
-    t = tick * dt
-    stamp = t if lockstep else time.time()
-    name = OUTCOMES[r.outcome] if r.outcome != RUNNING else "stopped"
-    r.pub["events"].publish(msgs.WorldEvent(stamp_s=stamp, seq=0, tick=tick, kind=name))
-    r.pub["result"].publish(run_result(r.acc, name, t, pose, seed, stamp, r.missed,
-                                       r.stale_stops))
-    if r.outcome == RUNNING:
-        r.outcome = -1  # published as stopped; never again
-
-
-def _await_tick(cmds: transport.Subscriber[msgs.CmdVel], tick: int, timeout_s: float,
-                stop: threading.Event) -> msgs.CmdVel | None:
-    """The command answering `tick`; older ones are skipped (a late answer to a missed tick)."""
-    deadline = time.monotonic() + timeout_s
-    while (remaining := deadline - time.monotonic()) > 0:
-        # SIGTERM's handler runs inside this wait, which then resumes: look every 50 ms.
-        cmd = cmds.get(timeout_s=min(remaining, 0.05))
-        if cmd is not None and cmd.tick == tick:
-            return cmd
-        if stop.is_set():
-            return None
-    return None
-
-
-def _nav_state_for(states: transport.Subscriber[msgs.NavState], tick: int,
-                   wait_s: float) -> msgs.NavState | None:
-    """The navigator's state for `tick`. It is published just before the tick's command, but
-    Zenoh may hand the two topics to us on different threads, so wait briefly for it."""
-    deadline = time.monotonic() + wait_s
-    while True:
-        for s in states.drain():
-            if s.tick == tick:
-                return s
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            return None
-        s = states.get(timeout_s=remaining)
-        if s is not None and s.tick == tick:
-            return s
-
-
-def _latency(node: transport.Node, hop: str, seconds: float) -> None:
-    with node.counters.lock:
-        node.counters.add_latency(hop, 1e3 * seconds)
+    node = WorldNode(scenario, settings_from_args(args, scenario))
+    return run_node(node, transport.config_from_args(args), args.robot, stop_event())
 
 
 if __name__ == "__main__":
