@@ -15,15 +15,17 @@ import pytest
 from lcnav_core.navigator import NavigatorParams, NavigatorState, navigator_step
 from lcnav_core.perception import obstacles_from_tracks
 from lcnav_core.scenario import load_scenario
+from lcnav_core.sim import integrate
 from services import convert
 from services import messages as msgs
 from services.estimator import EstimatorNode
 from services.mavlink.codec import EnuPose
 from services.mavlink.link import LinkStatus, PoseSample
 from services.mavlink_bridge import BridgeNode, BridgeSettings
-from services.navigator import NavigatorNode
+from services.navigator import NavigatorNode, stop_state
 from services.runner import Outputs, Received
 from services.vehicle_world import VehicleWorldNode, VehicleWorldSettings
+from services.world import WorldNode, WorldSettings
 
 REPO = Path(__file__).resolve().parents[2]
 PARAMS = NavigatorParams()
@@ -355,3 +357,86 @@ def test_vehicle_world_waits_places_then_a_stale_pose_stops_perception() -> None
     assert result.outcome == "stopped" and [m.kind for m in out.of("events")] == ["stopped"]
     assert result.stale_stops == 2, "ticks after the first without a fresh command"
     assert node.finish(101.1).messages == [], "the result goes out once"
+
+
+# ---------------------------------------------------------------------------------------------
+# The world: lockstep matching, the miss, the real-time grid and stale commands.
+
+
+def _cmd(tick: int, v: float, stamp_s: float, at_s: float) -> Received:
+    return Received("cmd_vel", msgs.CmdVel(stamp_s=stamp_s, seq=0, tick=tick, v_m_s=v,
+                                           w_rad_s=0.2), at_s, "r1")
+
+
+def _state(tick: int, at_s: float) -> Received:
+    return Received("nav_state", stop_state(tick, 0.0, ""), at_s, "r1")
+
+
+def _after(pose0: np.ndarray, v: float, w: float, world: WorldNode) -> np.ndarray:
+    """lcnav_core's plant from ``pose0`` (3,) under (v, w) for one tick, from rest."""
+    new, _ = integrate(pose0[None], np.array([[v, w]]), np.zeros((1, 2)), world.world.robot,
+                       world.dt)
+    return new[0]
+
+
+def test_world_lockstep_steps_once_the_command_and_state_of_the_tick_are_in() -> None:
+    scenario = load_scenario("default")
+    node = WorldNode(scenario, WorldSettings(cmd_timeout_s=2.0))
+    out = node.start(1000.0)
+    (p0,) = out.of("pose")
+    assert (p0.tick, p0.stamp_s) == (0, 0.0) and [e.kind for e in out.of("events")] == ["started"]
+    assert out.wake_at_s == 1002.0
+    out = node.step(1000.1, [_cmd(0, 0.5, 0.0, 1000.1)])
+    assert out.of("pose") == [], "the command is in, the navigator's state of tick 0 not yet"
+    assert out.latency_ms == [("scan->cmd_vel", pytest.approx(100.0))]
+    out = node.step(1000.2, [_state(0, 1000.2)])
+    (p1,) = out.of("pose")
+    assert (p1.tick, p1.stamp_s) == (1, scenario.navigator.dt_s)
+    want = _after(np.array(scenario.start), 0.5, 0.2, node)
+    assert (p1.x_m, p1.y_m, p1.theta_rad) == tuple(want)
+    assert out.wake_at_s == 1002.2
+
+
+def test_world_lockstep_miss_stops_the_robot_for_that_tick_and_a_late_answer_is_ignored() -> None:
+    scenario = load_scenario("default")
+    node = WorldNode(scenario, WorldSettings(cmd_timeout_s=2.0))
+    node.start(1000.0)
+    assert node.step(1001.9, []).messages == []
+    out = node.step(1002.0, [])  # 2 s without tick 0's command: a miss
+    assert [(e.kind, e.tick) for e in out.of("events")] == [("miss", 0)]
+    (p1,) = out.of("pose")
+    assert (p1.tick, p1.x_m, p1.y_m, p1.v_m_s) == (1, scenario.start[0], scenario.start[1], 0.0)
+    late = node.step(1002.1, [_cmd(0, 0.5, 0.0, 1002.1), _state(0, 1002.1)])
+    assert late.messages == [] and late.latency_ms == [], "tick 0 is gone"
+    out = node.step(1002.2, [_cmd(1, 0.5, 0.05, 1002.2), _state(1, 1002.2)])
+    assert [p.tick for p in out.of("pose")] == [2] and out.of("pose")[0].v_m_s > 0
+    (result,) = node.finish(1002.3).of("result")
+    assert (result.outcome, result.missed_ticks) == ("stopped", 1)
+
+
+def test_world_realtime_takes_the_fresh_command_at_the_deadline_and_stops_on_a_stale_one() -> None:
+    scenario = load_scenario("default")
+    node = WorldNode(scenario, WorldSettings(lockstep=False, period_s=0.05))
+    out = node.start(1000.0)
+    assert out.of("pose")[0].stamp_s == 1000.0 and out.wake_at_s == pytest.approx(1000.05)
+    assert node.step(1000.02, [_cmd(0, 0.5, 1000.0, 1000.02)]).of("pose") == [], "held"
+    out = node.step(1000.05, [])
+    (p1,) = out.of("pose")
+    assert p1.tick == 1 and p1.stamp_s == 1000.05
+    assert (p1.x_m, p1.y_m) == tuple(_after(np.array(scenario.start), 0.5, 0.2, node)[:2])
+    # Tick 1's answer arrives in time but stamped 0.35 s ago (held up on the way): a stop.
+    out = node.step(1000.1, [_cmd(1, 0.5, 999.75, 1000.09)])
+    (p2,) = out.of("pose")
+    assert p2.v_m_s < p1.v_m_s, "the robot brakes"
+    (result,) = node.finish(1000.12).of("result")
+    assert (result.stale_stops, result.missed_ticks) == (1, 0)
+
+
+def test_world_realtime_behind_schedule_runs_the_ticks_it_owes_and_counts_the_hiccup() -> None:
+    node = WorldNode(load_scenario("default"), WorldSettings(lockstep=False, period_s=0.05))
+    node.start(1000.0)
+    out = node.step(1000.19, [])  # 3 deadlines passed: 1000.05, .10, .15
+    assert [p.tick for p in out.of("pose")] == [1, 2, 3]
+    assert out.wake_at_s == pytest.approx(1000.2), "back on the grid"
+    (result,) = node.finish(1000.195).of("result")
+    assert result.missed_ticks == 2, "ticks 0 and 1 were taken over a period late"
