@@ -51,9 +51,9 @@ import queue
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, ClassVar
 
 import yaml
 import zenoh
@@ -339,136 +339,103 @@ class Viz:
         self.last_trail_t: dict[str, float] = {}
 
     def derive(self, robot: str, m: msgs.Message, t_s: float) -> list[tuple[str, str, Any]]:
-        base = f"/viz/{robot}"
-        out: list[tuple[str, str, Any]] = []
-        if isinstance(m, msgs.Pose):
-            out.append(
-                (
-                    f"{base}/tf",
-                    "foxglove.FrameTransform",
-                    {
-                        "timestamp": _time(t_s),
-                        "parent_frame_id": m.frame_id,
-                        "child_frame_id": "base_link",
-                        "translation": {"x": m.x_m, "y": m.y_m, "z": 0.0},
-                        "rotation": _yaw(m.theta_rad),
-                    },
-                )
-            )
-            out.append(
-                (
-                    f"{base}/pose",
-                    "foxglove.PoseInFrame",
-                    {
-                        "timestamp": _time(t_s),
-                        "frame_id": m.frame_id,
-                        "pose": _pose(m.x_m, m.y_m, m.theta_rad),
-                    },
-                )
-            )
-            trail = self.trails.setdefault(robot, collections.deque(maxlen=self.p.trail_points))
-            trail.append((m.x_m, m.y_m))
-            if t_s - self.last_trail_t.get(robot, -math.inf) >= TRAIL_PERIOD_S and len(trail) > 1:
-                self.last_trail_t[robot] = t_s
-                line = {
-                    "type": 0,
+        derive = self._BY_TYPE.get(type(m))
+        return derive(self, f"/viz/{robot}", robot, m, t_s) if derive is not None else []
+
+    def _of_pose(self, base: str, robot: str, m: msgs.Pose,
+                 t_s: float) -> list[tuple[str, str, Any]]:
+        out: list[tuple[str, str, Any]] = [
+            (f"{base}/tf", "foxglove.FrameTransform", {
+                "timestamp": _time(t_s),
+                "parent_frame_id": m.frame_id,
+                "child_frame_id": "base_link",
+                "translation": {"x": m.x_m, "y": m.y_m, "z": 0.0},
+                "rotation": _yaw(m.theta_rad),
+            }),
+            (f"{base}/pose", "foxglove.PoseInFrame", {
+                "timestamp": _time(t_s),
+                "frame_id": m.frame_id,
+                "pose": _pose(m.x_m, m.y_m, m.theta_rad),
+            }),
+        ]
+        trail = self.trails.setdefault(robot, collections.deque(maxlen=self.p.trail_points))
+        trail.append((m.x_m, m.y_m))
+        if t_s - self.last_trail_t.get(robot, -math.inf) >= TRAIL_PERIOD_S and len(trail) > 1:
+            self.last_trail_t[robot] = t_s
+            line = {
+                "type": 0,
+                "pose": _pose(0, 0, 0),
+                "thickness": 0.03,
+                "scale_invariant": False,
+                "points": [{"x": x, "y": y, "z": 0.01} for x, y in trail],
+                "color": _TRAIL,
+                "colors": [],
+                "indices": [],
+            }
+            out.append((f"{base}/trail", "foxglove.SceneUpdate",
+                        _scene(t_s, [_entity(t_s, "trail", lines=[line])])))
+        return out
+
+    def _of_scan(self, base: str, robot: str, m: msgs.Scan,
+                 t_s: float) -> list[tuple[str, str, Any]]:
+        n = len(m.ranges)
+        return [(f"{base}/scan", "foxglove.LaserScan", {
+            "timestamp": _time(t_s),
+            "frame_id": "base_link",
+            "pose": _pose(0, 0, 0),
+            "start_angle": m.angle_min_rad,
+            "end_angle": m.angle_min_rad + m.angle_increment_rad * max(n - 1, 0),
+            # JSON has no inf: a value beyond range_max shows as no return.
+            "ranges": [r if r is not None else m.range_max_m * 2 for r in m.ranges],
+            "intensities": [],
+        })]
+
+    def _of_truth(self, base: str, robot: str, m: msgs.Truth,
+                  t_s: float) -> list[tuple[str, str, Any]]:
+        ents = []
+        for o in m.obstacles:
+            if o.vertices:
+                pts = [{"x": x, "y": y, "z": 0.02} for x, y in o.vertices]
+                prim = {"lines": [{
+                    "type": 1,
                     "pose": _pose(0, 0, 0),
                     "thickness": 0.03,
                     "scale_invariant": False,
-                    "points": [{"x": x, "y": y, "z": 0.01} for x, y in trail],
-                    "color": _TRAIL,
+                    "points": pts,
+                    "color": _TRUE,
                     "colors": [],
                     "indices": [],
-                }
-                out.append(
-                    (
-                        f"{base}/trail",
-                        "foxglove.SceneUpdate",
-                        _scene(t_s, [_entity(t_s, "trail", lines=[line])]),
-                    )
-                )
-        elif isinstance(m, msgs.Scan):
-            n = len(m.ranges)
-            out.append(
-                (
-                    f"{base}/scan",
-                    "foxglove.LaserScan",
-                    {
-                        "timestamp": _time(t_s),
-                        "frame_id": "base_link",
-                        "pose": _pose(0, 0, 0),
-                        "start_angle": m.angle_min_rad,
-                        "end_angle": m.angle_min_rad + m.angle_increment_rad * max(n - 1, 0),
-                        # JSON has no inf: a value beyond range_max shows as no return.
-                        "ranges": [r if r is not None else m.range_max_m * 2 for r in m.ranges],
-                        "intensities": [],
-                    },
-                )
-            )
-        elif isinstance(m, msgs.Truth):
-            ents = []
-            for o in m.obstacles:
-                if o.vertices:
-                    pts = [{"x": x, "y": y, "z": 0.02} for x, y in o.vertices]
-                    prim = {
-                        "lines": [
-                            {
-                                "type": 1,
-                                "pose": _pose(0, 0, 0),
-                                "thickness": 0.03,
-                                "scale_invariant": False,
-                                "points": pts,
-                                "color": _TRUE,
-                                "colors": [],
-                                "indices": [],
-                            }
-                        ]
-                    }
-                else:
-                    prim = {"cylinders": [_cylinder(*o.ellipse, color=_TRUE)]}
-                ents.append(_entity(t_s, f"truth/{o.id}", **prim))
-            x, y, r = m.target
-            ents.append(_entity(t_s, "target", cylinders=[_cylinder(x, y, r, r, 0.0, _TARGET)]))
-            out.append((f"{base}/truth", "foxglove.SceneUpdate", _scene(t_s, ents)))
-        elif isinstance(m, msgs.Obstacles):
-            grow = self.p.robot_radius_m + self.p.margin_m
-            est, ei = [], []
-            for tr_ in m.tracks:
-                h, k, A, B, om = tr_.ellipse
-                est.append(
-                    _entity(
-                        t_s, f"{m.source}/{tr_.id}", cylinders=[_cylinder(h, k, A, B, om, _EST)]
-                    )
-                )
-                ei.append(
-                    _entity(
-                        t_s,
-                        f"ei/{tr_.id}",
-                        lines=[_ellipse_line(h, k, A + grow, B + grow, om, _EI)],
-                    )
-                )
-            out.append((f"{base}/obstacles", "foxglove.SceneUpdate", _scene(t_s, est)))
-            out.append((f"{base}/influence", "foxglove.SceneUpdate", _scene(t_s, ei)))
-        elif isinstance(m, msgs.Goal):
-            out.append(
-                (
-                    f"{base}/goal",
-                    "foxglove.SceneUpdate",
-                    _scene(
-                        t_s,
-                        [
-                            _entity(
-                                t_s,
-                                "goal",
-                                cylinders=[
-                                    _cylinder(m.x_m, m.y_m, m.radius_m, m.radius_m, 0.0, _TARGET)
-                                ],
-                            )
-                        ],
-                    ),
-                )
-            )
-        return out
+                }]}
+            else:
+                prim = {"cylinders": [_cylinder(*o.ellipse, color=_TRUE)]}
+            ents.append(_entity(t_s, f"truth/{o.id}", **prim))
+        x, y, r = m.target
+        ents.append(_entity(t_s, "target", cylinders=[_cylinder(x, y, r, r, 0.0, _TARGET)]))
+        return [(f"{base}/truth", "foxglove.SceneUpdate", _scene(t_s, ents))]
+
+    def _of_obstacles(self, base: str, robot: str, m: msgs.Obstacles,
+                      t_s: float) -> list[tuple[str, str, Any]]:
+        grow = self.p.robot_radius_m + self.p.margin_m
+        est, ei = [], []
+        for tr_ in m.tracks:
+            h, k, A, B, om = tr_.ellipse
+            est.append(_entity(t_s, f"{m.source}/{tr_.id}",
+                               cylinders=[_cylinder(h, k, A, B, om, _EST)]))
+            ei.append(_entity(t_s, f"ei/{tr_.id}",
+                              lines=[_ellipse_line(h, k, A + grow, B + grow, om, _EI)]))
+        return [(f"{base}/obstacles", "foxglove.SceneUpdate", _scene(t_s, est)),
+                (f"{base}/influence", "foxglove.SceneUpdate", _scene(t_s, ei))]
+
+    def _of_goal(self, base: str, robot: str, m: msgs.Goal,
+                 t_s: float) -> list[tuple[str, str, Any]]:
+        goal = _cylinder(m.x_m, m.y_m, m.radius_m, m.radius_m, 0.0, _TARGET)
+        return [(f"{base}/goal", "foxglove.SceneUpdate",
+                 _scene(t_s, [_entity(t_s, "goal", cylinders=[goal])]))]
+
+    _BY_TYPE: ClassVar[dict[type, Callable[..., list[tuple[str, str, Any]]]]] = {
+        msgs.Pose: _of_pose, msgs.Scan: _of_scan, msgs.Truth: _of_truth,
+        msgs.Obstacles: _of_obstacles, msgs.Goal: _of_goal,
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -707,7 +674,7 @@ def load_params(path: Path | None) -> LoggerParams:
     return from_mapping(LoggerParams, data, where=str(path))
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lcnav-logger", description=__doc__.splitlines()[0])
     tr.add_common_args(p)
     p.add_argument(
@@ -723,27 +690,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="stop after this many seconds (default: until SIGINT/SIGTERM)",
     )
     p.add_argument("--no-viz", action="store_true", help="do not write the /viz Foxglove topics")
-    args = p.parse_args(argv)
-    try:
-        params = load_params(args.config)
-        if args.no_viz:
-            params = dataclasses.replace(params, viz=False)
-        cfg = tr.config_from_args(args)
-    except (LcnavInputError, tr.TransportError, ValueError) as exc:
-        print(f"lcnav-logger: {exc}", file=sys.stderr)
-        return 2
-    stop = threading.Event()
-    set_on_signal(stop)  # SIGINT, SIGTERM
-    watch_launcher(stop)  # under lcnav up: stop, and exit, once the launcher is gone
-    path = segment_path(args.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rec = Recorder(path, params, args.robot)
-    with tr.open_node(cfg, args.robot, SERVICE) as node:
+    return p
+
+
+def record(cfg: zenoh.Config, robot: str, path: Path, params: LoggerParams,
+           duration_s: float | None, stop: threading.Event) -> msgs.ServiceStats:
+    """Record ``lcnav/**`` into ``path`` until ``stop`` (or ``duration_s``); the final stats."""
+    rec = Recorder(path, params, robot)
+    with tr.open_node(cfg, robot, SERVICE) as node:
         sub = node.session.declare_subscriber(topics.ALL_PATTERN, rec.on_sample)
         node.declare_alive()
         print(f"lcnav-logger: recording {topics.ALL_PATTERN} into {path}", flush=True)
         stats_pub = node.publisher(f"{topics.STATS}/{SERVICE}")
-        t_end = math.inf if args.duration_s is None else time.monotonic() + args.duration_s
+        t_end = math.inf if duration_s is None else time.monotonic() + duration_s
         while not stop.wait(min(tr.Node.STATS_PERIOD_S, max(t_end - time.monotonic(), 0))):
             if time.monotonic() >= t_end:
                 break
@@ -757,6 +716,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"lcnav-logger: wrote {total} messages to {path} ({dropped} dropped"
           + (f": {dict(st.dropped)}, in {rec.gap_records} gap record(s) on "
              f"{topics.LOG_GAP_CHANNEL}" if dropped else "") + ")", flush=True)
+    return st
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        params = load_params(args.config)
+        if args.no_viz:
+            params = dataclasses.replace(params, viz=False)
+        cfg = tr.config_from_args(args)
+    except (LcnavInputError, tr.TransportError, ValueError) as exc:
+        print(f"lcnav-logger: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    set_on_signal(stop)  # SIGINT, SIGTERM
+    watch_launcher(stop)  # under lcnav up: stop, and exit, once the launcher is gone
+    path = segment_path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record(cfg, args.robot, path, params, args.duration_s, stop)
     return 0
 
 
