@@ -37,6 +37,30 @@ class RenderResult:
     missing: list[str] = field(default_factory=list)
 
 
+def _encode(frames: Iterator[tuple[float, NDArray[np.uint8]]], out: Path, size: int,
+            fps: float, preset: str, on_frame: Callable[[int], None] | None,
+            ) -> tuple[VideoWriter | None, float | None, float | None]:
+    """Write ``frames`` (sim time, image) into the MP4 ``out``: (the closed writer, or None
+    if there was no frame, and the first and last frame's sim time)."""
+    t_first = t_last = None
+    # The file is only created once there is something to draw: a log without poses must
+    # not leave an empty, unplayable MP4 behind.
+    writer: VideoWriter | None = None
+    try:
+        for t, img in frames:
+            if writer is None:
+                writer = VideoWriter(out, size, size, fps, preset=preset, background=True)
+            writer.write(img)
+            t_first = t if t_first is None else t_first
+            t_last = t
+            if on_frame is not None:
+                on_frame(writer.frames)
+    finally:
+        if writer is not None:
+            writer.close()
+    return writer, t_first, t_last
+
+
 def render_log(mcap_path: str | Path, out: str | Path, fps: float = 20, size: int = 800,
                follow: bool = False, speed: float = 1.0, robot: str | None = None,
                progress: bool = True, preset: str = DEFAULT_PRESET,
@@ -71,29 +95,17 @@ def render_log(mcap_path: str | Path, out: str | Path, fps: float = 20, size: in
         if robot is None:
             raise ValueError("following a log that is being written needs the robot's name")
         messages = read_segments(mcap_path, stopping, robot, FOLDED, report)
+
     def frames() -> Iterator[tuple[float, NDArray[np.uint8]]]:
         for _robot, name, msg in messages:
             seq.push(name, msg)
             yield from seq.due()
         yield from seq.flush()
 
-    t_first = t_last = None
-    # The file is only created once there is something to draw: a log without poses must
-    # not leave an empty, unplayable MP4 behind.
-    writer: VideoWriter | None = None
     try:
-        for t, img in frames():
-            if writer is None:
-                writer = VideoWriter(out, size, size, fps, preset=preset, background=True)
-            writer.write(img)
-            t_first = t if t_first is None else t_first
-            t_last = t
-            if on_frame is not None:
-                on_frame(writer.frames)
+        writer, t_first, t_last = _encode(frames(), out, size, fps, preset, on_frame)
     finally:
         bar.close()
-        if writer is not None:
-            writer.close()
     if writer is None:
         raise LcnavInputError(
             f"{mcap_path}: no pose message for robot {robot or '(any)'} in the log, so there is "

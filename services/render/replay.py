@@ -20,7 +20,7 @@ import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
@@ -95,6 +95,47 @@ class GrowingFile:
         return self._f.tell()
 
 
+def _channel_ref(parsed: dict[int, topics.TopicRef | None],
+                 channel: Any) -> topics.TopicRef | None:
+    """The registry topic of an MCAP channel, cached per channel id (None: /viz/... and
+    anything foreign)."""
+    ref = parsed.get(channel.id, ...)
+    if ref is ...:
+        try:
+            ref = topics.parse(channel.topic)
+        except KeyError:
+            ref = None
+        parsed[channel.id] = ref
+    return ref
+
+
+def _decode_counted(rep: LogReport, ref: topics.TopicRef, topic: str,
+                    data: bytes) -> msgs.Message | None:
+    """The message of one record, counted in ``rep``; None (counted as bad) if invalid."""
+    try:
+        m = ref.spec.type.decode(data)
+    except msgs.MessageError as exc:
+        rep.bad_payloads += 1
+        if len(rep.bad_examples) < 3:
+            rep.bad_examples.append(f"{topic}: {exc}")
+        return None
+    rep.messages += 1
+    rep.per_topic[ref.name] = rep.per_topic.get(ref.name, 0) + 1
+    if rep.first_stamp_s is None or m.stamp_s < rep.first_stamp_s:
+        rep.first_stamp_s = m.stamp_s
+    if rep.last_stamp_s is None or m.stamp_s > rep.last_stamp_s:
+        rep.last_stamp_s = m.stamp_s
+    return m
+
+
+def _truncation(p: Path, pos: int, rep: LogReport, exc: Exception) -> str:
+    return (f"{p.name} ends early: reading stopped at byte {pos} of {rep.bytes_total} "
+            f"({type(exc).__name__}: {exc or 'end of data'}); everything after the last "
+            f"complete chunk is missing (last stamp read: "
+            f"{'none' if rep.last_stamp_s is None else f'{rep.last_stamp_s:.2f} s'}). "
+            "`lcnav log recover` rewrites the readable part as a clean file")
+
+
 def read_log(path: str | Path, robot: str | None = None,
              names: tuple[str, ...] | None = None, report: LogReport | None = None,
              progress: Callable[[int], None] | None = None,
@@ -131,44 +172,20 @@ def read_log(path: str | Path, robot: str | None = None,
                     pos = f.tell()
                     progress(pos - last_pos)
                     last_pos = pos
-                ref = parsed.get(channel.id, ...)
-                if ref is ...:
-                    try:
-                        ref = topics.parse(channel.topic)
-                    except KeyError:
-                        ref = None  # /viz/... and anything foreign
-                    parsed[channel.id] = ref
+                ref = _channel_ref(parsed, channel)
                 if ref is None:
                     continue
                 if robot is None:
                     robot = ref.robot
-                if ref.robot != robot or (names is not None and ref.name not in names):
-                    rep.robots.add(ref.robot)
-                    continue
                 rep.robots.add(ref.robot)
-                try:
-                    m = ref.spec.type.decode(message.data)
-                except msgs.MessageError as exc:
-                    rep.bad_payloads += 1
-                    if len(rep.bad_examples) < 3:
-                        rep.bad_examples.append(f"{channel.topic}: {exc}")
+                if ref.robot != robot or (names is not None and ref.name not in names):
                     continue
-                rep.messages += 1
-                rep.per_topic[ref.name] = rep.per_topic.get(ref.name, 0) + 1
-                if rep.first_stamp_s is None or m.stamp_s < rep.first_stamp_s:
-                    rep.first_stamp_s = m.stamp_s
-                if rep.last_stamp_s is None or m.stamp_s > rep.last_stamp_s:
-                    rep.last_stamp_s = m.stamp_s
-                yield ref.robot, ref.name, m
+                m = _decode_counted(rep, ref, channel.topic, message.data)
+                if m is not None:
+                    yield ref.robot, ref.name, m
         except (McapError, struct.error, zlib.error, EOFError, ValueError) as exc:
             # A log cut short (crash, kill, copy in progress): keep what was read, say where.
-            pos = f.tell()
-            rep.truncated = (
-                f"{p.name} ends early: reading stopped at byte {pos} of {rep.bytes_total} "
-                f"({type(exc).__name__}: {exc or 'end of data'}); everything after the last "
-                f"complete chunk is missing (last stamp read: "
-                f"{'none' if rep.last_stamp_s is None else f'{rep.last_stamp_s:.2f} s'}). "
-                "`lcnav log recover` rewrites the readable part as a clean file")
+            rep.truncated = _truncation(p, f.tell(), rep, exc)
         finally:
             rep.bytes_read = f.tell()
             rep.bytes_total = max(rep.bytes_total, rep.bytes_read)
