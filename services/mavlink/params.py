@@ -36,7 +36,7 @@ braking-distance margin built on it is not optimistic.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from lcnav_core.errors import LcnavInputError
@@ -121,7 +121,25 @@ def derive_limits(
     """
     if not 0 < braking_factor <= 1:
         raise LcnavInputError(f"braking factor {braking_factor!r}: must be in (0, 1]")
-    specs = params_for(autopilot, wp_speed_default_m_s)
+    values, fallbacks = _values(params_for(autopilot, wp_speed_default_m_s), read,
+                                missing_reason)
+    derive = _ardupilot_limits if autopilot == "ardupilot" else _px4_limits
+    kind, r_min, v_max, w_max, lateral, accel, decel, alpha = derive(
+        values, fallbacks, wp_speed_default_m_s)
+    return msgs.VehicleLimits(
+        stamp_s=0.0, seq=0, autopilot=autopilot,  # type: ignore[arg-type]
+        kinematic=kind,  # type: ignore[arg-type]
+        r_min_m=r_min if kind == "ackermann" else 0.0,
+        v_max_m_s=v_max, w_max_rad_s=w_max, lateral_accel_max_m_s2=lateral,
+        accel_max_m_s2=accel, decel_max_m_s2=decel * braking_factor,
+        alpha_max_rad_s2=alpha, command_timeout_s=command_timeout_s,
+        braking_factor=braking_factor, params=values, fallbacks=fallbacks,
+    )  # fmt: skip
+
+
+def _values(specs: Sequence[ParamSpec], read: Mapping[str, float],
+            missing_reason: str) -> tuple[dict[str, float], dict[str, str]]:
+    """Every parameter's value as used (read, or its default) and why each default was."""
     values: dict[str, float] = {}
     fallbacks: dict[str, str] = {}
     for spec in specs:
@@ -132,53 +150,57 @@ def derive_limits(
             fallbacks[spec.name] = text.rstrip()
         else:
             values[spec.name] = float(value)
+    return values, fallbacks
 
-    def positive(name: str, value: float, default: float, unit: str) -> float:
-        if value > 0:
-            return value
-        fallbacks.setdefault(name, f"{value:g} is not a usable limit: default {default:g} {unit}")
-        return default
 
-    if autopilot == "ardupilot":
-        outputs = {int(values["SERVO1_FUNCTION"]), int(values["SERVO3_FUNCTION"])}
-        skid = outputs & SKID_SERVO_FUNCTIONS
-        kind = "unicycle" if skid or int(values["FRAME_TYPE"]) != 0 else "ackermann"
-        r_min = positive("TURN_RADIUS", values["TURN_RADIUS"], 0.9, "m")
-        speed = values["WP_SPEED"] if values["WP_SPEED"] > 0 else values["CRUISE_SPEED"]
-        v_max = positive("WP_SPEED", speed, wp_speed_default_m_s, "m/s")
-        w_max = math.radians(positive("ATC_STR_RAT_MAX", values["ATC_STR_RAT_MAX"], 120.0,
-                                      "deg/s"))  # fmt: skip
-        lateral = max(0.0, values["ATC_TURN_MAX_G"]) * G_M_S2
-        accel = max(0.0, values["ATC_ACCEL_MAX"])
-        braking = values["ATC_DECEL_MAX"] if values["ATC_DECEL_MAX"] > 0 else accel
-        decel = positive("ATC_DECEL_MAX", braking, DEFAULT_DECEL_M_S2, "m/s/s")
-        alpha = math.radians(max(0.0, values["ATC_STR_ACC_MAX"]))
-    else:
-        family = int(values["SYS_AUTOSTART"]) // 1000
-        kind = "unicycle" if family in (50, 52) else "ackermann"
-        base = positive("RA_WHEEL_BASE", values["RA_WHEEL_BASE"], 0.5, "m")
-        angle = values["RA_MAX_STR_ANG"]
-        if not 0 < angle < 90:
-            fallbacks.setdefault("RA_MAX_STR_ANG",
-                                 f"{angle:g} is not a steering angle: default 30 deg")
-            angle = 30.0
-        r_min = base / math.tan(math.radians(angle))
-        v_max = positive("RO_SPEED_LIM", values["RO_SPEED_LIM"], wp_speed_default_m_s, "m/s")
-        w_max = math.radians(positive("RO_YAW_RATE_LIM", values["RO_YAW_RATE_LIM"], 60.0,
-                                      "deg/s"))  # fmt: skip
-        lateral = 0.0
-        accel = max(0.0, values["RO_ACCEL_LIM"])
-        decel = positive("RO_DECEL_LIM", values["RO_DECEL_LIM"], 0.5, "m/s/s")
-        alpha = 0.0
-    return msgs.VehicleLimits(
-        stamp_s=0.0, seq=0, autopilot=autopilot,  # type: ignore[arg-type]
-        kinematic=kind,  # type: ignore[arg-type]
-        r_min_m=r_min if kind == "ackermann" else 0.0,
-        v_max_m_s=v_max, w_max_rad_s=w_max, lateral_accel_max_m_s2=lateral,
-        accel_max_m_s2=accel, decel_max_m_s2=decel * braking_factor,
-        alpha_max_rad_s2=alpha, command_timeout_s=command_timeout_s,
-        braking_factor=braking_factor, params=values, fallbacks=fallbacks,
-    )  # fmt: skip
+def _positive(fallbacks: dict[str, str], name: str, value: float, default: float,
+              unit: str) -> float:
+    """``value`` if it is a usable (positive) limit, else ``default``, said in fallbacks."""
+    if value > 0:
+        return value
+    fallbacks.setdefault(name, f"{value:g} is not a usable limit: default {default:g} {unit}")
+    return default
+
+
+_Limits = tuple[str, float, float, float, float, float, float, float]
+"""kind, r_min (m), v_max (m/s), w_max (rad/s), lateral, accel, decel (m/s^2), alpha (rad/s^2)"""
+
+
+def _ardupilot_limits(values: dict[str, float], fallbacks: dict[str, str],
+                      wp_speed_default_m_s: float) -> _Limits:
+    outputs = {int(values["SERVO1_FUNCTION"]), int(values["SERVO3_FUNCTION"])}
+    skid = outputs & SKID_SERVO_FUNCTIONS
+    kind = "unicycle" if skid or int(values["FRAME_TYPE"]) != 0 else "ackermann"
+    r_min = _positive(fallbacks, "TURN_RADIUS", values["TURN_RADIUS"], 0.9, "m")
+    speed = values["WP_SPEED"] if values["WP_SPEED"] > 0 else values["CRUISE_SPEED"]
+    v_max = _positive(fallbacks, "WP_SPEED", speed, wp_speed_default_m_s, "m/s")
+    w_max = math.radians(_positive(fallbacks, "ATC_STR_RAT_MAX", values["ATC_STR_RAT_MAX"],
+                                   120.0, "deg/s"))
+    lateral = max(0.0, values["ATC_TURN_MAX_G"]) * G_M_S2
+    accel = max(0.0, values["ATC_ACCEL_MAX"])
+    braking = values["ATC_DECEL_MAX"] if values["ATC_DECEL_MAX"] > 0 else accel
+    decel = _positive(fallbacks, "ATC_DECEL_MAX", braking, DEFAULT_DECEL_M_S2, "m/s/s")
+    alpha = math.radians(max(0.0, values["ATC_STR_ACC_MAX"]))
+    return kind, r_min, v_max, w_max, lateral, accel, decel, alpha
+
+
+def _px4_limits(values: dict[str, float], fallbacks: dict[str, str],
+                wp_speed_default_m_s: float) -> _Limits:
+    family = int(values["SYS_AUTOSTART"]) // 1000
+    kind = "unicycle" if family in (50, 52) else "ackermann"
+    base = _positive(fallbacks, "RA_WHEEL_BASE", values["RA_WHEEL_BASE"], 0.5, "m")
+    angle = values["RA_MAX_STR_ANG"]
+    if not 0 < angle < 90:
+        fallbacks.setdefault("RA_MAX_STR_ANG", f"{angle:g} is not a steering angle: default 30 deg")
+        angle = 30.0
+    r_min = base / math.tan(math.radians(angle))
+    v_max = _positive(fallbacks, "RO_SPEED_LIM", values["RO_SPEED_LIM"], wp_speed_default_m_s,
+                      "m/s")
+    w_max = math.radians(_positive(fallbacks, "RO_YAW_RATE_LIM", values["RO_YAW_RATE_LIM"],
+                                   60.0, "deg/s"))
+    accel = max(0.0, values["RO_ACCEL_LIM"])
+    decel = _positive(fallbacks, "RO_DECEL_LIM", values["RO_DECEL_LIM"], 0.5, "m/s/s")
+    return kind, r_min, v_max, w_max, 0.0, accel, decel, 0.0
 
 
 def describe(limits: msgs.VehicleLimits) -> str:
