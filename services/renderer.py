@@ -116,7 +116,7 @@ ORPHAN_RENDER_S = 300.0
 long as the stack file's grace period for it."""
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = service_parser(SERVICE, __doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=Path("video.mp4"), help="output MP4 file")
     p.add_argument("--fps", type=float, default=20.0, help="video frames per second (20)")
@@ -130,9 +130,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--from-log", type=Path, default=None, metavar="MCAP",
                    help="follow this log as the logger writes it (and its later segments "
                    "NAME.1.mcap, ...) instead of subscribing to the bus")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
     args: argparse.Namespace
     try:
-        args, scenario = parse(p, argv)
+        args, scenario = parse(build_parser(), argv)
         if args.size % 2 or args.size < 64:
             raise LcnavInputError(f"--size must be an even number >= 64, got {args.size}")
         clock = FrameClock(args.fps, args.speed)
@@ -144,6 +148,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     geometry = NavGeometry.from_params(scenario.navigator)
     if args.from_log is not None:
         return _follow_log(args, cfg, geometry)
+    return _render_live(args, cfg, geometry, clock)
+
+
+def _render_live(args: argparse.Namespace, cfg: zenoh.Config, geometry: NavGeometry,
+                 clock: FrameClock) -> int:
+    """Draw what the bus carries for the robot into the video until stopped."""
     builder = SnapshotBuilder(geometry)
     sequencer = FrameSequencer(builder, clock, args.size, args.size, follow=args.follow,
                                lag_s=args.lag_s)

@@ -979,8 +979,7 @@ def load_signing_key(path: str) -> bytes:
     return codec.signing_key_from_bytes(content, where=f"signing key file {path!r}")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``lcnav-rover-sim``: serve the simulated rover until interrupted."""
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="lcnav-rover-sim",
         description="MAVLink 2 rover simulator with ArduPilot Rover's GUIDED behaviour.",
@@ -1024,7 +1023,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=None,
         help="MAVLink 2 signing key file: raw 32 bytes, 64 hex digits or a passphrase",
     )
-    args = ap.parse_args(argv)  # fmt: skip
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``lcnav-rover-sim``: serve the simulated rover until interrupted."""
+    args = build_parser().parse_args(argv)  # fmt: skip
     origin = args.origin_delay if args.origin_delay is not None else args.ekf_delay / 2.0
     params = RoverParams(
         frame=args.frame,
