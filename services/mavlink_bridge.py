@@ -87,17 +87,12 @@ class Link(Protocol):
 
 @dataclasses.dataclass(frozen=True)
 class BridgeSettings:
-    """The bridge's flags (see --help): autopilot, url, setpoint rate (Hz), command timeout
-    (s), HOLD after (s), highest pose rate (Hz), parameter read timeout (s), the assumed
-    WP_SPEED (m/s), the braking factor, and whether to arm."""
+    """The bridge's flags (see --help) beyond the link's own (``link``: url, autopilot,
+    setpoint rate, command timeout, HOLD after, parameter read timeout): the highest pose rate
+    (Hz), the assumed WP_SPEED (m/s), the braking factor, and whether to arm."""
 
-    autopilot: str = "ardupilot"
-    url: str = "tcp:127.0.0.1:5760"
-    rate_hz: float = 20.0
-    cmd_timeout_s: float = 0.5
-    hold_after_s: float = 1.5
+    link: LinkParams
     pose_rate_hz: float = 30.0
-    param_timeout_s: float = 5.0
     wp_speed_m_s: float = 2.0
     braking_factor: float = vparams.DEFAULT_BRAKING_FACTOR
     arm: bool = False
@@ -133,11 +128,12 @@ class BridgeNode(NodeBase):
         return log_line(self.t0, t, text, now_s - (self.mono() - t))
 
     def start(self, now_s: float) -> Outputs:
-        s = self.settings
+        s, lp = self.settings, self.settings.link
         out = Outputs(wake_at_s=now_s + IDLE_S)
         out.log.append(self._log(self.t0, (
-            f"lcnav-mavlink: {s.autopilot} at {s.url}, setpoints {s.rate_hz:g} Hz, command "
-            f"timeout {s.cmd_timeout_s:g} s, HOLD after {s.hold_after_s:g} s more"
+            f"lcnav-mavlink: {lp.autopilot} at {lp.connection}, setpoints "
+            f"{lp.setpoint_rate_hz:g} Hz, command timeout {lp.command_timeout_s:g} s, HOLD "
+            f"after {lp.hold_timeout_s:g} s more"
             + (", arming once the EKF is ready" if s.arm else ", not arming (no --arm)")), now_s))
         if s.arm:
             self.link.arm()
@@ -162,15 +158,15 @@ class BridgeNode(NodeBase):
 
     def _limits(self, now_s: float, out: Outputs) -> None:
         """The vehicle's limits once its parameters are read, then every LIMITS_PERIOD_S."""
-        s = self.settings
+        s, lp = self.settings, self.settings.link
         if self.limits is None:
             done, read, _ = self.link.params()
             if not done:
                 return
             self.limits = vparams.derive_limits(
-                s.autopilot, read, wp_speed_default_m_s=s.wp_speed_m_s,
-                command_timeout_s=s.cmd_timeout_s, braking_factor=s.braking_factor,
-                missing_reason=f"not answered in {s.param_timeout_s:g} s")
+                lp.autopilot, read, wp_speed_default_m_s=s.wp_speed_m_s,
+                command_timeout_s=lp.command_timeout_s, braking_factor=s.braking_factor,
+                missing_reason=f"not answered in {lp.param_timeout_s:g} s")
             out.log.append(self._log(self.mono(), "vehicle limits: "
                                      + vparams.describe(self.limits), now_s))
         if self.mono() - self.limits_at >= LIMITS_PERIOD_S:
@@ -196,7 +192,7 @@ class BridgeNode(NodeBase):
         before = self.link.status().setpoints_sent
         self.link.on_pose = None
         self.link.set_command(0.0, 0.0, now_s)
-        deadline = self.mono() + 3.0 / self.settings.rate_hz
+        deadline = self.mono() + 3.0 / self.settings.link.setpoint_rate_hz
         while self.link.status().setpoints_sent == before and self.mono() < deadline:
             wait(0.005)
         out = Outputs(log=[self._log(t, text, now_s) for t, text in self.link.drain_log()])
@@ -254,10 +250,8 @@ def link_from_args(args: argparse.Namespace) -> tuple[VehicleLink, BridgeSetting
                         param_names=tuple(p.name for p in specs),
                         param_timeout_s=args.param_timeout)
     return VehicleLink(params), BridgeSettings(
-        autopilot=args.autopilot, url=args.url, rate_hz=args.rate,
-        cmd_timeout_s=args.cmd_timeout, hold_after_s=args.hold_after,
-        pose_rate_hz=args.pose_rate, param_timeout_s=args.param_timeout,
-        wp_speed_m_s=args.wp_speed, braking_factor=args.braking_factor, arm=args.arm)
+        link=params, pose_rate_hz=args.pose_rate, wp_speed_m_s=args.wp_speed,
+        braking_factor=args.braking_factor, arm=args.arm)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -20,7 +20,7 @@ from services import convert
 from services import messages as msgs
 from services.estimator import EstimatorNode
 from services.mavlink.codec import EnuPose
-from services.mavlink.link import LinkStatus, PoseSample
+from services.mavlink.link import LinkParams, LinkStatus, PoseSample
 from services.mavlink_bridge import BridgeNode, BridgeSettings
 from services.navigator import NavigatorNode, stop_state
 from services.runner import Outputs, Received
@@ -254,9 +254,10 @@ class Mono:
         self.t += dt
 
 
-def bridge(**settings: Any) -> tuple[BridgeNode, FakeLink, Mono]:
+def bridge(rate_hz: float = 20.0, **settings: Any) -> tuple[BridgeNode, FakeLink, Mono]:
     link, mono = FakeLink(), Mono()
-    return BridgeNode(link, BridgeSettings(**settings), mono=mono), link, mono
+    params = LinkParams(connection="tcp:127.0.0.1:5760", setpoint_rate_hz=rate_hz)
+    return BridgeNode(link, BridgeSettings(params, **settings), mono=mono), link, mono
 
 
 def cmd(v: float, stamp_s: float) -> Received:
