@@ -19,7 +19,7 @@ import pytest
 import services.navigator
 from lcnav.replay import read_log, replay
 from tests.services.zenoh_worker import REPO
-from tests.stack.stackrun import running
+from tests.stack.stackrun import running, small_scenario
 
 pytestmark = pytest.mark.stack
 
@@ -30,6 +30,16 @@ def lockstep_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     with running("default", out, "--lockstep", "--seed", "0") as run:
         assert run.wait() == 0, run.text()
     return out / "log.mcap"
+
+
+@pytest.fixture(scope="module")
+def estimated_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    d = tmp_path_factory.mktemp("replay")
+    scenario = small_scenario(d)
+    with running(scenario, d / "small", "--lockstep", "--seed", "3", "--perception",
+                 "estimated") as run:
+        assert run.wait() == 0, run.text()
+    return d / "small" / "log.mcap", scenario
 
 
 def test_replay_of_a_lockstep_log_matches_bit_for_bit(lockstep_log: Path) -> None:
@@ -82,3 +92,17 @@ def test_changed_navigator_params_give_a_diff_report_and_exit_code_1(lockstep_lo
             f"v_m_s: recorded {cmd.first.recorded!r}, replayed {cmd.first.replayed!r}"
             in proc.stdout), proc.stdout
     assert proc.stdout.rstrip().endswith("outputs differ")
+
+
+def test_estimated_perception_replays_bit_for_bit_through_estimator_and_navigator(
+        estimated_log: tuple[Path, Path]) -> None:
+    """The estimator's tracks from the logged scans, and the navigator with the scan points
+    guarding it, both as recorded; the scenario file must be given (not a shipped one)."""
+    log, scenario = estimated_log
+    with pytest.raises(ValueError, match="give its file with --scenario"):
+        replay(log, "estimator")
+    est = replay(log, "estimator", scenario=str(scenario))
+    (obstacles,) = est.topics
+    assert obstacles.topic == "obstacles" and obstacles.recorded > 50 and est.same, obstacles
+    nav = replay(log, "navigator", scenario=str(scenario))
+    assert nav.same, nav
