@@ -32,7 +32,7 @@ from services import messages as msgs
 from services import topics
 from services.estimator import EstimatorNode
 from services.navigator import NavigatorNode
-from services.runner import Node, Outputs, Received
+from services.runner import NodeBase, Outputs, Received
 
 NODES = ("navigator", "estimator")
 IGNORED = ("seq",)
@@ -123,7 +123,7 @@ def _scenario(log: list[tuple[str, int, msgs.Message]], given: str | None) -> Sc
 
 
 def make_node(name: str, scenario: Scenario, mode: str, *, params: NavigatorParams | None = None,
-              vehicle_limits: bool = False) -> Node:
+              vehicle_limits: bool = False) -> NodeBase:
     """The node ``name`` as the stack ran it (``params``: the navigator's, default the
     scenario's)."""
     if name == "navigator":

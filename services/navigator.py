@@ -24,7 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from lcnav_core.navigator import NavigatorParams, NavigatorState, Obstacles, navigator_step
+from lcnav_core.navigator import (
+    NavigatorParams,
+    NavigatorState,
+    Obstacles,
+    Trace,
+    navigator_step,
+)
 from lcnav_core.scenario import Scenario
 from services import convert, topics, transport
 from services import messages as msgs
@@ -194,7 +200,7 @@ class NavigatorNode(NodeBase):
                                            w_rad_s=float(command[0, 1])))
 
     def _navigate(self, pose: msgs.Pose, obstacles: msgs.Obstacles | None,
-                  scan: msgs.Scan | None) -> tuple[np.ndarray, NavigatorState, object]:
+                  scan: msgs.Scan | None) -> tuple[np.ndarray, NavigatorState, Trace]:
         """lcnav_core's navigator step on the messages (batch of one)."""
         assert self.goal is not None
         pose_arr = np.array([[pose.x_m, pose.y_m, pose.theta_rad]])

@@ -28,7 +28,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import zenoh
 
@@ -118,32 +118,24 @@ class _Publishers:
         return _Publisher(self.out, topic, self.robot)
 
 
-class Node(Protocol):
-    """What ``run_node`` needs of a node (see the module doc)."""
-
-    service: str
-    subscriptions: tuple[Subscription, ...]
-    publications: tuple[tuple[str, str | None], ...]
-    wait_for: tuple[tuple[str, str], ...]
-    """(robot, service) pairs whose liveliness the runner awaits before ``start``."""
-    linger_s: float
-    """After ``done``, how long the process stays on the bus (late subscribers: the result)."""
-
-    def start(self, now_s: float) -> Outputs: ...
-
-    def step(self, now_s: float, inputs: Sequence[Received]) -> Outputs: ...
-
-    def finish(self, now_s: float) -> Outputs: ...
-
-
 class NodeBase:
-    """Defaults for the optional parts of a node."""
+    """What ``run_node`` needs of a node (see the module doc); subclasses set ``service``,
+    ``subscriptions`` and ``publications`` and write ``step``."""
 
+    service: str = ""
+    subscriptions: tuple[Subscription, ...] = ()
+    publications: tuple[tuple[str, str | None], ...] = ()
+    """(topic, robot) published (robot None: the node's own)."""
     wait_for: tuple[tuple[str, str], ...] = ()
+    """(robot, service) pairs whose liveliness the runner awaits before ``start``."""
     linger_s: float = 0.0
+    """After ``done``, how long the process stays on the bus (late subscribers: the result)."""
 
     def start(self, now_s: float) -> Outputs:
         return Outputs()
+
+    def step(self, now_s: float, inputs: Sequence[Received]) -> Outputs:
+        raise NotImplementedError
 
     def finish(self, now_s: float) -> Outputs:
         return Outputs()
@@ -154,10 +146,11 @@ class NodeBase:
         return contextlib.nullcontext()
 
 
+
 class _Bus:
     """The runner's side of a node: its publishers and counters on a transport.Node."""
 
-    def __init__(self, bus: transport.Node, node: Node) -> None:
+    def __init__(self, bus: transport.Node, node: NodeBase) -> None:
         self.bus = bus
         self.pubs = {(t, r): bus.publisher(t, robot=r) for t, r in node.publications}
 
@@ -206,17 +199,15 @@ class Inbox:
 
 
 @contextlib.contextmanager
-def _open(config: zenoh.Config | None, robot: str, node: Node,
+def _open(config: zenoh.Config | None, robot: str, node: NodeBase,
           clock: Callable[[], float]) -> Iterator[tuple[_Bus, Inbox]]:
     """The node on the bus: publishers, its devices, subscribers, liveliness, peers awaited."""
     with transport.open_node(config, robot, node.service) as bus:
         io, inbox = _Bus(bus, node), Inbox(bus.counters)
-        post = inbox.post
-        attach = getattr(node, "attach", None)
-        with attach(post) if attach is not None else contextlib.nullcontext():
+        with node.attach(inbox.post):
             for s in node.subscriptions:
                 def deliver(m: Any, s: Subscription = s) -> None:
-                    post(Received(s.topic, m, clock(), s.robot or robot))
+                    inbox.post(Received(s.topic, m, clock(), s.robot or robot))
                 bus.subscribe(s.topic, robot=s.robot, callback=deliver)
             bus.declare_alive()
             for peer_robot, service in node.wait_for:
@@ -224,7 +215,7 @@ def _open(config: zenoh.Config | None, robot: str, node: Node,
             yield io, inbox
 
 
-def run_node(node: Node, config: zenoh.Config | None, robot: str, stop: threading.Event,
+def run_node(node: NodeBase, config: zenoh.Config | None, robot: str, stop: threading.Event,
              clock: Callable[[], float] = time.time) -> int:
     """Run ``node`` on the bus until ``stop`` is set or its run is done; return 0."""
     with _open(config, robot, node, clock) as (io, inbox):

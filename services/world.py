@@ -160,7 +160,7 @@ class WorldNode(NodeBase):
             pub["goal"].publish(r.goal)
         mode = "lockstep" if self.settings.lockstep else "realtime"
         pub["clock"].publish(msgs.Clock(stamp_s=stamp, seq=0, tick=tick, t_s=t, dt_s=self.dt,
-                                        mode=mode))
+                                        mode=mode))  # type: ignore[arg-type]
         pub["pose"].publish(msgs.Pose(
             stamp_s=stamp, seq=0, tick=tick, x_m=float(self.pose[j, 0]),
             y_m=float(self.pose[j, 1]), theta_rad=float(self.pose[j, 2]),

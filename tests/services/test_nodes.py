@@ -23,7 +23,7 @@ from services.mavlink.codec import EnuPose
 from services.mavlink.link import LinkParams, LinkStatus, PoseSample
 from services.mavlink_bridge import BridgeNode, BridgeSettings
 from services.navigator import NavigatorNode, stop_state
-from services.runner import Outputs, Received
+from services.runner import NodeBase, Outputs, Received
 from services.vehicle_world import VehicleWorldNode, VehicleWorldSettings
 from services.world import WorldNode, WorldSettings
 
@@ -184,17 +184,24 @@ def test_estimator_node_answers_each_scan_and_counts_a_bad_one() -> None:
     assert out.messages == [] and len(out.drops) == 1 and out.drops[0][0] == "scan"
 
 
-@pytest.mark.parametrize("node", [NavigatorNode(PARAMS, 0.01, lockstep=True),
-                                  EstimatorNode(0.01)])
-def test_nodes_declare_only_what_the_stack_file_lets_them_publish(node: object) -> None:
+@pytest.mark.parametrize("stack", ["stack.yaml", "stack-mavlink.yaml"])
+def test_nodes_declare_only_what_their_stack_file_lets_them_publish(stack: str) -> None:
+    """A publisher the bus's rules do not list fails at start (lcnav/bus.py): each node's
+    publications are within its service's ``publishes``."""
     import yaml
 
-    from services.runner import Node
-
-    n: Node = node  # type: ignore[assignment]
-    stack = yaml.safe_load((REPO / "deploy" / "stack.yaml").read_text())
-    allowed = {s["name"]: set(s["publishes"]) for s in stack["services"]}
-    assert {t for t, _ in n.publications} <= allowed[n.service]
+    scenario = load_scenario("default")
+    if stack == "stack.yaml":
+        nodes: list[NodeBase] = [WorldNode(scenario, WorldSettings())]
+    else:
+        link = LinkParams(connection="tcp:127.0.0.1:5760")
+        nodes = [VehicleWorldNode(scenario, VehicleWorldSettings(), "r1"),
+                 BridgeNode(FakeLink(), BridgeSettings(link))]
+    nodes += [NavigatorNode(PARAMS, 0.01, lockstep=True), EstimatorNode(0.01)]
+    allowed = {s["name"]: set(s["publishes"]) for s in
+               yaml.safe_load((REPO / "deploy" / stack).read_text())["services"]}
+    for n in nodes:
+        assert {t for t, _ in n.publications} <= allowed[n.service], n.service
 
 
 # ---------------------------------------------------------------------------------------------
@@ -441,3 +448,22 @@ def test_world_realtime_behind_schedule_runs_the_ticks_it_owes_and_counts_the_hi
     assert out.wake_at_s == pytest.approx(1000.2), "back on the grid"
     (result,) = node.finish(1000.195).of("result")
     assert result.missed_ticks == 2, "ticks 0 and 1 were taken over a period late"
+
+
+def test_the_runner_inbox_keeps_order_and_drops_the_oldest_when_full_counting_it() -> None:
+    from services.runner import Inbox
+
+    class Counters:
+        def __init__(self) -> None:
+            self.drops: list[tuple[str, str]] = []
+
+        def drop(self, topic: str, reason: str) -> None:
+            self.drops.append((topic, reason))
+
+    counters = Counters()
+    inbox = Inbox(counters, size=3)
+    for k in range(5):
+        inbox.post(Received("pose" if k % 2 else "scan", k, float(k)))
+    assert [r.msg for r in inbox.batch(0.0)] == [2, 3, 4]
+    assert counters.drops == [("scan", "scan: queue full"), ("pose", "pose: queue full")]
+    assert inbox.batch(0.0) == [], "a batch empties the inbox; no wait when told 0 s"
