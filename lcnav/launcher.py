@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import yaml
 
 from lcnav.shutdown import HURRY_GRACE_S, Shutdown, StopRequested, child_setup
@@ -498,7 +499,7 @@ def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
         summary |= {"mode": "mavlink", "vehicle": args.vehicle,
                     "vehicle_limits": vehicle_limits_summary(limits_seen)}
     if len(robots) > 1:
-        summary["robots"] = {r: dataclasses.asdict(sub.latest) if sub.latest else None
+        summary["robots"] = {r: msgspec.structs.asdict(sub.latest) if sub.latest else None
                              for r, sub in results.items()}
     if failed and result is None:
         summary |= {"outcome": "error", "failed_services": failed}
@@ -587,7 +588,7 @@ def vehicle_limits_summary(limits: Any) -> dict[str, Any]:
         return {"received": False,
                 "note": "the bridge published no vehicle_limits (see mavlink.log): the "
                         "navigator commanded no motion"}
-    d = dataclasses.asdict(limits)
+    d = msgspec.structs.asdict(limits)
     del d["stamp_s"], d["seq"]
     return {"received": True, **d}
 
@@ -598,7 +599,7 @@ def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | Non
     """summary.json: result.json's fields plus latency, message counts and drops per service."""
     metric_keys = ("I_v", "I_w", "time_to_target_s", "path_length_m", "min_clearance_m",
                    "collisions", "events", "stability_violations", "ticks", "duration_s")
-    r = dataclasses.asdict(result) if result is not None else {}
+    r = msgspec.structs.asdict(result) if result is not None else {}
     # Hops are named by the receiving service; with several robots, suffixed by the robot.
     latency = {hop + (f"@{name.partition('@')[2]}" if "@" in name else ""):
                {"p50_ms": v[0], "p99_ms": v[1], "max_ms": v[2], "n": v[3]}

@@ -17,13 +17,13 @@ failsafe, with the wall time and the seconds since the bridge started.
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import astuple
 from datetime import datetime
 from pathlib import Path
+
+import msgspec
 
 from lcnav_core.errors import LcnavInputError
 from services import messages as msgs
@@ -55,7 +55,8 @@ def _status_msg(st: LinkStatus) -> msgs.VehicleStatus:
 
 
 def _changed(a: msgs.VehicleStatus | None, b: msgs.VehicleStatus) -> bool:
-    return a is None or astuple(a)[2:] != astuple(b)[2:]  # everything but stamp and seq
+    # everything but stamp and seq
+    return a is None or msgspec.structs.astuple(a)[2:] != msgspec.structs.astuple(b)[2:]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -154,7 +155,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         log(t0, time.monotonic(), "vehicle limits: " + vparams.describe(limits))
                 if limits is not None and time.monotonic() - limits_at >= LIMITS_PERIOD_S:
                     limits_at = time.monotonic()
-                    limits_pub.publish(dataclasses.replace(limits, stamp_s=time.time()))
+                    limits_pub.publish(msgspec.structs.replace(limits, stamp_s=time.time()))
                 sample = latest[0] if latest else None
                 if sample is not None and sample.stamp_s - last_pose_s >= min_gap_s:
                     last_pose_s, p = sample.stamp_s, sample.pose

@@ -20,6 +20,7 @@ import queue
 import time
 from collections.abc import Sequence
 
+import msgspec
 import numpy as np
 
 from lcnav_core.navigator import NavigatorState, Obstacles, navigator_step
@@ -108,8 +109,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 scan = scan_sub.fresh()
             if limits_sub is not None:
                 limits = limits_sub.latest
-                if limits is not None and (applied is None or dataclasses.astuple(limits)[2:]
-                                           != dataclasses.astuple(applied)[2:]):
+                if limits is not None and (applied is None or msgspec.structs.astuple(limits)[2:]
+                                           != msgspec.structs.astuple(applied)[2:]):
                     params, applied = convert.navigator_params_for(base, limits), limits
                     print(f"vehicle limits: {limits.kinematic}, r_min {params.r_min_m:g} m, "
                           f"v_max {params.v_max_m_s:g} m/s, w_max {params.w_max_rad_s:.4g} "

@@ -70,6 +70,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
+import msgspec
 import numpy as np
 import zenoh
 
@@ -483,7 +484,7 @@ class Publisher(Generic[M]):
                 f"{self.key_expr} carries {self.msg_type.SCHEMA}, not {type(msg).__name__}"
             )
         with self._lock:
-            sent = dataclasses.replace(msg, seq=self._seq) if msg.seq != self._seq else msg
+            sent = msgspec.structs.replace(msg, seq=self._seq) if msg.seq != self._seq else msg
             self._seq += 1
             payload = sent.encode()
             if self.max_bytes is not None and len(payload) > self.max_bytes:

@@ -27,6 +27,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import msgspec.inspect as mi
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -41,53 +42,57 @@ CASES_PER_TYPE = 10_000
 ALL = list(MESSAGE_TYPES.values())
 
 # ---------------------------------------------------------------------------------------------
-# Valid messages, generated from the compiled field specs (a new field is covered by itself).
+# Valid messages, generated from the Structs' msgspec type info (a new field is covered by
+# itself).
 
 _TRICKY_FLOATS = (0.0, -0.0, 5e-324, -5e-324, 1.7976931348623157e308, 0.1, 1 / 3, 1e-300, 2.5)
 _TEXT_POOL = ("", "world", "GUIDED", "Ångström", "日本語", "emoji 🚀", "tab\tnew\nline",
               "quote\"back\\slash", "\x00nul", "\u202eRTL", "z" * 70)  # fmt: skip
 
 
-def _valid(spec: Any, rng: random.Random, depth: int = 0) -> Any:
-    if isinstance(spec, m._Number):
-        lo = spec.lower
+def _valid(t: Any, rng: random.Random, depth: int = 0) -> Any:
+    if isinstance(t, mi.FloatType):
+        lo = t.gt if t.gt is not None else t.ge
         v = rng.choice(_TRICKY_FLOATS) if rng.random() < 0.4 else rng.uniform(-1e3, 1e3)
-        if lo is not None:
+        if lo is not None and lo > -1.0:  # NonNeg, Positive (Finite's bound is -max)
             v = abs(v) + lo
-            if spec.strict and not v > lo:
+            if t.gt is not None and not v > lo:
                 v = lo + 1.0
         return v
-    if isinstance(spec, m._Integer):
-        lo = -(2**70) if spec.lower is None else int(spec.lower)
+    if isinstance(t, mi.IntType):
+        lo = -(2**70) if t.ge is None else int(t.ge)
         return rng.choice([lo, lo + 1, rng.randint(lo, lo + 1000), 2**63, 2**70])
-    if isinstance(spec, m._Bool):
+    if isinstance(t, mi.BoolType):
         return rng.random() < 0.5
-    if isinstance(spec, m._String):
-        if spec.pattern:
+    if isinstance(t, mi.StrType):
+        if t.pattern:
             return rng.choice(m.KNOWN_EVENT_KINDS)
         return rng.choice(_TEXT_POOL)
-    if isinstance(spec, m._Enum):
-        return rng.choice(spec.allowed)
-    if isinstance(spec, m._Optional):
-        return None if rng.random() < 0.3 else _valid(spec.inner, rng, depth)
-    if isinstance(spec, m._List):
-        return [_valid(spec.item, rng, depth + 1) for _ in range(rng.randint(0, 4 if depth else 6))]
-    if isinstance(spec, m._Tuple):
-        return [_valid(s, rng, depth + 1) for s in spec.items]
-    if isinstance(spec, m._Mapping):
-        return {rng.choice(_TEXT_POOL) + str(i): _valid(spec.value, rng, depth + 1)
+    if isinstance(t, mi.LiteralType):
+        return rng.choice(t.values)
+    if isinstance(t, mi.UnionType):  # X | None
+        inner = [u for u in t.types if not isinstance(u, mi.NoneType)]
+        return None if rng.random() < 0.3 else _valid(inner[0], rng, depth)
+    if isinstance(t, mi.VarTupleType):
+        n = rng.randint(0, 4 if depth else 6)
+        return [_valid(t.item_type, rng, depth + 1) for _ in range(n)]
+    if isinstance(t, mi.TupleType):
+        return [_valid(u, rng, depth + 1) for u in t.item_types]
+    if isinstance(t, mi.DictType):
+        return {rng.choice(_TEXT_POOL) + str(i): _valid(t.value_type, rng, depth + 1)
                 for i in range(rng.randint(0, 3))}  # fmt: skip
-    if isinstance(spec, m._Checked) and spec.check.fn is m._check_ellipse:
-        a, b = sorted((rng.uniform(1e-3, 10.0), rng.uniform(1e-3, 10.0)), reverse=True)
-        return [rng.uniform(-50, 50), rng.uniform(-50, 50), a, b, rng.uniform(-4, 4)]
-    if isinstance(spec, m._Message):
-        return {n: _valid(s, rng, depth + 1) for n, s in spec.fields.items()}
-    raise AssertionError(f"no generator for {spec!r}")
+    if isinstance(t, mi.StructType):
+        out = {f.name: _valid(f.type, rng, depth + 1) for f in t.fields}
+        if "ellipse" in out:  # A >= B > 0
+            a, b = sorted((rng.uniform(1e-3, 10.0), rng.uniform(1e-3, 10.0)), reverse=True)
+            out["ellipse"] = [rng.uniform(-50, 50), rng.uniform(-50, 50), a, b, rng.uniform(-4, 4)]
+        return out
+    raise AssertionError(f"no generator for {t!r}")
 
 
 def valid_payload(cls: type[m.Message], rng: random.Random) -> bytes:
     """A valid encoded payload of ``cls`` (built through the constructor, so it validates)."""
-    fields = _valid(m._Message(cls), rng)
+    fields = _valid(mi.type_info(cls), rng)
     return cls(**fields).encode()
 
 

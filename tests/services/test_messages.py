@@ -6,11 +6,12 @@ Oracles: decode(encode(m)) == m for generated m; a hand-written minimal JSON Sch
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
+import re
 from typing import Any
 
+import msgspec.inspect as mi
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -20,47 +21,47 @@ from services import messages as m
 from services.messages import MESSAGE_TYPES, MessageError
 
 # ---------------------------------------------------------------------------------------------
-# Strategies, built from the annotations' specs so that a new field is covered automatically.
+# Strategies, built from the Structs' msgspec type info so that a new field is covered
+# automatically.
 
 
-def _strategy(spec: Any) -> st.SearchStrategy[Any]:
-    if isinstance(spec, m._Number):
-        lo = spec.lower
+def _strategy(t: Any) -> st.SearchStrategy[Any]:
+    if isinstance(t, mi.FloatType):
         return st.floats(
-            min_value=lo,
-            exclude_min=spec.strict,
+            min_value=t.gt if t.gt is not None else t.ge,
+            exclude_min=t.gt is not None,
+            max_value=t.le,
             allow_nan=False,
             allow_infinity=False,
             allow_subnormal=True,
         )
-    if isinstance(spec, m._Integer):
-        return st.integers(min_value=None if spec.lower is None else int(spec.lower))
-    if isinstance(spec, m._Bool):
+    if isinstance(t, mi.IntType):
+        return st.integers(min_value=t.ge)
+    if isinstance(t, mi.BoolType):
         return st.booleans()
-    if isinstance(spec, m._String):
-        if spec.pattern:
-            return st.from_regex(f"\\A(?:{spec.pattern})\\Z")
-        return st.text()
-    if isinstance(spec, m._Enum):
-        return st.sampled_from(spec.allowed)
-    if isinstance(spec, m._Optional):
-        return st.none() | _strategy(spec.inner)
-    if isinstance(spec, m._List):
-        return st.lists(_strategy(spec.item), max_size=6).map(tuple)
-    if isinstance(spec, m._Tuple):
-        return st.tuples(*(_strategy(s) for s in spec.items))
-    if isinstance(spec, m._Mapping):
-        return st.dictionaries(st.text(max_size=8), _strategy(spec.value), max_size=4)
-    if isinstance(spec, m._Checked) and spec.check.fn is m._check_ellipse:
-        pos = st.floats(min_value=1e-3, max_value=1e3)
-        return st.tuples(
-            st.floats(-1e3, 1e3), st.floats(-1e3, 1e3), pos, pos, st.floats(-4.0, 4.0)
-        ).map(lambda e: (e[0], e[1], max(e[2], e[3]), min(e[2], e[3]), e[4]))
-    if isinstance(spec, m._Message):
-        return st.fixed_dictionaries({n: _strategy(s) for n, s in spec.fields.items()}).map(
-            lambda kw: spec.cls(**kw)
-        )
-    raise AssertionError(f"no strategy for {spec!r}")
+    if isinstance(t, mi.StrType):
+        return st.from_regex(t.pattern, fullmatch=True) if t.pattern else st.text()
+    if isinstance(t, mi.LiteralType):
+        return st.sampled_from(t.values)
+    if isinstance(t, mi.NoneType):
+        return st.none()
+    if isinstance(t, mi.UnionType):
+        return st.one_of(*(_strategy(u) for u in t.types))
+    if isinstance(t, mi.VarTupleType):
+        return st.lists(_strategy(t.item_type), max_size=6).map(tuple)
+    if isinstance(t, mi.TupleType):
+        return st.tuples(*(_strategy(u) for u in t.item_types))
+    if isinstance(t, mi.DictType):
+        return st.dictionaries(st.text(max_size=8), _strategy(t.value_type), max_size=4)
+    if isinstance(t, mi.StructType):
+        fields = {f.name: _strategy(f.type) for f in t.fields}
+        if "ellipse" in fields:  # A >= B > 0, bounded so that the axes stay apart from 0
+            pos = st.floats(min_value=1e-3, max_value=1e3)
+            fields["ellipse"] = st.tuples(
+                st.floats(-1e3, 1e3), st.floats(-1e3, 1e3), pos, pos, st.floats(-4.0, 4.0)
+            ).map(lambda e: (e[0], e[1], max(e[2], e[3]), min(e[2], e[3]), e[4]))
+        return st.fixed_dictionaries(fields).map(lambda kw: t.cls(**kw))
+    raise AssertionError(f"no strategy for {t!r}")
 
 
 ALL = list(MESSAGE_TYPES.values())
@@ -70,7 +71,7 @@ ALL = list(MESSAGE_TYPES.values())
 @settings(max_examples=40, deadline=None)
 @given(data=st.data())
 def test_round_trip_is_exact(cls: type[m.Message], data: st.DataObject) -> None:
-    msg = data.draw(_strategy(m._Message(cls)))
+    msg = data.draw(_strategy(mi.type_info(cls)))
     blob = msg.encode()
     back = cls.decode(blob)
     assert back == msg
@@ -79,8 +80,7 @@ def test_round_trip_is_exact(cls: type[m.Message], data: st.DataObject) -> None:
     assert back.encode() == blob
     assert m.decode_any(blob) == msg
     assert json.loads(blob)["_schema"] == f"{cls.SCHEMA}/{cls.VERSION}"
-    compact = json.dumps(json.loads(blob), separators=(",", ":"), ensure_ascii=False)
-    assert blob == compact.encode("utf-8")
+    assert list(json.loads(blob)) == ["_schema", *cls.__struct_fields__]  # the wire order
     assert _validate(cls.json_schema(), json.loads(blob)) == []
 
 
@@ -133,7 +133,7 @@ def _blob(obj: Any) -> bytes:
 
 MALFORMED: list[tuple[str, bytes, str, str]] = [
     ("not json", b"{not json", "", "not valid JSON"),
-    ("not utf-8", b'{"a": "\xff"}', "", "not UTF-8"),
+    ("not utf-8", b'{"source": "\xff"}', "", "not UTF-8"),
     ("not an object", b"[1, 2]", "", "expected a JSON object"),
     ("NaN token", b'{"_schema":"lcnav.Obstacles/1","stamp_s":NaN}', "", "NaN"),
     ("Infinity token", b'{"_schema":"lcnav.Obstacles/1","stamp_s":Infinity}', "", "Infinity"),
@@ -156,7 +156,7 @@ MALFORMED: list[tuple[str, bytes, str, str]] = [
     ("nested missing", _blob(_obstacles(tracks=[{"id": 1}])), "tracks[0].ellipse", "missing"),
     ("ellipse length", _blob(_with_track(ellipse=[1, 2, 3, 1])), "tracks[1].ellipse", "5 values"),
     ("ellipse A<B", _blob(_with_track(ellipse=[0, 0, 1, 2, 0])), "tracks[1].ellipse", "A >= B"),
-    ("ellipse B=0", _blob(_with_track(ellipse=[0, 0, 1, 0, 0])), "tracks[1].ellipse", "B must"),
+    ("ellipse B=0", _blob(_with_track(ellipse=[0, 0, 1, 0, 0])), "tracks[1].ellipse[3]", "> 0"),
     (
         "ellipse string",
         _blob(_with_track(ellipse=[0, "0", 1, 1, 0])),
@@ -270,9 +270,9 @@ def test_valid_reference_payload_decodes() -> None:
         (
             m.ServiceStats,
             {"service": "nav", "latency_ms": {"a": [1.0, 2.0, 3.0]}},
-            "latency_ms['a']",
+            "latency_ms[...]",
         ),
-        (m.ServiceStats, {"service": "nav", "dropped": {"pose": -1}}, "dropped['pose']"),
+        (m.ServiceStats, {"service": "nav", "dropped": {"pose": -1}}, "dropped[...]"),
         (
             m.Truth,
             {
@@ -304,11 +304,7 @@ def test_construction_validates(cls: type[m.Message], kwargs: dict[str, Any], fi
     finite = all(not isinstance(v, float) or math.isfinite(v) for v in kwargs.values())
     if finite:
         obj = {"_schema": cls.schema_tag(), "stamp_s": 0.0, "seq": 0}
-        for f in dataclasses.fields(cls):
-            if f.name in kwargs:
-                obj[f.name] = kwargs[f.name]
-            elif f.name not in obj:
-                obj[f.name] = f.default if f.default is not dataclasses.MISSING else {}
+        obj.update(kwargs)  # the other fields have defaults
         with pytest.raises(MessageError) as info2:
             cls.decode(json.dumps(obj).encode())
         assert info2.value.field == field
@@ -381,7 +377,9 @@ def test_json_schema_rejects_what_decode_rejects() -> None:
 # A minimal JSON Schema checker for the subset json_schema() emits (a second implementation).
 
 
-def _validate(schema: dict[str, Any], value: Any, path: str = "$") -> list[str]:
+def _validate(schema: dict[str, Any] | bool, value: Any, path: str = "$") -> list[str]:
+    if isinstance(schema, bool):  # true: anything; false: nothing (tuples' "items": false)
+        return [] if schema else [f"{path}: not allowed"]
     errs: list[str] = []
     if "anyOf" in schema:
         if all(_validate(s, value, path) for s in schema["anyOf"]):
@@ -407,6 +405,10 @@ def _validate(schema: dict[str, Any], value: Any, path: str = "$") -> list[str]:
         errs.append(f"{path}: below minimum")
     if "exclusiveMinimum" in schema and not value > schema["exclusiveMinimum"]:
         errs.append(f"{path}: not above exclusiveMinimum")
+    if "maximum" in schema and value > schema["maximum"]:
+        errs.append(f"{path}: above maximum")
+    if "pattern" in schema and not re.search(schema["pattern"], value):
+        errs.append(f"{path}: does not match {schema['pattern']}")
     if t == "array":
         if len(value) < schema.get("minItems", 0) or len(value) > schema.get("maxItems", 1e18):
             errs.append(f"{path}: wrong length")

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import dataclasses
-
+import msgspec
 import pytest
 import zenoh
 
@@ -118,7 +117,7 @@ def test_a_publisher_does_not_send_a_message_its_receivers_would_refuse() -> Non
         track = messages.track_from_ellipse(1, [1.0, 2.0, 0.5, 0.25, 0.1], last_seen_s=0.0)
         big = messages.Obstacles(stamp_s=0.0, seq=0, tick=0, source="truth",
                                  tracks=[track] * 300)
-        small = dataclasses.replace(big, tick=1, tracks=(track,))
+        small = msgspec.structs.replace(big, tick=1, tracks=(track,))
         assert len(big.encode()) < topics.TOPICS["obstacles"].max_bytes  # but 300 tracks
         pub.max_bytes = len(small.encode()) + 10  # the byte limit on the sending side
         pub.publish(big)
