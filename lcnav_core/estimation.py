@@ -31,7 +31,6 @@ pi, see ARCHITECTURE.md).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from typing import Any, TypeVar
 
@@ -888,45 +887,3 @@ def _estimates(state: EstimatorState, counts: IntArray) -> tuple[TrackEstimate, 
 def track_points(state: EstimatorState, track_id: int) -> FloatArray:
     """The stored world points (N, 2) m of one track (empty if the id is unknown)."""
     return np.asarray(state.pt_xy[state.pt_id == track_id])
-
-
-# --------------------------------------------------------------------------------------------
-# Navigator input
-# --------------------------------------------------------------------------------------------
-
-
-def tracks_to_arrays(
-    tracks: Sequence[TrackEstimate],
-    max_tracks: int,
-    *,
-    reference_xy: ArrayLike | None = None,
-) -> tuple[FloatArray, BoolArray, IntArray]:
-    """Pack tracks into the navigator's fixed-size obstacle arrays.
-
-    Returns (ellipses (M, 5), valid (M,) bool, ids (M,) int64) with M = max_tracks; padding
-    rows are valid=False, id -1, ellipse (0, 0, 1, 1, 0) (finite, so batched maths on them
-    stays finite). With more tracks than slots, `reference_xy` (the robot's (x, y), m) is
-    required: the tracks nearest to it (centre distance minus major axis, ties by id) are
-    kept. Without it that raises, rather than silently dropping obstacles.
-    """
-    if max_tracks < 0:
-        raise LcnavInputError(f"tracks_to_arrays: max_tracks must be >= 0, got {max_tracks}")
-    chosen = list(tracks)
-    if len(chosen) > max_tracks:
-        if reference_xy is None:
-            raise LcnavInputError(
-                f"tracks_to_arrays: {len(chosen)} tracks do not fit in {max_tracks} slots; "
-                f"pass reference_xy (the robot position) to keep the nearest, or raise max_tracks"
-            )
-        ref = np.asarray(reference_xy, np.float64).reshape(2)
-        key = [(float(np.hypot(*(tr.ellipse[:2] - ref)) - tr.ellipse[2]), tr.id) for tr in chosen]
-        order = sorted(range(len(chosen)), key=lambda i: key[i])[:max_tracks]
-        chosen = [chosen[i] for i in sorted(order, key=lambda i: chosen[i].id)]
-    ell = np.tile(np.array([0.0, 0.0, 1.0, 1.0, 0.0]), (max_tracks, 1))
-    valid = np.zeros(max_tracks, bool)
-    ids = np.full(max_tracks, -1, np.int64)
-    for i, tr in enumerate(chosen):
-        ell[i] = tr.ellipse
-        valid[i] = True
-        ids[i] = tr.id
-    return ell, valid, ids

@@ -46,15 +46,21 @@ def truth_obstacles(truth: FloatArray, ids: NDArray[np.int64], velocity: FloatAr
 
 
 Vector = Sequence[float] | FloatArray
-Track = tuple[int, Vector, Vector]  # (id, ellipse (5,), velocity (2,))
+TrackTuple = tuple[int, Vector, Vector]
+"""(id, ellipse (5,), velocity (2,) m/s): what the navigator needs of a track, whether it
+comes from `estimation.TrackEstimate` (in process) or a `services.messages.Track` (over the
+bus)."""
 
 
-def obstacles_from_tracks(per_robot: Sequence[Sequence[Track]]) -> Obstacles:
+def obstacles_from_tracks(per_robot: Sequence[Sequence[TrackTuple]]) -> Obstacles:
     """`Obstacles` (B = len(per_robot)) from each robot's (id, ellipse, velocity) tracks, in
-    order, padded to the longest list.
+    order, padded to the longest list (at least one row): padding rows are valid False, id -1,
+    ellipse (1, 1, 1, 1, 1) (finite, so batched maths on them stays finite), velocity 0.
 
-    This is the one conversion used by the in-process estimator path and by the navigator
-    service decoding an `obstacles` message, so both hand the navigator identical arrays.
+    This is the one conversion from tracks to the navigator's arrays: the in-process
+    estimator path and the navigator service decoding an `obstacles` message
+    (`services.convert.obstacles_to_core`) both call it, so both hand the navigator
+    identical arrays.
     """
     b = len(per_robot)
     m = max([1, *(len(tracks) for tracks in per_robot)])

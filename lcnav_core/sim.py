@@ -26,7 +26,7 @@ from lcnav_core.dwa import DwaParams, dwa_step
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.navigator import NavigatorParams, NavigatorState, Obstacles, Trace, navigator_step
-from lcnav_core.perception import Track, discover, obstacles_from_tracks, truth_obstacles
+from lcnav_core.perception import TrackTuple, discover, obstacles_from_tracks, truth_obstacles
 from lcnav_core.scenario import Scenario
 from lcnav_core.world import (
     Motion,
@@ -398,7 +398,7 @@ def _estimated(alive: IntArray, pose: FloatArray, t: float, shapes: Shapes, worl
     Also the scans' hits in the world frame (B, N, 2) and their mask, for the safety layer."""
     from lcnav_core import estimation  # only `estimated` perception needs it
 
-    per_robot: list[list[Track]] = []
+    per_robot: list[list[TrackTuple]] = []
     points = np.zeros((alive.size, world.sensor.beams, 2))
     hits = np.zeros((alive.size, world.sensor.beams), dtype=bool)
     for row, ep in enumerate(alive):

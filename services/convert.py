@@ -52,16 +52,19 @@ def scan_from_msg(msg: msgs.Scan, sigma_m: float) -> Scan:
 
 def track_msg(oid: int, ellipse: Any, velocity: Any, n_points: int = 0, last_seen_s: float = 0.0,
               covariance: Any = None) -> msgs.Track:
-    cov = _NO_COVARIANCE if covariance is None else tuple(
-        tuple(float(v) for v in row) for row in np.asarray(covariance))
-    e = tuple(float(v) for v in ellipse)
-    return msgs.Track(id=int(oid), ellipse=e, covariance=cov,  # type: ignore[arg-type]
+    """A core track as a message Track: id, ellipse (5,) (h, k, A, B, Omega), velocity (2,) m/s
+    and, from the estimator, its points, last time seen (s) and covariance (5, 5; zeros when
+    None). The one conversion of tracks into messages; `obstacles_to_core` is the way back."""
+    cov = _NO_COVARIANCE if covariance is None else np.asarray(covariance, np.float64).tolist()
+    return msgs.Track(id=int(oid), ellipse=np.asarray(ellipse, np.float64).tolist(), covariance=cov,
                       n_points=int(n_points), last_seen_s=float(last_seen_s),
                       vx_m_s=float(velocity[0]), vy_m_s=float(velocity[1]))
 
 
 def obstacles_to_core(msg: msgs.Obstacles) -> Obstacles:
-    """The navigator's arrays (B = 1) of an obstacles message, in message order."""
+    """The navigator's arrays (B = 1) of an obstacles message, in message order: the one
+    conversion of message tracks into core arrays (`lcnav_core.perception.obstacles_from_tracks`,
+    which the in-process estimator path calls too, so both give identical arrays)."""
     return obstacles_from_tracks([[(t.id, t.ellipse, (t.vx_m_s, t.vy_m_s)) for t in msg.tracks]])
 
 

@@ -18,9 +18,9 @@ Each message is a frozen ``msgspec.Struct`` with:
 
 The field types say everything: ``Annotated`` ``msgspec.Meta`` bounds (``Finite``, ``NonNeg``,
 ``Positive``, ``Count``), ``Literal`` enums, fixed-length tuples (an ellipse is 5 numbers, a
-covariance 5x5) and a ``max_length`` on the lists a topic bounds (``MAX_TRACKS``...: a longer
-list is a :class:`MessageTooLargeError`). What a type cannot say (an ellipse's A >= B) is a
-``_check`` run after the fields are typed.
+covariance 5x5). What a type cannot say (an ellipse's A >= B) is a ``_check`` run after the
+fields are typed. Size limits are the topics' (``services/topics.py``: bytes and list entries,
+:func:`decode_bounded`), so a sender can build any message and its receivers decide.
 
 Construction validates too, so a message object that exists is valid: the values given are
 turned into builtins (numpy scalars and arrays included) and converted by msgspec against the
@@ -33,6 +33,7 @@ extra fields, which are ignored; any version is decoded when every field without
 present.
 """
 
+import functools
 import re
 import sys
 import threading
@@ -44,9 +45,6 @@ import numpy as np
 from msgspec import Meta
 
 __all__ = [
-    "MAX_BEAMS",
-    "MAX_OBSTACLES",
-    "MAX_TRACKS",
     "MESSAGE_TYPES",
     "Clock",
     "CmdVel",
@@ -69,7 +67,6 @@ __all__ = [
     "WorldEvent",
     "decode_any",
     "peek_schema",
-    "track_from_ellipse",
 ]
 
 
@@ -90,8 +87,9 @@ class MessageError(ValueError):
 
 
 class MessageTooLargeError(MessageError):
-    """A payload over a size limit: bytes (its topic's ``max_bytes``, refused before parsing)
-    or entries of a bounded list (``MAX_TRACKS``...)."""
+    """A payload over its topic's size limit (``services/topics.py``: bytes, or items in its
+    list field): refused before it is parsed (bytes) or counted as too large even when an entry
+    is also broken (items), so a huge message costs its length check."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -114,13 +112,6 @@ Covariance = tuple[_Row5, _Row5, _Row5, _Row5, _Row5]
 #: ``$`` also matches before a final newline: ``(?!\n)`` refuses "reached\n" (and is read the
 #: same way by JSON Schema's ECMA-262 regular expressions).
 Identifier = Annotated[str, Meta(pattern="^[a-z][a-z0-9_]*(?!\n)$")]
-
-MAX_TRACKS = 256
-"""Most tracks an obstacles message may hold (the navigator's obstacle set)."""
-MAX_OBSTACLES = 1024
-"""Most obstacles a truth message may hold."""
-MAX_BEAMS = 4096
-"""Most ranges a scan may hold."""
 
 
 def _check_ellipse(e: Sequence[float]) -> None:
@@ -236,8 +227,6 @@ def _translate(schema: str, text: str) -> MessageError:
         return MessageError(schema, at(found[1]), "unknown field")
     if found := re.fullmatch(r"`(\w+)` (.+)", problem, re.S):  # a _check's error
         return MessageError(schema, at(found[1]), found[2])
-    if found := re.fullmatch(r"Expected `array` of length <= (\d+)", problem):
-        return MessageTooLargeError(schema, path, f"more than {found[1]} entries, over the limit")
     if found := re.fullmatch(r"Expected `(\w+)`, got `(\w+)`", problem):
         want = "a JSON object" if not path and found[1] == "object" else _WORDS.get(found[1])
         return MessageError(schema, path, f"expected {want or found[1]}, got "
@@ -410,19 +399,43 @@ def decode_bounded(
 ) -> M:
     """``cls.decode(data)`` within a size limit: raise MessageTooLargeError when ``data`` is longer
     than ``max_bytes`` (before parsing) or when the list field ``max_items[0]`` holds more than
-    ``max_items[1]`` entries (the Struct's own ``max_length`` refuses a longer list while
-    parsing; this is for a registry limit below it)."""
+    ``max_items[1]`` entries (also when the payload is broken besides: too large is the reason
+    counted, as it was the first limit crossed)."""
     if len(data) > max_bytes:
         raise MessageTooLargeError(
             cls.SCHEMA, "", f"payload of {len(data)} bytes is over the limit of {max_bytes} bytes"
         )
-    msg = cls.decode(data)
-    if max_items is not None:
-        name, most = max_items
-        n = len(getattr(msg, name))
-        if n > most:
-            raise MessageTooLargeError(cls.SCHEMA, name, f"{n} entries, over the limit of {most}")
+    if max_items is None:
+        return cls.decode(data)
+    name, most = max_items
+    try:
+        msg = cls.decode(data)
+    except MessageError as exc:
+        n = _count_entries(name, data)
+        if n is not None and n > most:
+            raise MessageTooLargeError(
+                cls.SCHEMA, name, f"{n} entries, over the limit of {most}"
+            ) from exc
+        raise
+    n = len(getattr(msg, name))
+    if n > most:
+        raise MessageTooLargeError(cls.SCHEMA, name, f"{n} entries, over the limit of {most}")
     return msg
+
+
+@functools.cache
+def _entries_decoder(name: str) -> "msgspec.json.Decoder[Any]":
+    # msgspec.Raw keeps each entry as its bytes: counting them validates nothing
+    counter = msgspec.defstruct("_Entries", [(name, list[msgspec.Raw], [])])
+    return msgspec.json.Decoder(counter)
+
+
+def _count_entries(name: str, data: Any) -> int | None:
+    """How many entries the list member ``name`` of a payload holds (None: unreadable)."""
+    try:
+        return len(getattr(_entries_decoder(name).decode(data), name))
+    except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
+        return None
 
 
 def _split_tag(schema: str, tag: Any) -> tuple[str, int]:
@@ -487,7 +500,7 @@ class Scan(Message, tag="lcnav.Scan/1"):
     angle_min_rad: Finite
     angle_increment_rad: Finite
     range_max_m: Positive
-    ranges: Annotated[tuple[NonNeg | None, ...], Meta(max_length=MAX_BEAMS)]
+    ranges: tuple[NonNeg | None, ...]
 
 
 ObstacleKind = Literal["ellipse", "circle", "rectangle", "polygon"]
@@ -519,7 +532,7 @@ class Truth(Message, tag="lcnav.Truth/1"):
     stamp_s: Finite
     seq: int
     tick: int
-    obstacles: Annotated[tuple[TruthObstacle, ...], Meta(max_length=MAX_OBSTACLES)]
+    obstacles: tuple[TruthObstacle, ...]
     target: tuple[Finite, Finite, NonNeg]
 
 
@@ -551,7 +564,7 @@ class Obstacles(Message, tag="lcnav.Obstacles/1"):
     seq: int
     tick: int
     source: Literal["truth", "estimated"]
-    tracks: Annotated[tuple[Track, ...], Meta(max_length=MAX_TRACKS)]
+    tracks: tuple[Track, ...]
 
 
 class Goal(Message, tag="lcnav.Goal/1"):
@@ -847,66 +860,3 @@ def decode_any(data: bytes | bytearray | memoryview) -> Message:
     if cls is None:
         raise MessageError("lcnav", "_schema", f"unknown message type {name!r}")
     return cls.from_dict(obj)
-
-
-# ---------------------------------------------------------------------------------------------
-# Array views for the navigator (batch of one).
-
-
-def tracks_to_arrays(
-    msg: Obstacles, pad_to: int | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Obstacle set as the navigator's arrays, B = 1.
-
-    Returns ``ellipses (1, M, 5)`` float64 (h, k, A, B, Omega), ``valid (1, M)`` bool and
-    ``ids (1, M)`` int64, with M = len(tracks) or ``pad_to`` (padding rows: ellipse
-    (0, 0, 1, 1, 0) so downstream maths stays finite, valid False, id -1).
-    """
-    return _to_arrays([t.ellipse for t in msg.tracks], [t.id for t in msg.tracks], pad_to)
-
-
-def truth_to_arrays(
-    msg: Truth, pad_to: int | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """True obstacles' enclosing ellipses as ``(ellipses (1,M,5), valid (1,M), ids (1,M))``."""
-    return _to_arrays([o.ellipse for o in msg.obstacles], [o.id for o in msg.obstacles], pad_to)
-
-
-def _to_arrays(
-    ellipses: list[tuple[float, ...]], ids: list[int], pad_to: int | None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    n = len(ellipses)
-    m = n if pad_to is None else pad_to
-    if m < n:
-        raise ValueError(f"pad_to={pad_to} is smaller than the {n} obstacles in the message")
-    out = np.tile(np.array([0.0, 0.0, 1.0, 1.0, 0.0]), (1, m, 1))
-    valid = np.zeros((1, m), dtype=bool)
-    id_arr = np.full((1, m), -1, dtype=np.int64)
-    if n:
-        # One conversion of the nested tuples: the cheap path for M in the tens.
-        out[0, :n] = np.asarray(ellipses, dtype=np.float64)
-        valid[0, :n] = True
-        id_arr[0, :n] = ids
-    return out, valid, id_arr
-
-
-def track_from_ellipse(
-    track_id: int,
-    ellipse: Sequence[float] | np.ndarray,
-    *,
-    last_seen_s: float,
-    covariance: np.ndarray | None = None,
-    n_points: int = 0,
-    velocity_m_s: tuple[float, float] = (0.0, 0.0),
-) -> Track:
-    """Build a Track from array values (covariance defaults to zeros, 5x5)."""
-    cov = np.zeros((5, 5)) if covariance is None else np.asarray(covariance, dtype=np.float64)
-    return Track(
-        id=track_id,
-        ellipse=tuple(float(v) for v in ellipse),  # type: ignore[arg-type]
-        covariance=cov.tolist(),
-        n_points=n_points,
-        last_seen_s=last_seen_s,
-        vx_m_s=velocity_m_s[0],
-        vy_m_s=velocity_m_s[1],
-    )

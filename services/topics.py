@@ -83,12 +83,11 @@ class TopicSpec:
         return None if self.rate_hz is None else 1.0 / self.rate_hz
 
 
-# The list limits are the messages' own (a Struct field's max_length, in the JSON Schema too).
-MAX_TRACKS = msg.MAX_TRACKS
+MAX_TRACKS = 256
 """Most tracks an obstacles message may hold (the navigator's obstacle set)."""
-MAX_OBSTACLES = msg.MAX_OBSTACLES
+MAX_OBSTACLES = 1024
 """Most obstacles a truth message may hold."""
-MAX_BEAMS = msg.MAX_BEAMS
+MAX_BEAMS = 4096
 """Most ranges a scan may hold."""
 WIRE_MAX_BYTES = 32 * 1024 * 1024
 """Zenoh's own limit (``transport/link/rx/max_message_size``, default 1 GiB), set in every

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from lcnav_core import estimation as E  # noqa: N812 (short name for the module under test)
 from lcnav_core.errors import LcnavInputError
+from lcnav_core.perception import obstacles_from_tracks
 from lcnav_core.scan import Scan
 
 PARAMS = E.EstimatorParams()
@@ -444,18 +445,22 @@ def test_point_store_is_bounded():
 # -- navigator arrays -------------------------------------------------------------------------
 
 
-def test_tracks_to_arrays_pads_and_selects_nearest():
+def test_obstacles_from_tracks_keeps_order_and_pads_to_the_longest_list():
+    # The one conversion to the navigator's arrays, as lcnav sim's estimated path calls it.
     def tr(i, x):
-        return E.TrackEstimate(i, np.array([x, 0, 0.5, 0.3, 0]), np.eye(5), 5, 0.0, np.zeros(2))
+        return E.TrackEstimate(i, np.array([x, 0, 0.5, 0.3, 0]), np.eye(5), 5, 0.0,
+                               np.array([0.1 * i, -0.2]))
 
-    tracks = [tr(0, 5.0), tr(3, 1.0), tr(7, 3.0)]
-    ell, valid, ids = E.tracks_to_arrays(tracks, 5)
-    assert ids.tolist() == [0, 3, 7, -1, -1] and valid.tolist() == [1, 1, 1, 0, 0]
-    assert np.all(np.isfinite(ell)) and np.all(ell[3:, 2] >= ell[3:, 3]) and ell[1, 0] == 1.0
-    with pytest.raises(LcnavInputError, match="reference_xy"):
-        E.tracks_to_arrays(tracks, 2)
-    _, valid, ids = E.tracks_to_arrays(tracks, 2, reference_xy=(0.0, 0.0))
-    assert ids.tolist() == [3, 7] and valid.all()
+    rows = [[tr(7, 5.0), tr(3, 1.0)], [], [tr(9, 3.0)]]
+    obs = obstacles_from_tracks([[(t.id, t.ellipse, t.velocity_m_s) for t in r] for r in rows])
+    assert obs.ids.tolist() == [[7, 3], [-1, -1], [9, -1]]
+    assert obs.valid.tolist() == [[True, True], [False, False], [True, False]]
+    np.testing.assert_array_equal(obs.ellipses[0, 1], [1.0, 0, 0.5, 0.3, 0])
+    np.testing.assert_array_equal(obs.velocity[2, 0], [0.9, -0.2])
+    # padding is finite with A >= B > 0, and still velocity zero
+    assert np.all(obs.ellipses[1] == 1.0) and np.all(obs.velocity[~obs.valid] == 0.0)
+    empty = obstacles_from_tracks([[]])
+    assert empty.ellipses.shape == (1, 1, 5) and not empty.valid.any()
 
 
 def test_params_are_validated():

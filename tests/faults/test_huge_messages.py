@@ -55,14 +55,14 @@ def _pose(tick: int) -> m.Pose:
                   y_m=1.5 + 0.04 * tick, theta_rad=0.78, v_m_s=0.8, w_rad_s=0.0)
 
 
-NEAR = [m.track_from_ellipse(1, [3.0, 3.2, 1.0, 0.5, 0.3], last_seen_s=0.0),
-        m.track_from_ellipse(2, [6.0, 5.5, 0.6, 0.6, 0.0], last_seen_s=0.0)]
+NEAR = [convert.track_msg(1, [3.0, 3.2, 1.0, 0.5, 0.3], (0.0, 0.0)),
+        convert.track_msg(2, [6.0, 5.5, 0.6, 0.6, 0.0], (0.0, 0.0))]
 
 
 def huge_payload(tick: int) -> bytes:
     """A valid obstacles message of HUGE_TRACKS tracks far from everything (~23 MB)."""
-    one = m.track_from_ellipse(0, [1000.0, 1000.0, 0.5, 0.25, 0.1], last_seen_s=0.0,
-                               covariance=np.eye(5) * 0.01)
+    one = convert.track_msg(0, [1000.0, 1000.0, 0.5, 0.25, 0.1], (0.0, 0.0),
+                            covariance=np.eye(5) * 0.01)
     body = json.loads(_obstacles(tick, [one]).encode())
     row = body["tracks"][0]
     body["tracks"] = [row | {"id": i, "ellipse": [1000.0 + i, 1000.0, 0.5, 0.25, 0.1]}

@@ -16,16 +16,16 @@ import pytest
 from mcap.reader import make_reader
 
 from lcnav import logtools
+from services import convert, topics
 from services import logger as lg
 from services import messages as m
-from services import topics
 from services import transport as tr
 from tests.services.test_messages import _validate
 from tests.services.zenoh_worker import finish, free_port, spawn
 
 pytestmark = pytest.mark.stack
 
-TRACK = m.track_from_ellipse(5, [1.0, 2.0, 0.8, 0.4, 0.3], last_seen_s=1.0, n_points=9)
+TRACK = convert.track_msg(5, [1.0, 2.0, 0.8, 0.4, 0.3], (0.0, 0.0), n_points=9, last_seen_s=1.0)
 
 
 def examples(i: int) -> dict[str, m.Message]:

@@ -335,34 +335,6 @@ def test_numpy_inputs_are_normalised() -> None:
     assert m.Scan.decode(s.encode()) == s
 
 
-def test_tracks_to_arrays_shapes_and_padding() -> None:
-    rng = np.random.default_rng(1)
-    ell = np.column_stack(
-        [rng.normal(size=3), rng.normal(size=3), [2.0, 1.0, 3.0], [1.0, 0.5, 3.0], [0, 1, 2]]
-    )
-    tracks = [m.track_from_ellipse(i + 7, ell[i], last_seen_s=0.0) for i in range(3)]
-    msg = m.Obstacles(stamp_s=0.0, seq=0, tick=0, source="estimated", tracks=tracks)
-    e, valid, ids = m.tracks_to_arrays(msg, pad_to=5)
-    assert e.shape == (1, 5, 5) and valid.shape == (1, 5) and ids.shape == (1, 5)
-    np.testing.assert_array_equal(e[0, :3], ell)
-    assert valid.tolist() == [[True, True, True, False, False]]
-    assert ids.tolist() == [[7, 8, 9, -1, -1]]
-    assert np.all(e[0, 3:, 3] > 0)  # padding rows are valid ellipses (no division by zero)
-    e0, v0, i0 = m.tracks_to_arrays(m.Obstacles(0.0, 0, 0, "truth", ()))
-    assert e0.shape == (1, 0, 5) and v0.shape == (1, 0) and i0.shape == (1, 0)
-    with pytest.raises(ValueError, match="pad_to=2"):
-        m.tracks_to_arrays(msg, pad_to=2)
-    truth = m.Truth(
-        stamp_s=0.0,
-        seq=0,
-        tick=0,
-        obstacles=[m.TruthObstacle(id=4, kind="circle", ellipse=(1, 1, 0.5, 0.5, 0))],
-        target=(5.0, 5.0, 0.2),
-    )
-    te, tv, ti = m.truth_to_arrays(truth)
-    assert te.tolist() == [[[1.0, 1.0, 0.5, 0.5, 0.0]]] and tv.all() and ti.tolist() == [[4]]
-
-
 def test_json_schema_rejects_what_decode_rejects() -> None:
     schema = m.Obstacles.json_schema()
     assert _validate(schema, _obstacles(source="guessed"))

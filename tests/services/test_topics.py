@@ -6,7 +6,7 @@ import msgspec
 import pytest
 import zenoh
 
-from services import messages, topics
+from services import convert, messages, topics
 
 
 @pytest.mark.parametrize("name", list(topics.TOPICS))
@@ -74,7 +74,7 @@ def test_specs_are_consistent() -> None:
 
 
 def _obstacles_payload(n_tracks: int) -> bytes:
-    track = messages.track_from_ellipse(1, [1.0, 2.0, 0.5, 0.25, 0.1], last_seen_s=0.0)
+    track = convert.track_msg(1, [1.0, 2.0, 0.5, 0.25, 0.1], (0.0, 0.0))
     return messages.Obstacles(stamp_s=0.0, seq=0, tick=0, source="truth",
                               tracks=[track] * n_tracks).encode()
 
@@ -114,7 +114,7 @@ def test_a_publisher_does_not_send_a_message_its_receivers_would_refuse() -> Non
     with tr.open_node(cfg, "r1", "world") as node:
         got = node.subscribe("obstacles", queue_size=10)
         pub = node.publisher("obstacles")
-        track = messages.track_from_ellipse(1, [1.0, 2.0, 0.5, 0.25, 0.1], last_seen_s=0.0)
+        track = convert.track_msg(1, [1.0, 2.0, 0.5, 0.25, 0.1], (0.0, 0.0))
         big = messages.Obstacles(stamp_s=0.0, seq=0, tick=0, source="truth",
                                  tracks=[track] * 300)
         small = msgspec.structs.replace(big, tick=1, tracks=(track,))

@@ -18,8 +18,8 @@ from mcap.writer import Writer
 from lcnav_core.navigator import CONTROLLER_NAMES, PHASE_NAMES, event_names
 from lcnav_core.scenario import Scenario, load_scenario
 from lcnav_core.sim import EpisodeResult, run_one
+from services import convert, topics
 from services import messages as m
-from services import topics
 
 Item = tuple[str, m.Message]  # (topic name, message)
 
@@ -34,7 +34,7 @@ def run_messages(scenario: Scenario | None = None, seed: int = 0, source: str = 
     tr = r.trace
     truth_obs = [m.TruthObstacle(id=o.id, kind=o.kind, ellipse=o.ellipse, vertices=o.vertices)
                  for o in s.obstacles]
-    tracks = [m.track_from_ellipse(o.id, o.ellipse, last_seen_s=0.0) for o in s.obstacles]
+    tracks = [convert.track_msg(o.id, o.ellipse, (0.0, 0.0)) for o in s.obstacles]
     out: list[Item] = [("goal", m.Goal(stamp_s=0.0, seq=0, x_m=s.target[0], y_m=s.target[1],
                                        radius_m=s.target[2]))]
     dt = s.navigator.dt_s
