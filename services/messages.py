@@ -369,12 +369,15 @@ class Message(_Validated, frozen=True, forbid_unknown_fields=True, tag_field="_s
         body = _inline(generated, defs)
         body.pop("title", None)
         body["properties"]["_schema"] = {"type": "string", "const": cls.schema_tag()}
-        return {
+        out = {
             "$schema": "https://json-schema.org/draft/2020-12/schema",
             "title": cls.SCHEMA,
             **body,
             "description": " ".join((cls.__doc__ or "").strip().split("\n\n")[0].split()),
         }
+        # as plain JSON values (a default of () is the list [] once written)
+        schema: dict[str, Any] = msgspec.json.decode(msgspec.json.encode(out))
+        return schema
 
 
 def _inline(node: Any, defs: dict[str, Any]) -> Any:
