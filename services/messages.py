@@ -41,6 +41,7 @@ from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal, TypeVar, Union
 
 import msgspec
+import msgspec.inspect as mi
 import numpy as np
 from msgspec import Meta
 
@@ -163,7 +164,7 @@ def _validate_built(self: Any) -> None:
         try:
             clean = _typed_convert(raw, cls)
         except msgspec.ValidationError as exc:
-            raise _translate(_schema_name(cls), str(exc)) from None
+            raise _translate(_schema_name(cls), str(exc), cls) from None
     # Keep what convert kept (the same objects), take what it made (tuples from lists...).
     for name, new, old in zip(
         cls.__struct_fields__,
@@ -208,12 +209,31 @@ _RULES: list[tuple[re.Pattern[str], str]] = [
     (re.compile(r"Expected `(?:int|float)` (?P<op>[<>]=?) (?P<bound>\S+)"), "must be {op} {bound}"),
     (re.compile(r"Expected `array` of length (?P<n>\d+)$"), "expected {n} values"),
     (re.compile(r"Expected `str` matching regex '(?P<re>.*)'"), "does not match the pattern {re}"),
-    (re.compile(r"Invalid enum value (?P<v>.*)"), "{v} is not one of the allowed values"),
 ]  # fmt: skip
 
 
-def _translate(schema: str, text: str) -> MessageError:
-    """A MessageError from a msgspec ValidationError's text."""
+def _literal_values(cls: type | None, path: str) -> tuple[Any, ...]:
+    """The allowed values of the Literal field at ``path`` of ``cls`` (empty if none)."""
+    t: Any = mi.type_info(cls) if cls is not None else None
+    for name, index in re.findall(r"([A-Za-z_]\w*)|\[([^\]]*)\]", path):
+        while isinstance(t, mi.UnionType):  # X | None: the X
+            t = next(u for u in t.types if not isinstance(u, mi.NoneType))
+        if isinstance(t, mi.StructType) and name:
+            t = next((f.type for f in t.fields if f.encode_name == name), None)
+        elif isinstance(t, mi.TupleType) and index.isdigit():
+            t = t.item_types[int(index)]
+        elif isinstance(t, (mi.VarTupleType, mi.ListType)):
+            t = t.item_type
+        elif isinstance(t, mi.DictType):
+            t = t.value_type
+        else:
+            return ()
+    return tuple(t.values) if isinstance(t, mi.LiteralType) else ()
+
+
+def _translate(schema: str, text: str, cls: type | None = None) -> MessageError:
+    """A MessageError from a msgspec ValidationError's text (``cls``: the type decoded, for
+    the allowed values of an enum)."""
     m = _AT.match(text)
     problem, path = (m["problem"], m["path"] or "") if m else (text, "")
     path = path.lstrip(".")
@@ -227,6 +247,9 @@ def _translate(schema: str, text: str) -> MessageError:
         return MessageError(schema, at(found[1]), "unknown field")
     if found := re.fullmatch(r"`(\w+)` (.+)", problem, re.S):  # a _check's error
         return MessageError(schema, at(found[1]), found[2])
+    if found := re.fullmatch(r"Invalid enum value (.+)", problem, re.S):
+        allowed = ", ".join(map(repr, _literal_values(cls, path))) or "the schema's values"
+        return MessageError(schema, path, f"{found[1]} is not one of {allowed}")
     if found := re.fullmatch(r"Expected `(\w+)`, got `(\w+)`", problem):
         want = "a JSON object" if not path and found[1] == "object" else _WORDS.get(found[1])
         return MessageError(schema, path, f"expected {want or found[1]}, got "
@@ -325,7 +348,7 @@ class Message(_Validated, frozen=True, forbid_unknown_fields=True, tag_field="_s
         try:
             return _typed_decode(_decoder(cls), data)
         except msgspec.ValidationError as exc:
-            err = _translate(cls.SCHEMA, str(exc))
+            err = _translate(cls.SCHEMA, str(exc), cls)
             if err.field != "_schema":
                 raise err from None
         except msgspec.DecodeError as exc:
@@ -357,7 +380,7 @@ class Message(_Validated, frozen=True, forbid_unknown_fields=True, tag_field="_s
         try:
             out: M = _typed_convert(body, cls)
         except msgspec.ValidationError as exc:
-            raise _translate(cls.SCHEMA, str(exc)) from None
+            raise _translate(cls.SCHEMA, str(exc), cls) from None
         return out
 
     @classmethod
