@@ -5,10 +5,10 @@ command a stop, a late lockstep input never drives, a missed tick stops the robo
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -164,8 +164,8 @@ def test_vehicle_limits_no_motion_before_them_then_planned_with() -> None:
     assert node.params.v_max_m_s == 0.3 and out.log and out.log[0].startswith("vehicle limits")
     assert 0 < out.of("cmd_vel")[0].v_m_s <= 0.3
     # The same limits again (a new stamp) are not applied again.
-    out = feed(node, 100.1, ("vehicle_limits", dataclasses.replace(_limits(0.3), stamp_s=101.0)),
-               ("pose", pose(2, 100.1)))
+    again = msgspec.structs.replace(_limits(0.3), stamp_s=101.0)
+    out = feed(node, 100.1, ("vehicle_limits", again), ("pose", pose(2, 100.1)))
     assert out.log == []
 
 
