@@ -11,7 +11,8 @@ safety layer still guards every member's own ellipse.
 A group whose ellipse of influence would hold the target, or whose ellipse would hold the
 robot, is not formed (its members stay apart): the target must stay reachable, and a robot
 standing between the members is in free space that the group would call an obstacle.
-Moving obstacles are never grouped (their gaps change).
+Moving obstacles are never grouped (their gaps change), nor the links of one long shape's
+chain with each other (lcnav_core.chains: together they would be the long ellipse again).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from lcnav_core.chains import parent_ids
 from lcnav_core.geometry import ellipse_level, point_ellipse_distance
 
 FloatArray = NDArray[np.float64]
@@ -170,7 +172,8 @@ def update_groups(cache: GroupCache, ellipses: FloatArray, valid: BoolArray, ids
     slot = (st != cache.key_valid[rows]) | (ids[rows] != cache.key_ids[rows]) | (
         np.max(np.abs(e - cache.key[rows]), axis=2) > tolerance_m)
     changed = slot[:, :, None] | slot[:, None, :]
-    close = pair_gaps(e, st, gap_m, changed)
+    parent = parent_ids(ids[rows])  # links of one chain are never grouped with each other
+    close = pair_gaps(e, st, gap_m, changed & (parent[:, :, None] != parent[:, None, :]))
     close |= cache.close[rows] & ~changed & st[:, :, None] & st[:, None, :]
     labels = components(close)
     members = (labels[:, None, :] == np.arange(m)[None, :, None]) & st[:, None, :]

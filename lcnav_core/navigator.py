@@ -17,9 +17,11 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from lcnav_core.chains import parent_ids
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.geometry import (
     ellipse_level,
+    point_ellipse_distance,
     radius_towards,
     segment_intersects_ellipse,
     wrap_angle,
@@ -51,6 +53,9 @@ EVENT_NAMES = {
     EVENT_SETPOINT_JUMP: "setpoint_jump",
     EVENT_TARGET: "target_change",
 }
+
+
+_STALL_SPEED_M_S = 0.05  # slower than this while the method asks for more: held still
 
 
 def event_names(bits: int) -> list[str]:
@@ -105,6 +110,10 @@ class NavigatorParams:
     # obstacle grown by R_R (attraction wins otherwise)
     mover_horizon_s: float = 2.0  # a moving obstacle is chosen and circled as the ellipse
     # swept by its next mover_horizon_s of motion, passed behind (0: as static, SPEC)
+    stall_reverse_s: float = 1.0  # held still this long by the safety layer while avoiding:
+    # reverse the direction of rotation (0: never)
+    chain_link_m: float = 1.5  # truth perception: a long static shape is a chain of ellipses
+    # of slices at most this long (lcnav_core.chains; 0: one enclosing ellipse, SPEC)
 
     def __post_init__(self) -> None:
         positive = ("dt_s", "robot_radius_m", "v_max_m_s", "w_max_rad_s", "k_p_1_s",
@@ -136,7 +145,8 @@ class NavigatorParams:
                 f"navigator.method must be 'lcnav' or 'paper', got {self.method!r}")
         for name in ("r_min_m", "accel_max_m_s2", "decel_max_m_s2", "alpha_max_rad_s2",
                      "command_timeout_s", "filter_lookahead_m", "filter_margin_m",
-                     "filter_range_m", "switch_dwell_s", "mover_horizon_s"):
+                     "filter_range_m", "switch_dwell_s", "mover_horizon_s", "chain_link_m",
+                     "stall_reverse_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise LcnavInputError(f"navigator.{name} must be >= 0, got {value}")
@@ -178,6 +188,7 @@ class NavigatorState:
     amp_w: FloatArray
     started: BoolArray  # False before the first tick (no previous command to continue)
     held_s: FloatArray  # how long the avoided obstacle has been the avoided one (dwell)
+    stalled_s: FloatArray  # how long the safety layer has held the robot still in avoidance
     groups: GroupCache  # the groups of close obstacles, measured again only on a change
 
     @staticmethod
@@ -196,7 +207,7 @@ class NavigatorState:
             v_applied=np.broadcast_to(np.asarray(v0_m_s, dtype=np.float64), (batch,)).copy(),
             w_applied=np.broadcast_to(np.asarray(w0_rad_s, dtype=np.float64), (batch,)).copy(),
             g_v=zeros.copy(), g_w=zeros.copy(), amp_v=zeros.copy(), amp_w=zeros.copy(),
-            started=np.zeros(batch, dtype=bool), held_s=zeros.copy(),
+            started=np.zeros(batch, dtype=bool), held_s=zeros.copy(), stalled_s=zeros.copy(),
             groups=GroupCache.empty(batch),
         )
 
@@ -230,6 +241,10 @@ class Obstacles:
     def none(batch: int) -> Obstacles:
         return Obstacles(np.ones((batch, 1, 5)), np.zeros((batch, 1), dtype=bool),
                          np.full((batch, 1), -1, dtype=np.int64))
+
+    def take(self, index: IntArray) -> Obstacles:
+        return Obstacles(self.ellipses[index], self.valid[index], self.ids[index],
+                         self.velocity[index])
 
 
 @dataclass(frozen=True)
@@ -338,6 +353,33 @@ def _with_held_obstacle(obstacles: Obstacles, state: NavigatorState,
         np.concatenate([obstacles.valid, held[:, None]], axis=1),
         np.concatenate([obstacles.ids, state.avoided_id[:, None]], axis=1),
         np.concatenate([obstacles.velocity, np.zeros((held.size, 1, 2))], axis=1))
+
+
+def _toward_nearer_end(obstacles: Obstacles, parents: IntArray, chain: IntArray,
+                       link: FloatArray, p: FloatArray, goal: FloatArray, u: FloatArray,
+                       fallback: IntArray, gap_m: float) -> IntArray:
+    """The direction (B,) that goes round the chain `chain` (B,) (whose chosen link is `link`
+    (B, 5)) by the end of its known links with the shorter way robot -> end -> target; `u`
+    (B, 2) is the decision frame's X axis (link centre -> target). An end within `gap_m` of
+    another obstacle is closed (a wall's end at a corner is no way round); with both closed,
+    `fallback`."""
+    member = obstacles.valid & (parents == chain[:, None])
+    axis = np.stack([np.cos(link[:, 4]), np.sin(link[:, 4])], axis=-1)
+    rel = obstacles.ellipses[..., :2] - link[:, None, :2]
+    along = rel[..., 0] * axis[:, None, 0] + rel[..., 1] * axis[:, None, 1]
+    reach_hi = np.max(np.where(member, along + obstacles.ellipses[..., 2], -np.inf), axis=1)
+    reach_lo = np.min(np.where(member, along - obstacles.ellipses[..., 2], np.inf), axis=1)
+    ends = link[:, None, :2] + np.stack([reach_lo, reach_hi], axis=1)[..., None] * axis[:, None]
+    way = (np.hypot(*(ends - p[:, None, :]).transpose(2, 0, 1))
+           + np.hypot(*(ends - goal[:, None, :]).transpose(2, 0, 1)))
+    others = obstacles.valid & ~member
+    for k in (0, 1):
+        d = point_ellipse_distance(ends[:, k, None, :], obstacles.ellipses)
+        way[:, k] = np.where(np.any(others & (d < gap_m), axis=1), np.inf, way[:, k])
+    end = ends[np.arange(p.shape[0]), np.argmin(way, axis=1)]
+    side = u[:, 0] * (end[:, 1] - link[:, 1]) - u[:, 1] * (end[:, 0] - link[:, 0])  # its Y_O
+    toward = np.where(side >= 0.0, 1, -1).astype(np.int64)
+    return np.where(np.all(np.isinf(way), axis=1), fallback, toward)
 
 
 def _deepest_penetration(perceived: Obstacles, view: Obstacles, view_delta: FloatArray,
@@ -485,7 +527,29 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         behind = -(u[:, 0] * v_chosen[:, 1] - u[:, 1] * v_chosen[:, 0]) / speed  # Y_O of -v
         fresh_direction = np.where(moving[rows, chosen] & (np.abs(behind) > 0.5),
                                    np.where(behind >= 0.0, 1, -1), fresh_direction)
-    direction = np.where(avoiding, np.where(was_avoiding, state.direction, fresh_direction), 0)
+    keep_direction = was_avoiding
+    if params.lcnav and params.chain_link_m > 0:
+        # A wall (a chain's link) newly avoided: toward the end of its known part that makes
+        # the shorter way to the target (TangentBug's rule), not by the side the robot is on;
+        # the memory is kept along the chain, and is chosen afresh on reaching another one.
+        parents = parent_ids(obstacles.ids)
+        chosen_parent = parents[rows, chosen]
+        on_chain = avoiding & (chosen_parent != obstacles.ids[rows, chosen])
+        new_chain = on_chain & ~(was_avoiding & (parent_ids(state.avoided_id) == chosen_parent))
+        if np.any(new_chain):
+            r = np.nonzero(new_chain)[0]
+            fresh_direction = fresh_direction.copy()
+            fresh_direction[r] = _toward_nearer_end(
+                obstacles.take(r), parents[r], chosen_parent[r], chosen_ellipse[r], p[r],
+                goal[r], u[r], np.where(was_avoiding, state.direction, fresh_direction)[r],
+                2.0 * params.robot_radius_m + params.filter_margin_m)
+            keep_direction = was_avoiding & ~new_chain
+    direction = np.where(avoiding, np.where(keep_direction, state.direction, fresh_direction), 0)
+    if params.lcnav and params.stall_reverse_s > 0:
+        # A deadlock: the cycle leads into a corner the safety layer will not enter. Going
+        # round the other way is the only way out a reactive method has.
+        stalled = keep_direction & (state.stalled_s >= params.stall_reverse_s)
+        direction = np.where(stalled, -direction, direction)
 
     # Step 7: phase; repulsive is kept for as long as the same obstacle is avoided.
     same_obstacle = was_avoiding & (chosen_id == state.avoided_id)
@@ -596,6 +660,9 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         started=np.ones(batch, dtype=bool),
         held_s=np.where(avoiding & was_avoiding & (chosen_id == state.avoided_id),
                         state.held_s + params.dt_s, 0.0),
+        stalled_s=np.where(avoiding & (np.abs(v) < _STALL_SPEED_M_S) & (v_method > 0.2)
+                           & (state.stalled_s < params.stall_reverse_s),
+                           state.stalled_s + params.dt_s, 0.0),
         groups=groups,
     )
     trace = Trace(

@@ -22,12 +22,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from lcnav_core.chains import chain_links, link_id
 from lcnav_core.dwa import DwaParams, dwa_step
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.navigator import NavigatorParams, NavigatorState, Obstacles, Trace, navigator_step
 from lcnav_core.perception import Track, discover, obstacles_from_tracks, truth_obstacles
-from lcnav_core.scenario import Scenario
+from lcnav_core.scenario import ObstacleSpec, Scenario
 from lcnav_core.world import (
     Motion,
     RobotParams,
@@ -139,8 +140,12 @@ def _add_robots(world: WorldModel, shapes: Shapes, truth: FloatArray, velocity: 
     return shapes, truth, velocity, truth_ids
 
 
-def build_world(scenarios: Sequence[Scenario]) -> WorldModel:
-    """Stack scenarios into one batched world. They must share robot, sensor and dt."""
+def build_world(scenarios: Sequence[Scenario], link_m: float | None = None) -> WorldModel:
+    """Stack scenarios into one batched world. They must share robot, sensor and dt.
+
+    `truth` perception sees each long static shape as a chain of link ellipses at most
+    `link_m` long (lcnav_core.chains; default: the first scenario's navigator
+    `chain_link_m`, 0 under the printed method), every other obstacle as one ellipse."""
     if not scenarios:
         raise LcnavInputError("no scenarios to run")
     first = scenarios[0]
@@ -149,8 +154,11 @@ def build_world(scenarios: Sequence[Scenario]) -> WorldModel:
                 first.robot, first.sensor, first.navigator.dt_s, first.timeout_s):
             raise LcnavInputError("scenarios run in one batch must share robot, sensor, dt "
                                   "and timeout; run them in separate batches")
+    if link_m is None:
+        link_m = first.navigator.chain_link_m if first.navigator.lcnav else 0.0
+    seen = [[_truth_ellipses(o, link_m) for o in s.obstacles] for s in scenarios]
     b = len(scenarios)
-    n_obst = max(1, max(len(s.obstacles) for s in scenarios))
+    n_obst = max(1, max(sum(len(e) for e in row) for row in seen))
     n_ell = max(1, max(sum(not o.is_polygon for o in s.obstacles) for s in scenarios))
     n_poly = max(sum(o.is_polygon for o in s.obstacles) for s in scenarios)
     n_vert = max([len(o.vertices) for s in scenarios for o in s.obstacles if o.is_polygon] or [3])
@@ -165,11 +173,12 @@ def build_world(scenarios: Sequence[Scenario]) -> WorldModel:
     truth_valid = np.zeros((b, n_obst), dtype=bool)
     movers = []
     for row, s in enumerate(scenarios):
-        ie = ip = 0
-        for ti, o in enumerate(s.obstacles):
-            truth[row, ti] = o.ellipse
-            truth_ids[row, ti] = o.id
-            truth_valid[row, ti] = True
+        ie = ip = ti = 0
+        for o, links in zip(s.obstacles, seen[row]):
+            k = len(links)
+            truth[row, ti:ti + k] = links
+            truth_ids[row, ti:ti + k] = [o.id] if k == 1 else [link_id(o.id, j) for j in range(k)]
+            truth_valid[row, ti:ti + k] = True
             if o.is_polygon:
                 v = np.asarray(o.vertices)
                 polygons[row, ip, : len(v)] = v
@@ -186,6 +195,7 @@ def build_world(scenarios: Sequence[Scenario]) -> WorldModel:
                 ie += 1
             if o.motion.kind != "static":
                 movers.append((row, ti, kind, si, o.motion))
+            ti += k
     return WorldModel(
         shapes0=Shapes(ellipses, ell_valid, ell_ids, polygons, poly_valid, poly_ids),
         truth0=truth, truth_ids=truth_ids, truth_valid=truth_valid,
@@ -193,6 +203,14 @@ def build_world(scenarios: Sequence[Scenario]) -> WorldModel:
         starts=np.array([s.start for s in scenarios], dtype=np.float64),
         movers=tuple(movers), robot=first.robot, sensor=first.sensor,
         dt_s=first.navigator.dt_s, timeout_s=first.timeout_s)
+
+
+def _truth_ellipses(o: ObstacleSpec, link_m: float) -> FloatArray:
+    """What `truth` perception reports for one obstacle: its chain of links if it is a long
+    static polygon, else its (enclosing) ellipse, as (K, 5)."""
+    if o.is_polygon and o.motion.kind == "static" and link_m > 0:
+        return chain_links(np.asarray(o.vertices), np.asarray(o.ellipse), link_m)
+    return np.asarray(o.ellipse, dtype=np.float64)[None, :]
 
 
 def outcome_of(pose: FloatArray, clearance: FloatArray, targets: FloatArray, t_s: float,
@@ -298,10 +316,11 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
     (`lcnav_core.dwa`) drives instead of the navigator, through the same world, perception,
     metrics and outcome checks.
     """
-    world = build_world(scenarios)
-    batch = world.batch
-    per_episode = [params] * batch if isinstance(params, NavigatorParams) else list(params)
+    per_episode = ([params] * len(scenarios) if isinstance(params, NavigatorParams)
+                   else list(params))
     base = dataclasses.replace(per_episode[0], adaptive=True, safety=True)
+    world = build_world(scenarios, base.chain_link_m if base.lcnav else 0.0)
+    batch = world.batch
     if len(per_episode) != batch or any(
             dataclasses.replace(p, adaptive=True, safety=True) != base for p in per_episode):
         raise LcnavInputError("run_episodes: one parameter set per episode, differing only in "

@@ -1,0 +1,90 @@
+"""Long shapes as chains of ellipses (lcnav's choice, issue "safe navigation" item 3).
+
+One ellipse round a wall is a poor obstacle: the minimum-area ellipse round an L x t
+rectangle has semi-axes L/sqrt(2) x t/sqrt(2), so it overhangs each end by 0.21 L; round a
+barrier's arm it closes the opening next to it, and round an arena's side it crosses the
+corners. A shape whose enclosing ellipse is longer than `aspect_min` times its width is
+therefore cut, along that ellipse's major axis, into slices of at most `link_m`, and each
+slice is enclosed by a link ellipse of semi-axes k l/2 x (w/2) / sqrt(1 - 1/k^2) (k =
+`_LINK_STRETCH`): it holds the slice's box in the axis frame, and overhangs the slice's ends
+by (k - 1) l/2 only.
+
+Links carry ids LINK_ID_BASE + 1000 parent_id + k, above every other id (scenario obstacles
+< 1000, crowd robots 1000 + j, groups GROUP_ID_BASE + a member id), so that `parent_ids`
+recovers the shape from the id alone and no message needs another field. Links of one
+shape are never grouped with each other (that would rebuild the ellipse the chain avoids).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+LINK_ID_BASE = 1_000_000_000
+LINKS_PER_SHAPE_MAX = 1000
+PARENT_ID_MAX = 1000  # chained shapes' ids must be below this (links' ids stay below groups')
+_LINK_STRETCH = 1.15  # k: the link's major axis over its slice's half-length
+
+
+def link_id(parent_id: int, k: int) -> int:
+    return LINK_ID_BASE + LINKS_PER_SHAPE_MAX * parent_id + k
+
+
+def parent_ids(ids: IntArray) -> IntArray:
+    """The shape each id belongs to: a link's parent, any other id itself (-1 stays -1)."""
+    ids = np.asarray(ids, dtype=np.int64)
+    link = (ids >= LINK_ID_BASE) & (ids < LINK_ID_BASE + LINKS_PER_SHAPE_MAX * PARENT_ID_MAX)
+    return np.where(link, (ids - LINK_ID_BASE) // LINKS_PER_SHAPE_MAX, ids)
+
+
+def _clip_strip(vertices: FloatArray, u_lo: float, u_hi: float) -> FloatArray:
+    """The polygon (in the axis frame, u = column 0) cut to u_lo <= u <= u_hi
+    (Sutherland-Hodgman against the strip's two sides)."""
+    pts = vertices
+    for bound, sign in ((u_lo, 1.0), (u_hi, -1.0)):
+        if len(pts) == 0:
+            break
+        out = []
+        for i in range(len(pts)):
+            a, b = pts[i], pts[(i + 1) % len(pts)]
+            fa, fb = sign * (a[0] - bound), sign * (b[0] - bound)
+            if fa >= 0.0:
+                out.append(a)
+            if (fa >= 0.0) != (fb >= 0.0):
+                out.append(a + (b - a) * (fa / (fa - fb)))
+        pts = np.array(out).reshape(-1, 2)
+    return pts
+
+
+def chain_links(vertices: FloatArray, ellipse: FloatArray, link_m: float,
+                aspect_min: float = 3.0) -> FloatArray:
+    """The link ellipses (K, 5) of a polygon (V, 2) whose enclosing ellipse (5,) is
+    `ellipse`; (1, 5) = the enclosing ellipse itself when the shape is not long (major axis
+    under `aspect_min` times the minor, or not longer than one link) or `link_m` <= 0."""
+    ellipse = np.asarray(ellipse, dtype=np.float64)
+    a, b, omega = ellipse[2], ellipse[3], ellipse[4]
+    c, s = math.cos(omega), math.sin(omega)
+    rel = np.asarray(vertices, dtype=np.float64) - ellipse[:2]
+    uv = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], axis=-1)
+    u_min, u_max = float(np.min(uv[:, 0])), float(np.max(uv[:, 0]))
+    count = math.ceil((u_max - u_min) / link_m - 1e-9) if link_m > 0 else 1
+    if link_m <= 0 or a < aspect_min * b or count < 2:
+        return ellipse[None, :].copy()
+    count = min(count, LINKS_PER_SHAPE_MAX)
+    edges = np.linspace(u_min, u_max, count + 1)
+    squeeze = math.sqrt(1.0 - 1.0 / _LINK_STRETCH**2)
+    links = []
+    for u0, u1 in zip(edges[:-1], edges[1:]):
+        piece = _clip_strip(uv, float(u0), float(u1))
+        v0, v1 = float(np.min(piece[:, 1])), float(np.max(piece[:, 1]))
+        uc, vc = 0.5 * (u0 + u1), 0.5 * (v0 + v1)
+        half_l, half_w = 0.5 * (u1 - u0), max(0.5 * (v1 - v0), 1e-3)
+        la, lb = _LINK_STRETCH * half_l, half_w / squeeze
+        x, y = ellipse[0] + c * uc - s * vc, ellipse[1] + s * uc + c * vc
+        links.append((x, y, la, lb, omega) if la >= lb else (x, y, lb, la, omega + 0.5 * math.pi))
+    return np.array(links, dtype=np.float64)
