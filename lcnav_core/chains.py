@@ -5,9 +5,11 @@ rectangle has semi-axes L/sqrt(2) x t/sqrt(2), so it overhangs each end by 0.21 
 barrier's arm it closes the opening next to it, and round an arena's side it crosses the
 corners. A shape whose enclosing ellipse is longer than `aspect_min` times its width is
 therefore cut, along that ellipse's major axis, into slices of at most `link_m`, and each
-slice is enclosed by a link ellipse of semi-axes k l/2 x (w/2) / sqrt(1 - 1/k^2) (k =
-`_LINK_STRETCH`): it holds the slice's box in the axis frame, and overhangs the slice's ends
-by (k - 1) l/2 only.
+slice is enclosed by the minimum-area ellipse round its box in the axis frame, of semi-axes
+sqrt(2) l/2 x sqrt(2) w/2 (as thick as the one ellipse: a link stretched along the wall to
+cut its overhang would stand out from the faces, where a target near a wall must stay
+reachable). The two end slices are `_END_M` long, so the chain overhangs the shape's ends by
+(sqrt(2) - 1) 0.25 = 0.10 m only; the overlaps between links are inside the wall.
 
 Links carry ids LINK_ID_BASE + 1000 parent_id + k, above every other id (scenario obstacles
 < 1000, crowd robots 1000 + j, groups GROUP_ID_BASE + a member id), so that `parent_ids`
@@ -28,7 +30,8 @@ IntArray = NDArray[np.int64]
 LINK_ID_BASE = 1_000_000_000
 LINKS_PER_SHAPE_MAX = 1000
 PARENT_ID_MAX = 1000  # chained shapes' ids must be below this (links' ids stay below groups')
-_LINK_STRETCH = 1.15  # k: the link's major axis over its slice's half-length
+_LINK_STRETCH = math.sqrt(2.0)  # the link's major axis over its slice's half-length
+_END_M = 0.5  # the end slices' length (at most link_m / 2)
 
 
 def link_id(parent_id: int, k: int) -> int:
@@ -75,8 +78,10 @@ def chain_links(vertices: FloatArray, ellipse: FloatArray, link_m: float,
     count = math.ceil((u_max - u_min) / link_m - 1e-9) if link_m > 0 else 1
     if link_m <= 0 or a < aspect_min * b or count < 2:
         return ellipse[None, :].copy()
-    count = min(count, LINKS_PER_SHAPE_MAX)
-    edges = np.linspace(u_min, u_max, count + 1)
+    end = min(_END_M, 0.5 * link_m)
+    inner = max(1, min(math.ceil((u_max - u_min - 2.0 * end) / link_m - 1e-9),
+                       LINKS_PER_SHAPE_MAX - 2))
+    edges = np.concatenate([[u_min], np.linspace(u_min + end, u_max - end, inner + 1), [u_max]])
     squeeze = math.sqrt(1.0 - 1.0 / _LINK_STRETCH**2)
     links = []
     for u0, u1 in zip(edges[:-1], edges[1:]):

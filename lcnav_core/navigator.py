@@ -536,6 +536,10 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         chosen_parent = parents[rows, chosen]
         on_chain = avoiding & (chosen_parent != obstacles.ids[rows, chosen])
         new_chain = on_chain & ~(was_avoiding & (parent_ids(state.avoided_id) == chosen_parent))
+        # ... unless the robot is still within the EI of the wall it followed (a corridor, a
+        # corner): between two walls the choice alternates, and re-deciding each time loops.
+        old_slot = valid & (obstacles.ids == state.avoided_id[:, None])
+        new_chain &= ~(was_avoiding & np.any(old_slot & (delta_all > 0.0), axis=1))
         if np.any(new_chain):
             r = np.nonzero(new_chain)[0]
             fresh_direction = fresh_direction.copy()

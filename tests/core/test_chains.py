@@ -24,18 +24,18 @@ def rectangle(length: float, width: float, angle: float = 0.0,
     return v, enclosing_ellipse(v)
 
 
-def test_a_wall_becomes_links_that_overhang_its_ends_by_a_tenth_of_a_link() -> None:
+def test_a_wall_becomes_links_that_overhang_its_ends_by_a_fifth_of_a_link() -> None:
     v, e = rectangle(10.0, 0.3)
     links = chain_links(v, e, 1.5)
-    assert len(links) == 7  # ceil(10 / 1.5)
-    slice_half = 10.0 / 7 / 2
-    # k = 1.15: a link's major semi-axis is 1.15 x its slice's half-length, so the chain
-    # reaches (k - 1) x 0.714 = 0.107 m past each end; one ellipse reaches 0.21 x 10 m past.
+    assert len(links) == 2 + 6  # two 0.5 m ends, and ceil(9 / 1.5) slices between
+    # A link is the minimum-area ellipse round its slice's box, sqrt(2) x its half-sizes:
+    # the end links reach (sqrt(2) - 1) x 0.25 = 0.104 m past the wall's ends; one ellipse
+    # round the wall reaches (sqrt(2) - 1) x 5 = 2.07 m past.
     reach = np.max(links[:, 0] + links[:, 2])
-    assert math.isclose(reach - 5.0, 0.15 * slice_half, rel_tol=1e-9)
-    assert e[2] - 5.0 > 2.0
-    # Minor semi-axis: (w / 2) / sqrt(1 - 1 / k^2) = 0.15 / 0.4931 = 0.3042 m.
-    assert np.allclose(links[:, 3], 0.15 / math.sqrt(1 - 1 / 1.15**2))
+    assert math.isclose(reach - 5.0, (math.sqrt(2) - 1) * 0.25, rel_tol=1e-9)
+    assert math.isclose(e[2] - 5.0, (math.sqrt(2) - 1) * 5.0, rel_tol=1e-3)
+    assert np.allclose(links[:, 3], math.sqrt(2) * 0.15)  # as thick as the one ellipse
+    assert np.allclose(links[1:-1, 2], math.sqrt(2) * 0.75)  # 1.5 m slices
 
 
 @settings(max_examples=60, deadline=None)
@@ -72,8 +72,8 @@ def test_truth_perception_sees_chains_and_the_paper_method_one_ellipse() -> None
                           "angle_rad": 0.0}}
     s = scenario([wall, {"circle": {"x_m": 3.0, "y_m": 3.0, "radius_m": 0.5}}])
     world = build_world([s])
-    assert world.truth_valid.sum() == 6 + 1  # ceil(9 / 1.5) links, and the circle
-    assert parent_ids(world.truth_ids[0]).tolist() == [0] * 6 + [1]
+    assert world.truth_valid.sum() == 8 + 1  # 2 ends + ceil(8 / 1.5) links, and the circle
+    assert parent_ids(world.truth_ids[0]).tolist() == [0] * 8 + [1]
     paper = build_world([s.with_navigator(method="paper")])
     assert paper.truth_valid.sum() == 2
     assert np.allclose(paper.truth0[0, 0], s.obstacles[0].ellipse)
@@ -81,25 +81,25 @@ def test_truth_perception_sees_chains_and_the_paper_method_one_ellipse() -> None
 
 def test_links_of_one_wall_are_not_grouped_but_a_close_obstacle_joins_one() -> None:
     v, e = rectangle(6.0, 0.3, 0.0, 5.0, 0.0)
-    links = chain_links(v, e, 1.5)  # 4 links along y = 0
+    links = chain_links(v, e, 1.5)  # 2 + 4 links along y = 0
     circle = np.array([[5.75, 0.8, 0.3, 0.3, 0.0]])  # 0.35 m above the second link's face
     ell = np.concatenate([links, circle])[None]
-    ids = np.array([[link_id(2, k) for k in range(4)] + [9]])
-    ge, gv, gi, _ = group_obstacles(ell, np.ones(ids.shape, bool), ids, np.zeros((1, 5, 2)),
+    ids = np.array([[link_id(2, k) for k in range(6)] + [9]])
+    ge, gv, gi, _ = group_obstacles(ell, np.ones(ids.shape, bool), ids, np.zeros((1, 7, 2)),
                                     np.array([[5.0, -4.0]]), np.array([[5.0, 4.0]]), 1.2, 0.6)
     # Only the circle and the links it is near (within 1.2 m of its boundary) form a group;
     # the links the circle is far from stay links.
-    near = [k for k in range(4) if abs(links[k, 0] - 5.75) < links[k, 2] + 0.3 + 1.2]
-    assert 2 <= len(near) < 4
-    assert gv[0].sum() == 4 - len(near) + 1
-    assert all(gi[0, k] == ids[0, k] for k in range(4) if k not in near)
+    near = [k for k in range(6) if abs(links[k, 0] - 5.75) < links[k, 2] + 0.3 + 1.2]
+    assert 2 <= len(near) < 6
+    assert gv[0].sum() == 6 - len(near) + 1
+    assert all(gi[0, k] == ids[0, k] for k in range(6) if k not in near)
 
 
 def test_a_wall_is_passed_by_the_end_on_the_shorter_way() -> None:
     """A 10 m wall across the way from y = -3 to y = 7; the robot starts at (2, -1), the
     target is (8, 0). It first meets the link centred at y = -0.86, and the robot is on the
     side of the line link -> target that SPEC's rule passes by the far end (measured: round
-    y = 7, 21.7 s). From (2, -1) it knows the links within 4 m, from the lower end at y = -3
+    y = 7, in 21.7 s). From (2, -1) it knows the links within 4 m, from the lower end at y = -3
     to about y = 2.5; round the lower end the way is 3.6 + 4.2 = 7.8 m, round the upper known
     link 5.3 + 4.3 = 9.6 m, so it goes round the lower end."""
     wall = {"rectangle": {"x_m": 5.0, "y_m": 2.0, "length_m": 0.3, "width_m": 10.0,
@@ -112,7 +112,7 @@ def test_a_wall_is_passed_by_the_end_on_the_shorter_way() -> None:
     at_wall = [y for x, y in zip(tr["x_m"], tr["y_m"], strict=True) if 4.5 < x < 5.5]
     assert max(at_wall) < -3.0 - 0.3  # below the wall's lower end, by more than R_R
     assert min(tr["clearance_m"]) > 0.0
-    assert result.metrics["time_to_target_s"] < 12.0
+    assert result.metrics["time_to_target_s"] < 15.0  # round the upper end: 21.7 s
 
 
 def test_a_robot_held_still_in_avoidance_reverses_its_direction() -> None:

@@ -53,13 +53,18 @@ def test_a_wall_straight_ahead_is_not_hit() -> None:
     r = run(scenario([short]))
     assert r["outcome"] == "reached"  # round its end
     assert np.min(r["trace"]["clearance_m"]) > 0.0
-    # Wider than the 2 m look-ahead: the planner's local minimum (it drives along the wall
-    # and back), but it never touches it.
+    # Wider than the 2 m look-ahead, seen as one ellipse (4.2 m semi-axis, SPEC's truth
+    # perception): the planner's local minimum (it drives along the wall and back), but it
+    # never touches it. Seen as a chain of links (lcnav's default) it goes round the end.
     wide = make_obstacle(0, "rectangle", _RectangleIn(6.0, 10.0, 0.3, 6.0, 0.0))
-    r = run(scenario([wide], timeout_s=30.0))
+    one_ellipse = scenario([wide], timeout_s=30.0).with_navigator(chain_link_m=0.0)
+    r = run(one_ellipse)
     assert r["outcome"] == "timeout"
     assert np.min(r["trace"]["clearance_m"]) > 0.0
     assert r["metrics"]["path_length_m"] > 10.0
+    r = run(scenario([wide], timeout_s=30.0))
+    assert r["outcome"] == "reached"
+    assert np.min(r["trace"]["clearance_m"]) > 0.0
 
 
 def test_braking_vehicle_stops_before_a_wall_it_cannot_pass() -> None:
