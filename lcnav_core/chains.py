@@ -19,6 +19,7 @@ shape are never grouped with each other (that would rebuild the ellipse the chai
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -84,7 +85,7 @@ def chain_links(vertices: FloatArray, ellipse: FloatArray, link_m: float,
     edges = np.concatenate([[u_min], np.linspace(u_min + end, u_max - end, inner + 1), [u_max]])
     squeeze = math.sqrt(1.0 - 1.0 / _LINK_STRETCH**2)
     links = []
-    for u0, u1 in zip(edges[:-1], edges[1:]):
+    for u0, u1 in itertools.pairwise(edges):
         piece = _clip_strip(uv, float(u0), float(u1))
         v0, v1 = float(np.min(piece[:, 1])), float(np.max(piece[:, 1]))
         uc, vc = 0.5 * (u0 + u1), 0.5 * (v0 + v1)

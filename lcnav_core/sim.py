@@ -174,7 +174,7 @@ def build_world(scenarios: Sequence[Scenario], link_m: float | None = None) -> W
     movers = []
     for row, s in enumerate(scenarios):
         ie = ip = ti = 0
-        for o, links in zip(s.obstacles, seen[row]):
+        for o, links in zip(s.obstacles, seen[row], strict=True):
             k = len(links)
             truth[row, ti:ti + k] = links
             truth_ids[row, ti:ti + k] = [o.id] if k == 1 else [link_id(o.id, j) for j in range(k)]

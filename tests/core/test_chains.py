@@ -85,7 +85,7 @@ def test_links_of_one_wall_are_not_grouped_but_a_close_obstacle_joins_one() -> N
     circle = np.array([[5.75, 0.8, 0.3, 0.3, 0.0]])  # 0.35 m above the second link's face
     ell = np.concatenate([links, circle])[None]
     ids = np.array([[link_id(2, k) for k in range(6)] + [9]])
-    ge, gv, gi, _ = group_obstacles(ell, np.ones(ids.shape, bool), ids, np.zeros((1, 7, 2)),
+    _, gv, gi, _ = group_obstacles(ell, np.ones(ids.shape, bool), ids, np.zeros((1, 7, 2)),
                                     np.array([[5.0, -4.0]]), np.array([[5.0, 4.0]]), 1.2, 0.6)
     # Only the circle and the links it is near (within 1.2 m of its boundary) form a group;
     # the links the circle is far from stay links.
