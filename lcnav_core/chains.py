@@ -78,7 +78,7 @@ def chain_links(vertices: FloatArray, ellipse: FloatArray, link_m: float,
     u_min, u_max = float(np.min(uv[:, 0])), float(np.max(uv[:, 0]))
     count = math.ceil((u_max - u_min) / link_m - 1e-9) if link_m > 0 else 1
     if link_m <= 0 or a < aspect_min * b or count < 2:
-        return ellipse[None, :].copy()
+        return np.array(ellipse[None, :], dtype=np.float64)
     end = min(_END_M, 0.5 * link_m)
     inner = max(1, min(math.ceil((u_max - u_min - 2.0 * end) / link_m - 1e-9),
                        LINKS_PER_SHAPE_MAX - 2))
