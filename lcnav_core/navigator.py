@@ -99,6 +99,12 @@ class NavigatorParams:
     filter_gamma_1_s: float = 4.0  # barrier decay rate: dh/dt >= -gamma h
     filter_w_weight: float = 0.25  # c in (v - v_nom)^2 + c (w - w_nom)^2
     filter_range_m: float = 1.0  # scan points nearer than this enter the layer
+    filter_mover_horizon_s: float = 2.0  # the layer's look-ahead against moving obstacles:
+    # stopping is no escape from a mover, so when the command's arc held this long meets a
+    # mover's predicted positions, the nearest command (turn rate included) whose arc does
+    # not is applied (0: off, movers only slow the robot like static obstacles)
+    filter_mover_clearance_m: float = 0.1  # the clearance that look-ahead keeps from a mover
+    filter_mover_min_speed_m_s: float = 0.05  # slower obstacles count as static (hard)
     group_gaps: bool = True  # obstacles closer than 2 (R_R + Margin) are avoided as one
     switch_dwell_s: float = 0.5  # the avoided obstacle is kept at least this long
     target_yield: bool = True  # a target inside an EI: avoid only if the path meets the
@@ -136,7 +142,9 @@ class NavigatorParams:
                 f"navigator.method must be 'lcnav' or 'paper', got {self.method!r}")
         for name in ("r_min_m", "accel_max_m_s2", "decel_max_m_s2", "alpha_max_rad_s2",
                      "command_timeout_s", "filter_lookahead_m", "filter_margin_m",
-                     "filter_range_m", "switch_dwell_s", "mover_horizon_s"):
+                     "filter_range_m", "switch_dwell_s", "mover_horizon_s",
+                     "filter_mover_horizon_s", "filter_mover_clearance_m",
+                     "filter_mover_min_speed_m_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise LcnavInputError(f"navigator.{name} must be >= 0, got {value}")
@@ -366,7 +374,10 @@ def filter_limits(params: NavigatorParams) -> FilterLimits:
         v_max_m_s=params.v_max_m_s, w_max_rad_s=params.w_max_rad_s,
         curvature_max_1_m=curvature, accel_max_m_s2=params.accel_max_m_s2,
         decel_max_m_s2=params.decel_max_m_s2, alpha_max_rad_s2=params.alpha_max_rad_s2,
-        command_timeout_s=params.command_timeout_s, scan_range_m=params.filter_range_m)
+        command_timeout_s=params.command_timeout_s, scan_range_m=params.filter_range_m,
+        mover_horizon_s=params.filter_mover_horizon_s,
+        mover_clearance_m=params.filter_mover_clearance_m,
+        mover_min_speed_m_s=params.filter_mover_min_speed_m_s)
 
 
 def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles,

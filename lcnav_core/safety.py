@@ -56,8 +56,9 @@ FILTER_VEHICLE = sk.VEHICLE  # only the vehicle's limits (box, slew, curvature) 
 FILTER_ELLIPSE = sk.ELLIPSE  # slowed for an obstacle ellipse
 FILTER_SCAN = sk.SCAN  # slowed for a raw scan point the ellipses missed
 FILTER_BRAKE = sk.BRAKE  # no safe speed: braking as hard as the vehicle allows
-FILTER_NAMES = ("none", "vehicle", "ellipse", "scan", "brake")
-INTERVENTIONS = (FILTER_ELLIPSE, FILTER_SCAN, FILTER_BRAKE)
+FILTER_MOVER = sk.MOVER  # steered or slowed by the movers' look-ahead
+FILTER_NAMES = ("none", "vehicle", "ellipse", "scan", "brake", "mover")
+INTERVENTIONS = (FILTER_ELLIPSE, FILTER_SCAN, FILTER_BRAKE, FILTER_MOVER)
 
 
 @dataclass(frozen=True)
@@ -77,13 +78,17 @@ class FilterLimits:
     alpha_max_rad_s2: float  # 0: unlimited
     command_timeout_s: float
     scan_range_m: float
+    mover_horizon_s: float = 0.0  # the movers' look-ahead (0: off)
+    mover_clearance_m: float = 0.1  # the clearance the look-ahead keeps from a mover
+    mover_min_speed_m_s: float = 0.05  # slower obstacles are static (hard barriers)
 
     def vector(self) -> FloatArray:
         """The constants in the kernel's order (lcnav_core.safety_kernels)."""
         return np.array([self.dt_s, self.radius_m, self.margin_m, self.gamma_1_s, self.w_weight,
                          self.v_max_m_s, self.w_max_rad_s, self.curvature_max_1_m,
                          self.accel_max_m_s2, self.decel_max_m_s2, self.alpha_max_rad_s2,
-                         self.command_timeout_s, self.scan_range_m], dtype=np.float64)
+                         self.command_timeout_s, self.scan_range_m, self.mover_horizon_s,
+                         self.mover_clearance_m, self.mover_min_speed_m_s], dtype=np.float64)
 
 
 @dataclass(frozen=True)

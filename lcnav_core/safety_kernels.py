@@ -18,10 +18,12 @@ from lcnav_core.kernels import helper as _helper
 from lcnav_core.kernels import kernel as _kernel
 
 # Indices into the constants vector (safety.FilterLimits.vector()).
-DT, RADIUS, MARGIN, GAMMA, W_WEIGHT, V_MAX, W_MAX, KAPPA, ACCEL, DECEL, ALPHA, T_CMD, RANGE = (
-    range(13))
-N_CONSTANTS = 13
-NONE, VEHICLE, ELLIPSE, SCAN, BRAKE = range(5)
+(DT, RADIUS, MARGIN, GAMMA, W_WEIGHT, V_MAX, W_MAX, KAPPA, ACCEL, DECEL, ALPHA, T_CMD, RANGE,
+ M_HORIZON, M_CLEAR, M_SPEED) = range(16)
+N_CONSTANTS = 16
+NONE, VEHICLE, ELLIPSE, SCAN, BRAKE, MOVER = range(6)
+M_STEP_S = 0.1  # time step of the movers' look-ahead (robot <= 0.1 m, a crosser 0.05 m)
+N_V, N_W, N_BISECT = 7, 9, 6  # the look-ahead's candidate grid and its refinement
 
 
 @_helper
@@ -165,6 +167,106 @@ def add_barrier(bounds: np.ndarray, dist: float, nx: float, ny: float, ex: float
     bounds[3] = min(bounds[3], hi)
 
 
+@_helper
+def static_ok(v: float, w: float, th: float, st: np.ndarray, n_st: int,
+              k: np.ndarray) -> bool:
+    """Whether (v, w) keeps every static barrier (rows (c0, nx, ny) of `st`, see
+    add_barrier): c0 + dt (n . e) v - b(v) >= 0, e the heading at mid-tick."""
+    mid = th + 0.5 * k[DT] * w
+    ex, ey = math.cos(mid), math.sin(mid)
+    for i in range(n_st):
+        value = st[i, 0] + k[DT] * (st[i, 1] * ex + st[i, 2] * ey) * v - braking(
+            v, k[T_CMD], k[DECEL])
+        if value < -1e-12:
+            return False
+    return True
+
+
+@_helper
+def mover_distance(x: float, y: float, m: np.ndarray, i: int, t: float) -> float:
+    """Distance from (x, y) to mover i of `m` (rows e0, e1, a, b, om, vx, vy) at time t."""
+    e0, e1 = m[i, 0] + m[i, 5] * t, m[i, 1] + m[i, 6] * t
+    if m[i, 2] - m[i, 3] <= 1e-9:  # a circle
+        return math.hypot(x - e0, y - e1) - m[i, 2]
+    return closest_normal(x, y, e0, e1, m[i, 2], m[i, 3], m[i, 4])[0]
+
+
+@_helper
+def look_ahead(px: float, py: float, th: float, v: float, w: float, m: np.ndarray,
+               n_m: int, thr: np.ndarray, k: np.ndarray) -> tuple[bool, float, float]:
+    """The robot holding (v, w) for the movers' horizon against the movers moving at their
+    velocities: (clear: never nearer than thr[i] to mover i, the time of the first contact
+    within `margin` (inf: none), the smallest clearance over the horizon)."""
+    n = max(1, int(math.ceil(k[M_HORIZON] / M_STEP_S - 1e-9)))
+    clear, t_hit, c_min = True, math.inf, math.inf
+    for s in range(1, n + 1):
+        t = s * M_STEP_S
+        if abs(w) > 1e-9:
+            x = px + v / w * (math.sin(th + w * t) - math.sin(th))
+            y = py - v / w * (math.cos(th + w * t) - math.cos(th))
+        else:
+            x, y = px + v * t * math.cos(th), py + v * t * math.sin(th)
+        for i in range(n_m):
+            c = mover_distance(x, y, m, i, t) - k[RADIUS]
+            c_min = min(c_min, c)
+            if c < thr[i]:
+                clear = False
+            if c < k[MARGIN] and t_hit == math.inf:
+                t_hit = t
+    return clear, t_hit, c_min
+
+
+@_helper
+def evade(px: float, py: float, th: float, v_ref: float, w_ref: float, v_nom: float,
+          w_nom: float, v_lo: float, v_hi: float, w_lo: float, w_hi: float, st: np.ndarray,
+          n_st: int, m: np.ndarray, n_m: int, thr: np.ndarray,
+          k: np.ndarray) -> tuple[float, float, bool]:
+    """The movers' look-ahead: the command nearest the nominal one, among a grid over the
+    vehicle's reachable (v, w) that keeps every static barrier, whose arc stays clear of
+    the movers' predicted positions (refined by bisection toward (v_ref, w_ref), the
+    vehicle-limited nominal command). With none clear, the static-safe command whose first
+    contact comes last (then the one keeping most clearance). found False: no command keeps
+    the static barriers."""
+    kappa, weight = k[KAPPA], k[W_WEIGHT]
+    best_v, best_w, best_c = 0.0, 0.0, math.inf
+    fb_v, fb_w, fb_t, fb_m = 0.0, 0.0, -math.inf, -math.inf
+    found = False
+    for a in range(N_V):
+        v = v_lo + (v_hi - v_lo) * a / (N_V - 1)
+        if a == N_V // 2 and v_lo <= 0.0 <= v_hi:
+            v = 0.0  # turning on the spot is among the candidates
+        for b in range(N_W):
+            w = turn_rate(v, w_lo + (w_hi - w_lo) * b / (N_W - 1), kappa)
+            if not static_ok(v, w, th, st, n_st, k):
+                continue
+            found = True
+            cost = (v - v_nom) ** 2 + weight * (w - w_nom) ** 2
+            if cost >= best_c:
+                continue  # a clear one is known and this one costs more
+            clear, t_hit, c_min = look_ahead(px, py, th, v, w, m, n_m, thr, k)
+            if clear:
+                if cost < best_c:
+                    best_v, best_w, best_c = v, w, cost
+            elif best_c == math.inf and (t_hit > fb_t or (t_hit == fb_t and c_min > fb_m)):
+                fb_v, fb_w, fb_t, fb_m = v, w, t_hit, c_min
+    if not found:
+        return 0.0, 0.0, False
+    if best_c == math.inf:
+        return fb_v, fb_w, True
+    lo, hi = 0.0, 1.0  # bisection on the segment (v_ref, w_ref) -> best: nearer is cheaper
+    for _ in range(N_BISECT):
+        s = 0.5 * (lo + hi)
+        v = v_ref + s * (best_v - v_ref)
+        w = turn_rate(v, w_ref + s * (best_w - w_ref), kappa)
+        if (static_ok(v, w, th, st, n_st, k)
+                and look_ahead(px, py, th, v, w, m, n_m, thr, k)[0]):
+            hi = s
+        else:
+            lo = s
+    v = v_ref + hi * (best_v - v_ref)
+    return v, turn_rate(v, w_ref + hi * (best_w - w_ref), kappa), True
+
+
 @_kernel(types.void(F2, F2, F2, F3, B2, F3, F3, B2, F1, F2W, I1W, F1W))
 def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
                   ellipses: np.ndarray, valid: np.ndarray, velocity: np.ndarray,
@@ -178,6 +280,10 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
     reach_b = braking(k[V_MAX], k[T_CMD], k[DECEL])
     ell = np.empty(4)
     both = np.empty(4)
+    st = np.empty((ellipses.shape[1] + points.shape[1], 3))  # static barriers (c0, nx, ny)
+    mv = np.empty((ellipses.shape[1], 7))  # movers within the look-ahead's reach
+    thr = np.empty(ellipses.shape[1])
+    g_dt = k[GAMMA] * dt
     for r in range(pose.shape[0]):
         px, py, th = pose[r, 0], pose[r, 1], pose[r, 2]
         v_nom, w_nom = command[r, 0], command[r, 1]
@@ -196,14 +302,25 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
         b_prev = braking(v_prev, k[T_CMD], k[DECEL])
         ell[0], ell[1], ell[2], ell[3] = -math.inf, math.inf, -math.inf, math.inf
         d_min = math.inf
+        n_st = n_mv = 0
         for j in range(ellipses.shape[1]):
             if not valid[r, j]:
                 continue
             e0, e1, a, b, om = (ellipses[r, j, 0], ellipses[r, j, 1], ellipses[r, j, 2],
                                 ellipses[r, j, 3], ellipses[r, j, 4])
             vox, voy = velocity[r, j, 0], velocity[r, j, 1]
+            speed = math.hypot(vox, voy)
             lower = math.hypot(px - e0, py - e1) - a - k[RADIUS] - k[MARGIN]
-            reach = (dt * (k[V_MAX] + math.hypot(vox, voy)) + reach_b) / (k[GAMMA] * dt)
+            reach = (dt * (k[V_MAX] + speed) + reach_b) / (k[GAMMA] * dt)
+            moving = speed > k[M_SPEED] and k[M_HORIZON] > 0.0
+            if moving and lower <= (k[V_MAX] + speed) * k[M_HORIZON] + k[M_CLEAR]:
+                dist0 = closest_normal(px, py, e0, e1, a, b, om)[0]
+                if dist0 >= 0.0:
+                    mv[n_mv, 0], mv[n_mv, 1], mv[n_mv, 2], mv[n_mv, 3] = e0, e1, a, b
+                    mv[n_mv, 4], mv[n_mv, 5], mv[n_mv, 6] = om, vox, voy
+                    # Already nearer than the clearance sought: do not come nearer still.
+                    thr[n_mv] = min(k[M_CLEAR], dist0 - k[RADIUS] - 0.005)
+                    n_mv += 1
             if lower > reach:
                 continue
             dist, nx, ny = closest_normal(px, py, e0, e1, a, b, om)
@@ -211,6 +328,11 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
                 continue  # holds the robot's centre: a wrong estimate, the scan guards
             d_min = min(d_min, dist)
             add_barrier(ell, dist, nx, ny, ex, ey, vox, voy, b_prev, k)
+            if not moving:
+                st[n_st, 0] = (g_dt * (dist - k[RADIUS] - k[MARGIN]) + (1.0 - g_dt) * b_prev
+                               - dt * (nx * vox + ny * voy))
+                st[n_st, 1], st[n_st, 2] = nx, ny
+                n_st += 1
         both[0], both[1], both[2], both[3] = ell[0], ell[1], ell[2], ell[3]
         for j in range(points.shape[1]):
             if not point_valid[r, j]:
@@ -221,16 +343,30 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
                 continue
             d_min = min(d_min, dist)
             add_barrier(both, dist, dx / dist, dy / dist, ex, ey, 0.0, 0.0, b_prev, k)
+            st[n_st, 0] = g_dt * (dist - k[RADIUS] - k[MARGIN]) + (1.0 - g_dt) * b_prev
+            st[n_st, 1], st[n_st, 2] = dx / dist, dy / dist
+            n_st += 1
         kappa, weight = k[KAPPA], k[W_WEIGHT]
         inf = math.inf
         v_veh, w_veh, _ = solve(v_lo, v_hi, -inf, inf, -inf, inf, v_nom, w_nom, w_ref, kappa,
                                 weight)
         v, w, feasible = solve(v_lo, v_hi, both[0], both[1], both[2], both[3], v_nom, w_nom,
                                w_ref, kappa, weight)
+        evaded = False
+        if n_mv > 0 and not (feasible and look_ahead(px, py, th, v, w, mv, n_mv, thr, k)[0]):
+            # Stopping is no escape from an obstacle that comes to the robot: the command
+            # nearest the method's whose arc stays clear of the movers' predicted positions,
+            # steering included, within the static barriers.
+            v_e, w_e, found = evade(px, py, th, v_veh, w_veh, v_nom, w_nom, v_lo, v_hi, w_lo,
+                                    w_hi, st, n_st, mv, n_mv, thr, k)
+            if found:
+                v, w, feasible, evaded = v_e, w_e, True, True
         if not feasible:
             v = min(max(0.0, v_lo), v_hi)  # no safe speed: brake as hard as possible
             w = turn_rate(v, w_ref, kappa)
             code[r] = BRAKE
+        elif evaded:
+            code[r] = MOVER if (v != v_veh or w != w_veh) else NONE
         elif v != v_veh or w != w_veh:
             v_ell, _, _ = solve(v_lo, v_hi, ell[0], ell[1], ell[2], ell[3], v_nom, w_nom,
                                 w_ref, kappa, weight)
