@@ -105,6 +105,8 @@ class NavigatorParams:
     # not is applied (0: off, movers only slow the robot like static obstacles)
     filter_mover_clearance_m: float = 0.1  # the clearance that look-ahead keeps from a mover
     filter_mover_min_speed_m_s: float = 0.05  # slower obstacles count as static (hard)
+    filter_mover_speed_error_m_s: float = 0.1  # a mover may be this much faster than its
+    # velocity says (estimates lag): its predicted distance shrinks by this x time
     group_gaps: bool = True  # obstacles closer than 2 (R_R + Margin) are avoided as one
     switch_dwell_s: float = 0.5  # the avoided obstacle is kept at least this long
     target_yield: bool = True  # a target inside an EI: avoid only if the path meets the
@@ -144,7 +146,7 @@ class NavigatorParams:
                      "command_timeout_s", "filter_lookahead_m", "filter_margin_m",
                      "filter_range_m", "switch_dwell_s", "mover_horizon_s",
                      "filter_mover_horizon_s", "filter_mover_clearance_m",
-                     "filter_mover_min_speed_m_s"):
+                     "filter_mover_min_speed_m_s", "filter_mover_speed_error_m_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise LcnavInputError(f"navigator.{name} must be >= 0, got {value}")
@@ -377,7 +379,8 @@ def filter_limits(params: NavigatorParams) -> FilterLimits:
         command_timeout_s=params.command_timeout_s, scan_range_m=params.filter_range_m,
         mover_horizon_s=params.filter_mover_horizon_s,
         mover_clearance_m=params.filter_mover_clearance_m,
-        mover_min_speed_m_s=params.filter_mover_min_speed_m_s)
+        mover_min_speed_m_s=params.filter_mover_min_speed_m_s,
+        mover_speed_error_m_s=params.filter_mover_speed_error_m_s)
 
 
 def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles,

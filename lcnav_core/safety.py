@@ -81,6 +81,7 @@ class FilterLimits:
     mover_horizon_s: float = 0.0  # the movers' look-ahead (0: off)
     mover_clearance_m: float = 0.1  # the clearance the look-ahead keeps from a mover
     mover_min_speed_m_s: float = 0.05  # slower obstacles are static (hard barriers)
+    mover_speed_error_m_s: float = 0.0  # how far off a mover's velocity may be
 
     def vector(self) -> FloatArray:
         """The constants in the kernel's order (lcnav_core.safety_kernels)."""
@@ -88,7 +89,8 @@ class FilterLimits:
                          self.v_max_m_s, self.w_max_rad_s, self.curvature_max_1_m,
                          self.accel_max_m_s2, self.decel_max_m_s2, self.alpha_max_rad_s2,
                          self.command_timeout_s, self.scan_range_m, self.mover_horizon_s,
-                         self.mover_clearance_m, self.mover_min_speed_m_s], dtype=np.float64)
+                         self.mover_clearance_m, self.mover_min_speed_m_s,
+                         self.mover_speed_error_m_s], dtype=np.float64)
 
 
 @dataclass(frozen=True)

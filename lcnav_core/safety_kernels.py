@@ -19,11 +19,12 @@ from lcnav_core.kernels import kernel as _kernel
 
 # Indices into the constants vector (safety.FilterLimits.vector()).
 (DT, RADIUS, MARGIN, GAMMA, W_WEIGHT, V_MAX, W_MAX, KAPPA, ACCEL, DECEL, ALPHA, T_CMD, RANGE,
- M_HORIZON, M_CLEAR, M_SPEED) = range(16)
-N_CONSTANTS = 16
+ M_HORIZON, M_CLEAR, M_SPEED, M_ERROR) = range(17)
+N_CONSTANTS = 17
 NONE, VEHICLE, ELLIPSE, SCAN, BRAKE, MOVER = range(6)
 M_STEP_S = 0.1  # time step of the movers' look-ahead (robot <= 0.1 m, a crosser 0.05 m)
 N_V, N_W, N_BISECT = 7, 9, 6  # the look-ahead's candidate grid and its refinement
+POINT_OWNER_M = 0.3  # a scan hit this near a mover's ellipse belongs to the mover
 
 
 @_helper
@@ -207,7 +208,8 @@ def look_ahead(px: float, py: float, th: float, v: float, w: float, m: np.ndarra
         else:
             x, y = px + v * t * math.cos(th), py + v * t * math.sin(th)
         for i in range(n_m):
-            c = mover_distance(x, y, m, i, t) - k[RADIUS]
+            # A velocity known to within M_ERROR: the mover may be that much nearer per second.
+            c = mover_distance(x, y, m, i, t) - k[RADIUS] - k[M_ERROR] * t
             c_min = min(c_min, c)
             if c < thr[i]:
                 clear = False
@@ -281,8 +283,8 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
     ell = np.empty(4)
     both = np.empty(4)
     st = np.empty((ellipses.shape[1] + points.shape[1], 3))  # static barriers (c0, nx, ny)
-    mv = np.empty((ellipses.shape[1], 7))  # movers within the look-ahead's reach
-    thr = np.empty(ellipses.shape[1])
+    mv = np.empty((ellipses.shape[1] + points.shape[1], 7))  # movers within reach
+    thr = np.empty(ellipses.shape[1] + points.shape[1])
     g_dt = k[GAMMA] * dt
     for r in range(pose.shape[0]):
         px, py, th = pose[r, 0], pose[r, 1], pose[r, 2]
@@ -334,6 +336,7 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
                 st[n_st, 1], st[n_st, 2] = nx, ny
                 n_st += 1
         both[0], both[1], both[2], both[3] = ell[0], ell[1], ell[2], ell[3]
+        n_el = n_mv
         for j in range(points.shape[1]):
             if not point_valid[r, j]:
                 continue
@@ -343,6 +346,19 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
                 continue
             d_min = min(d_min, dist)
             add_barrier(both, dist, dx / dist, dy / dist, ex, ey, 0.0, 0.0, b_prev, k)
+            owner = -1  # a hit on (or just off) a mover's ellipse is the mover's, and moves
+            for i in range(n_el):
+                if closest_normal(points[r, j, 0], points[r, j, 1], mv[i, 0], mv[i, 1],
+                                  mv[i, 2], mv[i, 3], mv[i, 4])[0] <= POINT_OWNER_M:
+                    owner = i
+                    break
+            if owner >= 0:
+                mv[n_mv, 0], mv[n_mv, 1], mv[n_mv, 2], mv[n_mv, 3] = (
+                    points[r, j, 0], points[r, j, 1], 0.0, 0.0)
+                mv[n_mv, 4], mv[n_mv, 5], mv[n_mv, 6] = 0.0, mv[owner, 5], mv[owner, 6]
+                thr[n_mv] = min(k[M_CLEAR], dist - k[RADIUS] - 0.005)
+                n_mv += 1
+                continue
             st[n_st, 0] = g_dt * (dist - k[RADIUS] - k[MARGIN]) + (1.0 - g_dt) * b_prev
             st[n_st, 1], st[n_st, 2] = dx / dist, dy / dist
             n_st += 1
