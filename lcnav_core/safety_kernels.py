@@ -25,6 +25,8 @@ NONE, VEHICLE, ELLIPSE, SCAN, BRAKE, MOVER = range(6)
 M_STEP_S = 0.1  # time step of the movers' look-ahead (robot <= 0.1 m, a crosser 0.05 m)
 N_V, N_W, N_BISECT = 7, 9, 6  # the look-ahead's candidate grid and its refinement
 POINT_OWNER_M = 0.3  # a scan hit this near a mover's ellipse belongs to the mover
+M_TURN_RAD = 0.5 * math.pi  # the look-ahead's arcs turn by at most this, then go straight
+M_STEADY = 0.5  # weight of the change from the last command in the look-ahead's choice
 
 
 @_helper
@@ -195,16 +197,23 @@ def mover_distance(x: float, y: float, m: np.ndarray, i: int, t: float) -> float
 @_helper
 def look_ahead(px: float, py: float, th: float, v: float, w: float, m: np.ndarray,
                n_m: int, thr: np.ndarray, k: np.ndarray) -> tuple[bool, float, float]:
-    """The robot holding (v, w) for the movers' horizon against the movers moving at their
-    velocities: (clear: never nearer than thr[i] to mover i, the time of the first contact
-    within `margin` (inf: none), the smallest clearance over the horizon)."""
+    """The robot holding (v, w) until it has turned by M_TURN_RAD, then driving straight on,
+    over the movers' horizon, against the movers moving at their velocities: (clear: never
+    nearer than thr[i] to mover i, the time of the first contact within `margin` (inf:
+    none), the smallest clearance over the horizon). The turn is capped because the method
+    turns toward a heading and then drives: a full circle is nobody's plan."""
     n = max(1, int(math.ceil(k[M_HORIZON] / M_STEP_S - 1e-9)))
     clear, t_hit, c_min = True, math.inf, math.inf
+    t_turn = M_TURN_RAD / abs(w) if abs(w) > 1e-9 else math.inf
     for s in range(1, n + 1):
         t = s * M_STEP_S
         if abs(w) > 1e-9:
-            x = px + v / w * (math.sin(th + w * t) - math.sin(th))
-            y = py - v / w * (math.cos(th + w * t) - math.cos(th))
+            ta = min(t, t_turn)
+            x = px + v / w * (math.sin(th + w * ta) - math.sin(th))
+            y = py - v / w * (math.cos(th + w * ta) - math.cos(th))
+            if t > ta:
+                x += v * (t - ta) * math.cos(th + w * ta)
+                y += v * (t - ta) * math.sin(th + w * ta)
         else:
             x, y = px + v * t * math.cos(th), py + v * t * math.sin(th)
         for i in range(n_m):
@@ -219,43 +228,53 @@ def look_ahead(px: float, py: float, th: float, v: float, w: float, m: np.ndarra
 
 
 @_helper
-def evade(px: float, py: float, th: float, v_ref: float, w_ref: float, v_nom: float,
-          w_nom: float, v_lo: float, v_hi: float, w_lo: float, w_hi: float, st: np.ndarray,
+def evade(px: float, py: float, th: float, v_nom: float, w_nom: float, v_prev: float,
+          w_prev: float, v_lo: float, v_hi: float, w_lo: float, w_hi: float, st: np.ndarray,
           n_st: int, m: np.ndarray, n_m: int, thr: np.ndarray,
           k: np.ndarray) -> tuple[float, float, bool]:
-    """The movers' look-ahead: the command nearest the nominal one, among a grid over the
-    vehicle's reachable (v, w) that keeps every static barrier, whose arc stays clear of
-    the movers' predicted positions (refined by bisection toward (v_ref, w_ref), the
-    vehicle-limited nominal command). With none clear, the static-safe command whose first
-    contact comes last (then the one keeping most clearance). found False: no command keeps
-    the static barriers."""
+    """The movers' look-ahead: among a grid over the vehicle's reachable (v, w) (and the
+    last command) that keeps every static barrier, the command whose arc stays clear of the
+    movers' predicted positions at the least cost (v - v_nom)^2 + c (w - w_nom)^2 plus
+    M_STEADY times the same distance from the last command (so that the choice does not
+    jump between grid points from tick to tick), refined by bisection toward the cost's
+    unconstrained minimum. With none clear, the static-safe command whose first contact
+    comes last (then the one keeping most clearance). found False: no command keeps the
+    static barriers."""
     kappa, weight = k[KAPPA], k[W_WEIGHT]
     best_v, best_w, best_c = 0.0, 0.0, math.inf
     fb_v, fb_w, fb_t, fb_m = 0.0, 0.0, -math.inf, -math.inf
     found = False
-    for a in range(N_V):
-        v = v_lo + (v_hi - v_lo) * a / (N_V - 1)
-        if a == N_V // 2 and v_lo <= 0.0 <= v_hi:
-            v = 0.0  # turning on the spot is among the candidates
-        for b in range(N_W):
-            w = turn_rate(v, w_lo + (w_hi - w_lo) * b / (N_W - 1), kappa)
-            if not static_ok(v, w, th, st, n_st, k):
-                continue
-            found = True
-            cost = (v - v_nom) ** 2 + weight * (w - w_nom) ** 2
-            if cost >= best_c:
-                continue  # a clear one is known and this one costs more
-            clear, t_hit, c_min = look_ahead(px, py, th, v, w, m, n_m, thr, k)
-            if clear:
-                if cost < best_c:
-                    best_v, best_w, best_c = v, w, cost
-            elif best_c == math.inf and (t_hit > fb_t or (t_hit == fb_t and c_min > fb_m)):
-                fb_v, fb_w, fb_t, fb_m = v, w, t_hit, c_min
+    for a in range(N_V * N_W + 1):
+        if a == N_V * N_W:
+            v, w = v_prev, w_prev  # within the slew limits by construction
+        else:
+            v = v_lo + (v_hi - v_lo) * (a // N_W) / (N_V - 1)
+            if a // N_W == N_V // 2 and v_lo <= 0.0 <= v_hi:
+                v = 0.0  # turning on the spot is among the candidates
+            w = turn_rate(v, w_lo + (w_hi - w_lo) * (a % N_W) / (N_W - 1), kappa)
+        if not (v_lo <= v <= v_hi and w_lo <= w <= w_hi):
+            continue
+        if not static_ok(v, w, th, st, n_st, k):
+            continue
+        found = True
+        cost = ((v - v_nom) ** 2 + weight * (w - w_nom) ** 2
+                + M_STEADY * ((v - v_prev) ** 2 + weight * (w - w_prev) ** 2))
+        if cost >= best_c:
+            continue  # a clear one is known and this one costs more
+        clear, t_hit, c_min = look_ahead(px, py, th, v, w, m, n_m, thr, k)
+        if clear:
+            best_v, best_w, best_c = v, w, cost
+        elif best_c == math.inf and (t_hit > fb_t or (t_hit == fb_t and c_min > fb_m)):
+            fb_v, fb_w, fb_t, fb_m = v, w, t_hit, c_min
     if not found:
         return 0.0, 0.0, False
     if best_c == math.inf:
         return fb_v, fb_w, True
-    lo, hi = 0.0, 1.0  # bisection on the segment (v_ref, w_ref) -> best: nearer is cheaper
+    # Bisection on the segment from the cost's minimum within the box to the best grid
+    # point: the cost is convex, so nearer that minimum is cheaper.
+    v_ref = min(max((v_nom + M_STEADY * v_prev) / (1.0 + M_STEADY), v_lo), v_hi)
+    w_ref = min(max((w_nom + M_STEADY * w_prev) / (1.0 + M_STEADY), w_lo), w_hi)
+    lo, hi = 0.0, 1.0
     for _ in range(N_BISECT):
         s = 0.5 * (lo + hi)
         v = v_ref + s * (best_v - v_ref)
@@ -314,20 +333,24 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
             speed = math.hypot(vox, voy)
             lower = math.hypot(px - e0, py - e1) - a - k[RADIUS] - k[MARGIN]
             reach = (dt * (k[V_MAX] + speed) + reach_b) / (k[GAMMA] * dt)
-            moving = speed > k[M_SPEED] and k[M_HORIZON] > 0.0
-            if moving and lower <= (k[V_MAX] + speed) * k[M_HORIZON] + k[M_CLEAR]:
-                dist0 = closest_normal(px, py, e0, e1, a, b, om)[0]
-                if dist0 >= 0.0:
-                    mv[n_mv, 0], mv[n_mv, 1], mv[n_mv, 2], mv[n_mv, 3] = e0, e1, a, b
-                    mv[n_mv, 4], mv[n_mv, 5], mv[n_mv, 6] = om, vox, voy
-                    # Already nearer than the clearance sought: do not come nearer still.
-                    thr[n_mv] = min(k[M_CLEAR], dist0 - k[RADIUS] - 0.005)
-                    n_mv += 1
-            if lower > reach:
+            m_reach = (k[V_MAX] + speed) * k[M_HORIZON] + k[M_CLEAR]
+            moving = speed > k[M_SPEED] and k[M_HORIZON] > 0.0 and lower <= m_reach
+            if lower > reach and not moving:
                 continue
             dist, nx, ny = closest_normal(px, py, e0, e1, a, b, om)
             if dist < 0.0:
                 continue  # holds the robot's centre: a wrong estimate, the scan guards
+            # A mover closing on the robot enters the look-ahead (stopping is no escape from
+            # it); one moving away keeps its barrier (with its velocity) like a static one.
+            moving = moving and nx * vox + ny * voy > 0.0
+            if moving:
+                mv[n_mv, 0], mv[n_mv, 1], mv[n_mv, 2], mv[n_mv, 3] = e0, e1, a, b
+                mv[n_mv, 4], mv[n_mv, 5], mv[n_mv, 6] = om, vox, voy
+                # Already nearer than the clearance sought: do not come nearer still.
+                thr[n_mv] = min(k[M_CLEAR], dist - k[RADIUS] - 0.005)
+                n_mv += 1
+            if lower > reach:
+                continue
             d_min = min(d_min, dist)
             add_barrier(ell, dist, nx, ny, ex, ey, vox, voy, b_prev, k)
             if not moving:
@@ -373,8 +396,8 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
             # Stopping is no escape from an obstacle that comes to the robot: the command
             # nearest the method's whose arc stays clear of the movers' predicted positions,
             # steering included, within the static barriers.
-            v_e, w_e, found = evade(px, py, th, v_veh, w_veh, v_nom, w_nom, v_lo, v_hi, w_lo,
-                                    w_hi, st, n_st, mv, n_mv, thr, k)
+            v_e, w_e, found = evade(px, py, th, v_nom, w_nom, v_prev, w_prev, v_lo, v_hi,
+                                    w_lo, w_hi, st, n_st, mv, n_mv, thr, k)
             if found:
                 v, w, feasible, evaded = v_e, w_e, True, True
         if not feasible:
