@@ -199,7 +199,7 @@ def plot_safety(trace: Trace, path: str | Path) -> Path:
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, layout="constrained")
     ax1.plot(t, vu, color="tab:gray", lw=1.0, label="v of the method (before the layer)")
     ax1.plot(t, v, color="tab:blue", lw=1.2, label="v applied")
-    acted = np.isin(code, (2, 3, 4))  # lcnav_core.safety.INTERVENTIONS
+    acted = np.isin(code, (2, 3, 4, 5))  # lcnav_core.safety.INTERVENTIONS
     if acted.any():
         ax1.fill_between(t, vu, v, where=acted, color="tab:orange", alpha=0.4,
                          label=f"intervention ({100 * acted.mean():.1f} % of ticks)")

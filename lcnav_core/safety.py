@@ -22,18 +22,32 @@ the filter applies the command closest to the nominal one,
     minimise (v - v_nom)^2 + c (w - w_nom)^2
 
 over the intersection of those intervals with the vehicle's limits (speed and turn-rate
-boxes, their slew rates, and for a car-like vehicle |w| <= |v| / R_min). It only ever
-changes the speed for an obstacle (the turn rate only for the vehicle's limits), so the
-method's heading, its limit cycles and its smoothness are untouched wherever nothing is
-near, and the intervention is visible as one number per tick. When no speed is safe (an
-obstacle moving into the robot, or an estimate that jumped), it brakes as hard as the vehicle
-allows.
+boxes, their slew rates, and for a car-like vehicle |w| <= |v| / R_min). For static
+obstacles it only ever changes the speed (the turn rate only for the vehicle's limits), so
+the method's heading, its limit cycles and its smoothness are untouched wherever nothing is
+near, and the intervention is visible as one number per tick.
+
+Movers. Stopping is no escape from an obstacle that comes to the robot, and a barrier on
+the speed cannot see that turning, or driving on, takes the robot out of a crosser's way
+(on the `movers` family the speed-only layer stopped robots in crossers' paths, where they
+were struck). An obstacle faster than `mover_min_speed_m_s` whose velocity closes on the
+robot is a mover; while one is within reach, the layer predicts the chosen command's arc
+(held until it has turned M_TURN_RAD, then straight on) over `mover_horizon_s` against the
+movers at constant velocity, their distance shrunk by `mover_speed_error_m_s` per second
+(estimated velocities lag) and the raw scan's hits near a mover moving with it. If the arc
+comes within `mover_clearance_m` of a mover (or nearer than it already is), the layer takes
+the command of least cost (the cost above plus M_STEADY times the same distance from the
+last command) among a grid over the vehicle's reachable (v, w) whose arc stays clear,
+refined by bisection; with none clear, the one whose first contact comes last. Every such
+command keeps every static barrier. When no command keeps the static barriers (an estimate
+that jumped), it brakes as hard as the vehicle allows.
 
 Guarantee (stated in the README): for static obstacles the filter knows, and a vehicle that
 applies commands within its modelled limits, the robot's disc never comes within `margin`
 of them and can always stop short of them, also when its commands stop for t_cmd. Moving
-obstacles are predicted at constant velocity; a mover fast enough to reach a stopped robot
-can still hit it (counted apart, `struck_while_stopped`).
+obstacles are predicted at constant velocity with no guarantee: a mover faster than the
+robot can flee, or a wrong estimate, can still reach it (a contact on a stopped robot is
+counted apart, `struck_while_stopped`).
 """
 
 from __future__ import annotations

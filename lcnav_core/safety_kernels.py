@@ -202,7 +202,7 @@ def look_ahead(px: float, py: float, th: float, v: float, w: float, m: np.ndarra
     nearer than thr[i] to mover i, the time of the first contact within `margin` (inf:
     none), the smallest clearance over the horizon). The turn is capped because the method
     turns toward a heading and then drives: a full circle is nobody's plan."""
-    n = max(1, int(math.ceil(k[M_HORIZON] / M_STEP_S - 1e-9)))
+    n = max(1, math.ceil(k[M_HORIZON] / M_STEP_S - 1e-9))
     clear, t_hit, c_min = True, math.inf, math.inf
     t_turn = M_TURN_RAD / abs(w) if abs(w) > 1e-9 else math.inf
     for s in range(1, n + 1):

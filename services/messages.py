@@ -827,7 +827,7 @@ class CmdVel(Message):
 
 Controller = Literal["attraction", "avoidance", "reached", "stopped"]
 Phase = Literal["attractive", "repulsive", "none"]
-FilterKind = Literal["none", "vehicle", "ellipse", "scan", "brake"]  # safety.FILTER_NAMES
+FilterKind = Literal["none", "vehicle", "ellipse", "scan", "brake", "mover"]  # safety.FILTER_NAMES
 
 
 @dataclass(frozen=True)

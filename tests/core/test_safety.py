@@ -232,10 +232,11 @@ def test_a_crosser_on_a_collision_course_is_avoided() -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("robots", [4, 10])
 def test_the_crowd_crosses_without_contact(robots: int) -> None:
+    """The antipodal crossing in one world: every robot reaches its target and none
+    touches another (the movers' look-ahead steers each out of the others' way)."""
     results = run_crowd(load_scenario("crowd"), robots)
-    assert all(r.outcome in ("reached", "timeout") for r in results), [r.outcome for r in results]
+    assert [r.outcome for r in results] == ["reached"] * robots
     assert min(r.metrics["min_clearance_m"] for r in results) > 0.0
-    assert sum(r.outcome == "reached" for r in results) >= robots - 2
 
 
 def test_two_obstacles_04_m_apart_are_avoided_as_one() -> None:
