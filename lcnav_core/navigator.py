@@ -104,7 +104,8 @@ class NavigatorParams:
     # mover's predicted positions, the nearest command (turn rate included) whose arc does
     # not is applied (0: off, movers only slow the robot like static obstacles)
     filter_mover_clearance_m: float = 0.1  # the clearance that look-ahead keeps from a mover
-    filter_mover_min_speed_m_s: float = 0.05  # slower obstacles count as static (hard)
+    filter_mover_min_speed_m_s: float = 0.1  # slower obstacles count as static (hard): the
+    # estimator reads static obstacles near the robot above 0.05 m/s 29 % of the time
     filter_mover_speed_error_m_s: float = 0.1  # a mover may be this much faster than its
     # velocity says (estimates lag): its predicted distance shrinks by this x time
     group_gaps: bool = True  # obstacles closer than 2 (R_R + Margin) are avoided as one

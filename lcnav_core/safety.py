@@ -94,7 +94,7 @@ class FilterLimits:
     scan_range_m: float
     mover_horizon_s: float = 0.0  # the movers' look-ahead (0: off)
     mover_clearance_m: float = 0.1  # the clearance the look-ahead keeps from a mover
-    mover_min_speed_m_s: float = 0.05  # slower obstacles are static (hard barriers)
+    mover_min_speed_m_s: float = 0.1  # slower obstacles are static (hard barriers)
     mover_speed_error_m_s: float = 0.0  # how far off a mover's velocity may be
 
     def vector(self) -> FloatArray:

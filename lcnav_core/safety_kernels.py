@@ -189,9 +189,10 @@ def static_ok(v: float, w: float, th: float, st: np.ndarray, n_st: int,
 def mover_distance(x: float, y: float, m: np.ndarray, i: int, t: float) -> float:
     """Distance from (x, y) to mover i of `m` (rows e0, e1, a, b, om, vx, vy) at time t."""
     e0, e1 = m[i, 0] + m[i, 5] * t, m[i, 1] + m[i, 6] * t
-    if m[i, 2] - m[i, 3] <= 1e-9:  # a circle
-        return math.hypot(x - e0, y - e1) - m[i, 2]
-    return closest_normal(x, y, e0, e1, m[i, 2], m[i, 3], m[i, 4])[0]
+    a: float = m[i, 2]
+    if a - m[i, 3] <= 1e-9:  # a circle
+        return math.hypot(x - e0, y - e1) - a
+    return closest_normal(x, y, e0, e1, a, m[i, 3], m[i, 4])[0]
 
 
 @_helper

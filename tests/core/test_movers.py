@@ -24,7 +24,7 @@ def limits(**kw: Any) -> FilterLimits:
                 v_max_m_s=1.0, w_max_rad_s=2.0, curvature_max_1_m=math.inf, accel_max_m_s2=0.0,
                 decel_max_m_s2=0.0, alpha_max_rad_s2=0.0, command_timeout_s=0.0,
                 scan_range_m=1.0, mover_horizon_s=2.0, mover_clearance_m=0.1,
-                mover_min_speed_m_s=0.05, mover_speed_error_m_s=0.1)
+                mover_min_speed_m_s=0.1, mover_speed_error_m_s=0.1)
     base.update(kw)
     return FilterLimits(**base)  # type: ignore[arg-type]
 
