@@ -47,7 +47,7 @@ from lcnav_core.sim import run_episodes
 
 # Bump when a change to the code changes the episodes' results: old chunk files are then
 # not reused (their key no longer matches).
-RESULTS_VERSION = 2  # 2: the safety layer, groups, dwell and movers of the navigator
+RESULTS_VERSION = 3  # 2: the safety layer, groups, dwell and movers; 3: chains of ellipses for walls, stall reversal, the movers look-ahead
 MODE_NAMES = ("noaf", "af", "af+sm")
 
 # --- families -------------------------------------------------------------------------------

@@ -22,12 +22,25 @@ the filter applies the command closest to the nominal one,
     minimise (v - v_nom)^2 + c (w - w_nom)^2
 
 over the intersection of those intervals with the vehicle's limits (speed and turn-rate
-boxes, their slew rates, and for a car-like vehicle |w| <= |v| / R_min). It only ever
-changes the speed for an obstacle (the turn rate only for the vehicle's limits), so the
-method's heading, its limit cycles and its smoothness are untouched wherever nothing is
-near, and the intervention is visible as one number per tick. When no speed is safe (an
-obstacle moving into the robot, or an estimate that jumped), it brakes as hard as the vehicle
-allows.
+boxes, their slew rates, and for a car-like vehicle |w| <= |v| / R_min). For static
+obstacles it only ever changes the speed (the turn rate only for the vehicle's limits), so
+the method's heading, its limit cycles and its smoothness are untouched wherever nothing is
+near, and the intervention is visible as one number per tick.
+
+Movers. Stopping is no escape from an obstacle that comes to the robot, and a barrier on
+the speed cannot see that turning, or driving on, takes the robot out of a crosser's way
+(on the `movers` family the speed-only layer stopped robots in crossers' paths, where they
+were struck). An obstacle faster than `mover_min_speed_m_s` whose velocity closes on the
+robot is a mover; while one is within reach, the layer predicts the chosen command's arc
+(held until it has turned M_TURN_RAD, then straight on) over `mover_horizon_s` against the
+movers at constant velocity, their distance shrunk by `mover_speed_error_m_s` per second
+(estimated velocities lag) and the raw scan's hits near a mover moving with it. If the arc
+comes within `mover_clearance_m` of a mover (or nearer than it already is), the layer takes
+the command of least cost (the cost above plus M_STEADY times the same distance from the
+last command) among a grid over the vehicle's reachable (v, w) whose arc stays clear,
+refined by bisection; with none clear, the one whose first contact comes last. Every such
+command keeps every static barrier. When no command keeps the static barriers (an estimate
+that jumped), it brakes as hard as the vehicle allows.
 
 A car (|w| <= |v| / R_min) cannot turn in place, so a barrier that holds it at zero speed
 can hold it there for good: at rest by an obstacle on its front left while the method turns
@@ -45,8 +58,9 @@ moving obstacle (the barrier's rule applies there).
 Guarantee (stated in the README): for static obstacles the filter knows, and a vehicle that
 applies commands within its modelled limits, the robot's disc never comes within `margin`
 of them and can always stop short of them, also when its commands stop for t_cmd. Moving
-obstacles are predicted at constant velocity; a mover fast enough to reach a stopped robot
-can still hit it (counted apart, `struck_while_stopped`).
+obstacles are predicted at constant velocity with no guarantee: a mover faster than the
+robot can flee, or a wrong estimate, can still reach it (a contact on a stopped robot is
+counted apart, `struck_while_stopped`).
 """
 
 from __future__ import annotations
@@ -69,9 +83,10 @@ FILTER_VEHICLE = sk.VEHICLE  # only the vehicle's limits (box, slew, curvature) 
 FILTER_ELLIPSE = sk.ELLIPSE  # slowed for an obstacle ellipse
 FILTER_SCAN = sk.SCAN  # slowed for a raw scan point the ellipses missed
 FILTER_BRAKE = sk.BRAKE  # no safe speed: braking as hard as the vehicle allows
+FILTER_MOVER = sk.MOVER  # steered or slowed by the movers' look-ahead
 FILTER_ESCAPE = sk.ESCAPE  # a car held at a standstill moves off along a clear stopping path
-FILTER_NAMES = ("none", "vehicle", "ellipse", "scan", "brake", "escape")
-INTERVENTIONS = (FILTER_ELLIPSE, FILTER_SCAN, FILTER_BRAKE, FILTER_ESCAPE)
+FILTER_NAMES = ("none", "vehicle", "ellipse", "scan", "brake", "mover", "escape")
+INTERVENTIONS = (FILTER_ELLIPSE, FILTER_SCAN, FILTER_BRAKE, FILTER_MOVER, FILTER_ESCAPE)
 
 
 @dataclass(frozen=True)
@@ -91,13 +106,19 @@ class FilterLimits:
     alpha_max_rad_s2: float  # 0: unlimited
     command_timeout_s: float
     scan_range_m: float
+    mover_horizon_s: float = 0.0  # the movers' look-ahead (0: off)
+    mover_clearance_m: float = 0.1  # the clearance the look-ahead keeps from a mover
+    mover_min_speed_m_s: float = 0.1  # slower obstacles are static (hard barriers)
+    mover_speed_error_m_s: float = 0.0  # how far off a mover's velocity may be
 
     def vector(self) -> FloatArray:
         """The constants in the kernel's order (lcnav_core.safety_kernels)."""
         return np.array([self.dt_s, self.radius_m, self.margin_m, self.gamma_1_s, self.w_weight,
                          self.v_max_m_s, self.w_max_rad_s, self.curvature_max_1_m,
                          self.accel_max_m_s2, self.decel_max_m_s2, self.alpha_max_rad_s2,
-                         self.command_timeout_s, self.scan_range_m], dtype=np.float64)
+                         self.command_timeout_s, self.scan_range_m, self.mover_horizon_s,
+                         self.mover_clearance_m, self.mover_min_speed_m_s,
+                         self.mover_speed_error_m_s], dtype=np.float64)
 
 
 @dataclass(frozen=True)
