@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from lcnav_core.navigator import EVENT_NAMES, EVENT_OBSTACLE, Trace
+from lcnav_core.navigator import EVENT_NAMES, EVENT_OBSTACLE
 from lcnav_core.safety import FILTER_BRAKE, INTERVENTIONS
 
 FloatArray = NDArray[np.float64]
@@ -104,13 +104,6 @@ class MetricsAccumulator:
             ticks=self.ticks + 1, last_command=command.copy(), switch_ring=ring,
             max_switches_window=np.maximum(self.max_switches_window, np.sum(ring, axis=1)),
             **changes)
-
-    def command_trace(self, command: FloatArray, trace: Trace) -> MetricsAccumulator:
-        """`command` with everything the navigator's trace of that tick says (events, both
-        stability verdicts, what the safety layer did)."""
-        return self.command(command, trace.events, trace.stability_ok, trace.filter_code,
-                            np.stack([trace.v_unfiltered, trace.w_unfiltered], axis=-1),
-                            trace.filter_stability_ok)
 
     def summary(self, row: int, t_s: float, reached: bool, collided: bool) -> dict[str, Any]:
         """The `metrics` object of result.json for one episode."""

@@ -1,14 +1,19 @@
 """The in-process simulator: world + perception + navigator, batched over episodes.
 
 One tick k (t = k dt) of an episode, in this order, everywhere (here, in `lcnav bench` and in
-the distributed stack, whose world service calls these same functions):
+the distributed stack, whose world service calls the same `lcnav_core.world_tick`):
 
-1. the world at t: obstacle shapes moved to t (`WorldModel.at`);
-2. outcome check on the current pose: collision (the disc overlaps a true shape), reached
+1. the world at t (`world_tick`, `world_reset` for k = 0): obstacle shapes moved to t, the
+   outcome on the current pose: collision (the disc overlaps a true shape), reached
    (0 < d <= R_T), or timeout (t >= timeout_s); an ended episode takes no more ticks;
-3. perception: `truth` (discovered surrounding ellipses) or `estimated` (a scan -> estimator);
-4. `navigator_step` -> the applied command;
-5. the world integrates the command over dt (`limit_command`, `unicycle_step`).
+2. perception: `truth` (discovered surrounding ellipses) or `estimated` (the world's scan ->
+   the estimator);
+3. `navigator_step` -> the command;
+4. `world_tick`: the metrics, the plant over dt (`limit_command`, `unicycle_step`) and the
+   world at t + dt.
+
+The world's names (`WorldModel`, `build_world`, `observe`, `OUTCOMES`, ...) are also importable
+from here, where they lived first.
 """
 
 from __future__ import annotations
@@ -24,241 +29,38 @@ from numpy.typing import NDArray
 
 from lcnav_core.dwa import DwaParams, dwa_step
 from lcnav_core.errors import LcnavInputError
-from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.navigator import NavigatorParams, NavigatorState, Obstacles, Trace, navigator_step
-from lcnav_core.perception import Track, discover, obstacles_from_tracks, truth_obstacles
+from lcnav_core.perception import Track, obstacles_from_tracks
+from lcnav_core.scan import Scan
 from lcnav_core.scenario import Scenario
-from lcnav_core.world import (
-    Motion,
-    RobotParams,
-    SensorParams,
-    Shapes,
-    limit_command,
-    signed_clearance,
-    take_scan,
-    unicycle_step,
+from lcnav_core.world_tick import (
+    COLLISION,
+    OUTCOMES,
+    REACHED,
+    ROBOT_ID_BASE,
+    RUNNING,
+    STRUCK,
+    TIMEOUT,
+    Observation,
+    TickCommands,
+    WorldModel,
+    build_crowd,
+    build_world,
+    integrate,
+    observe,
+    outcome_of,
+    world_reset,
+    world_tick,
 )
+
+__all__ = [  # this module's own, and the world's names callers import from here
+    "COLLISION", "OUTCOMES", "REACHED", "ROBOT_ID_BASE", "RUNNING", "STRUCK", "TIMEOUT",
+    "TRACE_FIELDS", "EpisodeResult", "Observation", "Perceiver", "WorldModel", "build_crowd",
+    "build_world", "integrate", "observe", "outcome_of", "run_crowd", "run_episodes", "run_one",
+]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-
-OUTCOMES = ("running", "reached", "collision", "timeout", "struck_while_stopped")
-RUNNING, REACHED, COLLISION, TIMEOUT, STRUCK = range(5)
-# STRUCK: contact while the robot stood still (its last actuated speed 0). A still disc does
-# not move (turning in place leaves it where it is), so something moved into it: a mover's
-# collision, counted apart from the robot's own.
-
-
-@dataclass(frozen=True)
-class WorldModel:
-    """The true worlds of a batch of episodes, at t = 0, and how their obstacles move."""
-
-    shapes0: Shapes
-    truth0: FloatArray  # (B, O, 5) surrounding ellipses, in scenario obstacle order
-    truth_ids: IntArray  # (B, O)
-    truth_valid: NDArray[np.bool_]
-    targets: FloatArray  # (B, 3)
-    starts: FloatArray  # (B, 3)
-    # (row, truth index, shape kind, shape index, motion) of each moving obstacle
-    movers: tuple[tuple[int, int, str, int, Motion], ...]
-    robot: RobotParams
-    sensor: SensorParams
-    dt_s: float
-    timeout_s: float
-    crowd: bool = False  # the rows are robots of ONE world: each sees the others as obstacles
-
-    @property
-    def batch(self) -> int:
-        return int(self.targets.shape[0])
-
-    def at(self, t_s: float) -> tuple[Shapes, FloatArray, FloatArray]:
-        """True shapes, surrounding ellipses (B, O, 5) and their velocities (B, O, 2) at t."""
-        velocity = np.zeros((*self.truth0.shape[:2], 2))
-        if not self.movers:
-            return self.shapes0, self.truth0, velocity
-        ellipses = self.shapes0.ellipses.copy()
-        polygons = self.shapes0.polygons.copy()
-        truth = self.truth0.copy()
-        for row, ti, kind, si, motion in self.movers:
-            offset, vel = motion.offset_and_velocity(t_s)
-            truth[row, ti, :2] += offset
-            velocity[row, ti] = vel
-            if kind == "ellipse":
-                ellipses[row, si, :2] += offset
-            else:
-                polygons[row, si] += offset
-        shapes = Shapes(ellipses, self.shapes0.ellipse_valid, self.shapes0.ellipse_ids,
-                        polygons, self.shapes0.polygon_valid, self.shapes0.polygon_ids)
-        return shapes, truth, velocity
-
-    def take(self, index: IntArray) -> WorldModel:
-        remap = {int(old): new for new, old in enumerate(index)}
-        movers = tuple((remap[r], ti, k, si, m) for r, ti, k, si, m in self.movers if r in remap)
-        if self.crowd:
-            raise ValueError("the robots of one world cannot be taken apart")
-        return WorldModel(self.shapes0.take(index), self.truth0[index], self.truth_ids[index],
-                          self.truth_valid[index], self.targets[index], self.starts[index], movers,
-                          self.robot, self.sensor, self.dt_s, self.timeout_s)
-
-    def initial_discovered(self) -> NDArray[np.bool_]:
-        """Nothing discovered yet: (B, O), or (B, O + B) in a crowd (the robots come last)."""
-        b, o = self.truth_valid.shape
-        return np.zeros((b, o + (b if self.crowd else 0)), dtype=bool)
-
-
-ROBOT_ID_BASE = 1000  # obstacle id of robot j as the others see it: ROBOT_ID_BASE + j
-
-
-def build_crowd(scenario: Scenario, starts: Sequence[Sequence[float]],
-                targets: Sequence[Sequence[float]]) -> WorldModel:
-    """One world holding several robots (row j = robot j), each with its own start and target;
-    every robot sees the others as moving circular obstacles of radius R_R."""
-    rows = [dataclasses.replace(scenario, start=tuple(st), target=tuple(tg))  # type: ignore[arg-type]
-            for st, tg in zip(starts, targets, strict=True)]
-    return dataclasses.replace(build_world(rows), crowd=True)
-
-
-def _add_robots(world: WorldModel, shapes: Shapes, truth: FloatArray, velocity: FloatArray,
-                pose: FloatArray, actuated: FloatArray) -> tuple[Shapes, FloatArray, FloatArray,
-                                                                  IntArray]:
-    """Append every robot as a circle to every other robot's shapes and truth."""
-    b = pose.shape[0]
-    r = world.robot.radius_m
-    circles = np.column_stack([pose[:, 0], pose[:, 1], np.full(b, r), np.full(b, r), np.zeros(b)])
-    circles = np.broadcast_to(circles, (b, b, 5))
-    others = ~np.eye(b, dtype=bool)
-    ids = np.broadcast_to(ROBOT_ID_BASE + np.arange(b), (b, b))
-    vel = actuated[:, 0:1] * np.column_stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])])
-    shapes = Shapes(np.concatenate([shapes.ellipses, circles], axis=1),
-                    np.concatenate([shapes.ellipse_valid, others], axis=1),
-                    np.concatenate([shapes.ellipse_ids, ids], axis=1),
-                    shapes.polygons, shapes.polygon_valid, shapes.polygon_ids)
-    truth = np.concatenate([truth, circles], axis=1)
-    velocity = np.concatenate([velocity, np.broadcast_to(vel, (b, b, 2))], axis=1)
-    truth_ids = np.concatenate([world.truth_ids, ids], axis=1)
-    return shapes, truth, velocity, truth_ids
-
-
-def build_world(scenarios: Sequence[Scenario]) -> WorldModel:
-    """Stack scenarios into one batched world. They must share robot, sensor and dt."""
-    if not scenarios:
-        raise LcnavInputError("no scenarios to run")
-    first = scenarios[0]
-    for s in scenarios[1:]:
-        if (s.robot, s.sensor, s.navigator.dt_s, s.timeout_s) != (
-                first.robot, first.sensor, first.navigator.dt_s, first.timeout_s):
-            raise LcnavInputError("scenarios run in one batch must share robot, sensor, dt "
-                                  "and timeout; run them in separate batches")
-    b = len(scenarios)
-    n_obst = max(1, max(len(s.obstacles) for s in scenarios))
-    n_ell = max(1, max(sum(not o.is_polygon for o in s.obstacles) for s in scenarios))
-    n_poly = max(sum(o.is_polygon for o in s.obstacles) for s in scenarios)
-    n_vert = max([len(o.vertices) for s in scenarios for o in s.obstacles if o.is_polygon] or [3])
-    ellipses = np.ones((b, n_ell, 5))
-    ell_valid = np.zeros((b, n_ell), dtype=bool)
-    ell_ids = np.full((b, n_ell), -1, dtype=np.int64)
-    polygons = np.zeros((b, n_poly, n_vert, 2))
-    poly_valid = np.zeros((b, n_poly), dtype=bool)
-    poly_ids = np.full((b, n_poly), -1, dtype=np.int64)
-    truth = np.ones((b, n_obst, 5))
-    truth_ids = np.full((b, n_obst), -1, dtype=np.int64)
-    truth_valid = np.zeros((b, n_obst), dtype=bool)
-    movers = []
-    for row, s in enumerate(scenarios):
-        ie = ip = 0
-        for ti, o in enumerate(s.obstacles):
-            truth[row, ti] = o.ellipse
-            truth_ids[row, ti] = o.id
-            truth_valid[row, ti] = True
-            if o.is_polygon:
-                v = np.asarray(o.vertices)
-                polygons[row, ip, : len(v)] = v
-                polygons[row, ip, len(v):] = v[-1]  # pad by repeating the last vertex
-                poly_valid[row, ip] = True
-                poly_ids[row, ip] = o.id
-                kind, si = "polygon", ip
-                ip += 1
-            else:
-                ellipses[row, ie] = o.ellipse
-                ell_valid[row, ie] = True
-                ell_ids[row, ie] = o.id
-                kind, si = "ellipse", ie
-                ie += 1
-            if o.motion.kind != "static":
-                movers.append((row, ti, kind, si, o.motion))
-    return WorldModel(
-        shapes0=Shapes(ellipses, ell_valid, ell_ids, polygons, poly_valid, poly_ids),
-        truth0=truth, truth_ids=truth_ids, truth_valid=truth_valid,
-        targets=np.array([s.target for s in scenarios], dtype=np.float64),
-        starts=np.array([s.start for s in scenarios], dtype=np.float64),
-        movers=tuple(movers), robot=first.robot, sensor=first.sensor,
-        dt_s=first.navigator.dt_s, timeout_s=first.timeout_s)
-
-
-def outcome_of(pose: FloatArray, clearance: FloatArray, targets: FloatArray, t_s: float,
-               timeout_s: float, stopped: NDArray[np.bool_] | None = None) -> IntArray:
-    """RUNNING / REACHED / COLLISION / TIMEOUT / STRUCK for poses (B, 3) at time t.
-
-    A target is reached at d <= R_T, d = 0 included (SPEC writes 0 < d; a robot started on
-    its target has reached it). `stopped` (B,): the robot's last actuated speed was 0, so a
-    contact now is STRUCK (a mover ran into it), not the robot's collision."""
-    d = np.hypot(targets[:, 0] - pose[:, 0], targets[:, 1] - pose[:, 1])
-    reached = d <= targets[:, 2]
-    out = np.full(pose.shape[0], RUNNING, dtype=np.int64)
-    out = np.where(t_s >= timeout_s - 1e-9, TIMEOUT, out)
-    out = np.where(reached, REACHED, out)
-    hit = COLLISION if stopped is None else np.where(stopped, STRUCK, COLLISION)
-    return np.where(clearance <= 0.0, hit, out)
-
-
-@dataclass(frozen=True)
-class Observation:
-    """The world at the start of a tick: steps 1-2 of the module docstring, plus discovery."""
-
-    shapes: Shapes
-    truth: FloatArray  # (B, O, 5) surrounding ellipses at t
-    truth_velocity: FloatArray  # (B, O, 2)
-    clearance_m: FloatArray  # (B,)
-    outcome: IntArray  # (B,) RUNNING / REACHED / COLLISION / TIMEOUT
-    discovered: NDArray[np.bool_]  # (B, O) known to `truth` perception so far
-    truth_ids: IntArray  # (B, O) obstacle ids (robots of a crowd: ROBOT_ID_BASE + row)
-
-    def truth_view(self, world: WorldModel) -> Obstacles:
-        return truth_obstacles(self.truth, self.truth_ids, self.truth_velocity, self.discovered)
-
-    def take(self, index: IntArray) -> Observation:
-        return Observation(self.shapes.take(index), self.truth[index],
-                           self.truth_velocity[index], self.clearance_m[index],
-                           self.outcome[index], self.discovered[index], self.truth_ids[index])
-
-
-def observe(world: WorldModel, pose: FloatArray, t_s: float, discovered: NDArray[np.bool_],
-            actuated: FloatArray | None = None,
-            exact_below: FloatArray | None = None) -> Observation:
-    """Steps 1-2 and discovery. `actuated` (B, 2) are the robots' current commands: in a
-    crowd they give the robots' velocities as obstacles of the others, and a contact while
-    the speed is 0 is STRUCK (see `outcome_of`). `exact_below` (B,):
-    see `signed_clearance` (the clearance is exact only where it is below)."""
-    shapes, truth, velocity = world.at(t_s)
-    truth_ids, truth_valid = world.truth_ids, world.truth_valid
-    if world.crowd:
-        moving = actuated if actuated is not None else np.zeros((world.batch, 2))
-        shapes, truth, velocity, truth_ids = _add_robots(world, shapes, truth, velocity, pose,
-                                                         moving)
-        truth_valid = np.concatenate([truth_valid, ~np.eye(world.batch, dtype=bool)], axis=1)
-    clearance = signed_clearance(pose, shapes, world.robot, exact_below)
-    stopped = None if actuated is None else actuated[:, 0] == 0.0
-    outcome = outcome_of(pose, clearance, world.targets, t_s, world.timeout_s, stopped)
-    discovered = discover(pose, truth, truth_valid, discovered, world.sensor.range_max_m)
-    return Observation(shapes, truth, velocity, clearance, outcome, discovered, truth_ids)
-
-
-def integrate(pose: FloatArray, command: FloatArray, previous: FloatArray, robot: RobotParams,
-              dt_s: float) -> tuple[FloatArray, FloatArray]:
-    """World step 5: the actuated command and the pose after dt."""
-    actuated = limit_command(command, previous, robot, dt_s)
-    return unicycle_step(pose, actuated, dt_s), actuated
-
 
 TRACE_FIELDS = ("t_s", "x_m", "y_m", "theta_rad", "v_nominal", "w_nominal", "v", "w", "g_v", "g_w",
                 "T_s", "V", "theta_d", "theta_d_dot", "theta_e", "controller", "avoided_id",
@@ -310,11 +112,9 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
     safety = np.array([p.safety for p in per_episode])
     params = base
     dt = params.dt_s
-    pose = world.starts.copy()
-    actuated = np.zeros((batch, 2))
+    if world.dt_s != dt:  # the navigator's tick is the world's
+        world = dataclasses.replace(world, dt_s=dt)
     state = NavigatorState.initial(batch)
-    discovered = world.initial_discovered()
-    acc = MetricsAccumulator.zeros(batch, max(1, round(1.0 / params.dt_s)))
     alive = np.arange(batch)  # original episode index of each row still running
     outcome = np.full(batch, RUNNING, dtype=np.int64)
     final_pose = np.zeros((batch, 3))
@@ -323,7 +123,7 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
     traces: dict[int, dict[str, list[float]]] = {
         i: {f: [] for f in TRACE_FIELDS} for i in record_set}
     estimators: dict[int, Any] = {}
-    rngs = {i: np.random.default_rng([seeds[i], 1]) for i in range(batch)}
+    rngs = [np.random.default_rng([seeds[i], 1]) for i in range(batch)]
     if perception == "estimated":
         from lcnav_core import estimation
 
@@ -332,53 +132,48 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
     elif perception != "truth":
         raise LcnavInputError(f"perception must be one of truth, estimated; got {perception!r}")
 
-    tick = 0
-    while alive.size:
-        t = tick * dt
-        # Exact clearances only where they can lower an episode's minimum (and in the traces).
-        exact_below = np.where(np.isin(alive, list(record_set)), np.inf, acc.min_clearance_m)
-        obs = observe(world, pose, t, discovered, actuated=actuated, exact_below=exact_below)
-        shapes, clearance = obs.shapes, obs.clearance_m
-        out_now, discovered = obs.outcome, obs.discovered
-        ended = out_now != RUNNING
-        acc = acc.observe(pose, clearance)
+    def scan_rngs() -> list[np.random.Generator] | None:  # only `estimated` perception scans
+        return [rngs[int(ep)] for ep in alive] if estimators else None
+
+    # Exact clearances only where they can lower an episode's minimum, and in the traces.
+    world_state, obs = world_reset(world, scan_rngs(), np.isin(alive, list(record_set)))
+    while True:
+        ended = world_state.ended_now
         if np.any(ended):
             for row in np.nonzero(ended)[0]:
                 ep = int(alive[row])
-                outcome[ep] = out_now[row]
-                final_pose[ep] = pose[row]
-                final_metrics[ep] = acc.summary(int(row), t, int(out_now[row]) == REACHED,
-                                                   int(out_now[row]) in (COLLISION, STRUCK))
+                outcome[ep] = world_state.outcome[row]
+                final_pose[ep] = world_state.pose[row]
+                final_metrics[ep] = world_state.summary(int(row), dt)
             if progress:
                 progress(int(np.sum(ended)))
             keep = np.nonzero(~ended)[0]
-            alive, pose, actuated, state, acc = (alive[keep], pose[keep], actuated[keep],
-                                                 state.take(keep), acc.take(keep))
-            world = world.take(keep)
-            obs = obs.take(keep)
-            shapes, clearance, discovered = obs.shapes, obs.clearance_m, obs.discovered
+            alive, state = alive[keep], state.take(keep)
+            world, world_state, obs = world.take(keep), world_state.take(keep), obs.take(keep)
             if not alive.size:
                 break
 
+        t, pose = world_state.tick * dt, world_state.pose
         scan_points = scan_valid = None
         if perception == "truth":
             seen = obs.truth_view(world)
         else:
-            seen, scan_points, scan_valid = _estimated(alive, pose, t, shapes, world, estimators,
-                                                       rngs, est_params)
+            seen, scan_points, scan_valid = _estimated(alive, obs.scans, world, estimators,
+                                                       est_params)
 
         if planner is None:
             command, state, trace = navigator_step(state, pose, seen, world.targets, params,
                                                    (adaptive[alive], safety[alive]),
                                                    scan_points, scan_valid)
         else:
-            command, trace = dwa_step(pose, actuated, seen, world.targets, world.robot, dt,
-                                      planner)
-        acc = acc.command_trace(command, trace)
-        for row in np.nonzero(np.isin(alive, list(record_set)))[0] if record_set else ():
-            _record(traces[int(alive[row])], int(row), t, pose, trace, clearance)
-        pose, actuated = integrate(pose, command, actuated, world.robot, dt)
-        tick += 1
+            assert world_state.actuated is not None
+            command, trace = dwa_step(pose, world_state.actuated, seen, world.targets,
+                                      world.robot, dt, planner)
+        recorded = np.isin(alive, list(record_set))
+        for row in np.nonzero(recorded)[0] if record_set else ():
+            _record(traces[int(alive[row])], int(row), t, pose, trace, obs.clearance_m)
+        world_state, obs = world_tick(world, world_state, TickCommands.from_trace(command, trace),
+                                      scan_rngs(), recorded)
 
     results = []
     for ep in range(batch):
@@ -391,10 +186,10 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
     return results
 
 
-def _estimated(alive: IntArray, pose: FloatArray, t: float, shapes: Shapes, world: WorldModel,
-               estimators: dict[int, Any], rngs: dict[int, np.random.Generator],
-               est_params: Any) -> tuple[Obstacles, FloatArray, NDArray[np.bool_]]:
-    """`estimated` perception for every running robot: a simulated scan into its estimator.
+def _estimated(alive: IntArray, scans: Sequence[Scan | None], world: WorldModel,
+               estimators: dict[int, Any], est_params: Any,
+               ) -> tuple[Obstacles, FloatArray, NDArray[np.bool_]]:
+    """`estimated` perception for every running robot: the world's scan into its estimator.
     Also the scans' hits in the world frame (B, N, 2) and their mask, for the safety layer."""
     from lcnav_core import estimation  # only `estimated` perception needs it
 
@@ -402,7 +197,8 @@ def _estimated(alive: IntArray, pose: FloatArray, t: float, shapes: Shapes, worl
     points = np.zeros((alive.size, world.sensor.beams, 2))
     hits = np.zeros((alive.size, world.sensor.beams), dtype=bool)
     for row, ep in enumerate(alive):
-        scan = take_scan(pose[row], t, shapes.take(np.array([row])), world.sensor, rngs[int(ep)])
+        scan = scans[row]
+        assert scan is not None  # every running robot has one
         estimators[int(ep)], found = estimation.estimator_step(estimators[int(ep)], scan,
                                                                est_params)
         per_robot.append([(tr.id, tr.ellipse, tr.velocity_m_s) for tr in found])
@@ -449,33 +245,24 @@ def run_crowd(scenario: Scenario, robots: int, seed: int = 0,
     starts, targets = crowd_placement(scenario, robots)
     world = build_crowd(scenario, starts, targets)
     n, dt = world.batch, params.dt_s
-    pose, actuated = world.starts.copy(), np.zeros((n, 2))
+    if world.dt_s != dt:
+        world = dataclasses.replace(world, dt_s=dt)
     state = NavigatorState.initial(n)
-    discovered = world.initial_discovered()
-    acc = MetricsAccumulator.zeros(n, max(1, round(1.0 / dt)))
-    outcome = np.full(n, RUNNING, dtype=np.int64)
     metrics: list[dict[str, Any] | None] = [None] * n
     final = np.zeros((n, 3))
-    tick = 0
-    while np.any(outcome == RUNNING):
-        t = tick * dt
-        obs = observe(world, pose, t, discovered, actuated)
-        discovered = obs.discovered
-        running = outcome == RUNNING
-        acc = acc.observe(pose, np.where(running, obs.clearance_m, np.inf))
-        for j in np.nonzero(running & (obs.outcome != RUNNING))[0]:
-            outcome[j] = obs.outcome[j]
-            final[j] = pose[j]
-            metrics[j] = acc.summary(int(j), t, int(outcome[j]) == REACHED,
-                                     int(outcome[j]) in (COLLISION, STRUCK))
-        running = outcome == RUNNING
-        command, state, trace = navigator_step(state, pose, obs.truth_view(world),
+    world_state, obs = world_reset(world)
+    while True:
+        for j in np.nonzero(world_state.ended_now)[0]:
+            final[j] = world_state.pose[j]
+            metrics[j] = world_state.summary(int(j), dt)
+        running = world_state.running
+        if not np.any(running):
+            break
+        command, state, trace = navigator_step(state, world_state.pose, obs.truth_view(world),
                                                world.targets, params)
         command = np.where(running[:, None], command, 0.0)
-        acc = acc.command_trace(command, trace)
-        pose, actuated = integrate(pose, command, actuated, world.robot, dt)
-        tick += 1
-    return [EpisodeResult(outcome=OUTCOMES[int(outcome[j])], metrics=metrics[j] or {},
+        world_state, obs = world_tick(world, world_state, TickCommands.from_trace(command, trace))
+    return [EpisodeResult(outcome=OUTCOMES[int(world_state.outcome[j])], metrics=metrics[j] or {},
                           final_pose=[float(v) for v in final[j]], seed=seed,
                           params=_params_dict(params)) for j in range(n)]
 

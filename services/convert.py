@@ -10,7 +10,6 @@ from typing import Any
 
 import numpy as np
 
-from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.navigator import (
     CONTROLLER_NAMES,
     PHASE_NAMES,
@@ -25,6 +24,7 @@ from lcnav_core.safety import FILTER_NAMES, INTERVENTIONS
 from lcnav_core.scan import Scan
 from lcnav_core.scenario import Scenario
 from lcnav_core.world import beam_angles
+from lcnav_core.world_tick import TickCommands
 from services import messages as msgs
 
 _NO_COVARIANCE = tuple(tuple(0.0 for _ in range(5)) for _ in range(5))
@@ -117,17 +117,15 @@ def filter_code(name: str) -> int:
     return FILTER_NAMES.index(name) if name in FILTER_NAMES else 0
 
 
-def account_command(acc: MetricsAccumulator, command: np.ndarray,
-                    state: msgs.NavState | None) -> MetricsAccumulator:
-    """A world's metrics for one robot's applied command (1, 2) and the navigator's state of
-    that tick (None: no state came; the command is a stop)."""
+def tick_commands(command: np.ndarray, state: msgs.NavState | None) -> TickCommands:
+    """One robot's applied command (1, 2) with what the navigator's state of that tick says
+    about it, for the world's metrics (None: no state came; the command is a stop)."""
     if state is None:
-        return acc.command(command, np.zeros(1, dtype=np.int64), np.ones(1, dtype=bool),
-                           np.zeros(1, dtype=np.int64), command, np.ones(1, dtype=bool))
-    return acc.command(command, np.array([event_bits(state.events)]),
-                       np.array([state.stability_ok]), np.array([filter_code(state.filter)]),
-                       np.array([[state.v_unfiltered_m_s, state.w_unfiltered_rad_s]]),
-                       np.array([state.filter_stability_ok]))
+        return TickCommands.unreported(command)
+    return TickCommands(command, np.array([event_bits(state.events)]),
+                        np.array([state.stability_ok]), np.array([filter_code(state.filter)]),
+                        np.array([[state.v_unfiltered_m_s, state.w_unfiltered_rad_s]]),
+                        np.array([state.filter_stability_ok]))
 
 
 def event_bits(names: tuple[str, ...]) -> int:

@@ -13,6 +13,7 @@ older than its stale timeout means no perception that tick, so the navigator sto
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -20,10 +21,16 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.placement import place_scenario
 from lcnav_core.scenario import scenario_to_mapping
-from lcnav_core.sim import OUTCOMES, RUNNING, build_world, observe
+from lcnav_core.world_tick import (
+    OUTCOMES,
+    TickCommands,
+    account_commands,
+    build_world,
+    initial_state,
+    world_observe,
+)
 from services import convert, transport, world_io
 from services import messages as msgs
 from services.service import parse, service_parser, stop_event
@@ -80,10 +87,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         world = build_world([scenario])
         goal = msgs.Goal(stamp_s=time.time(), seq=0, x_m=scenario.target[0],
                          y_m=scenario.target[1], radius_m=scenario.target[2])
-        discovered = np.zeros(world.truth_valid.shape, dtype=bool)
-        acc = MetricsAccumulator.zeros(1)
+        # The autopilot drives: no plant, so no applied commands (a contact is a collision).
+        state = dataclasses.replace(initial_state(world, window_ticks=max(1, round(1 / period))),
+                                    actuated=None)
         missed = stale_stops = pose_stale = 0
-        outcome, tick = RUNNING, 0
+        tick = 0
         pose_arr = np.array([[start.x_m, start.y_m, start.theta_rad]])
         pub["events"].publish(msgs.WorldEvent(
             stamp_s=time.time(), seq=0, tick=0, kind="started",
@@ -102,18 +110,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 pose_stale = 0
                 pose_arr = np.array([[pose.x_m, pose.y_m, pose.theta_rad]])
-                obs = observe(world, pose_arr, t, discovered)
-                discovered = obs.discovered
-                acc = acc.observe(pose_arr, obs.clearance_m)
-                outcome = int(obs.outcome[0])
-                if outcome != RUNNING:
+                state, obs = world_observe(world, dataclasses.replace(
+                    state, tick=tick, pose=pose_arr), [rng], t_s=t)
+                if not state.running[0]:
                     break
                 if tick % 20 == 0:
                     pub["goal"].publish(goal)
                 pub["clock"].publish(msgs.Clock(stamp_s=stamp, seq=0, tick=tick, t_s=t,
                                                 dt_s=period, mode="mavlink"))
-                world_io.publish_perception(pub, scenario, world, obs, pose_arr[0], t, tick,
-                                            stamp, args.perception, rng)
+                world_io.publish_perception(pub, scenario, world, obs, t, tick, stamp,
+                                            args.perception)
             cmd = cmds.fresh()
             if cmd is None and tick > 0:
                 stale_stops += 1
@@ -124,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             events = np.array([bits])
             ok = np.array([all(s.stability_ok for s in states)])
             command = np.array([[cmd.v_m_s, cmd.w_rad_s]]) if cmd is not None else np.zeros((1, 2))
-            acc = acc.command(command, events, ok)
+            state = account_commands(state, TickCommands(command, events, ok))
             tick += 1
             node.publish_stats(stamp)
             deadline += period
@@ -134,10 +140,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             stop.wait(max(0.0, deadline - time.monotonic()))
 
         t, stamp = time.monotonic() - t0, time.time()
-        name = OUTCOMES[outcome] if outcome != RUNNING else "stopped"
+        name = "stopped" if state.running[0] else OUTCOMES[int(state.outcome[0])]
         pub["events"].publish(msgs.WorldEvent(stamp_s=stamp, seq=0, tick=tick, kind=name))
-        pub["result"].publish(world_io.run_result(acc, name, t, pose_arr[0], args.seed, stamp,
-                                                  missed, stale_stops))
+        pub["result"].publish(world_io.run_result(state.metrics, name, t, pose_arr[0],
+                                                  args.seed, stamp, missed, stale_stops))
         node.publish_stats(stamp, force=True)
         stop.wait(timeout=30.0)  # stay on the bus so late subscribers see the result
     return 0

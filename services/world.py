@@ -2,8 +2,8 @@
 
 Per tick k it observes the world (collision / reached / timeout), publishes clock, pose,
 truth, a scan and, under `truth` perception, the obstacles the navigator sees; then it takes
-the command answering tick k and integrates it. The tick's maths are lcnav_core.sim's, so a
-lockstep run equals `lcnav sim` on the same scenario and seed.
+the command answering tick k and steps the world. The tick is lcnav_core.world_tick's, the one
+`lcnav sim` steps too, so a lockstep run equals `lcnav sim` on the same scenario and seed.
 
 Lockstep: waits for the cmd_vel of tick k (a timeout counts a miss and stops the robot for
 that tick). Real time: steps on the wall clock at --rate; a command older than the cmd_vel
@@ -17,21 +17,21 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.scenario import Scenario, crowd_placement
-from lcnav_core.sim import (
+from lcnav_core.world_tick import (
     OUTCOMES,
-    RUNNING,
     Observation,
+    TickCommands,
     WorldModel,
+    WorldState,
     build_crowd,
     build_world,
-    integrate,
-    observe,
+    world_reset,
+    world_tick,
 )
 from services import convert, transport
 from services import messages as msgs
@@ -51,10 +51,9 @@ class RobotIO:
     nav_states: transport.Subscriber[msgs.NavState]
     goal: msgs.Goal
     rng: np.random.Generator
-    acc: MetricsAccumulator = field(default_factory=lambda: MetricsAccumulator.zeros(1))
     missed: int = 0
     stale_stops: int = 0
-    outcome: int = RUNNING
+    finished: bool = False  # its outcome (or "stopped") and result are published
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -101,37 +100,28 @@ def main(argv: Sequence[str] | None = None) -> int:
             robot, _, service = entry.rpartition("/")
             transport.wait_for_alive(node.session, robot or args.robot, [service], 30.0)
 
-        pose = world.starts.copy()
-        actuated = np.zeros((len(robots), 2))
-        discovered = world.initial_discovered()
-        tick = 0
+        rngs = [r.rng for r in robots]
+        state, obs = world_reset(world, rngs)
         t0_wall = time.monotonic()
         for r in robots:
             r.pub["events"].publish(msgs.WorldEvent(stamp_s=0.0, seq=0, tick=0, kind="started",
                                                     detail=scenario.name))
         while not stop.is_set():
+            tick = state.tick
             t = tick * dt
             stamp = t if lockstep else time.time()
-            obs = observe(world, pose, t, discovered, actuated)
-            discovered = obs.discovered
-            active = []
-            for j, r in enumerate(robots):
-                if r.outcome != RUNNING:
-                    continue
-                r.acc = r.acc.observe(pose[j:j + 1], obs.clearance_m[j:j + 1])
-                r.outcome = int(obs.outcome[j])
-                if r.outcome != RUNNING:
-                    _finish(r, pose[j], tick, dt, lockstep, args.seed)
-                else:
-                    active.append(j)
+            for ended in np.nonzero(state.ended_now)[0].tolist():
+                _finish(robots[ended], state, ended, dt, lockstep, args.seed)
+            active: list[int] = np.nonzero(state.running)[0].tolist()
             if not active:
                 break
             for j in active:
-                _publish_tick(robots[j], j, tick, t, stamp, pose, actuated, obs, world, scenario,
-                              args.mode, args.perception)
+                _publish_tick(robots[j], j, t, stamp, state, obs, world, scenario, args.mode,
+                              args.perception)
             sent_wall = time.monotonic()
 
             command = np.zeros((len(robots), 2))
+            reports = [TickCommands.unreported(command[j:j + 1]) for j in range(len(robots))]
             deadline = t0_wall + (tick + 1) * period
             for j in active:
                 r = robots[j]
@@ -165,37 +155,38 @@ def main(argv: Sequence[str] | None = None) -> int:
                     command[j] = (cmd.v_m_s, cmd.w_rad_s)
                 # Lockstep waits as long as for the command, so the metrics stay those of
                 # `lcnav sim` even under load; real time takes what is there.
-                state = (_nav_state_for(r.nav_states, cmd.tick,
-                                        args.cmd_timeout if lockstep else 0.0)
-                         if cmd is not None else None)
-                r.acc = convert.account_command(r.acc, command[j:j + 1], state)
+                nav = (_nav_state_for(r.nav_states, cmd.tick,
+                                      args.cmd_timeout if lockstep else 0.0)
+                       if cmd is not None else None)
+                reports[j] = convert.tick_commands(command[j:j + 1], nav)
             if not lockstep:
                 if (remaining := deadline - time.monotonic()) > 0:
                     stop.wait(remaining)  # every robot answered early: hold the tick grid
                 if time.monotonic() - deadline > period:  # a scheduling hiccup
                     for j in active:
                         robots[j].missed += 1
-            pose, actuated = integrate(pose, command, actuated, world.robot, dt)
-            tick += 1
+            state, obs = world_tick(world, state, TickCommands.concat(reports), rngs)
             node.publish_stats(stamp)
 
         # No integration after this line: the robot stands still. The signal trials
         # (benchmarks/bench_signals.py) time a shutdown's zero command from this wall time.
-        print(f"lcnav-world: stopped integrating after tick {tick} at wall time "
+        print(f"lcnav-world: stopped integrating after tick {state.tick} at wall time "
               f"{time.time():.6f}", flush=True)
         for j, r in enumerate(robots):
-            if r.outcome == RUNNING:  # stopped from outside before an outcome
-                _finish(r, pose[j], tick, dt, lockstep, args.seed)
+            if not r.finished:  # stopped from outside (or ended on the last tick stepped)
+                _finish(r, state, j, dt, lockstep, args.seed)
         node.publish_stats(time.time(), force=True)
         # Stay on the bus until stopped so late subscribers (the launcher) can see the result.
         stop.wait(timeout=30.0)
     return 0
 
 
-def _publish_tick(r: RobotIO, j: int, tick: int, t: float, stamp: float, pose: np.ndarray,
-                  actuated: np.ndarray, obs: Observation, world: WorldModel, scenario: Scenario,
-                  mode: str, perception: str) -> None:
+def _publish_tick(r: RobotIO, j: int, t: float, stamp: float, state: WorldState,
+                  obs: Observation, world: WorldModel, scenario: Scenario, mode: str,
+                  perception: str) -> None:
     """Everything robot j's navigator and the observers need for tick k."""
+    tick, pose, actuated = state.tick, state.pose, state.actuated
+    assert actuated is not None  # this world drives the plant
     if tick % 20 == 0:  # 1 Hz, so late joiners get it
         r.pub["goal"].publish(r.goal)
     r.pub["clock"].publish(msgs.Clock(stamp_s=stamp, seq=0, tick=tick, t_s=t,
@@ -204,21 +195,20 @@ def _publish_tick(r: RobotIO, j: int, tick: int, t: float, stamp: float, pose: n
         stamp_s=stamp, seq=0, tick=tick, x_m=float(pose[j, 0]), y_m=float(pose[j, 1]),
         theta_rad=float(pose[j, 2]), v_m_s=float(actuated[j, 0]), w_rad_s=float(actuated[j, 1])))
     # Static truth is republished at 1 Hz for late joiners; moving truth every tick.
-    publish_perception(r.pub, scenario, world, obs, pose[j], t, tick, stamp, perception, r.rng,
-                       row=j, with_truth=bool(world.movers) or tick % 20 == 0)
+    publish_perception(r.pub, scenario, world, obs, t, tick, stamp, perception, row=j,
+                       with_truth=bool(world.movers) or tick % 20 == 0)
 
 
-def _finish(r: RobotIO, pose: np.ndarray, tick: int, dt: float, lockstep: bool,
+def _finish(r: RobotIO, state: WorldState, j: int, dt: float, lockstep: bool,
             seed: int) -> None:
-    """Publish robot r's outcome and its RunResult."""
-    t = tick * dt
+    """Publish robot r's (row j's) outcome, "stopped" if it has none, and its RunResult."""
+    t = state.tick * dt
     stamp = t if lockstep else time.time()
-    name = OUTCOMES[r.outcome] if r.outcome != RUNNING else "stopped"
-    r.pub["events"].publish(msgs.WorldEvent(stamp_s=stamp, seq=0, tick=tick, kind=name))
-    r.pub["result"].publish(run_result(r.acc, name, t, pose, seed, stamp, r.missed,
-                                       r.stale_stops))
-    if r.outcome == RUNNING:
-        r.outcome = -1  # published as stopped; never again
+    name = "stopped" if state.running[j] else OUTCOMES[int(state.outcome[j])]
+    r.pub["events"].publish(msgs.WorldEvent(stamp_s=stamp, seq=0, tick=state.tick, kind=name))
+    r.pub["result"].publish(run_result(state.metrics, name, t, state.pose[j], seed, stamp,
+                                       r.missed, r.stale_stops, row=j))
+    r.finished = True
 
 
 def _await_tick(cmds: transport.Subscriber[msgs.CmdVel], tick: int, timeout_s: float,

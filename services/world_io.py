@@ -14,25 +14,24 @@ import numpy as np
 
 from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.scenario import Scenario
-from lcnav_core.sim import Observation, WorldModel
-from lcnav_core.world import take_scan
+from lcnav_core.world_tick import Observation, WorldModel
 from services import convert
 from services import messages as msgs
 from services.transport import Publisher
 
 
 def publish_perception(pub: Mapping[str, Publisher[Any]], scenario: Scenario, world: WorldModel,
-                       obs: Observation, pose: np.ndarray, t_s: float, tick: int, stamp_s: float,
-                       perception: str, rng: np.random.Generator, row: int = 0,
-                       with_truth: bool = True) -> None:
-    """Publish truth (if ``with_truth``), a scan taken from ``pose`` (3,) at ``t_s`` and, under
-    ``truth`` perception, the discovered true ellipses as obstacles, for batch row ``row`` of
-    ``obs`` (a robot of a crowd)."""
+                       obs: Observation, t_s: float, tick: int, stamp_s: float, perception: str,
+                       row: int = 0, with_truth: bool = True) -> None:
+    """Publish truth (if ``with_truth``), the world's scan and, under ``truth`` perception, the
+    discovered true ellipses as obstacles, for batch row ``row`` of ``obs`` (a robot of a
+    crowd; its scan from lcnav_core.world_tick.world_observe)."""
     sensor = scenario.sensor
     if with_truth:
         pub["truth"].publish(convert.truth_msg(scenario, obs.truth[row:row + 1],
                                                obs.truth_velocity[row:row + 1], tick, stamp_s))
-    scan = take_scan(pose, t_s, obs.shapes.take(np.array([row])), sensor, rng)
+    scan = obs.scans[row]
+    assert scan is not None, "the world scans every running robot"
     pub["scan"].publish(convert.scan_to_msg(scan, tick, stamp_s, sensor.angle_min_rad,
                                             sensor.angle_increment_rad))
     if perception == "truth":
@@ -45,9 +44,11 @@ def publish_perception(pub: Mapping[str, Publisher[Any]], scenario: Scenario, wo
 
 
 def run_result(acc: MetricsAccumulator, outcome: str, t_s: float, pose: np.ndarray, seed: int,
-               stamp_s: float, missed_ticks: int = 0, stale_stops: int = 0) -> msgs.RunResult:
-    """The RunResult of batch row 0 (``outcome``: reached, collision, timeout or stopped)."""
-    summary = acc.summary(0, t_s, outcome == "reached",
+               stamp_s: float, missed_ticks: int = 0, stale_stops: int = 0,
+               row: int = 0) -> msgs.RunResult:
+    """The RunResult of batch row ``row`` (``outcome``: reached, collision, timeout or
+    stopped; ``pose`` (3,) its final pose)."""
+    summary = acc.summary(row, t_s, outcome == "reached",
                           outcome in ("collision", "struck_while_stopped"))
     return msgs.RunResult(
         stamp_s=stamp_s, seq=0, outcome=outcome,  # type: ignore[arg-type]
