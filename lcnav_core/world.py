@@ -154,6 +154,73 @@ class Motion:
 
 
 @dataclass(frozen=True)
+class MotionTable:
+    """Several `Motion`s as arrays, so that `at(t)` moves them all at once (a batch of worlds
+    has hundreds of movers). It gives the very numbers `Motion.offset_and_velocity` gives one
+    by one: the same operations, elementwise, on the same precomputed values."""
+
+    velocity: FloatArray  # (K, 2) constant velocity (kind velocity), else 0
+    on_path: BoolArray  # (K,) waypoints with a loop of positive length and a positive speed
+    speed: FloatArray  # (K,)
+    total: FloatArray  # (K,) loop length
+    cum: FloatArray  # (K, L) cumulative segment lengths, +inf past a loop's last segment
+    before: FloatArray  # (K, L) length of the loop before segment i
+    start: FloatArray  # (K, L, 2) segment i's first point
+    direction: FloatArray  # (K, L, 2) segment i's unit direction
+    segments: NDArray[np.int64]  # (K,)
+    first: FloatArray  # (K, 2) the first waypoint (offsets are from it)
+
+    @staticmethod
+    def of(motions: list[Motion]) -> MotionTable:
+        k = len(motions)
+        paths = [m for m in motions if m.kind == "waypoints"]
+        width = max([len(m.waypoints) for m in paths] or [1])
+        t = MotionTable(np.zeros((k, 2)), np.zeros(k, dtype=bool), np.zeros(k), np.ones(k),
+                        np.full((k, width), np.inf), np.zeros((k, width)),
+                        np.zeros((k, width, 2)), np.zeros((k, width, 2)),
+                        np.ones(k, dtype=np.int64), np.zeros((k, 2)))
+        for j, m in enumerate(motions):
+            if m.kind == "velocity":
+                t.velocity[j] = m.velocity_m_s
+            elif m.kind == "waypoints":
+                pts = np.asarray(m.waypoints, dtype=np.float64)
+                loop = np.vstack([pts, pts[:1]])
+                seg = np.diff(loop, axis=0)
+                lengths = np.hypot(seg[:, 0], seg[:, 1])
+                total = float(np.sum(lengths))
+                if total <= 0 or m.speed_m_s <= 0:
+                    continue
+                n = len(lengths)
+                t.on_path[j], t.speed[j], t.total[j], t.segments[j] = True, m.speed_m_s, total, n
+                t.cum[j, :n] = np.cumsum(lengths)
+                # np.sum of each prefix, not the cumulative sum: numpy sums 8 or more values
+                # pairwise, and these must be offset_and_velocity's numbers exactly.
+                t.before[j, :n] = [float(np.sum(lengths[:i])) for i in range(n)]
+                t.start[j, :n] = loop[:n]
+                with np.errstate(divide="ignore", invalid="ignore"):  # as the scalar version
+                    t.direction[j, :n] = seg / lengths[:, None]
+                t.first[j] = pts[0]
+        return t
+
+    def take(self, index: NDArray[np.int64]) -> MotionTable:
+        return MotionTable(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+
+    def at(self, t_s: float) -> tuple[FloatArray, FloatArray]:
+        """Every motion's displacement (K, 2) from its initial pose at t, and velocity (K, 2)."""
+        offset = self.velocity * t_s
+        velocity = self.velocity.copy()
+        k = np.nonzero(self.on_path)[0]
+        if k.size:
+            s = np.mod(self.speed[k] * t_s, self.total[k])
+            i = np.minimum(np.sum(self.cum[k] <= s[:, None], axis=1), self.segments[k] - 1)
+            direction = self.direction[k, i]
+            pos = self.start[k, i] + direction * (s - self.before[k, i])[:, None]
+            offset[k] = pos - self.first[k]
+            velocity[k] = direction * self.speed[k][:, None]
+        return offset, velocity
+
+
+@dataclass(frozen=True)
 class Shapes:
     """True obstacle shapes of a batch of worlds at one instant.
 

@@ -40,6 +40,7 @@ from lcnav_core.scan import Scan
 from lcnav_core.scenario import Scenario
 from lcnav_core.world import (
     Motion,
+    MotionTable,
     RobotParams,
     SensorParams,
     Shapes,
@@ -61,6 +62,30 @@ RUNNING, REACHED, COLLISION, TIMEOUT, STRUCK = range(5)
 
 
 @dataclass(frozen=True)
+class MoverArrays:
+    """`WorldModel.movers` as arrays: where each mover sits and its motion (K movers)."""
+
+    rows: IntArray  # (K,) batch row
+    truth_index: IntArray  # (K,) index into the truth arrays
+    shape_index: IntArray  # (K,) index into the ellipses or the polygons
+    is_ellipse: BoolArray  # (K,)
+    table: MotionTable
+
+    @staticmethod
+    def of(movers: Sequence[tuple[int, int, str, int, Motion]]) -> MoverArrays:
+        def column(n: int) -> IntArray:
+            return np.array([m[n] for m in movers], dtype=np.int64)
+        return MoverArrays(column(0), column(1), column(3),
+                           np.array([m[2] == "ellipse" for m in movers], dtype=bool),
+                           MotionTable.of([m[4] for m in movers]))
+
+    def take(self, kept: IntArray, rows: IntArray) -> MoverArrays:
+        """The movers `kept`, now in batch `rows`."""
+        return MoverArrays(rows, self.truth_index[kept], self.shape_index[kept],
+                           self.is_ellipse[kept], self.table.take(kept))
+
+
+@dataclass(frozen=True)
 class WorldModel:
     """The true worlds of a batch of episodes, at t = 0, and how their obstacles move."""
 
@@ -77,39 +102,49 @@ class WorldModel:
     dt_s: float
     timeout_s: float
     crowd: bool = False  # the rows are robots of ONE world: each sees the others as obstacles
+    mover_arrays: MoverArrays | None = None  # `movers` as arrays (derived when not given)
 
     @property
     def batch(self) -> int:
         return int(self.targets.shape[0])
 
+    def __post_init__(self) -> None:
+        if self.mover_arrays is None:  # derived from `movers` (take() passes its own)
+            object.__setattr__(self, "mover_arrays", MoverArrays.of(self.movers))
+
     def at(self, t_s: float) -> tuple[Shapes, FloatArray, FloatArray]:
         """True shapes, surrounding ellipses (B, O, 5) and their velocities (B, O, 2) at t."""
         velocity = np.zeros((*self.truth0.shape[:2], 2))
-        if not self.movers:
+        m = self.mover_arrays
+        if not self.movers or m is None:
             return self.shapes0, self.truth0, velocity
+        offset, vel = m.table.at(t_s)
         ellipses = self.shapes0.ellipses.copy()
         polygons = self.shapes0.polygons.copy()
         truth = self.truth0.copy()
-        for row, ti, kind, si, motion in self.movers:
-            offset, vel = motion.offset_and_velocity(t_s)
-            truth[row, ti, :2] += offset
-            velocity[row, ti] = vel
-            if kind == "ellipse":
-                ellipses[row, si, :2] += offset
-            else:
-                polygons[row, si] += offset
+        # Each (row, index) is one obstacle: no two movers add into the same entry.
+        truth[m.rows, m.truth_index, :2] += offset
+        velocity[m.rows, m.truth_index] = vel
+        e, p = m.is_ellipse, ~m.is_ellipse
+        ellipses[m.rows[e], m.shape_index[e], :2] += offset[e]
+        polygons[m.rows[p], m.shape_index[p]] += offset[p][:, None, :]
         shapes = Shapes(ellipses, self.shapes0.ellipse_valid, self.shapes0.ellipse_ids,
                         polygons, self.shapes0.polygon_valid, self.shapes0.polygon_ids)
         return shapes, truth, velocity
 
     def take(self, index: IntArray) -> WorldModel:
-        remap = {int(old): new for new, old in enumerate(index)}
-        movers = tuple((remap[r], ti, k, si, m) for r, ti, k, si, m in self.movers if r in remap)
         if self.crowd:
             raise ValueError("the robots of one world cannot be taken apart")
+        remap = {int(old): new for new, old in enumerate(index)}
+        kept = [n for n, mover in enumerate(self.movers) if mover[0] in remap]
+        movers = tuple((remap[r], ti, k, si, m) for r, ti, k, si, m in
+                       (self.movers[n] for n in kept))
+        arrays = None if self.mover_arrays is None else self.mover_arrays.take(
+            np.array(kept, dtype=np.int64), np.array([r for r, *_ in movers], dtype=np.int64))
         return WorldModel(self.shapes0.take(index), self.truth0[index], self.truth_ids[index],
                           self.truth_valid[index], self.targets[index], self.starts[index], movers,
-                          self.robot, self.sensor, self.dt_s, self.timeout_s)
+                          self.robot, self.sensor, self.dt_s, self.timeout_s,
+                          mover_arrays=arrays)
 
     def initial_discovered(self) -> BoolArray:
         """Nothing discovered yet: (B, O), or (B, O + B) in a crowd (the robots come last)."""

@@ -10,9 +10,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from lcnav_core.scenario import Scenario, scenario_from_mapping
-from lcnav_core.world import take_scan
+from lcnav_core.world import Motion, MotionTable, take_scan
 from lcnav_core.world_tick import (
     COLLISION,
     REACHED,
@@ -253,3 +255,40 @@ def test_tick_commands_concat_stacks_rows_and_refuses_half_reports() -> None:
     both = TickCommands.concat([a, a])
     assert both.command.tolist() == [[1.0, 0.5], [1.0, 0.5]]
     assert both.unfiltered is not None and both.unfiltered.tolist() == both.command.tolist()
+
+
+# -- movers as arrays ---------------------------------------------------------------------
+
+points = st.tuples(st.floats(-20, 20), st.floats(-20, 20))
+motions = st.one_of(
+    st.builds(lambda v: Motion("velocity", v), points),
+    st.builds(lambda w, s: Motion("waypoints", waypoints=tuple(w), speed_m_s=s),
+              st.lists(points, min_size=2, max_size=24), st.floats(0.05, 3.0)))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(motions, min_size=1, max_size=6), st.floats(0.0, 500.0))
+def test_the_motion_table_gives_each_motions_own_numbers_bit_for_bit(
+        ms: list[Motion], t_s: float) -> None:
+    """All movers at once (WorldModel.at) must move them exactly as one by one: the batch
+    equals `lcnav sim` only if not one bit differs (24 waypoints: numpy sums 8 or more
+    values pairwise, unlike a cumulative sum)."""
+    offset, velocity = MotionTable.of(ms).at(t_s)
+    for j, m in enumerate(ms):
+        want_offset, want_velocity = m.offset_and_velocity(t_s)
+        assert offset[j].tolist() == want_offset.tolist()
+        assert velocity[j].tolist() == want_velocity.tolist()
+
+
+def test_a_taken_world_moves_its_remaining_movers_as_before() -> None:
+    """Rows dropped from a batch (ended episodes) leave the others' movers where they were."""
+    crossers = [scene([{"circle": {"x_m": 3.0 + j, "y_m": 2.0, "radius_m": 0.3},
+                        "motion": {"waypoints": [[0, 0], [1, 0], [1, 1]], "speed_m_s": 0.1 * j}}])
+                for j in range(1, 4)]
+    world = build_world(crossers)
+    taken = world.take(np.array([2, 0]))
+    for t in (0.0, 3.3, 17.05):
+        _, truth, velocity = world.at(t)
+        _, truth_taken, velocity_taken = taken.at(t)
+        assert truth_taken.tolist() == truth[[2, 0]].tolist()
+        assert velocity_taken.tolist() == velocity[[2, 0]].tolist()
