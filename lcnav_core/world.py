@@ -129,6 +129,15 @@ class Motion:
     waypoints: tuple[tuple[float, float], ...] = ()
     speed_m_s: float = 0.0
 
+    def loop(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, float]:
+        """A waypoints path closed into a loop: its points (N, 2), the loop (N + 1, 2), its
+        segments (N, 2), their lengths (N,) and the loop's length."""
+        pts = np.asarray(self.waypoints, dtype=np.float64)
+        loop = np.vstack([pts, pts[:1]])
+        seg = np.diff(loop, axis=0)
+        lengths = np.hypot(seg[:, 0], seg[:, 1])
+        return pts, loop, seg, lengths, float(np.sum(lengths))
+
     def offset_and_velocity(self, t_s: float) -> tuple[FloatArray, FloatArray]:
         """Displacement (2,) of the obstacle from its initial pose at time t, and its
         velocity (2,)."""
@@ -136,11 +145,7 @@ class Motion:
             v = np.asarray(self.velocity_m_s, dtype=np.float64)
             return v * t_s, v
         if self.kind == "waypoints":
-            pts = np.asarray(self.waypoints, dtype=np.float64)
-            loop = np.vstack([pts, pts[:1]])
-            seg = np.diff(loop, axis=0)
-            lengths = np.hypot(seg[:, 0], seg[:, 1])
-            total = float(np.sum(lengths))
+            pts, loop, seg, lengths, total = self.loop()
             if total <= 0 or self.speed_m_s <= 0:
                 return np.zeros(2), np.zeros(2)
             s = (self.speed_m_s * t_s) % total
@@ -183,11 +188,7 @@ class MotionTable:
             if m.kind == "velocity":
                 t.velocity[j] = m.velocity_m_s
             elif m.kind == "waypoints":
-                pts = np.asarray(m.waypoints, dtype=np.float64)
-                loop = np.vstack([pts, pts[:1]])
-                seg = np.diff(loop, axis=0)
-                lengths = np.hypot(seg[:, 0], seg[:, 1])
-                total = float(np.sum(lengths))
+                pts, loop, seg, lengths, total = m.loop()
                 if total <= 0 or m.speed_m_s <= 0:
                     continue
                 n = len(lengths)
