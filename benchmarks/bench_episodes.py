@@ -1,7 +1,7 @@
 """Cost per robot-step of a batch of episodes (`lcnav_core.sim.run_episodes`, what `lcnav bench`
 runs in each worker): world tick + perception + navigator step, divided by the robot-steps.
 
-    .venv/bin/python benchmarks/bench_episodes.py [--episodes 100] [--repeat 3]
+    .venv/bin/python benchmarks/bench_episodes.py [--episodes 100] [--repeat 3] [--only movers]
 
 Each case runs `--repeat` times; the fastest run is printed, as wall time and as this
 process's CPU time (the others, and the gap between the two, measure what else the machine was
@@ -50,6 +50,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=100, help="random-family scenes (x 3 modes)")
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--only", default="", help="run only the cases whose name contains this "
+                   "(random, movers, truth, estimated)")
     args = p.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}, numpy {np.__version__}")
@@ -62,6 +64,8 @@ def main() -> None:
                                for i in range(max(1, args.episodes // 20))], "estimated"),
     ]
     for name, scenarios, perception in cases:
+        if args.only not in name:
+            continue
         run_episodes(scenarios[:1], scenarios[0].navigator, [0], perception)  # compile, warm
         wall, cpu, steps = case(scenarios, perception, args.repeat)
         print(f"{name:20s} {len(scenarios) * 3:5d} episodes, {steps:7d} robot-steps: "
