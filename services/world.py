@@ -2,8 +2,8 @@
 
 Per tick k it observes the world (collision / reached / timeout), publishes clock, pose,
 truth, a scan and, under `truth` perception, the obstacles the navigator sees; then it takes
-the command answering tick k and integrates it. The tick's maths are lcnav_core.sim's, so a
-lockstep run equals `lcnav sim` on the same scenario and seed.
+the command answering tick k and steps the world. The tick is lcnav_core.world_tick's, the one
+`lcnav sim` steps too, so a lockstep run equals `lcnav sim` on the same scenario and seed.
 
 Lockstep: waits for the cmd_vel of tick k (a timeout counts a miss and stops the robot for
 that tick). Real time: steps on the wall clock at --rate; a command older than the cmd_vel
@@ -21,15 +21,16 @@ from typing import Any
 
 import numpy as np
 
-from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.scenario import Scenario, crowd_placement
-from lcnav_core.sim import (
+from lcnav_core.world_tick import (
     OUTCOMES,
-    RUNNING,
+    Observation,
+    TickCommands,
+    WorldState,
     build_crowd,
     build_world,
-    integrate,
-    observe,
+    world_reset,
+    world_tick,
 )
 from services import convert, topics, transport
 from services import messages as msgs
@@ -62,11 +63,8 @@ class RobotState:
     name: str
     goal: msgs.Goal
     rng: np.random.Generator
-    acc: MetricsAccumulator = dataclasses.field(
-        default_factory=lambda: MetricsAccumulator.zeros(1))
     missed: int = 0
     stale_stops: int = 0
-    outcome: int = RUNNING
     finished: bool = False  # its outcome (or "stopped") and result are published
     cmds: dict[int, Received] = dataclasses.field(default_factory=dict)
     latest_cmd: Received | None = None
@@ -81,6 +79,8 @@ class WorldNode(NodeBase):
 
     service = "world"
     linger_s = 30.0  # stay on the bus until stopped so late subscribers see the result
+    state: WorldState  # the world at tick k (lcnav_core.world_tick), from start() on
+    obs: Observation  # what it looks like at tick k, each running robot's scan included
 
     def __init__(self, scenario: Scenario, settings: WorldSettings) -> None:
         self.scenario, self.settings = scenario, settings
@@ -107,29 +107,23 @@ class WorldNode(NodeBase):
     # -- the simulation: one method per tick, the rest is messages and scheduling ----------
 
     def _simulate(self, commands: list[tuple[np.ndarray, msgs.NavState | None]] | None) -> None:
-        """Account each robot's command of the tick and step the world (``None``: reset to
-        tick 0), then observe it; robots whose run ends get their outcome."""
+        """One tick of lcnav_core.world_tick (``None``: reset to tick 0): each running robot's
+        command with what its navigator reported of it (an ended one gets an unreported
+        stop) into the metrics, the plant, and the world observed and scanned at the new tick
+        (the outcome of a run that ends on it included)."""
+        rngs = [r.rng for r in self.robots]
         if commands is None:
-            self.pose = self.world.starts.copy()
-            self.actuated = np.zeros((len(self.robots), 2))
-            self.discovered = self.world.initial_discovered()
-            self.tick = 0
-        else:
-            command = np.zeros((len(self.robots), 2))
-            for j in self.active:
-                command[j] = commands[j][0][0]
-                r = self.robots[j]
-                r.acc = convert.account_command(r.acc, command[j:j + 1], commands[j][1])
-            self.pose, self.actuated = integrate(self.pose, command, self.actuated,
-                                                 self.world.robot, self.dt)
-            self.tick += 1
-        t = self.tick * self.dt
-        self.obs = observe(self.world, self.pose, t, self.discovered, self.actuated)
-        self.discovered = self.obs.discovered
-        for j, r in enumerate(self.robots):
-            if r.outcome == RUNNING and not r.finished:
-                r.acc = r.acc.observe(self.pose[j:j + 1], self.obs.clearance_m[j:j + 1])
-                r.outcome = int(self.obs.outcome[j])
+            self.state, self.obs = world_reset(self.world, rngs)
+            return
+        reports = [convert.tick_commands(commands[j][0], commands[j][1]) if j in self.active
+                   else TickCommands.unreported(np.zeros((1, 2)))
+                   for j in range(len(self.robots))]
+        self.state, self.obs = world_tick(self.world, self.state, TickCommands.concat(reports),
+                                          rngs)
+
+    @property
+    def tick(self) -> int:
+        return self.state.tick
 
     # -- per tick ------------------------------------------------------------------------------
 
@@ -138,10 +132,9 @@ class WorldNode(NodeBase):
 
     def _begin_tick(self, now_s: float, out: Outputs) -> None:
         """After the simulation: results of robots that ended, tick k published; or the end."""
-        for j, r in enumerate(self.robots):
-            if not r.finished and r.outcome != RUNNING:
-                self._finish_robot(j, now_s, out)
-        self.active = [j for j, r in enumerate(self.robots) if not r.finished]
+        for j in np.nonzero(self.state.ended_now)[0].tolist():
+            self._finish_robot(j, now_s, out)
+        self.active: list[int] = np.nonzero(self.state.running)[0].tolist()
         if not self.active:
             self._end(now_s, out)
             return
@@ -156,18 +149,20 @@ class WorldNode(NodeBase):
     def _publish_tick(self, j: int, stamp: float, pub: Any) -> None:
         """Everything robot j's navigator and the observers need for tick k."""
         r, tick, t = self.robots[j], self.tick, self.tick * self.dt
+        pose, actuated = self.state.pose, self.state.actuated
+        assert actuated is not None  # this world drives the plant
         if tick % 20 == 0:  # 1 Hz, so late joiners get it
             pub["goal"].publish(r.goal)
         mode = "lockstep" if self.settings.lockstep else "realtime"
         pub["clock"].publish(msgs.Clock(stamp_s=stamp, seq=0, tick=tick, t_s=t, dt_s=self.dt,
                                         mode=mode))  # type: ignore[arg-type]
         pub["pose"].publish(msgs.Pose(
-            stamp_s=stamp, seq=0, tick=tick, x_m=float(self.pose[j, 0]),
-            y_m=float(self.pose[j, 1]), theta_rad=float(self.pose[j, 2]),
-            v_m_s=float(self.actuated[j, 0]), w_rad_s=float(self.actuated[j, 1])))
+            stamp_s=stamp, seq=0, tick=tick, x_m=float(pose[j, 0]), y_m=float(pose[j, 1]),
+            theta_rad=float(pose[j, 2]), v_m_s=float(actuated[j, 0]),
+            w_rad_s=float(actuated[j, 1])))
         # Static truth is republished at 1 Hz for late joiners; moving truth every tick.
-        publish_perception(pub, self.scenario, self.world, self.obs, self.pose[j], t, tick,
-                           stamp, self.settings.perception, r.rng, row=j,
+        publish_perception(pub, self.scenario, self.world, self.obs, t, tick, stamp,
+                           self.settings.perception, row=j,
                            with_truth=bool(self.world.movers) or tick % 20 == 0)
 
     def _answered(self, now_s: float) -> bool:
@@ -273,13 +268,14 @@ class WorldNode(NodeBase):
 
     def _finish_robot(self, j: int, now_s: float, out: Outputs) -> None:
         """Publish robot j's outcome ("stopped" if it has none) and its RunResult."""
-        r = self.robots[j]
+        r, state = self.robots[j], self.state
         t, stamp = self.tick * self.dt, self._stamp(now_s)
-        name = OUTCOMES[r.outcome] if r.outcome != RUNNING else "stopped"
+        name = "stopped" if state.running[j] else OUTCOMES[int(state.outcome[j])]
         out.publish("events", msgs.WorldEvent(stamp_s=stamp, seq=0, tick=self.tick, kind=name),
                     r.name)
-        out.publish("result", run_result(r.acc, name, t, self.pose[j], self.settings.seed,
-                                         stamp, r.missed, r.stale_stops), r.name)
+        out.publish("result", run_result(state.metrics, name, t, state.pose[j],
+                                         self.settings.seed, stamp, r.missed, r.stale_stops,
+                                         row=j), r.name)
         r.finished = True
 
     def _end(self, now_s: float, out: Outputs) -> None:
