@@ -22,10 +22,18 @@ from typing import Any
 import numpy as np
 import yaml
 
-from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.placement import place_scenario
 from lcnav_core.scenario import Scenario, scenario_to_mapping
-from lcnav_core.sim import OUTCOMES, RUNNING, WorldModel, build_world, observe
+from lcnav_core.world_tick import (
+    OUTCOMES,
+    TickCommands,
+    WorldModel,
+    WorldState,
+    account_commands,
+    build_world,
+    initial_state,
+    world_observe,
+)
 from services import convert, topics, transport, world_io
 from services import messages as msgs
 from services.runner import IDLE_S, NodeBase, Outputs, Received, Subscription, run_node
@@ -125,10 +133,12 @@ class VehicleWorldNode(NodeBase):
         self.world = build_world([sc])
         self.goal = msgs.Goal(stamp_s=now_s, seq=0, x_m=sc.target[0], y_m=sc.target[1],
                               radius_m=sc.target[2])
-        self.discovered = np.zeros(self.world.truth_valid.shape, dtype=bool)
-        self.acc = MetricsAccumulator.zeros(1)
+        # The autopilot drives: no plant, so no applied commands (a contact is a collision).
+        window = max(1, round(1 / self.settings.period_s))
+        self.state: WorldState = dataclasses.replace(
+            initial_state(self.world, window_ticks=window), actuated=None)
         self.missed = self.stale_stops = self.pose_stale = 0
-        self.outcome, self.tick = RUNNING, 0
+        self.tick = 0
         self.pose_arr = np.array([[start.x_m, start.y_m, start.theta_rad]])
         self.nav_states.clear()
         out.publish("events", msgs.WorldEvent(
@@ -171,34 +181,31 @@ class VehicleWorldNode(NodeBase):
         ok = np.array([all(s.stability_ok for s in states)])
         command = (np.array([[cmd.v_m_s, cmd.w_rad_s]]) if cmd is not None
                    else np.zeros((1, 2)))
-        self.acc = self.acc.command(command, np.array([bits]), ok)
+        self.state = account_commands(self.state, TickCommands(command, np.array([bits]), ok))
         self.tick += 1
 
     def _perceive(self, t: float, now_s: float, out: Outputs) -> bool:
         """Observe the world at the vehicle's pose and publish the perception; False once the
         run has an outcome (collision, reached, timeout)."""
         assert self.world is not None
-        obs = observe(self.world, self.pose_arr, t, self.discovered)
-        self.discovered = obs.discovered
-        self.acc = self.acc.observe(self.pose_arr, obs.clearance_m)
-        self.outcome = int(obs.outcome[0])
-        if self.outcome != RUNNING:
+        self.state, obs = world_observe(self.world, dataclasses.replace(
+            self.state, tick=self.tick, pose=self.pose_arr), [self.rng], t_s=t)
+        if not self.state.running[0]:
             return False
         if self.tick % 20 == 0:
             out.publish("goal", self.goal)
         out.publish("clock", msgs.Clock(stamp_s=now_s, seq=0, tick=self.tick, t_s=t,
                                         dt_s=self.settings.period_s, mode="mavlink"))
         world_io.publish_perception(out.publishers(), self.scenario, self.world, obs,  # type: ignore[arg-type]
-                                    self.pose_arr[0], t, self.tick, now_s,
-                                    self.settings.perception, self.rng)
+                                    t, self.tick, now_s, self.settings.perception)
         return True
 
     def _final(self, now_s: float, out: Outputs) -> None:
         """The outcome (or "stopped") and the RunResult; the run is over."""
         t = now_s - self.t0
-        name = OUTCOMES[self.outcome] if self.outcome != RUNNING else "stopped"
+        name = "stopped" if self.state.running[0] else OUTCOMES[int(self.state.outcome[0])]
         out.publish("events", msgs.WorldEvent(stamp_s=now_s, seq=0, tick=self.tick, kind=name))
-        out.publish("result", world_io.run_result(self.acc, name, t, self.pose_arr[0],
+        out.publish("result", world_io.run_result(self.state.metrics, name, t, self.pose_arr[0],
                                                   self.settings.seed, now_s, self.missed,
                                                   self.stale_stops))
         self.finished = out.done = True

@@ -16,6 +16,7 @@ from lcnav_core.navigator import NavigatorParams, NavigatorState, navigator_step
 from lcnav_core.perception import obstacles_from_tracks
 from lcnav_core.scenario import load_scenario
 from lcnav_core.sim import integrate
+from lcnav_core.world_tick import build_world, world_reset, world_tick
 from services import convert
 from services import messages as msgs
 from services.estimator import EstimatorNode
@@ -420,6 +421,44 @@ def test_world_lockstep_miss_stops_the_robot_for_that_tick_and_a_late_answer_is_
     assert [p.tick for p in out.of("pose")] == [2] and out.of("pose")[0].v_m_s > 0
     (result,) = node.finish(1002.3).of("result")
     assert (result.outcome, result.missed_ticks) == ("stopped", 1)
+
+
+def test_world_node_runs_the_core_world_tick_and_its_stopped_result_has_the_last_step() -> None:
+    """Three answered lockstep ticks, then a stop from outside: the scans and the RunResult are
+    lcnav_core.world_tick's, driven by the same commands with what the navigator's state of
+    each tick says (tick 1's a violated eq 17, tick 2's a switch), the last tick stepped
+    included."""
+    scenario = load_scenario("default")
+    node = WorldNode(scenario, WorldSettings(seed=3))
+    states = [stop_state(k, 0.0, "") for k in range(3)]
+    states[1] = msgspec.structs.replace(states[1], stability_ok=False)
+    states[2] = msgspec.structs.replace(states[2], events=("obstacle_switch",))
+    scans = node.start(1000.0).of("scan")
+    for k in range(3):
+        at = 1000.1 + k
+        scans += node.step(at, [_cmd(k, 0.5, 0.05 * k, at),
+                                Received("nav_state", states[k], at, "r1")]).of("scan")
+    (result,) = node.finish(1010.0).of("result")
+
+    world, rngs = build_world([scenario]), [np.random.default_rng([3, 1])]
+    state, obs = world_reset(world, rngs)
+    want_scans = [obs.scans[0]]
+    for k in range(3):
+        commands = convert.tick_commands(np.array([[0.5, 0.2]]), states[k])
+        state, obs = world_tick(world, state, commands, rngs)
+        want_scans.append(obs.scans[0])
+    assert [s.tick for s in scans] == [0, 1, 2, 3]
+    assert None not in want_scans and [s.ranges for s in scans] == [
+        convert.scan_to_msg(w, 0, 0.0, 0.0, 0.0).ranges for w in want_scans if w is not None]
+    want = state.metrics.summary(0, 3 * scenario.navigator.dt_s, False, False)
+    assert (result.outcome, result.ticks, result.final_pose) == ("stopped", 3,
+                                                                 tuple(state.pose[0]))
+    assert (result.path_length_m, result.I_v, result.I_w, result.min_clearance_m,
+            result.stability_violations, result.events) == (
+        want["path_length_m"], want["I_v"], want["I_w"], want["min_clearance_m"], 1,
+        want["events"])
+    assert result.path_length_m > 0 and want["ticks"] == 3
+    assert result.events["obstacle_switch"] == 1
 
 
 def test_world_realtime_takes_the_fresh_command_at_the_deadline_and_stops_on_a_stale_one() -> None:
