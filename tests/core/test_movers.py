@@ -112,12 +112,12 @@ def test_a_mover_going_away_changes_nothing() -> None:
 
 @settings(max_examples=150, deadline=None)
 @given(st.floats(-math.pi, math.pi), st.floats(-1.0, 1.0), st.floats(-2.0, 2.0),
-       st.floats(0.35, 1.2), st.floats(-math.pi, math.pi), st.floats(0.2, 1.0),
-       st.floats(-math.pi, math.pi), st.floats(0.4, 2.0), st.floats(-math.pi, math.pi),
+       st.floats(0.02, 0.9), st.floats(-math.pi, math.pi), st.floats(0.2, 1.0),
+       st.floats(-math.pi, math.pi), st.floats(0.0, 1.6), st.floats(-math.pi, math.pi),
        st.floats(0.1, 0.6), st.floats(0.2, 1.0), st.floats(0.0, 1.0))
 def test_evading_keeps_every_static_barrier(th: float, v_nom: float, w_nom: float,
-                                            d_static: float, a_static: float, b_axis: float,
-                                            tilt: float, d_mover: float, a_mover: float,
+                                            gap_static: float, a_static: float, b_axis: float,
+                                            tilt: float, gap_mover: float, a_mover: float,
                                             speed: float, r_mover: float,
                                             v_prev: float) -> None:
     """Whatever the layer does for a mover, the command keeps the static obstacle's barrier:
@@ -125,11 +125,13 @@ def test_evading_keeps_every_static_barrier(th: float, v_nom: float, w_nom: floa
     unchanged (it changes a command only when it breaks a barrier). Braking is exempt (no
     command keeps the barriers then)."""
     lim = limits()
+    # Both drawn by their distance beyond their major semi-axis, so the robot (at the
+    # origin) is outside each without filtering the draws.
+    d_static = b_axis + 0.3 + gap_static
     static = (d_static * math.cos(a_static), d_static * math.sin(a_static), b_axis + 0.3,
               b_axis, tilt)
-    assume(math.hypot(static[0], static[1]) > static[2] + 0.02)  # the centre outside it
+    d_mover = r_mover + 0.31 + gap_mover
     mover = (d_mover * math.cos(a_mover), d_mover * math.sin(a_mover), r_mover, r_mover, 0.0)
-    assume(math.hypot(mover[0], mover[1]) > r_mover + 0.31)
     to_robot = math.atan2(-mover[1], -mover[0])
     ells = np.array([[static, mover]])
     vel = np.array([[[0.0, 0.0], [speed * math.cos(to_robot), speed * math.sin(to_robot)]]])
