@@ -74,6 +74,11 @@ def chain_links(vertices: FloatArray, ellipse: FloatArray, link_m: float,
     a, b, omega = ellipse[2], ellipse[3], ellipse[4]
     c, s = math.cos(omega), math.sin(omega)
     rel = np.asarray(vertices, dtype=np.float64) - ellipse[:2]
+    if c * rel[0, 0] + s * rel[0, 1] > 0.0:
+        # Links numbered from the end of the first vertex, whatever the sign of the axis
+        # (omega and omega + pi are the same ellipse): a moved copy of the shape (placement
+        # on a vehicle's pose) numbers its links alike.
+        c, s = -c, -s
     uv = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], axis=-1)
     u_min, u_max = float(np.min(uv[:, 0])), float(np.max(uv[:, 0]))
     count = math.ceil((u_max - u_min) / link_m - 1e-9) if link_m > 0 else 1
