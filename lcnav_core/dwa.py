@@ -288,7 +288,7 @@ def dwa_step(pose: FloatArray, previous: FloatArray, obstacles: Obstacles, targe
     none = np.full(batch, -1, dtype=np.int64)
     trace = Trace(
         v_nominal=v, w_nominal=w, v=v, w=w, g_v=zeros, g_w=zeros,
-        t_s=np.full(batch, params.horizon_s), lyapunov=0.5 * theta_e**2, theta_d=bearing,
+        horizon_s=np.full(batch, params.horizon_s), lyapunov=0.5 * theta_e**2, theta_d=bearing,
         theta_d_dot=zeros, theta_e=theta_e,
         controller=np.where(reached, REACHED, ATTRACTION).astype(np.int64),
         avoided_id=none, avoided_index=none, direction=np.zeros(batch, dtype=np.int64),

@@ -1,6 +1,7 @@
 """The reactive navigator of SPEC §3 (Adouane 2013), batched over robots.
 
-`navigator_step` is steps 1-15 as one pure function over an explicit state. Every array has
+`navigator_step` is steps 1-15 as one pure function over an explicit state, calling one pure
+helper per SPEC step (or tightly coupled pair) in SPEC order. Every array has
 a leading batch axis `B` (one robot is a batch of one); obstacles are padded to `M` per robot
 with a `valid` mask. There is no other implementation of the method: the in-process
 simulator, `lcnav bench` and the navigator service all call this function.
@@ -12,7 +13,7 @@ import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -268,7 +269,7 @@ class Trace:
     w: FloatArray
     g_v: FloatArray
     g_w: FloatArray
-    t_s: FloatArray  # T of the adaptive function on this tick (safety mode)
+    horizon_s: FloatArray  # T of the adaptive function on this tick (safety mode)
     lyapunov: FloatArray  # V = theta_e^2 / 2
     theta_d: FloatArray
     theta_d_dot: FloatArray
@@ -425,6 +426,347 @@ def filter_limits(params: NavigatorParams) -> FilterLimits:
         mover_speed_error_m_s=params.filter_mover_speed_error_m_s)
 
 
+class _Avoided(NamedTuple):
+    """Step 4's choice, per robot: the `slot` index into the choice view and that obstacle's
+    ellipse (B, 5), ellipse of influence (B, 5), id (-1 when not avoiding), D_RO and
+    velocity (B, 2)."""
+
+    slot: IntArray
+    ellipse: FloatArray
+    ei: FloatArray
+    id: IntArray
+    d_ro: FloatArray
+    velocity: FloatArray
+
+
+class _Cycle(NamedTuple):
+    """Step 7's outcome: PHASE_* codes, repulsive (B,), the repulsive growth so far, the limit
+    cycle's ellipse (B, 5) and its axes' growth rate (m/s)."""
+
+    phase: IntArray
+    repulsive: BoolArray
+    growth_m: FloatArray
+    ellipse: FloatArray
+    axis_rate_m_s: FloatArray
+
+
+def _choice_view(obstacles: Obstacles, state: NavigatorState, p: FloatArray, goal: FloatArray,
+                 params: NavigatorParams) -> tuple[Obstacles, BoolArray, GroupCache]:
+    """The obstacles steps 1-12 choose from and circle (before SPEC step 1; lcnav's additions
+    only, the perceived obstacles themselves under method = paper): groups of obstacles
+    closer than 2 (R_R + Margin) as one (lcnav_core.grouping), movers as the ellipse their
+    next mover_horizon_s sweeps, and the avoided obstacle held under its id for the dwell.
+    Returns the view, which of its slots move (B, M'), and the group cache for the state.
+    The safety mode and the safety layer still see each perceived obstacle."""
+    groups = state.groups
+    view = obstacles
+    if params.lcnav and params.group_gaps and obstacles.ellipses.shape[1] > 1:
+        groups = update_groups(groups, obstacles.ellipses, obstacles.valid, obstacles.ids,
+                               obstacles.velocity, 2.0 * params.influence_m)
+        grouped = apply_groups(groups, obstacles.ellipses, obstacles.valid, obstacles.ids, p,
+                               goal, params.influence_m)
+        if grouped[0] is not obstacles.ellipses:
+            view = Obstacles(*grouped, velocity=obstacles.velocity)
+    moving = np.zeros(view.valid.shape, dtype=bool)
+    if params.lcnav and params.mover_horizon_s > 0:
+        swept, moving = swept_ellipses(view.ellipses, view.velocity, params.mover_horizon_s)
+        view = dataclasses.replace(view, ellipses=swept)
+    if params.lcnav and params.switch_dwell_s > 0:
+        view = _with_held_obstacle(view, state, params.switch_dwell_s)
+        if moving.shape != view.valid.shape:  # the held slot is circled as static
+            moving = np.concatenate([moving, np.zeros_like(moving[:, :1])], axis=1)
+    return view, moving, groups
+
+
+def _constrained_obstacles(view: Obstacles, ei: FloatArray, p: FloatArray, target: FloatArray,
+                           to_goal: FloatArray, d_target: FloatArray,
+                           params: NavigatorParams) -> BoolArray:
+    """Step 2: obstacle i (B, M) is constrained when the segment robot -> target meets EI_i.
+    lcnav's target yield: a target inside an EI makes that obstacle constrain only if the
+    straight path, up to where the target is reached (R_T short of it), meets the obstacle
+    grown by R_R: the hierarchy intends attraction whenever the obstacle does not stand on
+    the way (the safety layer keeps the margin)."""
+    goal = target[:, :2]
+    constrained = view.valid & segment_intersects_ellipse(p[:, None, :], goal[:, None, :], ei)
+    if params.lcnav and params.target_yield:
+        target_inside = ellipse_level(goal[:, None, :], ei) <= 1.0
+        if np.any(target_inside & constrained):
+            core = np.array(view.ellipses, dtype=np.float64, copy=True)
+            core[..., 2:4] += params.robot_radius_m
+            short = np.clip(1.0 - target[:, 2] / np.maximum(d_target, 1e-12), 0.0, 1.0)
+            arrive = p + short[:, None] * to_goal
+            blocking = segment_intersects_ellipse(p[:, None, :], arrive[:, None, :], core)
+            constrained &= ~target_inside | blocking
+    return constrained
+
+
+def _select_action(constrained: BoolArray, reached: BoolArray) -> tuple[BoolArray, IntArray]:
+    """Step 3 (Algorithm 1): avoidance (B,) while any obstacle is constrained and the target
+    is not reached, else attraction; and the controller code (ATTRACTION, AVOIDANCE, REACHED)."""
+    avoiding = np.any(constrained, axis=1) & ~reached
+    controller = np.where(reached, REACHED, np.where(avoiding, AVOIDANCE, ATTRACTION))
+    return avoiding, controller
+
+
+def _penetrations(view: Obstacles, ei: FloatArray, p: FloatArray,
+                  ) -> tuple[FloatArray, FloatArray]:
+    """D_RO = |p - c_i| (step 4) and the penetration delta = D_OE - D_RO (step 13) of every
+    obstacle of the view (B, M); delta is -inf on padding."""
+    rel_c = p[:, None, :] - view.ellipses[..., :2]
+    d_ro_all = np.hypot(rel_c[..., 0], rel_c[..., 1])
+    delta_all = np.where(view.valid, radius_towards(p[:, None, :], ei) - d_ro_all, -np.inf)
+    return d_ro_all, delta_all
+
+
+def _avoided_obstacle(view: Obstacles, ei: FloatArray, constrained: BoolArray,
+                      avoiding: BoolArray, was_avoiding: BoolArray, d_ro_all: FloatArray,
+                      delta_all: FloatArray, p: FloatArray, goal: FloatArray,
+                      state: NavigatorState, params: NavigatorParams) -> _Avoided:
+    """Step 4: the obstacle to avoid, re-chosen every tick: the closest constrained one
+    (ties in `_choose_obstacle`). With `inside_first` (choice), when the robot is already
+    inside some EIs the deepest penetration (largest delta) is avoided: the distance to a
+    centre says little about a long ellipse the robot is cutting into, and between two
+    obstacles whose EIs overlap the nearest centre is often the wrong one. lcnav's dwell:
+    the avoided obstacle is kept for at least switch_dwell_s while it is still perceived,
+    so the choice cannot chatter between neighbours (at most 1 / dwell switches a second);
+    the safety layer guards the others meanwhile."""
+    candidates = constrained
+    if params.inside_first:
+        inside = constrained & (delta_all > 0.0)
+        candidates = np.where(np.any(inside, axis=1, keepdims=True), inside, constrained)
+    chosen = _choose_obstacle(candidates, d_ro_all, view.ellipses[..., :2], p, goal)
+    if params.inside_first:
+        deepest = np.argmax(np.where(inside, delta_all, -np.inf), axis=1)
+        chosen = np.where(np.any(inside, axis=1), deepest, chosen)
+    if params.lcnav and params.switch_dwell_s > 0:
+        held = view.valid & (view.ids == state.avoided_id[:, None]) & (
+            state.avoided_id[:, None] >= 0)
+        keep = avoiding & was_avoiding & np.any(held, axis=1) & (
+            state.held_s < params.switch_dwell_s - 1e-9)
+        chosen = np.where(keep, np.argmax(held, axis=1), chosen)
+    rows = np.arange(chosen.size)
+    return _Avoided(slot=chosen, ellipse=view.ellipses[rows, chosen], ei=ei[rows, chosen],
+                    id=np.where(avoiding, view.ids[rows, chosen], -1),
+                    d_ro=d_ro_all[rows, chosen], velocity=view.velocity[rows, chosen])
+
+
+def _decision_frame(centre: FloatArray, goal: FloatArray, p: FloatArray,
+                    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Step 5: the avoided obstacle's decision frame, origin at its centre (B, 2), X_O toward
+    the target: the X_O unit vector (B, 2) and the robot's (x_O, y_O) in it."""
+    u = goal - centre
+    u = u / np.maximum(np.hypot(u[:, 0], u[:, 1]), 1e-12)[:, None]
+    rp = p - centre
+    x_o = u[:, 0] * rp[:, 0] + u[:, 1] * rp[:, 1]
+    y_o = u[:, 0] * rp[:, 1] - u[:, 1] * rp[:, 0]
+    return u, x_o, y_o
+
+
+def _behind_mover(fresh: IntArray, moving: BoolArray, velocity: FloatArray,
+                  u: FloatArray) -> IntArray:
+    """Step 6, lcnav's mover rule: a mover is passed behind, on the side of the decision
+    frame its velocity (B, 2) leaves (clockwise passes on the left of the line obstacle ->
+    target, Y_O > 0). Only a mover crossing the way (its heading over 30 degrees off the
+    line) has a "behind"; one coming head-on or going away keeps the position rule `fresh`."""
+    speed = np.maximum(np.hypot(velocity[:, 0], velocity[:, 1]), 1e-12)
+    behind = -(u[:, 0] * velocity[:, 1] - u[:, 1] * velocity[:, 0]) / speed  # Y_O of -v
+    return np.asarray(np.where(moving & (np.abs(behind) > 0.5),
+                               np.where(behind >= 0.0, 1, -1), fresh), dtype=np.int64)
+
+
+def _chain_direction(view: Obstacles, avoided: _Avoided, avoiding: BoolArray,
+                     was_avoiding: BoolArray, delta_all: FloatArray, fresh: IntArray,
+                     u: FloatArray, p: FloatArray, goal: FloatArray, state: NavigatorState,
+                     params: NavigatorParams) -> tuple[IntArray, BoolArray]:
+    """Step 6, lcnav's chain rule: a wall (a chain's link, lcnav_core.chains) newly avoided
+    is gone round toward the end of its known part that makes the shorter way to the target
+    (TangentBug's rule), not by the side the robot is on; the memory is kept along the chain
+    and chosen afresh on reaching another one, unless the robot is still within the EI of
+    the wall it followed (a corridor, a corner: between two walls the choice alternates,
+    and re-deciding each time loops). Returns the fresh directions and where the memory
+    holds."""
+    rows = np.arange(avoided.slot.size)
+    parents = parent_ids(view.ids)
+    chosen_parent = parents[rows, avoided.slot]
+    on_chain = avoiding & (chosen_parent != view.ids[rows, avoided.slot])
+    new_chain = on_chain & ~(was_avoiding & (parent_ids(state.avoided_id) == chosen_parent))
+    old_slot = view.valid & (view.ids == state.avoided_id[:, None])
+    new_chain &= ~(was_avoiding & np.any(old_slot & (delta_all > 0.0), axis=1))
+    if not np.any(new_chain):
+        return fresh, was_avoiding
+    r = np.nonzero(new_chain)[0]
+    toward = fresh.copy()
+    toward[r] = _toward_nearer_end(
+        view.take(r), parents[r], chosen_parent[r], avoided.ellipse[r], p[r], goal[r], u[r],
+        np.where(was_avoiding, state.direction, fresh)[r],
+        2.0 * params.robot_radius_m + params.filter_margin_m)
+    return toward, was_avoiding & ~new_chain
+
+
+def _direction(view: Obstacles, moving: BoolArray, avoided: _Avoided, avoiding: BoolArray,
+               was_avoiding: BoolArray, delta_all: FloatArray, u: FloatArray, y_o: FloatArray,
+               p: FloatArray, goal: FloatArray, state: NavigatorState,
+               params: NavigatorParams) -> IntArray:
+    """Step 6: the direction of rotation (B,), +1 clockwise, -1 counter-clockwise, 0 when not
+    avoiding. The previous direction is kept while avoidance goes on (the anti-deadlock
+    memory); a fresh one is clockwise when y_O >= 0. lcnav's additions: the mover rule
+    (`_behind_mover`), the chain rule (`_chain_direction`) and the stall reversal: held
+    still by the safety layer for stall_reverse_s, the cycle leads into a corner the layer
+    will not enter, and going round the other way is the only way out a reactive method has."""
+    fresh = np.where(y_o >= 0.0, 1, -1).astype(np.int64)
+    if params.lcnav and params.mover_horizon_s > 0:
+        fresh = _behind_mover(fresh, moving[np.arange(y_o.size), avoided.slot],
+                              avoided.velocity, u)
+    keep = was_avoiding
+    if params.lcnav and params.chain_link_m > 0:
+        fresh, keep = _chain_direction(view, avoided, avoiding, was_avoiding, delta_all, fresh,
+                                       u, p, goal, state, params)
+    direction = np.where(avoiding, np.where(keep, state.direction, fresh), 0)
+    if params.lcnav and params.stall_reverse_s > 0:
+        stalled = keep & (state.stalled_s >= params.stall_reverse_s)
+        direction = np.where(stalled, -direction, direction)
+    return np.asarray(direction, dtype=np.int64)
+
+
+def _phase(avoiding: BoolArray, same_obstacle: BoolArray, x_o: FloatArray, ei: FloatArray,
+           state: NavigatorState, params: NavigatorParams) -> _Cycle:
+    """Step 7: attractive while x_O <= 0, with the limit cycle's axes those of the EI (B, 5)
+    minus xi; repulsive once x_O > 0, kept for as long as the same obstacle is avoided,
+    with both axes growing at xi_rep."""
+    was_repulsive = same_obstacle & (state.phase == PHASE_REPULSIVE)
+    repulsive = avoiding & (was_repulsive | (x_o > 0.0))
+    growth = np.where(was_repulsive, state.growth_m + params.xi_rep_m_s * params.dt_s, 0.0)
+    growth = np.where(repulsive, growth, 0.0)
+    phase = np.where(avoiding, np.where(repulsive, PHASE_REPULSIVE, PHASE_ATTRACTIVE), PHASE_NONE)
+    cycle = ei.copy()
+    cycle[:, 2:4] += (growth - params.xi_m)[:, None]
+    return _Cycle(phase=phase, repulsive=repulsive, growth_m=growth, ellipse=cycle,
+                  axis_rate_m_s=np.where(repulsive, params.xi_rep_m_s, 0.0))
+
+
+def _set_point(p: FloatArray, theta: FloatArray, v_applied: FloatArray, to_goal: FloatArray,
+               d_target: FloatArray, avoiding: BoolArray, cycle: _Cycle, direction: IntArray,
+               obstacle_velocity: FloatArray, params: NavigatorParams,
+               ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Steps 8-9: the desired heading theta_d (the limit cycle's field, eqs 7, 8, 12, under
+    avoidance; the target's bearing, eq 11, under attraction), its analytic time derivative
+    along the last applied command, and theta_e = wrap(theta_d - theta) (eq 10)."""
+    velocity = v_applied[:, None] * np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+    lc_heading, lc_rate = desired_heading_and_rate(
+        p, velocity, cycle.ellipse, direction.astype(np.float64), params.mu,
+        cycle.axis_rate_m_s, obstacle_velocity, params.cycle_field)
+    d2 = np.maximum(d_target**2, 1e-12)
+    att_heading = np.arctan2(to_goal[:, 1], to_goal[:, 0])
+    att_rate = (to_goal[:, 1] * velocity[:, 0] - to_goal[:, 0] * velocity[:, 1]) / d2
+    theta_d = np.where(avoiding, lc_heading, att_heading)
+    theta_d_dot = np.where(avoiding, lc_rate, att_rate)
+    return theta_d, theta_d_dot, wrap_angle(theta_d - theta)
+
+
+def _nominal_command(theta_e: FloatArray, theta_d_dot: FloatArray, dist: FloatArray,
+                     reached: BoolArray, params: NavigatorParams,
+                     ) -> tuple[FloatArray, FloatArray]:
+    """Step 10 (eq 9): v = v_max exp(-K_v/d) cos(theta_e), w = theta_d_dot + K_p theta_e, with
+    `dist` (B,) the target distance under attraction and D_RO under avoidance; 0 once the
+    target is reached."""
+    v_nom = params.v_max_m_s * np.exp(-params.k_v_m / np.maximum(dist, 1e-12)) * np.cos(theta_e)
+    w_nom = theta_d_dot + params.k_p_1_s * theta_e
+    return np.where(reached, 0.0, v_nom), np.where(reached, 0.0, w_nom)
+
+
+def _switch_events(controller: IntArray, reached: BoolArray, avoiding: BoolArray,
+                   was_avoiding: BoolArray, same_obstacle: BoolArray, repulsive: BoolArray,
+                   avoided: _Avoided, goal: FloatArray, state: NavigatorState,
+                   params: NavigatorParams) -> IntArray:
+    """Step 12: the switch events of this tick as EVENT_* bits (B,): the controller changes,
+    the avoided obstacle changes, the phase turns repulsive, the avoided ellipse jumps
+    (centre by more than jump_centre_m or an axis by more than jump_axis_m), the target
+    moves. None on the first tick, which has no previous command to continue."""
+    started = state.started
+    ev_controller = started & (controller != state.controller) & ~reached
+    ev_obstacle = started & was_avoiding & avoiding & (avoided.id != state.avoided_id)
+    ev_repulsive = same_obstacle & avoiding & repulsive & (state.phase == PHASE_ATTRACTIVE)
+    jump = np.abs(avoided.ellipse - state.avoided_ellipse)
+    ev_jump = same_obstacle & avoiding & (
+        (np.hypot(jump[:, 0], jump[:, 1]) > params.jump_centre_m)
+        | (np.max(jump[:, 2:4], axis=1) > params.jump_axis_m))
+    moved = np.hypot(*(goal - state.target).T)
+    ev_target = started & ~reached & (moved > 1e-9)
+    events: IntArray = (ev_controller * EVENT_CONTROLLER + ev_obstacle * EVENT_OBSTACLE
+                        + ev_repulsive * EVENT_REPULSIVE + ev_jump * EVENT_SETPOINT_JUMP
+                        + ev_target * EVENT_TARGET).astype(np.int64)
+    return events
+
+
+def _safety_mode(perceived: Obstacles, view: Obstacles, delta_all: FloatArray,
+                 avoiding: BoolArray, chosen: IntArray, p: FloatArray, safety_on: BoolArray,
+                 params: NavigatorParams) -> tuple[FloatArray, FloatArray]:
+    """Step 13 (eq 18): the penetration delta (B,) and the adaptive function's T (T_max where
+    the safety mode is off). safety_scope "deepest" (choice): the deepest penetration over
+    the perceived obstacles (the members' own ellipses, not their group's or their swept
+    ones); "avoided" (the paper): the avoided obstacle's, -inf when not avoiding."""
+    if params.safety_scope == "deepest":
+        if perceived is not view:
+            delta = _deepest_penetration(perceived, view, delta_all, p, params)
+        else:
+            delta = np.max(delta_all, axis=1)
+    else:
+        delta = np.where(avoiding, delta_all[np.arange(chosen.size), chosen], -np.inf)
+    return delta, np.where(safety_on, safety_horizon(delta, params), params.t_max_s)
+
+
+def _adaptive_term(g_prev: FloatArray, amp_prev: FloatArray, applied_prev: FloatArray,
+                   nominal: FloatArray, event: BoolArray, horizon_s: FloatArray,
+                   off: BoolArray, params: NavigatorParams) -> tuple[FloatArray, FloatArray]:
+    """Step 11 for one command u (B,): G_u and the |A_u| it decays from. At an event
+    G_u = A_u = u_applied(t0 - dt) - u_nominal(t0) (0 when |A_u| <= eps); otherwise the last
+    G_u decays step-wise, G_k = G_{k-1} exp(ln(eps/|A_u|) dt / T_k), so that a changing T
+    stays monotone, and is over once below eps. `off` (B,): G_u = 0 (reached, AF off)."""
+    start = applied_prev - nominal
+    amp_new = np.abs(start)
+    ratio = params.eps / np.maximum(amp_prev, params.eps)
+    decayed = g_prev * np.exp(np.log(ratio) * params.dt_s / horizon_s)
+    # |G| reaches eps at t0 + T (kept on that tick, SPEC §3.11); below eps it is over.
+    decayed = np.where(np.abs(decayed) < params.eps * (1.0 - 1e-9), 0.0, decayed)
+    g = np.where(event, np.where(amp_new > params.eps, start, 0.0), decayed)
+    amp = np.where(event, amp_new, amp_prev)
+    return np.where(off, 0.0, g), amp
+
+
+def _saturate(v: FloatArray, w: FloatArray, params: NavigatorParams,
+              ) -> tuple[FloatArray, FloatArray]:
+    """Step 15: the commands (with G added) clipped to +-v_max, +-w_max."""
+    return (np.clip(v, -params.v_max_m_s, params.v_max_m_s),
+            np.clip(w, -params.w_max_rad_s, params.w_max_rad_s))
+
+
+def _safety_layer(pose: FloatArray, v: FloatArray, w: FloatArray, state: NavigatorState,
+                  perceived: Obstacles, scan_points: FloatArray | None,
+                  scan_valid: BoolArray | None, params: NavigatorParams,
+                  ) -> tuple[FloatArray, FloatArray, IntArray, FloatArray]:
+    """lcnav's safety layer after step 15: the closest command to (v, w) that can still stop
+    short of every perceived obstacle and scan hit (lcnav_core.safety). Returns the applied
+    (v, w), the FILTER_* code and the smallest barrier value; (v, w) unchanged, code 0 and
+    h = inf when the layer is off (method = paper, or safety_filter False)."""
+    if not (params.lcnav and params.safety_filter):
+        return v, w, np.zeros(v.size, dtype=np.int64), np.full(v.size, np.inf)
+    filtered = safety_filter(pose, np.stack([v, w], axis=-1),
+                             np.stack([state.v_applied, state.w_applied], axis=-1),
+                             perceived.ellipses, perceived.valid, perceived.velocity,
+                             filter_limits(params), scan_points, scan_valid)
+    return filtered.command[:, 0], filtered.command[:, 1], filtered.code, filtered.h_min_m
+
+
+def _stability_monitor(theta_e: FloatArray, g_w: FloatArray, w_offset: FloatArray,
+                       params: NavigatorParams) -> tuple[FloatArray, BoolArray, BoolArray]:
+    """Step 14 (eqs 15-17): V = theta_e^2 / 2 and whether K_p > -G_w / theta_e holds; and
+    lcnav's same check with `w_offset`, the applied w minus the nominal one (G_w and the
+    safety layer's change together), in place of G_w."""
+    stability_ok = (theta_e == 0.0) | (params.k_p_1_s * theta_e**2 + g_w * theta_e > 0.0)
+    filter_ok = (theta_e == 0.0) | (params.k_p_1_s * theta_e**2 + w_offset * theta_e > 0.0)
+    return 0.5 * theta_e**2, stability_ok, filter_ok
+
+
 def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles,
                    target: FloatArray, params: NavigatorParams,
                    modes: tuple[BoolArray, BoolArray] | None = None,
@@ -440,256 +782,72 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     (v_m_s, w_rad_s), the new state and the trace.
     """
     batch = pose.shape[0]
-    rows = np.arange(batch)
-    p = pose[:, :2]
-    theta = pose[:, 2]
-    goal = target[:, :2]
+    p, theta, goal = pose[:, :2], pose[:, 2], target[:, :2]
     to_goal = goal - p
     d_target = np.hypot(to_goal[:, 0], to_goal[:, 1])
     # lcnav: a target reached where the robot stands is reached (SPEC's 0 < d excludes d = 0).
     reached = ((d_target > 0.0) | params.lcnav) & (d_target <= target[:, 2])
-
-    # lcnav: obstacles closer than 2 (R_R + Margin) are chosen and circled as one group
-    # (lcnav_core.grouping); the safety mode and the safety layer still see each of them.
-    perceived = obstacles
-    groups = state.groups
-    if params.lcnav and params.group_gaps and obstacles.ellipses.shape[1] > 1:
-        groups = update_groups(groups, obstacles.ellipses, obstacles.valid, obstacles.ids,
-                               obstacles.velocity, 2.0 * params.influence_m)
-        grouped = apply_groups(groups, obstacles.ellipses, obstacles.valid, obstacles.ids, p,
-                               goal, params.influence_m)
-        if grouped[0] is not obstacles.ellipses:
-            obstacles = Obstacles(*grouped, velocity=obstacles.velocity)
-
-    moving = np.zeros(obstacles.valid.shape, dtype=bool)
-    if params.lcnav and params.mover_horizon_s > 0:
-        swept, moving = swept_ellipses(obstacles.ellipses, obstacles.velocity,
-                                       params.mover_horizon_s)
-        obstacles = dataclasses.replace(obstacles, ellipses=swept)
-
-    if params.lcnav and params.switch_dwell_s > 0:
-        obstacles = _with_held_obstacle(obstacles, state, params.switch_dwell_s)
-        if moving.shape != obstacles.valid.shape:  # the held slot is circled as static
-            moving = np.concatenate([moving, np.zeros_like(moving[:, :1])], axis=1)
-
-    # Steps 1-3: ellipses of influence, constrained obstacles, action selection.
-    ei = influence_ellipses(obstacles.ellipses, params)
-    valid = obstacles.valid
-    constrained = valid & segment_intersects_ellipse(p[:, None, :], goal[:, None, :], ei)
-    target_inside = ellipse_level(goal[:, None, :], ei) <= 1.0
-    if params.lcnav and params.target_yield and np.any(target_inside & constrained):
-        # A target inside an EI: the method's hierarchy intends attraction whenever the
-        # obstacle does not stand on the way, so such an obstacle constrains only if the
-        # straight path, up to where the target is reached (R_T short of it), meets the
-        # obstacle grown by the robot's radius (the safety layer keeps its margin).
-        core = np.array(obstacles.ellipses, dtype=np.float64, copy=True)
-        core[..., 2:4] += params.robot_radius_m
-        short = np.clip(1.0 - target[:, 2] / np.maximum(d_target, 1e-12), 0.0, 1.0)
-        arrive = p + short[:, None] * to_goal
-        blocking = segment_intersects_ellipse(p[:, None, :], arrive[:, None, :], core)
-        constrained &= ~target_inside | blocking
-    avoiding = np.any(constrained, axis=1) & ~reached
-
-    # Step 4: the obstacle to avoid, re-chosen every tick. With `inside_first` (choice), when
-    # the robot is already inside some EIs the deepest penetration (largest delta) is avoided:
-    # the distance to a centre says little about a long ellipse the robot is cutting into, and
-    # between two obstacles whose EIs overlap the nearest centre is often the wrong one.
-    centres = obstacles.ellipses[..., :2]
-    rel_c = p[:, None, :] - centres
-    d_ro_all = np.hypot(rel_c[..., 0], rel_c[..., 1])
-    delta_all = np.where(valid, radius_towards(p[:, None, :], ei) - d_ro_all, -np.inf)
-    candidates = constrained
-    if params.inside_first:
-        inside = constrained & (delta_all > 0.0)
-        candidates = np.where(np.any(inside, axis=1, keepdims=True), inside, constrained)
-    chosen = _choose_obstacle(candidates, d_ro_all, centres, p, goal)
-    if params.inside_first:
-        deepest = np.argmax(np.where(inside, delta_all, -np.inf), axis=1)
-        chosen = np.where(np.any(inside, axis=1), deepest, chosen)
     was_avoiding = state.started & (state.controller == AVOIDANCE)
-    if params.lcnav and params.switch_dwell_s > 0:
-        # Hysteresis: the avoided obstacle is kept for at least switch_dwell_s while it is
-        # still perceived, so the choice cannot chatter between neighbours (at most
-        # 1 / dwell switches a second); the safety layer guards the others meanwhile.
-        held = valid & (obstacles.ids == state.avoided_id[:, None]) & (state.avoided_id[:, None]
-                                                                       >= 0)
-        keep = avoiding & was_avoiding & np.any(held, axis=1) & (
-            state.held_s < params.switch_dwell_s - 1e-9)
-        chosen = np.where(keep, np.argmax(held, axis=1), chosen)
-    chosen_ellipse = obstacles.ellipses[rows, chosen]
-    chosen_ei = ei[rows, chosen]
-    chosen_id = np.where(avoiding, obstacles.ids[rows, chosen], -1)
-    d_ro = d_ro_all[rows, chosen]
-
-    # Step 5: decision frame (origin at the obstacle, X_O toward the target).
-    c = chosen_ellipse[:, :2]
-    u = goal - c
-    u = u / np.maximum(np.hypot(u[:, 0], u[:, 1]), 1e-12)[:, None]
-    rp = p - c
-    x_o = u[:, 0] * rp[:, 0] + u[:, 1] * rp[:, 1]
-    y_o = u[:, 0] * rp[:, 1] - u[:, 1] * rp[:, 0]
-
-    # Step 6: direction, with the anti-deadlock memory while avoidance goes on.
-    fresh_direction = np.where(y_o >= 0.0, 1, -1).astype(np.int64)
-    if params.lcnav and params.mover_horizon_s > 0:
-        # A mover is passed behind: on the side of the decision frame its velocity leaves
-        # (clockwise passes on the left of the line obstacle -> target, Y_O > 0).
-        # Only a mover crossing the way (its heading over 30 degrees off the line) has a
-        # "behind"; one coming head-on or going away is passed by the position rule.
-        v_chosen = obstacles.velocity[rows, chosen]
-        speed = np.maximum(np.hypot(v_chosen[:, 0], v_chosen[:, 1]), 1e-12)
-        behind = -(u[:, 0] * v_chosen[:, 1] - u[:, 1] * v_chosen[:, 0]) / speed  # Y_O of -v
-        fresh_direction = np.where(moving[rows, chosen] & (np.abs(behind) > 0.5),
-                                   np.where(behind >= 0.0, 1, -1), fresh_direction)
-    keep_direction = was_avoiding
-    if params.lcnav and params.chain_link_m > 0:
-        # A wall (a chain's link) newly avoided: toward the end of its known part that makes
-        # the shorter way to the target (TangentBug's rule), not by the side the robot is on;
-        # the memory is kept along the chain, and is chosen afresh on reaching another one.
-        parents = parent_ids(obstacles.ids)
-        chosen_parent = parents[rows, chosen]
-        on_chain = avoiding & (chosen_parent != obstacles.ids[rows, chosen])
-        new_chain = on_chain & ~(was_avoiding & (parent_ids(state.avoided_id) == chosen_parent))
-        # ... unless the robot is still within the EI of the wall it followed (a corridor, a
-        # corner): between two walls the choice alternates, and re-deciding each time loops.
-        old_slot = valid & (obstacles.ids == state.avoided_id[:, None])
-        new_chain &= ~(was_avoiding & np.any(old_slot & (delta_all > 0.0), axis=1))
-        if np.any(new_chain):
-            r = np.nonzero(new_chain)[0]
-            fresh_direction = fresh_direction.copy()
-            fresh_direction[r] = _toward_nearer_end(
-                obstacles.take(r), parents[r], chosen_parent[r], chosen_ellipse[r], p[r],
-                goal[r], u[r], np.where(was_avoiding, state.direction, fresh_direction)[r],
-                2.0 * params.robot_radius_m + params.filter_margin_m)
-            keep_direction = was_avoiding & ~new_chain
-    direction = np.where(avoiding, np.where(keep_direction, state.direction, fresh_direction), 0)
-    if params.lcnav and params.stall_reverse_s > 0:
-        # A deadlock: the cycle leads into a corner the safety layer will not enter. Going
-        # round the other way is the only way out a reactive method has.
-        stalled = keep_direction & (state.stalled_s >= params.stall_reverse_s)
-        direction = np.where(stalled, -direction, direction)
-
-    # Step 7: phase; repulsive is kept for as long as the same obstacle is avoided.
-    same_obstacle = was_avoiding & (chosen_id == state.avoided_id)
-    was_repulsive = same_obstacle & (state.phase == PHASE_REPULSIVE)
-    repulsive = avoiding & (was_repulsive | (x_o > 0.0))
-    growth = np.where(was_repulsive, state.growth_m + params.xi_rep_m_s * params.dt_s, 0.0)
-    growth = np.where(repulsive, growth, 0.0)
-    phase = np.where(avoiding, np.where(repulsive, PHASE_REPULSIVE, PHASE_ATTRACTIVE), PHASE_NONE)
-    cycle = chosen_ei.copy()
-    cycle[:, 2:4] += (growth - params.xi_m)[:, None]
-    axis_rate = np.where(repulsive, params.xi_rep_m_s, 0.0)
-
-    # Steps 8-9: set-point heading and its analytic derivative along the last command.
-    velocity = state.v_applied[:, None] * np.stack([np.cos(theta), np.sin(theta)], axis=-1)
-    lc_heading, lc_rate = desired_heading_and_rate(
-        p, velocity, cycle, direction.astype(np.float64), params.mu, axis_rate,
-        obstacles.velocity[rows, chosen], params.cycle_field)
-    d2 = np.maximum(d_target**2, 1e-12)
-    att_heading = np.arctan2(to_goal[:, 1], to_goal[:, 0])
-    att_rate = (to_goal[:, 1] * velocity[:, 0] - to_goal[:, 0] * velocity[:, 1]) / d2
-    theta_d = np.where(avoiding, lc_heading, att_heading)
-    theta_d_dot = np.where(avoiding, lc_rate, att_rate)
-    theta_e = wrap_angle(theta_d - theta)
-
-    # Step 10: nominal control law (eq 9).
-    dist = np.where(avoiding, d_ro, d_target)
-    v_nom = params.v_max_m_s * np.exp(-params.k_v_m / np.maximum(dist, 1e-12)) * np.cos(theta_e)
-    w_nom = theta_d_dot + params.k_p_1_s * theta_e
-    v_nom = np.where(reached, 0.0, v_nom)
-    w_nom = np.where(reached, 0.0, w_nom)
-
-    # Step 12: switch events.
-    controller = np.where(reached, REACHED, np.where(avoiding, AVOIDANCE, ATTRACTION))
-    started = state.started
-    ev_controller = started & (controller != state.controller) & ~reached
-    ev_obstacle = started & was_avoiding & avoiding & (chosen_id != state.avoided_id)
-    ev_repulsive = same_obstacle & avoiding & repulsive & (state.phase == PHASE_ATTRACTIVE)
-    jump = np.abs(chosen_ellipse - state.avoided_ellipse)
-    ev_jump = same_obstacle & avoiding & (
-        (np.hypot(jump[:, 0], jump[:, 1]) > params.jump_centre_m)
-        | (np.max(jump[:, 2:4], axis=1) > params.jump_axis_m))
-    moved = np.hypot(*(goal - state.target).T)
-    ev_target = started & ~reached & (moved > 1e-9)
-    events = (ev_controller * EVENT_CONTROLLER + ev_obstacle * EVENT_OBSTACLE
-              + ev_repulsive * EVENT_REPULSIVE + ev_jump * EVENT_SETPOINT_JUMP
-              + ev_target * EVENT_TARGET).astype(np.int64)
-    event = events != 0
-
-    # Step 13: safety mode: T from the penetration delta = D_OE - D_RO.
-    if params.safety_scope == "deepest":
-        delta = np.max(delta_all, axis=1)
-        if perceived is not obstacles:  # the members' own ellipses, not their group's
-            delta = _deepest_penetration(perceived, obstacles, delta_all, p, params)
-    else:
-        delta = np.where(avoiding, delta_all[rows, chosen], -np.inf)
     adaptive_on, safety_on = modes if modes is not None else (
         np.full(batch, params.adaptive), np.full(batch, params.safety))
-    horizon = np.where(safety_on, safety_horizon(delta, params), params.t_max_s)
 
-    # Step 11: adaptive function, step-wise so that a changing T stays monotone.
-    def adapt(g_prev: FloatArray, amp_prev: FloatArray, applied_prev: FloatArray,
-              nominal: FloatArray) -> tuple[FloatArray, FloatArray]:
-        start = applied_prev - nominal
-        amp_new = np.abs(start)
-        ratio = params.eps / np.maximum(amp_prev, params.eps)
-        decayed = g_prev * np.exp(np.log(ratio) * params.dt_s / horizon)
-        # |G| reaches eps at t0 + T (kept on that tick, SPEC §3.11); below eps it is over.
-        decayed = np.where(np.abs(decayed) < params.eps * (1.0 - 1e-9), 0.0, decayed)
-        g = np.where(event, np.where(amp_new > params.eps, start, 0.0), decayed)
-        amp = np.where(event, amp_new, amp_prev)
-        return np.where(reached | ~adaptive_on, 0.0, g), amp
-
-    g_v, amp_v = adapt(state.g_v, state.amp_v, state.v_applied, v_nom)
-    g_w, amp_w = adapt(state.g_w, state.amp_w, state.w_applied, w_nom)
-
-    # Step 15: saturate after adding G.
-    v = np.clip(v_nom + g_v, -params.v_max_m_s, params.v_max_m_s)
-    w = np.clip(w_nom + g_w, -params.w_max_rad_s, params.w_max_rad_s)
-
-    # lcnav's safety layer: the closest command to (v, w) that can still stop short of
-    # every known obstacle (lcnav_core.safety).
-    v_method, w_method = v, w
-    if params.lcnav and params.safety_filter:
-        filtered = safety_filter(pose, np.stack([v, w], axis=-1),
-                                 np.stack([state.v_applied, state.w_applied], axis=-1),
-                                 perceived.ellipses, perceived.valid, perceived.velocity,
-                                 filter_limits(params), scan_points, scan_valid)
-        v, w = filtered.command[:, 0], filtered.command[:, 1]
-        filter_code, h_min = filtered.code, filtered.h_min_m
-    else:
-        filter_code, h_min = np.zeros(batch, dtype=np.int64), np.full(batch, np.inf)
-
-    # Step 14: stability monitor (eqs 15-17); the layer's own effect on eq 17 apart.
-    lyapunov = 0.5 * theta_e**2
-    stability_ok = (theta_e == 0.0) | (params.k_p_1_s * theta_e**2 + g_w * theta_e > 0.0)
-    filter_stability_ok = (theta_e == 0.0) | (
-        params.k_p_1_s * theta_e**2 + (w - w_nom) * theta_e > 0.0)
+    view, moving, groups = _choice_view(obstacles, state, p, goal, params)
+    ei = influence_ellipses(view.ellipses, params)  # step 1
+    constrained = _constrained_obstacles(view, ei, p, target, to_goal, d_target, params)  # 2
+    avoiding, controller = _select_action(constrained, reached)  # 3
+    d_ro_all, delta_all = _penetrations(view, ei, p)
+    avoided = _avoided_obstacle(view, ei, constrained, avoiding, was_avoiding, d_ro_all,
+                                delta_all, p, goal, state, params)  # 4
+    u, x_o, y_o = _decision_frame(avoided.ellipse[:, :2], goal, p)  # 5
+    direction = _direction(view, moving, avoided, avoiding, was_avoiding, delta_all, u, y_o,
+                           p, goal, state, params)  # 6
+    same_obstacle = was_avoiding & (avoided.id == state.avoided_id)
+    cycle = _phase(avoiding, same_obstacle, x_o, avoided.ei, state, params)  # 7
+    theta_d, theta_d_dot, theta_e = _set_point(p, theta, state.v_applied, to_goal, d_target,
+                                               avoiding, cycle, direction, avoided.velocity,
+                                               params)  # 8-9
+    v_nom, w_nom = _nominal_command(theta_e, theta_d_dot,
+                                    np.where(avoiding, avoided.d_ro, d_target), reached,
+                                    params)  # 10
+    # Steps 12 and 13 before 11: the adaptive function starts at the events and decays at T.
+    events = _switch_events(controller, reached, avoiding, was_avoiding, same_obstacle,
+                            cycle.repulsive, avoided, goal, state, params)  # 12
+    delta, horizon = _safety_mode(obstacles, view, delta_all, avoiding, avoided.slot, p,
+                                  safety_on, params)  # 13
+    event, off = events != 0, reached | ~adaptive_on
+    g_v, amp_v = _adaptive_term(state.g_v, state.amp_v, state.v_applied, v_nom, event, horizon,
+                                off, params)  # 11
+    g_w, amp_w = _adaptive_term(state.g_w, state.amp_w, state.w_applied, w_nom, event, horizon,
+                                off, params)
+    v_method, w_method = _saturate(v_nom + g_v, w_nom + g_w, params)  # 15
+    v, w, filter_code, h_min = _safety_layer(pose, v_method, w_method, state, obstacles,
+                                             scan_points, scan_valid, params)
+    # Step 14 last: lcnav's half of the monitor judges the command the layer applied.
+    lyapunov, stability_ok, filter_stability_ok = _stability_monitor(theta_e, g_w, w - w_nom,
+                                                                     params)
 
     new_state = NavigatorState(
-        controller=controller.astype(np.int64),
-        avoided_id=chosen_id.astype(np.int64),
-        direction=direction.astype(np.int64),
-        phase=phase.astype(np.int64),
-        growth_m=growth,
-        avoided_ellipse=np.where(avoiding[:, None], chosen_ellipse, 0.0),
-        target=goal.copy(),
-        v_applied=v, w_applied=w, g_v=g_v, g_w=g_w, amp_v=amp_v, amp_w=amp_w,
-        started=np.ones(batch, dtype=bool),
-        held_s=np.where(avoiding & was_avoiding & (chosen_id == state.avoided_id),
-                        state.held_s + params.dt_s, 0.0),
+        controller=controller.astype(np.int64), avoided_id=avoided.id.astype(np.int64),
+        direction=direction.astype(np.int64), phase=cycle.phase.astype(np.int64),
+        growth_m=cycle.growth_m,
+        avoided_ellipse=np.where(avoiding[:, None], avoided.ellipse, 0.0),
+        target=goal.copy(), v_applied=v, w_applied=w, g_v=g_v, g_w=g_w, amp_v=amp_v,
+        amp_w=amp_w, started=np.ones(batch, dtype=bool),
+        # lcnav's counters: how long the avoided obstacle has been kept (dwell, step 4) and
+        # the safety layer has held the robot still against the method (stall, step 6).
+        held_s=np.where(avoiding & same_obstacle, state.held_s + params.dt_s, 0.0),
         stalled_s=np.where(avoiding & (np.abs(v) < _STALL_SPEED_M_S) & (v_method > 0.2)
                            & (state.stalled_s < params.stall_reverse_s),
                            state.stalled_s + params.dt_s, 0.0),
         groups=groups,
     )
     trace = Trace(
-        v_nominal=v_nom, w_nominal=w_nom, v=v, w=w, g_v=g_v, g_w=g_w, t_s=horizon,
+        v_nominal=v_nom, w_nominal=w_nom, v=v, w=w, g_v=g_v, g_w=g_w, horizon_s=horizon,
         lyapunov=lyapunov, theta_d=theta_d, theta_d_dot=theta_d_dot, theta_e=theta_e,
-        controller=controller.astype(np.int64), avoided_id=chosen_id.astype(np.int64),
-        avoided_index=np.where(avoiding, chosen, -1).astype(np.int64),
-        direction=direction.astype(np.int64), phase=phase.astype(np.int64),
-        cycle_axes=np.where(avoiding[:, None], cycle[:, 2:4], 0.0), events=events,
+        controller=controller.astype(np.int64), avoided_id=avoided.id.astype(np.int64),
+        avoided_index=np.where(avoiding, avoided.slot, -1).astype(np.int64),
+        direction=direction.astype(np.int64), phase=cycle.phase.astype(np.int64),
+        cycle_axes=np.where(avoiding[:, None], cycle.ellipse[:, 2:4], 0.0), events=events,
         stability_ok=stability_ok, delta_m=delta, v_unfiltered=v_method, w_unfiltered=w_method,
         filter_code=filter_code, h_min_m=h_min, filter_stability_ok=filter_stability_ok,
     )

@@ -435,7 +435,7 @@ def _record(trace: dict[str, list[float]], row: int, t: float, pose: FloatArray,
     values = {
         "t_s": t, "x_m": pose[row, 0], "y_m": pose[row, 1], "theta_rad": pose[row, 2],
         "v_nominal": tr.v_nominal[row], "w_nominal": tr.w_nominal[row], "v": tr.v[row],
-        "w": tr.w[row], "g_v": tr.g_v[row], "g_w": tr.g_w[row], "T_s": tr.t_s[row],
+        "w": tr.w[row], "g_v": tr.g_v[row], "g_w": tr.g_w[row], "T_s": tr.horizon_s[row],
         "V": tr.lyapunov[row], "theta_d": tr.theta_d[row], "theta_d_dot": tr.theta_d_dot[row],
         "theta_e": tr.theta_e[row], "controller": tr.controller[row],
         "avoided_id": tr.avoided_id[row], "direction": tr.direction[row], "phase": tr.phase[row],

@@ -93,7 +93,7 @@ def nav_state_msg(trace: Trace, tick: int, stamp_s: float, stop_reason: str = ""
         theta_d_rad=float(trace.theta_d[0]), theta_e_rad=float(trace.theta_e[0]),
         v_nominal_m_s=float(trace.v_nominal[0]), w_nominal_rad_s=float(trace.w_nominal[0]),
         v_m_s=float(trace.v[0]), w_rad_s=float(trace.w[0]), G_v=float(trace.g_v[0]),
-        G_w=float(trace.g_w[0]), T_s=float(trace.t_s[0]), V=float(trace.lyapunov[0]),
+        G_w=float(trace.g_w[0]), T_s=float(trace.horizon_s[0]), V=float(trace.lyapunov[0]),
         stability_ok=bool(trace.stability_ok[0]),
         events=tuple(event_names(int(trace.events[0]))), stop_reason=stop_reason,
         v_unfiltered_m_s=float(trace.v_unfiltered[0]),

@@ -286,13 +286,13 @@ def test_safety_horizon_in_the_navigator() -> None:
     circle = (0.0, 0.0, 1.0, 1.0, 0.0)
     _, _, tr = step(NavigatorState.initial(1), (-1.5, 0.0, 0.0), obstacles(circle))
     assert tr.delta_m[0] == pytest.approx(0.1, abs=1e-12)
-    assert tr.t_s[0] == pytest.approx(1.0, abs=1e-9)
+    assert tr.horizon_s[0] == pytest.approx(1.0, abs=1e-9)
     _, _, tr = step(NavigatorState.initial(1), (-1.5, 0.0, 0.0), obstacles(circle),
                     params=dataclasses.replace(P, safety=False))
-    assert tr.t_s[0] == P.t_max_s
+    assert tr.horizon_s[0] == P.t_max_s
     # Outside every EI: T_max.
     _, _, tr = step(NavigatorState.initial(1), (-3.0, 0.0, 0.0), obstacles(circle))
-    assert tr.t_s[0] == P.t_max_s
+    assert tr.horizon_s[0] == P.t_max_s
 
 
 def test_safety_scope_deepest_uses_any_obstacle() -> None:
@@ -311,8 +311,8 @@ def test_safety_scope_deepest_uses_any_obstacle() -> None:
     assert tr_deep.avoided_id[0] == tr_av.avoided_id[0] == 0
     assert tr_deep.delta_m[0] == pytest.approx(0.12, abs=1e-9)
     assert tr_av.delta_m[0] == pytest.approx(0.05, abs=1e-9)
-    assert tr_deep.t_s[0] == pytest.approx(3.0 * (1 - 0.12 / 0.15))  # 0.6 s
-    assert tr_av.t_s[0] == pytest.approx(3.0 * (1 - 0.05 / 0.15))
+    assert tr_deep.horizon_s[0] == pytest.approx(3.0 * (1 - 0.12 / 0.15))  # 0.6 s
+    assert tr_av.horizon_s[0] == pytest.approx(3.0 * (1 - 0.05 / 0.15))
 
 
 # -- the stability monitor (SPEC §3.14) ----------------------------------------------------
