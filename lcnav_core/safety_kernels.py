@@ -21,7 +21,7 @@ from lcnav_core.kernels import kernel as _kernel
 (DT, RADIUS, MARGIN, GAMMA, W_WEIGHT, V_MAX, W_MAX, KAPPA, ACCEL, DECEL, ALPHA, T_CMD, RANGE,
  M_HORIZON, M_CLEAR, M_SPEED, M_ERROR) = range(17)
 N_CONSTANTS = 17
-NONE, VEHICLE, ELLIPSE, SCAN, BRAKE, MOVER = range(6)
+NONE, VEHICLE, ELLIPSE, SCAN, BRAKE, MOVER, ESCAPE = range(7)
 M_STEP_S = 0.1  # time step of the movers' look-ahead (robot <= 0.1 m, a crosser 0.05 m)
 N_V, N_W, N_BISECT = 7, 9, 6  # the look-ahead's candidate grid and its refinement
 POINT_OWNER_M = 0.3  # a scan hit this near a mover's ellipse belongs to the mover
@@ -170,6 +170,62 @@ def add_barrier(bounds: np.ndarray, dist: float, nx: float, ny: float, ex: float
     bounds[3] = min(bounds[3], hi)
 
 
+#: A car held below this speed (m/s) while the method asks to drive on is stuck.
+STUCK_V = 0.02
+
+
+@_helper
+def escape_speed(dists: np.ndarray, nx: np.ndarray, ny: np.ndarray, n: int, th: float,
+                 sign: float, cap: float, k: np.ndarray) -> tuple[float, float]:
+    """A car's way out of a standstill: the highest speed u <= cap in direction ``sign``
+    (+1 forward, -1 reverse) whose whole stopping path (this tick, the command held for
+    t_cmd, then braking along the same arc: length L = u (dt + t_cmd) + u^2 / (2 decel))
+    keeps every near obstacle clear of the robot's disc by the margin; and the least
+    clearance beyond the margin along that path.
+
+    By convexity of the distance to an ellipse (or a point), d(p + D) >= d + n . D, and on a
+    path of curvature <= kappa the heading turns by <= kappa s after s metres, so
+    n . D(s) >= a s - kappa s^2 / 2, with a = n . (sign e) the rate of opening straight on.
+    The clearance h0 + a s - kappa s^2 / 2 stays >= 0 on s in [0, L] iff
+    L <= (a + sqrt(a^2 + 2 kappa h0)) / kappa (h0 >= 0). Unlike the barrier's braking term,
+    which counts any motion as approaching, this sees that backing away from what is ahead
+    (or driving away from what is behind) opens the distance."""
+    kappa = k[KAPPA]
+    c, s = sign * math.cos(th), sign * math.sin(th)
+    # Beyond the scan range a point is not seen: the path stays within what is looked at.
+    l_max = k[RANGE] - k[RADIUS] - k[MARGIN]
+    for j in range(n):
+        # Within the margin already (by a rounding or the plant's lag): no closer than now.
+        h0 = max(dists[j] - k[RADIUS] - k[MARGIN], 0.0)
+        a = nx[j] * c + ny[j] * s
+        if h0 == 0.0 and a <= 0.0:
+            return 0.0, dists[j] - k[RADIUS] - k[MARGIN]
+        l_max = min(l_max, (a + math.sqrt(a * a + 2.0 * kappa * h0)) / kappa)
+    tau = k[DT] + k[T_CMD]
+    if l_max <= 0.0:
+        return 0.0, 0.0
+    if k[DECEL] > 0.0:
+        u = min(cap, k[DECEL] * (-tau + math.sqrt(tau * tau + 2.0 * l_max / k[DECEL])))
+    else:
+        u = min(cap, l_max / tau)
+    length = u * tau + (u * u / (2.0 * k[DECEL]) if k[DECEL] > 0.0 else 0.0)
+    least = math.inf
+    for j in range(n):
+        a = nx[j] * c + ny[j] * s
+        h0 = dists[j] - k[RADIUS] - k[MARGIN]
+        least = min(least, h0 + min(0.0, a * length - 0.5 * kappa * length * length))
+    return u, least
+
+
+@_helper
+def approaches(nx: np.ndarray, ny: np.ndarray, n: int, th: float, sign: float) -> bool:
+    """Whether moving straight in direction ``sign`` closes in on any near obstacle."""
+    c, s = sign * math.cos(th), sign * math.sin(th)
+    for j in range(n):  # noqa: SIM110 (a compiled loop: numba takes no generator in any())
+        if nx[j] * c + ny[j] * s < 0.0:
+            return True
+    return False
+
 @_helper
 def static_ok(v: float, w: float, th: float, st: np.ndarray, n_st: int,
               k: np.ndarray) -> bool:
@@ -306,6 +362,11 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
     mv = np.empty((ellipses.shape[1] + points.shape[1], 7))  # movers within reach
     thr = np.empty(ellipses.shape[1] + points.shape[1])
     g_dt = k[GAMMA] * dt
+    near = ellipses.shape[1] + points.shape[1]  # what a car's escape must keep clear of
+    near_d, near_x, near_y = np.empty(near), np.empty(near), np.empty(near)
+    # The longest an escape's stopping path takes (s): a slow obstacle's travel meanwhile is
+    # taken off its clearance.
+    esc_s = dt + k[T_CMD] + (0.5 * k[V_MAX] / k[DECEL] if k[DECEL] > 0.0 else 0.0)
     for r in range(pose.shape[0]):
         px, py, th = pose[r, 0], pose[r, 1], pose[r, 2]
         v_nom, w_nom = command[r, 0], command[r, 1]
@@ -325,6 +386,7 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
         ell[0], ell[1], ell[2], ell[3] = -math.inf, math.inf, -math.inf, math.inf
         d_min = math.inf
         n_st = n_mv = 0
+        n_near, any_moving = 0, False
         for j in range(ellipses.shape[1]):
             if not valid[r, j]:
                 continue
@@ -353,6 +415,9 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
             if lower > reach:
                 continue
             d_min = min(d_min, dist)
+            near_d[n_near], near_x[n_near], near_y[n_near] = dist - speed * esc_s, nx, ny
+            n_near += 1
+            any_moving = any_moving or moving
             add_barrier(ell, dist, nx, ny, ex, ey, vox, voy, b_prev, k)
             if not moving:
                 st[n_st, 0] = (g_dt * (dist - k[RADIUS] - k[MARGIN]) + (1.0 - g_dt) * b_prev
@@ -369,6 +434,8 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
             if dist > k[RANGE] or dist <= 0.0:
                 continue
             d_min = min(d_min, dist)
+            near_d[n_near], near_x[n_near], near_y[n_near] = dist, dx / dist, dy / dist
+            n_near += 1
             add_barrier(both, dist, dx / dist, dy / dist, ex, ey, 0.0, 0.0, b_prev, k)
             owner = -1  # a hit on (or just off) a mover's ellipse is the mover's, and moves
             for i in range(n_el):
@@ -415,5 +482,32 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
             code[r] = VEHICLE
         else:
             code[r] = NONE
+        h_r = d_min - k[RADIUS] - k[MARGIN] - braking(v, k[T_CMD], k[DECEL])
+        if (math.isfinite(kappa) and abs(v_nom) > STUCK_V and abs(v) <= STUCK_V
+                and n_near > 0 and not any_moving and not evaded):
+            # A car held at a standstill cannot turn in place. Unless it could start the way
+            # the method asks from rest (the barrier with nothing to brake), it moves off
+            # along a stopping path that stays clear: that way if it can (away from what is
+            # behind), else the other way (backing away from what is ahead), its heading
+            # turning the way the method asks.
+            go = 1.0 if v_nom > 0 else -1.0
+            rest = np.empty(4)
+            rest[0], rest[1], rest[2], rest[3] = -math.inf, math.inf, -math.inf, math.inf
+            for j in range(n_near):
+                add_barrier(rest, near_d[j], near_x[j], near_y[j], ex, ey, 0.0, 0.0, 0.0, k)
+            start = min(rest[1], k[V_MAX]) if go > 0 else min(-rest[2], k[V_MAX])
+            if start < 2.0 * k[ACCEL] * dt + STUCK_V:
+                side = 1.0 if w_ref > 0 else -1.0
+                for sign in (go, -go):
+                    if sign == go and approaches(near_x, near_y, n_near, th, go):
+                        continue  # inching on towards what holds it would gain nothing
+                    cap = min(abs(v_nom), 0.5 * k[V_MAX]) if sign == go else 0.5 * k[V_MAX]
+                    u, least = escape_speed(near_d, near_x, near_y, n_near, th, sign, cap, k)
+                    v_esc = min(max(sign * u, v_lo), v_hi)
+                    w_esc = side * kappa * abs(v_esc)
+                    if u > STUCK_V and v_esc * sign > 0.0 and w_lo <= w_esc <= w_hi:
+                        v, w, h_r = v_esc, w_esc, least
+                        code[r] = ESCAPE
+                        break
         out[r, 0], out[r, 1] = v, w
-        h_min[r] = d_min - k[RADIUS] - k[MARGIN] - braking(v, k[T_CMD], k[DECEL])
+        h_min[r] = h_r

@@ -621,7 +621,8 @@ class CmdVel(Message, tag="lcnav.CmdVel/1"):
 
 Controller = Literal["attraction", "avoidance", "reached", "stopped"]
 Phase = Literal["attractive", "repulsive", "none"]
-FilterKind = Literal["none", "vehicle", "ellipse", "scan", "brake", "mover"]  # safety.FILTER_NAMES
+FilterKind = Literal["none", "vehicle", "ellipse", "scan", "brake", "mover",
+                     "escape"]  # safety.FILTER_NAMES
 
 
 class NavState(Message, tag="lcnav.NavState/1"):

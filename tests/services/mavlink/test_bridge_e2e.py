@@ -39,6 +39,7 @@ from lcnav_core.world import signed_clearance
 from services import messages as msgs
 from services import transport
 from services.mavlink import codec
+from tests.services.mavlink.bridgeruns import TURN_TOLERANCE_RAD_S, free_ports, run_scene
 from tests.services.mavlink.helpers import RawClient, wait_for
 from tests.stack.stackrun import observer_config
 
@@ -89,17 +90,6 @@ obstacles:
 """
 
 
-def free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [int(s.getsockname()[1]) for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
 def _connectable(port: int) -> bool:
     try:
         socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
@@ -141,23 +131,43 @@ def _start_rover_sim(tmp_path: Path) -> Vehicle:
     return Vehicle("rover-sim", port, extra, proc, ekf_s=1.0)
 
 
+def _interfaces_besides_loopback() -> list[str]:
+    """The network interfaces of this process's network namespace other than loopback."""
+    return [name for _, name in socket.if_nameindex() if name != "lo"]
+
+
 def _start_sitl(tmp_path: Path) -> Vehicle:
     binary = shutil.which(SITL or "") or SITL
     assert binary and os.access(binary, os.X_OK), f"LCNAV_ARDUROVER={SITL!r} is not executable"
+    # SITL's TCP serial ports listen on every interface (MAVLINK_ROVER.md: no bind address):
+    # started here it would take connections (and arming) from the network. The tests run it
+    # only where loopback is the whole network: a namespace of its own.
+    others = _interfaces_besides_loopback()
+    if others:
+        pytest.fail(f"ArduPilot SITL listens on all interfaces, and this network namespace has "
+                    f"{', '.join(others)} besides lo: run the SITL tests in one with only "
+                    "loopback, e.g. `unshare -rn sh -c 'ip link set lo up; LCNAV_ARDUROVER=... "
+                    "pytest ...'` (or `ip netns exec NS ...`)")
+    defaults = os.environ.get("LCNAV_ARDUROVER_DEFAULTS")
+    if not defaults or not Path(defaults).is_file():
+        pytest.fail(f"LCNAV_ARDUROVER_DEFAULTS={defaults!r}: name ArduPilot's "
+                    "Tools/autotest/default_params/rover.parm (the defaults the tests expect: "
+                    "WP_SPEED 5)")
     # SITL instance N serves SERIAL0 on 5760 + 10 N and SERIAL1 on 5762 + 10 N: a free one.
     instance = next(i for i in range(1, 60)
                     if all(_port_free(5760 + 10 * i + k) for k in (0, 2, 3)))
-    defaults = os.environ.get("LCNAV_ARDUROVER_DEFAULTS")
     cmd = [binary, "--model", "rover", "--speedup", "1", "-I", str(instance),
-           "--home", "-35.363261,149.165230,584,0"] + (["--defaults", defaults] if defaults else [])
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+           "--home", "-35.363261,149.165230,584,0", "--defaults", str(Path(defaults).resolve())]
+    # cwd: a fresh eeprom.bin each time, so every run starts from the default parameters.
+    with open(tmp_path / "sitl.log", "wb") as log:
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT)
     port = 5760 + 10 * instance
     # SITL listens on SERIAL0 at once and starts simulating on its first client: the stack's
     # bridge. Wait for the port to be bound (not connectable: that would be a client).
     wait_for(lambda: proc.poll() is not None or not _port_free(port), 30.0, "SITL listening",
              poll_s=0.2)
-    assert proc.poll() is None, "SITL exited at start"
+    assert proc.poll() is None, "SITL exited at start:\n" + (tmp_path / "sitl.log").read_text(
+        errors="replace")
     return Vehicle("sitl", port, port + 2, proc, ekf_s=60.0)
 
 
@@ -443,6 +453,33 @@ def test_reaches_the_target_without_collision(vehicle: Vehicle, tmp_path: Path,
           f"{s['metrics']['time_to_target_s']:.2f} s, path {s['metrics']['path_length_m']:.2f} m,"
           f" min clearance {s['metrics']['min_clearance_m']:.3f} m, {s['ticks_per_s']:.1f} "
           "ticks/s")
+
+
+def test_the_car_like_scene_reaches_and_never_asks_the_car_to_turn_tighter_than_it_can(
+        vehicle: Vehicle, tmp_path: Path) -> None:
+    """The shipped `ackermann` scenario (a scene of the safety issue's car-like family: the
+    start faces away from the target, so the car turns round with its 0.9 m radius) through
+    the bridge. A relay between the bridge and the vehicle decodes every setpoint the vehicle
+    receives: none asks for a turn rate above |vx| / R_min (the vehicle's own TURN_RADIUS, as
+    the bridge read it), and the run reaches the target with no collision."""
+    text = (REPO / "lcnav_core" / "scenarios" / "ackermann.yaml").read_text()
+    run = run_scene("ackermann", text, tmp_path, vehicle.port, run_time(vehicle))
+    up_log = (tmp_path / "up.log").read_text(errors="replace")
+    logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
+                     for p in sorted(Path(run.out).glob("*.log")))
+    assert (run.exit_code, run.outcome, run.collisions) == (0, "reached", 0), up_log + logs
+    assert run.r_min_m == pytest.approx(0.9)
+    turns = run.turns
+    # The relay saw the stream: 20 Hz for the run's duration (at least half of it).
+    assert run.duration_s is not None
+    assert turns["moving"] >= 0.5 * 20.0 * run.duration_s, turns
+    assert turns["violations"] == 0, turns
+    assert turns["max_excess_rad_s"] <= TURN_TOLERANCE_RAD_S
+    # Not vacuous: turning round, the car was asked for more than half its tightest curvature.
+    assert turns["max_curvature_1_m"] > 0.5 / 0.9, turns
+    print(f"\n{vehicle.kind}/ackermann: time to target {run.time_to_target_s:.2f} s, min "
+          f"clearance {run.min_clearance_m:.3f} m, {turns['setpoints']} setpoints, largest "
+          f"curvature asked {turns['max_curvature_1_m']:.3f} 1/m (bound {1 / 0.9:.3f})")
 
 
 def test_a_parameter_that_does_not_answer_falls_back_and_says_so(tmp_path: Path) -> None:
