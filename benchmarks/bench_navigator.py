@@ -45,8 +45,8 @@ def main() -> None:
     for batch in (1, 100, 1000):
         world = build_world([scenario] * batch)
         pose = np.repeat(pose1, batch, axis=0)
-        obs = observe(world, pose, trace["t_s"][k], np.ones((batch, len(scenario.obstacles)),
-                                                            dtype=bool))
+        # Every truth slot discovered: a long shape is a chain of several (lcnav_core.chains).
+        obs = observe(world, pose, trace["t_s"][k], np.ones_like(world.truth_valid))
         view = obs.truth_view(world)
         state = NavigatorState.initial(batch, v0_m_s=trace["v"][k - 1])
         n = max(20, 2000 // batch)

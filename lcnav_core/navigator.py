@@ -791,11 +791,13 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     adaptive_on, safety_on = modes if modes is not None else (
         np.full(batch, params.adaptive), np.full(batch, params.safety))
 
+    # Steps 1-12 choose from and circle lcnav's view of the obstacles (groups, swept movers,
+    # the held one); step 13 and the safety layer see the perceived `obstacles` themselves.
     view, moving, groups = _choice_view(obstacles, state, p, goal, params)
     ei = influence_ellipses(view.ellipses, params)  # step 1
     constrained = _constrained_obstacles(view, ei, p, target, to_goal, d_target, params)  # 2
     avoiding, controller = _select_action(constrained, reached)  # 3
-    d_ro_all, delta_all = _penetrations(view, ei, p)
+    d_ro_all, delta_all = _penetrations(view, ei, p)  # for steps 4, 6 (chains) and 13
     avoided = _avoided_obstacle(view, ei, constrained, avoiding, was_avoiding, d_ro_all,
                                 delta_all, p, goal, state, params)  # 4
     u, x_o, y_o = _decision_frame(avoided.ellipse[:, :2], goal, p)  # 5
