@@ -3,10 +3,10 @@ reading of them (fake clock), PX4's byte-wise integers, and the navigator's use 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
+import msgspec
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as m2
 
@@ -176,6 +176,6 @@ def test_navigator_for_vehicle_never_raises_v_or_w() -> None:
         lateral_accel_max_m_s2=0.0, accel_max_m_s2=0.0, decel_max_m_s2=1.0,
         alpha_max_rad_s2=0.0, command_timeout_s=0.5))
     assert (slow.v_max_m_s, slow.w_max_rad_s, slow.vehicle_kind) == (1.5, 0.5, "unicycle")
-    fast = dataclasses.replace(lim, v_max_m_s=3.0, w_max_rad_s=1.0)
+    fast = msgspec.structs.replace(lim, v_max_m_s=3.0, w_max_rad_s=1.0)
     nav3 = convert.navigator_params_for(NavigatorParams(v_max_m_s=3.0, w_max_rad_s=2.0), fast)
     assert nav3.w_max_rad_s == pytest.approx(min(1.0, 0.6 * 9.80665 / 3.0, 3.0 / 0.9))
