@@ -320,7 +320,8 @@ def _describe(value: Any) -> str:
 
 class Message(_Validated, frozen=True, forbid_unknown_fields=True, tag_field="_schema"):
     """Base of every payload: a frozen msgspec Struct tagged ``"_schema": "<SCHEMA>/<VERSION>"``
-    (each subclass passes ``tag=``; ``MESSAGE_TYPES`` checks they agree)."""
+    (each subclass passes ``tag=``; SCHEMA and VERSION are read off it below, at
+    ``MESSAGE_TYPES``, so the two cannot disagree)."""
 
     SCHEMA: ClassVar[str] = ""
     VERSION: ClassVar[int] = 1
@@ -481,9 +482,6 @@ ClockMode = Literal["lockstep", "realtime", "mavlink"]
 class Clock(Message, tag="lcnav.Clock/1"):
     """Simulation clock tick: tick k covers [t_s, t_s + dt_s)."""
 
-    SCHEMA: ClassVar[str] = "lcnav.Clock"
-    VERSION: ClassVar[int] = 1
-
     stamp_s: Finite
     seq: int
     tick: int
@@ -494,9 +492,6 @@ class Clock(Message, tag="lcnav.Clock/1"):
 
 class Pose(Message, tag="lcnav.Pose/1"):
     """Robot pose in the world frame (ENU, m, rad) and body velocities (m/s, rad/s)."""
-
-    SCHEMA: ClassVar[str] = "lcnav.Pose"
-    VERSION: ClassVar[int] = 1
 
     stamp_s: Finite
     seq: int
@@ -515,9 +510,6 @@ class Scan(Message, tag="lcnav.Scan/1"):
     ``pose`` is (x_m, y_m, theta_rad) of the robot when the scan was taken; ``ranges`` in m,
     None meaning no return (beyond range_max_m or a dropout).
     """
-
-    SCHEMA: ClassVar[str] = "lcnav.Scan"
-    VERSION: ClassVar[int] = 1
 
     stamp_s: Finite
     seq: int
@@ -552,9 +544,6 @@ class TruthObstacle(_Validated):
 class Truth(Message, tag="lcnav.Truth/1"):
     """Ground truth from the world: every obstacle and the target (x_m, y_m, radius_m)."""
 
-    SCHEMA: ClassVar[str] = "lcnav.Truth"
-    VERSION: ClassVar[int] = 1
-
     stamp_s: Finite
     seq: int
     tick: int
@@ -583,9 +572,6 @@ class Track(_Validated):
 class Obstacles(Message, tag="lcnav.Obstacles/1"):
     """Obstacle set for the navigator, from truth perception or from the estimator."""
 
-    SCHEMA: ClassVar[str] = "lcnav.Obstacles"
-    VERSION: ClassVar[int] = 1
-
     stamp_s: Finite
     seq: int
     tick: int
@@ -596,9 +582,6 @@ class Obstacles(Message, tag="lcnav.Obstacles/1"):
 class Goal(Message, tag="lcnav.Goal/1"):
     """Target position (m, world) and the radius (m) within which it counts as reached."""
 
-    SCHEMA: ClassVar[str] = "lcnav.Goal"
-    VERSION: ClassVar[int] = 1
-
     stamp_s: Finite
     seq: int
     x_m: Finite
@@ -608,9 +591,6 @@ class Goal(Message, tag="lcnav.Goal/1"):
 
 class CmdVel(Message, tag="lcnav.CmdVel/1"):
     """Velocity command (m/s, rad/s) answering ``tick`` (-1 in real time, tied to no tick)."""
-
-    SCHEMA: ClassVar[str] = "lcnav.CmdVel"
-    VERSION: ClassVar[int] = 1
 
     stamp_s: Finite
     seq: int
@@ -629,9 +609,6 @@ class NavState(Message, tag="lcnav.NavState/1"):
     """Navigator internals for one tick (SPEC §3): controller, avoided obstacle, direction
     (+1 clockwise, -1 counter-clockwise, 0 none), angles (rad), nominal and applied commands,
     adaptive terms G_v (m/s) and G_w (rad/s), T_s (s), Lyapunov V and the stability check."""
-
-    SCHEMA: ClassVar[str] = "lcnav.NavState"
-    VERSION: ClassVar[int] = 1
 
     stamp_s: Finite
     seq: int
@@ -667,9 +644,6 @@ class SafetyState(Message, tag="lcnav.SafetyState/1"):
     speed) and the smallest barrier value h_min (m; clearance beyond margin and stopping
     distance; None when nothing is near)."""
 
-    SCHEMA: ClassVar[str] = "lcnav.SafetyState"
-    VERSION: ClassVar[int] = 1
-
     stamp_s: Finite
     seq: int
     tick: int
@@ -693,9 +667,6 @@ KNOWN_EVENT_KINDS = ("collision", "reached", "timeout", "started", "stopped_stal
 class WorldEvent(Message, tag="lcnav.WorldEvent/1"):
     """A discrete world event (kind: see KNOWN_EVENT_KINDS) with a free-text detail."""
 
-    SCHEMA: ClassVar[str] = "lcnav.WorldEvent"
-    VERSION: ClassVar[int] = 1
-
     stamp_s: Finite
     seq: int
     tick: int
@@ -705,9 +676,6 @@ class WorldEvent(Message, tag="lcnav.WorldEvent/1"):
 
 class VehicleStatus(Message, tag="lcnav.VehicleStatus/1"):
     """Autopilot link state from the MAVLink bridge; ``valid`` is False when its data is stale."""
-
-    SCHEMA: ClassVar[str] = "lcnav.VehicleStatus"
-    VERSION: ClassVar[int] = 1
 
     stamp_s: Finite
     seq: int
@@ -725,9 +693,6 @@ class ServiceStats(Message, tag="lcnav.ServiceStats/1"):
     """Per-service counters: messages received/published/dropped per topic name, drop reasons,
     and latency per hop in ms as [p50, p99, max, n] (n = number of samples)."""
 
-    SCHEMA: ClassVar[str] = "lcnav.ServiceStats"
-    VERSION: ClassVar[int] = 1
-
     stamp_s: Finite
     seq: int
     service: str
@@ -743,9 +708,6 @@ class ServiceStats(Message, tag="lcnav.ServiceStats/1"):
 class RunResult(Message, tag="lcnav.RunResult/1"):
     """The outcome of a run as the world saw it: the fields of `lcnav sim`'s result.json
     (metrics of SPEC §4), published once when the episode ends."""
-
-    SCHEMA: ClassVar[str] = "lcnav.RunResult"
-    VERSION: ClassVar[int] = 1
 
     stamp_s: Finite
     seq: int
@@ -786,9 +748,6 @@ class VehicleLimits(Message, tag="lcnav.VehicleLimits/1"):
     vehicle keeps the last command when commands stop. ``params``: every parameter's value
     as used (read, or the default). ``fallbacks``: parameter -> why its default was used."""
 
-    SCHEMA: ClassVar[str] = "lcnav.VehicleLimits"
-    VERSION: ClassVar[int] = 1
-
     stamp_s: Finite
     seq: int
     autopilot: Literal["ardupilot", "px4"]
@@ -813,9 +772,6 @@ class LogGap(Message, tag="lcnav.LogGap/1"):
     ``reason`` (``queue full``: over the logger's memory budget; ``too large``: over the topic's
     size limit; ``bad payload``: failed validation; ``unknown topic``; ``write error``)."""
 
-    SCHEMA: ClassVar[str] = "lcnav.LogGap"
-    VERSION: ClassVar[int] = 1
-
     stamp_s: Finite
     seq: int
     topic: str
@@ -826,31 +782,29 @@ class LogGap(Message, tag="lcnav.LogGap/1"):
     last_s: Finite
 
 
-MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.SCHEMA: cls
-    for cls in (
-        Clock,
-        Pose,
-        Scan,
-        Truth,
-        Obstacles,
-        Goal,
-        CmdVel,
-        NavState,
-        SafetyState,
-        WorldEvent,
-        VehicleStatus,
-        ServiceStats,
-        RunResult,
-        LogGap,
-        VehicleLimits,
-    )
-}
-"""Schema name -> message class."""
+_TYPES: tuple[type[Message], ...] = (
+    Clock,
+    Pose,
+    Scan,
+    Truth,
+    Obstacles,
+    Goal,
+    CmdVel,
+    NavState,
+    SafetyState,
+    WorldEvent,
+    VehicleStatus,
+    ServiceStats,
+    RunResult,
+    LogGap,
+    VehicleLimits,
+)
+for _cls in _TYPES:  # SCHEMA and VERSION from the struct tag ("lcnav.Pose/1")
+    _name, _, _version = str(_cls.__struct_config__.tag).rpartition("/")
+    _cls.SCHEMA, _cls.VERSION = _name, int(_version)
 
-for _cls in MESSAGE_TYPES.values():  # the struct tag is the schema tag, or decoding breaks
-    if _cls.__struct_config__.tag != _cls.schema_tag():
-        raise TypeError(f"{_cls.__name__}: tag= must be {_cls.schema_tag()!r}")
+MESSAGE_TYPES: dict[str, type[Message]] = {cls.SCHEMA: cls for cls in _TYPES}
+"""Schema name -> message class."""
 
 _ANY_DECODER: "msgspec.json.Decoder[Message]" = msgspec.json.Decoder(
     Union[tuple(MESSAGE_TYPES.values())]  # type: ignore[valid-type]  # noqa: UP007
