@@ -31,9 +31,9 @@ import itertools
 
 import zenoh
 
-from services import messages as m
-from services import topics
-from services import transport as tr
+from services.bus import messages as m
+from services.bus import topics
+from services.bus import transport as tr
 from tests.faults.test_huge_messages import NEAR, huge_payload
 from tests.services.zenoh_worker import finish, free_port, spawn
 

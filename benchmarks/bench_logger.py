@@ -21,8 +21,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services import messages as m
-from services import transport as tr
+from services.bus import messages as m
+from services.bus import transport as tr
 from tests.services.zenoh_worker import finish, free_port, spawn
 
 

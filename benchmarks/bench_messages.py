@@ -6,7 +6,7 @@ Run by hand from the repo root:
 
 It imports ``services`` from PYTHONPATH when set (so ``PYTHONPATH=/other/checkout`` measures
 that checkout's messages with this same script) and from this repository otherwise; the tree
-measured is printed. It uses only names every version of ``services/messages.py`` has: the
+measured is printed. It uses only names every version of ``services/bus/messages.py`` has: the
 payload classes built with keyword arguments, ``encode()``, and the registry's
 ``TopicSpec.decode`` (what a subscriber runs: size limits, then the typed decode).
 
@@ -48,8 +48,8 @@ try:  # PYTHONPATH first: the checkout to measure
 except ImportError:
     sys.path.insert(0, str(REPO))
 
-from services import messages as m  # noqa: E402
-from services import topics  # noqa: E402
+from services.bus import messages as m  # noqa: E402
+from services.bus import topics  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------
 # Realistic messages (the sizes the stack sends).
@@ -234,7 +234,7 @@ def zenoh_hop_us(payload: bytes, n: int) -> float:
     """Median time (us) from put to the other session's callback, one payload in flight."""
     import zenoh
 
-    from services import transport as tr
+    from services.bus import transport as tr
     from tests.services.zenoh_worker import free_port
 
     port = free_port()

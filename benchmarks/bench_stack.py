@@ -82,9 +82,9 @@ def profiled(target: str, out: Path, argv: list[str]) -> int:
     """Run ``target.main(argv)`` with its decode/step/convert/encode/put time measured."""
     import importlib
 
-    from services import convert
-    from services import messages as msgs
-    from services import transport as tr
+    from services.bus import convert
+    from services.bus import messages as msgs
+    from services.bus import transport as tr
 
     prof = _Profile()
     prof.wrap(msgs.Message, "decode", "decode", "classmethod")
@@ -97,7 +97,7 @@ def profiled(target: str, out: Path, argv: list[str]) -> int:
             prof.wrap(convert, name, "convert")
     if target == "services.world":
         from lcnav_core.sim import Observation
-        from services import world_io
+        from services.bus import world_io
 
         for name in ("observe", "integrate"):
             prof.wrap(mod, name, "step")

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import zenoh
 
-from services import transport as tr
+from services.bus import transport as tr
 from tests.services.zenoh_worker import free_port
 
 

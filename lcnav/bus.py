@@ -1,8 +1,8 @@
 """The authenticated bus of one `lcnav up` run: per-run credentials and access control.
 
-By default `lcnav up` does not run the open peer-to-peer mesh of ``services/transport.py``
+By default `lcnav up` does not run the open peer-to-peer mesh of ``services/bus/transport.py``
 (which any local process that reads the port from ``ps`` can join). It starts a Zenoh
-**router** on ``tcp/127.0.0.1:<port>`` (a child process, ``python -m services.transport
+**router** on ``tcp/127.0.0.1:<port>`` (a child process, ``python -m services.bus.transport
 --router`` on ``DIR/bus/router.json5``, that dies with the launcher), and every process of the
 stack, the launcher included, is a **client** of it:
 
@@ -25,7 +25,7 @@ stack, the launcher included, is a **client** of it:
   port before any service starts and holds it for the whole run (it exits if the port is
   taken, and `lcnav up` with it), so no other process can stand in for it.
 * ``DIR/bus/observer.json5`` is a read-only identity for your own tools (subscribe, no
-  publishing): ``python -m services.transport --zenoh-config DIR/bus/observer.json5``.
+  publishing): ``python -m services.bus.transport --zenoh-config DIR/bus/observer.json5``.
 
 What it guarantees: a process without the run's credential files cannot receive anything
 from the stack nor inject anything into it; and a process with one identity's file can
@@ -58,8 +58,8 @@ from typing import Any
 
 import zenoh
 
-from services import topics
-from services import transport as tr
+from services.bus import topics
+from services.bus import transport as tr
 
 __all__ = ["LAUNCHER", "OBSERVER", "Identity", "RunBus", "access_control"]
 
@@ -227,14 +227,14 @@ class RunBus:
         self.dictionary.unlink(missing_ok=True)
 
     def start_router(self, log: Path) -> subprocess.Popen[bytes]:
-        """The router as a child process (``python -m services.transport --router`` on
+        """The router as a child process (``python -m services.bus.transport --router`` on
         ``DIR/bus/router.json5``), output into ``log``. A process of its own, not the
         launcher's session: the router forwards every message of the stack, and in the
         launcher it would wait for the launcher's Python (its subscribers' callbacks hold the
         GIL) before forwarding. It dies with the launcher (parent-death signal)."""
         with open(log, "ab") as fh:
             return subprocess.Popen(
-                [sys.executable, "-m", "services.transport", "--router", "--zenoh-config",
+                [sys.executable, "-m", "services.bus.transport", "--router", "--zenoh-config",
                  str(self.directory / "router.json5")],
                 stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                 start_new_session=True, preexec_fn=_die_with_parent)

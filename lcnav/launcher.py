@@ -66,7 +66,7 @@ class ServiceSpec:
 
 def load_stack(path: Path = STACK_FILE) -> list[ServiceSpec]:
     """The services of a stack file, validated."""
-    from services.topics import TOPICS
+    from services.bus.topics import TOPICS
 
     try:
         data = yaml.safe_load(path.read_text())
@@ -290,7 +290,7 @@ def write_vehicle_scenario(scenario: Any, limits: Any, path: Path) -> Any:
     """The scenario as the navigator plans it for the vehicle of `limits` (a vehicle_limits
     message), written to `path` (DIR/scenario-vehicle.yaml) as a record; returns it."""
     from lcnav_core.scenario import scenario_to_mapping
-    from services.convert import navigator_params_for
+    from services.bus.convert import navigator_params_for
 
     nav = navigator_params_for(scenario.navigator, limits)
     robot = dataclasses.replace(scenario.robot, v_max_m_s=nav.v_max_m_s,
@@ -318,15 +318,15 @@ def run_up(args: argparse.Namespace) -> int:
 def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
     from tqdm import tqdm
 
-    from services import messages as msgs
-    from services import transport
+    from services.bus import messages as msgs
+    from services.bus import transport
 
     scenario = load_scenario(args.scenario)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     # A previous run's files must not be taken for this one's (the live renderer reads
     # log.mcap and the segments log.1.mcap, ... a restarted logger adds).
-    from services.segments import existing_segments
+    from services.bus.segments import existing_segments
 
     for stale in (*existing_segments(out / "log.mcap"), out / "video.mp4", out / "summary.json"):
         stale.unlink(missing_ok=True)
@@ -524,7 +524,7 @@ def _launcher_node(cfg: Any, robot: str, endpoint: str, bus: Any, out: Path) -> 
     """The launcher's node; on the authenticated bus, first the router every service connects
     to (a child process, stopped after everything else). A port held by another process is a
     plain error, not a traceback."""
-    from services import transport
+    from services.bus import transport
 
     with contextlib.ExitStack() as stack:
         if bus is not None:
@@ -715,7 +715,8 @@ def register(subparsers: Any) -> None:
                     help="the bus's port on 127.0.0.1 (default: a free one)")
     up.add_argument("--open-bus", action="store_true",
                     help="no credentials nor access control: the peer-to-peer mesh of "
-                    "services/transport.py, which any local process can join (default: the run's "
+                    "services/bus/transport.py, which any local process can join (default: the "
+                    "run's "
                     "router admits only this run's processes, each with its own credentials in "
                     "DIR/bus, and lets each publish only its own topics)")
     up.add_argument("--start-timeout", type=float, default=30.0,

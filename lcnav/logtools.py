@@ -169,7 +169,7 @@ def continuity(first: str | Path, robot: str | None = None,
     whose clock is in no segment, with where it lies (before the first segment, inside one,
     between two, after the last), its length in ticks and in seconds (ticks x dt).
     """
-    from services.segments import existing_segments
+    from services.bus.segments import existing_segments
 
     p = Path(first)
     if p.is_dir():
@@ -351,7 +351,7 @@ def _print_continuity(c: dict[str, Any]) -> None:
 
 def _cmd_info(args: argparse.Namespace) -> int:
     if Path(args.file).is_dir():  # a run directory: its segments and what they miss
-        from services.segments import existing_segments
+        from services.bus.segments import existing_segments
 
         c = continuity(args.file)
         files = [info(p) for p in existing_segments(Path(args.file) / "log.mcap")]

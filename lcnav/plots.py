@@ -231,7 +231,7 @@ def scene_shapes(source: Any) -> SceneShapes:
     """Normalise a scenario description to `SceneShapes`.
 
     Accepts a `lcnav_core.scenario.Scenario`, a scenario mapping (the YAML form, as
-    `scenario_to_mapping` writes it), a `services.messages.Truth` message or its JSON dict
+    `scenario_to_mapping` writes it), a `services.bus.messages.Truth` message or its JSON dict
     (``{"obstacles": [{"kind", "ellipse", "vertices"}...], "target": [x, y, r]}``).
     """
     if hasattr(source, "obstacles") and hasattr(source, "target") and not isinstance(

@@ -28,8 +28,8 @@ from mcap.reader import make_reader
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.navigator import NavigatorParams
 from lcnav_core.scenario import Scenario, load_scenario
-from services import messages as msgs
-from services import topics
+from services.bus import messages as msgs
+from services.bus import topics
 from services.estimator import EstimatorNode
 from services.navigator import NavigatorNode
 from services.runner import NodeBase, Outputs, Received

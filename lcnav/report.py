@@ -57,7 +57,7 @@ class Report:
 @dataclass
 class LogData:
     trace: dict[str, list[float]]
-    truth: Any  # the first Truth message (services.messages.Truth) or None
+    truth: Any  # the first Truth message (services.bus.messages.Truth) or None
     estimator: dict[str, list[float]] | None
     notes: list[str]
     robot_radius_m: float

@@ -48,7 +48,7 @@ def truth_obstacles(truth: FloatArray, ids: NDArray[np.int64], velocity: FloatAr
 Vector = Sequence[float] | FloatArray
 TrackTuple = tuple[int, Vector, Vector]
 """(id, ellipse (5,), velocity (2,) m/s): what the navigator needs of a track, whether it
-comes from `estimation.TrackEstimate` (in process) or a `services.messages.Track` (over the
+comes from `estimation.TrackEstimate` (in process) or a `services.bus.messages.Track` (over the
 bus)."""
 
 
@@ -59,7 +59,7 @@ def obstacles_from_tracks(per_robot: Sequence[Sequence[TrackTuple]]) -> Obstacle
 
     This is the one conversion from tracks to the navigator's arrays: the in-process
     estimator path and the navigator service decoding an `obstacles` message
-    (`services.convert.obstacles_to_core`) both call it, so both hand the navigator
+    (`services.bus.convert.obstacles_to_core`) both call it, so both hand the navigator
     identical arrays.
     """
     b = len(per_robot)

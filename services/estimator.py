@@ -12,8 +12,8 @@ from collections.abc import Sequence
 
 from lcnav_core import estimation
 from lcnav_core.errors import LcnavInputError
-from services import convert, transport
-from services import messages as msgs
+from services.bus import convert, transport
+from services.bus import messages as msgs
 from services.runner import NodeBase, Outputs, Received, Subscription, run_node
 from services.service import parse, service_parser, stop_event
 

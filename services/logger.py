@@ -61,10 +61,10 @@ from mcap.writer import CompressionType, Writer
 
 from lcnav_core.config import from_mapping
 from lcnav_core.errors import LcnavInputError
-from services import messages as msgs
-from services import topics
-from services import transport as tr
-from services.segments import segment_path
+from services.bus import messages as msgs
+from services.bus import topics
+from services.bus import transport as tr
+from services.bus.segments import segment_path
 from services.service import set_on_signal, watch_launcher
 
 SERVICE = "logger"

@@ -27,8 +27,8 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from lcnav_core.errors import LcnavInputError
-from services import messages as msgs
-from services import transport
+from services.bus import messages as msgs
+from services.bus import transport
 from services.mavlink import codec
 from services.mavlink import params as vparams
 from services.mavlink.link import LinkParams, LinkStatus, PoseSample, VehicleLink

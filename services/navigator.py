@@ -32,8 +32,8 @@ from lcnav_core.navigator import (
     navigator_step,
 )
 from lcnav_core.scenario import Scenario
-from services import convert, topics, transport
-from services import messages as msgs
+from services.bus import convert, topics, transport
+from services.bus import messages as msgs
 from services.runner import NodeBase, Outputs, Received, Subscription, run_node
 from services.service import parse, service_parser, stop_event
 

@@ -36,9 +36,9 @@ import zenoh
 from mcap.writer import MCAP0_MAGIC
 
 from lcnav_core.errors import LcnavInputError
-from services import messages as msgs
-from services import topics
-from services import transport as tr
+from services.bus import messages as msgs
+from services.bus import topics
+from services.bus import transport as tr
 from services.render.frame import FOLDED, NavGeometry, SnapshotBuilder
 from services.render.from_log import RenderResult, render_log
 from services.render.sequence import LAG_S, FrameSequencer

@@ -32,8 +32,8 @@ from typing import Any
 
 import zenoh
 
-from services import messages as msgs
-from services import transport
+from services.bus import messages as msgs
+from services.bus import transport
 
 IDLE_S = 0.05
 """Longest wait between two looks at the stop event (a signal's stop must not wait long)."""
@@ -81,7 +81,7 @@ class Outputs:
 
     def publishers(self, robot: str | None = None) -> _Publishers:
         """``topic -> publisher`` whose ``publish`` adds to these outputs (for helpers written
-        against transport publishers, such as services.world_io)."""
+        against transport publishers, such as services.bus.world_io)."""
         return _Publishers(self, robot)
 
     def of(self, topic: str) -> list[Any]:

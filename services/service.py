@@ -11,7 +11,7 @@ import time
 from collections.abc import Sequence
 
 from lcnav_core.scenario import Scenario, load_scenario
-from services import transport
+from services.bus import transport
 
 
 def realtime_friendly() -> None:

@@ -34,8 +34,8 @@ from lcnav_core.world_tick import (
     initial_state,
     world_observe,
 )
-from services import convert, topics, transport, world_io
-from services import messages as msgs
+from services.bus import convert, topics, transport, world_io
+from services.bus import messages as msgs
 from services.runner import IDLE_S, NodeBase, Outputs, Received, Subscription, run_node
 from services.service import parse, service_parser, stop_event
 

@@ -32,11 +32,11 @@ from lcnav_core.world_tick import (
     world_reset,
     world_tick,
 )
-from services import convert, topics, transport
-from services import messages as msgs
+from services.bus import convert, topics, transport
+from services.bus import messages as msgs
+from services.bus.world_io import publish_perception, run_result
 from services.runner import NodeBase, Outputs, Received, Subscription, run_node
 from services.service import parse, service_parser, stop_event
-from services.world_io import publish_perception, run_result
 
 TOPICS_OUT = ("clock", "pose", "truth", "scan", "obstacles", "goal", "events", "result")
 

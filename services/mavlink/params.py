@@ -40,7 +40,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from lcnav_core.errors import LcnavInputError
-from services import messages as msgs
+from services.bus import messages as msgs
 
 G_M_S2 = 9.80665
 #: Skid steering on ArduPilot: SERVOn_FUNCTION 73 (throttle left) / 74 (throttle right).

@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from lcnav_core.limit_cycle import field as lc_field
 from lcnav_core.limit_cycle import planned_track
 from lcnav_core.navigator import CONTROLLER_NAMES, NavigatorParams
-from services import messages as msgs
+from services.bus import messages as msgs
 
 __all__ = [
     "FrameCache",

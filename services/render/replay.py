@@ -26,9 +26,9 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 
 from lcnav_core.errors import LcnavInputError
-from services import messages as msgs
-from services import topics
-from services.segments import segment_name
+from services.bus import messages as msgs
+from services.bus import topics
+from services.bus.segments import segment_name
 
 __all__ = ["GrowingFile", "LogReport", "read_log", "read_segments"]
 
@@ -198,7 +198,7 @@ def read_segments(first: str | Path, stopping: Callable[[], bool], robot: str,
                   idle_end_s: float = 2.0, poll_s: float = 0.05,
                   ) -> Iterator[tuple[str, str, msgs.Message]]:
     """Follow a log while the logger writes it: `read_log` over ``first`` and then each later
-    segment (a restarted logger starts ``log.1.mcap``, ...; services.segments),
+    segment (a restarted logger starts ``log.1.mcap``, ...; services.bus.segments),
     waiting for data as it comes. `robot`: whose topics.
 
     Waits for ``first`` to appear. The log ends at a segment's footer (the logger closed it:

@@ -16,7 +16,7 @@ from collections.abc import Iterator
 import numpy as np
 from numpy.typing import NDArray
 
-from services import messages as msgs
+from services.bus import messages as msgs
 from services.render.frame import FrameCache, SnapshotBuilder, Style, render_frame, view_for
 from services.render.video import FrameClock
 

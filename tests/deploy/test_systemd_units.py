@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from lcnav.cli import build_parser as lcnav_parser
-from services.transport import build_parser as transport_parser
+from services.bus.transport import build_parser as transport_parser
 
 REPO = Path(__file__).resolve().parents[2]
 UNITS = sorted((REPO / "deploy" / "systemd").glob("*.service"))
@@ -58,7 +58,7 @@ def test_exec_start_parses_with_the_commands_own_parser(unit):
         args = lcnav_parser().parse_args(argv[1:])
         assert args.command == "up" and args.realtime and args.vehicle.startswith("mavlink:")
     else:
-        assert argv[1:3] == ["-m", "services.transport"]
+        assert argv[1:3] == ["-m", "services.bus.transport"]
         args = transport_parser().parse_args(argv[3:])
         assert args.router
         assert (REPO / args.zenoh_config).is_file()  # relative to WorkingDirectory

@@ -41,8 +41,8 @@ import av
 import numpy as np
 
 from lcnav import logtools
-from services import messages as msgs
-from services import topics
+from services.bus import messages as msgs
+from services.bus import topics
 from tests.stack.stackrun import (
     SMALL_SCENARIO,
     Logged,

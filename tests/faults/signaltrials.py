@@ -36,8 +36,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services import transport as tr
-from services.rover_sim import GuidedTarget, RoverParams, RoverServer
+from emulators.rover_sim import GuidedTarget, RoverParams, RoverServer
+from services.bus import transport as tr
 from tests.services.zenoh_worker import REPO, free_port
 from tests.stack.stackrun import (
     ENDLESS_SCENARIO,

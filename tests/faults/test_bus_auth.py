@@ -44,9 +44,9 @@ import zenoh
 from lcnav import launcher
 from lcnav_core.scenario import load_scenario
 from lcnav_core.sim import run_one
-from services import messages as m
-from services import topics
-from services import transport as tr
+from services.bus import messages as m
+from services.bus import topics
+from services.bus import transport as tr
 from tests.faults.worker import FORGED_V, FORGED_W
 from tests.services.zenoh_worker import REPO, free_port
 from tests.stack.stackrun import (

@@ -32,10 +32,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from services import messages as m
-from services import topics
-from services import transport as tr
-from services.messages import MESSAGE_TYPES, MessageError
+from services.bus import messages as m
+from services.bus import topics
+from services.bus import transport as tr
+from services.bus.messages import MESSAGE_TYPES, MessageError
 from tests.services.zenoh_worker import free_port
 
 CASES_PER_TYPE = 10_000

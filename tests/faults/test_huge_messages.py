@@ -2,7 +2,7 @@
 
 The issue's case: one valid obstacles message of 1e5 tracks (~23 MB of JSON) stalled the
 navigator 3.4 s while it decoded and used it, and the logger took 25 s and 2.8 GB. The
-registry's limits (``services/topics.py``: 256 tracks, 512 KiB) refuse it before it is parsed.
+registry's limits (``services/bus/topics.py``: 256 tracks, 512 KiB) refuse it before it is parsed.
 
 * navigator (a real process, lockstep, this test playing the world): the huge message sent
   for tick K, before that tick's normal obstacles and pose, is dropped and counted (reason
@@ -34,10 +34,10 @@ from mcap.reader import make_reader
 
 from lcnav_core.navigator import NavigatorState, navigator_step
 from lcnav_core.scenario import load_scenario
-from services import convert, topics
 from services import logger as lg
-from services import messages as m
-from services import transport as tr
+from services.bus import convert, topics
+from services.bus import messages as m
+from services.bus import transport as tr
 from tests.services.zenoh_worker import finish, free_port, spawn
 
 pytestmark = pytest.mark.stack

@@ -1,4 +1,4 @@
-"""The transport's receiving-side fault injector (services/transport.py, FaultInjection).
+"""The transport's receiving-side fault injector (services/bus/transport.py, FaultInjection).
 
 Oracles: the drops are exactly the samples the seeded generator marks (a second draw of the
 same stream, in the same order, predicts which ticks arrive); the drop count and reason are in
@@ -13,8 +13,8 @@ import time
 
 import pytest
 
-from services import messages as msgs
-from services import transport as tr
+from services.bus import messages as msgs
+from services.bus import transport as tr
 from tests.services.zenoh_worker import free_port
 
 N = 400

@@ -7,7 +7,7 @@ addresses that exist only inside these namespaces)::
     lna 10.77.1.2/24  <-- veth -->  lra 10.77.1.1/24
                                     lrb 10.77.2.1/24  <-- veth -->  lnb 10.77.2.2/24
 
-The router is ``python -m services.transport --router`` listening on its two addresses; the
+The router is ``python -m services.bus.transport --router`` listening on its two addresses; the
 world (host A) and the navigator (host B) run in real time on the ``default`` scenario with
 ``deploy/zenoh/client-via-router.json5`` and ``--connect`` pointing at their side of the
 router. A probe in host A prints the world's poses with their receipt time.
@@ -34,7 +34,7 @@ from pathlib import Path
 
 import pytest
 
-from services import topics
+from services.bus import topics
 
 REPO = Path(__file__).resolve().parents[2]
 CLIENT = REPO / "deploy" / "zenoh" / "client-via-router.json5"
@@ -216,7 +216,7 @@ def test_cutting_the_link_to_the_navigator_host_stops_the_robot(hosts: Hosts) ->
     via_b = [*client, "--connect", f"tcp/{hosts.router_b_ip}:{ROUTER_PORT}"]
     procs = Procs()
     try:
-        procs.start("router", hosts.router, "-m", "services.transport", "--router",
+        procs.start("router", hosts.router, "-m", "services.bus.transport", "--router",
                     "--listen", f"tcp/{hosts.router_a_ip}:{ROUTER_PORT}",
                     "--listen", f"tcp/{hosts.router_b_ip}:{ROUTER_PORT}")
         probe = procs.start("probe", hosts.a, "-m", "tests.faults.worker", "probe", *via_a)

@@ -1,6 +1,6 @@
 """The secure Zenoh deployment (deploy/zenoh/secure/) with a real router and real clients.
 
-The router is ``python -m services.transport --router`` with the shipped router.json5; the
+The router is ``python -m services.bus.transport --router`` with the shipped router.json5; the
 clients use the shipped per-service JSON5 files. Only the certificate directory is moved to a
 temporary one (make-certs.sh writes fresh certificates there) and the port is an OS-chosen
 free one on 127.0.0.1. Oracles:
@@ -32,9 +32,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from services import messages as m
-from services import topics
-from services import transport as tr
+from services.bus import messages as m
+from services.bus import topics
+from services.bus import transport as tr
 from tests.faults.worker import marker_of
 
 REPO = Path(__file__).resolve().parents[2]
@@ -108,7 +108,7 @@ def secure(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Secure]:
     _install(root, root / "certs")
     endpoint = f"tls/127.0.0.1:{_free_port()}"
     router = subprocess.Popen(
-        [sys.executable, "-m", "services.transport", "--router", "--zenoh-config",
+        [sys.executable, "-m", "services.bus.transport", "--router", "--zenoh-config",
          str(root / "cfg" / "router.json5"), "--listen", endpoint],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:

@@ -38,8 +38,8 @@ from lcnav.shutdown import (
     _reader_gone,
     _SafeStream,
 )
-from services import messages as msgs
-from services import topics
+from services.bus import messages as msgs
+from services.bus import topics
 from tests.faults.signaltrials import SignalResult, run_trial
 from tests.stack.stackrun import read_mcap, wait_until
 

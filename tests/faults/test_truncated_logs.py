@@ -33,7 +33,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 from lcnav import cli
 from services import logger as lg
-from services import topics
+from services.bus import topics
 from tests.services.render.runlog import run_messages
 from tests.services.zenoh_worker import REPO
 

@@ -28,9 +28,9 @@ import time
 
 import zenoh
 
-from services import messages as m
-from services import topics
-from services import transport as tr
+from services.bus import messages as m
+from services.bus import topics
+from services.bus import transport as tr
 
 PERIOD_S = 0.05
 FORGED_V, FORGED_W = 0.0, 1.2345

@@ -1,4 +1,4 @@
-"""The one conversion each way between core tracks and messages (services/convert.py).
+"""The one conversion each way between core tracks and messages (services/bus/convert.py).
 
 Core tracks -> ``track_msg`` -> an Obstacles message over JSON -> ``obstacles_to_core`` gives
 bit for bit the arrays that ``lcnav_core.perception.obstacles_from_tracks`` (the in-process
@@ -13,8 +13,8 @@ import pytest
 
 from lcnav_core.estimation import TrackEstimate
 from lcnav_core.perception import obstacles_from_tracks
-from services import convert
-from services import messages as m
+from services.bus import convert
+from services.bus import messages as m
 
 
 def _estimates() -> list[TrackEstimate]:

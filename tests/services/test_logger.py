@@ -16,10 +16,10 @@ import pytest
 from mcap.reader import make_reader
 
 from lcnav import logtools
-from services import convert, topics
 from services import logger as lg
-from services import messages as m
-from services import transport as tr
+from services.bus import convert, topics
+from services.bus import messages as m
+from services.bus import transport as tr
 from tests.services.test_messages import _validate
 from tests.services.zenoh_worker import finish, free_port, spawn
 

@@ -19,7 +19,7 @@ from mcap.reader import make_reader
 
 from lcnav import logtools
 from services import logger as lg
-from services import messages as m
+from services.bus import messages as m
 from tests.services.zenoh_worker import REPO
 
 N = 400

@@ -17,8 +17,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services import messages as m
-from services.messages import MESSAGE_TYPES, MessageError
+from services.bus import messages as m
+from services.bus.messages import MESSAGE_TYPES, MessageError
 
 # ---------------------------------------------------------------------------------------------
 # Strategies, built from the Structs' msgspec type info so that a new field is covered

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from services import messages as msgs
-from services import transport
+from emulators.rover_sim import RoverParams
+from services.bus import messages as msgs
+from services.bus import transport
 from services.mavlink import params as vp
-from services.rover_sim import RoverParams
 from tests.services.mavlink.helpers import wait_for
 
 pytestmark = pytest.mark.stack

@@ -17,8 +17,8 @@ from lcnav_core.perception import obstacles_from_tracks
 from lcnav_core.scenario import load_scenario
 from lcnav_core.sim import integrate
 from lcnav_core.world_tick import build_world, world_reset, world_tick
-from services import convert
-from services import messages as msgs
+from services.bus import convert
+from services.bus import messages as msgs
 from services.estimator import EstimatorNode
 from services.mavlink.codec import EnuPose
 from services.mavlink.link import LinkParams, LinkStatus, PoseSample

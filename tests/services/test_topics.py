@@ -6,7 +6,7 @@ import msgspec
 import pytest
 import zenoh
 
-from services import convert, messages, topics
+from services.bus import convert, messages, topics
 
 
 @pytest.mark.parametrize("name", list(topics.TOPICS))
@@ -107,7 +107,7 @@ def test_a_topic_refuses_a_payload_over_its_byte_limit_before_parsing_it() -> No
 
 
 def test_a_publisher_does_not_send_a_message_its_receivers_would_refuse() -> None:
-    from services import transport as tr
+    from services.bus import transport as tr
     from tests.services.zenoh_worker import free_port
 
     cfg = tr.make_config(connect=[f"tcp/127.0.0.1:{free_port()}"])

@@ -14,9 +14,9 @@ import threading
 import pytest
 import zenoh
 
-from services import messages as m
-from services import topics
-from services import transport as tr
+from services.bus import messages as m
+from services.bus import topics
+from services.bus import transport as tr
 from tests.services.zenoh_worker import BAD_PAYLOADS, finish, free_port, spawn
 
 pytestmark = pytest.mark.stack
@@ -63,7 +63,7 @@ def test_shipped_configs_load_with_multicast_off(name: str) -> None:
 
 
 def test_every_config_lcnav_makes_or_ships_bounds_zenohs_message_size() -> None:
-    from services import topics
+    from services.bus import topics
 
     shipped = sorted(tr.REPO_DEPLOY.glob("*.json5")) + sorted(tr.REPO_DEPLOY.glob("secure/*.json5"))
     assert len(shipped) == 10

@@ -14,9 +14,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from services import messages as m
-from services import topics
-from services import transport as tr
+from services.bus import messages as m
+from services.bus import topics
+from services.bus import transport as tr
 
 #: Malformed payloads the source injects, each with the field its MessageError names.
 BAD_PAYLOADS: list[tuple[bytes, str]] = [

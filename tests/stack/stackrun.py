@@ -22,7 +22,7 @@ from typing import Any
 
 from mcap.reader import make_reader
 
-from services import transport as tr
+from services.bus import transport as tr
 from tests.services.zenoh_worker import REPO, free_port
 
 SMALL_SCENARIO = """\

@@ -7,7 +7,7 @@ and the metrics, to 1e-9 (in practice bit for bit: JSON floats round-trip exactl
 
 Second oracle, the logger: every message the world and the navigator report as published
 (summary.json ``services.<name>.published``) is in log.mcap, and every logged message decodes
-with services.messages under the schema its channel declares.
+with services.bus.messages under the schema its channel declares.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ import pytest
 from lcnav_core.navigator import CONTROLLER_NAMES, PHASE_NAMES
 from lcnav_core.scenario import load_scenario
 from lcnav_core.sim import EpisodeResult, run_one
-from services import messages as msgs
-from services import topics
+from services.bus import messages as msgs
+from services.bus import topics
 from tests.stack.stackrun import Logged, read_mcap, running, small_scenario
 
 pytestmark = pytest.mark.stack

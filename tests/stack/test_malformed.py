@@ -20,8 +20,8 @@ from typing import Any
 import pytest
 import zenoh
 
-from services import messages as msgs
-from services import topics
+from services.bus import messages as msgs
+from services.bus import topics
 from tests.stack.stackrun import bus, running, small_scenario, wait_until
 
 pytestmark = pytest.mark.stack

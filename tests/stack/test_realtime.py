@@ -2,7 +2,7 @@
 stale command stops the robot (SPEC §5).
 
 The stale-command oracle: the navigator is frozen (SIGSTOP) for 1 s mid-run. The world's last
-command then ages; once it is older than cmd_vel's stale timeout (services/topics.py) the
+command then ages; once it is older than cmd_vel's stale timeout (services/bus/topics.py) the
 world commands a stop, so the speed in the logged poses (``v_m_s``, the command actuated over
 the previous tick) must be exactly 0 from at most stale timeout + one tick after that last
 command arrived, and not before stale timeout - one tick; after SIGCONT the robot moves again
@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services import messages as msgs
-from services import topics
+from services.bus import messages as msgs
+from services.bus import topics
 from tests.stack.stackrun import bus, read_mcap, running, service_name
 
 pytestmark = pytest.mark.stack

@@ -22,8 +22,8 @@ import pytest
 import yaml
 
 from lcnav.launcher import EXIT, STACK_FILE
-from services import messages as msgs
-from services import topics
+from services.bus import messages as msgs
+from services.bus import topics
 from tests.stack.stackrun import (
     Run,
     bus,

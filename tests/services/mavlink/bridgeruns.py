@@ -175,7 +175,7 @@ def start_rover_sim(workdir: Path, ekf_delay_s: float | None = None,
     port, extra_port = free_ports(2)
     workdir.mkdir(parents=True, exist_ok=True)
     log_path = workdir / "vehicle.log"
-    cmd = [sys.executable, "-m", "services.rover_sim", "--port", str(port), "--extra-port",
+    cmd = [sys.executable, "-m", "emulators.rover_sim", "--port", str(port), "--extra-port",
            str(extra_port), *extra]
     if ekf_delay_s is not None:
         cmd += ["--ekf-delay", f"{ekf_delay_s:g}"]

@@ -9,8 +9,8 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any, TypeVar
 
+from emulators.rover_sim import RoverParams, RoverServer
 from services.mavlink import codec
-from services.rover_sim import RoverParams, RoverServer
 
 T = TypeVar("T")
 

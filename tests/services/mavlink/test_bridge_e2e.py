@@ -36,8 +36,8 @@ import pytest
 from lcnav_core.scenario import load_scenario
 from lcnav_core.sim import build_world
 from lcnav_core.world import signed_clearance
-from services import messages as msgs
-from services import transport
+from services.bus import messages as msgs
+from services.bus import transport
 from services.mavlink import codec
 from tests.services.mavlink.bridgeruns import TURN_TOLERANCE_RAD_S, free_ports, run_scene
 from tests.services.mavlink.helpers import RawClient, wait_for
@@ -122,7 +122,7 @@ def _start_rover_sim(tmp_path: Path) -> Vehicle:
     log_path = tmp_path / "vehicle.log"
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "services.rover_sim", "--port", str(port), "--extra-port",
+            [sys.executable, "-m", "emulators.rover_sim", "--port", str(port), "--extra-port",
              str(extra), "--ekf-delay", "1"], cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
     # Ready when it says so: probing its port would be its first client and boot it.
     wait_for(lambda: proc.poll() is not None or b"waiting for a client" in log_path.read_bytes(),
@@ -489,7 +489,7 @@ def test_a_parameter_that_does_not_answer_falls_back_and_says_so(tmp_path: Path)
     log_path = tmp_path / "vehicle.log"
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "services.rover_sim", "--port", str(port), "--extra-port",
+            [sys.executable, "-m", "emulators.rover_sim", "--port", str(port), "--extra-port",
              str(extra), "--ekf-delay", "1", "--silent-param", "TURN_RADIUS",
              "--turn-radius", "1.5"], cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
     try:

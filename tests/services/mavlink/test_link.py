@@ -16,6 +16,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as m2
 
+from emulators.rover_sim import RoverServer
 from lcnav_core.errors import LcnavInputError
 from services.mavlink import codec
 from services.mavlink.link import (
@@ -25,7 +26,6 @@ from services.mavlink.link import (
     VehicleLink,
     parse_connection,
 )
-from services.rover_sim import RoverServer
 from tests.services.mavlink.helpers import FAST, RawClient, running_sim, wait_for
 
 # --- pure logic, fake clock -----------------------------------------------------------------------

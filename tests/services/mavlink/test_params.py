@@ -10,14 +10,14 @@ import msgspec
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as m2
 
+from emulators.rover_sim import RoverParams
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.navigator import NavigatorParams
 from lcnav_core.placement import VehicleModel, navigator_for_vehicle
-from services import convert
+from services.bus import convert
 from services.mavlink import codec
 from services.mavlink import params as vp
 from services.mavlink.link import LinkLogic, LinkParams
-from services.rover_sim import RoverParams
 
 SITL = {name: value for name, (value, _) in RoverParams().parameters().items()}
 

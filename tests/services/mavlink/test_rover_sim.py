@@ -10,10 +10,7 @@ from collections.abc import Iterator
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as m2
 
-from lcnav_core.errors import LcnavInputError
-from services.mavlink import codec
-from services.mavlink.codec import MavMessage
-from services.rover_sim import (
+from emulators.rover_sim import (
     GuidedTarget,
     RoverParams,
     RoverServer,
@@ -23,6 +20,9 @@ from services.rover_sim import (
     step_vehicle,
     turn_rate_limit,
 )
+from lcnav_core.errors import LcnavInputError
+from services.mavlink import codec
+from services.mavlink.codec import MavMessage
 from tests.services.mavlink.helpers import FAST, RawClient, running_sim, texts, wait_for
 
 SKID = RoverParams(frame="skid", actuator_delay_s=0.0, actuator_jitter_s=0.0)

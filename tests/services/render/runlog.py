@@ -18,8 +18,8 @@ from mcap.writer import Writer
 from lcnav_core.navigator import CONTROLLER_NAMES, PHASE_NAMES, event_names
 from lcnav_core.scenario import Scenario, load_scenario
 from lcnav_core.sim import EpisodeResult, run_one
-from services import convert, topics
-from services import messages as m
+from services.bus import convert, topics
+from services.bus import messages as m
 
 Item = tuple[str, m.Message]  # (topic name, message)
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services import messages as m
+from services.bus import messages as m
 from services.render.frame import (
     FOLDED,
     FrameCache,

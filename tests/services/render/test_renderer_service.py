@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from lcnav.render_cmd import render_log
-from services import transport as tr
+from services.bus import transport as tr
 from services.render.frame import FOLDED
 from tests.services.render.runlog import write_mcap
 

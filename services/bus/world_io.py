@@ -1,5 +1,5 @@
 """What a world service publishes about one tick and at the end of a run, from lcnav_core's
-observation and metrics (shared by the world services; conversions stay in services.convert).
+observation and metrics (shared by the world services; conversions stay in services.bus.convert).
 
 `publish_perception` sends truth, scan and (under `truth` perception) obstacles for one tick;
 `run_result` builds the final RunResult from the metrics accumulator.
@@ -15,9 +15,9 @@ import numpy as np
 from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.scenario import Scenario
 from lcnav_core.world_tick import Observation, WorldModel
-from services import convert
-from services import messages as msgs
-from services.transport import Publisher
+from services.bus import convert
+from services.bus import messages as msgs
+from services.bus.transport import Publisher
 
 
 def publish_perception(pub: Mapping[str, Publisher[Any]], scenario: Scenario, world: WorldModel,

@@ -26,7 +26,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from services import messages as msg
+from services.bus import messages as msg
 
 __all__ = [
     "ALIVE_PATTERN",

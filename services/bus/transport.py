@@ -17,7 +17,7 @@ with one well-known *rendezvous* endpoint, ``tcp/127.0.0.1:7460`` unless told ot
   ``tests/services/test_transport.py`` proves a source -> echo link that only gossip can make);
 * if the rendezvous holder exits, the others stay meshed (their links are direct), but a
   process started *after* that cannot join until the port is held again. So a launcher should
-  start a long-lived service first (the world, or ``python -m services.transport --router``).
+  start a long-lived service first (the world, or ``python -m services.bus.transport --router``).
   Retrying the listen in the background would self-heal (tried: another peer takes the port
   over within 0.5 s), but zenoh 1.10 then cannot close the session: ``close()`` waits for the
   retry task and fails after 10 s, so it is not used.
@@ -30,7 +30,7 @@ service and breaks when one is renumbered, so it is not the default.
 
 Across hosts, use a Zenoh router and ``deploy/zenoh/client-via-router.json5`` (see
 ``deploy/zenoh/README.md``; the eclipse-zenoh Python package runs a router itself with
-``python -m services.transport --router``).
+``python -m services.bus.transport --router``).
 
 Fault injection (``--inject-loss P --inject-delay-ms D [--inject-seed S]``, off by default): every
 ``Subscriber`` of the process drops a received sample with probability P (a counted drop, reason
@@ -74,8 +74,8 @@ import msgspec
 import numpy as np
 import zenoh
 
-from services import messages as msgs
-from services import topics
+from services.bus import messages as msgs
+from services.bus import topics
 
 __all__ = [
     "DEFAULT_RENDEZVOUS",
@@ -911,13 +911,13 @@ def alive_services(session: zenoh.Session, robot: str, timeout_s: float = 1.0) -
 
 
 # ---------------------------------------------------------------------------------------------
-# `python -m services.transport --router`: a Zenoh router from the Python package itself.
+# `python -m services.bus.transport --router`: a Zenoh router from the Python package itself.
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The command line of ``python -m services.transport``."""
+    """The command line of ``python -m services.bus.transport``."""
     p = argparse.ArgumentParser(
-        prog="python -m services.transport",
+        prog="python -m services.bus.transport",
         description="Run a Zenoh router from the eclipse-zenoh Python package, or list the "
         "lcnav services alive on the bus.",
     )

@@ -25,7 +25,7 @@ from lcnav_core.scan import Scan
 from lcnav_core.scenario import Scenario
 from lcnav_core.world import beam_angles
 from lcnav_core.world_tick import TickCommands
-from services import messages as msgs
+from services.bus import messages as msgs
 
 _NO_COVARIANCE = tuple(tuple(0.0 for _ in range(5)) for _ in range(5))
 
