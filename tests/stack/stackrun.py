@@ -153,10 +153,11 @@ def stack_pids(marker: str) -> dict[int, str]:
 
 
 def service_name(cmdline: str) -> str:
-    """``services.world`` -> ``world`` (the module run by ``python -m``)."""
+    """``services.world`` -> ``world``, ``services.bus.transport`` -> ``transport`` (the
+    module run by ``python -m``)."""
     for word in cmdline.split():
         if word.startswith("services."):
-            return word.split(".", 1)[1]
+            return word.rsplit(".", 1)[1]
     return cmdline
 
 
