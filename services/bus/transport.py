@@ -101,7 +101,7 @@ DEFAULT_PORT = 7460
 """Rendezvous port of the embedded default (not 7447, Zenoh's router default, so that a router
 installed for something else on the machine does not silently join the lcnav mesh)."""
 DEFAULT_RENDEZVOUS = f"tcp/127.0.0.1:{DEFAULT_PORT}"
-REPO_DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
+REPO_DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 """Where the shipped Zenoh JSON5 configs live."""
 PRIVATE_LISTEN = "tcp/127.0.0.1:0"
 
