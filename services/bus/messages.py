@@ -37,8 +37,7 @@ import functools
 import re
 import sys
 import threading
-from collections.abc import Sequence
-from typing import Annotated, Any, ClassVar, Literal, TypeVar, Union
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, TypeVar, Union
 
 import msgspec
 import msgspec.inspect as mi
@@ -113,11 +112,6 @@ Covariance = tuple[_Row5, _Row5, _Row5, _Row5, _Row5]
 #: ``$`` also matches before a final newline: ``(?!\n)`` refuses "reached\n" (and is read the
 #: same way by JSON Schema's ECMA-262 regular expressions).
 Identifier = Annotated[str, Meta(pattern="^[a-z][a-z0-9_]*(?!\n)$")]
-
-
-def _check_ellipse(e: Sequence[float]) -> None:
-    if not e[2] >= e[3]:
-        raise ValueError(f"`ellipse` semi-axes must satisfy A >= B, got A={e[2]!r} < B={e[3]!r}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -474,7 +468,8 @@ def _split_tag(schema: str, tag: Any) -> tuple[str, int]:
 
 
 # ---------------------------------------------------------------------------------------------
-# The payloads. Field order is the wire order; add fields at the end, never reuse a name.
+# The payloads. Field order is the wire order (``stamp_s`` and ``seq`` first, from Message);
+# add fields at the end, never reuse a name.
 
 ClockMode = Literal["lockstep", "realtime", "mavlink"]
 
@@ -482,8 +477,6 @@ ClockMode = Literal["lockstep", "realtime", "mavlink"]
 class Clock(Message, tag="lcnav.Clock/1"):
     """Simulation clock tick: tick k covers [t_s, t_s + dt_s)."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     t_s: Finite
     dt_s: Positive
@@ -493,8 +486,6 @@ class Clock(Message, tag="lcnav.Clock/1"):
 class Pose(Message, tag="lcnav.Pose/1"):
     """Robot pose in the world frame (ENU, m, rad) and body velocities (m/s, rad/s)."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     x_m: Finite
     y_m: Finite
@@ -511,8 +502,6 @@ class Scan(Message, tag="lcnav.Scan/1"):
     None meaning no return (beyond range_max_m or a dropout).
     """
 
-    stamp_s: Finite
-    seq: int
     tick: int
     pose: tuple[Finite, Finite, Finite]
     angle_min_rad: Finite
@@ -524,7 +513,22 @@ class Scan(Message, tag="lcnav.Scan/1"):
 ObstacleKind = Literal["ellipse", "circle", "rectangle", "polygon"]
 
 
-class TruthObstacle(_Validated):
+class _WithEllipse(_Validated):
+    """Base of the entries that hold an ``ellipse``: its A >= B, which its type cannot say.
+    (Each subclass declares the field where it stands in its wire order.)"""
+
+    if TYPE_CHECKING:
+        ellipse: Ellipse
+
+    def _check(self) -> None:
+        e = self.ellipse
+        if not e[2] >= e[3]:
+            raise ValueError(
+                f"`ellipse` semi-axes must satisfy A >= B, got A={e[2]!r} < B={e[3]!r}"
+            )
+
+
+class TruthObstacle(_WithEllipse):
     """One true obstacle: enclosing ellipse (h, k, A, B, Omega), polygon vertices (m, world;
     empty unless kind is rectangle/polygon) and velocity (m/s, world)."""
 
@@ -537,21 +541,16 @@ class TruthObstacle(_Validated):
     vx_m_s: Finite = 0.0
     vy_m_s: Finite = 0.0
 
-    def _check(self) -> None:
-        _check_ellipse(self.ellipse)
-
 
 class Truth(Message, tag="lcnav.Truth/1"):
     """Ground truth from the world: every obstacle and the target (x_m, y_m, radius_m)."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     obstacles: tuple[TruthObstacle, ...]
     target: tuple[Finite, Finite, NonNeg]
 
 
-class Track(_Validated):
+class Track(_WithEllipse):
     """One obstacle seen by the navigator: ellipse (h, k, A, B, Omega), its 5x5 covariance,
     points of the last fit, last time seen (s) and velocity (m/s, world)."""
 
@@ -565,15 +564,10 @@ class Track(_Validated):
     vx_m_s: Finite = 0.0
     vy_m_s: Finite = 0.0
 
-    def _check(self) -> None:
-        _check_ellipse(self.ellipse)
-
 
 class Obstacles(Message, tag="lcnav.Obstacles/1"):
     """Obstacle set for the navigator, from truth perception or from the estimator."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     source: Literal["truth", "estimated"]
     tracks: tuple[Track, ...]
@@ -582,8 +576,6 @@ class Obstacles(Message, tag="lcnav.Obstacles/1"):
 class Goal(Message, tag="lcnav.Goal/1"):
     """Target position (m, world) and the radius (m) within which it counts as reached."""
 
-    stamp_s: Finite
-    seq: int
     x_m: Finite
     y_m: Finite
     radius_m: Positive
@@ -592,8 +584,6 @@ class Goal(Message, tag="lcnav.Goal/1"):
 class CmdVel(Message, tag="lcnav.CmdVel/1"):
     """Velocity command (m/s, rad/s) answering ``tick`` (-1 in real time, tied to no tick)."""
 
-    stamp_s: Finite
-    seq: int
     tick: Annotated[int, Meta(ge=-1)]
     v_m_s: Finite
     w_rad_s: Finite
@@ -610,8 +600,6 @@ class NavState(Message, tag="lcnav.NavState/1"):
     (+1 clockwise, -1 counter-clockwise, 0 none), angles (rad), nominal and applied commands,
     adaptive terms G_v (m/s) and G_w (rad/s), T_s (s), Lyapunov V and the stability check."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     controller: Controller
     avoided_id: Annotated[int, Meta(ge=-1)]
@@ -644,8 +632,6 @@ class SafetyState(Message, tag="lcnav.SafetyState/1"):
     speed) and the smallest barrier value h_min (m; clearance beyond margin and stopping
     distance; None when nothing is near)."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     v_unfiltered_m_s: Finite
     w_unfiltered_rad_s: Finite
@@ -667,8 +653,6 @@ KNOWN_EVENT_KINDS = ("collision", "reached", "timeout", "started", "stopped_stal
 class WorldEvent(Message, tag="lcnav.WorldEvent/1"):
     """A discrete world event (kind: see KNOWN_EVENT_KINDS) with a free-text detail."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     kind: Identifier
     detail: str = ""
@@ -677,8 +661,6 @@ class WorldEvent(Message, tag="lcnav.WorldEvent/1"):
 class VehicleStatus(Message, tag="lcnav.VehicleStatus/1"):
     """Autopilot link state from the MAVLink bridge; ``valid`` is False when its data is stale."""
 
-    stamp_s: Finite
-    seq: int
     autopilot: Literal["ardupilot", "px4"]
     mode: str
     armed: bool
@@ -693,8 +675,6 @@ class ServiceStats(Message, tag="lcnav.ServiceStats/1"):
     """Per-service counters: messages received/published/dropped per topic name, drop reasons,
     and latency per hop in ms as [p50, p99, max, n] (n = number of samples)."""
 
-    stamp_s: Finite
-    seq: int
     service: str
     received: dict[str, Count] = msgspec.field(default_factory=dict)
     published: dict[str, Count] = msgspec.field(default_factory=dict)
@@ -709,8 +689,6 @@ class RunResult(Message, tag="lcnav.RunResult/1"):
     """The outcome of a run as the world saw it: the fields of `lcnav sim`'s result.json
     (metrics of SPEC §4), published once when the episode ends."""
 
-    stamp_s: Finite
-    seq: int
     outcome: Literal["reached", "collision", "timeout", "stopped", "struck_while_stopped"]
     I_v: NonNeg
     I_w: NonNeg
@@ -748,8 +726,6 @@ class VehicleLimits(Message, tag="lcnav.VehicleLimits/1"):
     vehicle keeps the last command when commands stop. ``params``: every parameter's value
     as used (read, or the default). ``fallbacks``: parameter -> why its default was used."""
 
-    stamp_s: Finite
-    seq: int
     autopilot: Literal["ardupilot", "px4"]
     kinematic: Literal["unicycle", "ackermann"]
     r_min_m: NonNeg
@@ -772,8 +748,6 @@ class LogGap(Message, tag="lcnav.LogGap/1"):
     ``reason`` (``queue full``: over the logger's memory budget; ``too large``: over the topic's
     size limit; ``bad payload``: failed validation; ``unknown topic``; ``write error``)."""
 
-    stamp_s: Finite
-    seq: int
     topic: str
     reason: str
     count: Annotated[int, Meta(ge=1)]

@@ -533,38 +533,41 @@ class AutopilotStrategy(ABC):
     #: PX4 sends integer parameters byte for byte in PARAM_VALUE's float; ArduPilot casts.
     param_bytewise: ClassVar[bool] = False
 
-    @abstractmethod
-    def mode_name(self, heartbeat_msg: MavMessage) -> str:
-        """The vehicle's mode name from its HEARTBEAT (raises MavlinkModeError if unknown)."""
+    #: The message whose ``flags`` say whether the estimator is ready (EKF_STATUS_REPORT bits).
+    ekf_message: ClassVar[str]
 
     @abstractmethod
+    def mode_of_custom(self, custom_mode: int) -> str:
+        """A mode name from a HEARTBEAT's ``custom_mode`` (raises MavlinkModeError if unknown)."""
+
+    @abstractmethod
+    def set_mode_params(self, name: str) -> tuple[float, ...]:
+        """DO_SET_MODE's params for a mode name (raises MavlinkModeError if unknown)."""
+
+    def mode_name(self, heartbeat_msg: MavMessage) -> str:
+        """The vehicle's mode name from its HEARTBEAT (raises MavlinkModeError if unknown)."""
+        return self.mode_of_custom(int(heartbeat_msg.custom_mode))
+
     def set_mode_command(
         self, name: str, *, target_system: int, target_component: int
     ) -> MavMessage:
         """MAV_CMD_DO_SET_MODE (176) for a mode name (raises MavlinkModeError if unknown)."""
-
-    def setpoint(
-        self,
-        v_m_s: float,
-        w_rad_s: float,
-        *,
-        time_boot_ms: int,
-        target_system: int,
-        target_component: int,
-    ) -> MavMessage:
-        """The speed-and-turn-rate setpoint message (lcnav units: m/s, rad/s CCW): a body-frame
-        velocity + yaw-rate target, which ArduPilot Rover and PX4 rovers both accept."""
-        return velocity_yaw_rate_setpoint(
-            v_m_s,
-            w_rad_s,
-            time_boot_ms=time_boot_ms,
+        return command_long(
+            MAV_CMD_DO_SET_MODE,
+            *self.set_mode_params(name),
             target_system=target_system,
             target_component=target_component,
         )
 
-    @abstractmethod
+    #: The speed-and-turn-rate setpoint message (lcnav units: m/s, rad/s CCW): a body-frame
+    #: velocity + yaw-rate target, which ArduPilot Rover and PX4 rovers both accept.
+    setpoint = staticmethod(velocity_yaw_rate_setpoint)
+
     def ekf_ready(self, msg: MavMessage) -> bool | None:
         """Readiness from an estimator message, or None if ``msg`` is not one."""
+        if msg.get_type() != self.ekf_message:
+            return None
+        return ekf_flags_ready(int(msg.flags))
 
     def interval_requests(
         self, rate_hz: float, *, target_system: int, target_component: int
@@ -607,25 +610,13 @@ class ArduPilotRover(AutopilotStrategy):
     guided_mode = "GUIDED"
     hold_mode = "HOLD"
     stream_before_mode_switch = False
+    ekf_message = "EKF_STATUS_REPORT"
 
-    def mode_name(self, heartbeat_msg: MavMessage) -> str:
-        return ardupilot_mode_name(int(heartbeat_msg.custom_mode))
+    def mode_of_custom(self, custom_mode: int) -> str:
+        return ardupilot_mode_name(custom_mode)
 
-    def set_mode_command(
-        self, name: str, *, target_system: int, target_component: int
-    ) -> MavMessage:
-        return command_long(
-            MAV_CMD_DO_SET_MODE,
-            MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-            ardupilot_mode_number(name),
-            target_system=target_system,
-            target_component=target_component,
-        )
-
-    def ekf_ready(self, msg: MavMessage) -> bool | None:
-        if msg.get_type() != "EKF_STATUS_REPORT":
-            return None
-        return ekf_flags_ready(int(msg.flags))
+    def set_mode_params(self, name: str) -> tuple[float, ...]:
+        return (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ardupilot_mode_number(name))
 
 
 class PX4Rover(AutopilotStrategy):
@@ -636,28 +627,15 @@ class PX4Rover(AutopilotStrategy):
     hold_mode = "LOITER"  # PX4 rovers hold position in AUTO.LOITER ("Hold" in QGC)
     stream_before_mode_switch = True
     param_bytewise = True
+    # PX4 has no EKF_STATUS_REPORT; ESTIMATOR_STATUS carries the same flag bits.
+    ekf_message = "ESTIMATOR_STATUS"
 
-    def mode_name(self, heartbeat_msg: MavMessage) -> str:
-        return px4_mode_name(int(heartbeat_msg.custom_mode))
+    def mode_of_custom(self, custom_mode: int) -> str:
+        return px4_mode_name(custom_mode)
 
-    def set_mode_command(
-        self, name: str, *, target_system: int, target_component: int
-    ) -> MavMessage:
+    def set_mode_params(self, name: str) -> tuple[float, ...]:
         mode = px4_mode(name)
-        return command_long(
-            MAV_CMD_DO_SET_MODE,
-            mode.base_mode,
-            mode.main_mode,
-            mode.sub_mode,
-            target_system=target_system,
-            target_component=target_component,
-        )
-
-    def ekf_ready(self, msg: MavMessage) -> bool | None:
-        # PX4 has no EKF_STATUS_REPORT; ESTIMATOR_STATUS carries the same flag bits.
-        if msg.get_type() != "ESTIMATOR_STATUS":
-            return None
-        return ekf_flags_ready(int(msg.flags))
+        return (mode.base_mode, mode.main_mode, mode.sub_mode)
 
 
 def strategy_for(autopilot: str) -> AutopilotStrategy:
