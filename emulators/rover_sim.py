@@ -822,13 +822,10 @@ class _Channel:
         self.client = sock
         self.mav, _ = codec.new_mavlink(SYSID, COMPID, self.sink)
         if self.signing_key is not None:
-            sg = self.mav.signing
-            sg.secret_key = self.signing_key
-            sg.sign_outgoing = True
-            sg.link_id = 0
-            # ArduPilot accepts only RADIO_STATUS unsigned once signing is on.
-            sg.allow_unsigned_callback = lambda _mav, msg_id: msg_id == 109
-            sg.timestamp = int(max(0.0, now_wall_s - 1420070400) * 1e5)
+            # ArduPilot accepts only RADIO_STATUS (109) unsigned once signing is on.
+            codec.enable_signing(self.mav, self.signing_key, link_id=0,
+                                 allow_unsigned=lambda _mav, msg_id: msg_id == 109,
+                                 now_wall_s=now_wall_s)
 
     def close(self) -> None:
         if self.client is not None:
@@ -969,16 +966,6 @@ class RoverServer:
             ch.send(box.reply)
 
 
-def load_signing_key(path: str) -> bytes:
-    """Read a signing key file (raw 32 bytes, 64 hex digits, or a passphrase)."""
-    try:
-        with open(path, "rb") as f:
-            content = f.read()
-    except OSError as e:
-        raise LcnavInputError(f"signing key file {path!r}: cannot read it ({e.strerror})") from e
-    return codec.signing_key_from_bytes(content, where=f"signing key file {path!r}")
-
-
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="lcnav-rover-sim",
@@ -1041,7 +1028,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         origin_delay_s=origin,
         physics_hz=args.physics_hz,
     )
-    key = load_signing_key(args.signing_key) if args.signing_key else None
+    key = codec.load_signing_key(args.signing_key) if args.signing_key else None
     server = RoverServer(
         params, host=args.host, ports=[args.port, *args.extra_port], signing_key=key
     )

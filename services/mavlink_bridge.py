@@ -234,13 +234,7 @@ def link_from_args(args: argparse.Namespace) -> tuple[VehicleLink, BridgeSetting
     """The link and the settings the flags ask for; LcnavInputError on a bad flag."""
     if not 10.0 <= args.rate <= 20.0:
         raise LcnavInputError(f"--rate {args.rate:g}: use 10-20 Hz setpoints")
-    key = None
-    if args.signing_key is not None:
-        try:
-            content = args.signing_key.read_bytes()
-        except OSError as e:
-            raise LcnavInputError(f"--signing-key {args.signing_key}: {e.strerror}") from e
-        key = codec.signing_key_from_bytes(content, where=f"signing key file {args.signing_key}")
+    key = codec.load_signing_key(args.signing_key) if args.signing_key is not None else None
     specs = vparams.params_for(args.autopilot, args.wp_speed)
     if not 0 < args.braking_factor <= 1:
         raise LcnavInputError(f"--braking-factor {args.braking_factor:g}: use a value in (0, 1]")

@@ -25,9 +25,10 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import struct
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, ClassVar, Literal
@@ -187,6 +188,40 @@ def signing_key_from_bytes(content: bytes, where: str = "signing key") -> bytes:
             f"{where}: empty; put a 32-byte raw key, 64 hex digits or a passphrase in it"
         )
     return signing_key_from_passphrase(text)
+
+
+def load_signing_key(path: str | os.PathLike[str]) -> bytes:
+    """Read a signing key file (raw 32 bytes, 64 hex digits, or a passphrase)."""
+    try:
+        with open(path, "rb") as f:
+            content = f.read()
+    except OSError as e:
+        where = f"signing key file {str(path)!r}"
+        raise LcnavInputError(f"{where}: cannot read it ({e.strerror})") from e
+    return signing_key_from_bytes(content, where=f"signing key file {str(path)!r}")
+
+
+#: MAVLink 2 signing timestamps count 10 us since 2015-01-01 00:00 UTC (this Unix time).
+SIGNING_EPOCH_UNIX_S = 1420070400
+
+
+def enable_signing(
+    mav: Any,
+    key: bytes,
+    *,
+    link_id: int,
+    allow_unsigned: Callable[[Any, int], bool],
+    now_wall_s: float,
+) -> None:
+    """Sign what ``mav`` sends with ``key`` and refuse incoming unsigned messages unless
+    ``allow_unsigned(mav, msg_id)``; the timestamp starts at the wall clock (it must never go
+    back between a link's connections)."""
+    sg = mav.signing
+    sg.secret_key = key
+    sg.sign_outgoing = True
+    sg.link_id = link_id
+    sg.allow_unsigned_callback = allow_unsigned
+    sg.timestamp = int(max(0.0, now_wall_s - SIGNING_EPOCH_UNIX_S) * 1e5)
 
 
 # --- commands -------------------------------------------------------------------------------------

@@ -947,13 +947,9 @@ class VehicleLink:
             return False
         mav, _ = codec.new_mavlink(self.p.source_system, self.p.source_component)
         if self.p.signing_key is not None:
-            sg = mav.signing
-            sg.secret_key = self.p.signing_key
-            sg.sign_outgoing = True
-            sg.link_id = self.p.signing_link_id
-            sg.allow_unsigned_callback = lambda _mav, _msg_id: False
-            # Signing timestamps count 10 us since 2015-01-01 and must never go back.
-            sg.timestamp = int(max(0.0, time.time() - 1420070400) * 1e5)
+            codec.enable_signing(mav, self.p.signing_key, link_id=self.p.signing_link_id,
+                                 allow_unsigned=lambda _mav, _msg_id: False,
+                                 now_wall_s=time.time())
         with self.lock:
             self._transport, self._mav = transport, mav
             self.logic.on_connected(self.clock(), first=self._opened == 0)
