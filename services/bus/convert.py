@@ -27,7 +27,7 @@ from lcnav_core.world import beam_angles
 from lcnav_core.world_tick import TickCommands
 from services.bus import messages as msgs
 
-_NO_COVARIANCE = tuple(tuple(0.0 for _ in range(5)) for _ in range(5))
+_NO_COVARIANCE: msgs.Covariance = ((0.0,) * 5,) * 5
 
 
 def scan_to_msg(scan: Scan, tick: int, stamp_s: float, angle_min_rad: float,

@@ -474,7 +474,7 @@ def _split_tag(schema: str, tag: Any) -> tuple[str, int]:
 ClockMode = Literal["lockstep", "realtime", "mavlink"]
 
 
-class Clock(Message, tag="lcnav.Clock/1"):
+class Clock(Message, frozen=True, tag="lcnav.Clock/1"):
     """Simulation clock tick: tick k covers [t_s, t_s + dt_s)."""
 
     tick: int
@@ -483,7 +483,7 @@ class Clock(Message, tag="lcnav.Clock/1"):
     mode: ClockMode
 
 
-class Pose(Message, tag="lcnav.Pose/1"):
+class Pose(Message, frozen=True, tag="lcnav.Pose/1"):
     """Robot pose in the world frame (ENU, m, rad) and body velocities (m/s, rad/s)."""
 
     tick: int
@@ -495,7 +495,7 @@ class Pose(Message, tag="lcnav.Pose/1"):
     frame_id: str = "world"
 
 
-class Scan(Message, tag="lcnav.Scan/1"):
+class Scan(Message, frozen=True, tag="lcnav.Scan/1"):
     """Planar range scan; beam i has angle angle_min_rad + i * angle_increment_rad (body frame).
 
     ``pose`` is (x_m, y_m, theta_rad) of the robot when the scan was taken; ``ranges`` in m,
@@ -513,7 +513,7 @@ class Scan(Message, tag="lcnav.Scan/1"):
 ObstacleKind = Literal["ellipse", "circle", "rectangle", "polygon"]
 
 
-class _WithEllipse(_Validated):
+class _WithEllipse(_Validated, frozen=True):
     """Base of the entries that hold an ``ellipse``: its A >= B, which its type cannot say.
     (Each subclass declares the field where it stands in its wire order.)"""
 
@@ -528,7 +528,7 @@ class _WithEllipse(_Validated):
             )
 
 
-class TruthObstacle(_WithEllipse):
+class TruthObstacle(_WithEllipse, frozen=True):
     """One true obstacle: enclosing ellipse (h, k, A, B, Omega), polygon vertices (m, world;
     empty unless kind is rectangle/polygon) and velocity (m/s, world)."""
 
@@ -542,7 +542,7 @@ class TruthObstacle(_WithEllipse):
     vy_m_s: Finite = 0.0
 
 
-class Truth(Message, tag="lcnav.Truth/1"):
+class Truth(Message, frozen=True, tag="lcnav.Truth/1"):
     """Ground truth from the world: every obstacle and the target (x_m, y_m, radius_m)."""
 
     tick: int
@@ -550,7 +550,7 @@ class Truth(Message, tag="lcnav.Truth/1"):
     target: tuple[Finite, Finite, NonNeg]
 
 
-class Track(_WithEllipse):
+class Track(_WithEllipse, frozen=True):
     """One obstacle seen by the navigator: ellipse (h, k, A, B, Omega), its 5x5 covariance,
     points of the last fit, last time seen (s) and velocity (m/s, world)."""
 
@@ -565,7 +565,7 @@ class Track(_WithEllipse):
     vy_m_s: Finite = 0.0
 
 
-class Obstacles(Message, tag="lcnav.Obstacles/1"):
+class Obstacles(Message, frozen=True, tag="lcnav.Obstacles/1"):
     """Obstacle set for the navigator, from truth perception or from the estimator."""
 
     tick: int
@@ -573,7 +573,7 @@ class Obstacles(Message, tag="lcnav.Obstacles/1"):
     tracks: tuple[Track, ...]
 
 
-class Goal(Message, tag="lcnav.Goal/1"):
+class Goal(Message, frozen=True, tag="lcnav.Goal/1"):
     """Target position (m, world) and the radius (m) within which it counts as reached."""
 
     x_m: Finite
@@ -581,7 +581,7 @@ class Goal(Message, tag="lcnav.Goal/1"):
     radius_m: Positive
 
 
-class CmdVel(Message, tag="lcnav.CmdVel/1"):
+class CmdVel(Message, frozen=True, tag="lcnav.CmdVel/1"):
     """Velocity command (m/s, rad/s) answering ``tick`` (-1 in real time, tied to no tick)."""
 
     tick: Annotated[int, Meta(ge=-1)]
@@ -595,7 +595,7 @@ FilterKind = Literal["none", "vehicle", "ellipse", "scan", "brake", "mover",
                      "escape"]  # safety.FILTER_NAMES
 
 
-class NavState(Message, tag="lcnav.NavState/1"):
+class NavState(Message, frozen=True, tag="lcnav.NavState/1"):
     """Navigator internals for one tick (SPEC §3): controller, avoided obstacle, direction
     (+1 clockwise, -1 counter-clockwise, 0 none), angles (rad), nominal and applied commands,
     adaptive terms G_v (m/s) and G_w (rad/s), T_s (s), Lyapunov V and the stability check."""
@@ -625,7 +625,7 @@ class NavState(Message, tag="lcnav.NavState/1"):
     filter_stability_ok: bool = True  # eq 17 with the layer's change in place of G_w
 
 
-class SafetyState(Message, tag="lcnav.SafetyState/1"):
+class SafetyState(Message, frozen=True, tag="lcnav.SafetyState/1"):
     """The safety layer on one tick (lcnav_core.safety): the method's command (v, w before
     the layer), the applied one, by how much the layer changed them, what made it act
     (`filter`: none, vehicle limits, an ellipse, a raw scan point, or braking with no safe
@@ -650,7 +650,7 @@ KNOWN_EVENT_KINDS = ("collision", "reached", "timeout", "started", "stopped_stal
                      "struck_while_stopped")
 
 
-class WorldEvent(Message, tag="lcnav.WorldEvent/1"):
+class WorldEvent(Message, frozen=True, tag="lcnav.WorldEvent/1"):
     """A discrete world event (kind: see KNOWN_EVENT_KINDS) with a free-text detail."""
 
     tick: int
@@ -658,7 +658,7 @@ class WorldEvent(Message, tag="lcnav.WorldEvent/1"):
     detail: str = ""
 
 
-class VehicleStatus(Message, tag="lcnav.VehicleStatus/1"):
+class VehicleStatus(Message, frozen=True, tag="lcnav.VehicleStatus/1"):
     """Autopilot link state from the MAVLink bridge; ``valid`` is False when its data is stale."""
 
     autopilot: Literal["ardupilot", "px4"]
@@ -671,7 +671,7 @@ class VehicleStatus(Message, tag="lcnav.VehicleStatus/1"):
     commanding: bool = False
 
 
-class ServiceStats(Message, tag="lcnav.ServiceStats/1"):
+class ServiceStats(Message, frozen=True, tag="lcnav.ServiceStats/1"):
     """Per-service counters: messages received/published/dropped per topic name, drop reasons,
     and latency per hop in ms as [p50, p99, max, n] (n = number of samples)."""
 
@@ -685,7 +685,7 @@ class ServiceStats(Message, tag="lcnav.ServiceStats/1"):
     )
 
 
-class RunResult(Message, tag="lcnav.RunResult/1"):
+class RunResult(Message, frozen=True, tag="lcnav.RunResult/1"):
     """The outcome of a run as the world saw it: the fields of `lcnav sim`'s result.json
     (metrics of SPEC §4), published once when the episode ends."""
 
@@ -712,7 +712,7 @@ class RunResult(Message, tag="lcnav.RunResult/1"):
     max_obstacle_switches_1s: Count = 0
 
 
-class VehicleLimits(Message, tag="lcnav.VehicleLimits/1"):
+class VehicleLimits(Message, frozen=True, tag="lcnav.VehicleLimits/1"):
     """What the vehicle can do, read from its autopilot's parameters by the MAVLink bridge
     (services/mavlink/params.py says which parameter gives which field); the navigator and its
     safety layer plan with it. Published before the run starts and repeated (1 Hz) so a late
@@ -741,7 +741,7 @@ class VehicleLimits(Message, tag="lcnav.VehicleLimits/1"):
     fallbacks: dict[str, str] = msgspec.field(default_factory=dict)
 
 
-class LogGap(Message, tag="lcnav.LogGap/1"):
+class LogGap(Message, frozen=True, tag="lcnav.LogGap/1"):
     """What the logger received and did not write to its channel (MCAP channel
     ``lcnav/log/gap``, never on the bus): ``count`` messages, ``size_bytes`` of payload, of key
     expression ``topic``, received between ``first_s`` and ``last_s`` (wall clock, s), for
@@ -781,7 +781,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {cls.SCHEMA: cls for cls in _TYPES}
 """Schema name -> message class."""
 
 _ANY_DECODER: "msgspec.json.Decoder[Message]" = msgspec.json.Decoder(
-    Union[tuple(MESSAGE_TYPES.values())]  # type: ignore[valid-type]  # noqa: UP007
+    Union[tuple(MESSAGE_TYPES.values())]  # noqa: UP007
 )
 
 

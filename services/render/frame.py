@@ -91,7 +91,9 @@ class View:
         return View(width_px, height_px, x_m, y_m, min(width_px, height_px) / span_m)
 
 
-def world_to_pixel(points_m: FloatArray | Sequence[Sequence[float]], view: View) -> FloatArray:
+def world_to_pixel(
+    points_m: FloatArray | Sequence[float] | Sequence[Sequence[float]], view: View
+) -> FloatArray:
     """World points (..., 2) in metres -> pixel coordinates (..., 2) as (column, row), floats.
 
     Pixel centres are at integer coordinates: the world point `view.centre` maps to
@@ -216,7 +218,7 @@ class SnapshotBuilder:
         """Queue one decoded message of topic `name` for folding."""
         if name not in FOLDED or (name == "scan" and not self.keep_scan):
             return
-        if name == "goal":
+        if isinstance(msg, msgs.Goal):
             # The world repeats the goal at 1 Hz for late joiners, stamped when it was set: a
             # repeat changes nothing and is not a late message.
             key = (msg.x_m, msg.y_m, msg.radius_m)

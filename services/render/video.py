@@ -14,6 +14,7 @@ import threading
 from fractions import Fraction
 from pathlib import Path
 from types import TracebackType
+from typing import cast
 
 import av
 import cv2
@@ -120,7 +121,7 @@ class VideoWriter:
 
     def _encode(self, image_bgr: NDArray[np.uint8]) -> None:
         # OpenCV's BGR -> I420 is several times faster than letting swscale do it.
-        yuv = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2YUV_I420)
+        yuv = cast("NDArray[np.uint8]", cv2.cvtColor(image_bgr, cv2.COLOR_BGR2YUV_I420))
         # Wraps the array, no copy: from_ndarray's copy holds the GIL ~0.4 ms a frame, which
         # the drawing thread then waits for. `yuv` is new each frame and never written again,
         # so the encoder may hold on to it (look-ahead presets do) for as long as it likes.
