@@ -37,7 +37,7 @@ Def = ast.FunctionDef | ast.AsyncFunctionDef
 
 def _span(node: ast.stmt) -> int:
     """Lines of a statement, from its first decorator to its last line."""
-    decorators = getattr(node, "decorator_list", [])
+    decorators: list[ast.expr] = getattr(node, "decorator_list", [])
     first = min([node.lineno] + [d.lineno for d in decorators])
     assert node.end_lineno is not None
     return node.end_lineno - first + 1
