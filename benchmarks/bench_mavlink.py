@@ -47,7 +47,7 @@ class FakeVehicle:
         self._t.start()
 
     def send(self, *msgs: Any) -> float:
-        data = b"".join(codec.encode(self.mav, m) for m in msgs)
+        data = codec.encode_all(self.mav, msgs)
         with self.lock:
             assert self.sock is not None
             t = time.monotonic()
@@ -72,7 +72,7 @@ class FakeVehicle:
                 t = time.monotonic()
                 if not data:
                     return
-                for m in self.rx.parse_buffer(data) or []:
+                for m in codec.decode_all(self.rx, data):
                     if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
                         self.arrivals.append((t, m.vx))
 

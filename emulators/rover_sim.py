@@ -835,7 +835,7 @@ class _Channel:
     def send(self, msgs: Sequence[MavMessage]) -> None:
         if self.client is None or not msgs:
             return
-        data = b"".join(codec.encode(self.mav, m) for m in msgs)
+        data = codec.encode_all(self.mav, msgs)
         try:
             self.client.sendall(data)
         except OSError:
@@ -950,10 +950,9 @@ class RoverServer:
         if not data:
             ch.close()  # the client went; the port takes the next one
             return
-        msgs = ch.mav.parse_buffer(data) or []
-        for msg in msgs:
+        for msg in codec.decode_all(ch.mav, data):
             if msg.get_type() == "BAD_DATA":
-                if "signature" in str(getattr(msg, "reason", "")).lower():
+                if codec.refused_by_signing(msg):
                     self.rejected_unsigned += 1
                 else:
                     self.bad_packets += 1

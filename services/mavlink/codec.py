@@ -28,7 +28,7 @@ import math
 import os
 import struct
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, ClassVar, Literal
@@ -152,6 +152,24 @@ def encode(mav: Any, msg: MavMessage) -> bytes:
     buf: bytes = msg.pack(mav)
     mav.seq = (mav.seq + 1) % 256
     return bytes(buf)
+
+
+def encode_all(mav: Any, msgs: Iterable[MavMessage]) -> bytes:
+    """:func:`encode` each of ``msgs`` in order, as one write."""
+    return b"".join(encode(mav, m) for m in msgs)
+
+
+def decode_all(mav: Any, data: bytes) -> list[MavMessage]:
+    """The messages in ``data`` (with ``mav``'s parser state: a message split across reads
+    comes out whole from the read that completes it). Garbage and refused signatures come back
+    as ``BAD_DATA`` messages (``robust_parsing``): :func:`refused_by_signing` tells which."""
+    return list(mav.parse_buffer(data) or [])
+
+
+def refused_by_signing(bad_data: MavMessage) -> bool:
+    """Is this ``BAD_DATA`` a message refused by signing (unsigned, or badly signed) rather
+    than bytes that are not MAVLink?"""
+    return "signature" in str(getattr(bad_data, "reason", "")).lower()
 
 
 # --- signing keys ---------------------------------------------------------------------------------

@@ -361,8 +361,8 @@ class LinkLogic:
         self.mode_request = None
         self.note(f"engage requested: switching to {self.strategy.guided_mode}")
 
-    def on_bad_data(self, reason: str) -> None:
-        if "signature" in reason.lower():
+    def on_bad_data(self, msg: MavMessage) -> None:
+        if codec.refused_by_signing(msg):
             self.rejected_unsigned += 1
         else:
             self.bad_packets += 1
@@ -371,7 +371,7 @@ class LinkLogic:
         self._now = now
         kind = msg.get_type()
         if kind == "BAD_DATA":
-            self.on_bad_data(str(getattr(msg, "reason", "")))
+            self.on_bad_data(msg)
             return
         if kind == "HEARTBEAT":
             self._on_heartbeat(msg, now)
@@ -1008,7 +1008,7 @@ class VehicleLink:
     def _receive(self, data: bytes) -> None:
         if not data:
             return
-        msgs = self._mav.parse_buffer(data) or []
+        msgs = codec.decode_all(self._mav, data)
         now = self.clock()
         new_pose: PoseSample | None = None
         with self.lock:
@@ -1026,7 +1026,7 @@ class VehicleLink:
             msgs = self.logic.poll(self.clock())
             if not msgs:
                 return
-            data = b"".join(codec.encode(self._mav, m) for m in msgs)
+            data = codec.encode_all(self._mav, msgs)
         transport.write(data)
         if self.on_send is not None:
             self.on_send(data, self.clock())

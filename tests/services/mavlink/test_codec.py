@@ -225,3 +225,26 @@ def test_garbage_is_bad_data_not_an_exception() -> None:
     rx, _ = codec.new_mavlink(1, 1)
     msgs = rx.parse_buffer(b"\x01\x02\x03 not mavlink")
     assert msgs and all(m.get_type() == "BAD_DATA" for m in msgs)
+    assert not any(codec.refused_by_signing(m) for m in msgs)
+
+
+def test_signing_both_ways_and_an_unsigned_message_refused(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    key_file = tmp_path / "key"
+    key_file.write_bytes(b"abc\n")
+    key = codec.load_signing_key(key_file)
+    assert key == codec.signing_key_from_passphrase("abc")
+    with pytest.raises(LcnavInputError, match="cannot read it"):
+        codec.load_signing_key(tmp_path / "missing")
+    tx, _ = codec.new_mavlink(255, 191)
+    rx, _ = codec.new_mavlink(1, 1)
+    for mav in (tx, rx):
+        codec.enable_signing(mav, key, link_id=1, allow_unsigned=lambda _m, _id: False,
+                             now_wall_s=1420070400 + 10.0)
+    assert tx.signing.timestamp == 10 * 100_000  # 10 us units since 2015-01-01
+    hb = codec.heartbeat()
+    signed = codec.decode_all(rx, codec.encode_all(tx, [hb, hb]))
+    assert [m.get_type() for m in signed] == ["HEARTBEAT", "HEARTBEAT"]
+    plain, _ = codec.new_mavlink(255, 191)
+    refused = codec.decode_all(rx, codec.encode(plain, hb))
+    assert [m.get_type() for m in refused] == ["BAD_DATA"]
+    assert codec.refused_by_signing(refused[0])
