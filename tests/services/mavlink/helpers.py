@@ -50,11 +50,9 @@ class RawClient:
         self.sock = socket.create_connection(("127.0.0.1", port), timeout=2.0)
         self.tx, _ = codec.new_mavlink(sysid, 190)
         self.rx, _ = codec.new_mavlink(sysid, 190)
-        if signing_key is not None:
-            self.tx.signing.secret_key = signing_key
-            self.tx.signing.sign_outgoing = True
-            self.tx.signing.link_id = 7
-            self.tx.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+        if signing_key is not None:  # signs what it sends; reads whatever comes back
+            codec.enable_signing(self.tx, signing_key, link_id=7,
+                                 allow_unsigned=lambda _mav, _msg_id: True, now_wall_s=time.time())
         self.inbox: list[Any] = []
 
     def close(self) -> None:
@@ -72,7 +70,7 @@ class RawClient:
             data = self.sock.recv(65536)
             if not data:
                 raise ConnectionError("simulator closed the connection")
-            self.inbox.extend(self.rx.parse_buffer(data) or [])
+            self.inbox.extend(codec.decode_all(self.rx, data))
 
     def wait_msg(
         self,
