@@ -822,13 +822,10 @@ class _Channel:
         self.client = sock
         self.mav, _ = codec.new_mavlink(SYSID, COMPID, self.sink)
         if self.signing_key is not None:
-            sg = self.mav.signing
-            sg.secret_key = self.signing_key
-            sg.sign_outgoing = True
-            sg.link_id = 0
-            # ArduPilot accepts only RADIO_STATUS unsigned once signing is on.
-            sg.allow_unsigned_callback = lambda _mav, msg_id: msg_id == 109
-            sg.timestamp = int(max(0.0, now_wall_s - 1420070400) * 1e5)
+            # ArduPilot accepts only RADIO_STATUS (109) unsigned once signing is on.
+            codec.enable_signing(self.mav, self.signing_key, link_id=0,
+                                 allow_unsigned=lambda _mav, msg_id: msg_id == 109,
+                                 now_wall_s=now_wall_s)
 
     def close(self) -> None:
         if self.client is not None:
@@ -838,7 +835,7 @@ class _Channel:
     def send(self, msgs: Sequence[MavMessage]) -> None:
         if self.client is None or not msgs:
             return
-        data = b"".join(codec.encode(self.mav, m) for m in msgs)
+        data = codec.encode_all(self.mav, msgs)
         try:
             self.client.sendall(data)
         except OSError:
@@ -953,10 +950,9 @@ class RoverServer:
         if not data:
             ch.close()  # the client went; the port takes the next one
             return
-        msgs = ch.mav.parse_buffer(data) or []
-        for msg in msgs:
+        for msg in codec.decode_all(ch.mav, data):
             if msg.get_type() == "BAD_DATA":
-                if "signature" in str(getattr(msg, "reason", "")).lower():
+                if codec.refused_by_signing(msg):
                     self.rejected_unsigned += 1
                 else:
                     self.bad_packets += 1
@@ -967,16 +963,6 @@ class RoverServer:
             for other in self.channels:
                 other.send(box.broadcast)
             ch.send(box.reply)
-
-
-def load_signing_key(path: str) -> bytes:
-    """Read a signing key file (raw 32 bytes, 64 hex digits, or a passphrase)."""
-    try:
-        with open(path, "rb") as f:
-            content = f.read()
-    except OSError as e:
-        raise LcnavInputError(f"signing key file {path!r}: cannot read it ({e.strerror})") from e
-    return codec.signing_key_from_bytes(content, where=f"signing key file {path!r}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -1041,7 +1027,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         origin_delay_s=origin,
         physics_hz=args.physics_hz,
     )
-    key = load_signing_key(args.signing_key) if args.signing_key else None
+    key = codec.load_signing_key(args.signing_key) if args.signing_key else None
     server = RoverServer(
         params, host=args.host, ports=[args.port, *args.extra_port], signing_key=key
     )

@@ -37,8 +37,7 @@ import functools
 import re
 import sys
 import threading
-from collections.abc import Sequence
-from typing import Annotated, Any, ClassVar, Literal, TypeVar, Union
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, TypeVar, Union
 
 import msgspec
 import msgspec.inspect as mi
@@ -113,11 +112,6 @@ Covariance = tuple[_Row5, _Row5, _Row5, _Row5, _Row5]
 #: ``$`` also matches before a final newline: ``(?!\n)`` refuses "reached\n" (and is read the
 #: same way by JSON Schema's ECMA-262 regular expressions).
 Identifier = Annotated[str, Meta(pattern="^[a-z][a-z0-9_]*(?!\n)$")]
-
-
-def _check_ellipse(e: Sequence[float]) -> None:
-    if not e[2] >= e[3]:
-        raise ValueError(f"`ellipse` semi-axes must satisfy A >= B, got A={e[2]!r} < B={e[3]!r}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -474,27 +468,24 @@ def _split_tag(schema: str, tag: Any) -> tuple[str, int]:
 
 
 # ---------------------------------------------------------------------------------------------
-# The payloads. Field order is the wire order; add fields at the end, never reuse a name.
+# The payloads. Field order is the wire order (``stamp_s`` and ``seq`` first, from Message);
+# add fields at the end, never reuse a name.
 
 ClockMode = Literal["lockstep", "realtime", "mavlink"]
 
 
-class Clock(Message, tag="lcnav.Clock/1"):
+class Clock(Message, frozen=True, tag="lcnav.Clock/1"):
     """Simulation clock tick: tick k covers [t_s, t_s + dt_s)."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     t_s: Finite
     dt_s: Positive
     mode: ClockMode
 
 
-class Pose(Message, tag="lcnav.Pose/1"):
+class Pose(Message, frozen=True, tag="lcnav.Pose/1"):
     """Robot pose in the world frame (ENU, m, rad) and body velocities (m/s, rad/s)."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     x_m: Finite
     y_m: Finite
@@ -504,15 +495,13 @@ class Pose(Message, tag="lcnav.Pose/1"):
     frame_id: str = "world"
 
 
-class Scan(Message, tag="lcnav.Scan/1"):
+class Scan(Message, frozen=True, tag="lcnav.Scan/1"):
     """Planar range scan; beam i has angle angle_min_rad + i * angle_increment_rad (body frame).
 
     ``pose`` is (x_m, y_m, theta_rad) of the robot when the scan was taken; ``ranges`` in m,
     None meaning no return (beyond range_max_m or a dropout).
     """
 
-    stamp_s: Finite
-    seq: int
     tick: int
     pose: tuple[Finite, Finite, Finite]
     angle_min_rad: Finite
@@ -524,7 +513,22 @@ class Scan(Message, tag="lcnav.Scan/1"):
 ObstacleKind = Literal["ellipse", "circle", "rectangle", "polygon"]
 
 
-class TruthObstacle(_Validated):
+class _WithEllipse(_Validated, frozen=True):
+    """Base of the entries that hold an ``ellipse``: its A >= B, which its type cannot say.
+    (Each subclass declares the field where it stands in its wire order.)"""
+
+    if TYPE_CHECKING:
+        ellipse: Ellipse
+
+    def _check(self) -> None:
+        e = self.ellipse
+        if not e[2] >= e[3]:
+            raise ValueError(
+                f"`ellipse` semi-axes must satisfy A >= B, got A={e[2]!r} < B={e[3]!r}"
+            )
+
+
+class TruthObstacle(_WithEllipse, frozen=True):
     """One true obstacle: enclosing ellipse (h, k, A, B, Omega), polygon vertices (m, world;
     empty unless kind is rectangle/polygon) and velocity (m/s, world)."""
 
@@ -537,21 +541,16 @@ class TruthObstacle(_Validated):
     vx_m_s: Finite = 0.0
     vy_m_s: Finite = 0.0
 
-    def _check(self) -> None:
-        _check_ellipse(self.ellipse)
 
-
-class Truth(Message, tag="lcnav.Truth/1"):
+class Truth(Message, frozen=True, tag="lcnav.Truth/1"):
     """Ground truth from the world: every obstacle and the target (x_m, y_m, radius_m)."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     obstacles: tuple[TruthObstacle, ...]
     target: tuple[Finite, Finite, NonNeg]
 
 
-class Track(_Validated):
+class Track(_WithEllipse, frozen=True):
     """One obstacle seen by the navigator: ellipse (h, k, A, B, Omega), its 5x5 covariance,
     points of the last fit, last time seen (s) and velocity (m/s, world)."""
 
@@ -565,35 +564,26 @@ class Track(_Validated):
     vx_m_s: Finite = 0.0
     vy_m_s: Finite = 0.0
 
-    def _check(self) -> None:
-        _check_ellipse(self.ellipse)
 
-
-class Obstacles(Message, tag="lcnav.Obstacles/1"):
+class Obstacles(Message, frozen=True, tag="lcnav.Obstacles/1"):
     """Obstacle set for the navigator, from truth perception or from the estimator."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     source: Literal["truth", "estimated"]
     tracks: tuple[Track, ...]
 
 
-class Goal(Message, tag="lcnav.Goal/1"):
+class Goal(Message, frozen=True, tag="lcnav.Goal/1"):
     """Target position (m, world) and the radius (m) within which it counts as reached."""
 
-    stamp_s: Finite
-    seq: int
     x_m: Finite
     y_m: Finite
     radius_m: Positive
 
 
-class CmdVel(Message, tag="lcnav.CmdVel/1"):
+class CmdVel(Message, frozen=True, tag="lcnav.CmdVel/1"):
     """Velocity command (m/s, rad/s) answering ``tick`` (-1 in real time, tied to no tick)."""
 
-    stamp_s: Finite
-    seq: int
     tick: Annotated[int, Meta(ge=-1)]
     v_m_s: Finite
     w_rad_s: Finite
@@ -605,13 +595,11 @@ FilterKind = Literal["none", "vehicle", "ellipse", "scan", "brake", "mover",
                      "escape"]  # safety.FILTER_NAMES
 
 
-class NavState(Message, tag="lcnav.NavState/1"):
+class NavState(Message, frozen=True, tag="lcnav.NavState/1"):
     """Navigator internals for one tick (SPEC §3): controller, avoided obstacle, direction
     (+1 clockwise, -1 counter-clockwise, 0 none), angles (rad), nominal and applied commands,
     adaptive terms G_v (m/s) and G_w (rad/s), T_s (s), Lyapunov V and the stability check."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     controller: Controller
     avoided_id: Annotated[int, Meta(ge=-1)]
@@ -637,15 +625,13 @@ class NavState(Message, tag="lcnav.NavState/1"):
     filter_stability_ok: bool = True  # eq 17 with the layer's change in place of G_w
 
 
-class SafetyState(Message, tag="lcnav.SafetyState/1"):
+class SafetyState(Message, frozen=True, tag="lcnav.SafetyState/1"):
     """The safety layer on one tick (lcnav_core.safety): the method's command (v, w before
     the layer), the applied one, by how much the layer changed them, what made it act
     (`filter`: none, vehicle limits, an ellipse, a raw scan point, or braking with no safe
     speed) and the smallest barrier value h_min (m; clearance beyond margin and stopping
     distance; None when nothing is near)."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     v_unfiltered_m_s: Finite
     w_unfiltered_rad_s: Finite
@@ -664,21 +650,17 @@ KNOWN_EVENT_KINDS = ("collision", "reached", "timeout", "started", "stopped_stal
                      "struck_while_stopped")
 
 
-class WorldEvent(Message, tag="lcnav.WorldEvent/1"):
+class WorldEvent(Message, frozen=True, tag="lcnav.WorldEvent/1"):
     """A discrete world event (kind: see KNOWN_EVENT_KINDS) with a free-text detail."""
 
-    stamp_s: Finite
-    seq: int
     tick: int
     kind: Identifier
     detail: str = ""
 
 
-class VehicleStatus(Message, tag="lcnav.VehicleStatus/1"):
+class VehicleStatus(Message, frozen=True, tag="lcnav.VehicleStatus/1"):
     """Autopilot link state from the MAVLink bridge; ``valid`` is False when its data is stale."""
 
-    stamp_s: Finite
-    seq: int
     autopilot: Literal["ardupilot", "px4"]
     mode: str
     armed: bool
@@ -689,12 +671,10 @@ class VehicleStatus(Message, tag="lcnav.VehicleStatus/1"):
     commanding: bool = False
 
 
-class ServiceStats(Message, tag="lcnav.ServiceStats/1"):
+class ServiceStats(Message, frozen=True, tag="lcnav.ServiceStats/1"):
     """Per-service counters: messages received/published/dropped per topic name, drop reasons,
     and latency per hop in ms as [p50, p99, max, n] (n = number of samples)."""
 
-    stamp_s: Finite
-    seq: int
     service: str
     received: dict[str, Count] = msgspec.field(default_factory=dict)
     published: dict[str, Count] = msgspec.field(default_factory=dict)
@@ -705,12 +685,10 @@ class ServiceStats(Message, tag="lcnav.ServiceStats/1"):
     )
 
 
-class RunResult(Message, tag="lcnav.RunResult/1"):
+class RunResult(Message, frozen=True, tag="lcnav.RunResult/1"):
     """The outcome of a run as the world saw it: the fields of `lcnav sim`'s result.json
     (metrics of SPEC §4), published once when the episode ends."""
 
-    stamp_s: Finite
-    seq: int
     outcome: Literal["reached", "collision", "timeout", "stopped", "struck_while_stopped"]
     I_v: NonNeg
     I_w: NonNeg
@@ -734,7 +712,7 @@ class RunResult(Message, tag="lcnav.RunResult/1"):
     max_obstacle_switches_1s: Count = 0
 
 
-class VehicleLimits(Message, tag="lcnav.VehicleLimits/1"):
+class VehicleLimits(Message, frozen=True, tag="lcnav.VehicleLimits/1"):
     """What the vehicle can do, read from its autopilot's parameters by the MAVLink bridge
     (services/mavlink/params.py says which parameter gives which field); the navigator and its
     safety layer plan with it. Published before the run starts and repeated (1 Hz) so a late
@@ -748,8 +726,6 @@ class VehicleLimits(Message, tag="lcnav.VehicleLimits/1"):
     vehicle keeps the last command when commands stop. ``params``: every parameter's value
     as used (read, or the default). ``fallbacks``: parameter -> why its default was used."""
 
-    stamp_s: Finite
-    seq: int
     autopilot: Literal["ardupilot", "px4"]
     kinematic: Literal["unicycle", "ackermann"]
     r_min_m: NonNeg
@@ -765,15 +741,13 @@ class VehicleLimits(Message, tag="lcnav.VehicleLimits/1"):
     fallbacks: dict[str, str] = msgspec.field(default_factory=dict)
 
 
-class LogGap(Message, tag="lcnav.LogGap/1"):
+class LogGap(Message, frozen=True, tag="lcnav.LogGap/1"):
     """What the logger received and did not write to its channel (MCAP channel
     ``lcnav/log/gap``, never on the bus): ``count`` messages, ``size_bytes`` of payload, of key
     expression ``topic``, received between ``first_s`` and ``last_s`` (wall clock, s), for
     ``reason`` (``queue full``: over the logger's memory budget; ``too large``: over the topic's
     size limit; ``bad payload``: failed validation; ``unknown topic``; ``write error``)."""
 
-    stamp_s: Finite
-    seq: int
     topic: str
     reason: str
     count: Annotated[int, Meta(ge=1)]
@@ -807,7 +781,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {cls.SCHEMA: cls for cls in _TYPES}
 """Schema name -> message class."""
 
 _ANY_DECODER: "msgspec.json.Decoder[Message]" = msgspec.json.Decoder(
-    Union[tuple(MESSAGE_TYPES.values())]  # type: ignore[valid-type]  # noqa: UP007
+    Union[tuple(MESSAGE_TYPES.values())]  # noqa: UP007
 )
 
 

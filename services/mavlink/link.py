@@ -361,8 +361,8 @@ class LinkLogic:
         self.mode_request = None
         self.note(f"engage requested: switching to {self.strategy.guided_mode}")
 
-    def on_bad_data(self, reason: str) -> None:
-        if "signature" in reason.lower():
+    def on_bad_data(self, msg: MavMessage) -> None:
+        if codec.refused_by_signing(msg):
             self.rejected_unsigned += 1
         else:
             self.bad_packets += 1
@@ -371,7 +371,7 @@ class LinkLogic:
         self._now = now
         kind = msg.get_type()
         if kind == "BAD_DATA":
-            self.on_bad_data(str(getattr(msg, "reason", "")))
+            self.on_bad_data(msg)
             return
         if kind == "HEARTBEAT":
             self._on_heartbeat(msg, now)
@@ -947,13 +947,9 @@ class VehicleLink:
             return False
         mav, _ = codec.new_mavlink(self.p.source_system, self.p.source_component)
         if self.p.signing_key is not None:
-            sg = mav.signing
-            sg.secret_key = self.p.signing_key
-            sg.sign_outgoing = True
-            sg.link_id = self.p.signing_link_id
-            sg.allow_unsigned_callback = lambda _mav, _msg_id: False
-            # Signing timestamps count 10 us since 2015-01-01 and must never go back.
-            sg.timestamp = int(max(0.0, time.time() - 1420070400) * 1e5)
+            codec.enable_signing(mav, self.p.signing_key, link_id=self.p.signing_link_id,
+                                 allow_unsigned=lambda _mav, _msg_id: False,
+                                 now_wall_s=time.time())
         with self.lock:
             self._transport, self._mav = transport, mav
             self.logic.on_connected(self.clock(), first=self._opened == 0)
@@ -1012,7 +1008,7 @@ class VehicleLink:
     def _receive(self, data: bytes) -> None:
         if not data:
             return
-        msgs = self._mav.parse_buffer(data) or []
+        msgs = codec.decode_all(self._mav, data)
         now = self.clock()
         new_pose: PoseSample | None = None
         with self.lock:
@@ -1030,7 +1026,7 @@ class VehicleLink:
             msgs = self.logic.poll(self.clock())
             if not msgs:
                 return
-            data = b"".join(codec.encode(self._mav, m) for m in msgs)
+            data = codec.encode_all(self._mav, msgs)
         transport.write(data)
         if self.on_send is not None:
             self.on_send(data, self.clock())
