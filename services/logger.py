@@ -45,9 +45,11 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import functools
+import io
 import json
 import math
-import queue
+import struct
 import sys
 import threading
 import time
@@ -55,8 +57,11 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import IO, Any, ClassVar
 
+import msgspec
 import yaml
 import zenoh
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from lcnav_core.config import from_mapping
@@ -77,6 +82,9 @@ QUEUE_MAX = 200_000
 QUEUE_MAX_BYTES = 64 * 1024 * 1024
 """Default payload bytes buffered between Zenoh's thread and the writer (LoggerParams)."""
 TRAIL_PERIOD_S = 0.5
+QUEUE_HOP = "queue->logger"
+"""Latency entry of the logger's stats: receive to written into the MCAP writer (ms), the
+oldest sample of each batch the writer takes; it grows when the writer falls behind."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,9 +247,19 @@ FOXGLOVE_SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
-def _time(t_s: float) -> dict[str, int]:
-    sec = math.floor(t_s)
-    return {"sec": sec, "nsec": min(round((t_s - sec) * 1e9), 999_999_999)}
+_ENC = msgspec.json.Encoder()
+_NS = 1_000_000_000
+TRAIL_PERIOD_NS = int(TRAIL_PERIOD_S * _NS)
+SCENE_REFRESH_S = 1.0
+"""An unchanged scene (truth, obstacles, influence, goal) is written again after this long (s
+of receive time), so a reader that starts mid-file or a recovered piece shows it soon."""
+ENTITY_CACHE_MAX = 8192
+"""Encoded scene entities kept for reuse (moving obstacles make new ones each tick)."""
+
+
+def _time(t_ns: int) -> dict[str, int]:
+    sec, nsec = divmod(t_ns, _NS)
+    return {"sec": sec, "nsec": nsec}
 
 
 def _yaw(theta: float) -> dict[str, float]:
@@ -256,9 +274,23 @@ def _rgba(r: float, g: float, b: float, a: float) -> dict[str, float]:
     return {"r": r, "g": g, "b": b, "a": a}
 
 
-def _entity(t_s: float, eid: str, **prims: list[dict[str, Any]]) -> dict[str, Any]:
+_ORIGIN = _pose(0, 0, 0)
+
+
+def _numbers(data: bytes) -> bytes:
+    """``data`` if it holds no ``null``: msgspec writes a non-finite float as null, which the
+    Foxglove schemas (numbers only) refuse, so such a message is a write error instead."""
+    if b"null" in data:
+        raise ValueError("a derived Foxglove value is not finite (JSON has no inf or NaN)")
+    return data
+
+
+def _entity_rest(eid: str, cylinders: Sequence[dict[str, Any]] = (),
+                 lines: Sequence[dict[str, Any]] = ()) -> bytes:
+    """A SceneEntity's JSON after its timestamp (``,"frame_id":...}``). It holds everything
+    but the time, so an entity that does not change is encoded once (``Viz`` caches it) and
+    only its timestamp is written in front of it at each emission."""
     ent: dict[str, Any] = {
-        "timestamp": _time(t_s),
         "frame_id": "world",
         "id": eid,
         # lifetime 0 = until replaced or deleted; each update starts with a delete-all
@@ -268,14 +300,13 @@ def _entity(t_s: float, eid: str, **prims: list[dict[str, Any]]) -> dict[str, An
         "arrows": [],
         "cubes": [],
         "spheres": [],
-        "cylinders": [],
-        "lines": [],
+        "cylinders": cylinders,
+        "lines": lines,
         "triangles": [],
         "texts": [],
         "models": [],
     }
-    ent.update(prims)
-    return ent
+    return b"," + _numbers(_ENC.encode(ent))[1:]
 
 
 def _cylinder(
@@ -306,20 +337,29 @@ def _ellipse_line(
         a = 2 * math.pi * i / n
         ex, ey = A * math.cos(a), B * math.sin(a)
         pts.append({"x": h + c * ex - s * ey, "y": k + s * ex + c * ey, "z": 0.02})
+    return _line(1, 0.02, pts, color)
+
+
+def _line(kind: int, thickness_m: float, points: list[dict[str, float]],
+          color: dict[str, float]) -> dict[str, Any]:
     return {
-        "type": 1,
-        "pose": _pose(0, 0, 0),
-        "thickness": 0.02,
+        "type": kind,  # 0 LINE_STRIP, 1 LINE_LOOP
+        "pose": _ORIGIN,
+        "thickness": thickness_m,
         "scale_invariant": False,
-        "points": pts,
+        "points": points,
         "color": color,
         "colors": [],
         "indices": [],
     }
 
 
-def _scene(t_s: float, entities: list[dict[str, Any]]) -> dict[str, Any]:
-    return {"deletions": [{"timestamp": _time(t_s), "type": 1, "id": ""}], "entities": entities}
+def _scene(t_ns: int, rests: Sequence[bytes]) -> bytes:
+    """A SceneUpdate (delete-all, then the entities) from entities' ``_entity_rest``."""
+    ts = _ENC.encode(_time(t_ns))
+    head = b'{"timestamp":' + ts
+    return b"".join((b'{"deletions":[{"timestamp":', ts, b',"type":1,"id":""}],"entities":[',
+                     b",".join([head + r for r in rests]), b"]}"))
 
 
 _TRUE = _rgba(0.4, 0.4, 0.4, 0.8)
@@ -328,111 +368,162 @@ _EI = _rgba(0.95, 0.6, 0.1, 1.0)
 _TARGET = _rgba(0.1, 0.8, 0.2, 0.6)
 _TRAIL = _rgba(0.9, 0.1, 0.1, 1.0)
 
+def _truth_rest(o: msgs.TruthObstacle) -> bytes:
+    if o.vertices:
+        pts = [{"x": x, "y": y, "z": 0.02} for x, y in o.vertices]
+        return _entity_rest(f"truth/{o.id}", lines=[_line(1, 0.03, pts, _TRUE)])
+    return _entity_rest(f"truth/{o.id}", cylinders=[_cylinder(*o.ellipse, color=_TRUE)])
+
+
+def _target_rest(x: float, y: float, r: float) -> bytes:
+    return _entity_rest("target", cylinders=[_cylinder(x, y, r, r, 0.0, _TARGET)])
+
+
+class _Ranges(msgspec.Struct):
+    ranges: msgspec.Raw  # the JSON text of a Scan's ranges; the other members are skipped
+
+
+_RANGES = msgspec.json.Decoder(_Ranges)
+
+_TF = "foxglove.FrameTransform"
+_PIF = "foxglove.PoseInFrame"
+_LS = "foxglove.LaserScan"
+_SU = "foxglove.SceneUpdate"
+
+Derived = list[tuple[str, str, bytes]]
+"""(topic, Foxglove schema name, JSON payload) of the messages derived from one message."""
+
+
+class _RobotViz:
+    """One robot's topics and what was last written on them."""
+
+    def __init__(self, robot: str, trail_points: int) -> None:
+        base = f"/viz/{robot}"
+        self.tf, self.pose, self.scan = f"{base}/tf", f"{base}/pose", f"{base}/scan"
+        self.truth, self.goal, self.trail = f"{base}/truth", f"{base}/goal", f"{base}/trail"
+        self.obstacles, self.influence = f"{base}/obstacles", f"{base}/influence"
+        self.trail_xy: collections.deque[tuple[float, float]] = collections.deque(
+            maxlen=trail_points)
+        self.last_trail_ns: int | None = None
+        # scene name -> (what it showed, when it was written, ns)
+        self.scenes: dict[str, tuple[Any, int]] = {}
+
 
 class Viz:
-    """Turns lcnav messages into Foxglove messages: ``derive(robot, msg, t_s) -> [(topic,
-    schema, dict)]`` with t_s the receive time (s, wall clock, like the MCAP log time)."""
+    """Turns lcnav messages into Foxglove messages: ``derive(robot, msg, t_ns) -> [(topic,
+    schema, JSON bytes)]`` with t_ns the receive time (ns, wall clock, like the MCAP log time).
+
+    Per message: the transform, the pose and the laser scan (cheap: one small encode each).
+    Scenes (truth, obstacles with their ellipses of influence, goal) are written when what they
+    show changes, and again every ``SCENE_REFRESH_S`` while it does not: each SceneUpdate
+    replaces the whole scene (delete-all, lifetime 0), so Foxglove shows the last one until the
+    next, and one per tick of an unchanged world would only repeat it. Each entity is encoded
+    once per content and reused (only its timestamp is new); the trail at most every
+    ``TRAIL_PERIOD_S``."""
 
     def __init__(self, params: LoggerParams) -> None:
         self.p = params
-        self.trails: dict[str, collections.deque[tuple[float, float]]] = {}
-        self.last_trail_t: dict[str, float] = {}
+        self.grow_m = params.robot_radius_m + params.margin_m
+        self._robots: dict[str, _RobotViz] = {}
+        self._rests: dict[Any, bytes] = {}
 
-    def derive(self, robot: str, m: msgs.Message, t_s: float) -> list[tuple[str, str, Any]]:
+    def derive(self, robot: str, m: msgs.Message, t_ns: int, payload: bytes) -> Derived:
+        """What Foxglove is shown of ``m``, received at ``t_ns`` as ``payload`` (its JSON)."""
         derive = self._BY_TYPE.get(type(m))
-        return derive(self, f"/viz/{robot}", robot, m, t_s) if derive is not None else []
+        if derive is None:
+            return []
+        rv = self._robots.get(robot)
+        if rv is None:
+            rv = self._robots[robot] = _RobotViz(robot, self.p.trail_points)
+        return derive(self, rv, m, t_ns, payload)
 
-    def _of_pose(self, base: str, robot: str, m: msgs.Pose,
-                 t_s: float) -> list[tuple[str, str, Any]]:
-        out: list[tuple[str, str, Any]] = [
-            (f"{base}/tf", "foxglove.FrameTransform", {
-                "timestamp": _time(t_s),
+    def _changed(self, rv: _RobotViz, scene: str, shown: Any, t_ns: int) -> bool:
+        """True (and noted) when ``scene`` must be written: first, changed, or due again."""
+        last = rv.scenes.get(scene)
+        if last is not None and last[0] == shown and t_ns - last[1] < SCENE_REFRESH_S * _NS:
+            return False
+        rv.scenes[scene] = (shown, t_ns)
+        return True
+
+    def _rest(self, key: Any, make: Callable[..., bytes], *args: Any) -> bytes:
+        """``make(*args)``, an entity's ``_entity_rest``, encoded once per ``key``."""
+        rest = self._rests.get(key)
+        if rest is None:
+            if len(self._rests) >= ENTITY_CACHE_MAX:
+                self._rests.clear()
+            rest = self._rests[key] = make(*args)
+        return rest
+
+    def _of_pose(self, rv: _RobotViz, m: msgs.Pose, t_ns: int, _: bytes) -> Derived:
+        ts = _time(t_ns)
+        pose = _pose(m.x_m, m.y_m, m.theta_rad)
+        out = [
+            (rv.tf, _TF, _ENC.encode({
+                "timestamp": ts,
                 "parent_frame_id": m.frame_id,
                 "child_frame_id": "base_link",
                 "translation": {"x": m.x_m, "y": m.y_m, "z": 0.0},
-                "rotation": _yaw(m.theta_rad),
-            }),
-            (f"{base}/pose", "foxglove.PoseInFrame", {
-                "timestamp": _time(t_s),
-                "frame_id": m.frame_id,
-                "pose": _pose(m.x_m, m.y_m, m.theta_rad),
-            }),
+                "rotation": pose["orientation"],
+            })),
+            (rv.pose, _PIF, _ENC.encode({"timestamp": ts, "frame_id": m.frame_id, "pose": pose})),
         ]
-        trail = self.trails.setdefault(robot, collections.deque(maxlen=self.p.trail_points))
+        trail = rv.trail_xy
         trail.append((m.x_m, m.y_m))
-        if t_s - self.last_trail_t.get(robot, -math.inf) >= TRAIL_PERIOD_S and len(trail) > 1:
-            self.last_trail_t[robot] = t_s
-            line = {
-                "type": 0,
-                "pose": _pose(0, 0, 0),
-                "thickness": 0.03,
-                "scale_invariant": False,
-                "points": [{"x": x, "y": y, "z": 0.01} for x, y in trail],
-                "color": _TRAIL,
-                "colors": [],
-                "indices": [],
-            }
-            out.append((f"{base}/trail", "foxglove.SceneUpdate",
-                        _scene(t_s, [_entity(t_s, "trail", lines=[line])])))
+        last = rv.last_trail_ns
+        if (last is None or t_ns - last >= TRAIL_PERIOD_NS) and len(trail) > 1:
+            rv.last_trail_ns = t_ns
+            line = _line(0, 0.03, [{"x": x, "y": y, "z": 0.01} for x, y in trail], _TRAIL)
+            out.append((rv.trail, _SU, _scene(t_ns, [_entity_rest("trail", lines=[line])])))
         return out
 
-    def _of_scan(self, base: str, robot: str, m: msgs.Scan,
-                 t_s: float) -> list[tuple[str, str, Any]]:
+    def _of_scan(self, rv: _RobotViz, m: msgs.Scan, t_ns: int, payload: bytes) -> Derived:
         n = len(m.ranges)
-        return [(f"{base}/scan", "foxglove.LaserScan", {
-            "timestamp": _time(t_s),
-            "frame_id": "base_link",
-            "pose": _pose(0, 0, 0),
-            "start_angle": m.angle_min_rad,
-            "end_angle": m.angle_min_rad + m.angle_increment_rad * max(n - 1, 0),
+        end = m.angle_min_rad + m.angle_increment_rad * max(n - 1, 0)
+        # The ranges as the payload spells them (validated numbers and nulls): formatting
+        # the floats again would cost more than all the rest.
+        ranges = bytes(_RANGES.decode(payload).ranges)
+        if b"null" in ranges:
             # JSON has no inf: a value beyond range_max shows as no return.
-            "ranges": [r if r is not None else m.range_max_m * 2 for r in m.ranges],
+            beyond = min(m.range_max_m * 2, sys.float_info.max)
+            ranges = ranges.replace(b"null", _ENC.encode(beyond))
+        return [(rv.scan, _LS, _numbers(_ENC.encode({
+            "timestamp": _time(t_ns),
+            "frame_id": "base_link",
+            "pose": _ORIGIN,
+            "start_angle": m.angle_min_rad,
+            "end_angle": end,
+            "ranges": msgspec.Raw(ranges),
             "intensities": [],
-        })]
+        })))]
 
-    def _of_truth(self, base: str, robot: str, m: msgs.Truth,
-                  t_s: float) -> list[tuple[str, str, Any]]:
-        ents = []
-        for o in m.obstacles:
-            if o.vertices:
-                pts = [{"x": x, "y": y, "z": 0.02} for x, y in o.vertices]
-                prim = {"lines": [{
-                    "type": 1,
-                    "pose": _pose(0, 0, 0),
-                    "thickness": 0.03,
-                    "scale_invariant": False,
-                    "points": pts,
-                    "color": _TRUE,
-                    "colors": [],
-                    "indices": [],
-                }]}
-            else:
-                prim = {"cylinders": [_cylinder(*o.ellipse, color=_TRUE)]}
-            ents.append(_entity(t_s, f"truth/{o.id}", **prim))
-        x, y, r = m.target
-        ents.append(_entity(t_s, "target", cylinders=[_cylinder(x, y, r, r, 0.0, _TARGET)]))
-        return [(f"{base}/truth", "foxglove.SceneUpdate", _scene(t_s, ents))]
 
-    def _of_obstacles(self, base: str, robot: str, m: msgs.Obstacles,
-                      t_s: float) -> list[tuple[str, str, Any]]:
-        grow = self.p.robot_radius_m + self.p.margin_m
+    def _of_truth(self, rv: _RobotViz, m: msgs.Truth, t_ns: int, _: bytes) -> Derived:
+        if not self._changed(rv, "truth", (m.obstacles, m.target), t_ns):
+            return []
+        rests = [self._rest(o, _truth_rest, o) for o in m.obstacles]
+        rests.append(self._rest(("target", m.target), _target_rest, *m.target))
+        return [(rv.truth, _SU, _scene(t_ns, rests))]
+
+    def _of_obstacles(self, rv: _RobotViz, m: msgs.Obstacles, t_ns: int, _: bytes) -> Derived:
+        shown = (m.source, tuple([(t.id, t.ellipse) for t in m.tracks]))
+        if not self._changed(rv, "obstacles", shown, t_ns):
+            return []
+        grow = self.grow_m
         est, ei = [], []
-        for tr_ in m.tracks:
-            h, k, A, B, om = tr_.ellipse
-            est.append(_entity(t_s, f"{m.source}/{tr_.id}",
-                               cylinders=[_cylinder(h, k, A, B, om, _EST)]))
-            ei.append(_entity(t_s, f"ei/{tr_.id}",
-                              lines=[_ellipse_line(h, k, A + grow, B + grow, om, _EI)]))
-        return [(f"{base}/obstacles", "foxglove.SceneUpdate", _scene(t_s, est)),
-                (f"{base}/influence", "foxglove.SceneUpdate", _scene(t_s, ei))]
+        for tid, (h, k, A, B, om) in shown[1]:
+            est.append(self._rest((m.source, tid, h, k, A, B, om), _entity_rest,
+                                  f"{m.source}/{tid}", [_cylinder(h, k, A, B, om, _EST)]))
+            ei.append(self._rest(("ei", tid, h, k, A, B, om), _entity_rest, f"ei/{tid}",
+                                 (), [_ellipse_line(h, k, A + grow, B + grow, om, _EI)]))
+        return [(rv.obstacles, _SU, _scene(t_ns, est)), (rv.influence, _SU, _scene(t_ns, ei))]
 
-    def _of_goal(self, base: str, robot: str, m: msgs.Goal,
-                 t_s: float) -> list[tuple[str, str, Any]]:
+    def _of_goal(self, rv: _RobotViz, m: msgs.Goal, t_ns: int, _: bytes) -> Derived:
+        if not self._changed(rv, "goal", (m.x_m, m.y_m, m.radius_m), t_ns):
+            return []
         goal = _cylinder(m.x_m, m.y_m, m.radius_m, m.radius_m, 0.0, _TARGET)
-        return [(f"{base}/goal", "foxglove.SceneUpdate",
-                 _scene(t_s, [_entity(t_s, "goal", cylinders=[goal])]))]
+        return [(rv.goal, _SU, _scene(t_ns, [_entity_rest("goal", cylinders=[goal])]))]
 
-    _BY_TYPE: ClassVar[dict[type, Callable[..., list[tuple[str, str, Any]]]]] = {
+    _BY_TYPE: ClassVar[dict[type, Callable[..., Derived]]] = {
         msgs.Pose: _of_pose, msgs.Scan: _of_scan, msgs.Truth: _of_truth,
         msgs.Obstacles: _of_obstacles, msgs.Goal: _of_goal,
     }
@@ -442,51 +533,144 @@ class Viz:
 # The recorder.
 
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+"""An MCAP Message record up to its data: opcode, record length, channel id, sequence, log
+time, publish time (the layout of mcap.records.Message.write)."""
+
+
+class _Writer(Writer):
+    """mcap's Writer with ``add_message`` in one function: the record packed in one go into the
+    open chunk, the same indexes and statistics kept (the stock method builds a Message object
+    and writes it field by field, 4x the time). Bytes identical to the stock method's (tested);
+    when this mcap version's internals are not the ones it knows, the stock method is used."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._fast = False
+        chunk = getattr(self, "_Writer__chunk_builder", None)
+        stats = getattr(self, "_Writer__statistics", None)
+        if (chunk is not None and stats is not None
+                and hasattr(chunk, "message_indices") and hasattr(chunk, "num_messages")
+                and isinstance(getattr(chunk.record_writer, "_buffer", None), io.BytesIO)
+                and hasattr(stats, "channel_message_counts")
+                and hasattr(self, "_Writer__finalize_chunk")):
+            self._chunk, self._stats, self._fast = chunk, stats, True
+            self._chunk_size: int = self._Writer__chunk_size  # type: ignore[attr-defined]
+            self._finalize: Callable[[], None] = self._Writer__finalize_chunk  # type: ignore[attr-defined]
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
+                    sequence: int = 0) -> None:
+        if not self._fast:
+            super().add_message(channel_id, log_time, data, publish_time, sequence)
+            return
+        st, cb = self._stats, self._chunk
+        if st.message_count == 0 or log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        if cb.num_messages == 0 or log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        buf = cb.record_writer._buffer
+        index = cb.message_indices.get(channel_id)
+        if index is None:
+            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id,
+                                                                  records=[])
+        index.records.append((log_time, buf.tell()))
+        cb.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence,
+                                     log_time, publish_time))
+        buf.write(data)
+        if buf.tell() > self._chunk_size:
+            self._finalize()
+
+
+@functools.cache
+def _schema_json(cls: type[msgs.Message]) -> bytes:
+    """The JSON Schema of a message type as stored in MCAP (generated once per type)."""
+    return json.dumps(cls.json_schema(), separators=(",", ":")).encode()
+
+
+class _Route:
+    """What the writer needs of one key expression, worked out on its first message."""
+
+    __slots__ = ("cid", "hop", "name", "robot", "spec")
+
+    def __init__(self, ref: topics.TopicRef) -> None:
+        self.spec = ref.spec
+        self.robot = ref.robot
+        self.name = ref.name
+        self.hop = f"{ref.name}->logger"
+        self.cid = 0  # MCAP channel id, registered with the first message written
+
+
+def _publish_ns(ts: Any, recv_ns: int) -> int:
+    """Publish time (ns) of a Zenoh timestamp (None: not stamped, the receive time)."""
+    return int(ts.get_time().timestamp() * 1e9) if ts is not None else recv_ns
+
+
 class Recorder:
-    """MCAP writing with its own thread: ``offer`` from any thread, ``close`` to finish."""
+    """MCAP writing with its own thread: ``offer`` from any thread, ``close`` to finish.
+
+    Between Zenoh's thread and the writer is a deque (appending and popping are atomic and
+    take no lock); the writer sleeps on an event only when the deque is empty and takes what
+    is queued in batches, under the write lock, closing the open chunk every
+    ``FLUSH_PERIOD_S``. The bytes queued are the bytes admitted minus the bytes written, each
+    counter moved by one side only."""
+
+    BATCH = 512
+    """Messages written per hold of the write lock (the flush waits at most one batch)."""
 
     def __init__(self, path: Path, params: LoggerParams, robot: str) -> None:
         self.path = path
         self.robot = robot
         self.viz = Viz(params) if params.viz else None
         self._fh: IO[bytes] = open(path, "xb")  # noqa: SIM115 - closed in close(); x: never overwrite
-        self._writer = Writer(self._fh, chunk_size=CHUNK_SIZE, compression=CompressionType.LZ4)
+        self._writer = _Writer(self._fh, chunk_size=CHUNK_SIZE, compression=CompressionType.LZ4)
         self._writer.start(profile="", library="lcnav-logger")
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
-        self._queue: queue.Queue[tuple[str, bytes, int, int] | None] = queue.Queue(QUEUE_MAX)
+        self._routes: dict[str, _Route] = {}
+        self._limits: dict[str, int] = {}  # key expression -> max bytes (-1: not a topic)
+        self._queue: collections.deque[tuple[str, bytes, int, Any]] = collections.deque()
+        self._wake = threading.Event()
         self.max_bytes = params.queue_max_bytes
-        self._queued_bytes = 0  # payload bytes in the queue or being written
+        self._in_bytes = 0  # payload bytes admitted (offer side, under _qlock)
+        self._out_bytes = 0  # payload bytes written or given up (writer thread only)
         self._qlock = threading.Lock()
         # (key expression, reason) -> [count, bytes, first ns, last ns], not yet written
         self._gaps: dict[tuple[str, str], list[int]] = {}
         self.gap_records = 0
         self.counters = tr._Counters()
         self._wlock = threading.Lock()
-        self._stop = threading.Event()
+        self._closing = False
         self.next_stats_seq = 0
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
-        self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
         self._thread.start()
-        self._flusher.start()
 
     # Zenoh's thread: enqueue only.
     def on_sample(self, sample: zenoh.Sample) -> None:
         recv_ns = time.time_ns()
         key = str(sample.key_expr)
-        if not self._admissible(key, len(sample.payload), recv_ns):
-            return  # refused before it is copied out of Zenoh
-        ts = sample.timestamp
-        pub_ns = int(ts.get_time().timestamp() * 1e9) if ts is not None else recv_ns
-        self._enqueue(key, sample.payload.to_bytes(), recv_ns, pub_ns)
+        payload = sample.payload
+        if self._admissible(key, len(payload), recv_ns):  # else refused before it is copied
+            # the publish time is worked out by the writer, off Zenoh's thread
+            self._enqueue(key, payload.to_bytes(), recv_ns, sample.timestamp)
 
     def _admissible(self, key: str, n_bytes: int, recv_ns: int) -> bool:
         """False (counted, gap record) for a sample over its topic's limit or the budget."""
-        try:
-            limit: int | None = topics.lookup(key).max_bytes
-        except KeyError:
-            limit = None  # the writer counts an unknown topic
-        if limit is not None and n_bytes > limit:
+        limit = self._limits.get(key)
+        if limit is None:
+            try:
+                limit = topics.lookup(key).max_bytes
+            except KeyError:
+                limit = -1  # the writer counts an unknown topic
+            if len(self._limits) < 4096:  # keys are few; a flood of odd ones is not kept
+                self._limits[key] = limit
+        if n_bytes > limit >= 0:
             self._lost(key, "too large", n_bytes, recv_ns)
             return False
         if n_bytes > self.max_bytes:
@@ -499,19 +683,20 @@ class Recorder:
         if self._admissible(key, len(payload), recv_ns):
             self._enqueue(key, payload, recv_ns, pub_ns)
 
-    def _enqueue(self, key: str, payload: bytes, recv_ns: int, pub_ns: int) -> None:
-        """Queue an admissible sample within the byte budget, or count it as lost."""
+    def _enqueue(self, key: str, payload: bytes, recv_ns: int, pub: Any) -> None:
+        """Queue an admissible sample within the byte budget, or count it as lost. ``pub``: the
+        publish time (ns), or the Zenoh timestamp to read it from, or None."""
         n = len(payload)
         with self._qlock:
-            full = self._queued_bytes + n > self.max_bytes
+            full = (self._in_bytes - self._out_bytes + n > self.max_bytes
+                    or len(self._queue) >= QUEUE_MAX)
             if not full:
-                try:
-                    self._queue.put_nowait((key, payload, recv_ns, pub_ns))
-                    self._queued_bytes += n
-                except queue.Full:
-                    full = True
+                self._in_bytes += n
+                self._queue.append((key, payload, recv_ns, pub))
         if full:
             self._lost(key, "queue full", n, recv_ns)
+        elif not self._wake.is_set():
+            self._wake.set()
 
     def _lost(self, key: str, reason: str, n_bytes: int, recv_ns: int,
               drop_reason: str | None = None) -> None:
@@ -542,64 +727,64 @@ class Recorder:
                               reason=reason, count=count, size_bytes=n_bytes,
                               first_s=first_ns / 1e9, last_s=last_ns / 1e9)
             cid = self._channel(topics.LOG_GAP_CHANNEL, msgs.LogGap.SCHEMA,
-                                msgs.LogGap.json_schema())
+                                _schema_json(msgs.LogGap))
             self._writer.add_message(cid, log_time=first_ns, publish_time=last_ns,
                                      data=rec.encode(), sequence=rec.seq)
             self.gap_records += 1
 
-    def _channel(self, topic: str, schema_name: str, schema: dict[str, Any]) -> int:
+    def _channel(self, topic: str, schema_name: str, schema: bytes) -> int:
         cid = self._channels.get(topic)
         if cid is None:
             sid = self._schemas.get(schema_name)
             if sid is None:
                 sid = self._writer.register_schema(
-                    name=schema_name,
-                    encoding="jsonschema",
-                    data=json.dumps(schema, separators=(",", ":")).encode(),
-                )
+                    name=schema_name, encoding="jsonschema", data=schema)
                 self._schemas[schema_name] = sid
             cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             self._channels[topic] = cid
         return cid
 
-    def _write(self, key: str, payload: bytes, recv_ns: int, pub_ns: int) -> None:
-        name = _topic_name(key)
+    def _viz_channel(self, topic: str, schema_name: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            schema = json.dumps(FOXGLOVE_SCHEMAS[schema_name], separators=(",", ":")).encode()
+            cid = self._channel(topic, schema_name, schema)
+        return cid
+
+    def _write(self, key: str, payload: bytes, recv_ns: int, pub: Any) -> None:
+        """Validate one sample and write it (and what Foxglove derives from it), or count it
+        lost. The caller holds the write lock."""
+        route = self._routes.get(key)
+        if route is None:
+            try:
+                route = _Route(topics.parse(key))
+            except KeyError:
+                self._lost(key, "unknown topic", len(payload), recv_ns, "unknown topic")
+                return
+            self._routes[key] = route
         try:
-            ref = topics.parse(key)
-        except KeyError:
-            self._lost(key, "unknown topic", len(payload), recv_ns, "unknown topic")
-            return
-        try:
-            m = ref.spec.decode(payload)
+            m = route.spec.decode(payload)
         except msgs.MessageTooLargeError:
             self._lost(key, "too large", len(payload), recv_ns)
             return
         except msgs.MessageError as exc:
             self._lost(key, "bad payload", len(payload), recv_ns,
-                       f"{name}: bad {exc.field or 'payload'}")
+                       f"{route.name}: bad {exc.field or 'payload'}")
             return
-        with self.counters.lock:
-            self.counters.received[name] += 1
-            self.counters.add_latency(f"{name}->logger", max(recv_ns - pub_ns, 0) / 1e6)
-        cls = ref.spec.type
-        with self._wlock:
-            cid = self._channel(key, cls.SCHEMA, cls.json_schema())
-            self._writer.add_message(
-                cid,
-                log_time=recv_ns,
-                data=payload,
-                publish_time=pub_ns,
-                sequence=m.seq & 0xFFFFFFFF,
-            )
-            if self.viz is not None:
-                for topic, schema_name, body in self.viz.derive(ref.robot, m, recv_ns / 1e9):
-                    vid = self._channel(topic, schema_name, FOXGLOVE_SCHEMAS[schema_name])
-                    self._writer.add_message(
-                        vid,
-                        log_time=recv_ns,
-                        publish_time=pub_ns,
-                        data=json.dumps(body, separators=(",", ":"), allow_nan=False).encode(),
-                    )
+        pub_ns = pub if type(pub) is int else _publish_ns(pub, recv_ns)
+        counters = self.counters
+        with counters.lock:
+            counters.received[route.name] += 1
+            counters.add_latency(route.hop, max(recv_ns - pub_ns, 0) / 1e6)
+        cid = route.cid
+        if not cid:
+            cls = route.spec.type
+            cid = route.cid = self._channel(key, cls.SCHEMA, _schema_json(cls))
+        add = self._writer.add_message
+        add(cid, recv_ns, payload, pub_ns, m.seq & 0xFFFFFFFF)
+        if self.viz is not None:
+            for topic, schema_name, data in self.viz.derive(route.robot, m, recv_ns, payload):
+                add(self._viz_channel(topic, schema_name), recv_ns, data, pub_ns)
 
     def write_stats(self) -> msgs.ServiceStats:
         """Record the logger's counters on ``lcnav/<robot>/stats/logger`` directly (at close,
@@ -608,48 +793,57 @@ class Recorder:
         st = self.counters.snapshot(SERVICE, now_ns / 1e9, self.next_stats_seq)
         key = topics.stats_key(self.robot, SERVICE)
         with self._wlock:
-            cid = self._channel(key, msgs.ServiceStats.SCHEMA, msgs.ServiceStats.json_schema())
+            cid = self._channel(key, msgs.ServiceStats.SCHEMA, _schema_json(msgs.ServiceStats))
             self._writer.add_message(
                 cid, log_time=now_ns, publish_time=now_ns, data=st.encode(), sequence=st.seq
             )
         return st
 
     def _run(self) -> None:
+        q, wake = self._queue, self._wake
+        next_flush = time.monotonic() + FLUSH_PERIOD_S
         while True:
-            item = self._queue.get()
-            if item is None:
-                return
-            try:
-                self._write(*item)
-            except Exception as exc:  # a bug in one message must not stop the recording
-                self._lost(item[0], "write error", len(item[1]), item[2], "logger write error")
-                print(
-                    f"lcnav-logger: cannot write a message of {item[0]}: {exc!r}", file=sys.stderr
-                )
-            finally:
-                with self._qlock:  # its memory is free once written
-                    self._queued_bytes -= len(item[1])
-
-    def _flush_loop(self) -> None:
-        while not self._stop.wait(FLUSH_PERIOD_S):
+            if not q:
+                if self._closing:
+                    return
+                wake.clear()
+                if not q and not self._closing:  # re-checked after the clear: an append or
+                    # a close in between set it again
+                    wake.wait(max(next_flush - time.monotonic(), 0.0))
             with self._wlock:
-                self._write_gaps()
-                self._writer.flush()
+                n = min(len(q), self.BATCH)
+                oldest_ns = q[0][2] if n else 0
+                for _ in range(n):
+                    item = q.popleft()
+                    try:
+                        self._write(*item)
+                    except Exception as exc:  # a bug in one message must not stop the recording
+                        self._lost(item[0], "write error", len(item[1]), item[2],
+                                   "logger write error")
+                        print(f"lcnav-logger: cannot write a message of {item[0]}: {exc!r}",
+                              file=sys.stderr)
+                    self._out_bytes += len(item[1])  # its memory is free once written
+                if n:  # how long the oldest of the batch waited: the queue's lag
+                    with self.counters.lock:
+                        self.counters.add_latency(QUEUE_HOP, (time.time_ns() - oldest_ns) / 1e6)
+                if time.monotonic() >= next_flush:
+                    next_flush = time.monotonic() + FLUSH_PERIOD_S
+                    self._write_gaps()
+                    self._writer.flush()
 
     def queued_bytes(self) -> int:
         """Payload bytes queued or being written now (at most ``max_bytes``)."""
         with self._qlock:
-            return self._queued_bytes
+            return self._in_bytes - self._out_bytes
 
     def pending(self) -> int:
-        return self._queue.qsize()
+        return len(self._queue)
 
     def close(self) -> msgs.ServiceStats:
         """Write what is queued, the final stats and the MCAP summary; close the file."""
-        self._queue.put(None)
+        self._closing = True
+        self._wake.set()
         self._thread.join()
-        self._stop.set()
-        self._flusher.join()
         with self._wlock:
             self._write_gaps()
         st = self.write_stats()

@@ -171,9 +171,10 @@ def test_render_what_a_truncated_log_holds(
     n_whole = _frames(whole)
     assert n_whole > 20 and "warning" not in err
     frames = []
+    data_end = _chunk_ends(full_log)[-1][0]  # the summary after it holds no message
     for frac in (0.3, 0.6, 0.9):
         cut = tmp_path / f"cut{frac}.mcap"
-        cut.write_bytes(data[: int(len(data) * frac)])
+        cut.write_bytes(data[: int(data_end * frac)])
         video = tmp_path / f"cut{frac}.mp4"
         rc, out, err = _lcnav(["render", str(cut), "-o", str(video), *args], capsys)
         assert rc == 0, err
