@@ -597,7 +597,7 @@ def _schema_json(cls: type[msgs.Message]) -> bytes:
 class _Route:
     """What the writer needs of one key expression, worked out on its first message."""
 
-    __slots__ = ("cid", "hop", "name", "robot", "spec")
+    __slots__ = ("cid", "hop", "name", "robot", "spec", "viz_failed")
 
     def __init__(self, ref: topics.TopicRef) -> None:
         self.spec = ref.spec
@@ -605,11 +605,19 @@ class _Route:
         self.name = ref.name
         self.hop = f"{ref.name}->logger"
         self.cid = 0  # MCAP channel id, registered with the first message written
+        self.viz_failed = False  # said once on stderr
 
 
 def _publish_ns(ts: Any, recv_ns: int) -> int:
-    """Publish time (ns) of a Zenoh timestamp (None: not stamped, the receive time)."""
-    return int(ts.get_time().timestamp() * 1e9) if ts is not None else recv_ns
+    """Publish time (ns since the Unix epoch) of a Zenoh timestamp (None: not stamped, the
+    receive time). Read as NTP64 nanoseconds: exact, and 1/15 of the time of the datetime
+    that ``get_time`` builds (kept for a Zenoh without ``get_time_as_ntp64``)."""
+    if ts is None:
+        return recv_ns
+    try:
+        return int(ts.get_time_as_ntp64().as_nanos())
+    except AttributeError:
+        return int(ts.get_time().timestamp() * 1e9)
 
 
 class Recorder:
@@ -783,7 +791,17 @@ class Recorder:
         add = self._writer.add_message
         add(cid, recv_ns, payload, pub_ns, m.seq & 0xFFFFFFFF)
         if self.viz is not None:
-            for topic, schema_name, data in self.viz.derive(route.robot, m, recv_ns, payload):
+            try:
+                derived = self.viz.derive(route.robot, m, recv_ns, payload)
+            except Exception as exc:  # the message is recorded; only its picture is missing
+                with counters.lock:
+                    counters.drop_reasons[f"{route.name}: no viz"] += 1
+                if not route.viz_failed:
+                    route.viz_failed = True
+                    print(f"lcnav-logger: no Foxglove view of a {route.name} message (further "
+                          f"ones counted as '{route.name}: no viz'): {exc!r}", file=sys.stderr)
+                return
+            for topic, schema_name, data in derived:
                 add(self._viz_channel(topic, schema_name), recv_ns, data, pub_ns)
 
     def write_stats(self) -> msgs.ServiceStats:
