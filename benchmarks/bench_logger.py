@@ -5,7 +5,9 @@ Run by hand from the repo root: ``.venv/bin/python benchmarks/bench_logger.py``.
 
 1. Floor: the stock mcap ``Writer`` alone (this process, the logger's chunk size and LZ4) on
    the same Scan payloads (64 beams, the SPEC default sensor), and the logger's own write path
-   (``Recorder._write``: validate, write, derive /viz) on them, viz on and off.
+   (``Recorder._write``: validate, write, derive /viz) on them, viz on and off. Both in CPU
+   time of this process (``time.process_time``), which other processes' load disturbs less
+   than the wall clock.
 2. Throughput: a real logger process; this process puts the encoded Scans on Zenoh (the bytes
    prepared in advance, so the publisher is not what limits) at stepped rates for a few seconds
    each. A step passes when the logger's stats (``stats/logger``) say every message was
@@ -16,8 +18,9 @@ Run by hand from the repo root: ``.venv/bin/python benchmarks/bench_logger.py``.
 3. Lockstep tick: the bus messages of a lockstep run of the default scenario (a log made by
    ``lcnav up default --lockstep --no-video`` unless ``--log`` names one) replayed tick by tick
    into a real logger process at ``--tick-rate`` ticks/s; the logger process's CPU time
-   (/proc, all its threads: Zenoh's, the writer's) per tick, viz on and off, and the write
-   path alone in this process on the same messages.
+   (/proc, all its threads: Zenoh's, the writer's) per tick, viz on and off, beside its floor
+   measured the same way: a bare Python subscriber process that only takes each sample's key,
+   bytes and timestamp; and the write path alone in this process on the same messages.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -76,12 +80,12 @@ def raw_writer_rate(items: Sequence[Item], n: int) -> float:
         sid = w.register_schema("s", "jsonschema", b"{}")
         cids = {name: w.register_channel(topics.key(ROBOT, name), "json", sid)
                 for name in {name for name, _ in items}}
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for i in range(n):
             name, payload = items[i % len(items)]
             now = time.time_ns()
             w.add_message(cids[name], now, payload, now, i & 0xFFFFFFFF)
-        dt = time.perf_counter() - t0
+        dt = time.process_time() - t0
         w.finish()
     return n / dt
 
@@ -92,12 +96,12 @@ def write_path_s(items: Sequence[Item], n: int, viz: bool) -> float:
         rec = lg.Recorder(Path(d) / "w.mcap", lg.LoggerParams(viz=viz), ROBOT)
         keys = [(topics.key(ROBOT, name), payload) for name, payload in items]
         with rec._wlock:  # the writer thread idles: this thread writes
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             for i in range(n):
                 key, payload = keys[i % len(keys)]
                 now = time.time_ns()
                 rec._write(key, payload, now, now)
-            dt = time.perf_counter() - t0
+            dt = time.process_time() - t0
         st = rec.close()
         assert not st.dropped, st.dropped
     return dt / n
@@ -113,17 +117,45 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-class Logger:
-    """A logger process on its own port, with raw publishers for the given topics."""
+def bare_subscriber(endpoint: str) -> int:
+    """The floor of any Python subscriber: ``lcnav/**`` into a callback that takes the key,
+    payload bytes and timestamp (what the logger's takes) and counts; its count published as
+    ``stats/logger`` every 0.2 s. Runs as ``bench_logger.py --bare-subscriber ENDPOINT``."""
+    n = [0]
 
-    def __init__(self, directory: Path, names: Sequence[str], viz: bool) -> None:
+    def taken(sample: Any) -> None:
+        str(sample.key_expr), sample.payload.to_bytes(), sample.timestamp
+        n[0] += 1
+
+    with tr.open_node(tr.make_config(connect=[endpoint]), ROBOT, "logger") as node:
+        sub = node.session.declare_subscriber(topics.ALL_PATTERN, taken)
+        node.declare_alive()
+        stats = node.publisher("stats/logger")
+        stop = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        while not stop.wait(0.2):
+            stats.publish(m.ServiceStats(stamp_s=time.time(), seq=0, service="bare",
+                                         received={"all": n[0]}))
+        sub.undeclare()
+    return 0
+
+
+class Logger:
+    """A logger process (or the bare subscriber) on its own port, with raw publishers for the
+    given topics."""
+
+    def __init__(self, directory: Path, names: Sequence[str], viz: bool,
+                 bare: bool = False) -> None:
         port = free_port()
         endpoint = [f"tcp/127.0.0.1:{port}"]
         self.node_cm = tr.open_node(tr.make_config(connect=endpoint), ROBOT, "bench")
         self.node = self.node_cm.__enter__()
-        self.proc = spawn("services.logger", "--out", str(directory / "b.mcap"),
-                          *tr.common_argv(ROBOT, connect=endpoint),
-                          *([] if viz else ["--no-viz"]))
+        if bare:
+            self.proc = spawn("benchmarks.bench_logger", "--bare-subscriber", endpoint[0])
+        else:
+            self.proc = spawn("services.logger", "--out", str(directory / "b.mcap"),
+                              *tr.common_argv(ROBOT, connect=endpoint),
+                              *([] if viz else ["--no-viz"]))
         self.node.wait_for_alive(["logger"], timeout_s=60)
         self.stats = self.node.subscribe("stats/logger")
         self.pubs: dict[str, Any] = {}
@@ -219,15 +251,18 @@ def ticks_of(log: Path) -> list[list[Item]]:
 
 
 def tick_step(ticks: Sequence[Sequence[Item]], n_ticks: int, tick_rate: float,
-              viz: bool) -> dict[str, Any]:
-    """A logger process fed ``n_ticks`` ticks at ``tick_rate``: its CPU per tick."""
+              viz: bool, bare: bool = False) -> dict[str, Any]:
+    """A logger process (or the bare subscriber) fed ``n_ticks`` ticks at ``tick_rate``: its
+    CPU per tick."""
     names = sorted({name for t in ticks for name, _ in t})
     counts: dict[str, int] = {}
     for i in range(n_ticks):
         for name, _ in ticks[i % len(ticks)]:
             counts[name] = counts.get(name, 0) + 1
+    if bare:
+        counts = {"all": sum(counts.values())}
     with tempfile.TemporaryDirectory() as d:
-        lgp = Logger(Path(d), names, viz)
+        lgp = Logger(Path(d), names, viz, bare)
         try:
             puts = {name: p.put for name, p in lgp.pubs.items()}
             time.sleep(1.0)  # let the fresh process's start-up work end before measuring
@@ -272,7 +307,10 @@ def main() -> int:
     ap.add_argument("--tick-rate", type=float, default=1000.0,
                     help="ticks/s of the replay (the lockstep goal is 1,000)")
     ap.add_argument("--skip", choices=("throughput", "ticks"), action="append", default=[])
+    ap.add_argument("--bare-subscriber", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.bare_subscriber:
+        return bare_subscriber(args.bare_subscriber)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}, load average {os.getloadavg()[0]:.1f}", flush=True)
 
@@ -321,6 +359,9 @@ def main() -> int:
               f"path alone {1e3 * on * per_tick:.3f} ms/tick with viz, "
               f"{1e3 * off * per_tick:.3f} without (viz: {1e3 * (on - off) * per_tick:.3f} "
               "ms/tick)", flush=True)
+        r = tick_step(ticks, args.ticks, args.tick_rate, False, bare=True)
+        print(f"  floor, a bare Python subscriber (same run): {r['ms_per_tick']:.3f} ms CPU per "
+              f"tick at {r['ticks_per_s']:.0f} ticks/s", flush=True)
         for viz in (True, False):
             r = tick_step(ticks, args.ticks, args.tick_rate, viz)
             print(f"  logger process, viz {'on ' if viz else 'off'}: {r['ms_per_tick']:.3f} ms "

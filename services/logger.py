@@ -18,6 +18,13 @@ topic                       schema                       from
 ``/viz/<r>/trail``          foxglove.SceneUpdate         pose: the path so far (<= 2 Hz)
 ==========================  ===========================  =====================================
 
+The transform, pose and laser scan follow every message. A SceneUpdate replaces the whole
+scene (a delete-all first, entities of lifetime 0), so Foxglove shows the last one until the
+next: the truth, obstacles, influence and goal scenes are written when what they draw changes
+(an obstacles message whose tracks only got a new covariance draws nothing new) and again every
+``SCENE_REFRESH_S`` (1 s) while it does not; their entities are encoded once per content and
+reused. This is what makes /viz cheap: in a lockstep run it adds three small messages per tick.
+
 Crash safety: the mcap writer keeps the open chunk in memory (1 MiB by default), so a killed
 logger would lose everything since the last chunk. Here chunks are small (64 KiB) and a timer
 closes the open chunk and flushes the file every ``FLUSH_PERIOD_S`` (0.25 s): after SIGKILL
@@ -27,7 +34,10 @@ cache, not the disk (no fsync): a process kill loses nothing more, a power cut m
 
 Logging never touches the robot: samples are decoded and written on the logger's own thread;
 Zenoh's callback only enqueues, within a memory budget (``LoggerParams.queue_max_bytes`` of
-payload, ``QUEUE_MAX`` samples), and never blocks. What is not written is never lost silently:
+payload, ``QUEUE_MAX`` samples), and never blocks. The payload written is the one received,
+byte for byte (decoded only to validate it and to derive the Foxglove view). How long samples
+wait for the writer is in the stats too (latency ``queue->logger``: receive to written, ms).
+What is not written is never lost silently:
 a sample refused at the queue (over the budget: reason ``logger queue full``; over its topic's
 size limit, ``too large``) or by the writer (``bad payload``, ``write error``) is counted in the
 logger's ServiceStats (``dropped`` per topic, ``drop_reasons``), recorded on
@@ -47,6 +57,7 @@ import collections
 import dataclasses
 import functools
 import io
+import itertools
 import json
 import math
 import struct
@@ -384,6 +395,9 @@ class _Ranges(msgspec.Struct):
 
 
 _RANGES = msgspec.json.Decoder(_Ranges)
+_SCAN_JSON = (b'{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"base_link","pose":'
+              + _ENC.encode(_ORIGIN)
+              + b',"start_angle":%s,"end_angle":%s,"ranges":%s,"intensities":[]}')
 
 _TF = "foxglove.FrameTransform"
 _PIF = "foxglove.PoseInFrame"
@@ -486,15 +500,12 @@ class Viz:
             # JSON has no inf: a value beyond range_max shows as no return.
             beyond = min(m.range_max_m * 2, sys.float_info.max)
             ranges = ranges.replace(b"null", _ENC.encode(beyond))
-        return [(rv.scan, _LS, _numbers(_ENC.encode({
-            "timestamp": _time(t_ns),
-            "frame_id": "base_link",
-            "pose": _ORIGIN,
-            "start_angle": m.angle_min_rad,
-            "end_angle": end,
-            "ranges": msgspec.Raw(ranges),
-            "intensities": [],
-        })))]
+        if not math.isfinite(end):
+            raise ValueError("the scan's last beam angle is not finite")
+        sec, nsec = divmod(t_ns, _NS)
+        # the members of foxglove.LaserScan in its order (a template: 1/3 of a dict's encode)
+        return [(rv.scan, _LS, _SCAN_JSON % (
+            sec, nsec, _ENC.encode(m.angle_min_rad), _ENC.encode(end), ranges))]
 
 
     def _of_truth(self, rv: _RobotViz, m: msgs.Truth, t_ns: int, _: bytes) -> Derived:
@@ -538,6 +549,17 @@ _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 time, publish time (the layout of mcap.records.Message.write)."""
 
 
+class _MessageIndex(MessageIndex):
+    """mcap's MessageIndex written in one pack instead of two calls per message."""
+
+    def write(self, stream: Any) -> None:
+        recs = self.records
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write(struct.pack(f"<HI{2 * len(recs)}Q", self.channel_id, 16 * len(recs),
+                                 *itertools.chain.from_iterable(recs)))
+        stream.finish_record()
+
+
 class _Writer(Writer):
     """mcap's Writer with ``add_message`` in one function: the record packed in one go into the
     open chunk, the same indexes and statistics kept (the stock method builds a Message object
@@ -577,8 +599,8 @@ class _Writer(Writer):
         buf = cb.record_writer._buffer
         index = cb.message_indices.get(channel_id)
         if index is None:
-            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id,
-                                                                  records=[])
+            index = cb.message_indices[channel_id] = _MessageIndex(channel_id=channel_id,
+                                                                   records=[])
         index.records.append((log_time, buf.tell()))
         cb.num_messages += 1
         buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence,
