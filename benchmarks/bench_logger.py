@@ -192,11 +192,12 @@ def lag_s(st: m.ServiceStats) -> float:
 
 
 def throughput_step(rate_hz: float, seconds: float, viz: bool, max_lag_s: float,
-                    payloads: Sequence[bytes]) -> dict[str, Any]:
-    """One logger process, Scans at one rate: what it received, dropped, its lag, its rate."""
+                    payloads: Sequence[bytes], bare: bool = False) -> dict[str, Any]:
+    """One logger process (or the bare subscriber), Scans at one rate: what it received,
+    dropped, its lag, its rate, its CPU per message."""
     n = int(rate_hz * seconds)
     with tempfile.TemporaryDirectory() as d:
-        lgp = Logger(Path(d), ["scan"], viz)
+        lgp = Logger(Path(d), ["scan"], viz, bare)
         try:
             put = lgp.pubs["scan"].put
             cpu0 = lgp.cpu_s()
@@ -208,11 +209,11 @@ def throughput_step(rate_hz: float, seconds: float, viz: bool, max_lag_s: float,
                     time.sleep(delay)
                 put(payloads[i % len(payloads)])
             pub_s = time.perf_counter() - t0
-            st = lgp.wait_written({"scan": n}, timeout_s=30)
+            st = lgp.wait_written({"all" if bare else "scan": n}, timeout_s=30)
             cpu = lgp.cpu_s() - cpu0
         finally:
             lgp.close()
-    received = st.received.get("scan", 0) if st else 0
+    received = st.received.get("all" if bare else "scan", 0) if st else 0
     dropped = sum(st.dropped.values()) if st else n - received
     lag = lag_s(st) if st else float("inf")
     ok = received == n and dropped == 0 and lag <= max_lag_s
@@ -344,6 +345,12 @@ def main() -> int:
                 print(f"  repeat {rep}: {ok_rate:,.0f} msg/s with zero drops; floor (stock "
                       f"mcap Writer, same run) {floor:,.0f} msg/s: {ok_rate / floor:.0%} of it",
                       flush=True)
+                if rep == 0 and viz:
+                    r = throughput_step(args.rates[0], args.seconds, False, args.max_lag_s,
+                                        payloads, bare=True)
+                    print(f"  floor, a bare Python subscriber at {args.rates[0]:.0f} msg/s: "
+                          f"{r['cpu_us_per_msg']:.1f} us/msg of CPU (the logger's is above)",
+                          flush=True)
             print(f"logger, viz {'on' if viz else 'off'}: median {statistics.median(best):,.0f} "
                   "msg/s sustained with zero drops (per repeat: "
                   + ", ".join(f"{b:,.0f}" for b in best) + ")", flush=True)
