@@ -379,6 +379,7 @@ _EI = _rgba(0.95, 0.6, 0.1, 1.0)
 _TARGET = _rgba(0.1, 0.8, 0.2, 0.6)
 _TRAIL = _rgba(0.9, 0.1, 0.1, 1.0)
 
+
 def _truth_rest(o: msgs.TruthObstacle) -> bytes:
     if o.vertices:
         pts = [{"x": x, "y": y, "z": 0.02} for x, y in o.vertices]
@@ -388,6 +389,16 @@ def _truth_rest(o: msgs.TruthObstacle) -> bytes:
 
 def _target_rest(x: float, y: float, r: float) -> bytes:
     return _entity_rest("target", cylinders=[_cylinder(x, y, r, r, 0.0, _TARGET)])
+
+
+def _estimate_rest(source: str, tid: int, ellipse: tuple[float, ...]) -> bytes:
+    return _entity_rest(f"{source}/{tid}", cylinders=[_cylinder(*ellipse, color=_EST)])
+
+
+def _influence_rest(tid: int, ellipse: tuple[float, ...], grow_m: float) -> bytes:
+    h, k, A, B, om = ellipse
+    return _entity_rest(f"ei/{tid}",
+                        lines=[_ellipse_line(h, k, A + grow_m, B + grow_m, om, _EI)])
 
 
 class _Ranges(msgspec.Struct):
@@ -503,10 +514,9 @@ class Viz:
         if not math.isfinite(end):
             raise ValueError("the scan's last beam angle is not finite")
         sec, nsec = divmod(t_ns, _NS)
-        # the members of foxglove.LaserScan in its order (a template: 1/3 of a dict's encode)
+        # the members of foxglove.LaserScan in its order (a template: half a dict's encode)
         return [(rv.scan, _LS, _SCAN_JSON % (
             sec, nsec, _ENC.encode(m.angle_min_rad), _ENC.encode(end), ranges))]
-
 
     def _of_truth(self, rv: _RobotViz, m: msgs.Truth, t_ns: int, _: bytes) -> Derived:
         if not self._changed(rv, "truth", (m.obstacles, m.target), t_ns):
@@ -521,11 +531,10 @@ class Viz:
             return []
         grow = self.grow_m
         est, ei = [], []
-        for tid, (h, k, A, B, om) in shown[1]:
-            est.append(self._rest((m.source, tid, h, k, A, B, om), _entity_rest,
-                                  f"{m.source}/{tid}", [_cylinder(h, k, A, B, om, _EST)]))
-            ei.append(self._rest(("ei", tid, h, k, A, B, om), _entity_rest, f"ei/{tid}",
-                                 (), [_ellipse_line(h, k, A + grow, B + grow, om, _EI)]))
+        for tid, ellipse in shown[1]:
+            est.append(self._rest((m.source, tid, ellipse), _estimate_rest, m.source, tid,
+                                  ellipse))
+            ei.append(self._rest(("ei", tid, ellipse), _influence_rest, tid, ellipse, grow))
         return [(rv.obstacles, _SU, _scene(t_ns, est)), (rv.influence, _SU, _scene(t_ns, ei))]
 
     def _of_goal(self, rv: _RobotViz, m: msgs.Goal, t_ns: int, _: bytes) -> Derived:
@@ -563,7 +572,7 @@ class _MessageIndex(MessageIndex):
 class _Writer(Writer):
     """mcap's Writer with ``add_message`` in one function: the record packed in one go into the
     open chunk, the same indexes and statistics kept (the stock method builds a Message object
-    and writes it field by field, 4x the time). Bytes identical to the stock method's (tested);
+    and writes it field by field: 3x the time). Bytes identical to the stock method's (tested);
     when this mcap version's internals are not the ones it knows, the stock method is used."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
