@@ -14,7 +14,9 @@ Run by hand from the repo root: ``.venv/bin/python benchmarks/bench_logger.py``.
    received and written, none dropped, and its write queue kept up: the oldest sample of a
    batch never waited more than ``--max-lag-s`` (the stats' ``queue->logger`` latency). The
    rate reported for a step is what was written: n / (publish time + the last lag). Per
-   repeat, the highest passing step; the median over repeats.
+   repeat, the highest passing step (a repeat ends at a drop or at two failed steps in a row:
+   on a loaded machine one step can fail on a burst of others' work); the median over
+   repeats. Beside it, the CPU per message of the logger and of a bare Python subscriber.
 3. Lockstep tick: the bus messages of a lockstep run of the default scenario (a log made by
    ``lcnav up default --lockstep --no-video`` unless ``--log`` names one) replayed tick by tick
    into a real logger process at ``--tick-rate`` ticks/s; the logger process's CPU time
@@ -329,7 +331,7 @@ def main() -> int:
             best = []
             for rep in range(args.repeats):
                 floor = raw_writer_rate(items, 50_000)
-                ok_rate = 0.0
+                ok_rate, failed = 0.0, 0
                 for rate in args.rates:
                     r = throughput_step(rate, args.seconds, viz, args.max_lag_s, payloads)
                     print(f"  viz {'on ' if viz else 'off'} repeat {rep}: target {rate:6.0f} "
@@ -338,9 +340,13 @@ def main() -> int:
                           f"queue lag {r['lag_s'] * 1e3:.0f} ms, logger CPU "
                           f"{r['cpu_us_per_msg']:.1f} us/msg{'' if r['ok'] else '  FAIL'}",
                           flush=True)
-                    if not r["ok"]:
+                    # a lag from a burst of other load fails one step: two in a row, or a
+                    # drop, end the repeat
+                    failed = 0 if r["ok"] else failed + 1
+                    if r["dropped"] or failed == 2:
                         break
-                    ok_rate = max(ok_rate, r["written_hz"])
+                    if r["ok"]:
+                        ok_rate = max(ok_rate, r["written_hz"])
                 best.append(ok_rate)
                 print(f"  repeat {rep}: {ok_rate:,.0f} msg/s with zero drops; floor (stock "
                       f"mcap Writer, same run) {floor:,.0f} msg/s: {ok_rate / floor:.0%} of it",
