@@ -47,10 +47,10 @@ sys.path.insert(0, str(REPO))
 from mcap.reader import make_reader  # noqa: E402
 from mcap.writer import CompressionType, Writer  # noqa: E402
 
-from services import logger as lg  # noqa: E402
 from services.bus import messages as m  # noqa: E402
 from services.bus import topics  # noqa: E402
 from services.bus import transport as tr  # noqa: E402
+from services.record import recorder  # noqa: E402
 from tests.services.zenoh_worker import finish, free_port, spawn  # noqa: E402
 
 ROBOT = "bench"
@@ -77,7 +77,7 @@ def scan(i: int) -> m.Scan:
 def raw_writer_rate(items: Sequence[Item], n: int) -> float:
     """msg/s of the stock mcap Writer alone (one channel per topic, 64 KiB LZ4 chunks)."""
     with tempfile.TemporaryDirectory() as d, open(Path(d) / "raw.mcap", "wb") as fh:
-        w = Writer(fh, chunk_size=lg.CHUNK_SIZE, compression=CompressionType.LZ4)
+        w = Writer(fh, chunk_size=recorder.CHUNK_SIZE, compression=CompressionType.LZ4)
         w.start()
         sid = w.register_schema("s", "jsonschema", b"{}")
         cids = {name: w.register_channel(topics.key(ROBOT, name), "json", sid)
@@ -95,7 +95,7 @@ def raw_writer_rate(items: Sequence[Item], n: int) -> float:
 def write_path_s(items: Sequence[Item], n: int, viz: bool) -> float:
     """Seconds per message of the logger's write path (validate, write, derive) alone."""
     with tempfile.TemporaryDirectory() as d:
-        rec = lg.Recorder(Path(d) / "w.mcap", lg.LoggerParams(viz=viz), ROBOT)
+        rec = recorder.Recorder(Path(d) / "w.mcap", recorder.LoggerParams(viz=viz), ROBOT)
         keys = [(topics.key(ROBOT, name), payload) for name, payload in items]
         with rec._wlock:  # the writer thread idles: this thread writes
             t0 = time.process_time()
@@ -189,7 +189,7 @@ class Logger:
 
 
 def lag_s(st: m.ServiceStats) -> float:
-    lat = st.latency_ms.get(lg.QUEUE_HOP)
+    lat = st.latency_ms.get(recorder.QUEUE_HOP)
     return lat[2] / 1e3 if lat else 0.0
 
 

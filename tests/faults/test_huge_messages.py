@@ -34,10 +34,10 @@ from mcap.reader import make_reader
 
 from lcnav_core.navigator import NavigatorState, navigator_step
 from lcnav_core.scenario import load_scenario
-from services import logger as lg
 from services.bus import convert, topics
 from services.bus import messages as m
 from services.bus import transport as tr
+from services.record import recorder
 from tests.services.zenoh_worker import finish, free_port, spawn
 
 pytestmark = pytest.mark.stack
@@ -145,8 +145,8 @@ def _read(path: Path) -> tuple[dict[str, int], list[m.LogGap]]:
 def test_a_flood_beyond_the_logger_budget_is_counted_and_in_gap_records(tmp_path: Path) -> None:
     payload = _scan(0)
     budget = 10 * len(payload) + len(payload) // 2  # room for exactly 10 scans
-    params = dataclasses.replace(lg.LoggerParams(viz=False), queue_max_bytes=budget)
-    rec = lg.Recorder(tmp_path / "flood.mcap", params, "r1")
+    params = dataclasses.replace(recorder.LoggerParams(viz=False), queue_max_bytes=budget)
+    rec = recorder.Recorder(tmp_path / "flood.mcap", params, "r1")
     key = topics.key("r1", "scan")
     big = huge_payload(0)
     with rec._wlock:  # the writer is stuck (a slow disk): nothing leaves the queue

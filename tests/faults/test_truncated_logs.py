@@ -32,8 +32,8 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from lcnav import cli
-from services import logger as lg
 from services.bus import topics
+from services.record import recorder
 from tests.services.render.runlog import run_messages
 from tests.services.zenoh_worker import REPO
 
@@ -44,7 +44,7 @@ TICKS = 120  # 6 s of sim time: a small log, several chunks
 def full_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     _, _, items = run_messages()
     path = tmp_path_factory.mktemp("trunc") / "run.mcap"
-    rec = lg.Recorder(path, lg.LoggerParams(), "r1")
+    rec = recorder.Recorder(path, recorder.LoggerParams(), "r1")
     t0 = 1_700_000_000_000_000_000
     for name, msg in items:
         if getattr(msg, "tick", 0) >= TICKS:

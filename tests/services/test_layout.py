@@ -27,10 +27,6 @@ PROCESS_MODULES = (
 )  # fmt: skip
 MAX_FUNCTION_LINES = 60
 MAX_SHELL_LINES = 30
-#: Modules whose shell is over the limit while another branch reworks them (services/logger.py:
-#: the logger's own work in issue 14). Strict xfail: once the module holds the rule the test
-#: passes unexpectedly and fails, so the entry is removed then.
-SHELL_PENDING = {"logger": "services/logger.py is being reworked on another branch"}
 
 Def = ast.FunctionDef | ast.AsyncFunctionDef
 
@@ -123,13 +119,7 @@ def test_no_function_under_services_is_longer_than_60_lines() -> None:
 
 @pytest.mark.parametrize(
     "module",
-    [
-        pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=SHELL_PENDING[m]))
-        if m in SHELL_PENDING
-        else m
-        for m in PROCESS_MODULES
-    ],
-)
+    PROCESS_MODULES)
 def test_process_module_shell_is_at_most_30_lines(module: str) -> None:
     parts = shell_lines((SERVICES / f"{module}.py").read_text(encoding="utf-8"))
     assert "main" in parts, f"services/{module}.py has no main()"

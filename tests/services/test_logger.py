@@ -16,10 +16,11 @@ import pytest
 from mcap.reader import make_reader
 
 from lcnav import logtools
-from services import logger as lg
 from services.bus import convert, topics
 from services.bus import messages as m
 from services.bus import transport as tr
+from services.bus.segments import segment_path
+from services.record import foxglove
 from tests.services.test_messages import _validate
 from tests.services.zenoh_worker import finish, free_port, spawn
 
@@ -118,11 +119,11 @@ def _start_logger(out: Path, port: int, *extra: str):  # type: ignore[no-untyped
 
 def test_segment_path_never_overwrites(tmp_path: Path) -> None:
     out = tmp_path / "log.mcap"
-    assert lg.segment_path(out) == out
+    assert segment_path(out) == out
     out.write_bytes(b"x")
-    assert lg.segment_path(out) == tmp_path / "log.1.mcap"
+    assert segment_path(out) == tmp_path / "log.1.mcap"
     (tmp_path / "log.1.mcap").write_bytes(b"x")
-    assert lg.segment_path(out) == tmp_path / "log.2.mcap"
+    assert segment_path(out) == tmp_path / "log.2.mcap"
 
 
 def test_logger_round_trip_every_type(tmp_path: Path) -> None:
@@ -176,7 +177,7 @@ def test_logger_round_trip_every_type(tmp_path: Path) -> None:
                 ref.spec.type.decode(msg.data)  # decodes and validates
                 got.setdefault(ref.name, []).append(msg.data)
             else:
-                assert schema.name in lg.FOXGLOVE_SCHEMAS
+                assert schema.name in foxglove.FOXGLOVE_SCHEMAS
                 viz.setdefault(channel.topic, []).append(body)
     for name in sent:
         assert got[name] == sent[name], name  # every message, in order, byte for byte

@@ -22,9 +22,9 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from services import logger as lg
 from services.bus import convert, topics
 from services.bus import messages as m
+from services.record import foxglove, mcap_writer, recorder
 from tests.services.test_messages import _validate
 
 T0 = 1_700_000_000_000_000_000  # a receive time (ns)
@@ -58,25 +58,26 @@ _message = st.tuples(st.just("message"), st.integers(1, 3), st.integers(0, 2**63
 def test_the_fast_add_message_writes_the_bytes_of_the_stock_one(
         ops: list[tuple[Any, ...]], chunk_size: int) -> None:
     ops = [("channel", "a"), ("channel", "b"), ("channel", "c"), *ops]
-    assert lg._Writer(io.BytesIO())._fast  # the fast path is in use with this mcap version
-    assert _write_all(lg._Writer, ops, chunk_size) == _write_all(Writer, ops, chunk_size)
+    fast = mcap_writer.McapWriter
+    assert fast(io.BytesIO())._fast  # the fast path is in use with this mcap version
+    assert _write_all(fast, ops, chunk_size) == _write_all(Writer, ops, chunk_size)
 
 
 # ---------------------------------------------------------------------------------------------
 # Foxglove messages.
 
 
-def _valid(derived: lg.Derived) -> list[tuple[str, dict[str, Any]]]:
+def _valid(derived: foxglove.Derived) -> list[tuple[str, dict[str, Any]]]:
     """(topic, body) of each derived message, each checked against its Foxglove schema."""
     out = []
     for topic, schema, data in derived:
         body = json.loads(data)
-        assert _validate(lg.FOXGLOVE_SCHEMAS[schema], body) == [], (topic, body)
+        assert _validate(foxglove.FOXGLOVE_SCHEMAS[schema], body) == [], (topic, body)
         out.append((topic, body))
     return out
 
 
-def _derive(viz: lg.Viz, msg: m.Message, t_ns: int) -> list[tuple[str, dict[str, Any]]]:
+def _derive(viz: foxglove.Viz, msg: m.Message, t_ns: int) -> list[tuple[str, dict[str, Any]]]:
     return _valid(viz.derive("r1", msg, t_ns, msg.encode()))
 
 
@@ -88,7 +89,7 @@ def _truth(dx: float = 0.0) -> m.Truth:
 
 
 def test_a_scene_is_written_when_it_changes_and_once_a_second_while_it_does_not() -> None:
-    viz = lg.Viz(lg.LoggerParams())
+    viz = foxglove.Viz(recorder.LoggerParams())
     written = []
     for i in range(30):  # 20 Hz, 1.5 s: the world does not move, then obstacle 1 does
         t_ns = T0 + i * S // 20
@@ -110,12 +111,13 @@ def test_a_scene_is_written_when_it_changes_and_once_a_second_while_it_does_not(
     assert [(p["x"], p["y"]) for p in rect["points"]] == [(2, 0.5), (4, 0.5), (4, 1.5), (2, 1.5)]
     # Built from cached entities, the refresh is byte for byte a scene built from nothing.
     t20 = T0 + 20 * S // 20
-    assert viz.derive("r1", _truth(), t20 + 2 * S, b"") == lg.Viz(lg.LoggerParams()).derive(
-        "r1", _truth(), t20 + 2 * S, b"")
+    fresh = foxglove.Viz(recorder.LoggerParams())
+    t = t20 + 2 * S
+    assert viz.derive("r1", _truth(), t, b"") == fresh.derive("r1", _truth(), t, b"")
 
 
 def test_obstacles_and_their_ellipses_of_influence() -> None:
-    viz = lg.Viz(lg.LoggerParams(robot_radius_m=0.25, margin_m=0.35))
+    viz = foxglove.Viz(recorder.LoggerParams(robot_radius_m=0.25, margin_m=0.35))
     h, k, A, B, om = 1.0, 2.0, 0.8, 0.4, 0.3
     track = convert.track_msg(5, [h, k, A, B, om], (0.0, 0.0), n_points=9, last_seen_s=1.0)
     msg = m.Obstacles(stamp_s=0.0, seq=0, tick=0, source="estimated", tracks=[track])
@@ -149,7 +151,7 @@ def test_the_laser_scan_has_the_scans_numbers_and_no_return_beyond_range() -> No
     ranges = [1.0, None, 3.5, 0.2, 1 / 3, None]
     scan = m.Scan(stamp_s=0.0, seq=0, tick=0, pose=(0.0, 0.0, 0.0), angle_min_rad=-3.0,
                   angle_increment_rad=0.1, range_max_m=4.0, ranges=ranges)
-    ((topic, body),) = _derive(lg.Viz(lg.LoggerParams()), scan, T0 + 123)
+    ((topic, body),) = _derive(foxglove.Viz(recorder.LoggerParams()), scan, T0 + 123)
     assert topic == "/viz/r1/scan" and body["frame_id"] == "base_link"
     assert body["timestamp"] == {"sec": T0 // S, "nsec": 123}
     assert body["ranges"] == [r if r is not None else 8.0 for r in ranges]
@@ -157,7 +159,7 @@ def test_the_laser_scan_has_the_scans_numbers_and_no_return_beyond_range() -> No
 
 
 def test_pose_transform_and_trail() -> None:
-    viz = lg.Viz(lg.LoggerParams(trail_points=3))
+    viz = foxglove.Viz(recorder.LoggerParams(trail_points=3))
     trails = []
     for i in range(12):  # 10 Hz: the trail at most every TRAIL_PERIOD_S (0.5 s)
         pose = m.Pose(stamp_s=0.1 * i, seq=i, tick=i, x_m=0.5 * i, y_m=-1.0, theta_rad=0.4,
@@ -177,7 +179,7 @@ def test_pose_transform_and_trail() -> None:
 
 
 def test_goal_scene() -> None:
-    viz = lg.Viz(lg.LoggerParams())
+    viz = foxglove.Viz(recorder.LoggerParams())
     goal = m.Goal(stamp_s=0.0, seq=0, x_m=5.0, y_m=-2.0, radius_m=0.3)
     ((topic, body),) = _derive(viz, goal, T0)
     cyl = body["entities"][0]["cylinders"][0]
@@ -202,7 +204,7 @@ def _read(path: Path) -> dict[str, list[bytes]]:
 def test_a_message_whose_view_fails_is_recorded_and_counted(tmp_path: Path) -> None:
     """A track so large that its drawn size overflows to inf: JSON cannot say it, so there is
     no Foxglove view of that message; the message itself is recorded, and the next ones too."""
-    rec = lg.Recorder(tmp_path / "v.mcap", lg.LoggerParams(), "r1")
+    rec = recorder.Recorder(tmp_path / "v.mcap", recorder.LoggerParams(), "r1")
     key = topics.key("r1", "obstacles")
     big = convert.track_msg(1, [0.0, 0.0, 1e308, 1e308, 0.0], (0.0, 0.0))
     fine = convert.track_msg(1, [0.0, 0.0, 1.0, 0.5, 0.0], (0.0, 0.0))
@@ -219,14 +221,14 @@ def test_a_message_whose_view_fails_is_recorded_and_counted(tmp_path: Path) -> N
 
 
 def test_stats_hold_the_write_queue_lag(tmp_path: Path) -> None:
-    rec = lg.Recorder(tmp_path / "q.mcap", lg.LoggerParams(viz=False), "r1")
+    rec = recorder.Recorder(tmp_path / "q.mcap", recorder.LoggerParams(viz=False), "r1")
     key = topics.key("r1", "clock")
     for i in range(100):
         clock = m.Clock(stamp_s=0.05 * i, seq=i, tick=i, t_s=0.05 * i, dt_s=0.05,
                         mode="lockstep")
         rec.offer(key, clock.encode(), T0 + i, T0 + i)
     st = rec.close()
-    p50, p99, most, n = st.latency_ms[lg.QUEUE_HOP]
+    p50, p99, most, n = st.latency_ms[recorder.QUEUE_HOP]
     assert 1 <= n <= 100 and 0 <= p50 <= p99 <= most
     assert st.received == {"clock": 100}
     assert len(_read(tmp_path / "q.mcap")[key]) == 100
@@ -262,6 +264,6 @@ class _OldStamp:
 
 def test_publish_time_of_a_zenoh_timestamp() -> None:
     ns = T0 + 123_456_789
-    assert lg._publish_ns(_Stamp(ns), 7) == ns
-    assert abs(lg._publish_ns(_OldStamp(ns), 7) - ns) < 1000  # microseconds of a datetime
-    assert lg._publish_ns(None, 7) == 7
+    assert recorder._publish_ns(_Stamp(ns), 7) == ns
+    assert abs(recorder._publish_ns(_OldStamp(ns), 7) - ns) < 1000  # microseconds of a datetime
+    assert recorder._publish_ns(None, 7) == 7

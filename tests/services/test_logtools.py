@@ -18,8 +18,8 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from lcnav import logtools
-from services import logger as lg
 from services.bus import messages as m
+from services.record import recorder
 from tests.services.zenoh_worker import REPO
 
 N = 400
@@ -28,7 +28,7 @@ N = 400
 @pytest.fixture(scope="module")
 def log_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("logs") / "known.mcap"
-    rec = lg.Recorder(path, lg.LoggerParams(viz=False), "r1")
+    rec = recorder.Recorder(path, recorder.LoggerParams(viz=False), "r1")
     t0 = 1_700_000_000_000_000_000
     for i in range(N):
         pose = m.Pose(
@@ -161,8 +161,8 @@ def _segment(path: Path, ticks: list[int], result_ticks: int | None = None,
              flood: int = 0) -> None:
     """A log segment written by the logger's Recorder: the clock of `ticks` (and `flood`
     samples refused over its budget, which it puts in a gap record)."""
-    params = lg.LoggerParams(viz=False, queue_max_bytes=10_000_000)
-    rec = lg.Recorder(path, params, "r1")
+    params = recorder.LoggerParams(viz=False, queue_max_bytes=10_000_000)
+    rec = recorder.Recorder(path, params, "r1")
     t0 = 1_700_000_000_000_000_000
     for k in ticks:
         clock = m.Clock(stamp_s=0.05 * k, seq=k, tick=k, t_s=0.05 * k, dt_s=0.05,
