@@ -13,12 +13,13 @@ Three rates, measured in the same invocation (so under the same machine load):
    relay processes, one 64-byte message in flight): the floor that per-tick message passing
    over three processes costs, with no work done.
 
+Each figure is printed beside its floor from the same run: the stack's rate against 40 % of the
+relay's (issue 15), and each service's CPU per tick against 0.3 ms.
+
 Then a profiled lockstep run: every service runs under this file's ``--profile-as`` wrapper,
-which times, inside that process, message decoding (any thread, mostly Zenoh's), the service's
-step (world: observe + scan + integrate; navigator: navigator_step; estimator: estimator_step;
-logger: the MCAP write), conversion to/from messages, encoding, the Zenoh put, and the CPU
-time; "wait" is the rest of the tick period on the main thread (waiting for the other
-processes). Figures are per tick, median over the repeats.
+which times, inside that process, where a tick goes (``COLUMNS``: decode, the node's step and
+the lcnav_core calls inside it, encode, put, the runner's own work, waiting for inputs) and the
+process's CPU between its first and last tick. Figures are per tick, median over the repeats.
 """
 
 from __future__ import annotations
@@ -50,72 +51,93 @@ from tests.services.zenoh_worker import free_port  # noqa: E402
 
 
 class _Profile:
+    """Time per label (main thread apart from the others) and the process's CPU between the
+    first and the last call of a marker (the steady window: start-up and shutdown left out)."""
+
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self.total: dict[str, float] = {}
+        self.total: dict[str, float] = {}  # wall time
+        self.cpu: dict[str, float] = {}  # CPU time of the calling thread
         self.count: dict[str, int] = {}
         self.main = threading.main_thread()
+        self.first: tuple[float, float, float] | None = None  # wall, process CPU, main CPU
+        self.last: tuple[float, float, float] | None = None
+        self.marks = 0
 
-    def add(self, label: str, seconds: float) -> None:
+    def add(self, label: str, seconds: float, cpu_s: float) -> None:
         if threading.current_thread() is self.main:
             label = f"main:{label}"
         with self.lock:
             self.total[label] = self.total.get(label, 0.0) + seconds
+            self.cpu[label] = self.cpu.get(label, 0.0) + cpu_s
             self.count[label] = self.count.get(label, 0) + 1
 
-    def wrap(self, owner: Any, name: str, label: str, kind: str = "function") -> None:
+    def mark(self) -> None:
+        now = (time.perf_counter(), time.process_time(), time.thread_time())
+        if self.first is None:
+            self.first = now
+        self.last = now
+        self.marks += 1
+
+    def wrap(self, owner: Any, name: str, label: str, kind: str = "function",
+             mark: Any = None) -> None:
+        """Time ``owner.name`` under ``label``; ``mark(*args)`` true: it is a tick mark."""
         orig = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
         func = orig.__func__ if kind == "classmethod" else orig
 
         @functools.wraps(func)
         def timed(*a: Any, **k: Any) -> Any:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             try:
                 return func(*a, **k)
             finally:
-                self.add(label, time.perf_counter() - t0)
+                self.add(label, time.perf_counter() - t0, time.thread_time() - c0)
+                if mark is not None and mark(*a):
+                    self.mark()
 
         setattr(owner, name, classmethod(timed) if kind == "classmethod" else timed)
 
 
 def profiled(target: str, out: Path, argv: list[str]) -> int:
-    """Run ``target.main(argv)`` with its decode/step/convert/encode/put time measured."""
+    """Run ``target.main(argv)`` with where its time goes measured (see COLUMNS)."""
     import importlib
 
-    from services.bus import convert
+    from services import runner
     from services.bus import messages as msgs
+    from services.bus import topics
     from services.bus import transport as tr
 
     prof = _Profile()
-    prof.wrap(msgs.Message, "decode", "decode", "classmethod")
+    prof.wrap(topics.TopicSpec, "decode", "decode")  # every subscriber decodes through it
     prof.wrap(msgs.Message, "encode", "encode")
-    prof.wrap(tr.Publisher, "publish", "publish")  # encode + put
+    prof.wrap(tr.Publisher, "publish", "publish")  # seq + encode + put + counting
+    prof.wrap(runner.Inbox, "batch", "wait")  # the runner idle, waiting for inputs
     mod = importlib.import_module(target)
-    if hasattr(mod, "convert"):
-        for name in ("truth_msg", "scan_to_msg", "track_msg", "obstacles_to_core",
-                     "nav_state_msg", "scan_from_msg"):
-            prof.wrap(convert, name, "convert")
+    node_cls = next((v for v in vars(mod).values() if isinstance(v, type)
+                     and issubclass(v, runner.NodeBase) and v is not runner.NodeBase
+                     and v.__module__ == target), None)
+    if node_cls is not None:
+        prof.wrap(node_cls, "step", "node", mark=lambda *a: True)
+        if "start" in vars(node_cls):
+            prof.wrap(node_cls, "start", "node")
     if target == "services.world":
-        from lcnav_core.sim import Observation
-        from services.bus import world_io
-
-        for name in ("observe", "integrate"):
-            prof.wrap(mod, name, "step")
-        prof.wrap(world_io, "take_scan", "step")  # world_io publishes the tick's perception
-        prof.wrap(Observation, "truth_view", "step")
+        prof.wrap(mod, "world_tick", "core")
+        prof.wrap(mod, "world_reset", "core")
     elif target == "services.navigator":
-        prof.wrap(mod, "navigator_step", "step")
+        prof.wrap(mod, "navigator_step", "core")
     elif target == "services.estimator":
-        prof.wrap(mod.estimation, "estimator_step", "step")
+        prof.wrap(mod.estimation, "estimator_step", "core")
     elif target == "services.logger":
-        prof.wrap(mod.Recorder, "_write", "step")
-    t0, c0 = time.perf_counter(), time.process_time()
+        prof.wrap(mod.Recorder, "_write", "core",
+                  mark=lambda _self, key, *a: key.endswith("/pose"))
     try:
         code = int(mod.main(argv) or 0)
     finally:
-        out.write_text(json.dumps({"total_s": prof.total, "count": prof.count,
-                                   "wall_s": time.perf_counter() - t0,
-                                   "cpu_s": time.process_time() - c0}))
+        window = {} if prof.first is None or prof.last is None else {
+            "wall_s": prof.last[0] - prof.first[0], "cpu_s": prof.last[1] - prof.first[1],
+            "cpu_main_s": prof.last[2] - prof.first[2], "marks": prof.marks}
+        out.write_text(json.dumps({"total_s": prof.total, "cpu_s": prof.cpu, "count": prof.count,
+                                   "window": window}))
     return code
 
 
@@ -131,7 +153,10 @@ def up(scenario: str, out: Path, stack: Path | None = None, video: bool = False,
         cmd += ["--stack", str(stack)]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
     if proc.returncode != 0:
-        raise SystemExit(f"lcnav up failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+        logs = "".join(f"--- {f.name}:\n{f.read_text()[-2000:]}\n"
+                       for f in sorted(out.glob("*.log")))
+        raise SystemExit(f"lcnav up failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}\n"
+                         f"{logs}")
     summary = json.loads((out / "summary.json").read_text())
     summary["steady_ticks_per_s"] = steady_rate(out / "log.mcap")
     return summary
@@ -177,26 +202,41 @@ def profiled_stack(directory: Path) -> Path:
     return path
 
 
-LABELS = ("decode", "step", "convert", "encode", "put")
+RELAY_SHARE_FLOOR = 0.40
+"""Issue 15: the lockstep stack at >= 40 % of the bare relay's round trips/s, same run."""
+TICKS_FLOOR = 1000
+CPU_FLOOR_MS = 0.3
+"""Issue 15: no service spends more than this CPU per tick for one robot."""
+
+COLUMNS = ("decode", "node", "core", "encode", "put", "runner", "cpu", "shell", "period",
+           "wait")
+"""Per tick, ms. CPU time (what a loaded machine inflates least): decode (any thread, mostly
+Zenoh's), the node's step (main thread) and ``core``, the lcnav_core calls inside it
+(world_tick, navigator_step, estimator_step; the logger's MCAP write), encoding, the put with
+its sequence number and counting (``put``: publish minus encode), the runner's own main-thread
+work (``runner``: main-thread CPU less node and publish), the process's CPU (``cpu``, every
+thread) and what of it is outside the core calls (``shell`` = cpu - core: the transport and
+runner overhead). Wall time: the tick period as this service saw it (``period``) and the main
+thread waiting for inputs (``wait``)."""
 
 
-def per_tick(profile: dict[str, Any], ticks: int, period_s: float) -> dict[str, float]:
-    """ms per tick of each label (all threads), main-thread busy and wait, CPU."""
-    tot = profile["total_s"]
+def per_tick(profile: dict[str, Any], ticks: int) -> dict[str, float]:
+    """ms per tick of each column (see COLUMNS), over the profile's steady window."""
+    wall, cpu, win = profile["total_s"], profile["cpu_s"], profile["window"]
 
-    def t(label: str, main: bool | None = None) -> float:
-        keys = [k for k in tot if k.split(":")[-1] == label
-                and (main is None or k.startswith("main:") == main)]
-        return sum(tot[k] for k in keys)
+    def t(table: dict[str, float], label: str, main: bool | None = None) -> float:
+        return sum(v for k, v in table.items() if k.split(":")[-1] == label
+                   and (main is None or k.startswith("main:") == main))
 
-    row = {label: 1e3 * t(label) / ticks for label in LABELS if label != "put"}
-    row["put"] = 1e3 * (t("publish") - t("encode")) / ticks
-    # Busy on the main thread: step + convert + publish (encode included) + decode there.
-    busy = t("step", True) + t("convert", True) + t("publish", True) + t("decode", True)
-    row["main_busy"] = 1e3 * busy / ticks
-    row["wait"] = max(0.0, 1e3 * period_s - row["main_busy"])
-    row["cpu"] = 1e3 * profile["cpu_s"] / ticks
-    return row
+    row = {"decode": t(cpu, "decode"), "node": t(cpu, "node", True), "core": t(cpu, "core"),
+           "encode": t(cpu, "encode"), "put": t(cpu, "publish") - t(cpu, "encode"),
+           "wait": t(wall, "wait", True), "cpu": win.get("cpu_s", 0.0),
+           "period": win.get("wall_s", 0.0)}
+    row["runner"] = (win.get("cpu_main_s", 0.0) - row["node"] - t(cpu, "publish", True)
+                     if row["node"] else 0.0)
+    row["shell"] = row["cpu"] - row["core"]
+    ms = 1e3 / max(ticks, 1)
+    return {k: max(0.0, v) * ms for k, v in row.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -217,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--open-bus", action="store_true",
                     help="run `lcnav up --open-bus` (peer mesh, no credentials) instead of the "
                     "default authenticated bus (router + clients)")
+    ap.add_argument("--profile-only", action="store_true",
+                    help="only the profiled runs (where a tick goes), no rates or floors")
     args = ap.parse_args(argv)
     print(bench_zenoh_relay.machine(), flush=True)
     stack_rates: list[float] = []
@@ -229,37 +271,56 @@ def main(argv: list[str] | None = None) -> int:
         stack_file = profiled_stack(root)
         for i in range(args.repeats):
             flags = ("--open-bus",) if args.open_bus else ()
-            s = up(args.scenario, root / f"up{i}", flags=flags)
-            stack_rates.append(s["steady_ticks_per_s"])
-            e2e_rates.append(s["ticks_per_s"])
-            sim_rates.append(sim_rate(args.scenario))
-            relay_rates.append(relay_rate(args.relay_seconds))
+            if not args.profile_only:
+                s = up(args.scenario, root / f"up{i}", flags=flags)
+                stack_rates.append(s["steady_ticks_per_s"])
+                e2e_rates.append(s["ticks_per_s"])
+                sim_rates.append(sim_rate(args.scenario))
+                relay_rates.append(relay_rate(args.relay_seconds))
             p = up(args.scenario, root / f"prof{i}", stack_file, flags=flags)
             ticks = p["metrics"]["ticks"]
             for f in sorted((root / f"prof{i}").glob("profile_*.json")):
                 name = f.stem.removeprefix("profile_")
-                rows.setdefault(name, []).append(
-                    per_tick(json.loads(f.read_text()), ticks, 1.0 / p["steady_ticks_per_s"]))
-            print(f"  #{i}: stack {stack_rates[-1]:.0f} ticks/s (end to end {e2e_rates[-1]:.0f}), "
-                  f"sim {sim_rates[-1]:.0f} ticks/s, relay {relay_rates[-1]:.0f} round trips/s, "
-                  f"profiled stack {p['steady_ticks_per_s']:.0f} ticks/s", flush=True)
+                rows.setdefault(name, []).append(per_tick(json.loads(f.read_text()), ticks))
+            if not args.profile_only:
+                print(f"  #{i}: stack {stack_rates[-1]:.0f} ticks/s (end to end "
+                      f"{e2e_rates[-1]:.0f}), sim {sim_rates[-1]:.0f} ticks/s, relay "
+                      f"{relay_rates[-1]:.0f} round trips/s", end=", ")
+            else:
+                print(f"  #{i}:", end=" ")
+            print(f"profiled stack {p['steady_ticks_per_s']:.0f} ticks/s", flush=True)
     med = statistics.median
-    st, sm, rl = med(stack_rates), med(sim_rates), med(relay_rates)
     print(f"\nscenario {args.scenario}, median of {args.repeats}:")
+    if not args.profile_only:
+        print_rates(med(stack_rates), med(e2e_rates), med(sim_rates), med(relay_rates))
+    print_profile(rows)
+    print(bench_zenoh_relay.machine())
+    return 0
+
+
+def print_rates(st: float, e2e: float, sm: float, rl: float) -> None:
     print(f"  lcnav up --lockstep (logger on, video off): {st:7.0f} ticks/s steady "
-          f"({1e3 / st:.2f} ms/tick), {med(e2e_rates):.0f} ticks/s end to end")
+          f"({1e3 / st:.2f} ms/tick), {e2e:.0f} ticks/s end to end")
     print(f"  lcnav sim (one process):                    {sm:7.0f} ticks/s "
           f"({1e3 / sm:.2f} ms/tick)  -> stack is {sm / st:.1f}x slower")
     print(f"  bare 3-process Zenoh relay:                 {rl:7.0f} round trips/s "
           f"({1e3 / rl:.2f} ms per A->B->C->A)")
-    print("\nwhere a lockstep tick goes (ms per tick, median; decode counts every thread; "
-          "wait = tick period - main-thread busy):")
-    cols = (*LABELS, "main_busy", "wait", "cpu")
+    print(f"  stack / relay: {100 * st / rl:.0f} %  (floor {100 * RELAY_SHARE_FLOOR:.0f} % = "
+          f"{RELAY_SHARE_FLOOR * rl:.0f} ticks/s; goal also >= {TICKS_FLOOR} ticks/s)")
+
+
+def print_profile(rows: dict[str, list[dict[str, float]]]) -> None:
+    med = statistics.median
+    print("\nwhere a lockstep tick goes (ms per tick, median of the profiled runs; columns: "
+          "see COLUMNS in this file):")
+    cols = COLUMNS
     print("  " + f"{'service':10s}" + "".join(f"{c:>10s}" for c in cols))
     for name, rs in rows.items():
         print("  " + f"{name:10s}" + "".join(f"{med(r[c] for r in rs):10.3f}" for c in cols))
-    print(bench_zenoh_relay.machine())
-    return 0
+    print(f"  CPU per tick against the floor of {CPU_FLOOR_MS} ms per service: " + ", ".join(
+        f"{name} {med(r['cpu'] for r in rs):.3f} ms "
+        f"(outside the core {med(r['shell'] for r in rs):.3f})"
+        for name, rs in rows.items()))
 
 
 if __name__ == "__main__":
