@@ -110,7 +110,8 @@ def profiled(target: str, out: Path, argv: list[str]) -> int:
     prof = _Profile()
     prof.wrap(topics.TopicSpec, "decode", "decode")  # every subscriber decodes through it
     prof.wrap(msgs.Message, "encode", "encode")
-    prof.wrap(tr.Publisher, "publish", "publish")  # seq + encode + put + counting
+    prof.wrap(tr.Publisher, "prepare", "prepare")  # sequence number + encode + size check
+    prof.wrap(tr.Publisher, "put", "put")
     prof.wrap(runner.Inbox, "batch", "wait")  # the runner idle, waiting for inputs
     mod = importlib.import_module(target)
     node_cls = next((v for v in vars(mod).values() if isinstance(v, type)
@@ -163,11 +164,17 @@ def up(scenario: str, out: Path, stack: Path | None = None, video: bool = False,
 
 
 def steady_rate(mcap: Path) -> float:
-    from mcap.reader import make_reader
+    """Ticks/s between the first and the last pose the logger received (read like `lcnav log
+    info`, so a log the logger could not finish within its stop grace still counts)."""
+    from lcnav.logtools import _records, _Scan
 
-    with open(mcap, "rb") as fh:
-        times = sorted(m.log_time for _, ch, m in make_reader(fh).iter_messages(
-            topics=["lcnav/r1/pose"]))
+    scan = _Scan()
+    times = []
+    for m in _records(mcap, scan):
+        ch = scan.channels.get(m.channel_id)
+        if ch is not None and ch.topic == "lcnav/r1/pose":
+            times.append(m.log_time)
+    times.sort()
     return (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
 
 
@@ -212,9 +219,9 @@ COLUMNS = ("decode", "node", "core", "encode", "put", "runner", "cpu", "shell", 
            "wait")
 """Per tick, ms. CPU time (what a loaded machine inflates least): decode (any thread, mostly
 Zenoh's), the node's step (main thread) and ``core``, the lcnav_core calls inside it
-(world_tick, navigator_step, estimator_step; the logger's MCAP write), encoding, the put with
-its sequence number and counting (``put``: publish minus encode), the runner's own main-thread
-work (``runner``: main-thread CPU less node and publish), the process's CPU (``cpu``, every
+(world_tick, navigator_step, estimator_step; the logger's MCAP write), encoding, the Zenoh put
+(``put``), the runner's own main-thread work (``runner``: main-thread CPU less node, prepare
+and put), the process's CPU (``cpu``, every
 thread) and what of it is outside the core calls (``shell`` = cpu - core: the transport and
 runner overhead). Wall time: the tick period as this service saw it (``period``) and the main
 thread waiting for inputs (``wait``)."""
@@ -229,10 +236,11 @@ def per_tick(profile: dict[str, Any], ticks: int) -> dict[str, float]:
                    and (main is None or k.startswith("main:") == main))
 
     row = {"decode": t(cpu, "decode"), "node": t(cpu, "node", True), "core": t(cpu, "core"),
-           "encode": t(cpu, "encode"), "put": t(cpu, "publish") - t(cpu, "encode"),
+           "encode": t(cpu, "encode"), "put": t(cpu, "put"),
            "wait": t(wall, "wait", True), "cpu": win.get("cpu_s", 0.0),
            "period": win.get("wall_s", 0.0)}
-    row["runner"] = (win.get("cpu_main_s", 0.0) - row["node"] - t(cpu, "publish", True)
+    row["runner"] = (win.get("cpu_main_s", 0.0) - row["node"] - t(cpu, "prepare", True)
+                     - t(cpu, "put", True)
                      if row["node"] else 0.0)
     row["shell"] = row["cpu"] - row["core"]
     ms = 1e3 / max(ticks, 1)

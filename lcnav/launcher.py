@@ -395,10 +395,14 @@ def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
         # the armed vehicle).
         first_pose: list[float] = []
         mavlink_mode = vehicle is not None
-        pose_sub = node.subscribe(
+        # The bar reads the newest pose and nav_state a few times a second: decoded only then
+        # (in lockstep the launcher would otherwise decode two messages per tick on a CPU the
+        # stack shares). The first pose's time comes from a subscriber of its own, closed once
+        # it has it.
+        pose_sub, nav_sub = node.latest("pose"), node.latest("nav_state")
+        first_sub = None if mavlink_mode else node.subscribe(
             "pose", callback=lambda m: first_pose.append(time.monotonic())
-            if not first_pose and not mavlink_mode else None)
-        nav_sub = node.subscribe("nav_state")
+            if not first_pose else None)
         goal_sub = node.subscribe("goal")  # MAVLink mode places the target around the vehicle
         instances: dict[str, dict[int, msgs.ServiceStats]] = {}  # key -> restarts -> latest
 
@@ -436,6 +440,9 @@ def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
                     shutdown.check()  # a broken output; signals raise by themselves
                     with contextlib.suppress(transport.TransportError):
                         result = result_sub.wait_for(timeout_s=0.2)
+                    if first_sub is not None and first_pose:
+                        first_sub.close()
+                        first_sub = None
                     pose, nav = pose_sub.latest, nav_sub.latest
                     if limits_sub is not None and limits_sub.latest is not None \
                             and limits_seen is None:

@@ -165,8 +165,22 @@ class _Bus:
             with self.bus.counters.lock:
                 for hop, ms in out.latency_ms:
                     self.bus.counters.add_latency(hop, ms)
+        if not out.messages:
+            return
+        # Everything encoded first, then put back to back: Zenoh batches puts that come
+        # together, so a tick's messages cross as one write and wake each receiver once.
+        ready = []
         for topic, robot, msg in out.messages:
-            self.pubs[(topic, robot)].publish(msg)
+            pub = self.pubs[(topic, robot)]
+            payload = pub.prepare(msg)[1]
+            if payload is not None:
+                ready.append((pub, payload))
+        for pub, payload in ready:
+            pub.put(payload)
+        counters = self.bus.counters
+        with counters.lock:
+            for pub, _ in ready:
+                counters.published[pub.topic] += 1
 
 
 class Inbox:

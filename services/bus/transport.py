@@ -56,6 +56,7 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
+import copy
 import dataclasses
 import heapq
 import itertools
@@ -101,7 +102,7 @@ DEFAULT_PORT = 7460
 """Rendezvous port of the embedded default (not 7447, Zenoh's router default, so that a router
 installed for something else on the machine does not silently join the lcnav mesh)."""
 DEFAULT_RENDEZVOUS = f"tcp/127.0.0.1:{DEFAULT_PORT}"
-REPO_DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
+REPO_DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 """Where the shipped Zenoh JSON5 configs live."""
 PRIVATE_LISTEN = "tcp/127.0.0.1:0"
 
@@ -447,8 +448,24 @@ class _Counters:
 # Publisher and subscriber.
 
 
-class Publisher(Generic[M]):
-    """Publishes one message type on one key expression; assigns ``seq`` and counts."""
+class _Endpoint(Generic[M]):
+    """What a publisher and a subscriber of one topic share: key, type, counters."""
+
+    def __init__(self, key_expr: str, msg_type: type[M], counters: _Counters,
+                 topic: str) -> None:
+        self.key_expr = key_expr
+        self.msg_type = msg_type
+        self.topic = topic
+        self._counters = counters
+
+
+class Publisher(_Endpoint[M]):
+    """Publishes one message type on one key expression; assigns ``seq`` and counts.
+
+    ``publish`` is ``prepare`` (sequence number, encoding, size check) then ``put``; a caller
+    with several messages to send at once (the runner, after a node's step) prepares them all
+    first and then puts them back to back, so that Zenoh carries them in one batch (one write,
+    one wake-up of each receiver) rather than one by one."""
 
     def __init__(
         self,
@@ -459,12 +476,9 @@ class Publisher(Generic[M]):
         topic: str,
         max_bytes: int | None = None,
     ) -> None:
-        self.key_expr = key_expr
-        self.msg_type = msg_type
-        self.topic = topic
+        super().__init__(key_expr, msg_type, counters, topic)
         self.max_bytes = max_bytes
         """A message that encodes to more is not sent (a counted drop): receivers refuse it."""
-        self._counters = counters
         self._seq = 0
         self._lock = threading.Lock()
         self._pub = session.declare_publisher(
@@ -479,21 +493,37 @@ class Publisher(Generic[M]):
 
         A message over the topic's ``max_bytes`` is not sent, since every receiver would refuse
         it: it is counted as a drop (reason ``<topic>: too large to send``)."""
+        sent, payload = self.prepare(msg)
+        if payload is not None:
+            self.put(payload)
+            with self._counters.lock:
+                self._counters.published[self.topic] += 1
+        return sent
+
+    def prepare(self, msg: M) -> tuple[M, bytes | None]:
+        """``msg`` with the next sequence number and its payload (None: too large to send, a
+        counted drop); ``put`` sends the payload, and the caller counts it as published."""
         if not isinstance(msg, self.msg_type):
             raise TypeError(
                 f"{self.key_expr} carries {self.msg_type.SCHEMA}, not {type(msg).__name__}"
             )
         with self._lock:
-            sent = msgspec.structs.replace(msg, seq=self._seq) if msg.seq != self._seq else msg
+            seq = self._seq
             self._seq += 1
-            payload = sent.encode()
-            if self.max_bytes is not None and len(payload) > self.max_bytes:
-                self._counters.drop(self.topic, f"{self.topic}: too large to send")
-                return sent
-            self._pub.put(payload)
-        with self._counters.lock:
-            self._counters.published[self.topic] += 1
-        return sent
+        if msg.seq != seq:
+            # A copy with the field set, not structs.replace: the message is valid already and
+            # replace would validate it again (12 us of a 2 us encode, measured).
+            msg = copy.copy(msg)
+            msgspec.structs.force_setattr(msg, "seq", seq)
+        payload = msg.encode()
+        if self.max_bytes is not None and len(payload) > self.max_bytes:
+            self._counters.drop(self.topic, f"{self.topic}: too large to send")
+            return msg, None
+        return msg, payload
+
+    def put(self, payload: bytes) -> None:
+        """Send a payload made by ``prepare`` (not counted here)."""
+        self._pub.put(payload)
 
     @property
     def matched(self) -> bool:
@@ -524,7 +554,7 @@ class Publisher(Generic[M]):
         self._pub.undeclare()
 
 
-class Subscriber(Generic[M]):
+class Subscriber(_Endpoint[M]):
     """Decodes and validates every sample of one topic; keeps the latest value and its age.
 
     ``queue_size > 0`` also keeps messages in arrival order (``get``/``drain``); when the queue
@@ -553,14 +583,11 @@ class Subscriber(Generic[M]):
         service: str = "",
         spec: topics.TopicSpec | None = None,
     ) -> None:
-        self.key_expr = key_expr
-        self.msg_type = msg_type
+        super().__init__(key_expr, msg_type, counters, topic)
         # decoding within the topic's size limits (registry); without a spec, unbounded
         self._decode: Callable[[bytes], Any] = spec.decode if spec is not None else msg_type.decode
-        self.topic = topic
         self.stale_s = stale_s
         self.last_error: str | None = None
-        self._counters = counters
         self._callback = callback
         self._hop = hop or topic
         self._cond = threading.Condition()
@@ -574,7 +601,7 @@ class Subscriber(Generic[M]):
         if self._faults is not None and self._faults.delay_ms > 0 and delay_line is None:
             raise TransportError(f"subscriber on {key_expr}: an injected delay needs a delay line")
         self._delay_line = delay_line
-        self._sub = session.declare_subscriber(key_expr, self._on_sample)
+        self._sub: Any = session.declare_subscriber(key_expr, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         payload, ts = sample.payload.to_bytes(), sample.timestamp
@@ -616,8 +643,9 @@ class Subscriber(Generic[M]):
             if ts is not None:
                 # Both clocks are this machine's wall clock (Zenoh HLC), so on loopback this is
                 # the publish -> decoded latency of this hop.
+                # (NTP64 seconds: half the cost of a datetime)
                 self._counters.add_latency(
-                    self._hop, (time.time() - ts.get_time().timestamp()) * 1e3
+                    self._hop, (time.time() - ts.get_time_as_ntp64().as_secs_f64()) * 1e3
                 )
         with self._cond:
             self._latest = msg
@@ -700,7 +728,44 @@ class Subscriber(Generic[M]):
                 self._cond.wait(remaining)
 
     def close(self) -> None:
-        self._sub.undeclare()
+        """Undeclare the subscriber (again: nothing)."""
+        if self._sub is not None:
+            sub, self._sub = self._sub, None
+            sub.undeclare()
+
+
+class LatestSubscriber(_Endpoint[M]):
+    """The newest message of one topic for an observer that looks now and then (the
+    launcher's progress bar): Zenoh keeps only the newest sample (a ring of one) and it is
+    decoded when ``latest`` is read, so the messages in between cost no Python work at all.
+    ``received`` counts the samples decoded, not every one that arrived; a bad one is a
+    counted drop and ``latest`` stays the previous message."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str, msg_type: type[M],
+                 counters: _Counters, topic: str, spec: topics.TopicSpec) -> None:
+        super().__init__(key_expr, msg_type, counters, topic)
+        self._spec = spec
+        self._latest: M | None = None
+        self._sub: Any = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(1))
+
+    @property
+    def latest(self) -> M | None:
+        """The newest valid message received so far, or None."""
+        sample = self._sub.try_recv() if self._sub is not None else None
+        if sample is not None:
+            try:
+                self._latest = self._spec.decode(sample.payload.to_bytes())  # type: ignore[assignment]
+            except msgs.MessageError as exc:
+                self._counters.drop(self.topic, f"{self.topic}: bad {exc.field or 'payload'}")
+            else:
+                with self._counters.lock:
+                    self._counters.received[self.topic] += 1
+        return self._latest
+
+    def close(self) -> None:
+        if self._sub is not None:
+            sub, self._sub = self._sub, None
+            sub.undeclare()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -741,7 +806,7 @@ class Node:
             else None
         )
         self.counters = _Counters()
-        self._closables: list[Publisher[Any] | Subscriber[Any]] = []
+        self._closables: list[Publisher[Any] | Subscriber[Any] | LatestSubscriber[Any]] = []
         self._stats_pub: Publisher[msgs.ServiceStats] | None = None
         self._last_stats_t = -math.inf
         self._token: zenoh.LivelinessToken | None = None
@@ -775,6 +840,16 @@ class Node:
         )
         self._closables.append(pub)
         return pub
+
+    def latest(self, name: str, *, robot: str | None = None) -> LatestSubscriber[Any]:
+        """The newest message of registry topic ``name``, decoded only when read (see
+        ``LatestSubscriber``)."""
+        key = topics.key(robot or self.robot, name)
+        spec = topics.lookup(key)
+        sub: LatestSubscriber[Any] = LatestSubscriber(
+            self.session, key, spec.type, self.counters, name, spec)
+        self._closables.append(sub)
+        return sub
 
     def subscribe(
         self,
