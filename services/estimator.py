@@ -43,10 +43,10 @@ class EstimatorNode(NodeBase):
             except LcnavInputError as exc:  # e.g. a scan older than the last one
                 out.drops.append(("scan", f"scan: {exc}"[:120]))
                 continue
-            out.publish("obstacles", msgs.Obstacles(
-                stamp_s=msg.stamp_s, seq=0, tick=msg.tick, source="estimated",
-                tracks=tuple(convert.track_msg(t.id, t.ellipse, t.velocity_m_s, t.n_points,
-                                               t.last_seen_s, t.covariance) for t in tracks)))
+            out.publish("obstacles", convert.obstacles_msg(
+                [convert.track_fields(t.id, t.ellipse, t.velocity_m_s, t.n_points,
+                                      t.last_seen_s, t.covariance) for t in tracks],
+                msg.tick, msg.stamp_s, "estimated"))
         return out
 
 

@@ -195,9 +195,9 @@ class NavigatorNode(NodeBase):
         stamp = pose.stamp_s
         out.publish("nav_state", convert.nav_state_msg(trace, tick, stamp, stop_reason))
         out.publish("safety", convert.safety_msg(trace, command, tick, stamp))
-        out.publish("cmd_vel", msgs.CmdVel(stamp_s=stamp, seq=0, tick=tick,
-                                           v_m_s=float(command[0, 0]),
-                                           w_rad_s=float(command[0, 1])))
+        v, w = command[0].tolist()
+        out.publish("cmd_vel", msgs.CmdVel.from_dict({"stamp_s": stamp, "seq": 0, "tick": tick,
+                                                      "v_m_s": v, "w_rad_s": w}))
 
     def _navigate(self, pose: msgs.Pose, obstacles: msgs.Obstacles | None,
                   scan: msgs.Scan | None) -> tuple[np.ndarray, NavigatorState, Trace]:

@@ -154,12 +154,14 @@ class WorldNode(NodeBase):
         if tick % 20 == 0:  # 1 Hz, so late joiners get it
             pub["goal"].publish(r.goal)
         mode = "lockstep" if self.settings.lockstep else "realtime"
-        pub["clock"].publish(msgs.Clock(stamp_s=stamp, seq=0, tick=tick, t_s=t, dt_s=self.dt,
-                                        mode=mode))  # type: ignore[arg-type]
-        pub["pose"].publish(msgs.Pose(
-            stamp_s=stamp, seq=0, tick=tick, x_m=float(pose[j, 0]), y_m=float(pose[j, 1]),
-            theta_rad=float(pose[j, 2]), v_m_s=float(actuated[j, 0]),
-            w_rad_s=float(actuated[j, 1])))
+        # from_dict: validated in one conversion (services/bus/convert.py says why)
+        pub["clock"].publish(msgs.Clock.from_dict({"stamp_s": stamp, "seq": 0, "tick": tick,
+                                                   "t_s": t, "dt_s": self.dt, "mode": mode}))
+        x, y, theta = pose[j].tolist()
+        v, w = actuated[j].tolist()
+        pub["pose"].publish(msgs.Pose.from_dict({
+            "stamp_s": stamp, "seq": 0, "tick": tick, "x_m": x, "y_m": y, "theta_rad": theta,
+            "v_m_s": v, "w_rad_s": w}))
         # Static truth is republished at 1 Hz for late joiners; moving truth every tick.
         publish_perception(pub, self.scenario, self.world, self.obs, t, tick, stamp,
                            self.settings.perception, row=j,

@@ -2,16 +2,23 @@
 
 Every conversion is exact for floats (JSON carries Python's shortest round-trip repr), which
 is what lets a lockstep run over Zenoh reproduce the in-process simulator bit for bit.
+
+The messages a service sends every tick are built with ``Message.from_dict`` from builtin values:
+the same validation as the constructor (types, bounds, cross-field checks) in one msgspec
+conversion, where the constructor converts a second copy to normalise numpy values (a third of
+the cost, measured: a Pose 3.5 us against 11 us, an Obstacles of 4 tracks 35 us against 100 us).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
 from lcnav_core.navigator import (
     CONTROLLER_NAMES,
+    EVENT_NAMES,
     PHASE_NAMES,
     NavigatorParams,
     Obstacles,
@@ -32,11 +39,12 @@ _NO_COVARIANCE = tuple(tuple(0.0 for _ in range(5)) for _ in range(5))
 
 def scan_to_msg(scan: Scan, tick: int, stamp_s: float, angle_min_rad: float,
                 angle_increment_rad: float) -> msgs.Scan:
-    ranges = tuple(float(r) if h else None for r, h in zip(scan.ranges_m, scan.hit, strict=True))
-    return msgs.Scan(stamp_s=stamp_s, seq=0, tick=tick,
-                     pose=(float(scan.pose[0]), float(scan.pose[1]), float(scan.pose[2])),
-                     angle_min_rad=angle_min_rad, angle_increment_rad=angle_increment_rad,
-                     range_max_m=scan.range_max_m, ranges=ranges)
+    ranges = [r if h else None for r, h in zip(scan.ranges_m.tolist(), scan.hit.tolist(),
+                                                 strict=True)]
+    return msgs.Scan.from_dict({
+        "stamp_s": float(stamp_s), "seq": 0, "tick": int(tick), "pose": scan.pose.tolist(),
+        "angle_min_rad": float(angle_min_rad), "angle_increment_rad": float(angle_increment_rad),
+        "range_max_m": float(scan.range_max_m), "ranges": ranges})
 
 
 def scan_from_msg(msg: msgs.Scan, sigma_m: float) -> Scan:
@@ -50,15 +58,29 @@ def scan_from_msg(msg: msgs.Scan, sigma_m: float) -> Scan:
                 ranges_m=ranges, hit=hit, range_max_m=msg.range_max_m, sigma_m=sigma_m)
 
 
+def track_fields(oid: int, ellipse: Any, velocity: Any, n_points: int = 0,
+                 last_seen_s: float = 0.0, covariance: Any = None) -> dict[str, Any]:
+    """The fields of a message Track, as builtin values (see ``track_msg``)."""
+    cov = _NO_COVARIANCE if covariance is None else np.asarray(covariance, np.float64).tolist()
+    return {"id": int(oid), "ellipse": np.asarray(ellipse, np.float64).tolist(),
+            "covariance": cov, "n_points": int(n_points), "last_seen_s": float(last_seen_s),
+            "vx_m_s": float(velocity[0]), "vy_m_s": float(velocity[1])}
+
+
 def track_msg(oid: int, ellipse: Any, velocity: Any, n_points: int = 0, last_seen_s: float = 0.0,
               covariance: Any = None) -> msgs.Track:
     """A core track as a message Track: id, ellipse (5,) (h, k, A, B, Omega), velocity (2,) m/s
     and, from the estimator, its points, last time seen (s) and covariance (5, 5; zeros when
-    None). The one conversion of tracks into messages; `obstacles_to_core` is the way back."""
-    cov = _NO_COVARIANCE if covariance is None else np.asarray(covariance, np.float64).tolist()
-    return msgs.Track(id=int(oid), ellipse=np.asarray(ellipse, np.float64).tolist(), covariance=cov,
-                      n_points=int(n_points), last_seen_s=float(last_seen_s),
-                      vx_m_s=float(velocity[0]), vy_m_s=float(velocity[1]))
+    None). The one conversion of tracks into messages (``obstacles_msg`` builds a whole set
+    from ``track_fields``); `obstacles_to_core` is the way back."""
+    return msgs.Track(**track_fields(oid, ellipse, velocity, n_points, last_seen_s, covariance))
+
+
+def obstacles_msg(tracks: list[dict[str, Any]], tick: int, stamp_s: float,
+                  source: str) -> msgs.Obstacles:
+    """An Obstacles message of tracks given as ``track_fields``, validated in one pass."""
+    return msgs.Obstacles.from_dict({"stamp_s": float(stamp_s), "seq": 0, "tick": int(tick),
+                                     "source": source, "tracks": tracks})
 
 
 def obstacles_to_core(msg: msgs.Obstacles) -> Obstacles:
@@ -84,35 +106,36 @@ def truth_msg(scenario: Scenario, truth: np.ndarray, velocity: np.ndarray,
 
 def nav_state_msg(trace: Trace, tick: int, stamp_s: float, stop_reason: str = "") -> msgs.NavState:
     """Row 0 of a navigator trace as a NavState message."""
-    direction = int(trace.direction[0])
-    return msgs.NavState(
-        stamp_s=stamp_s, seq=0, tick=tick,
-        controller=CONTROLLER_NAMES[int(trace.controller[0])] if not stop_reason else "stopped",  # type: ignore[arg-type]
-        avoided_id=int(trace.avoided_id[0]), direction=direction,  # type: ignore[arg-type]
-        phase=PHASE_NAMES[int(trace.phase[0])],  # type: ignore[arg-type]
-        theta_d_rad=float(trace.theta_d[0]), theta_e_rad=float(trace.theta_e[0]),
-        v_nominal_m_s=float(trace.v_nominal[0]), w_nominal_rad_s=float(trace.w_nominal[0]),
-        v_m_s=float(trace.v[0]), w_rad_s=float(trace.w[0]), G_v=float(trace.g_v[0]),
-        G_w=float(trace.g_w[0]), T_s=float(trace.horizon_s[0]), V=float(trace.lyapunov[0]),
-        stability_ok=bool(trace.stability_ok[0]),
-        events=tuple(event_names(int(trace.events[0]))), stop_reason=stop_reason,
-        v_unfiltered_m_s=float(trace.v_unfiltered[0]),
-        w_unfiltered_rad_s=float(trace.w_unfiltered[0]),
-        filter=FILTER_NAMES[int(trace.filter_code[0])],  # type: ignore[arg-type]
-        filter_stability_ok=bool(trace.filter_stability_ok[0]))
+    f = {name: getattr(trace, attr)[0].item() for name, attr in _NAV_STATE_FLOATS}
+    return msgs.NavState.from_dict(f | {
+        "stamp_s": float(stamp_s), "seq": 0, "tick": int(tick),
+        "controller": CONTROLLER_NAMES[int(trace.controller[0])] if not stop_reason else "stopped",
+        "avoided_id": int(trace.avoided_id[0]), "direction": int(trace.direction[0]),
+        "phase": PHASE_NAMES[int(trace.phase[0])], "stability_ok": bool(trace.stability_ok[0]),
+        "events": event_names(int(trace.events[0])), "stop_reason": stop_reason,
+        "filter": FILTER_NAMES[int(trace.filter_code[0])],
+        "filter_stability_ok": bool(trace.filter_stability_ok[0])})
+
+
+_NAV_STATE_FLOATS = (
+    ("theta_d_rad", "theta_d"), ("theta_e_rad", "theta_e"), ("v_nominal_m_s", "v_nominal"),
+    ("w_nominal_rad_s", "w_nominal"), ("v_m_s", "v"), ("w_rad_s", "w"), ("G_v", "g_v"),
+    ("G_w", "g_w"), ("T_s", "horizon_s"), ("V", "lyapunov"),
+    ("v_unfiltered_m_s", "v_unfiltered"), ("w_unfiltered_rad_s", "w_unfiltered"))
+"""NavState's float fields and the Trace arrays they are read from (row 0)."""
 
 
 def safety_msg(trace: Trace, command: np.ndarray, tick: int, stamp_s: float) -> msgs.SafetyState:
     """Row 0 of a navigator trace's safety-layer fields, with the command (1, 2) sent."""
-    v, w = float(command[0, 0]), float(command[0, 1])
-    vu, wu = float(trace.v_unfiltered[0]), float(trace.w_unfiltered[0])
+    v, w = command[0].tolist()
+    vu, wu = trace.v_unfiltered[0].item(), trace.w_unfiltered[0].item()
     code = int(trace.filter_code[0])
-    h = float(trace.h_min_m[0])
-    return msgs.SafetyState(
-        stamp_s=stamp_s, seq=0, tick=tick, v_unfiltered_m_s=vu, w_unfiltered_rad_s=wu,
-        v_m_s=v, w_rad_s=w, dv_m_s=v - vu, dw_rad_s=w - wu,
-        filter=FILTER_NAMES[code], intervened=code in INTERVENTIONS,  # type: ignore[arg-type]
-        h_min_m=h if np.isfinite(h) else None)
+    h = trace.h_min_m[0].item()
+    return msgs.SafetyState.from_dict({
+        "stamp_s": float(stamp_s), "seq": 0, "tick": int(tick), "v_unfiltered_m_s": vu,
+        "w_unfiltered_rad_s": wu, "v_m_s": v, "w_rad_s": w, "dv_m_s": v - vu, "dw_rad_s": w - wu,
+        "filter": FILTER_NAMES[code], "intervened": code in INTERVENTIONS,
+        "h_min_m": h if math.isfinite(h) else None})
 
 
 def filter_code(name: str) -> int:
@@ -132,10 +155,10 @@ def tick_commands(command: np.ndarray, state: msgs.NavState | None) -> TickComma
 
 
 def event_bits(names: tuple[str, ...]) -> int:
-    from lcnav_core.navigator import EVENT_NAMES
+    return sum(_EVENT_BITS.get(n, 0) for n in names)
 
-    by_name = {v: k for k, v in EVENT_NAMES.items()}
-    return sum(by_name.get(n, 0) for n in names)
+
+_EVENT_BITS = {v: k for k, v in EVENT_NAMES.items()}
 
 
 def vehicle_model(limits: msgs.VehicleLimits) -> VehicleModel:

@@ -36,11 +36,10 @@ def publish_perception(pub: Mapping[str, Publisher[Any]], scenario: Scenario, wo
                                             sensor.angle_increment_rad))
     if perception == "truth":
         view = obs.truth_view(world)
-        tracks = tuple(convert.track_msg(view.ids[row, i], view.ellipses[row, i],
-                                         view.velocity[row, i], last_seen_s=t_s)
-                       for i in np.nonzero(view.valid[row])[0])
-        pub["obstacles"].publish(msgs.Obstacles(stamp_s=stamp_s, seq=0, tick=tick,
-                                                source="truth", tracks=tracks))
+        tracks = [convert.track_fields(view.ids[row, i], view.ellipses[row, i],
+                                       view.velocity[row, i], last_seen_s=t_s)
+                  for i in np.nonzero(view.valid[row])[0]]
+        pub["obstacles"].publish(convert.obstacles_msg(tracks, tick, stamp_s, "truth"))
 
 
 def run_result(acc: MetricsAccumulator, outcome: str, t_s: float, pose: np.ndarray, seed: int,
