@@ -215,13 +215,14 @@ TICKS_FLOOR = 1000
 CPU_FLOOR_MS = 0.3
 """Issue 15: no service spends more than this CPU per tick for one robot."""
 
-COLUMNS = ("decode", "node", "core", "encode", "put", "runner", "cpu", "shell", "period",
-           "wait")
+COLUMNS = ("decode", "node", "core", "encode", "put", "runner", "threads", "cpu", "shell",
+           "period", "wait")
 """Per tick, ms. CPU time (what a loaded machine inflates least): decode (any thread, mostly
 Zenoh's), the node's step (main thread) and ``core``, the lcnav_core calls inside it
 (world_tick, navigator_step, estimator_step; the logger's MCAP write), encoding, the Zenoh put
 (``put``), the runner's own main-thread work (``runner``: main-thread CPU less node, prepare
-and put), the process's CPU (``cpu``, every
+and put), the CPU of every other thread (``threads``: Zenoh's, its callbacks' decoding
+included; for the logger, every thread but its writer), the process's CPU (``cpu``, every
 thread) and what of it is outside the core calls (``shell`` = cpu - core: the transport and
 runner overhead). Wall time: the tick period as this service saw it (``period``) and the main
 thread waiting for inputs (``wait``)."""
@@ -242,6 +243,7 @@ def per_tick(profile: dict[str, Any], ticks: int) -> dict[str, float]:
     row["runner"] = (win.get("cpu_main_s", 0.0) - row["node"] - t(cpu, "prepare", True)
                      - t(cpu, "put", True)
                      if row["node"] else 0.0)
+    row["threads"] = row["cpu"] - win.get("cpu_main_s", 0.0)
     row["shell"] = row["cpu"] - row["core"]
     ms = 1e3 / max(ticks, 1)
     return {k: max(0.0, v) * ms for k, v in row.items()}

@@ -58,7 +58,8 @@ services:
   - name: navigator
     module: services.navigator
     publishes: [cmd_vel, nav_state, safety]
-    args: [--scenario, "{scenario}", --mode, "{mode}", "{nav_flags}"]
+    args: [--scenario, "{scenario}", --mode, "{mode}", --perception, "{perception}",
+           "{nav_flags}"]
     when: always
     restart: restart
     per_robot: true

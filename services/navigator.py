@@ -58,22 +58,26 @@ class NavigatorNode(NodeBase):
     ``params``: the navigator's parameters (in MAVLink mode the base the vehicle's limits
     tighten); ``sigma_m``: the range noise of the scans (their points guard the robot under
     estimated perception); ``lockstep``: match inputs by tick, else serve the newest pose with
-    fresh inputs; ``vehicle_limits``: plan with the bridge's vehicle_limits, no motion before.
+    fresh inputs; ``vehicle_limits``: plan with the bridge's vehicle_limits, no motion before;
+    ``scans``: read the scans (estimated obstacles need them; under truth perception they are
+    never used, and not reading them spares a message and its decoding every tick).
     """
 
     service = "navigator"
     publications = (("nav_state", None), ("safety", None), ("cmd_vel", None))
 
     def __init__(self, params: NavigatorParams, sigma_m: float, *, lockstep: bool,
-                 vehicle_limits: bool = False) -> None:
+                 vehicle_limits: bool = False, scans: bool = True) -> None:
         self.base = self.params = params
         self.sigma_m = sigma_m
         self.lockstep = lockstep
         self.wants_limits = vehicle_limits
         # The goal also wakes the node: it may arrive after the pose and obstacles of tick 0
         # (another topic, another Zenoh thread), and then nothing else would answer tick 0.
+        self.scans = scans
         self.subscriptions = tuple(Subscription(t) for t in (
-            "goal", "pose", "obstacles", "scan", *(("vehicle_limits",) if vehicle_limits else ())))
+            "goal", "pose", "obstacles", *(("scan",) if scans else ()),
+            *(("vehicle_limits",) if vehicle_limits else ())))
         self.obstacles_stale_s = topics.TOPICS["obstacles"].stale_s or 0.5
         self.scan_stale_s = topics.TOPICS["scan"].stale_s or 0.5
         self.pose_stale_s = topics.TOPICS["pose"].stale_s or 0.5
@@ -91,17 +95,17 @@ class NavigatorNode(NodeBase):
         params = dataclasses.replace(scenario.navigator, adaptive=not args.no_af,
                                      safety=not args.no_safety)
         return cls(params, scenario.sensor.sigma_m, lockstep=args.mode == "lockstep",
-                   vehicle_limits=args.vehicle_limits)
+                   vehicle_limits=args.vehicle_limits, scans=args.perception != "truth")
 
     def step(self, now_s: float, inputs: Sequence[Received]) -> Outputs:
         out = Outputs()
         if self.lockstep:
             for r in inputs:  # one at a time: each input may complete a tick
-                self._take(r)
+                self._take(r, out)
                 self._serve_lockstep(out)
             return out
         for r in inputs:
-            self._take(r)
+            self._take(r, out)
         poses = [r for r in inputs if r.topic == "pose"]
         if poses:
             # Serve the newest pose only: after falling behind (load, a pause) a backlog of
@@ -115,7 +119,13 @@ class NavigatorNode(NodeBase):
             out.wake_at_s = self.latest["pose"].arrived_s + self.pose_stale_s + 1e-3
         return out
 
-    def _take(self, r: Received) -> None:
+    def _take(self, r: Received, out: Outputs) -> None:
+        if r.topic == "obstacles" and not self.scans and r.msg.source != "truth":
+            # Estimated obstacles need the scans' guard, which this navigator does not read:
+            # never drive on them (lockstep: the world misses the tick; real time: stale).
+            out.drops.append(("obstacles", "obstacles: estimated, but the navigator reads no "
+                              "scans (--perception truth)"))
+            return
         if r.topic == "goal":
             self.goal = r.msg
         elif r.topic == "vehicle_limits":
@@ -221,6 +231,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = service_parser("navigator", __doc__.split("\n\n")[0])
     parser.add_argument("--no-af", action="store_true", help="turn the adaptive function off")
     parser.add_argument("--no-safety", action="store_true", help="turn the safety mode off")
+    parser.add_argument("--perception", choices=("truth", "estimated"), default="estimated",
+                        help="truth: the obstacles are the world's true ellipses and the scans "
+                        "are not read (they are never used then); estimated (default): the "
+                        "scans are read too, their points near the robot guard what estimated "
+                        "ellipses miss. Estimated obstacles under truth are refused (a counted "
+                        "drop: no drive without the scans' guard)")
     parser.add_argument("--vehicle-limits", action="store_true",
                         help="MAVLink mode: plan with the vehicle's limits (the bridge's "
                         "vehicle_limits message) and command no motion before they arrive")

@@ -97,6 +97,22 @@ def test_lockstep_estimated_obstacles_wait_for_the_scan_of_their_tick() -> None:
     assert [c.tick for c in out.of("cmd_vel")] == [0]
 
 
+def test_truth_perception_navigator_reads_no_scans_and_refuses_estimated_obstacles() -> None:
+    """--perception truth: no scan subscription, the same answers as a navigator reading scans
+    (truth ellipses never use them), and estimated obstacles, which need the scans' guard, are
+    a counted drop that never drives."""
+    lean = NavigatorNode(PARAMS, 0.01, lockstep=True, scans=False)
+    full = NavigatorNode(PARAMS, 0.01, lockstep=True)
+    assert "scan" not in {s.topic for s in lean.subscriptions}
+    assert "scan" in {s.topic for s in full.subscriptions}
+    inputs = (("goal", GOAL), ("pose", pose(0, 0.0)), ("obstacles", obstacles(0, 0.0)))
+    assert feed(lean, 0.0, *inputs).of("cmd_vel") == feed(full, 0.0, *inputs).of("cmd_vel") != []
+    out = feed(lean, 0.1, ("pose", pose(1, 0.05)), ("obstacles", obstacles(1, 0.05, "estimated")))
+    assert out.messages == []
+    assert out.drops == [("obstacles", "obstacles: estimated, but the navigator reads no scans "
+                          "(--perception truth)")]
+
+
 def test_realtime_stale_obstacles_command_a_stop_and_keep_the_state() -> None:
     node = NavigatorNode(PARAMS, 0.01, lockstep=False)
     feed(node, 100.0, ("goal", GOAL), ("obstacles", obstacles(0, 100.0)))
