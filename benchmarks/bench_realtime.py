@@ -55,7 +55,7 @@ def corridor(rate_hz: float, duration_s: float) -> str:
                              f"width_m: 0.4, angle_rad: 1.2}}")
     return "\n".join([
         "name: corridor",
-        f"arena: [0, 0, {max(40.0, 12.0 * len(obstacles) + 20)}, 20]",
+        "arena: [0, 0, 5010, 20]",  # the target must lie inside the arena
         f"timeout_s: {duration_s}",
         "robot: {x_m: 1.0, y_m: 10.0, theta_rad: 0.0, radius_m: 0.3, v_max_m_s: 1.0, "
         "w_max_rad_s: 2.0}",

@@ -159,7 +159,8 @@ def up(scenario: str, out: Path, stack: Path | None = None, video: bool = False,
         raise SystemExit(f"lcnav up failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}\n"
                          f"{logs}")
     summary = json.loads((out / "summary.json").read_text())
-    summary["steady_ticks_per_s"] = steady_rate(out / "log.mcap")
+    log = out / "log.mcap"
+    summary["steady_ticks_per_s"] = steady_rate(log) if log.exists() else None
     return summary
 
 
@@ -192,6 +193,18 @@ def relay_rate(seconds: float) -> float:
     """Round trips/s of bench_zenoh_relay's ring, its relay processes started from its file."""
     with bench_zenoh_relay.ring() as measure:
         return measure(seconds)
+
+
+def loggerless_stack(directory: Path) -> Path:
+    """deploy/stack.yaml without the logger (to tell the transport's share from the logger's;
+    not the goal's figure, which has the logger on)."""
+    from lcnav.launcher import STACK_FILE
+
+    stack = yaml.safe_load(STACK_FILE.read_text())
+    stack["services"] = [s for s in stack["services"] if s["name"] != "logger"]
+    path = directory / "stack-no-logger.yaml"
+    path.write_text(yaml.safe_dump(stack))
+    return path
 
 
 def profiled_stack(directory: Path) -> Path:
@@ -267,6 +280,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--open-bus", action="store_true",
                     help="run `lcnav up --open-bus` (peer mesh, no credentials) instead of the "
                     "default authenticated bus (router + clients)")
+    ap.add_argument("--no-logger-too", action="store_true",
+                    help="also run the stack without its logger (end-to-end rate; tells the "
+                    "transport's share from the logger's)")
     ap.add_argument("--profile-only", action="store_true",
                     help="only the profiled runs (where a tick goes), no rates or floors")
     args = ap.parse_args(argv)
@@ -275,6 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     e2e_rates: list[float] = []
     sim_rates: list[float] = []
     relay_rates: list[float] = []
+    bare_rates: list[float] = []
     rows: dict[str, list[dict[str, float]]] = {}
     with tempfile.TemporaryDirectory(prefix="bench_stack_") as tmp:
         root = Path(tmp)
@@ -287,6 +304,9 @@ def main(argv: list[str] | None = None) -> int:
                 e2e_rates.append(s["ticks_per_s"])
                 sim_rates.append(sim_rate(args.scenario))
                 relay_rates.append(relay_rate(args.relay_seconds))
+            if args.no_logger_too:
+                bare_rates.append(up(args.scenario, root / f"bare{i}", loggerless_stack(root),
+                                     flags=flags)["ticks_per_s"])
             p = up(args.scenario, root / f"prof{i}", stack_file, flags=flags)
             ticks = p["metrics"]["ticks"]
             for f in sorted((root / f"prof{i}").glob("profile_*.json")):
@@ -303,6 +323,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nscenario {args.scenario}, median of {args.repeats}:")
     if not args.profile_only:
         print_rates(med(stack_rates), med(e2e_rates), med(sim_rates), med(relay_rates))
+    if bare_rates:
+        print(f"  without the logger (diagnostic):            {med(bare_rates):7.0f} ticks/s "
+              "end to end")
     print_profile(rows)
     print(bench_zenoh_relay.machine())
     return 0
