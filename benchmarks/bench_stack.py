@@ -110,8 +110,11 @@ def profiled(target: str, out: Path, argv: list[str]) -> int:
     prof = _Profile()
     prof.wrap(topics.TopicSpec, "decode", "decode")  # every subscriber decodes through it
     prof.wrap(msgs.Message, "encode", "encode")
-    prof.wrap(tr.Publisher, "prepare", "prepare")  # sequence number + encode + size check
-    prof.wrap(tr.Publisher, "put", "put")
+    if hasattr(tr.Publisher, "prepare"):
+        prof.wrap(tr.Publisher, "prepare", "prepare")  # sequence number + encode + size check
+        prof.wrap(tr.Publisher, "put", "put")
+    else:  # before the split (commit dd58829 and older): publish = seq + encode + put
+        prof.wrap(tr.Publisher, "publish", "put")
     prof.wrap(runner.Inbox, "batch", "wait")  # the runner idle, waiting for inputs
     mod = importlib.import_module(target)
     node_cls = next((v for v in vars(mod).values() if isinstance(v, type)
