@@ -449,14 +449,20 @@ class _Counters:
 
 
 class _Endpoint(Generic[M]):
-    """What a publisher and a subscriber of one topic share: key, type, counters."""
+    """What a publisher and a subscriber of one topic share: the session, key, type and
+    counters (``session, key_expr, msg_type, counters, topic``); each kind's own options are
+    keywords, declared on the session by its ``_declare``."""
 
-    def __init__(self, key_expr: str, msg_type: type[M], counters: _Counters,
-                 topic: str) -> None:
+    def __init__(self, session: zenoh.Session, key_expr: str, msg_type: type[M],
+                 counters: _Counters, topic: str, **options: Any) -> None:
         self.key_expr = key_expr
         self.msg_type = msg_type
         self.topic = topic
         self._counters = counters
+        self._declare(session, **options)
+
+    def _declare(self, session: zenoh.Session) -> None:
+        raise NotImplementedError
 
 
 class Publisher(_Endpoint[M]):
@@ -467,23 +473,16 @@ class Publisher(_Endpoint[M]):
     first and then puts them back to back, so that Zenoh carries them in one batch (one write,
     one wake-up of each receiver) rather than one by one."""
 
-    def __init__(
-        self,
-        session: zenoh.Session,
-        key_expr: str,
-        msg_type: type[M],
-        counters: _Counters,
-        topic: str,
-        max_bytes: int | None = None,
+    def _declare(
+        self, session: zenoh.Session, *, max_bytes: int | None = None
     ) -> None:
-        super().__init__(key_expr, msg_type, counters, topic)
         self.max_bytes = max_bytes
         """A message that encodes to more is not sent (a counted drop): receivers refuse it."""
         self._seq = 0
         self._lock = threading.Lock()
         self._pub = session.declare_publisher(
-            key_expr,
-            encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(msg_type.schema_tag()),
+            self.key_expr,
+            encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(self.msg_type.schema_tag()),
             # Control data: block rather than silently drop when the link is congested.
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
@@ -566,13 +565,9 @@ class Subscriber(_Endpoint[M]):
     and never propagated into Zenoh.
     """
 
-    def __init__(
+    def _declare(
         self,
         session: zenoh.Session,
-        key_expr: str,
-        msg_type: type[M],
-        counters: _Counters,
-        topic: str,
         *,
         queue_size: int = 0,
         callback: Callable[[M], None] | None = None,
@@ -583,13 +578,14 @@ class Subscriber(_Endpoint[M]):
         service: str = "",
         spec: topics.TopicSpec | None = None,
     ) -> None:
-        super().__init__(key_expr, msg_type, counters, topic)
+        key_expr = self.key_expr
         # decoding within the topic's size limits (registry); without a spec, unbounded
-        self._decode: Callable[[bytes], Any] = spec.decode if spec is not None else msg_type.decode
+        self._decode: Callable[[bytes], Any] = (spec.decode if spec is not None
+                                                else self.msg_type.decode)
         self.stale_s = stale_s
         self.last_error: str | None = None
         self._callback = callback
-        self._hop = hop or topic
+        self._hop = hop or self.topic
         self._cond = threading.Condition()
         self._latest: M | None = None
         self._latest_t = -math.inf
@@ -741,12 +737,13 @@ class LatestSubscriber(_Endpoint[M]):
     ``received`` counts the samples decoded, not every one that arrived; a bad one is a
     counted drop and ``latest`` stays the previous message."""
 
-    def __init__(self, session: zenoh.Session, key_expr: str, msg_type: type[M],
-                 counters: _Counters, topic: str, spec: topics.TopicSpec) -> None:
-        super().__init__(key_expr, msg_type, counters, topic)
+    def _declare(  # type: ignore[override]
+        self, session: zenoh.Session, *, spec: topics.TopicSpec
+    ) -> None:
         self._spec = spec
         self._latest: M | None = None
-        self._sub: Any = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(1))
+        self._sub: Any = session.declare_subscriber(self.key_expr,
+                                                    zenoh.handlers.RingChannel(1))
 
     @property
     def latest(self) -> M | None:
@@ -847,7 +844,7 @@ class Node:
         key = topics.key(robot or self.robot, name)
         spec = topics.lookup(key)
         sub: LatestSubscriber[Any] = LatestSubscriber(
-            self.session, key, spec.type, self.counters, name, spec)
+            self.session, key, spec.type, self.counters, name, spec=spec)
         self._closables.append(sub)
         return sub
 
