@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import json
 import threading
+import time
+from collections.abc import Callable
 
 import pytest
 import zenoh
@@ -220,3 +222,37 @@ def test_callback_exception_is_counted_not_raised() -> None:
         assert st.received["goal"] == 3
         assert st.dropped["goal"] == 3 and st.drop_reasons == {"goal: callback error": 3}
         assert "boom" in (sub.last_error or "")
+
+
+def test_latest_subscriber_decodes_only_the_newest_and_counts_a_bad_one() -> None:
+    """``Node.latest``: Zenoh keeps the newest sample and only a read decodes it, so five
+    messages read once cost fewer than five decodes; a bad payload is a counted drop and the
+    previous message stays the latest."""
+    port = free_port()
+    with tr.open_node(_cfg(port), "t9", "pub") as a, \
+            tr.open_node(_cfg(port), "t9", "bar") as b, \
+            tr.open_node(_cfg(port), "t9", "all") as c:
+        latest, every = b.latest("goal"), c.subscribe("goal")
+        pub = a.publisher("goal")
+        pub.wait_matched(10.0)
+        assert latest.latest is None
+        for i in range(5):
+            pub.publish(m.Goal(stamp_s=float(i), seq=0, x_m=0.0, y_m=0.0, radius_m=1.0))
+        every.wait_for(count=5, timeout_s=10.0)  # all five have reached the bus's readers
+
+        def read_until(done: Callable[[m.Goal | None], bool], what: str) -> m.Goal | None:
+            """Read ``latest`` until ``done`` holds (each read decodes at most one sample)."""
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                got = latest.latest
+                if done(got):
+                    return got
+            raise AssertionError(f"waited 10 s for {what}")
+
+        newest = read_until(lambda g: g is not None and g.stamp_s == 4.0, "the newest goal")
+        assert b.stats(0.0).received["goal"] < 5, "messages in between were decoded"
+        a.session.put(topics.key("t9", "goal"), b'{"_schema": "lcnav.Goal/1", "stamp_s": 9.0, '
+                      b'"seq": 0, "x_m": "no", "y_m": 0.0, "radius_m": 1.0}')
+        read_until(lambda g: b.stats(0.0).dropped.get("goal", 0) == 1, "the bad goal's drop")
+        assert latest.latest == newest
+        assert set(b.stats(0.0).drop_reasons) == {"goal: bad x_m"}
