@@ -35,6 +35,10 @@ services:
     when: always
     restart: restart
     nice: 5
+    # it writes its queue out and closes the file (index, summary) on SIGTERM: on a loaded
+    # machine that can take more than the default 8 s, and a KILL would leave the file
+    # without its summary
+    grace_s: 60
   - name: estimator
     module: services.estimator
     publishes: [obstacles]
