@@ -15,11 +15,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from lcnav_core import world_kernels as wk
 from lcnav_core.navigator import EVENT_NAMES, EVENT_OBSTACLE
 from lcnav_core.safety import FILTER_BRAKE, INTERVENTIONS
 
 FloatArray = NDArray[np.float64]
 _EVENT_BITS = tuple(EVENT_NAMES)
+_BITS = np.array(_EVENT_BITS, dtype=np.int64)
+_INTERVENTIONS = np.array(INTERVENTIONS, dtype=np.int64)
+# The fields a command changes, in `world_kernels.metrics_command`'s argument order.
+_COMMANDED = ("i_v", "i_w", "events", "violations", "ticks", "last_command", "switch_ring",
+              "max_switches_window", "interventions", "brakes", "filter_dv", "filter_dw",
+              "filter_violations")
 
 
 @dataclass(frozen=True)
@@ -63,13 +70,11 @@ class MetricsAccumulator:
         return MetricsAccumulator(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
 
     def observe(self, pose: FloatArray, clearance: FloatArray) -> MetricsAccumulator:
-        """Account for the pose at the start of a tick."""
-        xy = pose[:, :2]
-        step = np.hypot(*(xy - self.last_xy).T)
-        path = self.path_m + np.where(np.isnan(step), 0.0, step)
-        return dataclasses.replace(self, path_m=path,
-                                   min_clearance_m=np.minimum(self.min_clearance_m, clearance),
-                                   last_xy=xy.copy())
+        """Account for the pose at the start of a tick (compiled: `world_kernels`)."""
+        path, low, last = self.path_m.copy(), self.min_clearance_m.copy(), self.last_xy.copy()
+        wk.metrics_observe(path, low, last, np.ascontiguousarray(pose, dtype=np.float64),
+                           np.ascontiguousarray(clearance, dtype=np.float64))
+        return _replace(self, path_m=path, min_clearance_m=low, last_xy=last)
 
     def command(self, command: FloatArray, events: NDArray[np.int64],
                 stability_ok: NDArray[np.bool_], filter_code: NDArray[np.int64] | None = None,
@@ -78,32 +83,30 @@ class MetricsAccumulator:
         """Account for the command (B, 2) applied on a tick, its switch-event bits and its
         stability-monitor verdict (navigator.Trace.events, .stability_ok); optionally what
         the safety layer did (Trace.filter_code, the command before it (B, 2), and
-        Trace.filter_stability_ok)."""
-        diff = np.abs(command - self.last_command)
-        diff = np.where(np.isnan(diff), 0.0, diff)
-        bits = np.array(_EVENT_BITS, dtype=np.int64)
-        fired = (events[:, None] & bits[None, :]) != 0
-        violation = ~stability_ok & (events == 0)
-        ring = np.roll(self.switch_ring, 1, axis=1)
-        ring[:, 0] = (events & EVENT_OBSTACLE) != 0
-        changes: dict[str, Any] = {}
-        if filter_code is not None:
-            acted = np.isin(filter_code, INTERVENTIONS)
-            changes["interventions"] = self.interventions + acted
-            changes["brakes"] = self.brakes + (filter_code == FILTER_BRAKE)
-        if unfiltered is not None:
-            change = np.abs(command - unfiltered)
-            changes["filter_dv"] = self.filter_dv + change[:, 0]
-            changes["filter_dw"] = self.filter_dw + change[:, 1]
-        if filter_ok is not None:
-            changes["filter_violations"] = self.filter_violations + (
-                stability_ok & ~filter_ok & (events == 0))
-        return dataclasses.replace(
-            self, i_v=self.i_v + diff[:, 0], i_w=self.i_w + diff[:, 1],
-            events=self.events + fired, violations=self.violations + violation,
-            ticks=self.ticks + 1, last_command=command.copy(), switch_ring=ring,
-            max_switches_window=np.maximum(self.max_switches_window, np.sum(ring, axis=1)),
-            **changes)
+        Trace.filter_stability_ok). Compiled (`world_kernels.metrics_command`)."""
+        new = {name: getattr(self, name).copy() for name in _COMMANDED}
+        b = command.shape[0]
+        full = filter_code is not None and unfiltered is not None and filter_ok is not None
+        wk.metrics_command(
+            *new.values(), np.ascontiguousarray(command, dtype=np.float64),
+            np.ascontiguousarray(events, dtype=np.int64),
+            np.ascontiguousarray(stability_ok, dtype=np.bool_),
+            np.ascontiguousarray(filter_code if full else np.zeros(b), dtype=np.int64),
+            np.ascontiguousarray(unfiltered if full else np.zeros((b, 2)), dtype=np.float64),
+            np.ascontiguousarray(filter_ok if full else np.ones(b), dtype=np.bool_),
+            _INTERVENTIONS, full, FILTER_BRAKE, _BITS, EVENT_OBSTACLE)
+        if not full:  # the safety layer's report in part: count what was given
+            if filter_code is not None:
+                new["interventions"] = self.interventions + np.isin(filter_code, INTERVENTIONS)
+                new["brakes"] = self.brakes + (filter_code == FILTER_BRAKE)
+            if unfiltered is not None:
+                change = np.abs(command - unfiltered)
+                new["filter_dv"] = self.filter_dv + change[:, 0]
+                new["filter_dw"] = self.filter_dw + change[:, 1]
+            if filter_ok is not None:
+                new["filter_violations"] = self.filter_violations + (
+                    stability_ok & ~filter_ok & (events == 0))
+        return _replace(self, **new)
 
     def summary(self, row: int, t_s: float, reached: bool, collided: bool) -> dict[str, Any]:
         """The `metrics` object of result.json for one episode."""
@@ -129,6 +132,16 @@ class MetricsAccumulator:
             "max_obstacle_switches_1s": int(self.max_switches_window[row]),
             "duration_s": float(t_s),
         }
+
+
+def _replace(acc: MetricsAccumulator, **changes: Any) -> MetricsAccumulator:
+    """dataclasses.replace without its per-call field introspection (once per tick)."""
+    fields = {name: getattr(acc, name) for name in _FIELDS}
+    fields.update(changes)
+    return MetricsAccumulator(**fields)
+
+
+_FIELDS = tuple(f.name for f in dataclasses.fields(MetricsAccumulator))
 
 
 def distribution(values: list[float]) -> dict[str, float | None]:

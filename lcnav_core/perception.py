@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from lcnav_core.geometry import point_ellipse_distance, radius_towards
+from lcnav_core import world_kernels as wk
 from lcnav_core.navigator import Obstacles
 
 FloatArray = NDArray[np.float64]
@@ -24,19 +24,13 @@ def discover(pose: FloatArray, truth: FloatArray, truth_valid: BoolArray, discov
              range_max_m: float) -> BoolArray:
     """Obstacles (B, O) discovered so far: once the robot (pose (B, 3)) has come within sensor
     range of an obstacle's surrounding ellipse, it stays known (choice: occlusion is ignored
-    by `truth` perception; `estimated` perception sees only what the beams hit)."""
-    rel = pose[:, None, :2] - truth[..., :2]
-    r = np.hypot(rel[..., 0], rel[..., 1])
-    lower = r - truth[..., 2]  # |p - c| - A <= distance <= |p - c| - D_OE (outside)
-    upper = r - radius_towards(pose[:, None, :2], truth)
-    open_ = truth_valid & ~discovered
-    out = discovered | (open_ & (upper <= range_max_m))
-    # Only the few whose bounds straddle the range need the exact distance.
-    b, o = np.nonzero(open_ & (lower <= range_max_m) & (upper > range_max_m))
-    if b.size:
-        d = point_ellipse_distance(pose[b, :2], truth[b, o])
-        out[b, o] = d <= range_max_m
-    return out
+    by `truth` perception; `estimated` perception sees only what the beams hit). The exact
+    distance is computed only for the obstacles whose cheap bounds |p - c| - A <= d <=
+    |p - c| - D_OE straddle the range (compiled: `world_kernels.discover`)."""
+    return wk.discover(np.ascontiguousarray(pose, dtype=np.float64),
+                       np.ascontiguousarray(truth, dtype=np.float64),
+                       np.ascontiguousarray(truth_valid, dtype=np.bool_),
+                       np.ascontiguousarray(discovered, dtype=np.bool_), float(range_max_m))
 
 
 def truth_obstacles(truth: FloatArray, ids: NDArray[np.int64], velocity: FloatArray,

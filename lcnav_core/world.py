@@ -14,15 +14,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
+from lcnav_core import world_kernels as wk
 from lcnav_core.errors import LcnavInputError
-from lcnav_core.geometry import (
-    point_ellipse_distance,
-    point_polygon_distance,
-    radius_towards,
-    ray_ellipse,
-    ray_polygon,
-    wrap_angle,
-)
+from lcnav_core.geometry import wrap_angle
 from lcnav_core.scan import Scan
 
 FloatArray = NDArray[np.float64]
@@ -309,73 +303,38 @@ def _through_zero(speed: FloatArray, down: float, up: float) -> FloatArray:
     return np.where(speed >= down, down - speed, gained)
 
 
-def _nearest_ellipse_distance(points: FloatArray, shapes: Shapes,
-                              exact_below: FloatArray | None = None) -> FloatArray:
-    """Signed distance (B,) from each point (B, 2) to the nearest true ellipse.
-
-    Exact distances are only computed for the ellipses that could be nearest: those whose
-    lower bound |p - c| - A does not exceed the smallest upper bound |p - c| - D_OE (the
-    distance to the boundary point on the ray from the centre). This keeps a batch of
-    thousands of robots cheap while staying exact. With `exact_below` (B,), a row whose lower
-    bound already exceeds it gets that lower bound instead (a caller that only needs to know
-    the distance is above a running minimum saves the exact computation).
-    """
-    e = shapes.ellipses
-    rel = points[:, None, :] - e[..., :2]
-    r = np.hypot(rel[..., 0], rel[..., 1])
-    upper = np.where(shapes.ellipse_valid, r - radius_towards(points[:, None, :], e), np.inf)
-    upper = np.where(upper < 0, np.inf, upper)  # inside: no cheap upper bound
-    lower = np.where(shapes.ellipse_valid, r - e[..., 2], np.inf)
-    bound = np.min(upper, axis=1, keepdims=True)
-    # The slack keeps a circle (lower == upper up to rounding) a candidate of itself: without
-    # it, 1-ulp rounding dropped every ellipse and the clearance came out inf.
-    candidate = shapes.ellipse_valid & (lower <= bound + 1e-9 * (1.0 + np.abs(bound)))
-    out = np.full(points.shape[0], np.inf)
-    if exact_below is not None:
-        far = np.min(lower, axis=1) > exact_below
-        out = np.where(far, np.min(lower, axis=1), out)
-        candidate &= ~far[:, None]
-    b_idx, m_idx = np.nonzero(candidate)
-    if b_idx.size:
-        d = point_ellipse_distance(points[b_idx], e[b_idx, m_idx])
-        np.minimum.at(out, b_idx, d)
-    return out
-
-
 def signed_clearance(pose: FloatArray, shapes: Shapes, robot: RobotParams,
                      exact_below: FloatArray | None = None) -> FloatArray:
     """Distance (B,) from the robot disc to the nearest true obstacle; <= 0 is a collision.
 
-    With `exact_below` (B,) (>= 0), rows whose clearance certainly exceeds it get a lower
-    bound that also exceeds it instead of the exact value: enough for collision checks and a
-    running minimum, much cheaper for a large batch.
+    Exact distances are only computed for the ellipses that could be nearest: those whose
+    lower bound |p - c| - A does not exceed the smallest upper bound |p - c| - D_OE (the
+    distance to the boundary point on the ray from the centre), which keeps a batch of
+    thousands of robots cheap while staying exact. With `exact_below` (B,) (>= 0), rows whose
+    clearance certainly exceeds it get a lower bound that also exceeds it instead of the exact
+    value: enough for collision checks and a running minimum. Compiled
+    (`world_kernels.signed_clearance`).
     """
-    p = pose[:, :2]
-    below = None if exact_below is None else exact_below + robot.radius_m
-    dist = _nearest_ellipse_distance(p, shapes, below)
-    if shapes.polygons.shape[1]:
-        dp = point_polygon_distance(p[:, None, :], shapes.polygons)
-        dp = np.where(shapes.polygon_valid, dp, np.inf)
-        dist = np.minimum(dist, np.min(dp, axis=1))
-    return dist - robot.radius_m
+    points = np.ascontiguousarray(pose[:, :2], dtype=np.float64)
+    below = (np.full(points.shape[0], np.inf) if exact_below is None
+             else np.ascontiguousarray(exact_below, dtype=np.float64))
+    return wk.signed_clearance(points, *_compiled(shapes), below, robot.radius_m)
 
 
 def cast_rays(pose: FloatArray, angles_rad: FloatArray, shapes: Shapes) -> FloatArray:
     """Exact ranges (B, N) from each pose along body-frame beam angles to the nearest shape
-    (inf where a beam meets nothing)."""
-    a = pose[:, 2:3] + angles_rad[None, :]
-    dirs = np.stack([np.cos(a), np.sin(a)], axis=-1)  # (B, N, 2)
-    origin = pose[:, None, :2]
-    ranges = np.full(a.shape, np.inf)
-    if shapes.ellipses.shape[1]:
-        r = ray_ellipse(origin[:, :, None, :], dirs[:, :, None, :], shapes.ellipses[:, None])
-        r = np.where(shapes.ellipse_valid[:, None, :], r, np.inf)
-        ranges = np.minimum(ranges, np.min(r, axis=2))
-    if shapes.polygons.shape[1]:
-        r = ray_polygon(origin[:, :, None, :], dirs[:, :, None, :], shapes.polygons[:, None])
-        r = np.where(shapes.polygon_valid[:, None, :], r, np.inf)
-        ranges = np.minimum(ranges, np.min(r, axis=2))
-    return ranges
+    (inf where a beam meets nothing). Compiled (`world_kernels.cast_rays`)."""
+    return wk.cast_rays(np.ascontiguousarray(pose, dtype=np.float64),
+                        np.ascontiguousarray(angles_rad, dtype=np.float64), *_compiled(shapes))
+
+
+def _compiled(shapes: Shapes) -> tuple[FloatArray, BoolArray, FloatArray, BoolArray]:
+    """The shape arrays as the kernels take them (C order, float64 and bool; no copy when
+    they already are)."""
+    return (np.ascontiguousarray(shapes.ellipses, dtype=np.float64),
+            np.ascontiguousarray(shapes.ellipse_valid, dtype=np.bool_),
+            np.ascontiguousarray(shapes.polygons, dtype=np.float64),
+            np.ascontiguousarray(shapes.polygon_valid, dtype=np.bool_))
 
 
 def take_scan(pose: FloatArray, t_s: float, shapes: Shapes, sensor: SensorParams,

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from lcnav_core import world_kernels as wk
 from lcnav_core.chains import chain_links, link_id
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.metrics import MetricsAccumulator
@@ -45,10 +46,8 @@ from lcnav_core.world import (
     RobotParams,
     SensorParams,
     Shapes,
-    limit_command,
     signed_clearance,
     take_scan,
-    unicycle_step,
 )
 
 FloatArray = NDArray[np.float64]
@@ -325,9 +324,16 @@ def observe(world: WorldModel, pose: FloatArray, t_s: float, discovered: BoolArr
 def integrate(pose: FloatArray, command: FloatArray, previous: FloatArray, robot: RobotParams,
               dt_s: float) -> tuple[FloatArray, FloatArray]:
     """The plant: the actuated command (what the vehicle does with `command`, given what it
-    applied before) and the pose after dt."""
-    actuated = limit_command(command, previous, robot, dt_s)
-    return unicycle_step(pose, actuated, dt_s), actuated
+    applied before; `world.limit_command`) and the pose after dt (`world.unicycle_step`), in
+    one compiled call (`world_kernels.integrate`, the same numbers)."""
+    def c(a: FloatArray) -> FloatArray:
+        return np.ascontiguousarray(a, dtype=np.float64)
+
+    r_min = robot.r_min_m if robot.kind == "ackermann" else 0.0
+    new_pose, actuated = wk.integrate(c(pose), c(command), c(previous), robot.v_max_m_s,
+                                      robot.w_max_rad_s, robot.accel_max_m_s2,
+                                      robot.decel_max_m_s2, robot.alpha_max_rad_s2, r_min, dt_s)
+    return new_pose, actuated
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,368 @@
+"""Compiled kernels of the world tick (`lcnav_core.world`, `world_tick`, `metrics`,
+`perception.discover`): the plant, the robot disc's clearance to the true shapes, discovery,
+the lidar's ray casting and the metrics' running sums.
+
+Why compiled: a world tick of one robot handles ~10 shapes and 64 beams, so every numpy call
+worked on a handful of numbers and cost its fixed overhead (~1-5 us), not its arithmetic; the
+tick made ~150 of them. These loops do the same arithmetic, one call per stage and batch.
+
+They compute the numpy reference's numbers bit for bit (tests/core/test_world_kernels.py
+checks it on random scenes): the same IEEE operations in the same order, no fastmath (see
+`lcnav_core.kernels`), `math.pow(x, 3.0)` where numpy's `x ** 3` calls pow (numba's `x ** 3`
+multiplies, which rounds differently), and the branch numpy's `np.where` keeps. The numpy
+forms stay in `lcnav_core.geometry` (the navigator's view of the same shapes).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numba import types
+
+from lcnav_core.kernels import B1, B2, B2W, F1, F1W, F2, F2W, F3, I1, I1W
+from lcnav_core.kernels import helper as _helper
+from lcnav_core.kernels import kernel as _kernel
+
+_f8, _i8, _b1 = types.float64, types.int64, types.boolean
+F4 = types.Array(_f8, 4, "C", readonly=True)  # polygons (B, P, V, 2)
+I2W = types.Array(_i8, 2, "C", readonly=False)
+_TWO_PI = 2.0 * math.pi
+_EPS = float(np.finfo(np.float64).eps)  # what np.sinc puts in place of 0
+
+
+# --------------------------------------------------------------------------------------------
+# Scalars: geometry.py's functions for one point and one shape
+# --------------------------------------------------------------------------------------------
+
+
+@_helper
+def wrap_angle(a: float) -> float:
+    """geometry.wrap_angle: into (-pi, pi]."""
+    wrapped = (a + math.pi) % _TWO_PI - math.pi
+    return math.pi if wrapped == -math.pi else wrapped
+
+
+@_helper
+def clip(x: float, lo: float, hi: float) -> float:
+    """np.clip of one number."""
+    return min(max(x, lo), hi)
+
+
+@_helper
+def radius_towards(px: float, py: float, h: float, k: float, a: float, b: float,
+                   om: float) -> float:
+    """geometry.radius_towards: the ellipse's centre-to-boundary distance towards (px, py)."""
+    c, s = math.cos(om), math.sin(om)
+    dx, dy = px - h, py - k
+    ux, uy = c * dx + s * dy, -s * dx + c * dy
+    r = math.hypot(ux, uy)
+    if not r > 0.0:
+        return b
+    return 1.0 / math.sqrt((ux / r / a) ** 2 + (uy / r / b) ** 2)
+
+
+@_helper
+def ellipse_distance(px0: float, py0: float, h: float, k: float, a: float, b: float,
+                     om: float) -> float:
+    """geometry.point_ellipse_distance of one point: signed distance (negative inside) by the
+    evolute iteration, with its 24 steps and 1e-15 tolerance."""
+    c, s = math.cos(om), math.sin(om)
+    dx, dy = px0 - h, py0 - k
+    px, py = abs(c * dx + s * dy), abs(-s * dx + c * dy)
+    c2 = a * a - b * b
+    tx = ty = 0.7071067811865476
+    for step in range(24):
+        ex = c2 * math.pow(tx, 3.0) / a
+        ey = -c2 * math.pow(ty, 3.0) / b
+        rx, ry = a * tx - ex, b * ty - ey
+        qx, qy = px - ex, py - ey
+        ratio = math.hypot(rx, ry) / max(math.hypot(qx, qy), 1e-300)
+        nx = clip((qx * ratio + ex) / a, 0.0, 1.0)
+        ny = clip((qy * ratio + ey) / b, 0.0, 1.0)
+        norm = math.hypot(nx, ny)
+        if norm > 0.0:
+            nx, ny = nx / norm, ny / norm
+        else:
+            nx, ny = tx, ty
+        done = step >= 5 and not abs(nx - tx) + abs(ny - ty) > 1e-15
+        tx, ty = nx, ny
+        if done:
+            break
+    dist = math.hypot(px - a * tx, py - b * ty)
+    return -dist if (px / a) ** 2 + (py / b) ** 2 < 1.0 else dist
+
+
+@_helper
+def polygon_distance(px: float, py: float, v: Any) -> float:
+    """geometry.point_polygon_distance of one point to one closed polygon v (V, 2): signed,
+    negative inside (the even-odd rule)."""
+    n = v.shape[0]
+    best = math.inf
+    inside = False
+    for i in range(n):
+        j = i + 1 if i + 1 < n else 0
+        x0, y0 = v[i, 0], v[i, 1]
+        ex, ey = v[j, 0] - x0, v[j, 1] - y0
+        rx, ry = px - x0, py - y0
+        ee = ex * ex + ey * ey
+        t = clip((rx * ex + ry * ey) / (ee if ee > 0 else 1.0), 0.0, 1.0)
+        d = math.hypot(rx - t * ex, ry - t * ey)
+        best = min(best, d)
+        qy = y0 + ey
+        if (y0 > py) != (qy > py):
+            x_at = x0 + (py - y0) * ex / (ey if ey != 0.0 else 1.0)
+            if px < x_at:
+                inside = not inside
+    return -best if inside else best
+
+
+@_helper
+def ray_ellipse(ox: float, oy: float, dx: float, dy: float, h: float, k: float, a: float,
+                b: float, om: float) -> float:
+    """geometry.ray_ellipse: distance along the unit ray to the first crossing, inf if none."""
+    c, s = math.cos(om), math.sin(om)
+    rx, ry = ox - h, oy - k
+    u0x, u0y = (c * rx + s * ry) / a, (-s * rx + c * ry) / b
+    wx, wy = (c * dx + s * dy) / a, (-s * dx + c * dy) / b
+    qa = wx * wx + wy * wy
+    qb = u0x * wx + u0y * wy
+    qc = (u0x * u0x + u0y * u0y) - 1.0
+    disc = qb * qb - qa * qc
+    if not disc >= 0.0:
+        return math.inf
+    root = math.sqrt(disc)
+    near = (-qb - root) / qa
+    if near >= 0.0:
+        return near
+    far = (-qb + root) / qa
+    return far if far >= 0.0 else math.inf
+
+
+@_helper
+def ray_polygon(ox: float, oy: float, dx: float, dy: float, v: Any) -> float:
+    """geometry.ray_polygon: distance along the unit ray to the nearest edge, inf if none."""
+    n = v.shape[0]
+    best = math.inf
+    for i in range(n):
+        j = i + 1 if i + 1 < n else 0
+        ex, ey = v[j, 0] - v[i, 0], v[j, 1] - v[i, 1]
+        denom = dx * ey - dy * ex
+        if not abs(denom) > 1e-15:
+            continue
+        rx, ry = v[i, 0] - ox, v[i, 1] - oy
+        s = (rx * ey - ry * ex) / denom
+        u = (rx * dy - ry * dx) / denom
+        if s >= 0.0 and u >= 0.0 and u <= 1.0:
+            best = min(best, s)
+    return best
+
+
+# --------------------------------------------------------------------------------------------
+# Batch kernels
+# --------------------------------------------------------------------------------------------
+
+
+@_kernel(F1W(F2, F3, B2, F4, B2, F1, _f8))
+def signed_clearance(points: Any, ellipses: Any, ellipse_valid: Any, polygons: Any,
+                     polygon_valid: Any, exact_below: Any, radius: float) -> Any:
+    """world.signed_clearance: distance (B,) from each robot disc (centre points (B, 2),
+    `radius`) to the nearest true shape. Exact distances only for the ellipses that can be
+    nearest (lower bound |p - c| - A within the smallest upper bound |p - c| - D_OE); a row
+    whose every lower bound exceeds `exact_below` (B,) + radius (inf: none does) gets the
+    smallest lower bound instead."""
+    nb, m = ellipses.shape[0], ellipses.shape[1]
+    out = np.empty(nb)
+    for i in range(nb):
+        px, py = points[i, 0], points[i, 1]
+        bound = math.inf
+        lowest = math.inf
+        for j in range(m):
+            if not ellipse_valid[i, j]:
+                continue
+            e = ellipses[i, j]
+            r = math.hypot(px - e[0], py - e[1])
+            upper = r - radius_towards(px, py, e[0], e[1], e[2], e[3], e[4])
+            if upper >= 0.0:  # inside: no cheap upper bound
+                bound = min(bound, upper)
+            lowest = min(lowest, r - e[2])
+        dist = math.inf
+        if lowest > exact_below[i] + radius:
+            dist = lowest
+        else:
+            # The slack keeps a circle (lower == upper up to rounding) a candidate of itself.
+            slack = bound + 1e-9 * (1.0 + abs(bound))
+            for j in range(m):
+                if not ellipse_valid[i, j]:
+                    continue
+                e = ellipses[i, j]
+                if math.hypot(px - e[0], py - e[1]) - e[2] <= slack:
+                    dist = min(dist, ellipse_distance(px, py, e[0], e[1], e[2], e[3], e[4]))
+        for j in range(polygons.shape[1]):
+            if polygon_valid[i, j]:
+                dist = min(dist, polygon_distance(px, py, polygons[i, j]))
+        out[i] = dist - radius
+    return out
+
+
+@_kernel(B2W(F2, F3, B2, B2, _f8))
+def discover(pose: Any, truth: Any, truth_valid: Any, discovered: Any,
+             range_max_m: float) -> Any:
+    """perception.discover: discovered (B, O) or within `range_max_m` of the surrounding
+    ellipse now (exact distance only where the cheap bounds straddle the range)."""
+    nb, no = truth.shape[0], truth.shape[1]
+    out = np.empty((nb, no), np.bool_)
+    for i in range(nb):
+        px, py = pose[i, 0], pose[i, 1]
+        for j in range(no):
+            if discovered[i, j] or not truth_valid[i, j]:
+                out[i, j] = discovered[i, j]
+                continue
+            e = truth[i, j]
+            r = math.hypot(px - e[0], py - e[1])
+            upper = r - radius_towards(px, py, e[0], e[1], e[2], e[3], e[4])
+            if upper <= range_max_m:
+                out[i, j] = True
+            elif r - e[2] <= range_max_m:
+                out[i, j] = ellipse_distance(px, py, e[0], e[1], e[2], e[3], e[4]) <= range_max_m
+            else:
+                out[i, j] = False
+    return out
+
+
+@_kernel(F2W(F2, F1, F3, B2, F4, B2))
+def cast_rays(pose: Any, angles: Any, ellipses: Any, ellipse_valid: Any, polygons: Any,
+              polygon_valid: Any) -> Any:
+    """world.cast_rays: exact ranges (B, N) along body-frame beam angles to the nearest shape
+    (inf where a beam meets nothing)."""
+    nb, n = pose.shape[0], angles.shape[0]
+    out = np.empty((nb, n))
+    for i in range(nb):
+        ox, oy = pose[i, 0], pose[i, 1]
+        for k in range(n):
+            a = pose[i, 2] + angles[k]
+            dx, dy = math.cos(a), math.sin(a)
+            best = math.inf
+            for j in range(ellipses.shape[1]):
+                if ellipse_valid[i, j]:
+                    e = ellipses[i, j]
+                    best = min(best, ray_ellipse(ox, oy, dx, dy, e[0], e[1], e[2], e[3], e[4]))
+            for j in range(polygons.shape[1]):
+                if polygon_valid[i, j]:
+                    best = min(best, ray_polygon(ox, oy, dx, dy, polygons[i, j]))
+            out[i, k] = best
+    return out
+
+
+@_helper
+def _through_zero(speed: float, down: float, up: float) -> float:
+    """world._through_zero of one speed."""
+    if not math.isfinite(down):
+        return up
+    if speed >= down:
+        return down - speed
+    left = clip(1.0 - speed / down, 0.0, 1.0)
+    if not left > 0:
+        return 0.0
+    return left * up if math.isfinite(up) else math.inf
+
+
+@_kernel(types.Tuple((F2W, F2W))(F2, F2, F2, _f8, _f8, _f8, _f8, _f8, _f8, _f8))
+def integrate(pose: Any, command: Any, previous: Any, v_max: float, w_max: float,
+              accel: float, decel: float, alpha: float, r_min: float, dt: float) -> Any:
+    """world_tick.integrate: (the pose after dt, the actuated command) for poses (B, 3) and
+    commands (B, 2): `limit_command` (box, speed slew, turn-rate slew when alpha > 0, the
+    car-like bound |w| <= |v| / r_min when r_min > 0), then `unicycle_step` (the exact arc)."""
+    nb = pose.shape[0]
+    new_pose = np.empty((nb, 3))
+    actuated = np.empty((nb, 2))
+    up = accel * dt if accel > 0 else math.inf
+    down = decel * dt if decel > 0 else math.inf
+    for i in range(nb):
+        v = clip(command[i, 0], -v_max, v_max)
+        w = clip(command[i, 1], -w_max, w_max)
+        vp = previous[i, 0]
+        hi = vp + up if vp >= 0 else _through_zero(-vp, down, up)
+        lo = vp - up if vp <= 0 else -_through_zero(vp, down, up)
+        v = clip(v, lo, hi)
+        if alpha > 0:
+            dw = alpha * dt
+            w = clip(w, previous[i, 1] - dw, previous[i, 1] + dw)
+        if r_min > 0:
+            bound = abs(v) / r_min
+            w = clip(w, -bound, bound)
+        actuated[i, 0], actuated[i, 1] = v, w
+        th = pose[i, 2]
+        dth = w * dt
+        x = math.pi * (dth / (2.0 * math.pi))  # np.sinc(dth / 2 pi), 0 replaced by eps
+        y = x if x != 0.0 else _EPS
+        chord = v * dt * (math.sin(y) / y)
+        mid = th + 0.5 * dth
+        new_pose[i, 0] = pose[i, 0] + chord * math.cos(mid)
+        new_pose[i, 1] = pose[i, 1] + chord * math.sin(mid)
+        new_pose[i, 2] = wrap_angle(th + dth)
+    return new_pose, actuated
+
+
+@_kernel(types.void(F1W, F1W, F2W, F2, F1))
+def metrics_observe(path_m: Any, min_clearance_m: Any, last_xy: Any, pose: Any,
+                    clearance: Any) -> None:
+    """MetricsAccumulator.observe, in place on its (copied) arrays."""
+    for i in range(pose.shape[0]):
+        step = math.hypot(pose[i, 0] - last_xy[i, 0], pose[i, 1] - last_xy[i, 1])
+        if not math.isnan(step):
+            path_m[i] = path_m[i] + step
+        c = clearance[i]
+        min_clearance_m[i] = c if c < min_clearance_m[i] or math.isnan(c) else min_clearance_m[i]
+        last_xy[i, 0], last_xy[i, 1] = pose[i, 0], pose[i, 1]
+
+
+@_kernel(types.void(F1W, F1W, I2W, I1W, I1W, F2W, I2W, I1W, I1W, I1W, F1W, F1W, I1W,
+                    F2, I1, B1, I1, F2, B1, I1, _b1, _i8, I1, _i8))
+def metrics_command(i_v: Any, i_w: Any, events: Any, violations: Any, ticks: Any,
+                    last_command: Any, switch_ring: Any, max_switches: Any,
+                    interventions: Any, brakes: Any, filter_dv: Any, filter_dw: Any,
+                    filter_violations: Any, command: Any, bits: Any, stability_ok: Any,
+                    filter_code: Any, unfiltered: Any, filter_ok: Any, intervention_codes: Any,
+                    has_filter: bool, brake_code: int, event_bits: Any,
+                    obstacle_bit: int) -> None:
+    """MetricsAccumulator.command, in place on its (copied) arrays. `has_filter`: the safety
+    layer's report (filter_code, unfiltered, filter_ok) is given and counted."""
+    nb, window = command.shape[0], switch_ring.shape[1]
+    for i in range(nb):
+        for c in range(2):
+            d = abs(command[i, c] - last_command[i, c])
+            if math.isnan(d):
+                d = 0.0
+            if c == 0:
+                i_v[i] = i_v[i] + d
+            else:
+                i_w[i] = i_w[i] + d
+            last_command[i, c] = command[i, c]
+        ev = bits[i]
+        for k in range(event_bits.shape[0]):
+            if ev & event_bits[k]:
+                events[i, k] += 1
+        if not stability_ok[i] and ev == 0:
+            violations[i] += 1
+        ticks[i] += 1
+        total = 0
+        for k in range(window - 1, 0, -1):
+            switch_ring[i, k] = switch_ring[i, k - 1]
+            total += switch_ring[i, k]
+        switch_ring[i, 0] = 1 if ev & obstacle_bit else 0
+        total += switch_ring[i, 0]
+        max_switches[i] = max(max_switches[i], total)
+        if has_filter:
+            code = filter_code[i]
+            for k in range(intervention_codes.shape[0]):
+                if code == intervention_codes[k]:
+                    interventions[i] += 1
+                    break
+            if code == brake_code:
+                brakes[i] += 1
+            filter_dv[i] = filter_dv[i] + abs(command[i, 0] - unfiltered[i, 0])
+            filter_dw[i] = filter_dw[i] + abs(command[i, 1] - unfiltered[i, 1])
+            if stability_ok[i] and not filter_ok[i] and ev == 0:
+                filter_violations[i] += 1
