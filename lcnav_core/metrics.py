@@ -8,7 +8,6 @@ switch of the method).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,93 +19,96 @@ from lcnav_core.navigator import EVENT_NAMES, EVENT_OBSTACLE
 from lcnav_core.safety import FILTER_BRAKE, INTERVENTIONS
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 _EVENT_BITS = tuple(EVENT_NAMES)
 _BITS = np.array(_EVENT_BITS, dtype=np.int64)
 _INTERVENTIONS = np.array(INTERVENTIONS, dtype=np.int64)
-# The fields a command changes, in `world_kernels.metrics_command`'s argument order.
-_COMMANDED = ("i_v", "i_w", "events", "violations", "ticks", "last_command", "switch_ring",
-              "max_switches_window", "interventions", "brakes", "filter_dv", "filter_dw",
-              "filter_violations")
+# Columns of the packed arrays (`world_kernels` uses the same numbers).
+F_I_V, F_I_W, F_PATH, F_MIN_CLEARANCE, F_LAST_V, F_LAST_W, F_LAST_X, F_LAST_Y, F_DV, F_DW = (
+    range(10))
+N_FLOATS = 10
+I_VIOLATIONS, I_TICKS, I_INTERVENTIONS, I_BRAKES, I_FILTER_VIOLATIONS, I_MAX_SWITCHES = range(6)
+I_EVENTS = 6  # then one column per event kind, then the switch ring's `window` columns
+I_RING = I_EVENTS + len(_EVENT_BITS)
 
 
 @dataclass(frozen=True)
 class MetricsAccumulator:
-    """Running sums for a batch (B,) of episodes."""
+    """Running sums for a batch (B,) of episodes, packed in two arrays so that a tick copies
+    two arrays and makes one compiled call (`world_kernels`); the figures are views of them
+    by name.
 
-    i_v: FloatArray
-    i_w: FloatArray
-    path_m: FloatArray
-    min_clearance_m: FloatArray
-    events: NDArray[np.int64]  # (B, number of event kinds)
-    violations: NDArray[np.int64]
-    ticks: NDArray[np.int64]
-    last_command: FloatArray  # (B, 2)
-    last_xy: FloatArray  # (B, 2); NaN before the first observation
-    # The safety layer (lcnav_core.safety): ticks it changed the command for an obstacle, of
-    # them the ticks it braked with no safe speed, and the sums of |dv|, |dw| it applied.
-    interventions: NDArray[np.int64]
-    brakes: NDArray[np.int64]
-    filter_dv: FloatArray
-    filter_dw: FloatArray
-    filter_violations: NDArray[np.int64]  # eq 17 broken by the layer (the method's held)
-    # Obstacle switches in the last `window` ticks (a ring, one column per tick) and the most
-    # seen in any such window: the chattering figure (window = 1 s of ticks).
-    switch_ring: NDArray[np.int64]  # (B, window)
-    max_switches_window: NDArray[np.int64]
+    Floats (B, 10): I_v, I_w, path length, minimum clearance, the last command (v, w), the last
+    position (x, y; NaN before the first observation), and the sums of |dv|, |dw| the safety
+    layer applied. Ints (B, 6 + event kinds + window): stability violations, ticks, the ticks
+    the safety layer changed the command for an obstacle (`interventions`), of them those it
+    braked with no safe speed (`brakes`), eq 17 broken by the layer while the method's held
+    (`filter_violations`), the most obstacle switches seen in any `window` ticks (the
+    chattering figure, window = 1 s of ticks), each event kind's count, and the obstacle
+    switches of the last `window` ticks (a ring, newest first).
+
+    A new tick gives a new accumulator: the arrays of an earlier one never change.
+    """
+
+    floats: FloatArray
+    ints: IntArray
 
     @staticmethod
     def zeros(batch: int, window_ticks: int = 20) -> MetricsAccumulator:
-        z = np.zeros(batch)
-        zi = np.zeros(batch, dtype=np.int64)
-        return MetricsAccumulator(z, z.copy(), z.copy(), np.full(batch, np.inf),
-                                  np.zeros((batch, len(_EVENT_BITS)), dtype=np.int64),
-                                  zi.copy(), zi.copy(),
-                                  np.full((batch, 2), np.nan), np.full((batch, 2), np.nan),
-                                  zi.copy(), zi.copy(), z.copy(), z.copy(), zi.copy(),
-                                  np.zeros((batch, max(1, window_ticks)), dtype=np.int64),
-                                  zi.copy())
+        floats = np.zeros((batch, N_FLOATS))
+        floats[:, F_MIN_CLEARANCE] = np.inf
+        floats[:, F_LAST_V:F_LAST_Y + 1] = np.nan
+        return MetricsAccumulator(floats,
+                                  np.zeros((batch, I_RING + max(1, window_ticks)), np.int64))
 
-    def take(self, index: NDArray[np.int64]) -> MetricsAccumulator:
-        return MetricsAccumulator(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+    def take(self, index: IntArray) -> MetricsAccumulator:
+        return MetricsAccumulator(self.floats[index], self.ints[index])
+
+    i_v = property(lambda self: self.floats[:, F_I_V])
+    i_w = property(lambda self: self.floats[:, F_I_W])
+    path_m = property(lambda self: self.floats[:, F_PATH])
+    min_clearance_m = property(lambda self: self.floats[:, F_MIN_CLEARANCE])
+    last_command = property(lambda self: self.floats[:, F_LAST_V:F_LAST_W + 1])  # (B, 2)
+    last_xy = property(lambda self: self.floats[:, F_LAST_X:F_LAST_Y + 1])  # (B, 2)
+    filter_dv = property(lambda self: self.floats[:, F_DV])
+    filter_dw = property(lambda self: self.floats[:, F_DW])
+    violations = property(lambda self: self.ints[:, I_VIOLATIONS])
+    ticks = property(lambda self: self.ints[:, I_TICKS])
+    interventions = property(lambda self: self.ints[:, I_INTERVENTIONS])
+    brakes = property(lambda self: self.ints[:, I_BRAKES])
+    filter_violations = property(lambda self: self.ints[:, I_FILTER_VIOLATIONS])
+    max_switches_window = property(lambda self: self.ints[:, I_MAX_SWITCHES])
+    events = property(lambda self: self.ints[:, I_EVENTS:I_RING])  # (B, event kinds)
+    switch_ring = property(lambda self: self.ints[:, I_RING:])  # (B, window)
 
     def observe(self, pose: FloatArray, clearance: FloatArray) -> MetricsAccumulator:
-        """Account for the pose at the start of a tick (compiled: `world_kernels`)."""
-        path, low, last = self.path_m.copy(), self.min_clearance_m.copy(), self.last_xy.copy()
-        wk.metrics_observe(path, low, last, np.ascontiguousarray(pose, dtype=np.float64),
+        """Account for the pose at the start of a tick."""
+        floats = self.floats.copy()
+        wk.metrics_observe(floats, np.ascontiguousarray(pose, dtype=np.float64),
                            np.ascontiguousarray(clearance, dtype=np.float64))
-        return _replace(self, path_m=path, min_clearance_m=low, last_xy=last)
+        return MetricsAccumulator(floats, self.ints)
 
-    def command(self, command: FloatArray, events: NDArray[np.int64],
-                stability_ok: NDArray[np.bool_], filter_code: NDArray[np.int64] | None = None,
-                unfiltered: FloatArray | None = None,
+    def command(self, command: FloatArray, events: IntArray, stability_ok: NDArray[np.bool_],
+                filter_code: IntArray | None = None, unfiltered: FloatArray | None = None,
                 filter_ok: NDArray[np.bool_] | None = None) -> MetricsAccumulator:
         """Account for the command (B, 2) applied on a tick, its switch-event bits and its
         stability-monitor verdict (navigator.Trace.events, .stability_ok); optionally what
         the safety layer did (Trace.filter_code, the command before it (B, 2), and
-        Trace.filter_stability_ok). Compiled (`world_kernels.metrics_command`)."""
-        new = {name: getattr(self, name).copy() for name in _COMMANDED}
+        Trace.filter_stability_ok): each of these three is counted only when given."""
+        floats, ints = self.floats.copy(), self.ints.copy()
         b = command.shape[0]
-        full = filter_code is not None and unfiltered is not None and filter_ok is not None
         wk.metrics_command(
-            *new.values(), np.ascontiguousarray(command, dtype=np.float64),
+            floats, ints, np.ascontiguousarray(command, dtype=np.float64),
             np.ascontiguousarray(events, dtype=np.int64),
             np.ascontiguousarray(stability_ok, dtype=np.bool_),
-            np.ascontiguousarray(filter_code if full else np.zeros(b), dtype=np.int64),
-            np.ascontiguousarray(unfiltered if full else np.zeros((b, 2)), dtype=np.float64),
-            np.ascontiguousarray(filter_ok if full else np.ones(b), dtype=np.bool_),
-            _INTERVENTIONS, full, FILTER_BRAKE, _BITS, EVENT_OBSTACLE)
-        if not full:  # the safety layer's report in part: count what was given
-            if filter_code is not None:
-                new["interventions"] = self.interventions + np.isin(filter_code, INTERVENTIONS)
-                new["brakes"] = self.brakes + (filter_code == FILTER_BRAKE)
-            if unfiltered is not None:
-                change = np.abs(command - unfiltered)
-                new["filter_dv"] = self.filter_dv + change[:, 0]
-                new["filter_dw"] = self.filter_dw + change[:, 1]
-            if filter_ok is not None:
-                new["filter_violations"] = self.filter_violations + (
-                    stability_ok & ~filter_ok & (events == 0))
-        return _replace(self, **new)
+            np.ascontiguousarray(np.zeros(b) if filter_code is None else filter_code,
+                                 dtype=np.int64),
+            np.ascontiguousarray(command if unfiltered is None else unfiltered,
+                                 dtype=np.float64),
+            np.ascontiguousarray(np.ones(b) if filter_ok is None else filter_ok, dtype=np.bool_),
+            filter_code is not None, unfiltered is not None, filter_ok is not None,
+            _INTERVENTIONS, FILTER_BRAKE, _BITS, EVENT_OBSTACLE)
+        return MetricsAccumulator(floats, ints)
 
     def summary(self, row: int, t_s: float, reached: bool, collided: bool) -> dict[str, Any]:
         """The `metrics` object of result.json for one episode."""
@@ -132,16 +134,6 @@ class MetricsAccumulator:
             "max_obstacle_switches_1s": int(self.max_switches_window[row]),
             "duration_s": float(t_s),
         }
-
-
-def _replace(acc: MetricsAccumulator, **changes: Any) -> MetricsAccumulator:
-    """dataclasses.replace without its per-call field introspection (once per tick)."""
-    fields = {name: getattr(acc, name) for name in _FIELDS}
-    fields.update(changes)
-    return MetricsAccumulator(**fields)
-
-
-_FIELDS = tuple(f.name for f in dataclasses.fields(MetricsAccumulator))
 
 
 def distribution(values: list[float]) -> dict[str, float | None]:

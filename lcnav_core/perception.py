@@ -27,10 +27,12 @@ def discover(pose: FloatArray, truth: FloatArray, truth_valid: BoolArray, discov
     by `truth` perception; `estimated` perception sees only what the beams hit). The exact
     distance is computed only for the obstacles whose cheap bounds |p - c| - A <= d <=
     |p - c| - D_OE straddle the range (compiled: `world_kernels.discover`)."""
-    return wk.discover(np.ascontiguousarray(pose, dtype=np.float64),
-                       np.ascontiguousarray(truth, dtype=np.float64),
-                       np.ascontiguousarray(truth_valid, dtype=np.bool_),
-                       np.ascontiguousarray(discovered, dtype=np.bool_), float(range_max_m))
+    out = np.empty(np.shape(discovered), dtype=np.bool_)
+    wk.discover(np.ascontiguousarray(pose, dtype=np.float64),
+                np.ascontiguousarray(truth, dtype=np.float64),
+                np.ascontiguousarray(truth_valid, dtype=np.bool_),
+                np.ascontiguousarray(discovered, dtype=np.bool_), float(range_max_m), out)
+    return out
 
 
 def truth_obstacles(truth: FloatArray, ids: NDArray[np.int64], velocity: FloatArray,

@@ -19,7 +19,6 @@ from here, where they lived first.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -121,8 +120,10 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
     final_pose = np.zeros((batch, 3))
     final_metrics: list[dict[str, Any] | None] = [None] * batch
     record_set = set(record)
-    traces: dict[int, dict[str, list[float]]] = {
-        i: {f: [] for f in TRACE_FIELDS} for i in record_set}
+    recording = np.zeros(batch, dtype=bool)  # by episode
+    recording[list(record_set)] = True
+    # Per recorded episode, one row of TRACE_FIELDS per tick (made lists at the end).
+    rows: dict[int, list[list[Any]]] = {i: [] for i in record_set}
     estimators: dict[int, Any] = {}
     rngs = [np.random.default_rng([seeds[i], 1]) for i in range(batch)]
     if perception == "estimated":
@@ -137,7 +138,7 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
         return [rngs[int(ep)] for ep in alive] if estimators else None
 
     # Exact clearances only where they can lower an episode's minimum, and in the traces.
-    world_state, obs = world_reset(world, scan_rngs(), np.isin(alive, list(record_set)))
+    world_state, obs = world_reset(world, scan_rngs(), recording[alive])
     while True:
         ended = world_state.ended_now
         if np.any(ended):
@@ -170,12 +171,13 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
             assert world_state.actuated is not None
             command, trace = dwa_step(pose, world_state.actuated, seen, world.targets,
                                       world.robot, dt, planner)
-        recorded = np.isin(alive, list(record_set))
+        recorded = recording[alive]
         for row in np.nonzero(recorded)[0] if record_set else ():
-            _record(traces[int(alive[row])], int(row), t, pose, trace, obs.clearance_m)
+            rows[int(alive[row])].append(_record(int(row), t, pose, trace, obs.clearance_m))
         world_state, obs = world_tick(world, world_state, TickCommands.from_trace(command, trace),
                                       scan_rngs(), recorded)
 
+    traces = {ep: _trace_lists(ticks) for ep, ticks in rows.items()}
     results = []
     for ep in range(batch):
         metrics = final_metrics[ep]
@@ -208,26 +210,31 @@ def _estimated(alive: IntArray, scans: Sequence[Scan | None], world: WorldModel,
     return obstacles_from_tracks(per_robot), points, hits
 
 
-def _record(trace: dict[str, list[float]], row: int, t: float, pose: FloatArray, tr: Trace,
-            clearance: FloatArray) -> None:
-    values = {
-        "t_s": t, "x_m": pose[row, 0], "y_m": pose[row, 1], "theta_rad": pose[row, 2],
-        "v_nominal": tr.v_nominal[row], "w_nominal": tr.w_nominal[row], "v": tr.v[row],
-        "w": tr.w[row], "g_v": tr.g_v[row], "g_w": tr.g_w[row], "T_s": tr.horizon_s[row],
-        "V": tr.lyapunov[row], "theta_d": tr.theta_d[row], "theta_d_dot": tr.theta_d_dot[row],
-        "theta_e": tr.theta_e[row], "controller": tr.controller[row],
-        "avoided_id": tr.avoided_id[row], "direction": tr.direction[row], "phase": tr.phase[row],
-        "events": tr.events[row], "stability_ok": tr.stability_ok[row],
-        "clearance_m": clearance[row], "delta_m": tr.delta_m[row],
-        "cycle_a_m": tr.cycle_axes[row, 0], "cycle_b_m": tr.cycle_axes[row, 1],
-        "v_unfiltered": tr.v_unfiltered[row], "w_unfiltered": tr.w_unfiltered[row],
-        "filter_code": tr.filter_code[row], "h_min_m": tr.h_min_m[row],
-    }
-    for key, value in values.items():
-        v = float(value) if not isinstance(value, (bool, np.bool_)) else bool(value)
-        # JSON has no inf: keep the sign (no obstacle is clearance +inf, not a collision).
-        trace[key].append(v if not (isinstance(v, float) and math.isinf(v))
-                          else math.copysign(1e9, v))
+def _record(row: int, t: float, pose: FloatArray, tr: Trace,
+            clearance: FloatArray) -> list[Any]:
+    """One tick of a recorded episode: its values of TRACE_FIELDS, in that order."""
+    return [t, pose[row, 0], pose[row, 1], pose[row, 2], tr.v_nominal[row], tr.w_nominal[row],
+            tr.v[row], tr.w[row], tr.g_v[row], tr.g_w[row], tr.horizon_s[row], tr.lyapunov[row],
+            tr.theta_d[row], tr.theta_d_dot[row], tr.theta_e[row], tr.controller[row],
+            tr.avoided_id[row], tr.direction[row], tr.phase[row], tr.events[row],
+            tr.stability_ok[row], clearance[row], tr.delta_m[row], tr.cycle_axes[row, 0],
+            tr.cycle_axes[row, 1], tr.v_unfiltered[row], tr.w_unfiltered[row],
+            tr.filter_code[row], tr.h_min_m[row]]
+
+
+def _trace_lists(ticks: list[list[Any]]) -> dict[str, list[float]]:
+    """A recorded episode's ticks as result.json's trace: a list per field, floats (exact
+    conversions of the recorded numbers), booleans for boolean fields, and +-inf as +-1e9
+    (JSON has no inf; the sign kept: no obstacle is clearance +inf, not a collision)."""
+    out: dict[str, list[float]] = {}
+    for k, name in enumerate(TRACE_FIELDS):
+        column = [tick[k] for tick in ticks]
+        if column and isinstance(column[0], (bool, np.bool_)):
+            out[name] = [bool(v) for v in column]
+            continue
+        values = np.array(column, dtype=np.float64)
+        out[name] = np.where(np.isinf(values), np.copysign(1e9, values), values).tolist()
+    return out
 
 
 def _params_dict(params: NavigatorParams) -> dict[str, Any]:

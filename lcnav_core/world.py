@@ -315,20 +315,26 @@ def signed_clearance(pose: FloatArray, shapes: Shapes, robot: RobotParams,
     value: enough for collision checks and a running minimum. Compiled
     (`world_kernels.signed_clearance`).
     """
-    points = np.ascontiguousarray(pose[:, :2], dtype=np.float64)
-    below = (np.full(points.shape[0], np.inf) if exact_below is None
+    pose = np.ascontiguousarray(pose, dtype=np.float64)
+    b = pose.shape[0]
+    below = (np.full(b, np.inf) if exact_below is None
              else np.ascontiguousarray(exact_below, dtype=np.float64))
-    return wk.signed_clearance(points, *_compiled(shapes), below, robot.radius_m)
+    out = np.empty(b)
+    wk.signed_clearance(pose, *compiled_shapes(shapes), below, robot.radius_m, out)
+    return out
 
 
 def cast_rays(pose: FloatArray, angles_rad: FloatArray, shapes: Shapes) -> FloatArray:
     """Exact ranges (B, N) from each pose along body-frame beam angles to the nearest shape
     (inf where a beam meets nothing). Compiled (`world_kernels.cast_rays`)."""
-    return wk.cast_rays(np.ascontiguousarray(pose, dtype=np.float64),
-                        np.ascontiguousarray(angles_rad, dtype=np.float64), *_compiled(shapes))
+    pose = np.ascontiguousarray(pose, dtype=np.float64)
+    angles = np.ascontiguousarray(angles_rad, dtype=np.float64)
+    out = np.empty((pose.shape[0], angles.shape[0]))
+    wk.cast_rays(pose, angles, *compiled_shapes(shapes), out)
+    return out
 
 
-def _compiled(shapes: Shapes) -> tuple[FloatArray, BoolArray, FloatArray, BoolArray]:
+def compiled_shapes(shapes: Shapes) -> tuple[FloatArray, BoolArray, FloatArray, BoolArray]:
     """The shape arrays as the kernels take them (C order, float64 and bool; no copy when
     they already are)."""
     return (np.ascontiguousarray(shapes.ellipses, dtype=np.float64),

@@ -160,87 +160,166 @@ def ray_polygon(ox: float, oy: float, dx: float, dy: float, v: Any) -> float:
 
 
 # --------------------------------------------------------------------------------------------
-# Batch kernels
+# One robot (row) of a batch
 # --------------------------------------------------------------------------------------------
 
 
-@_kernel(F1W(F2, F3, B2, F4, B2, F1, _f8))
-def signed_clearance(points: Any, ellipses: Any, ellipse_valid: Any, polygons: Any,
-                     polygon_valid: Any, exact_below: Any, radius: float) -> Any:
-    """world.signed_clearance: distance (B,) from each robot disc (centre points (B, 2),
-    `radius`) to the nearest true shape. Exact distances only for the ellipses that can be
-    nearest (lower bound |p - c| - A within the smallest upper bound |p - c| - D_OE); a row
-    whose every lower bound exceeds `exact_below` (B,) + radius (inf: none does) gets the
-    smallest lower bound instead."""
-    nb, m = ellipses.shape[0], ellipses.shape[1]
-    out = np.empty(nb)
-    for i in range(nb):
-        px, py = points[i, 0], points[i, 1]
-        bound = math.inf
-        lowest = math.inf
-        for j in range(m):
-            if not ellipse_valid[i, j]:
+@_helper
+def clearance_row(px: float, py: float, ellipses: Any, ellipse_valid: Any, polygons: Any,
+                  polygon_valid: Any, exact_below: float, radius: float) -> float:
+    """world.signed_clearance of one robot disc (centre (px, py), `radius`) among one row's
+    shapes: ellipses (M, 5), polygons (P, V, 2) and their masks."""
+    bound = math.inf
+    lowest = math.inf
+    for j in range(ellipses.shape[0]):
+        if not ellipse_valid[j]:
+            continue
+        e = ellipses[j]
+        r = math.hypot(px - e[0], py - e[1])
+        upper = r - radius_towards(px, py, e[0], e[1], e[2], e[3], e[4])
+        if upper >= 0.0:  # inside: no cheap upper bound
+            bound = min(bound, upper)
+        lowest = min(lowest, r - e[2])
+    dist = math.inf
+    if lowest > exact_below + radius:
+        dist = lowest
+    else:
+        # The slack keeps a circle (lower == upper up to rounding) a candidate of itself.
+        slack = bound + 1e-9 * (1.0 + abs(bound))
+        for j in range(ellipses.shape[0]):
+            if not ellipse_valid[j]:
                 continue
-            e = ellipses[i, j]
-            r = math.hypot(px - e[0], py - e[1])
-            upper = r - radius_towards(px, py, e[0], e[1], e[2], e[3], e[4])
-            if upper >= 0.0:  # inside: no cheap upper bound
-                bound = min(bound, upper)
-            lowest = min(lowest, r - e[2])
-        dist = math.inf
-        if lowest > exact_below[i] + radius:
-            dist = lowest
+            e = ellipses[j]
+            if math.hypot(px - e[0], py - e[1]) - e[2] <= slack:
+                dist = min(dist, ellipse_distance(px, py, e[0], e[1], e[2], e[3], e[4]))
+    for j in range(polygons.shape[0]):
+        if polygon_valid[j]:
+            dist = min(dist, polygon_distance(px, py, polygons[j]))
+    return dist - radius
+
+
+@_helper
+def discover_row(px: float, py: float, truth: Any, truth_valid: Any, discovered: Any,
+                 range_max_m: float, out: Any) -> None:
+    """perception.discover of one robot: out (O,) = discovered, or within range now."""
+    for j in range(truth.shape[0]):
+        if discovered[j] or not truth_valid[j]:
+            out[j] = discovered[j]
+            continue
+        e = truth[j]
+        r = math.hypot(px - e[0], py - e[1])
+        upper = r - radius_towards(px, py, e[0], e[1], e[2], e[3], e[4])
+        if upper <= range_max_m:
+            out[j] = True
+        elif r - e[2] <= range_max_m:
+            out[j] = ellipse_distance(px, py, e[0], e[1], e[2], e[3], e[4]) <= range_max_m
         else:
-            # The slack keeps a circle (lower == upper up to rounding) a candidate of itself.
-            slack = bound + 1e-9 * (1.0 + abs(bound))
-            for j in range(m):
-                if not ellipse_valid[i, j]:
-                    continue
-                e = ellipses[i, j]
-                if math.hypot(px - e[0], py - e[1]) - e[2] <= slack:
-                    dist = min(dist, ellipse_distance(px, py, e[0], e[1], e[2], e[3], e[4]))
-        for j in range(polygons.shape[1]):
-            if polygon_valid[i, j]:
-                dist = min(dist, polygon_distance(px, py, polygons[i, j]))
-        out[i] = dist - radius
-    return out
+            out[j] = False
 
 
-@_kernel(B2W(F2, F3, B2, B2, _f8))
-def discover(pose: Any, truth: Any, truth_valid: Any, discovered: Any,
-             range_max_m: float) -> Any:
-    """perception.discover: discovered (B, O) or within `range_max_m` of the surrounding
+# The outcomes (world_tick.OUTCOMES, which takes them from here).
+RUNNING, REACHED, COLLISION, TIMEOUT, STRUCK = 0, 1, 2, 3, 4
+
+
+@_helper
+def outcome_row(px: float, py: float, clearance: float, tx: float, ty: float, tr: float,
+                t_s: float, timeout_s: float, stopped: bool) -> int:
+    """world_tick.outcome_of of one robot."""
+    if clearance <= 0.0:
+        return STRUCK if stopped else COLLISION
+    if math.hypot(tx - px, ty - py) <= tr:
+        return REACHED
+    return TIMEOUT if t_s >= timeout_s - 1e-9 else RUNNING
+
+
+# metrics.MetricsAccumulator's packed columns (metrics.py names them; a test checks both agree)
+_I_V, _I_W, _PATH, _MIN_CLEARANCE, _LAST_V, _LAST_W, _LAST_X, _LAST_Y, _DV, _DW = range(10)
+_VIOLATIONS, _TICKS, _INTERVENTIONS, _BRAKES, _FILTER_VIOLATIONS, _MAX_SWITCHES = range(6)
+_EVENTS = 6
+
+
+@_helper
+def _observe_row(f: Any, x: float, y: float, clearance: float) -> None:
+    step = math.hypot(x - f[_LAST_X], y - f[_LAST_Y])
+    if not math.isnan(step):  # NaN before the first observation
+        f[_PATH] = f[_PATH] + step
+    low = f[_MIN_CLEARANCE]
+    f[_MIN_CLEARANCE] = clearance if clearance < low or math.isnan(clearance) else low
+    f[_LAST_X], f[_LAST_Y] = x, y
+
+
+# --------------------------------------------------------------------------------------------
+# Batch kernels (outputs written into the caller's arrays: returning a new array from a
+# kernel costs more than the call)
+# --------------------------------------------------------------------------------------------
+
+
+@_kernel(types.void(F2, F3, B2, F4, B2, F1, _f8, F1W))
+def signed_clearance(pose: Any, ellipses: Any, ellipse_valid: Any, polygons: Any,
+                     polygon_valid: Any, exact_below: Any, radius: float, out: Any) -> None:
+    """world.signed_clearance: out (B,) the distance from each robot disc (centres pose[:, :2])
+    to the nearest true shape. Exact distances only for the ellipses that can be nearest
+    (lower bound |p - c| - A within the smallest upper bound |p - c| - D_OE); a row whose
+    every lower bound exceeds `exact_below` (B,) + radius (inf: none does) gets the smallest
+    lower bound instead."""
+    for i in range(pose.shape[0]):
+        out[i] = clearance_row(pose[i, 0], pose[i, 1], ellipses[i], ellipse_valid[i],
+                               polygons[i], polygon_valid[i], exact_below[i], radius)
+
+
+@_kernel(types.void(F2, F3, B2, B2, _f8, B2W))
+def discover(pose: Any, truth: Any, truth_valid: Any, discovered: Any, range_max_m: float,
+             out: Any) -> None:
+    """perception.discover: out (B, O) discovered, or within `range_max_m` of the surrounding
     ellipse now (exact distance only where the cheap bounds straddle the range)."""
-    nb, no = truth.shape[0], truth.shape[1]
-    out = np.empty((nb, no), np.bool_)
-    for i in range(nb):
+    for i in range(pose.shape[0]):
+        discover_row(pose[i, 0], pose[i, 1], truth[i], truth_valid[i], discovered[i],
+                     range_max_m, out[i])
+
+
+@_kernel(types.void(F2, F3, B2, F4, B2, F1, _f8, F2, _f8, _f8, F1, F3, B2, B2, _f8,
+                    F1W, I1W, B2W))
+def observe(pose: Any, ellipses: Any, ellipse_valid: Any, polygons: Any, polygon_valid: Any,
+            exact_below: Any, radius: float, targets: Any, t_s: float, timeout_s: float,
+            speed: Any, truth: Any, truth_valid: Any, discovered: Any, range_max_m: float,
+            clearance: Any, outcome: Any, discovered_out: Any) -> None:
+    """world_tick.observe past the movers, per robot: clearance, outcome (`speed` (B,) the
+    actuated speeds, 0 = stopped; NaN when unknown: every contact a collision), discovery."""
+    for i in range(pose.shape[0]):
         px, py = pose[i, 0], pose[i, 1]
-        for j in range(no):
-            if discovered[i, j] or not truth_valid[i, j]:
-                out[i, j] = discovered[i, j]
-                continue
-            e = truth[i, j]
-            r = math.hypot(px - e[0], py - e[1])
-            upper = r - radius_towards(px, py, e[0], e[1], e[2], e[3], e[4])
-            if upper <= range_max_m:
-                out[i, j] = True
-            elif r - e[2] <= range_max_m:
-                out[i, j] = ellipse_distance(px, py, e[0], e[1], e[2], e[3], e[4]) <= range_max_m
-            else:
-                out[i, j] = False
-    return out
+        c = clearance_row(px, py, ellipses[i], ellipse_valid[i], polygons[i],
+                          polygon_valid[i], exact_below[i], radius)
+        clearance[i] = c
+        outcome[i] = outcome_row(px, py, c, targets[i, 0], targets[i, 1], targets[i, 2], t_s,
+                                 timeout_s, speed[i] == 0.0)
+        discover_row(px, py, truth[i], truth_valid[i], discovered[i], range_max_m,
+                     discovered_out[i])
 
 
-@_kernel(F2W(F2, F1, F3, B2, F4, B2))
+@_kernel(types.void(F2W, I1W, I1W, F2, F1, I1, _i8))
+def account_observation(floats: Any, outcome: Any, ended_tick: Any, pose: Any,
+                        clearance: Any, observed: Any, tick: int) -> None:
+    """world_tick.world_observe's bookkeeping, in place on copies of the state's arrays: a
+    running episode's clearance into the metrics (`metrics_observe`) and its outcome
+    `observed` now, with the tick it ended on; an ended one keeps its figures and outcome
+    (its path still grows: the robot is still driven)."""
+    for i in range(pose.shape[0]):
+        running = outcome[i] == RUNNING
+        _observe_row(floats[i], pose[i, 0], pose[i, 1], clearance[i] if running else math.inf)
+        if running:
+            outcome[i] = observed[i]
+            if observed[i] != RUNNING:
+                ended_tick[i] = tick
+
+
+@_kernel(types.void(F2, F1, F3, B2, F4, B2, F2W))
 def cast_rays(pose: Any, angles: Any, ellipses: Any, ellipse_valid: Any, polygons: Any,
-              polygon_valid: Any) -> Any:
-    """world.cast_rays: exact ranges (B, N) along body-frame beam angles to the nearest shape
-    (inf where a beam meets nothing)."""
-    nb, n = pose.shape[0], angles.shape[0]
-    out = np.empty((nb, n))
-    for i in range(nb):
+              polygon_valid: Any, out: Any) -> None:
+    """world.cast_rays: out (B, N) the exact ranges along body-frame beam angles to the nearest
+    shape (inf where a beam meets nothing)."""
+    for i in range(pose.shape[0]):
         ox, oy = pose[i, 0], pose[i, 1]
-        for k in range(n):
+        for k in range(angles.shape[0]):
             a = pose[i, 2] + angles[k]
             dx, dy = math.cos(a), math.sin(a)
             best = math.inf
@@ -252,7 +331,6 @@ def cast_rays(pose: Any, angles: Any, ellipses: Any, ellipse_valid: Any, polygon
                 if polygon_valid[i, j]:
                     best = min(best, ray_polygon(ox, oy, dx, dy, polygons[i, j]))
             out[i, k] = best
-    return out
 
 
 @_helper
@@ -268,18 +346,17 @@ def _through_zero(speed: float, down: float, up: float) -> float:
     return left * up if math.isfinite(up) else math.inf
 
 
-@_kernel(types.Tuple((F2W, F2W))(F2, F2, F2, _f8, _f8, _f8, _f8, _f8, _f8, _f8))
+@_kernel(types.void(F2, F2, F2, _f8, _f8, _f8, _f8, _f8, _f8, _f8, F2W, F2W))
 def integrate(pose: Any, command: Any, previous: Any, v_max: float, w_max: float,
-              accel: float, decel: float, alpha: float, r_min: float, dt: float) -> Any:
-    """world_tick.integrate: (the pose after dt, the actuated command) for poses (B, 3) and
-    commands (B, 2): `limit_command` (box, speed slew, turn-rate slew when alpha > 0, the
-    car-like bound |w| <= |v| / r_min when r_min > 0), then `unicycle_step` (the exact arc)."""
-    nb = pose.shape[0]
-    new_pose = np.empty((nb, 3))
-    actuated = np.empty((nb, 2))
+              accel: float, decel: float, alpha: float, r_min: float, dt: float,
+              new_pose: Any, actuated: Any) -> None:
+    """world_tick.integrate: new_pose (B, 3) after dt and the actuated commands (B, 2) for
+    poses (B, 3) and commands (B, 2): `limit_command` (box, speed slew, turn-rate slew when
+    alpha > 0, the car-like bound |w| <= |v| / r_min when r_min > 0), then `unicycle_step`
+    (the exact arc)."""
     up = accel * dt if accel > 0 else math.inf
     down = decel * dt if decel > 0 else math.inf
-    for i in range(nb):
+    for i in range(pose.shape[0]):
         v = clip(command[i, 0], -v_max, v_max)
         w = clip(command[i, 1], -w_max, w_max)
         vp = previous[i, 0]
@@ -302,67 +379,56 @@ def integrate(pose: Any, command: Any, previous: Any, v_max: float, w_max: float
         new_pose[i, 0] = pose[i, 0] + chord * math.cos(mid)
         new_pose[i, 1] = pose[i, 1] + chord * math.sin(mid)
         new_pose[i, 2] = wrap_angle(th + dth)
-    return new_pose, actuated
 
 
-@_kernel(types.void(F1W, F1W, F2W, F2, F1))
-def metrics_observe(path_m: Any, min_clearance_m: Any, last_xy: Any, pose: Any,
-                    clearance: Any) -> None:
-    """MetricsAccumulator.observe, in place on its (copied) arrays."""
+@_kernel(types.void(F2W, F2, F1))
+def metrics_observe(floats: Any, pose: Any, clearance: Any) -> None:
+    """MetricsAccumulator.observe, in place on a copy of its floats."""
     for i in range(pose.shape[0]):
-        step = math.hypot(pose[i, 0] - last_xy[i, 0], pose[i, 1] - last_xy[i, 1])
-        if not math.isnan(step):
-            path_m[i] = path_m[i] + step
-        c = clearance[i]
-        min_clearance_m[i] = c if c < min_clearance_m[i] or math.isnan(c) else min_clearance_m[i]
-        last_xy[i, 0], last_xy[i, 1] = pose[i, 0], pose[i, 1]
+        _observe_row(floats[i], pose[i, 0], pose[i, 1], clearance[i])
 
 
-@_kernel(types.void(F1W, F1W, I2W, I1W, I1W, F2W, I2W, I1W, I1W, I1W, F1W, F1W, I1W,
-                    F2, I1, B1, I1, F2, B1, I1, _b1, _i8, I1, _i8))
-def metrics_command(i_v: Any, i_w: Any, events: Any, violations: Any, ticks: Any,
-                    last_command: Any, switch_ring: Any, max_switches: Any,
-                    interventions: Any, brakes: Any, filter_dv: Any, filter_dw: Any,
-                    filter_violations: Any, command: Any, bits: Any, stability_ok: Any,
-                    filter_code: Any, unfiltered: Any, filter_ok: Any, intervention_codes: Any,
-                    has_filter: bool, brake_code: int, event_bits: Any,
-                    obstacle_bit: int) -> None:
-    """MetricsAccumulator.command, in place on its (copied) arrays. `has_filter`: the safety
-    layer's report (filter_code, unfiltered, filter_ok) is given and counted."""
-    nb, window = command.shape[0], switch_ring.shape[1]
-    for i in range(nb):
+@_kernel(types.void(F2W, I2W, F2, I1, B1, I1, F2, B1, _b1, _b1, _b1, I1, _i8, I1, _i8))
+def metrics_command(floats: Any, ints: Any, command: Any, bits: Any, stability_ok: Any,
+                    filter_code: Any, unfiltered: Any, filter_ok: Any, has_code: bool,
+                    has_unfiltered: bool, has_ok: bool, intervention_codes: Any,
+                    brake_code: int, event_bits: Any, obstacle_bit: int) -> None:
+    """MetricsAccumulator.command, in place on copies of its arrays. The safety layer's
+    figures count only what was reported (`has_code`, `has_unfiltered`, `has_ok`)."""
+    ring = _EVENTS + event_bits.shape[0]
+    window = ints.shape[1] - ring
+    for i in range(command.shape[0]):
+        f, n = floats[i], ints[i]
         for c in range(2):
-            d = abs(command[i, c] - last_command[i, c])
-            if math.isnan(d):
+            d = abs(command[i, c] - f[_LAST_V + c])
+            if math.isnan(d):  # no command before the first
                 d = 0.0
-            if c == 0:
-                i_v[i] = i_v[i] + d
-            else:
-                i_w[i] = i_w[i] + d
-            last_command[i, c] = command[i, c]
+            f[_I_V + c] = f[_I_V + c] + d
+            f[_LAST_V + c] = command[i, c]
         ev = bits[i]
         for k in range(event_bits.shape[0]):
             if ev & event_bits[k]:
-                events[i, k] += 1
+                n[_EVENTS + k] += 1
         if not stability_ok[i] and ev == 0:
-            violations[i] += 1
-        ticks[i] += 1
+            n[_VIOLATIONS] += 1
+        n[_TICKS] += 1
         total = 0
         for k in range(window - 1, 0, -1):
-            switch_ring[i, k] = switch_ring[i, k - 1]
-            total += switch_ring[i, k]
-        switch_ring[i, 0] = 1 if ev & obstacle_bit else 0
-        total += switch_ring[i, 0]
-        max_switches[i] = max(max_switches[i], total)
-        if has_filter:
+            n[ring + k] = n[ring + k - 1]
+            total += n[ring + k]
+        n[ring] = 1 if ev & obstacle_bit else 0
+        total += n[ring]
+        n[_MAX_SWITCHES] = max(n[_MAX_SWITCHES], total)
+        if has_code:
             code = filter_code[i]
             for k in range(intervention_codes.shape[0]):
                 if code == intervention_codes[k]:
-                    interventions[i] += 1
+                    n[_INTERVENTIONS] += 1
                     break
             if code == brake_code:
-                brakes[i] += 1
-            filter_dv[i] = filter_dv[i] + abs(command[i, 0] - unfiltered[i, 0])
-            filter_dw[i] = filter_dw[i] + abs(command[i, 1] - unfiltered[i, 1])
-            if stability_ok[i] and not filter_ok[i] and ev == 0:
-                filter_violations[i] += 1
+                n[_BRAKES] += 1
+        if has_unfiltered:
+            f[_DV] = f[_DV] + abs(command[i, 0] - unfiltered[i, 0])
+            f[_DW] = f[_DW] + abs(command[i, 1] - unfiltered[i, 1])
+        if has_ok and stability_ok[i] and not filter_ok[i] and ev == 0:
+            n[_FILTER_VIOLATIONS] += 1

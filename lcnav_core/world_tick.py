@@ -37,7 +37,7 @@ from lcnav_core.chains import chain_links, link_id
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.navigator import Obstacles, Trace
-from lcnav_core.perception import discover, truth_obstacles
+from lcnav_core.perception import truth_obstacles
 from lcnav_core.scan import Scan
 from lcnav_core.scenario import ObstacleSpec, Scenario
 from lcnav_core.world import (
@@ -46,7 +46,7 @@ from lcnav_core.world import (
     RobotParams,
     SensorParams,
     Shapes,
-    signed_clearance,
+    compiled_shapes,
     take_scan,
 )
 
@@ -55,7 +55,8 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 OUTCOMES = ("running", "reached", "collision", "timeout", "struck_while_stopped")
-RUNNING, REACHED, COLLISION, TIMEOUT, STRUCK = range(5)
+RUNNING, REACHED, COLLISION, TIMEOUT, STRUCK = (wk.RUNNING, wk.REACHED, wk.COLLISION, wk.TIMEOUT,
+                                              wk.STRUCK)
 # STRUCK: contact while the robot stood still (its last actuated speed 0). A still disc does
 # not move (turning in place leaves it where it is), so something moved into it: a mover's
 # collision, counted apart from the robot's own.
@@ -314,10 +315,21 @@ def observe(world: WorldModel, pose: FloatArray, t_s: float, discovered: BoolArr
         shapes, truth, velocity, truth_ids = _add_robots(world, shapes, truth, velocity, pose,
                                                          moving)
         truth_valid = np.concatenate([truth_valid, ~np.eye(world.batch, dtype=bool)], axis=1)
-    clearance = signed_clearance(pose, shapes, world.robot, exact_below)
-    stopped = None if actuated is None else actuated[:, 0] == 0.0
-    outcome = outcome_of(pose, clearance, world.targets, t_s, world.timeout_s, stopped)
-    discovered = discover(pose, truth, truth_valid, discovered, world.sensor.range_max_m)
+    # One compiled call: signed_clearance, outcome_of and discover, row by row.
+    pose = np.ascontiguousarray(pose, dtype=np.float64)
+    b = pose.shape[0]
+    clearance = np.empty(b)
+    outcome = np.empty(b, dtype=np.int64)
+    found = np.empty(truth_valid.shape, dtype=np.bool_)
+    below = np.full(b, np.inf) if exact_below is None else exact_below
+    speed = np.full(b, np.nan) if actuated is None else np.ascontiguousarray(actuated[:, 0])
+    wk.observe(pose, *compiled_shapes(shapes), np.ascontiguousarray(below, dtype=np.float64),
+               world.robot.radius_m, np.ascontiguousarray(world.targets, dtype=np.float64),
+               float(t_s), world.timeout_s, speed, np.ascontiguousarray(truth, dtype=np.float64),
+               np.ascontiguousarray(truth_valid, dtype=np.bool_),
+               np.ascontiguousarray(discovered, dtype=np.bool_), world.sensor.range_max_m,
+               clearance, outcome, found)
+    discovered = found
     return Observation(shapes, truth, velocity, clearance, outcome, discovered, truth_ids)
 
 
@@ -329,10 +341,11 @@ def integrate(pose: FloatArray, command: FloatArray, previous: FloatArray, robot
     def c(a: FloatArray) -> FloatArray:
         return np.ascontiguousarray(a, dtype=np.float64)
 
-    r_min = robot.r_min_m if robot.kind == "ackermann" else 0.0
-    new_pose, actuated = wk.integrate(c(pose), c(command), c(previous), robot.v_max_m_s,
-                                      robot.w_max_rad_s, robot.accel_max_m_s2,
-                                      robot.decel_max_m_s2, robot.alpha_max_rad_s2, r_min, dt_s)
+    b = pose.shape[0]
+    new_pose, actuated = np.empty((b, 3)), np.empty((b, 2))
+    wk.integrate(c(pose), c(command), c(previous), robot.v_max_m_s, robot.w_max_rad_s,
+                 robot.accel_max_m_s2, robot.decel_max_m_s2, robot.alpha_max_rad_s2,
+                 robot.r_min_m if robot.kind == "ackermann" else 0.0, dt_s, new_pose, actuated)
     return new_pose, actuated
 
 
@@ -446,26 +459,29 @@ def world_observe(world: WorldModel, state: WorldState,
     below = (None if exact_clearance is None
              else np.where(exact_clearance, np.inf, state.metrics.min_clearance_m))
     obs = observe(world, state.pose, t, state.discovered, state.actuated, below)
-    running = state.outcome == RUNNING
-    # An ended episode's figures are final: its clearance no longer counts.
-    metrics = state.metrics.observe(state.pose, np.where(running, obs.clearance_m, np.inf))
-    outcome = np.where(running, obs.outcome, state.outcome)
-    ended_tick = np.where(running & (outcome != RUNNING), state.tick, state.ended_tick)
+    # An ended episode's figures are final: its clearance no longer counts, its outcome stays.
+    floats, outcome, ended_tick = (state.metrics.floats.copy(), state.outcome.copy(),
+                                   state.ended_tick.copy())
+    wk.account_observation(floats, outcome, ended_tick, np.ascontiguousarray(state.pose),
+                           obs.clearance_m, obs.outcome, state.tick)
+    metrics = MetricsAccumulator(floats, state.metrics.ints)
     if rngs is not None:
         if len(rngs) != state.batch:
             raise ValueError(f"world_observe: {len(rngs)} generators for {state.batch} robots")
         obs = dataclasses.replace(obs, scans=tuple(
             take_scan(state.pose[b], t, obs.shapes.take(np.array([b])), world.sensor, rngs[b])
             if outcome[b] == RUNNING else None for b in range(state.batch)))
-    return dataclasses.replace(state, discovered=obs.discovered, metrics=metrics,
-                               outcome=outcome, ended_tick=ended_tick), obs
+    return WorldState(state.tick, state.pose, state.actuated, obs.discovered, metrics, outcome,
+                      ended_tick), obs
 
 
 def account_commands(state: WorldState, commands: TickCommands) -> WorldState:
     """Step 1: the commands of this tick into the metrics (smoothness, events, safety layer)."""
-    return dataclasses.replace(state, metrics=state.metrics.command(
-        commands.command, commands.events, commands.stability_ok, commands.filter_code,
-        commands.unfiltered, commands.filter_ok))
+    metrics = state.metrics.command(commands.command, commands.events, commands.stability_ok,
+                                    commands.filter_code, commands.unfiltered,
+                                    commands.filter_ok)
+    return WorldState(state.tick, state.pose, state.actuated, state.discovered, metrics,
+                      state.outcome, state.ended_tick)
 
 
 def world_reset(world: WorldModel, rngs: Sequence[np.random.Generator] | None = None,
@@ -486,7 +502,8 @@ def world_tick(world: WorldModel, state: WorldState, commands: TickCommands,
         raise ValueError("world_tick drives the plant, but this state has no applied commands "
                          "(a world whose vehicle is driven outside only observes: use "
                          "world_observe)")
-    state = account_commands(state, commands)
+    metrics = account_commands(state, commands).metrics
     pose, actuated = integrate(state.pose, commands.command, previous, world.robot, world.dt_s)
-    state = dataclasses.replace(state, tick=state.tick + 1, pose=pose, actuated=actuated)
+    state = WorldState(state.tick + 1, pose, actuated, state.discovered, metrics, state.outcome,
+                       state.ended_tick)
     return world_observe(world, state, rngs, exact_clearance)
