@@ -42,6 +42,9 @@ from lcnav_core.scenario import load_scenario
 GOAL_TICKS_PER_S = 5000.0
 GOAL_WORLD_US = 100.0
 GOAL_NAVIGATOR_US = 50.0
+# The parts are timed in this thread's CPU time: on a shared machine the wall clock also
+# counts the time the process waited for a core.
+CLOCK = time.thread_time
 
 
 def numpy_call_us() -> float:
@@ -49,18 +52,19 @@ def numpy_call_us() -> float:
     a, b = np.zeros(3), np.ones(3)
     runs = []
     for _ in range(7):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         for _ in range(20_000):
             np.add(a, b)
-        runs.append((time.perf_counter() - t0) / 20_000)
+        runs.append((CLOCK() - t0) / 20_000)
     return 1e6 * statistics.median(runs)
 
 
-def sim_rate(scenario: Any, perception: str) -> tuple[float, int]:
-    t0 = time.perf_counter()
+def sim_rate(scenario: Any, perception: str) -> tuple[float, float, int]:
+    """Ticks per second of wall time and of this thread's CPU time, and the ticks."""
+    t0, c0 = time.perf_counter(), time.thread_time()
     r = sim_mod.run_one(scenario, perception=perception)
-    wall = time.perf_counter() - t0
-    return r.metrics["ticks"] / wall, int(r.metrics["ticks"])
+    wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
+    return r.metrics["ticks"] / wall, r.metrics["ticks"] / cpu, int(r.metrics["ticks"])
 
 
 def timed_parts(scenario: Any, perception: str) -> tuple[dict[str, float], float, int]:
@@ -72,11 +76,11 @@ def timed_parts(scenario: Any, perception: str) -> tuple[dict[str, float], float
         fn = getattr(owner, name)
 
         def timed(*args: Any, **kwargs: Any) -> Any:
-            t0 = time.perf_counter()
+            t0 = CLOCK()
             try:
                 return fn(*args, **kwargs)
             finally:
-                spent[part] += time.perf_counter() - t0
+                spent[part] += CLOCK() - t0
 
         patches.append((owner, name, fn))
         setattr(owner, name, timed)
@@ -92,9 +96,9 @@ def timed_parts(scenario: Any, perception: str) -> tuple[dict[str, float], float
     wrap(sim_mod, "navigator_step", "navigator step")
     wrap(sim_mod, "_record", "trace")
     try:
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         r = sim_mod.run_one(scenario, perception=perception)
-        wall = time.perf_counter() - t0
+        wall = CLOCK() - t0
     finally:
         for owner, name, fn in reversed(patches):
             setattr(owner, name, fn)
@@ -109,20 +113,20 @@ def wrapper_cost_s() -> float:
     spent = [0.0]
 
     def timed() -> None:
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         try:
             return noop()
         finally:
-            spent[0] += time.perf_counter() - t0
+            spent[0] += CLOCK() - t0
 
     n = 20_000
-    t0 = time.perf_counter()
+    t0 = CLOCK()
     for _ in range(n):
         timed()
-    t1 = time.perf_counter()
+    t1 = CLOCK()
     for _ in range(n):
         noop()
-    t2 = time.perf_counter()
+    t2 = CLOCK()
     return max(0.0, ((t1 - t0) - (t2 - t1)) / n)
 
 
@@ -139,13 +143,14 @@ def main() -> None:
     sim_mod.run_one(scenario, perception=args.perception)  # compile, warm the caches
     floor_us = numpy_call_us()
     rates = [sim_rate(scenario, args.perception) for _ in range(args.repeat)]
-    rate = statistics.median(r for r, _ in rates)
-    ticks = rates[0][1]
+    ticks = rates[0][2]
     print(f"floor: one small numpy call {floor_us:.2f} us (a quiet machine: ~0.5-1 us)")
-    print(f"lcnav sim {args.scenario} ({args.perception}): {ticks} ticks, median {rate:,.0f} "
-          f"ticks/s = {1e6 / rate:.1f} us per tick over {args.repeat} runs "
-          f"(goal >= {GOAL_TICKS_PER_S:,.0f}: {rate / GOAL_TICKS_PER_S:.2f} x goal; "
-          f"{1e6 / rate / floor_us:.0f} numpy calls' worth per tick)")
+    for k, clock in ((0, "wall"), (1, "CPU")):
+        rate = statistics.median(r[k] for r in rates)
+        print(f"lcnav sim {args.scenario} ({args.perception}), {clock} time: {ticks} ticks, "
+              f"median {rate:,.0f} ticks/s = {1e6 / rate:.1f} us per tick over {args.repeat} "
+              f"runs (goal >= {GOAL_TICKS_PER_S:,.0f}: {rate / GOAL_TICKS_PER_S:.2f} x goal; "
+              f"{1e6 / rate / floor_us:.0f} numpy calls' worth per tick)")
 
     parts: dict[str, list[float]] = defaultdict(list)
     walls = []
@@ -157,8 +162,8 @@ def main() -> None:
         for part, s in spent.items():
             parts[part].append(s / n - calls(part) * overhead)
     tick_us = 1e6 * statistics.median(walls)
-    print(f"per tick, parts timed (medians of {args.repeat} runs; {tick_us:.1f} us per tick "
-          f"with the timers):")
+    print(f"per tick, parts timed in CPU time (medians of {args.repeat} runs; {tick_us:.1f} us "
+          f"per tick with the timers):")
     known = 0.0
     goals = {"world tick": GOAL_WORLD_US, "navigator step": GOAL_NAVIGATOR_US}
     for part in ("world tick", "  plant", "  observe (movers, clearance, outcome, discovery)",

@@ -151,8 +151,10 @@ def run_protocol(episodes: int = 1000, obstacles: int = 10, seed: int = 0,
     several families.
 
     `workers`: in this process (1), or an embedded Dask cluster of that many worker
-    processes (default one per core); `cluster`: the address of a running Dask scheduler
-    (lcnav.distributed). The results do not depend on either, nor on `chunk`.
+    processes; by default (neither `workers` nor `cluster`) a local pool of one forked
+    process per core, which starts in milliseconds where a Dask cluster takes seconds;
+    `cluster`: the address of a running Dask scheduler (lcnav.distributed). The results do
+    not depend on any of these, nor on `chunk`.
     """
     t0 = time.perf_counter()
     families = [family] if isinstance(family, str) else list(family)
@@ -175,7 +177,8 @@ def run_protocol(episodes: int = 1000, obstacles: int = 10, seed: int = 0,
             progress(len(res))
 
     prepare = distributed.warm_kernels if perception == "estimated" else None
-    with distributed.open_engine(workers, cluster, prepare) as engine:
+    pool = workers is None and cluster is None
+    with distributed.open_engine(workers, cluster, prepare, pool=pool) as engine:
         # Big chunks amortise numpy's per-call cost; estimated perception is a per-robot loop,
         # so small chunks there only buy a smoother progress bar.
         size = chunk or (max(1, -(-len(jobs) // engine.workers)) if perception == "truth"
@@ -368,36 +371,45 @@ def write_outputs(out_dir: Path, summary: dict[str, Any],
 
 
 def plot_bench(out_dir: Path, episodes: dict[str, list[dict[str, Any]]],
-               traces: dict[str, Any]) -> list[Path]:
+               traces: dict[str, Any], parallel: bool = True) -> list[Path]:
     """The protocol's plots: I distributions per mode (log axes); af against noaf on each
     scenario (paired.png); v, w for scenario 0 with and without the adaptive function; G and
-    T under safety mode; V over time."""
+    T under safety mode; V over time. `parallel`: drawn by forked processes, one per core
+    (matplotlib's layout and text are most of a bench's time after its episodes)."""
     from lcnav import plots
 
-    paths = []
+    jobs: list[tuple[Any, tuple[Any, ...]]] = []
     per_mode = {mode: {k: [e[k] for e in eps if e["outcome"] == "reached"] for k in ("I_v", "I_w")}
                 for mode, eps in episodes.items()}
-    p = out_dir / "distributions.png"
-    plots.plot_distributions(per_mode, p)
-    paths.append(p)
+    jobs.append((plots.plot_distributions, (per_mode, out_dir / "distributions.png")))
     if "noaf" in episodes and "af" in episodes:
         both = [(b, a) for b, a in zip(episodes["noaf"], episodes["af"], strict=True)
                 if b["outcome"] == a["outcome"] == "reached"]
         if both:
-            p = out_dir / "paired.png"
             series = {k: ([b[k] for b, _ in both], [a[k] for _, a in both])
                       for k in ("I_v", "I_w")}
-            plots.plot_paired({"scenarios": series}, p)
-            paths.append(p)
+            jobs.append((plots.plot_paired, ({"scenarios": series}, out_dir / "paired.png")))
     if traces:
-        p = out_dir / "commands.png"
-        plots.plot_commands({m: t for m, t in traces.items() if m in ("noaf", "af")} or traces, p)
-        paths.append(p)
+        jobs.append((plots.plot_commands, (
+            {m: t for m, t in traces.items() if m in ("noaf", "af")} or traces,
+            out_dir / "commands.png")))
         sm = traces.get("af+sm") or next(iter(traces.values()))
-        p = out_dir / "adaptive.png"
-        plots.plot_adaptive(sm, p)
-        paths.append(p)
-        p = out_dir / "lyapunov.png"
-        plots.plot_lyapunov(sm, p)
-        paths.append(p)
-    return paths
+        jobs.append((plots.plot_adaptive, (sm, out_dir / "adaptive.png")))
+        jobs.append((plots.plot_lyapunov, (sm, out_dir / "lyapunov.png")))
+    return _draw(jobs, parallel)
+
+
+def _draw(jobs: list[tuple[Any, tuple[Any, ...]]], parallel: bool) -> list[Path]:
+    """Run the plot jobs (function, arguments), in a pool of forked processes when asked and
+    the platform forks (the children inherit the imported matplotlib), else here."""
+    import multiprocessing
+
+    workers = min(os.cpu_count() or 1, len(jobs))
+    if not parallel or workers < 2 or "fork" not in multiprocessing.get_all_start_methods():
+        return [Path(fn(*args)) for fn, args in jobs]
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
+                             initializer=distributed.ignore_sigint) as pool:
+        futures = [pool.submit(fn, *args) for fn, args in jobs]
+        return [Path(f.result()) for f in futures]

@@ -162,8 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="comma-separated: noaf (no adaptive function), af, af+sm (with "
                        "safety mode); default all three")
     bench.add_argument("--workers", type=_positive_int, default=None,
-                       help="worker processes of the embedded Dask cluster on 127.0.0.1 "
-                       "(default: one per core); 1 runs in this process")
+                       help="worker processes of an embedded Dask cluster on 127.0.0.1; 1 runs "
+                       "in this process (default: a local pool of one process per core, no "
+                       "Dask: it starts in milliseconds)")
     bench.add_argument("--cluster", default=None, metavar="tcp://HOST:PORT",
                        help="run the chunks of episodes on a running Dask scheduler instead "
                        "(`dask scheduler`, `dask worker`); results are identical")

@@ -9,6 +9,11 @@ Dask scheduler. Used by `lcnav bench` and `lcnav sweep`.
   start-up cost; what the tests and small runs use).
 - `workers=N > 1`, no cluster: an embedded `distributed.LocalCluster` of N single-threaded
   worker processes, every socket on 127.0.0.1 and no dashboard.
+- `pool=True` (what `lcnav bench` uses when neither `--workers` nor `--cluster` is given): a
+  local pool of N worker processes (`concurrent.futures`), forked from this process where the
+  platform can (they start in milliseconds with everything this process has imported: no
+  Dask scheduler, no sockets, none of the LocalCluster's 3-5 s start-up). A worker that dies
+  ends the run with an error naming it (a pool does not reschedule; Dask does).
 - `cluster="tcp://HOST:PORT"`: a running scheduler (`dask scheduler`, with `dask worker`s
   connected to it). The workers must import this lcnav (same version, on their PYTHONPATH).
 
@@ -73,9 +78,12 @@ class Engine:
     cluster: str | None = None  # the scheduler address, None in this process
     client: Any = None  # distributed.Client, None when serial
     _local: Any = field(default=None, repr=False)
+    pool: Any = None  # concurrent.futures.ProcessPoolExecutor (a local pool)
 
     @property
     def where(self) -> str:
+        if self.pool is not None:
+            return f"local process pool ({self.workers} workers)"
         if self.client is None:
             return "in process"
         kind = "embedded LocalCluster" if self._local is not None else "scheduler"
@@ -88,6 +96,9 @@ class Engine:
         `keys` name the tasks on the scheduler (unique; e.g. a hash of the task's settings).
         Stopping the iteration early (an error, Ctrl-C) cancels the tasks not yet done.
         """
+        if self.pool is not None:
+            yield from self._run_pool(fn, tasks)
+            return
         if self.client is None:
             for i, task in enumerate(tasks):
                 yield i, fn(task)
@@ -113,13 +124,40 @@ class Engine:
                 self.client.cancel(pending)
 
 
+    def _run_pool(self, fn: Callable[[T], R], tasks: Sequence[T]) -> Iterator[tuple[int, R]]:
+        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        futures = {self.pool.submit(fn, task): i for i, task in enumerate(tasks)}
+        pending = set(futures)
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    try:
+                        result = fut.result()
+                    except BrokenProcessPool:
+                        raise RuntimeError(
+                            "a worker process of the local pool died (killed, or out of "
+                            "memory); run again, or use --workers N (Dask reruns a lost "
+                            "worker's task) or --workers 1") from None
+                    yield futures[fut], result
+        finally:
+            for fut in pending:
+                fut.cancel()
+
+
 @contextlib.contextmanager
 def open_engine(workers: int | None = None, cluster: str | None = None,
-                prepare: Callable[[], None] | None = None) -> Iterator[Engine]:
-    """An Engine for the duration of the block; an embedded cluster is shut down after it.
+                prepare: Callable[[], None] | None = None,
+                pool: bool = False) -> Iterator[Engine]:
+    """An Engine for the duration of the block; an embedded cluster or pool is shut down
+    after it.
 
-    `workers`: the embedded cluster's size (default one per core, at most 8); 1 means in this
-    process. Ignored with `cluster`. `prepare` runs here first (e.g. `warm_kernels`).
+    `workers`: the embedded cluster's (or pool's) size (default one per core, at most 8); 1
+    means in this process. Ignored with `cluster`. `pool`: a local process pool instead of an
+    embedded Dask cluster. `prepare` runs here first (e.g. `warm_kernels`; forked pool workers
+    inherit what it loaded).
     """
     if prepare is not None:
         prepare()
@@ -151,6 +189,10 @@ def open_engine(workers: int | None = None, cluster: str | None = None,
     if n <= 1:
         yield Engine(workers=1)
         return
+    if pool:
+        with _process_pool(n) as executor:
+            yield Engine(workers=n, pool=executor)
+        return
     from distributed import Client, LocalCluster
 
     # Loopback only, no dashboard; one thread per worker process (the episodes are numpy and
@@ -164,6 +206,35 @@ def open_engine(workers: int | None = None, cluster: str | None = None,
                                                "dashboard_address": "127.0.0.1:0"})
     with local, Client(local, set_as_default=False) as client:
         yield Engine(workers=n, cluster=local.scheduler_address, client=client, _local=local)
+
+
+def ignore_sigint() -> None:
+    """A pool worker's initializer: Ctrl-C is the parent's to handle (see below)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@contextlib.contextmanager
+def _process_pool(n: int) -> Iterator[Any]:
+    """A ProcessPoolExecutor of n workers, forked where the platform has fork. Leaving the
+    block normally waits for the workers; leaving it by an exception (an error, Ctrl-C) kills
+    them at once rather than let them finish chunks nobody will read."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    executor = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context(method),
+                                   initializer=ignore_sigint)
+    try:
+        yield executor
+    except BaseException:
+        processes = list(getattr(executor, "_processes", {}).values())
+        executor.shutdown(wait=False, cancel_futures=True)
+        for proc in processes:
+            proc.kill()
+        raise
+    executor.shutdown(wait=True)
 
 
 @contextlib.contextmanager
