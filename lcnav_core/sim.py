@@ -197,17 +197,33 @@ def _estimated(alive: IntArray, scans: Sequence[Scan | None], world: WorldModel,
     from lcnav_core import estimation  # only `estimated` perception needs it
 
     per_robot: list[list[TrackTuple]] = []
-    points = np.zeros((alive.size, world.sensor.beams, 2))
-    hits = np.zeros((alive.size, world.sensor.beams), dtype=bool)
     for row, ep in enumerate(alive):
         scan = scans[row]
         assert scan is not None  # every running robot has one
         estimators[int(ep)], found = estimation.estimator_step(estimators[int(ep)], scan,
                                                                est_params)
         per_robot.append([(tr.id, tr.ellipse, tr.velocity_m_s) for tr in found])
-        pts = scan.points_world()
-        points[row, :len(pts)], hits[row, :len(pts)] = pts, True
+    points, hits = _hit_points(scans, world.sensor.beams)
     return obstacles_from_tracks(per_robot), points, hits
+
+
+def _hit_points(scans: Sequence[Scan | None], beams: int) -> tuple[FloatArray,
+                                                                    NDArray[np.bool_]]:
+    """Every scan's hits in the world frame, first in beam order (B, N, 2), zeros past them,
+    and their mask (B, N): `Scan.points_world` for the whole batch at once."""
+    if not scans:
+        return np.zeros((0, beams, 2)), np.zeros((0, beams), dtype=bool)
+    done = [s for s in scans if s is not None]
+    assert len(done) == len(scans)  # every running robot has one
+    pose = np.stack([s.pose for s in done])
+    ranges = np.stack([s.ranges_m for s in done])
+    hit = np.stack([s.hit for s in done])
+    a = pose[:, 2:3] + np.stack([s.angles_rad for s in done])
+    xy = np.stack([pose[:, 0:1] + ranges * np.cos(a), pose[:, 1:2] + ranges * np.sin(a)], axis=-1)
+    order = np.argsort(~hit, axis=1, kind="stable")  # the hits first, in beam order
+    kept = np.take_along_axis(hit, order, axis=1)
+    xy = np.take_along_axis(xy, order[..., None], axis=1)
+    return np.where(kept[..., None], xy, 0.0), kept
 
 
 def _record(row: int, t: float, pose: FloatArray, tr: Trace,

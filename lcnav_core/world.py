@@ -346,8 +346,16 @@ def compiled_shapes(shapes: Shapes) -> tuple[FloatArray, BoolArray, FloatArray, 
 def take_scan(pose: FloatArray, t_s: float, shapes: Shapes, sensor: SensorParams,
               rng: np.random.Generator) -> Scan:
     """One noisy scan of a single robot (pose (3,)) with seeded noise and dropout."""
-    angles = sensor.angles_rad
-    exact = cast_rays(pose[None, :], angles, shapes.take(np.zeros(1, dtype=np.int64)))[0]
+    exact = cast_rays(pose[None, :], sensor.angles_rad, shapes.take(np.zeros(1, dtype=np.int64)))
+    return noisy_scan(pose, t_s, exact[0], sensor, rng)
+
+
+def noisy_scan(pose: FloatArray, t_s: float, exact: FloatArray, sensor: SensorParams,
+               rng: np.random.Generator, angles_rad: FloatArray | None = None) -> Scan:
+    """The scan of one robot (pose (3,)) from its exact ranges (N,) (`cast_rays`): Gaussian
+    noise and dropout drawn from `rng` (in that order), clipped at 0 and at the sensor's range.
+    `angles_rad`: the sensor's beam angles, when the caller has them already."""
+    angles = sensor.angles_rad if angles_rad is None else angles_rad
     noise = rng.normal(0.0, sensor.sigma_m, size=angles.shape) if sensor.sigma_m > 0 else 0.0
     dropped = rng.random(angles.shape) < sensor.dropout if sensor.dropout > 0 else False
     measured = np.maximum(exact + noise, 0.0)

@@ -46,8 +46,9 @@ from lcnav_core.world import (
     RobotParams,
     SensorParams,
     Shapes,
+    cast_rays,
     compiled_shapes,
-    take_scan,
+    noisy_scan,
 )
 
 FloatArray = NDArray[np.float64]
@@ -468,9 +469,15 @@ def world_observe(world: WorldModel, state: WorldState,
     if rngs is not None:
         if len(rngs) != state.batch:
             raise ValueError(f"world_observe: {len(rngs)} generators for {state.batch} robots")
-        obs = dataclasses.replace(obs, scans=tuple(
-            take_scan(state.pose[b], t, obs.shapes.take(np.array([b])), world.sensor, rngs[b])
-            if outcome[b] == RUNNING else None for b in range(state.batch)))
+        # Every running robot's exact ranges in one compiled call, then each robot's noise
+        # from its own generator.
+        rows = np.nonzero(outcome == RUNNING)[0]
+        angles = world.sensor.angles_rad
+        exact = cast_rays(state.pose[rows], angles, obs.shapes.take(rows))
+        scans: list[Scan | None] = [None] * state.batch
+        for k, b in enumerate(rows):
+            scans[b] = noisy_scan(state.pose[b], t, exact[k], world.sensor, rngs[b], angles)
+        obs = dataclasses.replace(obs, scans=tuple(scans))
     return WorldState(state.tick, state.pose, state.actuated, obs.discovered, metrics, outcome,
                       ended_tick), obs
 
