@@ -137,8 +137,18 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
     def scan_rngs() -> list[np.random.Generator] | None:  # only `estimated` perception scans
         return [rngs[int(ep)] for ep in alive] if estimators else None
 
+    def per_row() -> tuple[tuple[NDArray[np.bool_], NDArray[np.bool_]], NDArray[np.bool_],
+                           list[tuple[int, int]], list[np.random.Generator] | None]:
+        """What follows the rows still running: the modes' switches, the recorded rows
+        (mask, and (row, episode) pairs) and the scan generators; made again only when an
+        episode ends."""
+        recorded = recording[alive]
+        return ((adaptive[alive], safety[alive]), recorded,
+                [(int(r), int(alive[r])) for r in np.nonzero(recorded)[0]], scan_rngs())
+
+    switches, recorded, recorded_rows, generators = per_row()
     # Exact clearances only where they can lower an episode's minimum, and in the traces.
-    world_state, obs = world_reset(world, scan_rngs(), recording[alive])
+    world_state, obs = world_reset(world, generators, recorded)
     while True:
         ended = world_state.ended_now
         if np.any(ended):
@@ -154,6 +164,7 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
             world, world_state, obs = world.take(keep), world_state.take(keep), obs.take(keep)
             if not alive.size:
                 break
+            switches, recorded, recorded_rows, generators = per_row()
 
         t, pose = world_state.tick * dt, world_state.pose
         scan_points = scan_valid = None
@@ -165,17 +176,15 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
 
         if planner is None:
             command, state, trace = navigator_step(state, pose, seen, world.targets, params,
-                                                   (adaptive[alive], safety[alive]),
-                                                   scan_points, scan_valid)
+                                                   switches, scan_points, scan_valid)
         else:
             assert world_state.actuated is not None
             command, trace = dwa_step(pose, world_state.actuated, seen, world.targets,
                                       world.robot, dt, planner)
-        recorded = recording[alive]
-        for row in np.nonzero(recorded)[0] if record_set else ():
-            rows[int(alive[row])].append(_record(int(row), t, pose, trace, obs.clearance_m))
+        for row, ep in recorded_rows:
+            rows[ep].append(_record(row, t, pose, trace, obs.clearance_m))
         world_state, obs = world_tick(world, world_state, TickCommands.from_trace(command, trace),
-                                      scan_rngs(), recorded)
+                                      generators, recorded)
 
     traces = {ep: _trace_lists(ticks) for ep, ticks in rows.items()}
     results = []
@@ -197,33 +206,17 @@ def _estimated(alive: IntArray, scans: Sequence[Scan | None], world: WorldModel,
     from lcnav_core import estimation  # only `estimated` perception needs it
 
     per_robot: list[list[TrackTuple]] = []
+    points = np.zeros((alive.size, world.sensor.beams, 2))
+    hits = np.zeros((alive.size, world.sensor.beams), dtype=bool)
     for row, ep in enumerate(alive):
         scan = scans[row]
         assert scan is not None  # every running robot has one
         estimators[int(ep)], found = estimation.estimator_step(estimators[int(ep)], scan,
                                                                est_params)
         per_robot.append([(tr.id, tr.ellipse, tr.velocity_m_s) for tr in found])
-    points, hits = _hit_points(scans, world.sensor.beams)
+        pts = scan.points_world()
+        points[row, :len(pts)], hits[row, :len(pts)] = pts, True
     return obstacles_from_tracks(per_robot), points, hits
-
-
-def _hit_points(scans: Sequence[Scan | None], beams: int) -> tuple[FloatArray,
-                                                                    NDArray[np.bool_]]:
-    """Every scan's hits in the world frame, first in beam order (B, N, 2), zeros past them,
-    and their mask (B, N): `Scan.points_world` for the whole batch at once."""
-    if not scans:
-        return np.zeros((0, beams, 2)), np.zeros((0, beams), dtype=bool)
-    done = [s for s in scans if s is not None]
-    assert len(done) == len(scans)  # every running robot has one
-    pose = np.stack([s.pose for s in done])
-    ranges = np.stack([s.ranges_m for s in done])
-    hit = np.stack([s.hit for s in done])
-    a = pose[:, 2:3] + np.stack([s.angles_rad for s in done])
-    xy = np.stack([pose[:, 0:1] + ranges * np.cos(a), pose[:, 1:2] + ranges * np.sin(a)], axis=-1)
-    order = np.argsort(~hit, axis=1, kind="stable")  # the hits first, in beam order
-    kept = np.take_along_axis(hit, order, axis=1)
-    xy = np.take_along_axis(xy, order[..., None], axis=1)
-    return np.where(kept[..., None], xy, 0.0), kept
 
 
 def _record(row: int, t: float, pose: FloatArray, tr: Trace,
