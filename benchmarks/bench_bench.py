@@ -11,7 +11,7 @@ matplotlib). The time inside the protocol (`bench.json`'s `wall_s`: the episodes
 workers) is printed apart from the rest (imports, tables, plots).
 
 `--estimated-episodes N` also runs `--perception estimated --workers 2` on N scenarios once
-and scales its wall time to the default 1000 (goal: <= 120 s on 2 workers). The child
+and scales the time of its episodes to the default 1000 (goal: <= 120 s on 2 workers). The child
 processes' CPU time is printed too: on a shared machine the wall clock also counts the time
 spent waiting for a core. Never a test: wall-clock figures depend on the machine.
 """
@@ -82,15 +82,17 @@ def main() -> None:
     if args.estimated_episodes:
         with tempfile.TemporaryDirectory() as tmp:
             n = args.estimated_episodes
+            out = Path(tmp) / "est"
             wall, cpu = timed([py, "-m", "lcnav.cli", "bench", "--quiet", "--perception",
                                "estimated", "--workers", "2", "--episodes", str(n), "--out",
-                               str(Path(tmp) / "est")])
-        scaled = wall * 1000 / n
+                               str(out)])
+            episodes_s = float(json.loads((out / "bench.json").read_text())["wall_s"])
+        # The episodes scale with the scenarios; the start-up, tables and plots do not.
+        scaled = episodes_s * 1000 / n + (wall - episodes_s)
         print(f"lcnav bench --perception estimated --workers 2 --episodes {n}: wall {wall:.1f} s "
-              f"(CPU {cpu:.1f} s), scaled to 1000 scenarios {scaled:.0f} s; goal <= "
-              f"{GOAL_ESTIMATED_S:.0f} s: {scaled / GOAL_ESTIMATED_S:.2f} x goal (the scaling "
-              "counts the start-up 1000 / N times: an upper bound)")
-
+              f"(episodes {episodes_s:.1f} s, CPU {cpu:.1f} s); scaled to 1000 scenarios "
+              f"{scaled:.0f} s; goal <= {GOAL_ESTIMATED_S:.0f} s: "
+              f"{scaled / GOAL_ESTIMATED_S:.2f} x goal")
 
 if __name__ == "__main__":
     main()
