@@ -181,8 +181,8 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
             assert world_state.actuated is not None
             command, trace = dwa_step(pose, world_state.actuated, seen, world.targets,
                                       world.robot, dt, planner)
-        for row, ep in recorded_rows:
-            rows[ep].append(_record(row, t, pose, trace, obs.clearance_m))
+        for recorded_row, episode in recorded_rows:
+            rows[episode].append(_record(recorded_row, t, pose, trace, obs.clearance_m))
         world_state, obs = world_tick(world, world_state, TickCommands.from_trace(command, trace),
                                       generators, recorded)
 

@@ -475,7 +475,7 @@ def world_observe(world: WorldModel, state: WorldState,
         angles = world.sensor.angles_rad
         exact = cast_rays(state.pose[rows], angles, obs.shapes.take(rows))
         scans: list[Scan | None] = [None] * state.batch
-        for k, b in enumerate(rows):
+        for k, b in enumerate(rows.tolist()):
             scans[b] = noisy_scan(state.pose[b], t, exact[k], world.sensor, rngs[b], angles)
         obs = dataclasses.replace(obs, scans=tuple(scans))
     return WorldState(state.tick, state.pose, state.actuated, obs.discovered, metrics, outcome,
