@@ -366,9 +366,10 @@ class TickCommands:
     @staticmethod
     def from_trace(command: FloatArray, trace: Trace) -> TickCommands:
         """The commands a navigator (or the DWA planner) returned with its trace."""
+        unfiltered = np.empty((command.shape[0], 2))  # np.stack's numbers, without its cost
+        unfiltered[:, 0], unfiltered[:, 1] = trace.v_unfiltered, trace.w_unfiltered
         return TickCommands(command, trace.events, trace.stability_ok, trace.filter_code,
-                            np.stack([trace.v_unfiltered, trace.w_unfiltered], axis=-1),
-                            trace.filter_stability_ok)
+                            unfiltered, trace.filter_stability_ok)
 
     @staticmethod
     def unreported(command: FloatArray) -> TickCommands:
