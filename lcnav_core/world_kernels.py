@@ -4,7 +4,8 @@ the lidar's ray casting and the metrics' running sums.
 
 Why compiled: a world tick of one robot handles ~10 shapes and 64 beams, so every numpy call
 worked on a handful of numbers and cost its fixed overhead (~1-5 us), not its arithmetic; the
-tick made ~150 of them. These loops do the same arithmetic, one call per stage and batch.
+tick made over a hundred of them. These loops do the same arithmetic in a few calls per tick
+for the whole batch.
 
 They compute the numpy reference's numbers bit for bit (tests/core/test_world_kernels.py
 checks it on random scenes): the same IEEE operations in the same order, no fastmath (see
