@@ -7,4 +7,4 @@ python3 -m venv .venv
 .venv/bin/python -m pip install --quiet -e '.[dev]'
 # Compile the estimator's and the safety layer's kernels into numba's on-disk cache now (about 20 s, once per
 # install) rather than in the first run that needs them.
-.venv/bin/python -c "import lcnav_core.estimation, lcnav_core.safety"
+.venv/bin/python -c "import lcnav_core.estimation, lcnav_core.safety, lcnav_core.world_kernels"
