@@ -32,11 +32,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from lcnav_core import world_kernels as wk
 from lcnav_core.chains import chain_links, link_id
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.metrics import MetricsAccumulator
 from lcnav_core.navigator import Obstacles, Trace
-from lcnav_core.perception import discover, truth_obstacles
+from lcnav_core.perception import truth_obstacles
 from lcnav_core.scan import Scan
 from lcnav_core.scenario import ObstacleSpec, Scenario
 from lcnav_core.world import (
@@ -45,10 +46,9 @@ from lcnav_core.world import (
     RobotParams,
     SensorParams,
     Shapes,
-    limit_command,
-    signed_clearance,
-    take_scan,
-    unicycle_step,
+    cast_rays,
+    compiled_shapes,
+    noisy_scan,
 )
 
 FloatArray = NDArray[np.float64]
@@ -56,7 +56,8 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 OUTCOMES = ("running", "reached", "collision", "timeout", "struck_while_stopped")
-RUNNING, REACHED, COLLISION, TIMEOUT, STRUCK = range(5)
+RUNNING, REACHED, COLLISION, TIMEOUT, STRUCK = (wk.RUNNING, wk.REACHED, wk.COLLISION, wk.TIMEOUT,
+                                              wk.STRUCK)
 # STRUCK: contact while the robot stood still (its last actuated speed 0). A still disc does
 # not move (turning in place leaves it where it is), so something moved into it: a mover's
 # collision, counted apart from the robot's own.
@@ -315,19 +316,38 @@ def observe(world: WorldModel, pose: FloatArray, t_s: float, discovered: BoolArr
         shapes, truth, velocity, truth_ids = _add_robots(world, shapes, truth, velocity, pose,
                                                          moving)
         truth_valid = np.concatenate([truth_valid, ~np.eye(world.batch, dtype=bool)], axis=1)
-    clearance = signed_clearance(pose, shapes, world.robot, exact_below)
-    stopped = None if actuated is None else actuated[:, 0] == 0.0
-    outcome = outcome_of(pose, clearance, world.targets, t_s, world.timeout_s, stopped)
-    discovered = discover(pose, truth, truth_valid, discovered, world.sensor.range_max_m)
+    # One compiled call: signed_clearance, outcome_of and discover, row by row.
+    pose = np.ascontiguousarray(pose, dtype=np.float64)
+    b = pose.shape[0]
+    clearance = np.empty(b)
+    outcome = np.empty(b, dtype=np.int64)
+    found = np.empty(truth_valid.shape, dtype=np.bool_)
+    below = np.full(b, np.inf) if exact_below is None else exact_below
+    speed = np.full(b, np.nan) if actuated is None else np.ascontiguousarray(actuated[:, 0])
+    wk.observe(pose, *compiled_shapes(shapes), np.ascontiguousarray(below, dtype=np.float64),
+               world.robot.radius_m, np.ascontiguousarray(world.targets, dtype=np.float64),
+               float(t_s), world.timeout_s, speed, np.ascontiguousarray(truth, dtype=np.float64),
+               np.ascontiguousarray(truth_valid, dtype=np.bool_),
+               np.ascontiguousarray(discovered, dtype=np.bool_), world.sensor.range_max_m,
+               clearance, outcome, found)
+    discovered = found
     return Observation(shapes, truth, velocity, clearance, outcome, discovered, truth_ids)
 
 
 def integrate(pose: FloatArray, command: FloatArray, previous: FloatArray, robot: RobotParams,
               dt_s: float) -> tuple[FloatArray, FloatArray]:
     """The plant: the actuated command (what the vehicle does with `command`, given what it
-    applied before) and the pose after dt."""
-    actuated = limit_command(command, previous, robot, dt_s)
-    return unicycle_step(pose, actuated, dt_s), actuated
+    applied before; `world.limit_command`) and the pose after dt (`world.unicycle_step`), in
+    one compiled call (`world_kernels.integrate`, the same numbers)."""
+    def c(a: FloatArray) -> FloatArray:
+        return np.ascontiguousarray(a, dtype=np.float64)
+
+    b = pose.shape[0]
+    new_pose, actuated = np.empty((b, 3)), np.empty((b, 2))
+    wk.integrate(c(pose), c(command), c(previous), robot.v_max_m_s, robot.w_max_rad_s,
+                 robot.accel_max_m_s2, robot.decel_max_m_s2, robot.alpha_max_rad_s2,
+                 robot.r_min_m if robot.kind == "ackermann" else 0.0, dt_s, new_pose, actuated)
+    return new_pose, actuated
 
 
 @dataclass(frozen=True)
@@ -346,9 +366,10 @@ class TickCommands:
     @staticmethod
     def from_trace(command: FloatArray, trace: Trace) -> TickCommands:
         """The commands a navigator (or the DWA planner) returned with its trace."""
+        unfiltered = np.empty((command.shape[0], 2))  # np.stack's numbers, without its cost
+        unfiltered[:, 0], unfiltered[:, 1] = trace.v_unfiltered, trace.w_unfiltered
         return TickCommands(command, trace.events, trace.stability_ok, trace.filter_code,
-                            np.stack([trace.v_unfiltered, trace.w_unfiltered], axis=-1),
-                            trace.filter_stability_ok)
+                            unfiltered, trace.filter_stability_ok)
 
     @staticmethod
     def unreported(command: FloatArray) -> TickCommands:
@@ -440,26 +461,35 @@ def world_observe(world: WorldModel, state: WorldState,
     below = (None if exact_clearance is None
              else np.where(exact_clearance, np.inf, state.metrics.min_clearance_m))
     obs = observe(world, state.pose, t, state.discovered, state.actuated, below)
-    running = state.outcome == RUNNING
-    # An ended episode's figures are final: its clearance no longer counts.
-    metrics = state.metrics.observe(state.pose, np.where(running, obs.clearance_m, np.inf))
-    outcome = np.where(running, obs.outcome, state.outcome)
-    ended_tick = np.where(running & (outcome != RUNNING), state.tick, state.ended_tick)
+    # An ended episode's figures are final: its clearance no longer counts, its outcome stays.
+    floats, outcome, ended_tick = (state.metrics.floats.copy(), state.outcome.copy(),
+                                   state.ended_tick.copy())
+    wk.account_observation(floats, outcome, ended_tick, np.ascontiguousarray(state.pose),
+                           obs.clearance_m, obs.outcome, state.tick)
+    metrics = MetricsAccumulator(floats, state.metrics.ints)
     if rngs is not None:
         if len(rngs) != state.batch:
             raise ValueError(f"world_observe: {len(rngs)} generators for {state.batch} robots")
-        obs = dataclasses.replace(obs, scans=tuple(
-            take_scan(state.pose[b], t, obs.shapes.take(np.array([b])), world.sensor, rngs[b])
-            if outcome[b] == RUNNING else None for b in range(state.batch)))
-    return dataclasses.replace(state, discovered=obs.discovered, metrics=metrics,
-                               outcome=outcome, ended_tick=ended_tick), obs
+        # Every running robot's exact ranges in one compiled call, then each robot's noise
+        # from its own generator.
+        rows = np.nonzero(outcome == RUNNING)[0]
+        angles = world.sensor.angles_rad
+        exact = cast_rays(state.pose[rows], angles, obs.shapes.take(rows))
+        scans: list[Scan | None] = [None] * state.batch
+        for k, b in enumerate(rows.tolist()):
+            scans[b] = noisy_scan(state.pose[b], t, exact[k], world.sensor, rngs[b], angles)
+        obs = dataclasses.replace(obs, scans=tuple(scans))
+    return WorldState(state.tick, state.pose, state.actuated, obs.discovered, metrics, outcome,
+                      ended_tick), obs
 
 
 def account_commands(state: WorldState, commands: TickCommands) -> WorldState:
     """Step 1: the commands of this tick into the metrics (smoothness, events, safety layer)."""
-    return dataclasses.replace(state, metrics=state.metrics.command(
-        commands.command, commands.events, commands.stability_ok, commands.filter_code,
-        commands.unfiltered, commands.filter_ok))
+    metrics = state.metrics.command(commands.command, commands.events, commands.stability_ok,
+                                    commands.filter_code, commands.unfiltered,
+                                    commands.filter_ok)
+    return WorldState(state.tick, state.pose, state.actuated, state.discovered, metrics,
+                      state.outcome, state.ended_tick)
 
 
 def world_reset(world: WorldModel, rngs: Sequence[np.random.Generator] | None = None,
@@ -480,7 +510,8 @@ def world_tick(world: WorldModel, state: WorldState, commands: TickCommands,
         raise ValueError("world_tick drives the plant, but this state has no applied commands "
                          "(a world whose vehicle is driven outside only observes: use "
                          "world_observe)")
-    state = account_commands(state, commands)
+    metrics = account_commands(state, commands).metrics
     pose, actuated = integrate(state.pose, commands.command, previous, world.robot, world.dt_s)
-    state = dataclasses.replace(state, tick=state.tick + 1, pose=pose, actuated=actuated)
+    state = WorldState(state.tick + 1, pose, actuated, state.discovered, metrics, state.outcome,
+                       state.ended_tick)
     return world_observe(world, state, rngs, exact_clearance)
