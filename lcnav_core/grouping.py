@@ -142,6 +142,14 @@ class GroupCache:
                           np.zeros((batch, 0, 0), bool), np.zeros((batch, 0, 5)),
                           np.zeros((batch, 0, 0), bool))
 
+    @staticmethod
+    def zeros(batch: int, m: int) -> GroupCache:
+        """A cache for M obstacles per robot that has seen none (every row is measured)."""
+        return GroupCache(np.zeros((batch, m, 5)), np.zeros((batch, m), bool),
+                          np.zeros((batch, m), np.int64), np.zeros((batch, m), bool),
+                          np.zeros((batch, m, m), bool), np.zeros((batch, m, 5)),
+                          np.zeros((batch, m, m), bool))
+
     def take(self, index: IntArray) -> GroupCache:
         return GroupCache(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
 

@@ -21,9 +21,10 @@ def _arr(dtype: Any, ndim: int, *, readonly: bool = True) -> Any:
 
 F1, F2, F3 = _arr(_f8, 1), _arr(_f8, 2), _arr(_f8, 3)
 I1, I2, B1, B2 = _arr(_i8, 1), _arr(_i8, 2), _arr(_b1, 1), _arr(_b1, 2)
+B3 = _arr(_b1, 3)
 F1W, F2W, F3W = (_arr(_f8, n, readonly=False) for n in (1, 2, 3))
-I1W = _arr(_i8, 1, readonly=False)
-B1W, B2W = (_arr(_b1, n, readonly=False) for n in (1, 2))
+I1W, I2W = _arr(_i8, 1, readonly=False), _arr(_i8, 2, readonly=False)
+B1W, B2W, B3W = (_arr(_b1, n, readonly=False) for n in (1, 2, 3))
 
 
 def kernel(signature: Any) -> Callable[[_F], _F]:

@@ -345,6 +345,179 @@ def evade(px: float, py: float, th: float, v_nom: float, w_nom: float, v_prev: f
     return v, turn_rate(v, w_ref + hi * (best_w - w_ref), kappa), True
 
 
+@_helper
+def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_prev: float,
+                 w_prev: float, ellipses: np.ndarray, valid: np.ndarray, velocity: np.ndarray,
+                 points: np.ndarray, point_valid: np.ndarray, k: np.ndarray, ell: np.ndarray,
+                 both: np.ndarray, st: np.ndarray, mv: np.ndarray, thr: np.ndarray,
+                 near_d: np.ndarray, near_x: np.ndarray, near_y: np.ndarray,
+                 ) -> tuple[float, float, int, float]:
+    """The safety layer for one robot at (px, py, th) with the method's command (v_nom, w_nom)
+    and the last applied one (v_prev, w_prev), against its obstacles (M, 5) and scan points
+    (K, 2): the applied (v, w), the FILTER_* code and the smallest barrier value after the
+    command. `ell`, `both` (4,), `st` (M + K, 3), `mv` (M + K, 7), `thr`, `near_*` (M + K,)
+    are scratch space (see filter_scratch)."""
+    dt = k[DT]
+    up = k[ACCEL] * dt if k[ACCEL] > 0 else math.inf
+    down = k[DECEL] * dt if k[DECEL] > 0 else math.inf
+    reach_b = braking(k[V_MAX], k[T_CMD], k[DECEL])
+    g_dt = k[GAMMA] * dt
+    # The longest an escape's stopping path takes (s): a slow obstacle's travel meanwhile is
+    # taken off its clearance.
+    esc_s = dt + k[T_CMD] + (0.5 * k[V_MAX] / k[DECEL] if k[DECEL] > 0.0 else 0.0)
+    code = NONE
+    v_hi = v_prev + up if v_prev >= 0 else through_zero(-v_prev, down, up)
+    v_lo = v_prev - up if v_prev <= 0 else -through_zero(v_prev, down, up)
+    v_lo = min(max(v_lo, -k[V_MAX]), k[V_MAX])
+    v_hi = min(max(v_hi, -k[V_MAX]), k[V_MAX])
+    w_lo, w_hi = -k[W_MAX], k[W_MAX]
+    if k[ALPHA] > 0:
+        w_lo = max(w_lo, w_prev - k[ALPHA] * dt)
+        w_hi = min(w_hi, w_prev + k[ALPHA] * dt)
+    w_ref = min(max(w_nom, w_lo), w_hi)
+    mid = th + 0.5 * dt * w_ref
+    ex, ey = math.cos(mid), math.sin(mid)
+    b_prev = braking(v_prev, k[T_CMD], k[DECEL])
+    ell[0], ell[1], ell[2], ell[3] = -math.inf, math.inf, -math.inf, math.inf
+    d_min = math.inf
+    n_st = n_mv = 0
+    n_near, any_moving = 0, False
+    for j in range(ellipses.shape[0]):
+        if not valid[j]:
+            continue
+        e0, e1, a, b, om = (ellipses[j, 0], ellipses[j, 1], ellipses[j, 2],
+                            ellipses[j, 3], ellipses[j, 4])
+        vox, voy = velocity[j, 0], velocity[j, 1]
+        speed = math.hypot(vox, voy)
+        lower = math.hypot(px - e0, py - e1) - a - k[RADIUS] - k[MARGIN]
+        reach = (dt * (k[V_MAX] + speed) + reach_b) / (k[GAMMA] * dt)
+        m_reach = (k[V_MAX] + speed) * k[M_HORIZON] + k[M_CLEAR]
+        moving = speed > k[M_SPEED] and k[M_HORIZON] > 0.0 and lower <= m_reach
+        if lower > reach and not moving:
+            continue
+        dist, nx, ny = closest_normal(px, py, e0, e1, a, b, om)
+        if dist < 0.0:
+            continue  # holds the robot's centre: a wrong estimate, the scan guards
+        # A mover closing on the robot enters the look-ahead (stopping is no escape from
+        # it); one moving away keeps its barrier (with its velocity) like a static one.
+        moving = moving and nx * vox + ny * voy > 0.0
+        if moving:
+            mv[n_mv, 0], mv[n_mv, 1], mv[n_mv, 2], mv[n_mv, 3] = e0, e1, a, b
+            mv[n_mv, 4], mv[n_mv, 5], mv[n_mv, 6] = om, vox, voy
+            # Already nearer than the clearance sought: do not come nearer still.
+            thr[n_mv] = min(k[M_CLEAR], dist - k[RADIUS] - 0.005)
+            n_mv += 1
+        if lower > reach:
+            continue
+        d_min = min(d_min, dist)
+        near_d[n_near], near_x[n_near], near_y[n_near] = dist - speed * esc_s, nx, ny
+        n_near += 1
+        any_moving = any_moving or moving
+        add_barrier(ell, dist, nx, ny, ex, ey, vox, voy, b_prev, k)
+        if not moving:
+            st[n_st, 0] = (g_dt * (dist - k[RADIUS] - k[MARGIN]) + (1.0 - g_dt) * b_prev
+                           - dt * (nx * vox + ny * voy))
+            st[n_st, 1], st[n_st, 2] = nx, ny
+            n_st += 1
+    both[0], both[1], both[2], both[3] = ell[0], ell[1], ell[2], ell[3]
+    n_el = n_mv
+    for j in range(points.shape[0]):
+        if not point_valid[j]:
+            continue
+        dx, dy = px - points[j, 0], py - points[j, 1]
+        dist = math.hypot(dx, dy)
+        if dist > k[RANGE] or dist <= 0.0:
+            continue
+        d_min = min(d_min, dist)
+        near_d[n_near], near_x[n_near], near_y[n_near] = dist, dx / dist, dy / dist
+        n_near += 1
+        add_barrier(both, dist, dx / dist, dy / dist, ex, ey, 0.0, 0.0, b_prev, k)
+        owner = -1  # a hit on (or just off) a mover's ellipse is the mover's, and moves
+        for i in range(n_el):
+            if closest_normal(points[j, 0], points[j, 1], mv[i, 0], mv[i, 1],
+                              mv[i, 2], mv[i, 3], mv[i, 4])[0] <= POINT_OWNER_M:
+                owner = i
+                break
+        if owner >= 0:
+            mv[n_mv, 0], mv[n_mv, 1], mv[n_mv, 2], mv[n_mv, 3] = (
+                points[j, 0], points[j, 1], 0.0, 0.0)
+            mv[n_mv, 4], mv[n_mv, 5], mv[n_mv, 6] = 0.0, mv[owner, 5], mv[owner, 6]
+            thr[n_mv] = min(k[M_CLEAR], dist - k[RADIUS] - 0.005)
+            n_mv += 1
+            continue
+        st[n_st, 0] = g_dt * (dist - k[RADIUS] - k[MARGIN]) + (1.0 - g_dt) * b_prev
+        st[n_st, 1], st[n_st, 2] = dx / dist, dy / dist
+        n_st += 1
+    kappa, weight = k[KAPPA], k[W_WEIGHT]
+    inf = math.inf
+    v_veh, w_veh, _ = solve(v_lo, v_hi, -inf, inf, -inf, inf, v_nom, w_nom, w_ref, kappa,
+                            weight)
+    v, w, feasible = solve(v_lo, v_hi, both[0], both[1], both[2], both[3], v_nom, w_nom,
+                           w_ref, kappa, weight)
+    evaded = False
+    if n_mv > 0 and not (feasible and look_ahead(px, py, th, v, w, mv, n_mv, thr, k)[0]):
+        # Stopping is no escape from an obstacle that comes to the robot: the command
+        # nearest the method's whose arc stays clear of the movers' predicted positions,
+        # steering included, within the static barriers.
+        v_e, w_e, found = evade(px, py, th, v_nom, w_nom, v_prev, w_prev, v_lo, v_hi,
+                                w_lo, w_hi, st, n_st, mv, n_mv, thr, k)
+        if found:
+            v, w, feasible, evaded = v_e, w_e, True, True
+    if not feasible:
+        v = min(max(0.0, v_lo), v_hi)  # no safe speed: brake as hard as possible
+        w = turn_rate(v, w_ref, kappa)
+        code = BRAKE
+    elif evaded:
+        code = MOVER if (v != v_veh or w != w_veh) else NONE
+    elif v != v_veh or w != w_veh:
+        v_ell, _, _ = solve(v_lo, v_hi, ell[0], ell[1], ell[2], ell[3], v_nom, w_nom,
+                            w_ref, kappa, weight)
+        code = ELLIPSE if v_ell != v_veh else SCAN
+    elif v_veh != v_nom or w_veh != w_nom:
+        code = VEHICLE
+    else:
+        code = NONE
+    h_r = d_min - k[RADIUS] - k[MARGIN] - braking(v, k[T_CMD], k[DECEL])
+    if (math.isfinite(kappa) and abs(v_nom) > STUCK_V and abs(v) <= STUCK_V
+            and n_near > 0 and not any_moving and not evaded):
+        # A car held at a standstill cannot turn in place. Unless it could start the way
+        # the method asks from rest (the barrier with nothing to brake), it moves off
+        # along a stopping path that stays clear: that way if it can (away from what is
+        # behind), else the other way (backing away from what is ahead), its heading
+        # turning the way the method asks.
+        go = 1.0 if v_nom > 0 else -1.0
+        rest = np.empty(4)
+        rest[0], rest[1], rest[2], rest[3] = -math.inf, math.inf, -math.inf, math.inf
+        for j in range(n_near):
+            add_barrier(rest, near_d[j], near_x[j], near_y[j], ex, ey, 0.0, 0.0, 0.0, k)
+        start = min(rest[1], k[V_MAX]) if go > 0 else min(-rest[2], k[V_MAX])
+        if start < 2.0 * k[ACCEL] * dt + STUCK_V:
+            side = 1.0 if w_ref > 0 else -1.0
+            for sign in (go, -go):
+                if sign == go and approaches(near_x, near_y, n_near, th, go):
+                    continue  # inching on towards what holds it would gain nothing
+                cap = min(abs(v_nom), 0.5 * k[V_MAX]) if sign == go else 0.5 * k[V_MAX]
+                u, least = escape_speed(near_d, near_x, near_y, n_near, th, sign, cap, k)
+                v_esc = min(max(sign * u, v_lo), v_hi)
+                w_esc = side * kappa * abs(v_esc)
+                if u > STUCK_V and v_esc * sign > 0.0 and w_lo <= w_esc <= w_hi:
+                    v, w, h_r = v_esc, w_esc, least
+                    code = ESCAPE
+                    break
+    return v, w, code, h_r
+
+
+
+@_helper
+def filter_scratch(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                    np.ndarray, np.ndarray, np.ndarray]:
+    """filter_robot's scratch space for n = M + K obstacles and points, allocated once per
+    batch: ell, both, st (static barriers c0, nx, ny), mv (movers within reach), thr,
+    near_d, near_x, near_y (what a car's escape must keep clear of)."""
+    return (np.empty(4), np.empty(4), np.empty((n, 3)), np.empty((n, 7)), np.empty(n),
+            np.empty(n), np.empty(n), np.empty(n))
+
+
 @_kernel(types.void(F2, F2, F2, F3, B2, F3, F3, B2, F1, F2W, I1W, F1W))
 def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
                   ellipses: np.ndarray, valid: np.ndarray, velocity: np.ndarray,
@@ -352,162 +525,13 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
                   out: np.ndarray, code: np.ndarray, h_min: np.ndarray) -> None:
     """The safety layer for every robot: writes the command (B, 2), the FILTER_* code and the
     smallest barrier value after the command."""
-    dt = k[DT]
-    up = k[ACCEL] * dt if k[ACCEL] > 0 else math.inf
-    down = k[DECEL] * dt if k[DECEL] > 0 else math.inf
-    reach_b = braking(k[V_MAX], k[T_CMD], k[DECEL])
-    ell = np.empty(4)
-    both = np.empty(4)
-    st = np.empty((ellipses.shape[1] + points.shape[1], 3))  # static barriers (c0, nx, ny)
-    mv = np.empty((ellipses.shape[1] + points.shape[1], 7))  # movers within reach
-    thr = np.empty(ellipses.shape[1] + points.shape[1])
-    g_dt = k[GAMMA] * dt
-    near = ellipses.shape[1] + points.shape[1]  # what a car's escape must keep clear of
-    near_d, near_x, near_y = np.empty(near), np.empty(near), np.empty(near)
-    # The longest an escape's stopping path takes (s): a slow obstacle's travel meanwhile is
-    # taken off its clearance.
-    esc_s = dt + k[T_CMD] + (0.5 * k[V_MAX] / k[DECEL] if k[DECEL] > 0.0 else 0.0)
+    ell, both, st, mv, thr, near_d, near_x, near_y = filter_scratch(
+        ellipses.shape[1] + points.shape[1])
     for r in range(pose.shape[0]):
-        px, py, th = pose[r, 0], pose[r, 1], pose[r, 2]
-        v_nom, w_nom = command[r, 0], command[r, 1]
-        v_prev, w_prev = previous[r, 0], previous[r, 1]
-        v_hi = v_prev + up if v_prev >= 0 else through_zero(-v_prev, down, up)
-        v_lo = v_prev - up if v_prev <= 0 else -through_zero(v_prev, down, up)
-        v_lo = min(max(v_lo, -k[V_MAX]), k[V_MAX])
-        v_hi = min(max(v_hi, -k[V_MAX]), k[V_MAX])
-        w_lo, w_hi = -k[W_MAX], k[W_MAX]
-        if k[ALPHA] > 0:
-            w_lo = max(w_lo, w_prev - k[ALPHA] * dt)
-            w_hi = min(w_hi, w_prev + k[ALPHA] * dt)
-        w_ref = min(max(w_nom, w_lo), w_hi)
-        mid = th + 0.5 * dt * w_ref
-        ex, ey = math.cos(mid), math.sin(mid)
-        b_prev = braking(v_prev, k[T_CMD], k[DECEL])
-        ell[0], ell[1], ell[2], ell[3] = -math.inf, math.inf, -math.inf, math.inf
-        d_min = math.inf
-        n_st = n_mv = 0
-        n_near, any_moving = 0, False
-        for j in range(ellipses.shape[1]):
-            if not valid[r, j]:
-                continue
-            e0, e1, a, b, om = (ellipses[r, j, 0], ellipses[r, j, 1], ellipses[r, j, 2],
-                                ellipses[r, j, 3], ellipses[r, j, 4])
-            vox, voy = velocity[r, j, 0], velocity[r, j, 1]
-            speed = math.hypot(vox, voy)
-            lower = math.hypot(px - e0, py - e1) - a - k[RADIUS] - k[MARGIN]
-            reach = (dt * (k[V_MAX] + speed) + reach_b) / (k[GAMMA] * dt)
-            m_reach = (k[V_MAX] + speed) * k[M_HORIZON] + k[M_CLEAR]
-            moving = speed > k[M_SPEED] and k[M_HORIZON] > 0.0 and lower <= m_reach
-            if lower > reach and not moving:
-                continue
-            dist, nx, ny = closest_normal(px, py, e0, e1, a, b, om)
-            if dist < 0.0:
-                continue  # holds the robot's centre: a wrong estimate, the scan guards
-            # A mover closing on the robot enters the look-ahead (stopping is no escape from
-            # it); one moving away keeps its barrier (with its velocity) like a static one.
-            moving = moving and nx * vox + ny * voy > 0.0
-            if moving:
-                mv[n_mv, 0], mv[n_mv, 1], mv[n_mv, 2], mv[n_mv, 3] = e0, e1, a, b
-                mv[n_mv, 4], mv[n_mv, 5], mv[n_mv, 6] = om, vox, voy
-                # Already nearer than the clearance sought: do not come nearer still.
-                thr[n_mv] = min(k[M_CLEAR], dist - k[RADIUS] - 0.005)
-                n_mv += 1
-            if lower > reach:
-                continue
-            d_min = min(d_min, dist)
-            near_d[n_near], near_x[n_near], near_y[n_near] = dist - speed * esc_s, nx, ny
-            n_near += 1
-            any_moving = any_moving or moving
-            add_barrier(ell, dist, nx, ny, ex, ey, vox, voy, b_prev, k)
-            if not moving:
-                st[n_st, 0] = (g_dt * (dist - k[RADIUS] - k[MARGIN]) + (1.0 - g_dt) * b_prev
-                               - dt * (nx * vox + ny * voy))
-                st[n_st, 1], st[n_st, 2] = nx, ny
-                n_st += 1
-        both[0], both[1], both[2], both[3] = ell[0], ell[1], ell[2], ell[3]
-        n_el = n_mv
-        for j in range(points.shape[1]):
-            if not point_valid[r, j]:
-                continue
-            dx, dy = px - points[r, j, 0], py - points[r, j, 1]
-            dist = math.hypot(dx, dy)
-            if dist > k[RANGE] or dist <= 0.0:
-                continue
-            d_min = min(d_min, dist)
-            near_d[n_near], near_x[n_near], near_y[n_near] = dist, dx / dist, dy / dist
-            n_near += 1
-            add_barrier(both, dist, dx / dist, dy / dist, ex, ey, 0.0, 0.0, b_prev, k)
-            owner = -1  # a hit on (or just off) a mover's ellipse is the mover's, and moves
-            for i in range(n_el):
-                if closest_normal(points[r, j, 0], points[r, j, 1], mv[i, 0], mv[i, 1],
-                                  mv[i, 2], mv[i, 3], mv[i, 4])[0] <= POINT_OWNER_M:
-                    owner = i
-                    break
-            if owner >= 0:
-                mv[n_mv, 0], mv[n_mv, 1], mv[n_mv, 2], mv[n_mv, 3] = (
-                    points[r, j, 0], points[r, j, 1], 0.0, 0.0)
-                mv[n_mv, 4], mv[n_mv, 5], mv[n_mv, 6] = 0.0, mv[owner, 5], mv[owner, 6]
-                thr[n_mv] = min(k[M_CLEAR], dist - k[RADIUS] - 0.005)
-                n_mv += 1
-                continue
-            st[n_st, 0] = g_dt * (dist - k[RADIUS] - k[MARGIN]) + (1.0 - g_dt) * b_prev
-            st[n_st, 1], st[n_st, 2] = dx / dist, dy / dist
-            n_st += 1
-        kappa, weight = k[KAPPA], k[W_WEIGHT]
-        inf = math.inf
-        v_veh, w_veh, _ = solve(v_lo, v_hi, -inf, inf, -inf, inf, v_nom, w_nom, w_ref, kappa,
-                                weight)
-        v, w, feasible = solve(v_lo, v_hi, both[0], both[1], both[2], both[3], v_nom, w_nom,
-                               w_ref, kappa, weight)
-        evaded = False
-        if n_mv > 0 and not (feasible and look_ahead(px, py, th, v, w, mv, n_mv, thr, k)[0]):
-            # Stopping is no escape from an obstacle that comes to the robot: the command
-            # nearest the method's whose arc stays clear of the movers' predicted positions,
-            # steering included, within the static barriers.
-            v_e, w_e, found = evade(px, py, th, v_nom, w_nom, v_prev, w_prev, v_lo, v_hi,
-                                    w_lo, w_hi, st, n_st, mv, n_mv, thr, k)
-            if found:
-                v, w, feasible, evaded = v_e, w_e, True, True
-        if not feasible:
-            v = min(max(0.0, v_lo), v_hi)  # no safe speed: brake as hard as possible
-            w = turn_rate(v, w_ref, kappa)
-            code[r] = BRAKE
-        elif evaded:
-            code[r] = MOVER if (v != v_veh or w != w_veh) else NONE
-        elif v != v_veh or w != w_veh:
-            v_ell, _, _ = solve(v_lo, v_hi, ell[0], ell[1], ell[2], ell[3], v_nom, w_nom,
-                                w_ref, kappa, weight)
-            code[r] = ELLIPSE if v_ell != v_veh else SCAN
-        elif v_veh != v_nom or w_veh != w_nom:
-            code[r] = VEHICLE
-        else:
-            code[r] = NONE
-        h_r = d_min - k[RADIUS] - k[MARGIN] - braking(v, k[T_CMD], k[DECEL])
-        if (math.isfinite(kappa) and abs(v_nom) > STUCK_V and abs(v) <= STUCK_V
-                and n_near > 0 and not any_moving and not evaded):
-            # A car held at a standstill cannot turn in place. Unless it could start the way
-            # the method asks from rest (the barrier with nothing to brake), it moves off
-            # along a stopping path that stays clear: that way if it can (away from what is
-            # behind), else the other way (backing away from what is ahead), its heading
-            # turning the way the method asks.
-            go = 1.0 if v_nom > 0 else -1.0
-            rest = np.empty(4)
-            rest[0], rest[1], rest[2], rest[3] = -math.inf, math.inf, -math.inf, math.inf
-            for j in range(n_near):
-                add_barrier(rest, near_d[j], near_x[j], near_y[j], ex, ey, 0.0, 0.0, 0.0, k)
-            start = min(rest[1], k[V_MAX]) if go > 0 else min(-rest[2], k[V_MAX])
-            if start < 2.0 * k[ACCEL] * dt + STUCK_V:
-                side = 1.0 if w_ref > 0 else -1.0
-                for sign in (go, -go):
-                    if sign == go and approaches(near_x, near_y, n_near, th, go):
-                        continue  # inching on towards what holds it would gain nothing
-                    cap = min(abs(v_nom), 0.5 * k[V_MAX]) if sign == go else 0.5 * k[V_MAX]
-                    u, least = escape_speed(near_d, near_x, near_y, n_near, th, sign, cap, k)
-                    v_esc = min(max(sign * u, v_lo), v_hi)
-                    w_esc = side * kappa * abs(v_esc)
-                    if u > STUCK_V and v_esc * sign > 0.0 and w_lo <= w_esc <= w_hi:
-                        v, w, h_r = v_esc, w_esc, least
-                        code[r] = ESCAPE
-                        break
+        v, w, c, h = filter_robot(pose[r, 0], pose[r, 1], pose[r, 2], command[r, 0],
+                                  command[r, 1], previous[r, 0], previous[r, 1], ellipses[r],
+                                  valid[r], velocity[r], points[r], point_valid[r], k, ell,
+                                  both, st, mv, thr, near_d, near_x, near_y)
         out[r, 0], out[r, 1] = v, w
-        h_min[r] = h_r
+        code[r] = c
+        h_min[r] = h
