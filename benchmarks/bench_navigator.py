@@ -3,8 +3,13 @@
     .venv/bin/python benchmarks/bench_navigator.py [--repeat 5]
 
 The state is taken from the middle of the default scenario's run (avoidance active), so the
-step does the whole limit-cycle computation. Medians of repeated timings, for the printed
-method (`paper`) and for lcnav's (safety layer, groups, movers, dwell), with their ratio.
+step does the whole limit-cycle computation. Medians of repeated timings of this process's
+CPU time (less sensitive than the wall clock to other jobs on a shared machine, though not
+immune), for the printed method (`paper`) and for lcnav's (safety layer, groups, movers,
+dwell), with their ratio. Each figure is printed beside its goal (issue 15): one robot
+<= 50 us per step, and a batch no slower per robot than the numpy formulation the compiled
+kernel replaced (BEFORE_US_PER_ROBOT, measured on this machine before the change). Ratios,
+never asserts.
 """
 
 from __future__ import annotations
@@ -22,13 +27,24 @@ from lcnav_core.navigator import NavigatorState, navigator_step
 from lcnav_core.scenario import load_scenario
 from lcnav_core.sim import build_world, observe, run_one
 
+GOAL_ONE_ROBOT_US = 50.0  # issue 15: one navigator step for one robot
+# CPU us per robot of the numpy formulation (main at 3fb8070, before the compiled kernel) in
+# this bench's state, on x86_64 AMD EPYC, 2 cores, Python 3.11.7, numpy 2.4.6, 2026-12-17,
+# timed interleaved with the kernel in one process (medians of 7, load average 6-8 from
+# other jobs: the kernel then took 27.7 / 56.2 us for one robot, 2.16 / 3.76 us per robot in
+# a batch of 1000). Quiet, the issue measured 396 us (wall) for one robot and 2.45 us per
+# robot in a batch of 1000, the printed method.
+BEFORE_US_PER_ROBOT = {
+    ("paper", 1): 876.0, ("lcnav", 1): 1494.0, ("paper", 1000): 6.15, ("lcnav", 1000): 7.99,
+}
+
 
 def timed(fn, n: int) -> float:  # type: ignore[no-untyped-def]
     fn()
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for _ in range(n):
         fn()
-    return (time.perf_counter() - t0) / n
+    return (time.process_time() - t0) / n
 
 
 def main() -> None:
@@ -41,7 +57,8 @@ def main() -> None:
     k = next(i for i, c in enumerate(trace["controller"]) if c == 1) + 40
     pose1 = np.array([[trace["x_m"][k], trace["y_m"][k], trace["theta_rad"][k]]])
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
-          f"{platform.python_version()}, numpy {np.__version__}")
+          f"{platform.python_version()}, numpy {np.__version__}, load average "
+          f"{os.getloadavg()[0]:.1f}")
     for batch in (1, 100, 1000):
         world = build_world([scenario] * batch)
         pose = np.repeat(pose1, batch, axis=0)
@@ -66,8 +83,16 @@ def main() -> None:
 
             medians[method] = statistics.median(timed(step, n) for _ in range(args.repeat))
         for method, med in medians.items():
-            print(f"batch {batch:5d} {method:5s}: {1e6 * med:9.1f} us per step, "
-                  f"{1e6 * med / batch:7.2f} us per robot, {batch / med:10.0f} robot-steps/s")
+            per_robot_us = 1e6 * med / batch
+            line = (f"batch {batch:5d} {method:5s}: {1e6 * med:9.1f} CPU us per step, "
+                    f"{per_robot_us:7.2f} us per robot, {batch / med:10.0f} robot-steps/s")
+            if batch == 1:
+                goal = GOAL_ONE_ROBOT_US
+                line += f"; goal {goal:.0f} us: {per_robot_us / goal:.2f}x of it"
+            before = BEFORE_US_PER_ROBOT.get((method, batch))
+            if before:
+                line += f"; before (numpy) {before:.2f} us: {per_robot_us / before:.2f}x of it"
+            print(line)
         print(f"batch {batch:5d} lcnav / paper: {medians['lcnav'] / medians['paper']:.2f}")
 
 

@@ -25,6 +25,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from lcnav_core.kernels import helper as _helper
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
@@ -44,6 +46,15 @@ def parent_ids(ids: IntArray) -> IntArray:
     ids = np.asarray(ids, dtype=np.int64)
     link = (ids >= LINK_ID_BASE) & (ids < LINK_ID_BASE + LINKS_PER_SHAPE_MAX * PARENT_ID_MAX)
     return np.where(link, (ids - LINK_ID_BASE) // LINKS_PER_SHAPE_MAX, ids)
+
+
+@_helper
+def parent_id(obstacle_id: int) -> int:
+    """`parent_ids` for one id, in compiled code (lcnav_core.navigator_kernels)."""
+    if LINK_ID_BASE <= obstacle_id < LINK_ID_BASE + LINKS_PER_SHAPE_MAX * PARENT_ID_MAX:
+        return (obstacle_id - LINK_ID_BASE) // LINKS_PER_SHAPE_MAX
+    return obstacle_id
+
 
 
 def _clip_strip(vertices: FloatArray, u_lo: float, u_hi: float) -> FloatArray:

@@ -13,6 +13,11 @@ robot, is not formed (its members stay apart): the target must stay reachable, a
 standing between the members is in free space that the group would call an obstacle.
 Moving obstacles are never grouped (their gaps change), nor the links of one long shape's
 chain with each other (lcnav_core.chains: together they would be the long ellipse again).
+
+The groups are computed by compiled helpers, one robot at a time (`update_groups`,
+`apply_groups`, called by the navigator's kernel on every tick with the cache kept in its
+state, and by `group_obstacles` from nothing): a handful of obstacles per robot, where numpy
+spent its fixed cost per call.
 """
 
 from __future__ import annotations
@@ -21,10 +26,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import types
 from numpy.typing import NDArray
 
-from lcnav_core.chains import parent_ids
-from lcnav_core.geometry import ellipse_level, point_ellipse_distance
+from lcnav_core.chains import parent_id
+from lcnav_core.kernels import B2, B2W, B3W, F1, F2, F3, F3W, I2, I2W
+from lcnav_core.kernels import helper as _helper
+from lcnav_core.kernels import kernel as _kernel
+from lcnav_core.safety_kernels import closest_normal
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -33,6 +42,10 @@ BoolArray = NDArray[np.bool_]
 GROUP_ID_BASE = 1_000_000  # a group's id: GROUP_ID_BASE + the smallest member id
 SAMPLES = 24  # boundary samples per member
 _PAD = 1.02  # the samples' chords cut inside the boundary by < 1 % at 24 samples
+TOLERANCE_M = 0.01  # an obstacle moved by less is the same for the groups
+_TWO_PI = 2.0 * math.pi
+_SQRT2 = math.sqrt(2.0)
+_INT_MAX = np.iinfo(np.int64).max
 
 
 def boundary_samples(ellipses: FloatArray, n: int = SAMPLES) -> FloatArray:
@@ -43,78 +56,6 @@ def boundary_samples(ellipses: FloatArray, n: int = SAMPLES) -> FloatArray:
     c, s = np.cos(ellipses[..., 4, None]), np.sin(ellipses[..., 4, None])
     return np.stack([ellipses[..., 0, None] + c * x - s * y,
                      ellipses[..., 1, None] + s * x + c * y], axis=-1)
-
-
-def pair_gaps(ellipses: FloatArray, valid: BoolArray, gap_m: float,
-              only: BoolArray | None = None) -> BoolArray:
-    """(B, M, M) whether obstacles i != j are closer than gap_m (boundary to boundary),
-    among the pairs `only` marks (default: all).
-
-    Only pairs whose lower bound |ci - cj| - Ai - Aj is under gap_m are measured, by the
-    distance from each one's boundary samples to the other ellipse (an overestimate of the
-    gap by under 1 % of the axes)."""
-    b, m = valid.shape
-    close = np.zeros((b, m, m), dtype=bool)
-    centres = ellipses[..., :2]
-    rel = centres[:, :, None, :] - centres[:, None, :, :]
-    lower = np.hypot(rel[..., 0], rel[..., 1]) - ellipses[:, :, None, 2] - ellipses[:, None, :, 2]
-    upper_tri = np.triu(np.ones((m, m), dtype=bool), 1)
-    cand = valid[:, :, None] & valid[:, None, :] & upper_tri & (lower < gap_m)
-    if only is not None:  # (B, M, M): measure these pairs only
-        cand &= only
-    bi, ii, jj = np.nonzero(cand)
-    if bi.size:
-        ei, ej = ellipses[bi, ii], ellipses[bi, jj]
-        d_ij = point_ellipse_distance(boundary_samples(ei), ej[:, None, :])
-        d_ji = point_ellipse_distance(boundary_samples(ej), ei[:, None, :])
-        gap = np.minimum(np.min(d_ij, axis=1), np.min(d_ji, axis=1))
-        hit = gap < gap_m
-        close[bi[hit], ii[hit], jj[hit]] = True
-        close[bi[hit], jj[hit], ii[hit]] = True
-    return close
-
-
-def components(adjacent: BoolArray) -> IntArray:
-    """(B, M) the smallest index of each node's connected component (label propagation)."""
-    b, m, _ = adjacent.shape
-    labels = np.broadcast_to(np.arange(m), (b, m)).copy()
-    for _ in range(m):
-        spread = np.where(adjacent, labels[:, None, :], m)
-        new = np.minimum(labels, np.min(spread, axis=2))
-        if np.array_equal(new, labels):
-            break
-        labels = new
-    return np.asarray(labels, dtype=np.int64)
-
-
-def surrounding_ellipse(points: FloatArray, weights: FloatArray) -> FloatArray:
-    """(G, 5) an ellipse around the points (G, P, 2) with weight 1 (0: not part of it): axes
-    along the points' principal directions, the box around them in that frame, then the
-    ellipse through the box scaled down until the farthest point lies on it."""
-    w = weights[..., None]
-    count = np.maximum(np.sum(weights, axis=1), 1.0)[:, None]
-    mean = np.sum(points * w, axis=1) / count
-    d = (points - mean[:, None, :]) * w
-    sxx = np.sum(d[..., 0] ** 2, axis=1)
-    syy = np.sum(d[..., 1] ** 2, axis=1)
-    sxy = np.sum(d[..., 0] * d[..., 1], axis=1)
-    omega = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-    c, s = np.cos(omega)[:, None], np.sin(omega)[:, None]
-    u = c * points[..., 0] + s * points[..., 1]
-    v = -s * points[..., 0] + c * points[..., 1]
-    big = np.inf
-    u_lo, u_hi = np.min(np.where(weights > 0, u, big), 1), np.max(np.where(weights > 0, u, -big), 1)
-    v_lo, v_hi = np.min(np.where(weights > 0, v, big), 1), np.max(np.where(weights > 0, v, -big), 1)
-    uc, vc = 0.5 * (u_lo + u_hi), 0.5 * (v_lo + v_hi)
-    a = np.maximum(0.5 * (u_hi - u_lo), 1e-3) * math.sqrt(2.0)
-    b = np.maximum(0.5 * (v_hi - v_lo), 1e-3) * math.sqrt(2.0)
-    level = ((u - uc[:, None]) / a[:, None]) ** 2 + ((v - vc[:, None]) / b[:, None]) ** 2
-    scale = np.sqrt(np.max(np.where(weights > 0, level, 0.0), axis=1)) * _PAD
-    a, b = a * scale, b * scale
-    cx, cy = c[:, 0] * uc - s[:, 0] * vc, s[:, 0] * uc + c[:, 0] * vc
-    swap = b > a
-    return np.stack([cx, cy, np.where(swap, b, a), np.where(swap, a, b),
-                     np.where(swap, omega + 0.5 * math.pi, omega)], axis=-1)
 
 
 @dataclass(frozen=True)
@@ -154,88 +95,225 @@ class GroupCache:
         return GroupCache(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
 
 
-def _static(valid: BoolArray, velocity: FloatArray) -> BoolArray:
-    return np.asarray(valid & ~(np.hypot(velocity[..., 0], velocity[..., 1]) > 1e-6), dtype=bool)
+@_helper
+def level(px: float, py: float, h: float, k: float, a: float, b: float, om: float) -> float:
+    """(p - c)^T Q (p - c): < 1 inside the ellipse, 1 on it, > 1 outside."""
+    c, s = math.cos(om), math.sin(om)
+    dx, dy = px - h, py - k
+    x, y = c * dx + s * dy, -s * dx + c * dy
+    return (x / a) ** 2 + (y / b) ** 2
 
 
-def update_groups(cache: GroupCache, ellipses: FloatArray, valid: BoolArray, ids: IntArray,
-                  velocity: FloatArray, gap_m: float, tolerance_m: float = 0.01) -> GroupCache:
-    """The groups for this tick's obstacles (B, M), recomputing only the rows that changed."""
-    static = _static(valid, velocity)
-    b, m = valid.shape
-    if cache.key.shape != ellipses.shape:
-        redo = np.ones(b, dtype=bool)
-        cache = GroupCache(np.zeros_like(ellipses), np.zeros_like(valid), np.zeros_like(ids),
-                           np.zeros((b, m), bool), np.zeros((b, m, m), bool),
-                           np.zeros_like(ellipses), np.zeros((b, m, m), bool))
+
+@_helper
+def point_distance(px: float, py: float, e: np.ndarray) -> float:
+    """Signed distance from p to the ellipse's boundary (negative inside)."""
+    return closest_normal(px, py, e[0], e[1], e[2], e[3], e[4])[0]
+
+
+
+@_helper
+def boundary_point(e: np.ndarray, i: int) -> tuple[float, float]:
+    """Sample i of SAMPLES on the ellipse's boundary, evenly in the angle parameter."""
+    t = float(i) * (_TWO_PI / SAMPLES)
+    x, y = e[2] * math.cos(t), e[3] * math.sin(t)
+    c, s = math.cos(e[4]), math.sin(e[4])
+    return e[0] + c * x - s * y, e[1] + s * x + c * y
+
+
+@_helper
+def pair_gap(ei: np.ndarray, ej: np.ndarray) -> float:
+    """The gap between two ellipses, boundary to boundary: the least distance from each one's
+    boundary samples to the other (an overestimate by under 1 % of the axes)."""
+    gap = math.inf
+    for n in range(SAMPLES):
+        x, y = boundary_point(ei, n)
+        gap = min(gap, point_distance(x, y, ej))
+    for n in range(SAMPLES):
+        x, y = boundary_point(ej, n)
+        gap = min(gap, point_distance(x, y, ei))
+    return gap
+
+
+@_helper
+def surrounding_ellipse(ellipses: np.ndarray, members: np.ndarray, out: np.ndarray) -> None:
+    """`out` (5,): an ellipse round the boundary samples of the member ellipses: axes along
+    the samples' principal directions, the box round them in that frame, then the ellipse
+    through the box scaled down until the farthest sample lies on it."""
+    m = ellipses.shape[0]
+    count, sx, sy = 0.0, 0.0, 0.0
+    for j in range(m):
+        if members[j]:
+            for n in range(SAMPLES):
+                x, y = boundary_point(ellipses[j], n)
+                sx += x
+                sy += y
+                count += 1.0
+    count = max(count, 1.0)
+    mx, my = sx / count, sy / count
+    sxx, syy, sxy = 0.0, 0.0, 0.0
+    for j in range(m):
+        if members[j]:
+            for n in range(SAMPLES):
+                x, y = boundary_point(ellipses[j], n)
+                dx, dy = x - mx, y - my
+                sxx += dx**2
+                syy += dy**2
+                sxy += dx * dy
+    omega = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    c, s = math.cos(omega), math.sin(omega)
+    u_lo, u_hi, v_lo, v_hi = math.inf, -math.inf, math.inf, -math.inf
+    for j in range(m):
+        if members[j]:
+            for n in range(SAMPLES):
+                x, y = boundary_point(ellipses[j], n)
+                u, v = c * x + s * y, -s * x + c * y
+                u_lo, u_hi = min(u_lo, u), max(u_hi, u)
+                v_lo, v_hi = min(v_lo, v), max(v_hi, v)
+    uc, vc = 0.5 * (u_lo + u_hi), 0.5 * (v_lo + v_hi)
+    a = max(0.5 * (u_hi - u_lo), 1e-3) * _SQRT2
+    b = max(0.5 * (v_hi - v_lo), 1e-3) * _SQRT2
+    worst = 0.0
+    for j in range(m):
+        if members[j]:
+            for n in range(SAMPLES):
+                x, y = boundary_point(ellipses[j], n)
+                u, v = c * x + s * y, -s * x + c * y
+                worst = max(worst, ((u - uc) / a) ** 2 + ((v - vc) / b) ** 2)
+    scale = math.sqrt(worst) * _PAD
+    a, b = a * scale, b * scale
+    out[0], out[1] = c * uc - s * vc, s * uc + c * vc
+    if b > a:
+        out[2], out[3], out[4] = b, a, omega + 0.5 * math.pi
     else:
-        moved = np.max(np.abs(ellipses - cache.key), axis=2) > tolerance_m
-        redo = np.any((static != cache.key_valid) | (ids != cache.key_ids)
-                      | (moved & static), axis=1)
-    if not np.any(redo):
-        return cache
-    rows = np.nonzero(redo)[0]
-    e, st = ellipses[rows], static[rows]
-    # Only pairs with a changed member are measured again (a discovery adds a slot).
-    slot = (st != cache.key_valid[rows]) | (ids[rows] != cache.key_ids[rows]) | (
-        np.max(np.abs(e - cache.key[rows]), axis=2) > tolerance_m)
-    changed = slot[:, :, None] | slot[:, None, :]
-    parent = parent_ids(ids[rows])  # links of one chain are never grouped with each other
-    close = pair_gaps(e, st, gap_m, changed & (parent[:, :, None] != parent[:, None, :]))
-    close |= cache.close[rows] & ~changed & st[:, :, None] & st[:, None, :]
-    labels = components(close)
-    members = (labels[:, None, :] == np.arange(m)[None, :, None]) & st[:, None, :]
-    root = np.sum(members, axis=2) >= 2
-    group = np.zeros_like(e)
-    gb, gr = np.nonzero(root)
-    if gb.size:
-        pts = boundary_samples(e)[gb].reshape(gb.size, -1, 2)
-        weights = np.repeat(members[gb, gr].astype(np.float64), SAMPLES, axis=1)
-        group[gb, gr] = surrounding_ellipse(pts, weights)
-    out = GroupCache(cache.key.copy(), cache.key_valid.copy(), cache.key_ids.copy(),
-                     cache.root.copy(), cache.members.copy(), cache.ellipse.copy(),
-                     cache.close.copy())
-    out.key[rows], out.key_valid[rows], out.key_ids[rows] = e, st, ids[rows]
-    out.root[rows], out.members[rows], out.ellipse[rows] = root, members, group
-    out.close[rows] = close
-    return out
+        out[2], out[3], out[4] = a, b, omega
 
 
-def apply_groups(cache: GroupCache, ellipses: FloatArray, valid: BoolArray, ids: IntArray,
-                 robot_xy: FloatArray, target_xy: FloatArray, influence_m: float,
-                 ) -> tuple[FloatArray, BoolArray, IntArray]:
-    """The obstacles the navigator chooses among: each group (not vetoed) replaced by its
-    surrounding ellipse in its first member's slot, the other members' slots invalid, id
-    GROUP_ID_BASE + the smallest member id. Shapes as the inputs (B, M)."""
-    rb, rr = np.nonzero(cache.root)
-    if not rb.size:
-        return ellipses, valid, ids
-    group = cache.ellipse[rb, rr]
-    grown = group.copy()
-    grown[:, 2:4] += influence_m
-    ok = ((ellipse_level(target_xy[rb], grown) > 1.0)
-          & (ellipse_level(robot_xy[rb], group) > 1.0))
-    rb, rr, group = rb[ok], rr[ok], group[ok]
-    if not rb.size:
-        return ellipses, valid, ids
-    out_e = np.array(ellipses, dtype=np.float64, copy=True)
-    out_v = np.array(valid, copy=True)
-    out_i = np.array(ids, copy=True)
-    gone = cache.members[rb, rr]  # (G, M)
-    gi, gj = np.nonzero(gone)
-    out_v[rb[gi], gj] = False
-    out_e[rb, rr] = group
-    out_v[rb, rr] = True
-    out_i[rb, rr] = GROUP_ID_BASE + np.min(np.where(gone, ids[rb], np.iinfo(np.int64).max),
-                                           axis=1)
-    return out_e, out_v, out_i
+@_helper
+def update_groups(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
+                  velocity: np.ndarray, fresh: bool, key: np.ndarray, key_valid: np.ndarray,
+                  key_ids: np.ndarray, root: np.ndarray, members: np.ndarray,
+                  group: np.ndarray, close: np.ndarray, new_key: np.ndarray,
+                  new_key_valid: np.ndarray, new_key_ids: np.ndarray, new_root: np.ndarray,
+                  new_members: np.ndarray, new_group: np.ndarray, new_close: np.ndarray,
+                  static: np.ndarray, changed: np.ndarray, labels: np.ndarray,
+                  gap_m: float) -> None:
+    """The groups of one robot's obstacles (M,) into the new_* cache rows: the old cache rows
+    copied when no static obstacle changed by more than TOLERANCE_M (`fresh`: the
+    cache is empty), else measured again, only the pairs with a changed member (a discovery
+    adds a slot), links of one chain never with each other."""
+    m = valid.shape[0]
+    redo = fresh
+    for j in range(m):
+        static[j] = valid[j] and not math.hypot(velocity[j, 0], velocity[j, 1]) > 1e-6
+        moved = False
+        for q in range(5):
+            if abs(ellipses[j, q] - key[j, q]) > TOLERANCE_M:
+                moved = True
+        changed[j] = static[j] != key_valid[j] or ids[j] != key_ids[j] or moved
+        if static[j] != key_valid[j] or ids[j] != key_ids[j] or (moved and static[j]):
+            redo = True
+    if not redo:
+        new_key[:], new_key_valid[:], new_key_ids[:] = key, key_valid, key_ids
+        new_root[:], new_members[:], new_group[:], new_close[:] = root, members, group, close
+        return
+    for i in range(m):
+        for j in range(m):
+            new_close[i, j] = (close[i, j] and not (changed[i] or changed[j]) and static[i]
+                               and static[j])
+    for i in range(m):
+        for j in range(i + 1, m):
+            if not (static[i] and static[j] and (changed[i] or changed[j])
+                    and parent_id(ids[i]) != parent_id(ids[j])):
+                continue
+            lower = (math.hypot(ellipses[i, 0] - ellipses[j, 0], ellipses[i, 1] - ellipses[j, 1])
+                     - ellipses[i, 2] - ellipses[j, 2])
+            if lower < gap_m and pair_gap(ellipses[i], ellipses[j]) < gap_m:
+                new_close[i, j] = new_close[j, i] = True
+    # Connected components, each labelled by its smallest index.
+    for j in range(m):
+        labels[j] = j
+    spreading = True
+    while spreading:
+        spreading = False
+        for i in range(m):
+            for j in range(m):
+                if new_close[i, j] and labels[j] < labels[i]:
+                    labels[i] = labels[j]
+                    spreading = True
+    for r in range(m):
+        count = 0
+        for j in range(m):
+            new_members[r, j] = labels[j] == r and static[j]
+            count += new_members[r, j]
+        new_root[r] = count >= 2
+        if new_root[r]:
+            surrounding_ellipse(ellipses, new_members[r], new_group[r])
+        else:
+            new_group[r, :] = 0.0
+    new_key[:], new_key_valid[:], new_key_ids[:] = ellipses, static, ids
+
+
+@_helper
+def apply_groups(root: np.ndarray, members: np.ndarray, group: np.ndarray, px: float,
+                 py: float, tx: float, ty: float, influence_m: float, view_e: np.ndarray,
+                 view_v: np.ndarray, view_i: np.ndarray, ids: np.ndarray) -> None:
+    """Each group in the view replaced by its surrounding ellipse in its first member's slot,
+    the other members' slots invalid, id GROUP_ID_BASE + the smallest member id; not formed
+    when its ellipse of influence would hold the target or its ellipse the robot."""
+    for r in range(root.shape[0]):
+        if not root[r]:
+            continue
+        g = group[r]
+        if not (level(tx, ty, g[0], g[1], g[2] + influence_m, g[3] + influence_m, g[4]) > 1.0
+                and level(px, py, g[0], g[1], g[2], g[3], g[4]) > 1.0):
+            continue
+        smallest = _INT_MAX
+        for j in range(members.shape[1]):
+            if members[r, j]:
+                view_v[j] = False
+                smallest = min(smallest, ids[j])
+        view_e[r, :] = g
+        view_v[r] = True
+        view_i[r] = GROUP_ID_BASE + smallest
+
+
+@_kernel(types.void(F3, B2, I2, F3, F2, F2, F1, F3W, B2W, I2W, B2W, B3W, F3W, B3W))
+def group_kernel(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
+                 velocity: np.ndarray, robot_xy: np.ndarray, target_xy: np.ndarray,
+                 gaps: np.ndarray, out_e: np.ndarray, out_v: np.ndarray, out_i: np.ndarray,
+                 root: np.ndarray, members: np.ndarray, group: np.ndarray,
+                 close: np.ndarray) -> None:
+    """`group_obstacles` for every robot: the groups from nothing, then the grouped view.
+    `gaps` is (gap_m, influence_m)."""
+    batch, m = valid.shape
+    key, key_valid, key_ids = np.zeros((m, 5)), np.zeros(m, np.bool_), np.zeros(m, np.int64)
+    no_root, no_members = np.zeros(m, np.bool_), np.zeros((m, m), np.bool_)
+    new_key, new_key_valid = np.empty((m, 5)), np.empty(m, np.bool_)
+    new_key_ids = np.empty(m, np.int64)
+    static, changed, labels = np.empty(m, np.bool_), np.empty(m, np.bool_), np.empty(m, np.int64)
+    for r in range(batch):
+        update_groups(ellipses[r], valid[r], ids[r], velocity[r], True, key, key_valid,
+                      key_ids, no_root, no_members, key, no_members, new_key, new_key_valid,
+                      new_key_ids, root[r], members[r], group[r], close[r], static, changed,
+                      labels, gaps[0])
+        out_e[r], out_v[r], out_i[r] = ellipses[r], valid[r], ids[r]
+        apply_groups(root[r], members[r], group[r], robot_xy[r, 0], robot_xy[r, 1],
+                     target_xy[r, 0], target_xy[r, 1], gaps[1], out_e[r], out_v[r], out_i[r],
+                     ids[r])
 
 
 def group_obstacles(ellipses: FloatArray, valid: BoolArray, ids: IntArray, velocity: FloatArray,
                     robot_xy: FloatArray, target_xy: FloatArray, gap_m: float,
                     influence_m: float) -> tuple[FloatArray, BoolArray, IntArray, FloatArray]:
-    """`update_groups` from nothing, then `apply_groups`: the grouped view of one tick's
-    obstacles (B, M) and their velocities."""
-    cache = update_groups(GroupCache.empty(valid.shape[0]), ellipses, valid, ids, velocity, gap_m)
-    e, v, i = apply_groups(cache, ellipses, valid, ids, robot_xy, target_xy, influence_m)
-    return e, v, i, velocity
+    """The grouped view of one tick's obstacles (B, M) and their velocities, from no cache:
+    what the navigator chooses among on a robot's first tick."""
+    b, m = valid.shape
+    out = (np.empty((b, m, 5)), np.empty((b, m), bool), np.empty((b, m), np.int64))
+    cache = (np.empty((b, m), bool), np.empty((b, m, m), bool), np.empty((b, m, 5)),
+             np.empty((b, m, m), bool))
+    c = np.ascontiguousarray
+    group_kernel(c(ellipses, np.float64), c(valid, bool), c(ids, np.int64),
+                 c(velocity, np.float64), c(robot_xy, np.float64), c(target_xy, np.float64),
+                 np.array([gap_m, influence_m]), *out, *cache)
+    return out[0], out[1], out[2], velocity

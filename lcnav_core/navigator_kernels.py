@@ -19,11 +19,12 @@ import math
 import numpy as np
 from numba import types
 
-from lcnav_core.chains import LINK_ID_BASE, LINKS_PER_SHAPE_MAX, PARENT_ID_MAX
+from lcnav_core.chains import parent_id
+from lcnav_core.grouping import apply_groups, level, point_distance, update_groups
 from lcnav_core.kernels import B1, B2, B2W, B3, B3W, F1, F1W, F2, F2W, F3, F3W, I1, I2, I2W
 from lcnav_core.kernels import helper as _helper
 from lcnav_core.kernels import kernel as _kernel
-from lcnav_core.safety_kernels import closest_normal, filter_robot, filter_scratch
+from lcnav_core.safety_kernels import filter_robot, filter_scratch
 
 # Indices into the parameter vector (navigator.navigator_vector()).
 (DT, R_R, V_MAX, W_MAX, K_V, K_P, MARGIN, INFLUENCE, XI, XI_REP, MU, SAFETY_P, T_MAX, EPS,
@@ -49,13 +50,7 @@ N_OUT_I = 7
 O_STABILITY_OK, O_FILTER_OK, O_STARTED = range(3)
 N_OUT_B = 3
 
-GROUP_ID_BASE = 1_000_000  # lcnav_core.grouping.GROUP_ID_BASE
-GROUP_SAMPLES = 24  # lcnav_core.grouping.SAMPLES
-GROUP_PAD = 1.02  # lcnav_core.grouping._PAD
-GROUP_TOLERANCE_M = 0.01  # an obstacle moved by less is the same for the groups
 _TWO_PI = 2.0 * math.pi
-_SQRT2 = math.sqrt(2.0)
-_INT_MAX = np.iinfo(np.int64).max
 
 
 # --------------------------------------------------------------------------------------------
@@ -77,15 +72,6 @@ def principal(px: float, py: float, e: np.ndarray) -> tuple[float, float]:
     c, s = math.cos(e[4]), math.sin(e[4])
     dx, dy = px - e[0], py - e[1]
     return c * dx + s * dy, -s * dx + c * dy
-
-
-@_helper
-def level(px: float, py: float, h: float, k: float, a: float, b: float, om: float) -> float:
-    """(p - c)^T Q (p - c): < 1 inside the ellipse, 1 on it, > 1 outside."""
-    c, s = math.cos(om), math.sin(om)
-    dx, dy = px - h, py - k
-    x, y = c * dx + s * dy, -s * dx + c * dy
-    return (x / a) ** 2 + (y / b) ** 2
 
 
 @_helper
@@ -118,191 +104,6 @@ def segment_meets(x0: float, y0: float, x1: float, y1: float, h: float, k: float
     t = min(max(t, 0.0), 1.0)
     cx, cy = u0x + t * dx, u0y + t * dy
     return cx * cx + cy * cy <= 1.0
-
-
-@_helper
-def point_distance(px: float, py: float, e: np.ndarray) -> float:
-    """Signed distance from p to the ellipse's boundary (negative inside)."""
-    return closest_normal(px, py, e[0], e[1], e[2], e[3], e[4])[0]
-
-
-@_helper
-def parent_id(obstacle_id: int) -> int:
-    """lcnav_core.chains.parent_ids for one id: a link's shape, any other id itself."""
-    if LINK_ID_BASE <= obstacle_id < LINK_ID_BASE + LINKS_PER_SHAPE_MAX * PARENT_ID_MAX:
-        return (obstacle_id - LINK_ID_BASE) // LINKS_PER_SHAPE_MAX
-    return obstacle_id
-
-
-# --------------------------------------------------------------------------------------------
-# Groups of close obstacles (lcnav_core.grouping states the rule), per robot
-# --------------------------------------------------------------------------------------------
-
-
-@_helper
-def boundary_point(e: np.ndarray, i: int) -> tuple[float, float]:
-    """Sample i of GROUP_SAMPLES on the ellipse's boundary, evenly in the angle parameter."""
-    t = float(i) * (_TWO_PI / GROUP_SAMPLES)
-    x, y = e[2] * math.cos(t), e[3] * math.sin(t)
-    c, s = math.cos(e[4]), math.sin(e[4])
-    return e[0] + c * x - s * y, e[1] + s * x + c * y
-
-
-@_helper
-def pair_gap(ei: np.ndarray, ej: np.ndarray) -> float:
-    """The gap between two ellipses, boundary to boundary: the least distance from each one's
-    boundary samples to the other (an overestimate by under 1 % of the axes)."""
-    gap = math.inf
-    for n in range(GROUP_SAMPLES):
-        x, y = boundary_point(ei, n)
-        gap = min(gap, point_distance(x, y, ej))
-    for n in range(GROUP_SAMPLES):
-        x, y = boundary_point(ej, n)
-        gap = min(gap, point_distance(x, y, ei))
-    return gap
-
-
-@_helper
-def surrounding_ellipse(ellipses: np.ndarray, members: np.ndarray, out: np.ndarray) -> None:
-    """`out` (5,): an ellipse round the boundary samples of the member ellipses: axes along
-    the samples' principal directions, the box round them in that frame, then the ellipse
-    through the box scaled down until the farthest sample lies on it."""
-    m = ellipses.shape[0]
-    count, sx, sy = 0.0, 0.0, 0.0
-    for j in range(m):
-        if members[j]:
-            for n in range(GROUP_SAMPLES):
-                x, y = boundary_point(ellipses[j], n)
-                sx += x
-                sy += y
-                count += 1.0
-    count = max(count, 1.0)
-    mx, my = sx / count, sy / count
-    sxx, syy, sxy = 0.0, 0.0, 0.0
-    for j in range(m):
-        if members[j]:
-            for n in range(GROUP_SAMPLES):
-                x, y = boundary_point(ellipses[j], n)
-                dx, dy = x - mx, y - my
-                sxx += dx**2
-                syy += dy**2
-                sxy += dx * dy
-    omega = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
-    c, s = math.cos(omega), math.sin(omega)
-    u_lo, u_hi, v_lo, v_hi = math.inf, -math.inf, math.inf, -math.inf
-    for j in range(m):
-        if members[j]:
-            for n in range(GROUP_SAMPLES):
-                x, y = boundary_point(ellipses[j], n)
-                u, v = c * x + s * y, -s * x + c * y
-                u_lo, u_hi = min(u_lo, u), max(u_hi, u)
-                v_lo, v_hi = min(v_lo, v), max(v_hi, v)
-    uc, vc = 0.5 * (u_lo + u_hi), 0.5 * (v_lo + v_hi)
-    a = max(0.5 * (u_hi - u_lo), 1e-3) * _SQRT2
-    b = max(0.5 * (v_hi - v_lo), 1e-3) * _SQRT2
-    worst = 0.0
-    for j in range(m):
-        if members[j]:
-            for n in range(GROUP_SAMPLES):
-                x, y = boundary_point(ellipses[j], n)
-                u, v = c * x + s * y, -s * x + c * y
-                worst = max(worst, ((u - uc) / a) ** 2 + ((v - vc) / b) ** 2)
-    scale = math.sqrt(worst) * GROUP_PAD
-    a, b = a * scale, b * scale
-    out[0], out[1] = c * uc - s * vc, s * uc + c * vc
-    if b > a:
-        out[2], out[3], out[4] = b, a, omega + 0.5 * math.pi
-    else:
-        out[2], out[3], out[4] = a, b, omega
-
-
-@_helper
-def update_groups(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
-                  velocity: np.ndarray, fresh: bool, key: np.ndarray, key_valid: np.ndarray,
-                  key_ids: np.ndarray, root: np.ndarray, members: np.ndarray,
-                  group: np.ndarray, close: np.ndarray, new_key: np.ndarray,
-                  new_key_valid: np.ndarray, new_key_ids: np.ndarray, new_root: np.ndarray,
-                  new_members: np.ndarray, new_group: np.ndarray, new_close: np.ndarray,
-                  static: np.ndarray, changed: np.ndarray, labels: np.ndarray,
-                  gap_m: float) -> None:
-    """The groups of one robot's obstacles (M,) into the new_* cache rows: the old cache rows
-    copied when no static obstacle changed by more than GROUP_TOLERANCE_M (`fresh`: the
-    cache is empty), else measured again, only the pairs with a changed member (a discovery
-    adds a slot), links of one chain never with each other."""
-    m = valid.shape[0]
-    redo = fresh
-    for j in range(m):
-        static[j] = valid[j] and not math.hypot(velocity[j, 0], velocity[j, 1]) > 1e-6
-        moved = False
-        for q in range(5):
-            if abs(ellipses[j, q] - key[j, q]) > GROUP_TOLERANCE_M:
-                moved = True
-        changed[j] = static[j] != key_valid[j] or ids[j] != key_ids[j] or moved
-        if static[j] != key_valid[j] or ids[j] != key_ids[j] or (moved and static[j]):
-            redo = True
-    if not redo:
-        new_key[:], new_key_valid[:], new_key_ids[:] = key, key_valid, key_ids
-        new_root[:], new_members[:], new_group[:], new_close[:] = root, members, group, close
-        return
-    for i in range(m):
-        for j in range(m):
-            new_close[i, j] = (close[i, j] and not (changed[i] or changed[j]) and static[i]
-                               and static[j])
-    for i in range(m):
-        for j in range(i + 1, m):
-            if not (static[i] and static[j] and (changed[i] or changed[j])
-                    and parent_id(ids[i]) != parent_id(ids[j])):
-                continue
-            lower = (math.hypot(ellipses[i, 0] - ellipses[j, 0], ellipses[i, 1] - ellipses[j, 1])
-                     - ellipses[i, 2] - ellipses[j, 2])
-            if lower < gap_m and pair_gap(ellipses[i], ellipses[j]) < gap_m:
-                new_close[i, j] = new_close[j, i] = True
-    # Connected components, each labelled by its smallest index.
-    for j in range(m):
-        labels[j] = j
-    spreading = True
-    while spreading:
-        spreading = False
-        for i in range(m):
-            for j in range(m):
-                if new_close[i, j] and labels[j] < labels[i]:
-                    labels[i] = labels[j]
-                    spreading = True
-    for r in range(m):
-        count = 0
-        for j in range(m):
-            new_members[r, j] = labels[j] == r and static[j]
-            count += new_members[r, j]
-        new_root[r] = count >= 2
-        if new_root[r]:
-            surrounding_ellipse(ellipses, new_members[r], new_group[r])
-        else:
-            new_group[r, :] = 0.0
-    new_key[:], new_key_valid[:], new_key_ids[:] = ellipses, static, ids
-
-
-@_helper
-def apply_groups(root: np.ndarray, members: np.ndarray, group: np.ndarray, px: float,
-                 py: float, tx: float, ty: float, influence_m: float, view_e: np.ndarray,
-                 view_v: np.ndarray, view_i: np.ndarray, ids: np.ndarray) -> None:
-    """Each group in the view replaced by its surrounding ellipse in its first member's slot,
-    the other members' slots invalid, id GROUP_ID_BASE + the smallest member id; not formed
-    when its ellipse of influence would hold the target or its ellipse the robot."""
-    for r in range(root.shape[0]):
-        if not root[r]:
-            continue
-        g = group[r]
-        if not (level(tx, ty, g[0], g[1], g[2] + influence_m, g[3] + influence_m, g[4]) > 1.0
-                and level(px, py, g[0], g[1], g[2], g[3], g[4]) > 1.0):
-            continue
-        smallest = _INT_MAX
-        for j in range(members.shape[1]):
-            if members[r, j]:
-                view_v[j] = False
-                smallest = min(smallest, ids[j])
-        view_e[r, :] = g
-        view_v[r] = True
-        view_i[r] = GROUP_ID_BASE + smallest
 
 
 # --------------------------------------------------------------------------------------------

@@ -5,6 +5,6 @@ cd "$(dirname "$0")/.."
 python3 -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet -e '.[dev]'
-# Compile the estimator's and the safety layer's kernels into numba's on-disk cache now (about 20 s, once per
-# install) rather than in the first run that needs them.
-.venv/bin/python -c "import lcnav_core.estimation, lcnav_core.safety"
+# Compile the estimator's, the navigator's and the safety layer's kernels into numba's on-disk cache now
+# (about 40 s, once per install) rather than in the first run that needs them.
+.venv/bin/python -c "import lcnav_core.estimation, lcnav_core.navigator"
