@@ -29,6 +29,7 @@ from lcnav_core.geometry import (
 )
 from lcnav_core.grouping import GroupCache, apply_groups, update_groups
 from lcnav_core.limit_cycle import desired_heading_and_rate
+from lcnav_core.plan import PlanCache, aim_points, update_plans
 from lcnav_core.safety import FilterLimits, safety_filter
 
 FloatArray = NDArray[np.float64]
@@ -124,6 +125,11 @@ class NavigatorParams:
     # reverse the direction of rotation (0: never)
     chain_link_m: float = 1.5  # truth perception: a long static shape is a chain of ellipses
     # of slices at most this long (lcnav_core.chains; 0: one enclosing ellipse, SPEC)
+    plan_cell_m: float = 0.15  # a robot that knows a chain aims along a shortest path over
+    # the known static obstacles on a grid of cells at least this wide (lcnav_core.plan;
+    # 0: off, the limit cycles go round walls too)
+    plan_lookahead_m: float = 2.5  # the aim point's distance along that path, at most
+    plan_clear_m: float = 0.1  # the path keeps this beyond R_R from obstacles where it can
 
     def __post_init__(self) -> None:
         positive = ("dt_s", "robot_radius_m", "v_max_m_s", "w_max_rad_s", "k_p_1_s",
@@ -156,7 +162,8 @@ class NavigatorParams:
         for name in ("r_min_m", "accel_max_m_s2", "decel_max_m_s2", "alpha_max_rad_s2",
                      "command_timeout_s", "filter_lookahead_m", "filter_margin_m",
                      "filter_range_m", "switch_dwell_s", "mover_horizon_s", "chain_link_m",
-                     "stall_reverse_s", "filter_mover_horizon_s", "filter_mover_clearance_m",
+                     "stall_reverse_s", "plan_cell_m", "plan_lookahead_m", "plan_clear_m",
+                     "filter_mover_horizon_s", "filter_mover_clearance_m",
                      "filter_mover_min_speed_m_s", "filter_mover_speed_error_m_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -201,6 +208,7 @@ class NavigatorState:
     held_s: FloatArray  # how long the avoided obstacle has been the avoided one (dwell)
     stalled_s: FloatArray  # how long the safety layer has held the robot still in avoidance
     groups: GroupCache  # the groups of close obstacles, measured again only on a change
+    plan: PlanCache  # the path over known walls, made again only on a change
 
     @staticmethod
     def initial(batch: int, v0_m_s: FloatArray | float = 0.0,
@@ -219,7 +227,7 @@ class NavigatorState:
             w_applied=np.broadcast_to(np.asarray(w0_rad_s, dtype=np.float64), (batch,)).copy(),
             g_v=zeros.copy(), g_w=zeros.copy(), amp_v=zeros.copy(), amp_w=zeros.copy(),
             started=np.zeros(batch, dtype=bool), held_s=zeros.copy(), stalled_s=zeros.copy(),
-            groups=GroupCache.empty(batch),
+            groups=GroupCache.empty(batch), plan=PlanCache.empty(batch),
         )
 
     def take(self, index: IntArray) -> NavigatorState:
@@ -227,7 +235,8 @@ class NavigatorState:
         taken: dict[str, Any] = {}
         for name in self.__dataclass_fields__:
             value = getattr(self, name)
-            taken[name] = value.take(index) if isinstance(value, GroupCache) else value[index]
+            taken[name] = (value.take(index) if isinstance(value, GroupCache | PlanCache)
+                           else value[index])
         return NavigatorState(**taken)
 
 
@@ -391,6 +400,34 @@ def _toward_nearer_end(obstacles: Obstacles, parents: IntArray, chain: IntArray,
     side = u[:, 0] * (end[:, 1] - link[:, 1]) - u[:, 1] * (end[:, 0] - link[:, 0])  # its Y_O
     toward = np.where(side >= 0.0, 1, -1).astype(np.int64)
     return np.where(np.all(np.isinf(way), axis=1), fallback, toward)
+
+
+def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target: FloatArray,
+              params: NavigatorParams) -> tuple[FloatArray, BoolArray, PlanCache]:
+    """lcnav's path over known walls (before SPEC step 1, lcnav_core.plan): a robot that
+    knows a chain's link aims at the point `plan_lookahead_m` along a shortest path over the
+    static obstacles it knows, in place of the target, in steps 2-9 (the speed of step 10
+    still slows for the target itself). Returns the aim (B, 3) (the target's radius kept),
+    which robots plan (B,) and the plan cache for the state; the target itself and no
+    planning robot when the chains or the plans are off."""
+    plan = state.plan
+    planned = np.zeros(p.shape[0], dtype=bool)
+    if not (params.lcnav and params.plan_cell_m > 0 and params.chain_link_m > 0):
+        return target, planned, plan
+    ids = obstacles.ids
+    planned = np.any(obstacles.valid & (parent_ids(ids) != ids), axis=1)
+    if not np.any(planned):
+        return target, planned, plan
+    rows = np.nonzero(planned)[0]
+    speed = np.hypot(obstacles.velocity[..., 0], obstacles.velocity[..., 1])
+    static = obstacles.valid & ~(speed > 0.01)
+    radius = params.robot_radius_m
+    plan = update_plans(plan, rows, obstacles.ellipses, static, p, target[:, :2],
+                        params.plan_cell_m, radius, params.influence_m, params.dt_s)
+    aim = np.array(target, dtype=np.float64, copy=True)
+    aim[:, :2] = aim_points(plan, rows, p, target[:, :2], params.plan_lookahead_m,
+                            radius + params.plan_clear_m)
+    return aim, planned, plan
 
 
 def _deepest_penetration(perceived: Obstacles, view: Obstacles, view_delta: FloatArray,
@@ -794,18 +831,27 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     # Steps 1-12 choose from and circle lcnav's view of the obstacles (groups, swept movers,
     # the held one); step 13 and the safety layer see the perceived `obstacles` themselves.
     view, moving, groups = _choice_view(obstacles, state, p, goal, params)
+    # lcnav: with a chain known, steps 2-9 aim along a path (the target when none is made).
+    aim, planned, plan = _plan_aim(obstacles, state, p, target, params)
+    aim_p, to_aim, d_aim = goal, to_goal, d_target
+    if aim is not target:
+        aim_p = aim[:, :2]
+        to_aim = aim_p - p
+        d_aim = np.hypot(to_aim[:, 0], to_aim[:, 1])
     ei = influence_ellipses(view.ellipses, params)  # step 1
-    constrained = _constrained_obstacles(view, ei, p, target, to_goal, d_target, params)  # 2
+    constrained = _constrained_obstacles(view, ei, p, aim, to_aim, d_aim, params)  # 2
+    if np.any(planned):  # the path goes round the static obstacles; the cycles, movers
+        constrained &= ~(planned[:, None] & ~moving)
     avoiding, controller = _select_action(constrained, reached)  # 3
     d_ro_all, delta_all = _penetrations(view, ei, p)  # for steps 4, 6 (chains) and 13
     avoided = _avoided_obstacle(view, ei, constrained, avoiding, was_avoiding, d_ro_all,
-                                delta_all, p, goal, state, params)  # 4
-    u, x_o, y_o = _decision_frame(avoided.ellipse[:, :2], goal, p)  # 5
+                                delta_all, p, aim_p, state, params)  # 4
+    u, x_o, y_o = _decision_frame(avoided.ellipse[:, :2], aim_p, p)  # 5
     direction = _direction(view, moving, avoided, avoiding, was_avoiding, delta_all, u, y_o,
-                           p, goal, state, params)  # 6
+                           p, aim_p, state, params)  # 6
     same_obstacle = was_avoiding & (avoided.id == state.avoided_id)
     cycle = _phase(avoiding, same_obstacle, x_o, avoided.ei, state, params)  # 7
-    theta_d, theta_d_dot, theta_e = _set_point(p, theta, state.v_applied, to_goal, d_target,
+    theta_d, theta_d_dot, theta_e = _set_point(p, theta, state.v_applied, to_aim, d_aim,
                                                avoiding, cycle, direction, avoided.velocity,
                                                params)  # 8-9
     v_nom, w_nom = _nominal_command(theta_e, theta_d_dot,
@@ -841,7 +887,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         stalled_s=np.where(avoiding & (np.abs(v) < _STALL_SPEED_M_S) & (v_method > 0.2)
                            & (state.stalled_s < params.stall_reverse_s),
                            state.stalled_s + params.dt_s, 0.0),
-        groups=groups,
+        groups=groups, plan=plan,
     )
     trace = Trace(
         v_nominal=v_nom, w_nominal=w_nom, v=v, w=w, g_v=g_v, g_w=g_w, horizon_s=horizon,

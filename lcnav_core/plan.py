@@ -1,0 +1,311 @@
+"""A path over the known static obstacles, for walls (lcnav's addition, not the paper's).
+
+A reactive method cannot find a barrier's opening: the limit cycle of the wall's nearest
+link leads along it either way, the opening is often beyond the sensor's range when the
+way is chosen, and in a corridor or a pocket between two walls the robot is inside both
+walls' ellipses of influence, where one link's cycle leads it into the other (on the
+`walls` family, 39 % reached with the chains alone, the rest looping or going the wrong
+way). So when the robot knows a chain (a long shape, `lcnav_core.chains`), the navigator
+aims at a point on a shortest path over what it knows instead of at the target itself:
+
+- A square grid of `GRID_N` x `GRID_N` cells (at least `cell_m`) round the robot, the
+  target and the known static obstacles, each cell weighted by how near its centre is to
+  an obstacle: inside the obstacle grown by R_R (contact) `W_CORE`, by R_R + `clear_m`
+  `W_HARD`, by R_R + Margin (the ellipse of influence) `W_SOFT`, else 1. Unknown space is
+  free (an optimistic plan explores: a wall seen later is planned round then). Weights, not
+  walls: every cell stays connected, so a robot or target inside a zone still has a way.
+- Dijkstra from the target's cell over the 8-connected grid (an edge costs its length
+  times the mean weight of its cells): the cost-to-go of every cell, computed again only
+  when the known obstacles change (truth perception: on a discovery) or the target moves.
+- Each tick, the path descends the cost-to-go from the robot's cell for `lookahead_m`, and
+  the aim is its farthest point the robot sees in a straight line through cells no heavier
+  than the path's own (pure pursuit): the target itself once it is on the path and in sight.
+
+The navigator then attracts to that aim point; the limit cycles stay for moving obstacles,
+and the safety layer guards every obstacle as before.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import types
+from numpy.typing import NDArray
+
+from lcnav_core.kernels import F1, F2, F2W
+from lcnav_core.kernels import kernel as _kernel
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+GRID_N = 160  # cells per side (the cell grows when the known world is wider than N cells)
+W_FREE, W_NEAR, W_CORE = 1.0, 30.0, 1000.0
+_BORDER_M = 2.0  # free space kept round the known world (room to go round a wall's end)
+_KEY_TOLERANCE_M = 0.02  # obstacles that moved less than this keep the plan
+REPLAN_S = 0.5  # a plan is made again for changed obstacles at most this often (a wall seen
+# meanwhile is the safety layer's; 0.5 s is 0.5 m at full speed, an eighth of the range)
+
+
+@_kernel(types.void(F2, F1, types.float64, types.float64, types.float64, F2W, F2W))
+def rasterise(ellipses: FloatArray, origin: FloatArray, cell_m: float, core_m: float,
+              soft_m: float, distance: FloatArray, weight: FloatArray) -> None:
+    """distance (N, N) (row = y, column = x; cell (i, j) centred at origin + (j + 0.5,
+    i + 0.5) cell) from each cell's centre to the nearest of the ellipses (K, 5), and the
+    cell's weight: W_CORE within core_m (contact), rising as the square from 1 + W_NEAR to 1
+    between core_m and soft_m, 1 beyond (so a path keeps to the middle of a gap). The distance to an ellipse is measured to points of its boundary
+    at most half a cell apart (the ellipse grown on both axes, as the ellipse of influence
+    is, is not its offset: round a thin link's end it is too thin), 0 inside it."""
+    n = weight.shape[0]
+    dist = np.full((n, n), np.inf)
+    reach = int(soft_m / cell_m) + 2
+    for k in range(ellipses.shape[0]):
+        h, kk, a, b, om = ellipses[k]
+        c, s = math.cos(om), math.sin(om)
+        # Inside: distance 0.
+        i0 = max(int((kk - a - origin[1]) / cell_m), 0)
+        i1 = min(int((kk + a - origin[1]) / cell_m) + 1, n - 1)
+        j0 = max(int((h - a - origin[0]) / cell_m), 0)
+        j1 = min(int((h + a - origin[0]) / cell_m) + 1, n - 1)
+        for i in range(i0, i1 + 1):
+            y = origin[1] + (i + 0.5) * cell_m - kk
+            for j in range(j0, j1 + 1):
+                x = origin[0] + (j + 0.5) * cell_m - h
+                u, v = c * x + s * y, -s * x + c * y
+                if (u / a) ** 2 + (v / b) ** 2 <= 1.0:
+                    dist[i, j] = 0.0
+        # Near the boundary: the nearest boundary sample.
+        perimeter = math.pi * (3.0 * (a + b) - math.sqrt((3.0 * a + b) * (a + 3.0 * b)))
+        count = max(int(perimeter / (0.5 * cell_m)) + 1, 8)
+        for m in range(count):
+            t = 2.0 * math.pi * m / count
+            bx = h + a * math.cos(t) * c - b * math.sin(t) * s
+            by = kk + a * math.cos(t) * s + b * math.sin(t) * c
+            ci = int((by - origin[1]) / cell_m)
+            cj = int((bx - origin[0]) / cell_m)
+            for i in range(max(ci - reach, 0), min(ci + reach, n - 1) + 1):
+                y = origin[1] + (i + 0.5) * cell_m - by
+                for j in range(max(cj - reach, 0), min(cj + reach, n - 1) + 1):
+                    x = origin[0] + (j + 0.5) * cell_m - bx
+                    d = math.sqrt(x * x + y * y)
+                    if d < dist[i, j]:
+                        dist[i, j] = d
+    for i in range(n):
+        for j in range(n):
+            d = dist[i, j]
+            distance[i, j] = d
+            if d <= core_m:
+                weight[i, j] = W_CORE
+            elif d < soft_m:
+                weight[i, j] = W_FREE + W_NEAR * ((soft_m - d) / (soft_m - core_m)) ** 2
+            else:
+                weight[i, j] = W_FREE
+
+
+@_kernel(types.void(F2, types.int64, types.int64, F2W))
+def cost_to_go(weight: FloatArray, gi: int, gj: int, field: FloatArray) -> None:
+    """field (N, N): Dijkstra's cost from cell (gi, gj) over the 8-connected grid, an edge
+    costing its length (in cells) times the mean weight of its two cells. The queue is a
+    binary heap in flat arrays (lazy deletion: a cell may be queued more than once)."""
+    n = weight.shape[0]
+    for i in range(n):
+        for j in range(n):
+            field[i, j] = np.inf
+    capacity = 8 * n * n + 1
+    keys = np.empty(capacity)
+    cells = np.empty(capacity, dtype=np.int64)
+    size = 1
+    keys[0], cells[0] = 0.0, gi * n + gj
+    field[gi, gj] = 0.0
+    diag = math.sqrt(2.0)
+    while size > 0:
+        d, idx = keys[0], cells[0]
+        size -= 1
+        if size > 0:  # the last entry sifts down from the root
+            key, cell = keys[size], cells[size]
+            pos = 0
+            while True:
+                child = 2 * pos + 1
+                if child >= size:
+                    break
+                if child + 1 < size and keys[child + 1] < keys[child]:
+                    child += 1
+                if keys[child] >= key:
+                    break
+                keys[pos], cells[pos] = keys[child], cells[child]
+                pos = child
+            keys[pos], cells[pos] = key, cell
+        i, j = idx // n, idx % n
+        if d > field[i, j]:
+            continue
+        for di in range(-1, 2):
+            for dj in range(-1, 2):
+                if di == 0 and dj == 0:
+                    continue
+                ni, nj = i + di, j + dj
+                if ni < 0 or nj < 0 or ni >= n or nj >= n:
+                    continue
+                step = diag if di != 0 and dj != 0 else 1.0
+                nd = d + step * 0.5 * (weight[i, j] + weight[ni, nj])
+                if nd < field[ni, nj]:
+                    field[ni, nj] = nd
+                    pos = size  # sift up
+                    size += 1
+                    while pos > 0:
+                        parent = (pos - 1) // 2
+                        if keys[parent] <= nd:
+                            break
+                        keys[pos], cells[pos] = keys[parent], cells[parent]
+                        pos = parent
+                    keys[pos], cells[pos] = nd, ni * n + nj
+
+
+@_kernel(types.UniTuple(types.float64, 2)(F2, F2, F1, types.float64, F1, F1, types.int64,
+                                          types.float64))
+def aim_point(field: FloatArray, distance: FloatArray, origin: FloatArray, cell_m: float,
+              p: FloatArray, goal: FloatArray, steps: int, clear_m: float) -> tuple[float, float]:
+    """The point the robot at p (2,) aims at: the farthest of the first `steps` cells of the
+    cost-to-go's descent from p's cell that p sees in a straight line keeping as far from
+    the obstacles as the path up to it does (or clear_m), or the goal (2,) itself once the
+    descent reaches the goal's cell and p sees it."""
+    n = field.shape[0]
+    ci = min(max(int((p[1] - origin[1]) / cell_m), 0), n - 1)
+    cj = min(max(int((p[0] - origin[0]) / cell_m), 0), n - 1)
+    path_i = np.empty(steps + 1, dtype=np.int64)
+    path_j = np.empty(steps + 1, dtype=np.int64)
+    path_w = np.empty(steps + 1)
+    path_i[0], path_j[0], path_w[0] = ci, cj, distance[ci, cj]
+    count = 1
+    at_goal = field[ci, cj] == 0.0
+    while count <= steps and not at_goal:
+        bi, bj, best = -1, -1, field[ci, cj]
+        for di in range(-1, 2):
+            for dj in range(-1, 2):
+                ni, nj = ci + di, cj + dj
+                if (di == 0 and dj == 0) or ni < 0 or nj < 0 or ni >= n or nj >= n:
+                    continue
+                if field[ni, nj] < best:
+                    bi, bj, best = ni, nj, field[ni, nj]
+        if bi < 0:
+            break
+        ci, cj = bi, bj
+        path_i[count], path_j[count] = ci, cj
+        path_w[count] = min(path_w[count - 1], distance[ci, cj])
+        count += 1
+        at_goal = best == 0.0
+    for k in range(count - 1, 0, -1):
+        if k == count - 1 and at_goal:
+            tx, ty = goal[0], goal[1]
+        else:
+            tx = origin[0] + (path_j[k] + 0.5) * cell_m
+            ty = origin[1] + (path_i[k] + 0.5) * cell_m
+        limit = min(path_w[k], clear_m)
+        length = math.hypot(tx - p[0], ty - p[1])
+        samples = int(length / (0.3 * cell_m)) + 1
+        seen = True
+        for m in range(1, samples + 1):
+            f = m / samples
+            si = int((p[1] + f * (ty - p[1]) - origin[1]) / cell_m)
+            sj = int((p[0] + f * (tx - p[0]) - origin[0]) / cell_m)
+            if si < 0 or sj < 0 or si >= n or sj >= n:
+                continue
+            if distance[si, sj] < limit:
+                seen = False
+                break
+        if seen:
+            return tx, ty
+    if count > 1:
+        return (origin[0] + (path_j[1] + 0.5) * cell_m, origin[1] + (path_i[1] + 0.5) * cell_m)
+    return goal[0], goal[1]
+
+
+@dataclass(frozen=True)
+class PlanCache:
+    """Per robot (B rows), the plan made from the last obstacle set: `key` (B, M, 5) with
+    `key_valid` the static obstacles it was made from, `goal` (B, 2) its target, and per row
+    a grid (origin (2,), cell_m, distance to the obstacles (N, N), cost-to-go (N, N)) or None before the first
+    plan. Rows are kept as a tuple so a new plan replaces one row without copying the rest."""
+
+    key: FloatArray
+    key_valid: BoolArray
+    goal: FloatArray
+    age_s: FloatArray  # (B,) time since the row's plan was made
+    grids: tuple[tuple[FloatArray, float, FloatArray, FloatArray] | None, ...]
+
+    @staticmethod
+    def empty(batch: int) -> PlanCache:
+        return PlanCache(np.zeros((batch, 0, 5)), np.zeros((batch, 0), bool),
+                         np.full((batch, 2), np.nan), np.zeros(batch), (None,) * batch)
+
+    def take(self, index: NDArray[np.int64]) -> PlanCache:
+        return PlanCache(self.key[index], self.key_valid[index], self.goal[index],
+                         self.age_s[index], tuple(self.grids[i] for i in np.asarray(index)))
+
+
+def _grid_for(static: FloatArray, p: FloatArray, goal: FloatArray, cell_m: float,
+              reach_m: float) -> tuple[FloatArray, float]:
+    """The grid's origin and cell: a square round p, goal and the obstacles (K, 5) grown by
+    reach_m, with _BORDER_M of free space round them."""
+    lo = np.minimum(p, goal)
+    hi = np.maximum(p, goal)
+    if static.shape[0]:
+        lo = np.minimum(lo, np.min(static[:, :2] - static[:, 2:3] - reach_m, axis=0))
+        hi = np.maximum(hi, np.max(static[:, :2] + static[:, 2:3] + reach_m, axis=0))
+    lo, hi = lo - _BORDER_M, hi + _BORDER_M
+    cell = max(cell_m, float(np.max(hi - lo)) / GRID_N)
+    centre = 0.5 * (lo + hi)
+    return centre - 0.5 * GRID_N * cell, cell
+
+
+def update_plans(cache: PlanCache, rows: NDArray[np.int64], ellipses: FloatArray,
+                 static: BoolArray, p: FloatArray, goal: FloatArray, cell_m: float,
+                 core_m: float, soft_m: float, dt_s: float) -> PlanCache:
+    """The cache one tick (dt_s) later, with the plans of `rows` made again where there is
+    none, the target moved or the robot left its grid, and, at most every REPLAN_S, where
+    their static obstacles (`ellipses` (B, M, 5) where `static` (B, M)) changed by more than
+    _KEY_TOLERANCE_M."""
+    b, m = static.shape
+    if cache.key.shape[1] != m:  # another obstacle count: the key cannot be compared
+        cache = PlanCache(np.zeros((b, m, 5)), np.zeros((b, m), bool), cache.goal,
+                          cache.age_s, (None,) * b)
+    key, key_valid, goals = cache.key.copy(), cache.key_valid.copy(), cache.goal.copy()
+    age = cache.age_s + dt_s
+    grids = list(cache.grids)
+    for r in rows:
+        grid = grids[r]
+        stale = grid is None or not np.all(np.abs(goals[r] - goal[r]) <= 1e-9)
+        if not stale and grid is not None:
+            inside = (p[r] - grid[0]) / grid[1]
+            stale = bool(np.any(inside < 1.0) or np.any(inside > GRID_N - 1.0))
+        if not stale and age[r] >= REPLAN_S - 1e-9:
+            stale = bool(np.any(key_valid[r] != static[r]) or not np.all(
+                np.abs(key[r] - ellipses[r])[static[r]] <= _KEY_TOLERANCE_M))
+        if not stale:
+            continue
+        obstacles = np.ascontiguousarray(ellipses[r][static[r]], dtype=np.float64)
+        origin, cell = _grid_for(obstacles, p[r], goal[r], cell_m, soft_m)
+        distance, weight = np.empty((GRID_N, GRID_N)), np.empty((GRID_N, GRID_N))
+        rasterise(obstacles, origin, cell, core_m, soft_m, distance, weight)
+        field = np.empty((GRID_N, GRID_N))
+        gi = min(max(int((goal[r, 1] - origin[1]) / cell), 0), GRID_N - 1)
+        gj = min(max(int((goal[r, 0] - origin[0]) / cell), 0), GRID_N - 1)
+        cost_to_go(weight, gi, gj, field)
+        grids[r] = (origin, cell, distance, field)
+        key[r], key_valid[r], goals[r], age[r] = ellipses[r], static[r], goal[r], 0.0
+    return PlanCache(key, key_valid, goals, age, tuple(grids))
+
+
+def aim_points(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: FloatArray,
+               lookahead_m: float, clear_m: float) -> FloatArray:
+    """The aim point (B, 2) of each robot of `rows` (others: their goal)."""
+    out = np.array(goal, dtype=np.float64, copy=True)
+    for r in rows:
+        grid = cache.grids[r]
+        if grid is None:
+            continue
+        origin, cell, distance, field = grid
+        steps = max(1, math.ceil(lookahead_m / cell))
+        out[r] = aim_point(field, distance, origin, cell, np.ascontiguousarray(p[r]),
+                           np.ascontiguousarray(goal[r]), steps, clear_m)
+    return out
