@@ -99,3 +99,58 @@ def chain_links(vertices: FloatArray, ellipse: FloatArray, link_m: float,
         x, y = ellipse[0] + c * uc - s * vc, ellipse[1] + s * uc + c * vc
         links.append((x, y, la, lb, omega) if la >= lb else (x, y, lb, la, omega + 0.5 * math.pi))
     return np.array(links, dtype=np.float64)
+
+
+_POINT_STRETCH = 1.1  # a point link's major axis over its box's half-length: the link
+# overhangs the box's ends by a tenth (a wall's end stays where it is seen) and is
+# 1 / sqrt(1 - 1/1.1^2) = 2.4 times as thick as the box (which a seen face has not got)
+
+
+def point_links(points: FloatArray, cell_m: float, half_width_min_m: float,
+                straight_m: float = 0.1) -> FloatArray:
+    """The link ellipses (K, 5) round a track's points (N, 2): the points binned on a
+    world-fixed grid of `cell_m` squares (so a cell's link changes only where its own points
+    do), and each cell's points enclosed by the ellipse round their box in their own
+    principal frame (at least `half_width_min_m` half-thick). A wall's face seen by the
+    range sensor is a line of points; an L (a wall and a corridor's side merged into one
+    track) becomes links along both arms, and a wall's end overhangs by 0.05 cell at most.
+    A cell whose points are not straight (their box more than `straight_m` half-thick: a
+    corner) is cut again into cells of half the size, down to a quarter metre. Cells are
+    ordered by (column, row), so link k is the same cell while no other appears before it."""
+    pts = np.asarray(points, dtype=np.float64)
+    cells = np.floor(pts / cell_m).astype(np.int64)
+    order = np.lexsort((cells[:, 1], cells[:, 0]))
+    cells, pts = cells[order], pts[order]
+    new = np.ones(len(pts), dtype=bool)
+    new[1:] = np.any(cells[1:] != cells[:-1], axis=1)
+    start = np.flatnonzero(new)
+    group = np.cumsum(new) - 1
+    count = np.diff(np.append(start, len(pts))).astype(np.float64)
+    mean = np.stack([np.bincount(group, pts[:, k]) for k in (0, 1)], axis=-1) / count[:, None]
+    rel = pts - mean[group]
+    sxx = np.bincount(group, rel[:, 0] ** 2)
+    syy = np.bincount(group, rel[:, 1] ** 2)
+    sxy = np.bincount(group, rel[:, 0] * rel[:, 1])
+    omega = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # each cell's principal axis
+    c, s = np.cos(omega)[group], np.sin(omega)[group]
+    u, v = c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]
+    u_lo, u_hi = np.minimum.reduceat(u, start), np.maximum.reduceat(u, start)
+    v_lo, v_hi = np.minimum.reduceat(v, start), np.maximum.reduceat(v, start)
+    half_l = np.maximum(0.5 * (u_hi - u_lo), half_width_min_m)
+    half_w = np.maximum(0.5 * (v_hi - v_lo), half_width_min_m)
+    uc, vc = 0.5 * (u_lo + u_hi), 0.5 * (v_lo + v_hi)
+    cw, sw = np.cos(omega), np.sin(omega)
+    centre = mean + np.stack([cw * uc - sw * vc, sw * uc + cw * vc], axis=-1)
+    la = _POINT_STRETCH * half_l
+    lb = half_w / math.sqrt(1.0 - 1.0 / _POINT_STRETCH**2)
+    major = la >= lb
+    links = np.stack([centre[:, 0], centre[:, 1], np.maximum(la, lb), np.minimum(la, lb),
+                      np.where(major, omega, omega + 0.5 * math.pi)], axis=-1)
+    bent = (0.5 * (v_hi - v_lo) > straight_m) & (count >= 3)
+    if cell_m < 0.5 or not np.any(bent):
+        return links
+    parts = [links[~bent]]
+    for g in np.flatnonzero(bent):
+        end = start[g + 1] if g + 1 < len(start) else len(pts)
+        parts.append(point_links(pts[start[g]:end], 0.5 * cell_m, half_width_min_m, straight_m))
+    return np.concatenate(parts)

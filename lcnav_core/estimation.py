@@ -887,3 +887,37 @@ def _estimates(state: EstimatorState, counts: IntArray) -> tuple[TrackEstimate, 
 def track_points(state: EstimatorState, track_id: int) -> FloatArray:
     """The stored world points (N, 2) m of one track (empty if the id is unknown)."""
     return np.asarray(state.pt_xy[state.pt_id == track_id])
+
+
+CHAIN_CELL_M = 1.0  # the grid of a wall's point links (lcnav_core.chains.point_links)
+CHAIN_LENGTH_MIN_M = 3.2  # a track whose points extend further is a wall: longer than any
+# shape of the random families (ellipses and rectangles of at most 3 m), so only walls change
+_CHAIN_HALF_WIDTH_M = 0.05  # a link's box is at least this half-thick (a face is a line)
+
+
+def chained_tracks(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
+                   cell_m: float) -> list[tuple[int, FloatArray, FloatArray]]:
+    """The navigator's (id, ellipse, velocity) of the tracks, with every static track whose
+    points extend over CHAIN_LENGTH_MIN_M along its axis replaced by the links round its
+    points (`lcnav_core.chains.point_links` on a `cell_m` grid; ids `chains.link_id(track
+    id, k)`, so `chains.parent_ids` finds the wall). One ellipse round a wall overhangs its
+    ends by a fifth of its length and closes the openings beside them; a track merged over
+    a corner is worse. The links are static (velocity 0). Tracks with ids from `chains.PARENT_ID_MAX` on stay one ellipse (their
+    links' ids would leave the links' range). `cell_m` 0: the tracks unchanged."""
+    from lcnav_core.chains import PARENT_ID_MAX, link_id, point_links
+
+    out: list[tuple[int, FloatArray, FloatArray]] = []
+    for row, tr in enumerate(tracks):
+        e = tr.ellipse
+        if (cell_m > 0 and tr.id < PARENT_ID_MAX and e[2] > 0.5 * CHAIN_LENGTH_MIN_M
+                and not state.moving[row]):
+            pts = track_points(state, tr.id)
+            u = pts @ np.array([math.cos(e[4]), math.sin(e[4])]) if len(pts) else pts[:, 0]
+            if len(pts) >= 3 and float(np.max(u) - np.min(u)) > CHAIN_LENGTH_MIN_M:
+                links = point_links(pts, cell_m, _CHAIN_HALF_WIDTH_M)
+                still = np.zeros(2)  # a wall the estimator calls static is (its velocity
+                # estimate is noise, which would make the links movers to the navigator)
+                out.extend((link_id(tr.id, k), link, still) for k, link in enumerate(links))
+                continue
+        out.append((tr.id, e, tr.velocity_m_s))
+    return out

@@ -124,12 +124,15 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
     traces: dict[int, dict[str, list[float]]] = {
         i: {f: [] for f in TRACE_FIELDS} for i in record_set}
     estimators: dict[int, Any] = {}
+    chain_cell_m = 0.0
     rngs = [np.random.default_rng([seeds[i], 1]) for i in range(batch)]
     if perception == "estimated":
         from lcnav_core import estimation
 
         est_params = estimator_params or estimation.EstimatorParams()
         estimators = {i: estimation.initial_state() for i in range(batch)}
+        # lcnav: long tracks as chains of links, as truth perception's long shapes.
+        chain_cell_m = estimation.CHAIN_CELL_M if base.lcnav and base.chain_link_m > 0 else 0.0
     elif perception != "truth":
         raise LcnavInputError(f"perception must be one of truth, estimated; got {perception!r}")
 
@@ -160,7 +163,7 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
             seen = obs.truth_view(world)
         else:
             seen, scan_points, scan_valid = _estimated(alive, obs.scans, world, estimators,
-                                                       est_params)
+                                                       est_params, chain_cell_m)
 
         if planner is None:
             command, state, trace = navigator_step(state, pose, seen, world.targets, params,
@@ -188,9 +191,10 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
 
 
 def _estimated(alive: IntArray, scans: Sequence[Scan | None], world: WorldModel,
-               estimators: dict[int, Any], est_params: Any,
+               estimators: dict[int, Any], est_params: Any, chain_cell_m: float,
                ) -> tuple[Obstacles, FloatArray, NDArray[np.bool_]]:
-    """`estimated` perception for every running robot: the world's scan into its estimator.
+    """`estimated` perception for every running robot: the world's scan into its estimator,
+    its long tracks as links on a `chain_cell_m` grid (`estimation.chained_tracks`; 0: off).
     Also the scans' hits in the world frame (B, N, 2) and their mask, for the safety layer."""
     from lcnav_core import estimation  # only `estimated` perception needs it
 
@@ -202,7 +206,7 @@ def _estimated(alive: IntArray, scans: Sequence[Scan | None], world: WorldModel,
         assert scan is not None  # every running robot has one
         estimators[int(ep)], found = estimation.estimator_step(estimators[int(ep)], scan,
                                                                est_params)
-        per_robot.append([(tr.id, tr.ellipse, tr.velocity_m_s) for tr in found])
+        per_robot.append(estimation.chained_tracks(estimators[int(ep)], found, chain_cell_m))
         pts = scan.points_world()
         points[row, :len(pts)], hits[row, :len(pts)] = pts, True
     return obstacles_from_tracks(per_robot), points, hits
