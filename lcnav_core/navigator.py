@@ -21,8 +21,10 @@ from numba import types
 from numpy.typing import NDArray
 
 from lcnav_core import navigator_kernels as nk
+from lcnav_core.chains import LINK_ID_BASE, parent_ids
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.grouping import GroupCache
+from lcnav_core.plan import PlanCache, aim_points, update_plans
 from lcnav_core.safety import FilterLimits
 
 FloatArray = NDArray[np.float64]
@@ -115,6 +117,11 @@ class NavigatorParams:
     # reverse the direction of rotation (0: never)
     chain_link_m: float = 1.5  # truth perception: a long static shape is a chain of ellipses
     # of slices at most this long (lcnav_core.chains; 0: one enclosing ellipse, SPEC)
+    plan_cell_m: float = 0.15  # a robot that knows a chain aims along a shortest path over
+    # the known static obstacles on a grid of cells at least this wide (lcnav_core.plan;
+    # 0: off, the limit cycles go round walls too)
+    plan_lookahead_m: float = 2.5  # the aim point's distance along that path, at most
+    plan_clear_m: float = 0.1  # the path keeps this beyond R_R from obstacles where it can
 
     def __post_init__(self) -> None:
         positive = ("dt_s", "robot_radius_m", "v_max_m_s", "w_max_rad_s", "k_p_1_s",
@@ -147,7 +154,8 @@ class NavigatorParams:
         for name in ("r_min_m", "accel_max_m_s2", "decel_max_m_s2", "alpha_max_rad_s2",
                      "command_timeout_s", "filter_lookahead_m", "filter_margin_m",
                      "filter_range_m", "switch_dwell_s", "mover_horizon_s", "chain_link_m",
-                     "stall_reverse_s", "filter_mover_horizon_s", "filter_mover_clearance_m",
+                     "stall_reverse_s", "plan_cell_m", "plan_lookahead_m", "plan_clear_m",
+                     "filter_mover_horizon_s", "filter_mover_clearance_m",
                      "filter_mover_min_speed_m_s", "filter_mover_speed_error_m_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -192,6 +200,7 @@ class NavigatorState:
     held_s: FloatArray  # how long the avoided obstacle has been the avoided one (dwell)
     stalled_s: FloatArray  # how long the safety layer has held the robot still in avoidance
     groups: GroupCache  # the groups of close obstacles, measured again only on a change
+    plan: PlanCache  # the path over known walls, made again only on a change
 
     @staticmethod
     def initial(batch: int, v0_m_s: FloatArray | float = 0.0,
@@ -210,7 +219,7 @@ class NavigatorState:
             w_applied=np.broadcast_to(np.asarray(w0_rad_s, dtype=np.float64), (batch,)).copy(),
             g_v=zeros.copy(), g_w=zeros.copy(), amp_v=zeros.copy(), amp_w=zeros.copy(),
             started=np.zeros(batch, dtype=bool), held_s=zeros.copy(), stalled_s=zeros.copy(),
-            groups=GroupCache.empty(batch),
+            groups=GroupCache.empty(batch), plan=PlanCache.empty(batch),
         )
 
     def take(self, index: IntArray) -> NavigatorState:
@@ -218,7 +227,8 @@ class NavigatorState:
         taken: dict[str, Any] = {}
         for name in self.__dataclass_fields__:
             value = getattr(self, name)
-            taken[name] = value.take(index) if isinstance(value, GroupCache) else value[index]
+            taken[name] = (value.take(index) if isinstance(value, GroupCache | PlanCache)
+                           else value[index])
         return NavigatorState(**taken)
 
 
@@ -365,17 +375,47 @@ class _Constants:
 
     @classmethod
     def fill(cls, batch: int, adaptive: bool, safety: bool) -> tuple[Any, ...]:
-        """Read-only per-robot modes and an empty scan for a batch (shared, never written)."""
+        """Read-only per-robot modes, an empty scan and no robot planning, for a batch
+        (shared, never written)."""
         key = (batch, adaptive, safety)
         if key not in cls.fills:
             if len(cls.fills) > 64:
                 cls.fills.clear()
             arrays = (np.full(batch, adaptive), np.full(batch, safety), np.zeros((batch, 0, 2)),
-                      np.zeros((batch, 0), dtype=bool))
+                      np.zeros((batch, 0), dtype=bool), np.zeros(batch, dtype=bool))
             for a in arrays:
                 a.flags.writeable = False
             cls.fills[key] = arrays
         return cls.fills[key]
+
+
+def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target: FloatArray,
+              params: NavigatorParams) -> tuple[FloatArray, BoolArray | None, PlanCache]:
+    """lcnav's path over known walls (before SPEC step 1, lcnav_core.plan): a robot that
+    knows a chain's link aims at the point `plan_lookahead_m` along a shortest path over the
+    static obstacles it knows, in place of the target, in steps 2-9 (the speed of step 10
+    still slows for the target itself). Returns the aim (B, 3) (the target's radius kept),
+    which robots plan (B,) and the plan cache for the state; the target itself and None
+    when no robot plans (the chains or the plans off, or no link known)."""
+    plan = state.plan
+    if not (params.lcnav and params.plan_cell_m > 0 and params.chain_link_m > 0):
+        return target, None, plan
+    ids = obstacles.ids
+    if not ids.size or np.max(ids) < LINK_ID_BASE:  # no link id at all: the cheap answer
+        return target, None, plan
+    planned = np.any(obstacles.valid & (parent_ids(ids) != ids), axis=1)
+    if not np.any(planned):
+        return target, None, plan
+    rows = np.nonzero(planned)[0]
+    speed = np.hypot(obstacles.velocity[..., 0], obstacles.velocity[..., 1])
+    static = obstacles.valid & ~(speed > 0.01)
+    radius = params.robot_radius_m
+    plan = update_plans(plan, rows, obstacles.ellipses, static, p, target[:, :2],
+                        params.plan_cell_m, radius, params.influence_m, params.dt_s)
+    aim = np.array(target, dtype=np.float64, copy=True)
+    aim[:, :2] = aim_points(plan, rows, p, target[:, :2], params.plan_lookahead_m,
+                            radius + params.plan_clear_m)
+    return aim, planned, plan
 
 
 def _new_cache(batch: int, m: int) -> GroupCache:
@@ -414,7 +454,9 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     fill = _Constants.fill(batch, params.adaptive, params.safety)
     adaptive, safety = modes if modes is not None else fill[:2]
     if scan_points is None or scan_valid is None:
-        scan_points, scan_valid = fill[2:]
+        scan_points, scan_valid = fill[2:4]
+    # lcnav: with a chain known, steps 2-9 aim along a path (the target when none is made).
+    aim, planned, plan = _plan_aim(obstacles, state, pose[:, :2], target, params)
     groups = state.groups
     fresh = False
     if params.lcnav and params.group_gaps and m > 1:
@@ -430,7 +472,8 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     avoided_ellipse, goal = np.empty((batch, 5)), np.empty((batch, 2))
     cycle_axes, command = np.empty((batch, 2)), np.empty((batch, 2))
     args = (pose, obstacles.ellipses, obstacles.valid, obstacles.ids, obstacles.velocity,
-            target, adaptive, safety, scan_points, scan_valid, *_Constants.vectors_for(params),
+            target, aim, fill[4] if planned is None else planned, adaptive, safety,
+            scan_points, scan_valid, *_Constants.vectors_for(params),
             state.controller, state.avoided_id, state.direction, state.phase, state.growth_m,
             state.avoided_ellipse, state.target, state.v_applied, state.w_applied, state.g_v,
             state.g_w, state.amp_v, state.amp_w, state.started, state.held_s, state.stalled_s,
@@ -449,7 +492,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         avoided_ellipse=avoided_ellipse, target=goal, v_applied=f[nk.O_V],
         w_applied=f[nk.O_W], g_v=f[nk.O_G_V], g_w=f[nk.O_G_W], amp_v=f[nk.O_AMP_V],
         amp_w=f[nk.O_AMP_W], started=b[nk.O_STARTED], held_s=f[nk.O_HELD],
-        stalled_s=f[nk.O_STALLED], groups=groups))
+        stalled_s=f[nk.O_STALLED], groups=groups, plan=plan))
     trace: Trace = _filled(Trace, dict(
         v_nominal=f[nk.O_V_NOM], w_nominal=f[nk.O_W_NOM], v=f[nk.O_V], w=f[nk.O_W],
         g_v=f[nk.O_G_V], g_w=f[nk.O_G_W], horizon_s=f[nk.O_HORIZON],

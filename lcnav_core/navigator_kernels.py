@@ -549,7 +549,7 @@ def safety_horizon_kernel(delta_m: np.ndarray, prm: np.ndarray, out: np.ndarray)
 
 
 NAVIGATOR_SIGNATURE = types.void(
-    F2, F3, B2, I2, F3, F2, B1, B1, F3, B2, F1, F1,  # inputs, parameters
+    F2, F3, B2, I2, F3, F2, F2, B1, B1, B1, F3, B2, F1, F1,  # inputs, parameters
     I1, I1, I1, I1, F1, F2, F2, F1, F1, F1, F1, F1, F1, B1, F1, F1,  # the state
     types.boolean, F3, B2, I2, B2, B3, F3, B3,  # the group cache
     F2W, I2W, B2W, F2W, F2W, F2W, F2W,  # outputs
@@ -559,6 +559,7 @@ NAVIGATOR_SIGNATURE = types.void(
 @_kernel(NAVIGATOR_SIGNATURE)
 def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
                      ids: np.ndarray, velocity: np.ndarray, target: np.ndarray,
+                     aim: np.ndarray, planned: np.ndarray,
                      adaptive: np.ndarray, safety: np.ndarray, scan: np.ndarray,
                      scan_valid: np.ndarray, prm: np.ndarray, lim: np.ndarray,
                      s_controller: np.ndarray, s_avoided_id: np.ndarray,
@@ -576,8 +577,11 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
                      new_root: np.ndarray, new_members: np.ndarray, new_group: np.ndarray,
                      new_close: np.ndarray) -> None:
     """One control tick (SPEC §3 steps 1-15, then lcnav's safety layer) for every robot of
-    the batch; `navigator.navigator_step` names the arrays. The group cache is read from
-    key..close and written to new_key..new_close (untouched when grouping is off)."""
+    the batch; `navigator.navigator_step` names the arrays. Steps 2-9 head for `aim`
+    (lcnav_core.plan's point on a path round known walls where `planned`, else the target
+    itself); the speed (step 10), the events and the state keep the target. The group cache
+    is read from key..close and written to new_key..new_close (untouched when grouping is
+    off)."""
     batch, m = valid.shape
     n = m + 1  # the view: the perceived slots and the held one
     view_e, view_v = np.empty((n, 5)), np.zeros(n, dtype=np.bool_)
@@ -594,6 +598,8 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
         px, py, theta = pose[r, 0], pose[r, 1], pose[r, 2]
         tx, ty, target_r = target[r, 0], target[r, 1], target[r, 2]
         d_target = math.hypot(tx - px, ty - py)
+        ax, ay = aim[r, 0], aim[r, 1]
+        d_aim = math.hypot(ax - px, ay - py)
         # lcnav: a target reached where the robot stands is reached (SPEC's 0 < d excludes 0).
         reached = (d_target > 0.0 or prm[LCNAV] > 0.0) and d_target <= target_r
         started = s_started[r]
@@ -612,20 +618,25 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
                     new_group[r], grouped, px, py, tx, ty, was_avoiding, avoided_prev,
                     s_held[r], s_avoided_e[r], prm, view_e, view_v, view_i, view_vel, moving)
         influence_ellipses(view_e, n, prm[INFLUENCE], ei)  # step 1
-        any_constrained = constrained_obstacles(view_e, view_v, ei, n, px, py, tx, ty,
-                                                target_r, d_target, prm, constrained)  # 2
+        any_constrained = constrained_obstacles(view_e, view_v, ei, n, px, py, ax, ay,
+                                                target_r, d_aim, prm, constrained)  # 2
+        if planned[r]:  # the path goes round the static obstacles; the cycles round movers
+            any_constrained = False
+            for j in range(n):
+                constrained[j] = constrained[j] and moving[j]
+                any_constrained = any_constrained or constrained[j]
         avoiding = any_constrained and not reached  # step 3
         controller = REACHED if reached else (AVOIDANCE if avoiding else ATTRACTION)
         penetrations(view_e, view_v, ei, n, px, py, d_ro, delta)  # for steps 4, 6, 13
         slot = avoided_obstacle(view_v, view_e, view_i, constrained, n, avoiding, was_avoiding,
-                                d_ro, delta, px, py, tx, ty, avoided_prev, s_held[r], prm,
+                                d_ro, delta, px, py, ax, ay, avoided_prev, s_held[r], prm,
                                 candidates)  # 4
         avoided_id = view_i[slot] if avoiding else -1
-        ux, uy, x_o, y_o = decision_frame(view_e[slot, 0], view_e[slot, 1], tx, ty, px,
+        ux, uy, x_o, y_o = decision_frame(view_e[slot, 0], view_e[slot, 1], ax, ay, px,
                                           py)  # 5
         direction = choose_direction(view_e, view_v, view_i, view_vel, moving, n, slot,
-                                     avoiding, was_avoiding, delta, ux, uy, y_o, px, py, tx,
-                                     ty, avoided_prev, s_direction[r], s_stalled[r], prm)  # 6
+                                     avoiding, was_avoiding, delta, ux, uy, y_o, px, py, ax,
+                                     ay, avoided_prev, s_direction[r], s_stalled[r], prm)  # 6
         same_obstacle = was_avoiding and avoided_id == avoided_prev
         phase, repulsive, growth = cycle_phase(avoiding, same_obstacle, x_o, s_phase[r],
                                                s_growth[r], prm)  # 7
@@ -640,8 +651,8 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
                 cycle[2], cycle[3], cycle[4], float(direction), prm[MU],
                 prm[XI_REP] if repulsive else 0.0, prm[ELLIPTIC] > 0.0)
         else:
-            theta_d = math.atan2(ty - py, tx - px)
-            theta_d_dot = ((ty - py) * vx - (tx - px) * vy) / max(d_target**2, 1e-12)
+            theta_d = math.atan2(ay - py, ax - px)
+            theta_d_dot = ((ay - py) * vx - (ax - px) * vy) / max(d_aim**2, 1e-12)
         theta_e = wrap_angle(theta_d - theta)
         v_nom, w_nom = nominal_command(theta_e, theta_d_dot,
                                        d_ro[slot] if avoiding else d_target, reached,

@@ -10,6 +10,7 @@ import numpy as np
 
 from lcnav.bench import make_scenario
 from lcnav_core.navigator import NavigatorParams, NavigatorState, navigator_step
+from lcnav_core.plan import PlanCache
 from lcnav_core.sim import build_world
 from lcnav_core.world_tick import TickCommands, world_reset, world_tick
 
@@ -17,7 +18,13 @@ FAMILIES = ("random", "clutter", "walls", "movers", "narrow", "near-target")
 
 
 def _same(a: object, b: object) -> bool:
-    """Bit for bit: equal values and dtypes (nan equal to nan)."""
+    """Bit for bit: equal values and dtypes (nan equal to nan), through the caches' nested
+    dataclasses and tuples."""
+    if dataclasses.is_dataclass(a) and dataclasses.is_dataclass(b):
+        return all(_same(getattr(a, f.name), getattr(b, f.name))
+                   for f in dataclasses.fields(a))
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
     x, y = np.asarray(a), np.asarray(b)
     return x.dtype == y.dtype and x.shape == y.shape and bool(
         np.all((x == y) | ((x != x) & (y != y))))
@@ -31,12 +38,22 @@ def _check_row(batch_out: tuple[object, ...], alone_out: tuple[object, ...], row
     for obj, obj_1, kind in ((trace, trace_1, "trace"), (state, state_1, "state")):
         for f in dataclasses.fields(obj):  # type: ignore[arg-type]
             value, value_1 = getattr(obj, f.name), getattr(obj_1, f.name)
-            if f.name == "groups":
-                for g in dataclasses.fields(value):
-                    assert _same(getattr(value, g.name)[row:row + 1],
-                                 getattr(value_1, g.name)), f"tick {tick}: groups.{g.name}"
+            # The caches (groups, plan) have a take(); the per-robot arrays a row.
+            mine = value.take(np.array([row])) if hasattr(value, "take") and not isinstance(
+                value, np.ndarray) else value[row:row + 1]
+            if f.name == "plan":
+                assert _same_plan(mine, value_1), f"tick {tick}: state.plan"
             else:
-                assert _same(value[row:row + 1], value_1), f"tick {tick}: {kind}.{f.name}"
+                assert _same(mine, value_1), f"tick {tick}: {kind}.{f.name}"
+
+
+def _same_plan(a: PlanCache, b: PlanCache) -> bool:
+    """One robot's plan: the same grid (or none yet) and, once it has one, the same record
+    of what it was made from (before the first plan the record is not read)."""
+    if not _same(a.grids, b.grids):
+        return False
+    return a.grids[0] is None or all(_same(getattr(a, f), getattr(b, f))
+                                     for f in ("key", "key_valid", "goal", "age_s"))
 
 
 def test_a_robot_alone_equals_itself_in_a_varied_batch() -> None:
@@ -53,7 +70,7 @@ def test_a_robot_alone_equals_itself_in_a_varied_batch() -> None:
     state = NavigatorState.initial(batch)
     alone = [NavigatorState.initial(1) for _ in range(batch)]
     alive = np.arange(batch)
-    checked = avoiding = 0
+    checked = avoiding = planning = 0
     for tick in range(600):
         keep = np.nonzero(~world_state.ended_now)[0]
         if keep.size < alive.size:
@@ -83,7 +100,9 @@ def test_a_robot_alone_equals_itself_in_a_varied_batch() -> None:
             checked += 1
         command, state, trace = out
         avoiding += int(np.sum(trace.controller == 1))
+        planning += sum(grid is not None for grid in state.plan.grids)
         world_state, obs = world_tick(world, world_state, TickCommands.from_trace(command, trace),
                                       rngs)
-    # The loop exercised the method: many robot-ticks, a good share of them avoiding.
-    assert checked > 1500 and avoiding > 300, (checked, avoiding)
+    # The loop exercised the method: many robot-ticks, a good share of them avoiding, and
+    # the walls' robot on a plan (lcnav_core.plan).
+    assert checked > 1500 and avoiding > 300 and planning > 50, (checked, avoiding, planning)
