@@ -21,7 +21,7 @@ from numba import types
 from numpy.typing import NDArray
 
 from lcnav_core import navigator_kernels as nk
-from lcnav_core.chains import LINK_ID_BASE, parent_ids
+from lcnav_core.chains import LINK_ID_BASE
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.grouping import GroupCache
 from lcnav_core.plan import PlanCache, aim_points, update_plans
@@ -403,12 +403,17 @@ def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target
     ids = obstacles.ids
     if not ids.size or np.max(ids) < LINK_ID_BASE:  # no link id at all: the cheap answer
         return target, None, plan
-    planned = np.any(obstacles.valid & (parent_ids(ids) != ids), axis=1)
-    if not np.any(planned):
+    planned, static = np.empty(ids.shape[0], dtype=bool), np.empty(ids.shape, dtype=bool)
+    try:
+        anyone = nk.plan_rows(obstacles.valid, ids, obstacles.velocity, planned, static)
+    except TypeError:  # another dtype or layout
+        anyone = nk.plan_rows(np.ascontiguousarray(obstacles.valid, dtype=bool),
+                              np.ascontiguousarray(ids, dtype=np.int64),
+                              np.ascontiguousarray(obstacles.velocity, dtype=np.float64),
+                              planned, static)
+    if not anyone:
         return target, None, plan
     rows = np.nonzero(planned)[0]
-    speed = np.hypot(obstacles.velocity[..., 0], obstacles.velocity[..., 1])
-    static = obstacles.valid & ~(speed > 0.01)
     radius = params.robot_radius_m
     plan = update_plans(plan, rows, obstacles.ellipses, static, p, target[:, :2],
                         params.plan_cell_m, radius, params.influence_m, params.dt_s)

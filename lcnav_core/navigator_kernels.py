@@ -21,7 +21,7 @@ from numba import types
 
 from lcnav_core.chains import parent_id
 from lcnav_core.grouping import apply_groups, level, point_distance, update_groups
-from lcnav_core.kernels import B1, B2, B2W, B3, B3W, F1, F1W, F2, F2W, F3, F3W, I1, I2, I2W
+from lcnav_core.kernels import B1, B1W, B2, B2W, B3, B3W, F1, F1W, F2, F2W, F3, F3W, I1, I2, I2W
 from lcnav_core.kernels import helper as _helper
 from lcnav_core.kernels import kernel as _kernel
 from lcnav_core.safety_kernels import filter_robot, filter_scratch
@@ -539,6 +539,24 @@ def stability_monitor(theta_e: float, w_offset: float, k_p: float) -> bool:
 # --------------------------------------------------------------------------------------------
 # The batch
 # --------------------------------------------------------------------------------------------
+
+
+@_kernel(types.boolean(B2, I2, F3, B1W, B2W))
+def plan_rows(valid: np.ndarray, ids: np.ndarray, velocity: np.ndarray, planned: np.ndarray,
+              static: np.ndarray) -> bool:
+    """Which robots plan (lcnav_core.plan: those that know a chain's link) into `planned`
+    (B,), and their static obstacles (speed at most 1 cm/s) into `static` (B, M); whether any
+    robot plans."""
+    anyone = False
+    for r in range(valid.shape[0]):
+        planned[r] = False
+        for j in range(valid.shape[1]):
+            static[r, j] = valid[r, j] and not math.hypot(velocity[r, j, 0],
+                                                          velocity[r, j, 1]) > 0.01
+            if valid[r, j] and parent_id(ids[r, j]) != ids[r, j]:
+                planned[r] = True
+        anyone = anyone or planned[r]
+    return anyone
 
 
 @_kernel(types.void(F1, F1, F1W))
