@@ -3,13 +3,14 @@
     .venv/bin/python benchmarks/bench_navigator.py [--repeat 5]
 
 The state is taken from the middle of the default scenario's run (avoidance active), so the
-step does the whole limit-cycle computation. Medians of repeated timings of this process's
-CPU time (less sensitive than the wall clock to other jobs on a shared machine, though not
-immune), for the printed method (`paper`) and for lcnav's (safety layer, groups, movers,
-dwell), with their ratio. Each figure is printed beside its goal (issue 15): one robot
-<= 50 us per step, and a batch no slower per robot than the numpy formulation the compiled
-kernel replaced (BEFORE_US_PER_ROBOT, measured on this machine before the change). Ratios,
-never asserts.
+step does the whole limit-cycle computation, and, the scene having a wall, lcnav's plan over
+known walls (lcnav_core.plan; "lcnav-noplan" is the step without it). Medians of repeated
+timings of this process's CPU time (less sensitive than the wall clock to other jobs on a
+shared machine, though not immune), for the printed method (`paper`) and for lcnav's
+(safety layer, groups, movers, dwell, plan), with their ratio. Each figure is printed beside
+its goal (issue 15): one robot <= 50 us per step, and a batch no slower per robot than the
+numpy formulation the compiled kernel replaced (BEFORE_US_PER_ROBOT, measured on this
+machine before the change, when lcnav had no plan). Ratios, never asserts.
 """
 
 from __future__ import annotations
@@ -37,6 +38,9 @@ GOAL_ONE_ROBOT_US = 50.0  # issue 15: one navigator step for one robot
 BEFORE_US_PER_ROBOT = {
     ("paper", 1): 876.0, ("lcnav", 1): 1494.0, ("paper", 1000): 6.15, ("lcnav", 1000): 7.99,
 }
+
+
+VARIANTS = {"paper": {"method": "paper"}, "lcnav": {}, "lcnav-noplan": {"plan_cell_m": 0.0}}
 
 
 def timed(fn, n: int) -> float:  # type: ignore[no-untyped-def]
@@ -68,8 +72,8 @@ def main() -> None:
         state = NavigatorState.initial(batch, v0_m_s=trace["v"][k - 1])
         n = max(20, 2000 // batch)
         medians = {}
-        for method in ("paper", "lcnav"):
-            params = dataclasses.replace(scenario.navigator, method=method)
+        for method, change in VARIANTS.items():
+            params = dataclasses.replace(scenario.navigator, **change)
             # One tick first: lcnav's groups are cached in the state between ticks, as in a run.
             warm = navigator_step(state, pose, view, world.targets, params)[1]
             warm = dataclasses.replace(warm, **{f: getattr(state, f) for f in (
@@ -84,16 +88,17 @@ def main() -> None:
             medians[method] = statistics.median(timed(step, n) for _ in range(args.repeat))
         for method, med in medians.items():
             per_robot_us = 1e6 * med / batch
-            line = (f"batch {batch:5d} {method:5s}: {1e6 * med:9.1f} CPU us per step, "
+            line = (f"batch {batch:5d} {method:12s}: {1e6 * med:9.1f} CPU us per step, "
                     f"{per_robot_us:7.2f} us per robot, {batch / med:10.0f} robot-steps/s")
             if batch == 1:
                 goal = GOAL_ONE_ROBOT_US
                 line += f"; goal {goal:.0f} us: {per_robot_us / goal:.2f}x of it"
-            before = BEFORE_US_PER_ROBOT.get((method, batch))
+            before = BEFORE_US_PER_ROBOT.get((method.removesuffix("-noplan"), batch))
             if before:
                 line += f"; before (numpy) {before:.2f} us: {per_robot_us / before:.2f}x of it"
             print(line)
-        print(f"batch {batch:5d} lcnav / paper: {medians['lcnav'] / medians['paper']:.2f}")
+        print(f"batch {batch:5d} lcnav / paper: {medians['lcnav'] / medians['paper']:.2f}, "
+              f"without the plan {medians['lcnav-noplan'] / medians['paper']:.2f}")
 
 
 if __name__ == "__main__":
