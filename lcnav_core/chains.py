@@ -106,23 +106,28 @@ _POINT_STRETCH = 1.1  # a point link's major axis over its box's half-length: th
 # 1 / sqrt(1 - 1/1.1^2) = 2.4 times as thick as the box (which a seen face has not got)
 
 
-def point_links(points: FloatArray, cell_m: float, half_width_min_m: float,
-                straight_m: float = 0.1) -> FloatArray:
-    """The link ellipses (K, 5) round a track's points (N, 2): the points binned on a
-    world-fixed grid of `cell_m` squares (so a cell's link changes only where its own points
-    do), and each cell's points enclosed by the ellipse round their box in their own
-    principal frame (at least `half_width_min_m` half-thick). A wall's face seen by the
-    range sensor is a line of points; an L (a wall and a corridor's side merged into one
-    track) becomes links along both arms, and a wall's end overhangs by 0.05 cell at most.
-    A cell whose points are not straight (their box more than `straight_m` half-thick: a
-    corner) is cut again into cells of half the size, down to a quarter metre. Cells are
-    ordered by (column, row), so link k is the same cell while no other appears before it."""
+def point_links(points: FloatArray, owners: IntArray, cell_m: float,
+                half_width_min_m: float, straight_m: float = 0.1,
+                ) -> tuple[FloatArray, IntArray, FloatArray]:
+    """The link ellipses (K, 5) round tracks' points (N, 2) (`owners` (N,) the track of each
+    point), and each link's owner (K,): each track's points binned on a world-fixed grid of
+    `cell_m` squares (so a cell's link changes only where its own points do), and each
+    cell's points enclosed by the ellipse round their box in their own principal frame (at
+    least `half_width_min_m` half-thick). A wall's face seen by the range sensor is a line of
+    points; an L (a wall and a corridor's side merged into one track) becomes links along
+    both arms, and a wall's end overhangs by 0.05 cell at most. A cell whose points are not
+    straight (their box more than `straight_m` half-thick: a corner) is cut again into
+    cells of half the size, down to a quarter metre. Also returns, per track id up to the
+    largest, the largest half-thickness of its points over its `cell_m` cells of 3 points or
+    more (0 for none): a wall's are all thin, a round obstacle's arc is not. Links are
+    ordered by (owner, column, row)."""
     pts = np.asarray(points, dtype=np.float64)
+    own = np.asarray(owners, dtype=np.int64)
     cells = np.floor(pts / cell_m).astype(np.int64)
-    order = np.lexsort((cells[:, 1], cells[:, 0]))
-    cells, pts = cells[order], pts[order]
+    order = np.lexsort((cells[:, 1], cells[:, 0], own))
+    cells, pts, own = cells[order], pts[order], own[order]
     new = np.ones(len(pts), dtype=bool)
-    new[1:] = np.any(cells[1:] != cells[:-1], axis=1)
+    new[1:] = np.any(cells[1:] != cells[:-1], axis=1) | (own[1:] != own[:-1])
     start = np.flatnonzero(new)
     group = np.cumsum(new) - 1
     count = np.diff(np.append(start, len(pts))).astype(np.float64)
@@ -146,11 +151,17 @@ def point_links(points: FloatArray, cell_m: float, half_width_min_m: float,
     major = la >= lb
     links = np.stack([centre[:, 0], centre[:, 1], np.maximum(la, lb), np.minimum(la, lb),
                       np.where(major, omega, omega + 0.5 * math.pi)], axis=-1)
-    bent = (0.5 * (v_hi - v_lo) > straight_m) & (count >= 3)
+    owner = own[start]
+    thickness = 0.5 * (v_hi - v_lo)
+    thick = np.zeros(int(own.max()) + 1 if len(own) else 0)
+    np.maximum.at(thick, owner, np.where(count >= 3, thickness, 0.0))
+    bent = (thickness > straight_m) & (count >= 3)
     if cell_m < 0.5 or not np.any(bent):
-        return links
-    parts = [links[~bent]]
-    for g in np.flatnonzero(bent):
-        end = start[g + 1] if g + 1 < len(start) else len(pts)
-        parts.append(point_links(pts[start[g]:end], 0.5 * cell_m, half_width_min_m, straight_m))
-    return np.concatenate(parts)
+        return links, owner, thick
+    take = bent[group]
+    sub, sub_owner, _ = point_links(pts[take], own[take], 0.5 * cell_m, half_width_min_m,
+                                    straight_m)
+    links = np.concatenate([links[~bent], sub])
+    owner = np.concatenate([owner[~bent], sub_owner])
+    order = np.argsort(owner, kind="stable")
+    return links[order], owner[order], thick

@@ -892,32 +892,53 @@ def track_points(state: EstimatorState, track_id: int) -> FloatArray:
 CHAIN_CELL_M = 1.0  # the grid of a wall's point links (lcnav_core.chains.point_links)
 CHAIN_LENGTH_MIN_M = 3.2  # a track whose points extend further is a wall: longer than any
 # shape of the random families (ellipses and rectangles of at most 3 m), so only walls change
+CHAIN_EMPTY_EXTENT_M = 1.5  # ... and so is a track extending further whose ellipse is
+CHAIN_EMPTY_LEVEL = 0.35  # mostly free space: the median of (p - c)^T Q (p - c) over its
+# points under this (the points of a wall's face lie along the axis, an L's round the inside
+# of its corner; an ellipse fitted to a round obstacle's arc has them on its boundary, near 1)
 _CHAIN_HALF_WIDTH_M = 0.05  # a link's box is at least this half-thick (a face is a line)
 
 
 def chained_tracks(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
                    cell_m: float) -> list[tuple[int, FloatArray, FloatArray]]:
-    """The navigator's (id, ellipse, velocity) of the tracks, with every static track whose
-    points extend over CHAIN_LENGTH_MIN_M along its axis replaced by the links round its
-    points (`lcnav_core.chains.point_links` on a `cell_m` grid; ids `chains.link_id(track
-    id, k)`, so `chains.parent_ids` finds the wall). One ellipse round a wall overhangs its
-    ends by a fifth of its length and closes the openings beside them; a track merged over
-    a corner is worse. The links are static (velocity 0). Tracks with ids from `chains.PARENT_ID_MAX` on stay one ellipse (their
-    links' ids would leave the links' range). `cell_m` 0: the tracks unchanged."""
+    """The navigator's (id, ellipse, velocity) of the tracks, with walls replaced by the
+    links round their points (`lcnav_core.chains.point_links` on a `cell_m` grid; ids
+    `chains.link_id(track id, k)`, so `chains.parent_ids` finds the wall; velocity 0). A wall
+    is a track the estimator calls static whose points extend over CHAIN_LENGTH_MIN_M along
+    its axis, or over CHAIN_EMPTY_EXTENT_M with its ellipse mostly free space
+    (CHAIN_EMPTY_LEVEL). One ellipse round a wall overhangs its ends by a fifth
+    of its length and closes the openings beside them; a track merged over a corner is
+    worse. Tracks with ids from `chains.PARENT_ID_MAX` on stay one ellipse (their links' ids
+    would leave the links' range). `cell_m` 0: the tracks unchanged."""
     from lcnav_core.chains import PARENT_ID_MAX, link_id, point_links
 
+    candidate = [row for row, tr in enumerate(tracks)
+                 if cell_m > 0 and tr.id < PARENT_ID_MAX and not state.moving[row]
+                 and tr.n_points >= 5 and tr.ellipse[2] > 0.5 * CHAIN_EMPTY_EXTENT_M]
+    walls = []
+    for row in candidate:
+        tr = tracks[row]
+        h, k, a, b, om = tr.ellipse
+        rel = track_points(state, tr.id) - np.array([h, k])
+        u = rel[:, 0] * math.cos(om) + rel[:, 1] * math.sin(om)
+        v = -rel[:, 0] * math.sin(om) + rel[:, 1] * math.cos(om)
+        extent = float(np.max(u) - np.min(u))
+        level = float(np.median((u / a) ** 2 + (v / b) ** 2))
+        if extent > CHAIN_LENGTH_MIN_M or (extent > CHAIN_EMPTY_EXTENT_M
+                                           and level < CHAIN_EMPTY_LEVEL):
+            walls.append(tr.id)
+    links_of: dict[int, FloatArray] = {}
+    if walls:
+        take = np.isin(state.pt_id, walls)
+        links, owner, _ = point_links(state.pt_xy[take], state.pt_id[take], cell_m,
+                                      _CHAIN_HALF_WIDTH_M)
+        links_of = {tid: links[owner == tid] for tid in walls}
     out: list[tuple[int, FloatArray, FloatArray]] = []
-    for row, tr in enumerate(tracks):
-        e = tr.ellipse
-        if (cell_m > 0 and tr.id < PARENT_ID_MAX and e[2] > 0.5 * CHAIN_LENGTH_MIN_M
-                and not state.moving[row]):
-            pts = track_points(state, tr.id)
-            u = pts @ np.array([math.cos(e[4]), math.sin(e[4])]) if len(pts) else pts[:, 0]
-            if len(pts) >= 3 and float(np.max(u) - np.min(u)) > CHAIN_LENGTH_MIN_M:
-                links = point_links(pts, cell_m, _CHAIN_HALF_WIDTH_M)
-                still = np.zeros(2)  # a wall the estimator calls static is (its velocity
-                # estimate is noise, which would make the links movers to the navigator)
-                out.extend((link_id(tr.id, k), link, still) for k, link in enumerate(links))
-                continue
-        out.append((tr.id, e, tr.velocity_m_s))
+    still = np.zeros(2)  # a wall the estimator calls static is (its velocity estimate is
+    # noise, which would make the links movers to the navigator)
+    for tr in tracks:
+        if tr.id in links_of:
+            out.extend((link_id(tr.id, k), link, still) for k, link in enumerate(links_of[tr.id]))
+        else:
+            out.append((tr.id, tr.ellipse, tr.velocity_m_s))
     return out

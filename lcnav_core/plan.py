@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import types
@@ -220,27 +221,35 @@ def aim_point(field: FloatArray, distance: FloatArray, origin: FloatArray, cell_
     return goal[0], goal[1]
 
 
+class Grid(NamedTuple):
+    """One robot's plan: the grid's corner `origin` (2,) and `cell_m`, the distance from
+    each cell to the obstacles and the cost-to-go (N, N), and the static obstacles (K, 5) and
+    the target (2,) it was made for."""
+
+    origin: FloatArray
+    cell_m: float
+    distance: FloatArray
+    field: FloatArray
+    obstacles: FloatArray
+    goal: FloatArray
+
+
 @dataclass(frozen=True)
 class PlanCache:
-    """Per robot (B rows), the plan made from the last obstacle set: `key` (B, M, 5) with
-    `key_valid` the static obstacles it was made from, `goal` (B, 2) its target, and per row
-    a grid (origin (2,), cell_m, distance to the obstacles (N, N), cost-to-go (N, N)) or None before the first
-    plan. Rows are kept as a tuple so a new plan replaces one row without copying the rest."""
+    """Per robot (B rows): the time since its plan was made (`age_s` (B,)) and the plan
+    (`grids`, None before the first). Rows are kept as a tuple so that a new plan replaces
+    one row without copying the rest, and each row's key is its own obstacles (a batch's
+    padding changes with the other robots' obstacle counts; a robot's plan must not)."""
 
-    key: FloatArray
-    key_valid: BoolArray
-    goal: FloatArray
-    age_s: FloatArray  # (B,) time since the row's plan was made
-    grids: tuple[tuple[FloatArray, float, FloatArray, FloatArray] | None, ...]
+    age_s: FloatArray
+    grids: tuple[Grid | None, ...]
 
     @staticmethod
     def empty(batch: int) -> PlanCache:
-        return PlanCache(np.zeros((batch, 0, 5)), np.zeros((batch, 0), bool),
-                         np.full((batch, 2), np.nan), np.zeros(batch), (None,) * batch)
+        return PlanCache(np.zeros(batch), (None,) * batch)
 
     def take(self, index: NDArray[np.int64]) -> PlanCache:
-        return PlanCache(self.key[index], self.key_valid[index], self.goal[index],
-                         self.age_s[index], tuple(self.grids[i] for i in np.asarray(index)))
+        return PlanCache(self.age_s[index], tuple(self.grids[i] for i in np.asarray(index)))
 
 
 def _grid_for(static: FloatArray, p: FloatArray, goal: FloatArray, cell_m: float,
@@ -263,27 +272,22 @@ def update_plans(cache: PlanCache, rows: NDArray[np.int64], ellipses: FloatArray
                  core_m: float, soft_m: float, dt_s: float) -> PlanCache:
     """The cache one tick (dt_s) later, with the plans of `rows` made again where there is
     none, the target moved or the robot left its grid, and, at most every REPLAN_S, where
-    their static obstacles (`ellipses` (B, M, 5) where `static` (B, M)) changed by more than
-    _KEY_TOLERANCE_M."""
-    b, m = static.shape
-    if cache.key.shape[1] != m:  # another obstacle count: the key cannot be compared
-        cache = PlanCache(np.zeros((b, m, 5)), np.zeros((b, m), bool), cache.goal,
-                          cache.age_s, (None,) * b)
-    key, key_valid, goals = cache.key.copy(), cache.key_valid.copy(), cache.goal.copy()
+    their static obstacles (`ellipses` (B, M, 5) where `static` (B, M)) changed (in number,
+    or one by more than _KEY_TOLERANCE_M)."""
     age = cache.age_s + dt_s
     grids = list(cache.grids)
     for r in rows:
         grid = grids[r]
-        stale = grid is None or not np.all(np.abs(goals[r] - goal[r]) <= 1e-9)
+        obstacles = np.ascontiguousarray(ellipses[r][static[r]], dtype=np.float64)
+        stale = grid is None or not np.all(np.abs(grid.goal - goal[r]) <= 1e-9)
         if not stale and grid is not None:
-            inside = (p[r] - grid[0]) / grid[1]
+            inside = (p[r] - grid.origin) / grid.cell_m
             stale = bool(np.any(inside < 1.0) or np.any(inside > GRID_N - 1.0))
-        if not stale and age[r] >= REPLAN_S - 1e-9:
-            stale = bool(np.any(key_valid[r] != static[r]) or not np.all(
-                np.abs(key[r] - ellipses[r])[static[r]] <= _KEY_TOLERANCE_M))
+            if not stale and age[r] >= REPLAN_S - 1e-9:
+                stale = (grid.obstacles.shape != obstacles.shape or not np.all(
+                    np.abs(grid.obstacles - obstacles) <= _KEY_TOLERANCE_M))
         if not stale:
             continue
-        obstacles = np.ascontiguousarray(ellipses[r][static[r]], dtype=np.float64)
         origin, cell = _grid_for(obstacles, p[r], goal[r], cell_m, soft_m)
         distance, weight = np.empty((GRID_N, GRID_N)), np.empty((GRID_N, GRID_N))
         rasterise(obstacles, origin, cell, core_m, soft_m, distance, weight)
@@ -291,9 +295,9 @@ def update_plans(cache: PlanCache, rows: NDArray[np.int64], ellipses: FloatArray
         gi = min(max(int((goal[r, 1] - origin[1]) / cell), 0), GRID_N - 1)
         gj = min(max(int((goal[r, 0] - origin[0]) / cell), 0), GRID_N - 1)
         cost_to_go(weight, gi, gj, field)
-        grids[r] = (origin, cell, distance, field)
-        key[r], key_valid[r], goals[r], age[r] = ellipses[r], static[r], goal[r], 0.0
-    return PlanCache(key, key_valid, goals, age, tuple(grids))
+        grids[r] = Grid(origin, cell, distance, field, obstacles, goal[r].copy())
+        age[r] = 0.0
+    return PlanCache(age, tuple(grids))
 
 
 def aim_points(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: FloatArray,
@@ -304,8 +308,8 @@ def aim_points(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: F
         grid = cache.grids[r]
         if grid is None:
             continue
-        origin, cell, distance, field = grid
-        steps = max(1, math.ceil(lookahead_m / cell))
-        out[r] = aim_point(field, distance, origin, cell, np.ascontiguousarray(p[r]),
-                           np.ascontiguousarray(goal[r]), steps, clear_m)
+        steps = max(1, math.ceil(lookahead_m / grid.cell_m))
+        out[r] = aim_point(grid.field, grid.distance, grid.origin, grid.cell_m,
+                           np.ascontiguousarray(p[r]), np.ascontiguousarray(goal[r]), steps,
+                           clear_m)
     return out
