@@ -10,7 +10,6 @@ import numpy as np
 
 from lcnav.bench import make_scenario
 from lcnav_core.navigator import NavigatorParams, NavigatorState, navigator_step
-from lcnav_core.plan import PlanCache
 from lcnav_core.sim import build_world
 from lcnav_core.world_tick import TickCommands, world_reset, world_tick
 
@@ -19,10 +18,12 @@ FAMILIES = ("random", "clutter", "walls", "movers", "narrow", "near-target")
 
 def _same(a: object, b: object) -> bool:
     """Bit for bit: equal values and dtypes (nan equal to nan), through the caches' nested
-    dataclasses and tuples."""
+    dataclasses and tuples (a plan's grid is a NamedTuple, None before the first)."""
     if dataclasses.is_dataclass(a) and dataclasses.is_dataclass(b):
         return all(_same(getattr(a, f.name), getattr(b, f.name))
                    for f in dataclasses.fields(a))
+    if a is None or b is None:
+        return a is b
     if isinstance(a, tuple) and isinstance(b, tuple):
         return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
     x, y = np.asarray(a), np.asarray(b)
@@ -41,19 +42,7 @@ def _check_row(batch_out: tuple[object, ...], alone_out: tuple[object, ...], row
             # The caches (groups, plan) have a take(); the per-robot arrays a row.
             mine = value.take(np.array([row])) if hasattr(value, "take") and not isinstance(
                 value, np.ndarray) else value[row:row + 1]
-            if f.name == "plan":
-                assert _same_plan(mine, value_1), f"tick {tick}: state.plan"
-            else:
-                assert _same(mine, value_1), f"tick {tick}: {kind}.{f.name}"
-
-
-def _same_plan(a: PlanCache, b: PlanCache) -> bool:
-    """One robot's plan: the same grid (or none yet) and, once it has one, the same record
-    of what it was made from (before the first plan the record is not read)."""
-    if not _same(a.grids, b.grids):
-        return False
-    return a.grids[0] is None or all(_same(getattr(a, f), getattr(b, f))
-                                     for f in ("key", "key_valid", "goal", "age_s"))
+            assert _same(mine, value_1), f"tick {tick}: {kind}.{f.name}"
 
 
 def test_a_robot_alone_equals_itself_in_a_varied_batch() -> None:
