@@ -35,7 +35,7 @@ import numpy as np
 from numba import types
 from numpy.typing import NDArray
 
-from lcnav_core.kernels import F1, F2, F2W
+from lcnav_core.kernels import B1, F1, F2, F2W
 from lcnav_core.kernels import kernel as _kernel
 
 FloatArray = NDArray[np.float64]
@@ -221,6 +221,37 @@ def aim_point(field: FloatArray, distance: FloatArray, origin: FloatArray, cell_
     return goal[0], goal[1]
 
 
+@_kernel(types.boolean(F1, types.float64, F2, F1, types.boolean, F2, B1, types.float64,
+                        types.float64, types.float64, types.float64))
+def plan_stale(origin: FloatArray, cell_m: float, obstacles: FloatArray, plan_goal: FloatArray,
+               due: bool, ellipses: FloatArray, static: BoolArray, px: float, py: float,
+               gx: float, gy: float) -> bool:
+    """Whether a robot's plan (its grid's `origin` and `cell_m`, the obstacles (K, 5) and the
+    target it was made for) must be made again: the target (gx, gy) moved, the robot (px,
+    py) left the grid, or, when `due` (REPLAN_S since the plan), its static obstacles
+    (`ellipses` (M, 5) where `static` (M,)) changed in number or one by more than
+    _KEY_TOLERANCE_M. One compiled call per robot and tick: the numpy checks cost more than
+    the whole navigator step."""
+    if not (abs(plan_goal[0] - gx) <= 1e-9 and abs(plan_goal[1] - gy) <= 1e-9):
+        return True
+    for inside in ((px - origin[0]) / cell_m, (py - origin[1]) / cell_m):
+        if inside < 1.0 or inside > GRID_N - 1.0:
+            return True
+    if not due:
+        return False
+    k = 0
+    for j in range(static.shape[0]):
+        if not static[j]:
+            continue
+        if k >= obstacles.shape[0]:
+            return True
+        for q in range(5):
+            if not abs(obstacles[k, q] - ellipses[j, q]) <= _KEY_TOLERANCE_M:
+                return True
+        k += 1
+    return bool(k != obstacles.shape[0])
+
+
 class Grid(NamedTuple):
     """One robot's plan: the grid's corner `origin` (2,) and `cell_m`, the distance from
     each cell to the obstacles and the cost-to-go (N, N), and the static obstacles (K, 5) and
@@ -278,18 +309,16 @@ def update_plans(cache: PlanCache, rows: NDArray[np.int64], ellipses: FloatArray
     age = cache.age_s.copy()
     age[rows] += dt_s
     grids = list(cache.grids)
+    ellipses = np.ascontiguousarray(ellipses, dtype=np.float64)
+    static = np.ascontiguousarray(static, dtype=bool)
     for r in rows:
         grid = grids[r]
-        obstacles = np.ascontiguousarray(ellipses[r][static[r]], dtype=np.float64)
-        stale = grid is None or not np.all(np.abs(grid.goal - goal[r]) <= 1e-9)
-        if not stale and grid is not None:
-            inside = (p[r] - grid.origin) / grid.cell_m
-            stale = bool(np.any(inside < 1.0) or np.any(inside > GRID_N - 1.0))
-            if not stale and age[r] >= REPLAN_S - 1e-9:
-                stale = (grid.obstacles.shape != obstacles.shape or not np.all(
-                    np.abs(grid.obstacles - obstacles) <= _KEY_TOLERANCE_M))
-        if not stale:
+        if grid is not None and not plan_stale(
+                grid.origin, grid.cell_m, grid.obstacles, grid.goal,
+                bool(age[r] >= REPLAN_S - 1e-9), ellipses[r], static[r], float(p[r, 0]),
+                float(p[r, 1]), float(goal[r, 0]), float(goal[r, 1])):
             continue
+        obstacles = np.ascontiguousarray(ellipses[r][static[r]], dtype=np.float64)
         origin, cell = _grid_for(obstacles, p[r], goal[r], cell_m, soft_m)
         distance, weight = np.empty((GRID_N, GRID_N)), np.empty((GRID_N, GRID_N))
         rasterise(obstacles, origin, cell, core_m, soft_m, distance, weight)
@@ -306,12 +335,13 @@ def aim_points(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: F
                lookahead_m: float, clear_m: float) -> FloatArray:
     """The aim point (B, 2) of each robot of `rows` (others: their goal)."""
     out = np.array(goal, dtype=np.float64, copy=True)
+    # Contiguous once, so that each row is a view rather than a copy per robot.
+    p, goal = np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(goal, np.float64)
     for r in rows:
         grid = cache.grids[r]
         if grid is None:
             continue
         steps = max(1, math.ceil(lookahead_m / grid.cell_m))
-        out[r] = aim_point(grid.field, grid.distance, grid.origin, grid.cell_m,
-                           np.ascontiguousarray(p[r]), np.ascontiguousarray(goal[r]), steps,
-                           clear_m)
+        out[r] = aim_point(grid.field, grid.distance, grid.origin, grid.cell_m, p[r],
+                           goal[r], steps, clear_m)
     return out
