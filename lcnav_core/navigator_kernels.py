@@ -7,9 +7,12 @@ robot, calls one helper per SPEC step in SPEC order; each robot's result depends
 inputs only, so a lone robot equals the same robot inside any batch, bit for bit.
 
 The arithmetic follows the numpy formulation it replaced operation for operation (the same
-expressions in the same order, `x**3.0` as numpy's pow), so both agree to the last bit where
-the libm calls agree. Parameters come in one float vector (`navigator_vector`, indices
-below); lcnav's additions arrive already gated by `method` (0 when method = paper).
+expressions in the same order, `x**3.0` as numpy's pow). Checked against it on every tick
+of closed-loop runs of every family, the discrete outcomes (controller, obstacle, direction,
+phase, events, filter codes) were identical and the floats within 3e-14: numpy's 2 x 2
+matmul (BLAS, fused multiply-adds) and its pairwise sums round differently in the last bit.
+Parameters come in one float vector (`navigator_vector`, indices below); lcnav's additions
+arrive already gated by `method` (0 when method = paper).
 """
 
 from __future__ import annotations
