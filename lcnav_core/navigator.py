@@ -360,32 +360,37 @@ class _Constants:
     """The kernel's constant inputs for the last parameter set, by identity: hashing a
     NavigatorParams (50 fields) for an lru_cache costs more than one robot's whole step."""
 
-    params: ClassVar[NavigatorParams | None] = None
-    vectors: ClassVar[tuple[FloatArray, FloatArray]] = (np.zeros(0), np.zeros(0))
+    # (params, (navigator vector, filter vector)), replaced as one tuple so that a thread
+    # never reads one parameter set's vectors under another's identity.
+    last: ClassVar[tuple[NavigatorParams | None, tuple[FloatArray, FloatArray]]] = (
+        None, (np.zeros(0), np.zeros(0)))
     fills: ClassVar[dict[tuple[int, bool, bool], tuple[Any, ...]]] = {}
 
     @classmethod
     def vectors_for(cls, params: NavigatorParams) -> tuple[FloatArray, FloatArray]:
-        if params is not cls.params:
+        known, vectors = cls.last
+        if params is not known:
             limits = filter_limits(params).vector()
             limits.flags.writeable = False
-            cls.params, cls.vectors = params, (navigator_vector(params), limits)
-        return cls.vectors
+            vectors = (navigator_vector(params), limits)
+            cls.last = (params, vectors)
+        return vectors
 
     @classmethod
     def fill(cls, batch: int, adaptive: bool, safety: bool) -> tuple[Any, ...]:
         """Read-only per-robot modes, an empty scan and no robot planning, for a batch
         (shared, never written)."""
         key = (batch, adaptive, safety)
-        if key not in cls.fills:
+        arrays = cls.fills.get(key)
+        if arrays is None:
             if len(cls.fills) > 64:
-                cls.fills.clear()
+                cls.fills = {}
             arrays = (np.full(batch, adaptive), np.full(batch, safety), np.zeros((batch, 0, 2)),
                       np.zeros((batch, 0), dtype=bool), np.zeros(batch, dtype=bool))
             for a in arrays:
                 a.flags.writeable = False
             cls.fills[key] = arrays
-        return cls.fills[key]
+        return arrays
 
 
 def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target: FloatArray,
