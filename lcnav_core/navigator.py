@@ -402,6 +402,14 @@ def _toward_nearer_end(obstacles: Obstacles, parents: IntArray, chain: IntArray,
     return np.where(np.all(np.isinf(way), axis=1), fallback, toward)
 
 
+def _slow(velocity: FloatArray, params: NavigatorParams) -> BoolArray:
+    """Obstacles (velocity (B, M, 2)) a planning robot counts as static: as the safety
+    layer does, slower than filter_mover_min_speed_m_s (an estimate of a static obstacle
+    reads up to that; 1 cm/s at least)."""
+    speed = np.hypot(velocity[..., 0], velocity[..., 1])
+    return np.asarray(speed <= max(0.01, params.filter_mover_min_speed_m_s), dtype=bool)
+
+
 def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target: FloatArray,
               params: NavigatorParams) -> tuple[FloatArray, BoolArray, PlanCache]:
     """lcnav's path over known walls (before SPEC step 1, lcnav_core.plan): a robot that
@@ -419,8 +427,7 @@ def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target
     if not np.any(planned):
         return target, planned, plan
     rows = np.nonzero(planned)[0]
-    speed = np.hypot(obstacles.velocity[..., 0], obstacles.velocity[..., 1])
-    static = obstacles.valid & ~(speed > 0.01)
+    static = obstacles.valid & _slow(obstacles.velocity, params)
     radius = params.robot_radius_m
     plan = update_plans(plan, rows, obstacles.ellipses, static, p, target[:, :2],
                         params.plan_cell_m, radius, params.influence_m, params.dt_s)
@@ -841,7 +848,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     ei = influence_ellipses(view.ellipses, params)  # step 1
     constrained = _constrained_obstacles(view, ei, p, aim, to_aim, d_aim, params)  # 2
     if np.any(planned):  # the path goes round the static obstacles; the cycles, movers
-        constrained &= ~(planned[:, None] & ~moving)
+        constrained &= ~(planned[:, None] & _slow(view.velocity, params))
     avoiding, controller = _select_action(constrained, reached)  # 3
     d_ro_all, delta_all = _penetrations(view, ei, p)  # for steps 4, 6 (chains) and 13
     avoided = _avoided_obstacle(view, ei, constrained, avoiding, was_avoiding, d_ro_all,

@@ -28,8 +28,9 @@ and the safety layer guards every obstacle as before.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 from numba import types
@@ -39,6 +40,7 @@ from lcnav_core.kernels import F1, F2, F2W
 from lcnav_core.kernels import kernel as _kernel
 
 FloatArray = NDArray[np.float64]
+_pair = cast(Callable[..., Any], types.UniTuple)
 BoolArray = NDArray[np.bool_]
 
 GRID_N = 160  # cells per side (the cell grows when the known world is wider than N cells)
@@ -55,9 +57,10 @@ def rasterise(ellipses: FloatArray, origin: FloatArray, cell_m: float, core_m: f
     """distance (N, N) (row = y, column = x; cell (i, j) centred at origin + (j + 0.5,
     i + 0.5) cell) from each cell's centre to the nearest of the ellipses (K, 5), and the
     cell's weight: W_CORE within core_m (contact), rising as the square from 1 + W_NEAR to 1
-    between core_m and soft_m, 1 beyond (so a path keeps to the middle of a gap). The distance to an ellipse is measured to points of its boundary
-    at most half a cell apart (the ellipse grown on both axes, as the ellipse of influence
-    is, is not its offset: round a thin link's end it is too thin), 0 inside it."""
+    between core_m and soft_m, 1 beyond (so a path keeps to the middle of a gap). The
+    distance to an ellipse is measured to points of its boundary at most half a cell apart
+    (the ellipse grown on both axes, as the ellipse of influence is, is not its offset:
+    round a thin link's end it is too thin), 0 inside it."""
     n = weight.shape[0]
     dist = np.full((n, n), np.inf)
     reach = int(soft_m / cell_m) + 2
@@ -162,8 +165,7 @@ def cost_to_go(weight: FloatArray, gi: int, gj: int, field: FloatArray) -> None:
                     keys[pos], cells[pos] = nd, ni * n + nj
 
 
-@_kernel(types.UniTuple(types.float64, 2)(F2, F2, F1, types.float64, F1, F1, types.int64,
-                                          types.float64))
+@_kernel(_pair(types.float64, 2)(F2, F2, F1, types.float64, F1, F1, types.int64, types.float64))
 def aim_point(field: FloatArray, distance: FloatArray, origin: FloatArray, cell_m: float,
               p: FloatArray, goal: FloatArray, steps: int, clear_m: float) -> tuple[float, float]:
     """The point the robot at p (2,) aims at: the farthest of the first `steps` cells of the
