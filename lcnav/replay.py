@@ -25,6 +25,7 @@ from typing import Any
 
 from mcap.reader import make_reader
 
+from lcnav_core import estimation
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.navigator import NavigatorParams
 from lcnav_core.scenario import Scenario, load_scenario
@@ -130,8 +131,10 @@ def make_node(name: str, scenario: Scenario, mode: str, *, params: NavigatorPara
         return NavigatorNode(params if params is not None else scenario.navigator,
                              scenario.sensor.sigma_m, lockstep=mode == "lockstep",
                              vehicle_limits=vehicle_limits)
-    if name == "estimator":
-        return EstimatorNode(scenario.sensor.sigma_m)
+    if name == "estimator":  # walls as chains exactly when the navigator uses them
+        navigator = params if params is not None else scenario.navigator
+        return EstimatorNode(scenario.sensor.sigma_m,
+                             chain_cell_m=estimation.chain_cell_for(navigator))
     raise LcnavInputError(f"--node {name!r}: replay knows {', '.join(NODES)}")
 
 

@@ -899,17 +899,26 @@ CHAIN_EMPTY_LEVEL = 0.35  # mostly free space: the median of (p - c)^T Q (p - c)
 _CHAIN_HALF_WIDTH_M = 0.05  # a link's box is at least this half-thick (a face is a line)
 
 
-def chained_tracks(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
-                   cell_m: float) -> list[tuple[int, FloatArray, FloatArray]]:
-    """The navigator's (id, ellipse, velocity) of the tracks, with walls replaced by the
-    links round their points (`lcnav_core.chains.point_links` on a `cell_m` grid; ids
-    `chains.link_id(track id, k)`, so `chains.parent_ids` finds the wall; velocity 0). A wall
-    is a track the estimator calls static whose points extend over CHAIN_LENGTH_MIN_M along
-    its axis, or over CHAIN_EMPTY_EXTENT_M with its ellipse mostly free space
-    (CHAIN_EMPTY_LEVEL). One ellipse round a wall overhangs its ends by a fifth
-    of its length and closes the openings beside them; a track merged over a corner is
-    worse. Tracks with ids from `chains.PARENT_ID_MAX` on stay one ellipse (their links' ids
-    would leave the links' range). `cell_m` 0: the tracks unchanged."""
+def chain_cell_for(navigator: Any) -> float:
+    """The `cell_m` of `chained_estimates` for a navigator's parameters
+    (`navigator.NavigatorParams`): CHAIN_CELL_M when it uses chains (lcnav's method with
+    `chain_link_m` > 0), 0 under the printed method, whose walls are one ellipse."""
+    return CHAIN_CELL_M if navigator.lcnav and navigator.chain_link_m > 0 else 0.0
+
+
+def chained_estimates(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
+                      cell_m: float) -> tuple[TrackEstimate, ...]:
+    """The tracks, with walls replaced by the links round their points
+    (`lcnav_core.chains.point_links` on a `cell_m` grid), each a `TrackEstimate` with id
+    `chains.link_id(track id, k)` (so `chains.parent_ids` finds the wall), velocity 0 and
+    the wall's covariance, point count and last time seen. A wall is a track the estimator
+    calls static whose points extend over CHAIN_LENGTH_MIN_M along its axis, or over
+    CHAIN_EMPTY_EXTENT_M with its ellipse mostly free space (CHAIN_EMPTY_LEVEL). One ellipse
+    round a wall overhangs its ends by a fifth of its length and closes the openings beside
+    them; a track merged over a corner is worse. The links are static: the velocity estimate
+    of a wall the estimator calls static is noise, which would make them movers to the
+    navigator. Tracks with ids from `chains.PARENT_ID_MAX` on stay one ellipse (their links'
+    ids would leave the links' range). `cell_m` 0: the tracks unchanged."""
     from lcnav_core.chains import PARENT_ID_MAX, link_id, point_links
 
     candidate = [row for row, tr in enumerate(tracks)
@@ -933,12 +942,15 @@ def chained_tracks(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
         links, owner, _ = point_links(state.pt_xy[take], state.pt_id[take], cell_m,
                                       _CHAIN_HALF_WIDTH_M)
         links_of = {tid: links[owner == tid] for tid in walls}
-    out: list[tuple[int, FloatArray, FloatArray]] = []
-    still = np.zeros(2)  # a wall the estimator calls static is (its velocity estimate is
-    # noise, which would make the links movers to the navigator)
+    if not links_of:
+        return tracks
+    out: list[TrackEstimate] = []
     for tr in tracks:
-        if tr.id in links_of:
-            out.extend((link_id(tr.id, k), link, still) for k, link in enumerate(links_of[tr.id]))
-        else:
-            out.append((tr.id, tr.ellipse, tr.velocity_m_s))
-    return out
+        if tr.id not in links_of:
+            out.append(tr)
+            continue
+        out.extend(TrackEstimate(id=link_id(tr.id, k), ellipse=link, covariance=tr.covariance,
+                                 n_points=tr.n_points, last_seen_s=tr.last_seen_s,
+                                 velocity_m_s=np.zeros(2))
+                   for k, link in enumerate(links_of[tr.id]))
+    return tuple(out)

@@ -132,7 +132,7 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
         est_params = estimator_params or estimation.EstimatorParams()
         estimators = {i: estimation.initial_state() for i in range(batch)}
         # lcnav: long tracks as chains of links, as truth perception's long shapes.
-        chain_cell_m = estimation.CHAIN_CELL_M if base.lcnav and base.chain_link_m > 0 else 0.0
+        chain_cell_m = estimation.chain_cell_for(base)
     elif perception != "truth":
         raise LcnavInputError(f"perception must be one of truth, estimated; got {perception!r}")
 
@@ -194,11 +194,11 @@ def _estimated(alive: IntArray, scans: Sequence[Scan | None], world: WorldModel,
                estimators: dict[int, Any], est_params: Any, chain_cell_m: float,
                ) -> tuple[Obstacles, FloatArray, NDArray[np.bool_]]:
     """`estimated` perception for every running robot: the world's scan into its estimator,
-    its long tracks as links on a `chain_cell_m` grid (`estimation.chained_tracks`; 0: off).
+    its walls as links on a `chain_cell_m` grid (`estimation.chained_estimates`; 0: off).
     Also the scans' hits in the world frame (B, N, 2) and their mask, for the safety layer."""
     from lcnav_core import estimation  # only `estimated` perception needs it
 
-    per_robot: list[Sequence[TrackTuple]] = []
+    per_robot: list[list[TrackTuple]] = []
     points = np.zeros((alive.size, world.sensor.beams, 2))
     hits = np.zeros((alive.size, world.sensor.beams), dtype=bool)
     for row, ep in enumerate(alive):
@@ -206,7 +206,8 @@ def _estimated(alive: IntArray, scans: Sequence[Scan | None], world: WorldModel,
         assert scan is not None  # every running robot has one
         estimators[int(ep)], found = estimation.estimator_step(estimators[int(ep)], scan,
                                                                est_params)
-        per_robot.append(estimation.chained_tracks(estimators[int(ep)], found, chain_cell_m))
+        found = estimation.chained_estimates(estimators[int(ep)], found, chain_cell_m)
+        per_robot.append([(tr.id, tr.ellipse, tr.velocity_m_s) for tr in found])
         pts = scan.points_world()
         points[row, :len(pts)], hits[row, :len(pts)] = pts, True
     return obstacles_from_tracks(per_robot), points, hits

@@ -21,15 +21,20 @@ from services.service import parse, service_parser, stop_event
 class EstimatorNode(NodeBase):
     """The estimator service's logic (services/runner.py): scans in, obstacles out.
 
-    ``sigma_m``: the scans' range noise, m; ``params``: the estimator's parameters."""
+    ``sigma_m``: the scans' range noise, m; ``params``: the estimator's parameters;
+    ``chain_cell_m``: walls are published as the links round their points on this grid
+    (`estimation.chained_estimates`, `estimation.chain_cell_for` the scenario's navigator;
+    0: every track one ellipse)."""
 
     service = "estimator"
     subscriptions = (Subscription("scan"),)
     publications = (("obstacles", None),)
 
     def __init__(self, sigma_m: float,
-                 params: estimation.EstimatorParams | None = None) -> None:
+                 params: estimation.EstimatorParams | None = None,
+                 chain_cell_m: float = 0.0) -> None:
         self.sigma_m = sigma_m
+        self.chain_cell_m = chain_cell_m
         self.params = params if params is not None else estimation.EstimatorParams()
         self.state = estimation.initial_state()
 
@@ -40,6 +45,7 @@ class EstimatorNode(NodeBase):
             try:
                 scan = convert.scan_from_msg(msg, self.sigma_m)
                 self.state, tracks = estimation.estimator_step(self.state, scan, self.params)
+                tracks = estimation.chained_estimates(self.state, tracks, self.chain_cell_m)
             except LcnavInputError as exc:  # e.g. a scan older than the last one
                 out.drops.append(("scan", f"scan: {exc}"[:120]))
                 continue
@@ -53,7 +59,8 @@ class EstimatorNode(NodeBase):
 def main(argv: Sequence[str] | None = None) -> int:
     args, scenario = parse(service_parser("estimator", __doc__.split("\n\n")[0]), argv)
     assert scenario is not None
-    node = EstimatorNode(scenario.sensor.sigma_m)
+    node = EstimatorNode(scenario.sensor.sigma_m,
+                         chain_cell_m=estimation.chain_cell_for(scenario.navigator))
     return run_node(node, transport.config_from_args(args), args.robot, stop_event())
 
 

@@ -1,0 +1,232 @@
+"""The path over known walls (lcnav_core.plan), walls from the estimator's points
+(chains.point_links, estimation.chained_estimates): kernels against hand-derived values,
+and whole runs through a barrier's opening, a corridor and out of a U."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+
+from lcnav_core.chains import parent_ids, point_links
+from lcnav_core.geometry import ellipse_level
+from lcnav_core.plan import (
+    GRID_N,
+    W_CORE,
+    W_FREE,
+    W_NEAR,
+    PlanCache,
+    aim_points,
+    cost_to_go,
+    rasterise,
+    update_plans,
+)
+from lcnav_core.scenario import Scenario, scenario_from_mapping
+from lcnav_core.sim import run_one
+
+
+def test_the_cost_to_go_of_a_free_grid_is_the_octile_distance() -> None:
+    n = 21
+    field = np.empty((n, n))
+    cost_to_go(np.ones((n, n)), 10, 4, field)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    di, dj = np.abs(i - 10), np.abs(j - 4)
+    octile = np.maximum(di, dj) + (math.sqrt(2.0) - 1.0) * np.minimum(di, dj)
+    assert np.allclose(field, octile, atol=1e-9)
+
+
+def test_a_heavy_cell_costs_its_weight() -> None:
+    """Three cells in a row, the middle one weighing 5: from the left cell to the right one
+    the straight way costs 0.5 (1 + 5) x 2 = 6; round it (two diagonal steps through a
+    corner cell of weight 1) 2 sqrt(2) = 2.83, unless the corners weigh 1000."""
+    weight = np.ones((3, 3))
+    weight[1, 1] = 5.0
+    field = np.empty((3, 3))
+    cost_to_go(weight, 1, 0, field)
+    assert math.isclose(field[1, 2], 2.0 * math.sqrt(2.0), rel_tol=1e-12)
+    weight[0, :] = weight[2, :] = 1000.0  # only the straight way is cheap now
+    cost_to_go(weight, 1, 0, field)
+    assert math.isclose(field[1, 2], 6.0, rel_tol=1e-12)
+
+
+def test_the_distance_to_a_circle_and_the_weights() -> None:
+    """A circle of radius 1 at (5, 5) on a 0.1 m grid: each cell's distance is |c - centre|
+    - 1 outside, over by at most half the boundary samples' spacing (half a cell) and never
+    under, 0 inside; weights W_CORE within 0.3 m, 1 + W_NEAR ((0.6 - d) / 0.3)^2 to 0.6 m, 1
+    beyond."""
+    n = 100
+    origin = np.zeros(2)
+    distance, weight = np.empty((n, n)), np.empty((n, n))
+    rasterise(np.array([[5.0, 5.0, 1.0, 1.0, 0.0]]), origin, 0.1, 0.3, 0.6, distance, weight)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    r = np.hypot((j + 0.5) * 0.1 - 5.0, (i + 0.5) * 0.1 - 5.0)
+    near = (r > 1.0) & (r < 1.6)
+    over = distance[near] - (r[near] - 1.0)
+    assert np.all(over >= -1e-12) and np.all(over <= 0.25 * 0.1)
+    assert np.all(distance[r < 0.999] == 0.0)
+    d = distance
+    assert np.all(weight[d <= 0.3] == W_CORE)
+    mid = (d > 0.3) & (d < 0.6)
+    assert np.allclose(weight[mid], W_FREE + W_NEAR * ((0.6 - d[mid]) / 0.3) ** 2)
+    assert np.all(weight[(d >= 0.6) & np.isfinite(d)] == W_FREE)
+
+
+def wall_links(x0: float, x1: float, y: float) -> np.ndarray:
+    """A 0.3 m thick horizontal wall from x0 to x1 at height y as 1 m links."""
+    xs = np.arange(x0 + 0.5, x1, 1.0)
+    return np.array([[x, y, 0.75, 0.2, 0.0] for x in xs])
+
+
+def test_the_aim_goes_round_a_wall_never_through_it() -> None:
+    """A wall from x = -5 to 3 across the way from (0, -3) to (0, 3): the aim is on the
+    wall's open (right) end's side, within the look-ahead's cells, and the robot sees it in a
+    straight line clear of the wall by R_R; with no wall, the aim is the target itself once
+    it is within the look-ahead."""
+    wall = wall_links(-5.0, 3.0, 0.0)
+    p, goal = np.array([[0.0, -3.0]]), np.array([[0.0, 3.0]])
+    rows = np.array([0])
+    cache = update_plans(PlanCache.empty(1), rows, wall[None], np.ones((1, len(wall)), bool),
+                         p, goal, 0.15, 0.3, 0.6, 0.05)
+    aim = aim_points(cache, rows, p, goal, 2.5, 0.4)[0]
+    # Within the look-ahead's cells (2.5 m of them, a diagonal step sqrt(2) cells long).
+    assert aim[0] > 0.5 and np.hypot(*(aim - p[0])) <= 2.5 * math.sqrt(2.0) + 0.2
+    seg = p[0] + np.linspace(0.0, 1.0, 200)[:, None] * (aim - p[0])
+    assert np.all(ellipse_level(seg[:, None, :], wall[None, :, :] + [0, 0, 0.3, 0.3, 0]) > 1.0)
+    near = np.array([[0.0, 1.5]])
+    free = update_plans(PlanCache.empty(1), rows, np.ones((1, 1, 5)), np.zeros((1, 1), bool),
+                        near, goal, 0.15, 0.3, 0.6, 0.05)
+    assert np.array_equal(aim_points(free, rows, near, goal, 2.5, 0.4)[0], goal[0])
+
+
+def test_a_plan_is_made_again_only_on_a_change_and_at_most_every_half_second() -> None:
+    wall = wall_links(-5.0, 3.0, 0.0)[None]
+    valid = np.ones(wall.shape[:2], bool)
+    p, goal, rows = np.array([[0.0, -3.0]]), np.array([[0.0, 3.0]]), np.array([0])
+    first = update_plans(PlanCache.empty(1), rows, wall, valid, p, goal, 0.15, 0.3, 0.6, 0.05)
+    same = update_plans(first, rows, wall, valid, p, goal, 0.15, 0.3, 0.6, 0.05)
+    assert same.grids[0] is first.grids[0]
+    moved = wall.copy()
+    moved[0, -1, 0] += 0.5  # the wall's last link grows
+    soon = update_plans(first, rows, moved, valid, p, goal, 0.15, 0.3, 0.6, 0.05)
+    assert soon.grids[0] is first.grids[0]  # 0.1 s after the plan: kept
+    later = dataclasses.replace(first, age_s=np.array([0.5]))
+    again = update_plans(later, rows, moved, valid, p, goal, 0.15, 0.3, 0.6, 0.05)
+    assert again.grids[0] is not first.grids[0] and again.age_s[0] == 0.0
+    target_moved = update_plans(first, rows, wall, valid, p, goal + 1.0, 0.15, 0.3, 0.6, 0.05)
+    assert target_moved.grids[0] is not first.grids[0]  # at once
+    cell = target_moved.grids[0]
+    assert cell is not None and cell.distance.shape == (GRID_N, GRID_N)
+
+
+def test_point_links_of_a_seen_face_and_a_corner() -> None:
+    """A wall's seen face from x = 0 to 5 at y = 0.3 and a corridor's side from (0.1, 0.3)
+    to (0.1, 2) merged into one track: links along both arms that hold every point, none
+    more than 0.15 m from the points across them, the face's far end overhung by 0.05 x
+    the 1 m cell at most."""
+    x = np.linspace(0.0, 5.0, 200)
+    face = np.stack([x, np.full_like(x, 0.3)], axis=-1)
+    side = np.stack([np.full(50, 0.1), np.linspace(0.3, 2.0, 50)], axis=-1)
+    pts = np.concatenate([face, side])
+    links, owner, thick = point_links(pts, np.full(len(pts), 7), 1.0, 0.05)
+    assert np.all(owner == 7) and thick.shape == (8,)
+    assert np.all(np.any(ellipse_level(pts[:, None, :], links[None]) <= 1.0 + 1e-9, axis=1))
+    reach = np.max(links[:, 0] + links[:, 2] * np.abs(np.cos(links[:, 4])))
+    assert reach - 5.0 <= 0.05 + 1e-9
+    # Across: past the corner no link bulges more than 0.15 m off the face, and the corner's
+    # quarter-metre cells less than 0.3 m.
+    face_links = (np.abs(np.cos(links[:, 4])) > 0.9) & (links[:, 0] > 0.5)
+    assert np.all(np.abs(links[face_links, 1] - 0.3) + links[face_links, 3] <= 0.15)
+    corner = np.hypot(links[:, 0] - 0.1, links[:, 1] - 0.3) < 0.5
+    assert np.any(corner) and np.all(links[corner, 3] < 0.3)
+    assert np.any(np.abs(np.sin(links[:, 4])) > 0.9)  # links along the side too
+
+
+def boxed(obstacles: list[dict[str, Any]], start: tuple[float, float, float],
+          target: tuple[float, float], side: float = 12.0, timeout_s: float = 90.0,
+          ) -> Scenario:
+    """A side x side arena walled by 0.1 m rectangles, with `obstacles` inside."""
+    t = 0.1
+
+    def rect(x0: float, y0: float, x1: float, y1: float) -> dict[str, Any]:
+        return {"rectangle": {"x_m": 0.5 * (x0 + x1), "y_m": 0.5 * (y0 + y1),
+                              "length_m": x1 - x0, "width_m": y1 - y0, "angle_rad": 0.0}}
+
+    border = [rect(0, 0, side, t), rect(0, side - t, side, side), rect(0, t, t, side - t),
+              rect(side - t, t, side, side - t)]
+    return scenario_from_mapping({
+        "name": "walls-test", "arena": [0, 0, side, side], "timeout_s": timeout_s,
+        "robot": {"x_m": start[0], "y_m": start[1], "theta_rad": start[2]},
+        "target": {"x_m": target[0], "y_m": target[1], "radius_m": 0.2},
+        "obstacles": [*[rect(*o["box"]) for o in obstacles], *border]}, "walls-test.yaml")
+
+
+def barrier(opening: tuple[float, float], corridor_m: float = 0.0) -> list[dict[str, Any]]:
+    """A 0.3 m barrier across the 12 m arena at y = 6 with one opening (x from, to), lined
+    by a corridor of corridor_m on the target's side."""
+    lo, hi = opening
+    parts = [{"box": (0.1, 5.85, lo, 6.15)}, {"box": (hi, 5.85, 11.9, 6.15)}]
+    if corridor_m:
+        parts += [{"box": (lo - 0.3, 6.15, lo, 6.15 + corridor_m)},
+                  {"box": (hi, 6.15, hi + 0.3, 6.15 + corridor_m)}]
+    return parts
+
+
+def crossings(result: Any, y: float) -> np.ndarray:
+    """x where the path crosses the line y."""
+    xs, ys = np.asarray(result.trace["x_m"]), np.asarray(result.trace["y_m"])
+    k = np.nonzero((ys[:-1] - y) * (ys[1:] - y) <= 0.0)[0]
+    return xs[k]
+
+
+def test_through_a_barriers_one_opening() -> None:
+    """The opening (1.3 m, the robot 0.6 m) lies 7 m to the right of the straight way:
+    with the path over the known walls the robot goes through it and reaches; without the
+    plans (the limit cycles round the walls' links alone) it does not reach in the time."""
+    s = boxed(barrier((8.7, 10.0)), start=(2.0, 2.0, 0.0), target=(2.0, 10.0))
+    result = run_one(s)
+    assert result.outcome == "reached"
+    assert result.metrics["min_clearance_m"] > 0.0
+    x = crossings(result, 6.0)
+    assert len(x) and np.all((x > 8.7) & (x < 10.0))
+    nav = dataclasses.replace(s.navigator, plan_cell_m=0.0)
+    assert run_one(dataclasses.replace(s, navigator=nav)).outcome != "reached"
+
+
+@pytest.mark.parametrize("perception", ["truth", "estimated"])
+def test_a_corridor_is_traversed(perception: str) -> None:
+    """A 1.6 m opening lined by a 3 m corridor, off the straight way: the robot goes through
+    the corridor and reaches, with no contact, also with the estimator's walls (links round
+    its points) for eyes."""
+    s = boxed(barrier((6.0, 7.6), corridor_m=3.0), start=(2.0, 2.0, 0.5), target=(3.0, 10.5))
+    result = run_one(s, perception=perception)
+    assert result.outcome == "reached"
+    assert result.metrics["min_clearance_m"] > 0.0
+    x = crossings(result, 7.5)  # half-way along the corridor
+    assert len(x) and np.all((x > 6.0) & (x < 7.6))
+
+
+def test_out_of_a_u_without_contact() -> None:
+    """The robot starts inside a U (3 m deep, 2.4 m wide) facing its closed end, the target
+    beyond it: it turns out of the U and goes round, never touching it."""
+    u = [{"box": (4.5, 7.0, 7.5, 7.3)},  # the closed end, between robot and target
+         {"box": (4.5, 4.0, 4.8, 7.0)}, {"box": (7.2, 4.0, 7.5, 7.0)}]
+    s = boxed(u, start=(6.0, 5.0, math.pi / 2), target=(6.0, 10.0))
+    result = run_one(s)
+    assert result.outcome == "reached"
+    assert result.metrics["min_clearance_m"] > 0.0
+
+
+def test_the_printed_method_and_other_shapes_make_no_plan() -> None:
+    """Plans need a chain: under --method paper (walls one ellipse) or among ellipses alone
+    the navigator aims at the target itself, as before."""
+    s = boxed(barrier((8.7, 10.0)), start=(2.0, 2.0, 0.0), target=(2.0, 10.0), timeout_s=5.0)
+    paper = dataclasses.replace(s, navigator=dataclasses.replace(s.navigator, method="paper"))
+    off = dataclasses.replace(s, navigator=dataclasses.replace(s.navigator, plan_cell_m=0.0))
+    a, b = run_one(paper), run_one(dataclasses.replace(
+        paper, navigator=dataclasses.replace(paper.navigator, plan_cell_m=0.0)))
+    assert a.trace == b.trace  # the printed method ignores the plans' fields
+    assert run_one(off).trace != run_one(s).trace  # and lcnav's method uses them
+    assert np.all(parent_ids(np.array([3, 7])) == [3, 7])
