@@ -330,6 +330,7 @@ def navigator_vector(params: NavigatorParams) -> FloatArray:
     vector[nk.CHAINS] = lcnav and params.chain_link_m > 0
     vector[nk.END_GAP] = 2.0 * params.robot_radius_m + params.filter_margin_m
     vector[nk.GROUP_GAP] = 2.0 * params.influence_m
+    vector[nk.PLAN_STATIC_SPEED] = nk.plan_static_speed(params)
     vector.flags.writeable = False
     return vector
 
@@ -409,12 +410,13 @@ def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target
         return target, None, plan
     planned, static = np.empty(ids.shape[0], dtype=bool), np.empty(ids.shape, dtype=bool)
     try:
-        anyone = nk.plan_rows(obstacles.valid, ids, obstacles.velocity, planned, static)
+        anyone = nk.plan_rows(obstacles.valid, ids, obstacles.velocity,
+                              nk.plan_static_speed(params), planned, static)
     except TypeError:  # another dtype or layout
         anyone = nk.plan_rows(np.ascontiguousarray(obstacles.valid, dtype=bool),
                               np.ascontiguousarray(ids, dtype=np.int64),
                               np.ascontiguousarray(obstacles.velocity, dtype=np.float64),
-                              planned, static)
+                              nk.plan_static_speed(params), planned, static)
     if not anyone:
         return target, None, plan
     rows = np.nonzero(planned)[0]

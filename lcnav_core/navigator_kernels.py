@@ -18,6 +18,7 @@ arrive already gated by `method` (0 when method = paper).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numba import types
@@ -32,8 +33,9 @@ from lcnav_core.safety_kernels import filter_robot, filter_scratch
 # Indices into the parameter vector (navigator.navigator_vector()).
 (DT, R_R, V_MAX, W_MAX, K_V, K_P, MARGIN, INFLUENCE, XI, XI_REP, MU, SAFETY_P, T_MAX, EPS,
  JUMP_CENTRE, JUMP_AXIS, LCNAV, INSIDE_FIRST, SCOPE_DEEPEST, ELLIPTIC, FILTER_ON, GROUPS,
- DWELL, YIELD, MOVER_HORIZON, STALL_REVERSE, CHAINS, END_GAP, GROUP_GAP) = range(29)
-N_PARAMS = 29
+ DWELL, YIELD, MOVER_HORIZON, STALL_REVERSE, CHAINS, END_GAP, GROUP_GAP, PLAN_STATIC_SPEED,
+ ) = range(30)
+N_PARAMS = 30
 
 ATTRACTION, AVOIDANCE, REACHED = 0, 1, 2
 PHASE_NONE, PHASE_ATTRACTIVE, PHASE_REPULSIVE = 0, 1, 2
@@ -544,18 +546,25 @@ def stability_monitor(theta_e: float, w_offset: float, k_p: float) -> bool:
 # --------------------------------------------------------------------------------------------
 
 
-@_kernel(types.boolean(B2, I2, F3, B1W, B2W))
-def plan_rows(valid: np.ndarray, ids: np.ndarray, velocity: np.ndarray, planned: np.ndarray,
-              static: np.ndarray) -> bool:
+def plan_static_speed(params: Any) -> float:
+    """The speed (m/s) up to which a planning robot counts an obstacle as static: as the
+    safety layer does, filter_mover_min_speed_m_s (an estimate of a static obstacle reads up
+    to that; 1 cm/s at least)."""
+    return max(0.01, float(params.filter_mover_min_speed_m_s))
+
+
+@_kernel(types.boolean(B2, I2, F3, types.float64, B1W, B2W))
+def plan_rows(valid: np.ndarray, ids: np.ndarray, velocity: np.ndarray, static_m_s: float,
+              planned: np.ndarray, static: np.ndarray) -> bool:
     """Which robots plan (lcnav_core.plan: those that know a chain's link) into `planned`
-    (B,), and their static obstacles (speed at most 1 cm/s) into `static` (B, M); whether any
-    robot plans."""
+    (B,), and their static obstacles (speed at most `static_m_s`) into `static` (B, M);
+    whether any robot plans."""
     anyone = False
     for r in range(valid.shape[0]):
         planned[r] = False
         for j in range(valid.shape[1]):
-            static[r, j] = valid[r, j] and not math.hypot(velocity[r, j, 0],
-                                                          velocity[r, j, 1]) > 0.01
+            static[r, j] = valid[r, j] and math.hypot(velocity[r, j, 0],
+                                                      velocity[r, j, 1]) <= static_m_s
             if valid[r, j] and parent_id(ids[r, j]) != ids[r, j]:
                 planned[r] = True
         anyone = anyone or planned[r]
@@ -644,7 +653,8 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
         if planned[r]:  # the path goes round the static obstacles; the cycles round movers
             any_constrained = False
             for j in range(n):
-                constrained[j] = constrained[j] and moving[j]
+                constrained[j] = constrained[j] and math.hypot(
+                    view_vel[j, 0], view_vel[j, 1]) > prm[PLAN_STATIC_SPEED]
                 any_constrained = any_constrained or constrained[j]
         avoiding = any_constrained and not reached  # step 3
         controller = REACHED if reached else (AVOIDANCE if avoiding else ATTRACTION)
