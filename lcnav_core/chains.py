@@ -107,7 +107,7 @@ _POINT_STRETCH = 1.1  # a point link's major axis over its box's half-length: th
 
 
 def point_links(points: FloatArray, owners: IntArray, cell_m: float,
-                half_width_min_m: float, straight_m: float = 0.1,
+                half_width_min_m: float, straight_m: float = 0.1, thin_m: float = 0.05,
                 ) -> tuple[FloatArray, IntArray, FloatArray]:
     """The link ellipses (K, 5) round tracks' points (N, 2) (`owners` (N,) the track of each
     point), and each link's owner (K,): each track's points binned on a world-fixed grid of
@@ -118,9 +118,11 @@ def point_links(points: FloatArray, owners: IntArray, cell_m: float,
     both arms, and a wall's end overhangs by 0.05 cell at most. A cell whose points are not
     straight (their box more than `straight_m` half-thick: a corner) is cut again into
     cells of half the size, down to a quarter metre. Also returns, per track id up to the
-    largest, the largest half-thickness of its points over its `cell_m` cells of 3 points or
-    more (0 for none): a wall's are all thin, a round obstacle's arc is not. Links are
-    ordered by (owner, column, row)."""
+    largest, the fraction of its `cell_m` cells (of 3 points or more) whose points lie
+    within `thin_m` of their axis: near 1 for a wall's face (with a corner or two; counted by
+    cells, as the points crowd near the sensor), low for a round obstacle's arc (a 0.5 m
+    circle's 1 m arc bows by 0.27 m). Links are ordered by (owner, column,
+    row)."""
     pts = np.asarray(points, dtype=np.float64)
     own = np.asarray(owners, dtype=np.int64)
     cells = np.floor(pts / cell_m).astype(np.int64)
@@ -153,15 +155,17 @@ def point_links(points: FloatArray, owners: IntArray, cell_m: float,
                       np.where(major, omega, omega + 0.5 * math.pi)], axis=-1)
     owner = own[start]
     thickness = 0.5 * (v_hi - v_lo)
-    thick = np.zeros(int(own.max()) + 1 if len(own) else 0)
-    np.maximum.at(thick, owner, np.where(count >= 3, thickness, 0.0))
+    size = int(own.max()) + 1 if len(own) else 0
+    counted = count >= 3
+    thin = (np.bincount(owner, counted & (thickness <= thin_m), size)
+            / np.maximum(np.bincount(owner, counted, size), 1.0))
     bent = (thickness > straight_m) & (count >= 3)
     if cell_m < 0.5 or not np.any(bent):
-        return links, owner, thick
+        return links, owner, thin
     take = bent[group]
     sub, sub_owner, _ = point_links(pts[take], own[take], 0.5 * cell_m, half_width_min_m,
-                                    straight_m)
+                                    straight_m, thin_m)
     links = np.concatenate([links[~bent], sub])
     owner = np.concatenate([owner[~bent], sub_owner])
     order = np.argsort(owner, kind="stable")
-    return links[order], owner[order], thick
+    return links[order], owner[order], thin

@@ -896,6 +896,10 @@ CHAIN_EMPTY_EXTENT_M = 1.5  # ... and so is a track extending further whose elli
 CHAIN_EMPTY_LEVEL = 0.35  # mostly free space: the median of (p - c)^T Q (p - c) over its
 # points under this (the points of a wall's face lie along the axis, an L's round the inside
 # of its corner; an ellipse fitted to a round obstacle's arc has them on its boundary, near 1)
+CHAIN_EMPTY_MINOR_M = 0.5  # ... or it is thicker than this round thin points (an L)
+CHAIN_THIN_FRACTION = 0.6  # ... and, either way, with this much of its 1 m cells thin (their
+CHAIN_THIN_M = 0.05  # points within this of their axis: a face, not an arc; a mover's track
+# smeared along its way or two obstacles merged over a gap are arcs, and stay ellipses)
 _CHAIN_HALF_WIDTH_M = 0.05  # a link's box is at least this half-thick (a face is a line)
 
 
@@ -912,8 +916,9 @@ def chained_estimates(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
     (`lcnav_core.chains.point_links` on a `cell_m` grid), each a `TrackEstimate` with id
     `chains.link_id(track id, k)` (so `chains.parent_ids` finds the wall), velocity 0 and
     the wall's covariance, point count and last time seen. A wall is a track the estimator
-    calls static whose points extend over CHAIN_LENGTH_MIN_M along its axis, or over
-    CHAIN_EMPTY_EXTENT_M with its ellipse mostly free space (CHAIN_EMPTY_LEVEL). One ellipse
+    calls static whose cells are mostly thin (CHAIN_THIN_FRACTION, CHAIN_THIN_M) and
+    extend over CHAIN_LENGTH_MIN_M along its axis, or over CHAIN_EMPTY_EXTENT_M with its
+    ellipse mostly free space (CHAIN_EMPTY_LEVEL, CHAIN_EMPTY_MINOR_M). One ellipse
     round a wall overhangs its ends by a fifth of its length and closes the openings beside
     them; a track merged over a corner is worse. The links are static: the velocity estimate
     of a wall the estimator calls static is noise, which would make them movers to the
@@ -924,24 +929,27 @@ def chained_estimates(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
     candidate = [row for row, tr in enumerate(tracks)
                  if cell_m > 0 and tr.id < PARENT_ID_MAX and not state.moving[row]
                  and tr.n_points >= 5 and tr.ellipse[2] > 0.5 * CHAIN_EMPTY_EXTENT_M]
-    walls = []
+    if not candidate:
+        return tracks
+    ids = [tracks[row].id for row in candidate]
+    take = np.isin(state.pt_id, ids)
+    pts, owner = state.pt_xy[take], state.pt_id[take]
+    links, link_owner, thin = point_links(pts, owner, cell_m, _CHAIN_HALF_WIDTH_M,
+                                          thin_m=CHAIN_THIN_M)
+    links_of: dict[int, FloatArray] = {}
     for row in candidate:
         tr = tracks[row]
+        if thin[tr.id] < CHAIN_THIN_FRACTION:
+            continue
         h, k, a, b, om = tr.ellipse
-        rel = track_points(state, tr.id) - np.array([h, k])
+        rel = pts[owner == tr.id] - np.array([h, k])
         u = rel[:, 0] * math.cos(om) + rel[:, 1] * math.sin(om)
         v = -rel[:, 0] * math.sin(om) + rel[:, 1] * math.cos(om)
         extent = float(np.max(u) - np.min(u))
         level = float(np.median((u / a) ** 2 + (v / b) ** 2))
-        if extent > CHAIN_LENGTH_MIN_M or (extent > CHAIN_EMPTY_EXTENT_M
-                                           and level < CHAIN_EMPTY_LEVEL):
-            walls.append(tr.id)
-    links_of: dict[int, FloatArray] = {}
-    if walls:
-        take = np.isin(state.pt_id, walls)
-        links, owner, _ = point_links(state.pt_xy[take], state.pt_id[take], cell_m,
-                                      _CHAIN_HALF_WIDTH_M)
-        links_of = {tid: links[owner == tid] for tid in walls}
+        empty = level < CHAIN_EMPTY_LEVEL or b > CHAIN_EMPTY_MINOR_M
+        if extent > CHAIN_LENGTH_MIN_M or (extent > CHAIN_EMPTY_EXTENT_M and empty):
+            links_of[tr.id] = links[link_owner == tr.id]
     if not links_of:
         return tracks
     out: list[TrackEstimate] = []
