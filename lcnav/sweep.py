@@ -47,8 +47,8 @@ from lcnav_core.sim import run_episodes
 
 # Bump when a change to the code changes the episodes' results: old chunk files are then
 # not reused (their key no longer matches).
-RESULTS_VERSION = 3  # 2: the safety layer, groups, dwell, movers; 3: chains, stall reversal,
-# the movers look-ahead, the car escape
+RESULTS_VERSION = 4  # 2: the safety layer, groups, dwell, movers; 3: chains, stall reversal,
+# the movers look-ahead, the car escape; 4: the path past walls, the estimator's walls as chains
 MODE_NAMES = ("noaf", "af", "af+sm")
 
 # --- families -------------------------------------------------------------------------------
