@@ -887,3 +887,78 @@ def _estimates(state: EstimatorState, counts: IntArray) -> tuple[TrackEstimate, 
 def track_points(state: EstimatorState, track_id: int) -> FloatArray:
     """The stored world points (N, 2) m of one track (empty if the id is unknown)."""
     return np.asarray(state.pt_xy[state.pt_id == track_id])
+
+
+CHAIN_CELL_M = 1.0  # the grid of a wall's point links (lcnav_core.chains.point_links)
+CHAIN_LENGTH_MIN_M = 3.2  # a track whose points extend further is a wall: longer than any
+# shape of the random families (ellipses and rectangles of at most 3 m), so only walls change
+CHAIN_EMPTY_EXTENT_M = 1.5  # ... and so is a track extending further whose ellipse is
+CHAIN_EMPTY_LEVEL = 0.35  # mostly free space: the median of (p - c)^T Q (p - c) over its
+# points under this (the points of a wall's face lie along the axis, an L's round the inside
+# of its corner; an ellipse fitted to a round obstacle's arc has them on its boundary, near 1)
+CHAIN_EMPTY_MINOR_M = 0.5  # ... or it is thicker than this round thin points (an L)
+CHAIN_THIN_FRACTION = 0.6  # ... and, either way, with this much of its 1 m cells thin (their
+CHAIN_THIN_M = 0.05  # points within this of their axis: a face, not an arc; a mover's track
+# smeared along its way or two obstacles merged over a gap are arcs, and stay ellipses)
+_CHAIN_HALF_WIDTH_M = 0.05  # a link's box is at least this half-thick (a face is a line)
+
+
+def chain_cell_for(navigator: Any) -> float:
+    """The `cell_m` of `chained_estimates` for a navigator's parameters
+    (`navigator.NavigatorParams`): CHAIN_CELL_M when it uses chains (lcnav's method with
+    `chain_link_m` > 0), 0 under the printed method, whose walls are one ellipse."""
+    return CHAIN_CELL_M if navigator.lcnav and navigator.chain_link_m > 0 else 0.0
+
+
+def chained_estimates(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
+                      cell_m: float) -> tuple[TrackEstimate, ...]:
+    """The tracks, with walls replaced by the links round their points
+    (`lcnav_core.chains.point_links` on a `cell_m` grid), each a `TrackEstimate` with id
+    `chains.link_id(track id, k)` (so `chains.parent_ids` finds the wall), velocity 0 and
+    the wall's covariance, point count and last time seen. A wall is a track the estimator
+    calls static whose cells are mostly thin (CHAIN_THIN_FRACTION, CHAIN_THIN_M) and
+    extend over CHAIN_LENGTH_MIN_M along its axis, or over CHAIN_EMPTY_EXTENT_M with its
+    ellipse mostly free space (CHAIN_EMPTY_LEVEL, CHAIN_EMPTY_MINOR_M). One ellipse
+    round a wall overhangs its ends by a fifth of its length and closes the openings beside
+    them; a track merged over a corner is worse. The links are static: the velocity estimate
+    of a wall the estimator calls static is noise, which would make them movers to the
+    navigator. Tracks with ids from `chains.PARENT_ID_MAX` on stay one ellipse (their links'
+    ids would leave the links' range). `cell_m` 0: the tracks unchanged."""
+    from lcnav_core.chains import PARENT_ID_MAX, link_id, point_links
+
+    candidate = [row for row, tr in enumerate(tracks)
+                 if cell_m > 0 and tr.id < PARENT_ID_MAX and not state.moving[row]
+                 and tr.n_points >= 5 and tr.ellipse[2] > 0.5 * CHAIN_EMPTY_EXTENT_M]
+    if not candidate:
+        return tracks
+    ids = [tracks[row].id for row in candidate]
+    take = np.isin(state.pt_id, ids)
+    pts, owner = state.pt_xy[take], state.pt_id[take]
+    links, link_owner, thin = point_links(pts, owner, cell_m, _CHAIN_HALF_WIDTH_M,
+                                          thin_m=CHAIN_THIN_M)
+    links_of: dict[int, FloatArray] = {}
+    for row in candidate:
+        tr = tracks[row]
+        if thin[tr.id] < CHAIN_THIN_FRACTION:
+            continue
+        h, k, a, b, om = tr.ellipse
+        rel = pts[owner == tr.id] - np.array([h, k])
+        u = rel[:, 0] * math.cos(om) + rel[:, 1] * math.sin(om)
+        v = -rel[:, 0] * math.sin(om) + rel[:, 1] * math.cos(om)
+        extent = float(np.max(u) - np.min(u))
+        level = float(np.median((u / a) ** 2 + (v / b) ** 2))
+        empty = level < CHAIN_EMPTY_LEVEL or b > CHAIN_EMPTY_MINOR_M
+        if extent > CHAIN_LENGTH_MIN_M or (extent > CHAIN_EMPTY_EXTENT_M and empty):
+            links_of[tr.id] = links[link_owner == tr.id]
+    if not links_of:
+        return tracks
+    out: list[TrackEstimate] = []
+    for tr in tracks:
+        if tr.id not in links_of:
+            out.append(tr)
+            continue
+        out.extend(TrackEstimate(id=link_id(tr.id, k), ellipse=link, covariance=tr.covariance,
+                                 n_points=tr.n_points, last_seen_s=tr.last_seen_s,
+                                 velocity_m_s=np.zeros(2))
+                   for k, link in enumerate(links_of[tr.id]))
+    return tuple(out)
