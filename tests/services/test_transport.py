@@ -8,6 +8,7 @@ that many drops with the right reasons while the valid stream stays complete.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import threading
 import time
@@ -236,9 +237,17 @@ def test_latest_subscriber_decodes_only_the_newest_and_counts_a_bad_one() -> Non
         pub = a.publisher("goal")
         pub.wait_matched(10.0)
         assert latest.latest is None
+        # wait_matched returns once one reader matches: warm up until both have heard one
+        deadline = time.monotonic() + 10.0
+        while every.count < 1 or latest.latest is None:
+            assert time.monotonic() < deadline, "the two readers never heard the publisher"
+            pub.publish(m.Goal(stamp_s=-1.0, seq=0, x_m=0.0, y_m=0.0, radius_m=1.0))
+            with contextlib.suppress(tr.TransportError):  # not yet: publish again
+                every.wait_for(count=1, timeout_s=0.2)
+        warm, decoded = every.count, b.stats(0.0).received["goal"]
         for i in range(5):
             pub.publish(m.Goal(stamp_s=float(i), seq=0, x_m=0.0, y_m=0.0, radius_m=1.0))
-        every.wait_for(count=5, timeout_s=10.0)  # all five have reached the bus's readers
+        every.wait_for(count=warm + 5, timeout_s=10.0)  # all five have reached the bus's readers
 
         def read_until(done: Callable[[m.Goal | None], bool], what: str) -> m.Goal | None:
             """Read ``latest`` until ``done`` holds (each read decodes at most one sample)."""
@@ -250,7 +259,7 @@ def test_latest_subscriber_decodes_only_the_newest_and_counts_a_bad_one() -> Non
             raise AssertionError(f"waited 10 s for {what}")
 
         newest = read_until(lambda g: g is not None and g.stamp_s == 4.0, "the newest goal")
-        assert b.stats(0.0).received["goal"] < 5, "messages in between were decoded"
+        assert b.stats(0.0).received["goal"] - decoded < 5, "messages in between were decoded"
         a.session.put(topics.key("t9", "goal"), b'{"_schema": "lcnav.Goal/1", "stamp_s": 9.0, '
                       b'"seq": 0, "x_m": "no", "y_m": 0.0, "radius_m": 1.0}')
         read_until(lambda g: b.stats(0.0).dropped.get("goal", 0) == 1, "the bad goal's drop")
