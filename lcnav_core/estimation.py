@@ -900,6 +900,7 @@ CHAIN_EMPTY_MINOR_M = 0.5  # ... or it is thicker than this round thin points (a
 CHAIN_THIN_FRACTION = 0.6  # ... and, either way, with this much of its 1 m cells thin (their
 CHAIN_THIN_M = 0.05  # points within this of their axis: a face, not an arc; a mover's track
 # smeared along its way or two obstacles merged over a gap are arcs, and stay ellipses)
+CHAIN_THIN_FRACTION_SHORT = 0.5  # a shorter one has few cells: one corner in two is half
 _CHAIN_HALF_WIDTH_M = 0.05  # a link's box is at least this half-thick (a face is a line)
 
 
@@ -916,9 +917,10 @@ def chained_estimates(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
     (`lcnav_core.chains.point_links` on a `cell_m` grid), each a `TrackEstimate` with id
     `chains.link_id(track id, k)` (so `chains.parent_ids` finds the wall), velocity 0 and
     the wall's covariance, point count and last time seen. A wall is a track the estimator
-    calls static whose cells are mostly thin (CHAIN_THIN_FRACTION, CHAIN_THIN_M) and
-    extend over CHAIN_LENGTH_MIN_M along its axis, or over CHAIN_EMPTY_EXTENT_M with its
-    ellipse mostly free space (CHAIN_EMPTY_LEVEL, CHAIN_EMPTY_MINOR_M). One ellipse
+    calls static whose cells are mostly thin (CHAIN_THIN_M) and whose points extend over
+    CHAIN_LENGTH_MIN_M along its axis (CHAIN_THIN_FRACTION of its cells thin), or over
+    CHAIN_EMPTY_EXTENT_M with its ellipse mostly free space (CHAIN_EMPTY_LEVEL,
+    CHAIN_EMPTY_MINOR_M; CHAIN_THIN_FRACTION_SHORT). One ellipse
     round a wall overhangs its ends by a fifth of its length and closes the openings beside
     them; a track merged over a corner is worse. The links are static: the velocity estimate
     of a wall the estimator calls static is noise, which would make them movers to the
@@ -939,7 +941,7 @@ def chained_estimates(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
     links_of: dict[int, FloatArray] = {}
     for row in candidate:
         tr = tracks[row]
-        if thin[tr.id] < CHAIN_THIN_FRACTION:
+        if thin[tr.id] < CHAIN_THIN_FRACTION_SHORT:
             continue
         h, k, a, b, om = tr.ellipse
         rel = pts[owner == tr.id] - np.array([h, k])
@@ -948,7 +950,8 @@ def chained_estimates(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
         extent = float(np.max(u) - np.min(u))
         level = float(np.median((u / a) ** 2 + (v / b) ** 2))
         empty = level < CHAIN_EMPTY_LEVEL or b > CHAIN_EMPTY_MINOR_M
-        if extent > CHAIN_LENGTH_MIN_M or (extent > CHAIN_EMPTY_EXTENT_M and empty):
+        if ((extent > CHAIN_LENGTH_MIN_M and thin[tr.id] >= CHAIN_THIN_FRACTION)
+                or (extent > CHAIN_EMPTY_EXTENT_M and empty)):
             links_of[tr.id] = links[link_owner == tr.id]
     if not links_of:
         return tracks
