@@ -130,8 +130,9 @@ def test_point_links_of_a_seen_face_and_a_corner() -> None:
     face = np.stack([x, np.full_like(x, 0.3)], axis=-1)
     side = np.stack([np.full(50, 0.1), np.linspace(0.3, 2.0, 50)], axis=-1)
     pts = np.concatenate([face, side])
-    links, owner, thick = point_links(pts, np.full(len(pts), 7), 1.0, 0.05)
-    assert np.all(owner == 7) and thick.shape == (8,) and thick[7] > 0.9
+    links, owner, thin = point_links(pts, np.full(len(pts), 7), 1.0, 0.05)
+    assert np.all(owner == 7) and thin.shape == (8,)
+    assert math.isclose(thin[7], 5 / 6)  # of its cells of 3 points or more, all but the corner
     assert np.all(np.any(ellipse_level(pts[:, None, :], links[None]) <= 1.0 + 1e-9, axis=1))
     reach = np.max(links[:, 0] + links[:, 2] * np.abs(np.cos(links[:, 4])))
     assert reach - 5.0 <= 0.05 + 1e-9
