@@ -900,7 +900,7 @@ CHAIN_EMPTY_MINOR_M = 0.5  # ... or it is thicker than this round thin points (a
 CHAIN_THIN_FRACTION = 0.6  # ... and, either way, with this much of its 1 m cells thin (their
 CHAIN_THIN_M = 0.05  # points within this of their axis: a face, not an arc; a mover's track
 # smeared along its way or two obstacles merged over a gap are arcs, and stay ellipses)
-CHAIN_THIN_FRACTION_SHORT = 0.5  # a shorter one has few cells: one corner in two is half
+CHAIN_THIN_FRACTION_SHORT = 0.25  # a shorter one has few cells, a corner or an end among them
 _CHAIN_HALF_WIDTH_M = 0.05  # a link's box is at least this half-thick (a face is a line)
 
 
