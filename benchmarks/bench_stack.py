@@ -132,7 +132,9 @@ def profiled(target: str, out: Path, argv: list[str]) -> int:
     elif target == "services.estimator":
         prof.wrap(mod.estimation, "estimator_step", "core")
     elif target == "services.logger":
-        prof.wrap(mod.Recorder, "_write", "core",
+        from services.record.recorder import Recorder
+
+        prof.wrap(Recorder, "_write", "core",
                   mark=lambda _self, key, *a: key.endswith("/pose"))
     try:
         code = int(mod.main(argv) or 0)
