@@ -29,6 +29,7 @@ from lcnav_core.kernels import B1, B1W, B2, B2W, B3, B3W, F1, F1W, F2, F2W, F3, 
 from lcnav_core.kernels import helper as _helper
 from lcnav_core.kernels import kernel as _kernel
 from lcnav_core.safety_kernels import filter_robot, filter_scratch
+from lcnav_core.world_kernels import radius_towards
 
 # Indices into the parameter vector (navigator.navigator_vector()).
 (DT, R_R, V_MAX, W_MAX, K_V, K_P, MARGIN, INFLUENCE, XI, XI_REP, MU, SAFETY_P, T_MAX, EPS,
@@ -77,20 +78,6 @@ def principal(px: float, py: float, e: np.ndarray) -> tuple[float, float]:
     c, s = math.cos(e[4]), math.sin(e[4])
     dx, dy = px - e[0], py - e[1]
     return c * dx + s * dy, -s * dx + c * dy
-
-
-@_helper
-def radius_towards(px: float, py: float, h: float, k: float, a: float, b: float,
-                   om: float) -> float:
-    """Distance from the ellipse's centre to its boundary along the ray toward p (D_OE for an
-    ellipse of influence); the minor semi-axis at the centre."""
-    c, s = math.cos(om), math.sin(om)
-    dx, dy = px - h, py - k
-    x, y = c * dx + s * dy, -s * dx + c * dy
-    r = math.hypot(x, y)
-    if not r > 0.0:
-        return b
-    return 1.0 / math.sqrt((x / r / a) ** 2 + (y / r / b) ** 2)
 
 
 @_helper

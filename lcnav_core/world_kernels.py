@@ -25,6 +25,7 @@ from numba import types
 from lcnav_core.kernels import B1, B2, B2W, F1, F1W, F2, F2W, F3, I1, I1W
 from lcnav_core.kernels import helper as _helper
 from lcnav_core.kernels import kernel as _kernel
+from lcnav_core.safety_kernels import through_zero
 
 _f8, _i8, _b1 = types.float64, types.int64, types.boolean
 F4 = types.Array(_f8, 4, "C", readonly=True)  # polygons (B, P, V, 2)
@@ -334,19 +335,6 @@ def cast_rays(pose: Any, angles: Any, ellipses: Any, ellipse_valid: Any, polygon
             out[i, k] = best
 
 
-@_helper
-def _through_zero(speed: float, down: float, up: float) -> float:
-    """world._through_zero of one speed."""
-    if not math.isfinite(down):
-        return up
-    if speed >= down:
-        return down - speed
-    left = clip(1.0 - speed / down, 0.0, 1.0)
-    if not left > 0:
-        return 0.0
-    return left * up if math.isfinite(up) else math.inf
-
-
 @_kernel(types.void(F2, F2, F2, _f8, _f8, _f8, _f8, _f8, _f8, _f8, F2W, F2W))
 def integrate(pose: Any, command: Any, previous: Any, v_max: float, w_max: float,
               accel: float, decel: float, alpha: float, r_min: float, dt: float,
@@ -361,8 +349,8 @@ def integrate(pose: Any, command: Any, previous: Any, v_max: float, w_max: float
         v = clip(command[i, 0], -v_max, v_max)
         w = clip(command[i, 1], -w_max, w_max)
         vp = previous[i, 0]
-        hi = vp + up if vp >= 0 else _through_zero(-vp, down, up)
-        lo = vp - up if vp <= 0 else -_through_zero(vp, down, up)
+        hi = vp + up if vp >= 0 else through_zero(-vp, down, up)
+        lo = vp - up if vp <= 0 else -through_zero(vp, down, up)
         v = clip(v, lo, hi)
         if alpha > 0:
             dw = alpha * dt
