@@ -37,7 +37,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +56,15 @@ from tests.services.zenoh_worker import finish, free_port, spawn  # noqa: E402
 ROBOT = "bench"
 Item = tuple[str, bytes]  # (topic name, payload)
 
+
+
+def paced(n: int, rate_hz: float, t0: float) -> Iterator[int]:
+    """0, 1, ... n - 1, each i yielded at t0 + i / rate_hz (sleeping only when ahead)."""
+    for i in range(n):
+        delay = t0 + i / rate_hz - time.perf_counter()
+        if delay > 0.0005:
+            time.sleep(delay)
+        yield i
 
 def scan(i: int) -> m.Scan:
     return m.Scan(
@@ -204,11 +213,7 @@ def throughput_step(rate_hz: float, seconds: float, viz: bool, max_lag_s: float,
             put = lgp.pubs["scan"].put
             cpu0 = lgp.cpu_s()
             t0 = time.perf_counter()
-            for i in range(n):
-                # pace: message i at t0 + i / rate (sleep only when ahead)
-                delay = t0 + i / rate_hz - time.perf_counter()
-                if delay > 0.0005:
-                    time.sleep(delay)
+            for i in paced(n, rate_hz, t0):
                 put(payloads[i % len(payloads)])
             pub_s = time.perf_counter() - t0
             st = lgp.wait_written({"all" if bare else "scan": n}, timeout_s=30)
@@ -271,10 +276,7 @@ def tick_step(ticks: Sequence[Sequence[Item]], n_ticks: int, tick_rate: float,
             time.sleep(1.0)  # let the fresh process's start-up work end before measuring
             cpu0 = lgp.cpu_s()
             t0 = time.perf_counter()
-            for i in range(n_ticks):
-                delay = t0 + i / tick_rate - time.perf_counter()
-                if delay > 0.0005:
-                    time.sleep(delay)
+            for i in paced(n_ticks, tick_rate, t0):
                 for name, payload in ticks[i % len(ticks)]:
                     puts[name](payload)
             pub_s = time.perf_counter() - t0
