@@ -14,7 +14,7 @@
 #   idle       run under Linux SCHED_IDLE: only on CPU time nothing else wants
 #   stop_first it commands the vehicle (the simulated world, the MAVLink bridge): every
 #              shutdown stops it before any other service, so a zero command comes first
-#   publishes  the registry topics it puts (services/topics.py): on the run's authenticated
+#   publishes  the registry topics it puts (services/bus/topics.py): on the run's authenticated
 #              bus (lcnav/bus.py) the router accepts from this process only these (on its
 #              robot), its own stats/<name> and its liveliness token; a service declaring a
 #              publisher for a topic not listed fails at start, naming this list (`lcnav up

@@ -19,7 +19,7 @@ Each message is a frozen ``msgspec.Struct`` with:
 The field types say everything: ``Annotated`` ``msgspec.Meta`` bounds (``Finite``, ``NonNeg``,
 ``Positive``, ``Count``), ``Literal`` enums, fixed-length tuples (an ellipse is 5 numbers, a
 covariance 5x5). What a type cannot say (an ellipse's A >= B) is a ``_check`` run after the
-fields are typed. Size limits are the topics' (``services/topics.py``: bytes and list entries,
+fields are typed. Size limits are the topics' (``services/bus/topics.py``: bytes and list entries,
 :func:`decode_bounded`), so a sender can build any message and its receivers decide.
 
 Construction validates too, so a message object that exists is valid: the values given are
@@ -87,7 +87,7 @@ class MessageError(ValueError):
 
 
 class MessageTooLargeError(MessageError):
-    """A payload over its topic's size limit (``services/topics.py``: bytes, or items in its
+    """A payload over its topic's size limit (``services/bus/topics.py``: bytes, or items in its
     list field): refused before it is parsed (bytes) or counted as too large even when an entry
     is also broken (items), so a huge message costs its length check."""
 
