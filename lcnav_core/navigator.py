@@ -21,7 +21,6 @@ from numba import types
 from numpy.typing import NDArray
 
 from lcnav_core import navigator_kernels as nk
-from lcnav_core.chains import LINK_ID_BASE
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.grouping import GroupCache
 from lcnav_core.plan import PlanCache, aim_points, update_plans
@@ -406,8 +405,9 @@ def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target
     if not (params.lcnav and params.plan_cell_m > 0 and params.chain_link_m > 0):
         return target, None, plan
     ids = obstacles.ids
-    if not ids.size or np.max(ids) < LINK_ID_BASE:  # no link id at all: the cheap answer
+    if not ids.size:
         return target, None, plan
+    # plan_rows is the one scan of the ids for links (cheaper than a numpy max beforehand)
     planned, static = np.empty(ids.shape[0], dtype=bool), np.empty(ids.shape, dtype=bool)
     try:
         anyone = nk.plan_rows(obstacles.valid, ids, obstacles.velocity,
