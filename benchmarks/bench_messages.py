@@ -120,10 +120,14 @@ def sample_messages(beams: int, tracks: int) -> dict[str, tuple[str, Any]]:
             "params": {f"PARAM_{i}": 0.5 * i for i in range(12)},
             "fallbacks": {"ATC_DECEL_MAX": "not set: the default 0 means no limit"}}),
         "result": ("RunResult", {
-            **stamp, "outcome": "reached", "I_v": 0.0123, "I_w": 0.456,
-            "time_to_target_s": 12.35, "path_length_m": 13.9, "min_clearance_m": 0.31,
-            "collisions": 0, "stability_violations": 0, "ticks": 247, "duration_s": 12.35,
-            "final_pose": [9.0, 8.9, 0.7], "seed": 3, "events": {"reached": 1, "started": 1}}),
+            **stamp, "outcome": "reached", "final_pose": [9.0, 8.9, 0.7], "seed": 3,
+            "metrics": {
+                "I_v": 0.0123, "I_w": 0.456, "time_to_target_s": 12.35, "path_length_m": 13.9,
+                "min_clearance_m": 0.31, "collisions": 0, "stability_violations": 0,
+                "ticks": 247, "duration_s": 12.35, "events": {"reached": 1, "started": 1},
+                "interventions": 3, "intervention_fraction": 0.012, "filter_brakes": 1,
+                "filter_dv_sum": 0.4, "filter_dw_sum": 1.2, "filter_stability_violations": 0,
+                "max_obstacle_switches_1s": 1}}),
         "stats/world": ("ServiceStats", {
             **stamp, "service": "world", "received": counters, "published": counters,
             "dropped": {"scan": 2}, "drop_reasons": {"scan: too large": 2},

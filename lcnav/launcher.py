@@ -461,7 +461,7 @@ def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
                     if failed and result is None:
                         break
                 if result is not None:
-                    bar.n = round(result.duration_s, 1)
+                    bar.n = round(result.metrics.duration_s, 1)
                     bar.refresh()
             # Let the services publish their final counters before they are stopped.
             time.sleep(0.3)
@@ -482,7 +482,7 @@ def _run_up(args: argparse.Namespace, shutdown: Shutdown) -> int:
                     from services.render.video import FrameClock  # av and cv2: when needed
 
                     frames = (None if result is None
-                              else FrameClock(20.0).count(0.0, result.duration_s))
+                              else FrameClock(20.0).count(0.0, result.metrics.duration_s))
                     waiters["renderer"] = functools.partial(_video_progress, stats, frames)
             except Exception as exc:
                 print(f"lcnav up: no progress bar for the video ({exc})", file=sys.stderr)
@@ -604,17 +604,15 @@ def build_summary(result: Any, stats: dict[str, Any], codes: dict[str, int | Non
                   scenario: Any, args: argparse.Namespace, wall_s: float, video: bool,
                   out: Path, restarts: dict[str, int], loop_s: float | None) -> dict[str, Any]:
     """summary.json: result.json's fields plus latency, message counts and drops per service."""
-    metric_keys = ("I_v", "I_w", "time_to_target_s", "path_length_m", "min_clearance_m",
-                   "collisions", "events", "stability_violations", "ticks", "duration_s")
-    r = msgspec.structs.asdict(result) if result is not None else {}
+    r = msgspec.to_builtins(result) if result is not None else {}
     # Hops are named by the receiving service; with several robots, suffixed by the robot.
     latency = {hop + (f"@{name.partition('@')[2]}" if "@" in name else ""):
                {"p50_ms": v[0], "p99_ms": v[1], "max_ms": v[2], "n": v[3]}
                for name, s in stats.items() for hop, v in s.latency_ms.items()}
-    ticks = r.get("ticks", 0)
+    ticks = r.get("metrics", {}).get("ticks", 0)
     return {
         "outcome": r.get("outcome", "interrupted"),
-        "metrics": {k: r.get(k) for k in metric_keys},
+        "metrics": r.get("metrics", {}),
         "final_pose": list(r.get("final_pose", ())),
         "seed": args.seed,
         "params": dataclasses.asdict(scenario.navigator)
@@ -660,7 +658,8 @@ def account_instances_and_log(summary: dict[str, Any], instances: dict[str, dict
         entry["instances"] = runs
     try:
         summary["log"] = logtools.continuity(
-            out / "log.mcap", robot, final_tick=result.ticks - 1 if result is not None else None)
+            out / "log.mcap", robot,
+            final_tick=result.metrics.ticks - 1 if result is not None else None)
     except FileNotFoundError:
         summary["log"] = None  # no logger ran
 

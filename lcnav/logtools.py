@@ -211,7 +211,7 @@ def continuity(first: str | Path, robot: str | None = None,
                         ticks.add(int(body["tick"]))
                         dt_s = float(body["dt_s"])
                     else:
-                        result_ticks = int(body["ticks"])
+                        result_ticks = int(body["metrics"]["ticks"])
             except (ValueError, KeyError, TypeError):
                 scan.problems.append(f"unreadable message on {ch.topic}")
         for k in ticks:

@@ -48,6 +48,7 @@ __all__ = [
     "MESSAGE_TYPES",
     "Clock",
     "CmdVel",
+    "EpisodeMetrics",
     "Goal",
     "LogGap",
     "Message",
@@ -685,31 +686,41 @@ class ServiceStats(Message, frozen=True, tag="lcnav.ServiceStats/1"):
     )
 
 
-class RunResult(Message, frozen=True, tag="lcnav.RunResult/1"):
-    """The outcome of a run as the world saw it: the fields of `lcnav sim`'s result.json
-    (metrics of SPEC §4), published once when the episode ends."""
+class EpisodeMetrics(_Validated, frozen=True):
+    """The metrics of one episode (SPEC §4 and the safety layer's counters): the `metrics`
+    object of `lcnav sim`'s result.json, field for field (`lcnav_core.metrics`
+    `MetricsAccumulator.summary` says what each is)."""
 
-    outcome: Literal["reached", "collision", "timeout", "stopped", "struck_while_stopped"]
     I_v: NonNeg
     I_w: NonNeg
     time_to_target_s: NonNeg | None
     path_length_m: NonNeg
     min_clearance_m: Finite | None  # None: no obstacle was ever near
     collisions: Count
+    events: dict[str, Count]
     stability_violations: Count
     ticks: Count
+    interventions: Count
+    intervention_fraction: NonNeg
+    filter_brakes: Count
+    filter_dv_sum: NonNeg
+    filter_dw_sum: NonNeg
+    filter_stability_violations: Count
+    max_obstacle_switches_1s: Count
     duration_s: NonNeg
+
+
+class RunResult(Message, frozen=True, tag="lcnav.RunResult/2"):
+    """The outcome of a run as the world saw it, published once when the episode ends: the
+    fields of `lcnav sim`'s result.json (outcome, metrics, final pose, seed) and what only a
+    stack counts (ticks the world missed, stops for stale poses)."""
+
+    outcome: Literal["reached", "collision", "timeout", "stopped", "struck_while_stopped"]
+    metrics: EpisodeMetrics
     final_pose: tuple[Finite, Finite, Finite]
     seed: int
-    events: dict[str, Count] = msgspec.field(default_factory=dict)
     missed_ticks: Count = 0
     stale_stops: Count = 0
-    # The safety layer and the chattering figure (lcnav_core.metrics).
-    interventions: Count = 0
-    intervention_fraction: NonNeg = 0.0
-    filter_brakes: Count = 0
-    filter_stability_violations: Count = 0
-    max_obstacle_switches_1s: Count = 0
 
 
 class VehicleLimits(Message, frozen=True, tag="lcnav.VehicleLimits/1"):

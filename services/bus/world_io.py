@@ -51,11 +51,6 @@ def run_result(acc: MetricsAccumulator, outcome: str, t_s: float, pose: np.ndarr
                           outcome in ("collision", "struck_while_stopped"))
     return msgs.RunResult(
         stamp_s=stamp_s, seq=0, outcome=outcome,  # type: ignore[arg-type]
-        I_v=summary["I_v"], I_w=summary["I_w"], time_to_target_s=summary["time_to_target_s"],
-        path_length_m=summary["path_length_m"], min_clearance_m=summary["min_clearance_m"],
-        collisions=summary["collisions"], stability_violations=summary["stability_violations"],
-        ticks=summary["ticks"], duration_s=t_s,
+        metrics=msgs.EpisodeMetrics(**summary),
         final_pose=tuple(float(v) for v in pose),  # type: ignore[arg-type]
-        seed=seed, events=summary["events"], missed_ticks=missed_ticks, stale_stops=stale_stops,
-        **{k: summary[k] for k in ("interventions", "intervention_fraction", "filter_brakes",
-                                   "filter_stability_violations", "max_obstacle_switches_1s")})
+        seed=seed, missed_ticks=missed_ticks, stale_stops=stale_stops)

@@ -75,9 +75,12 @@ def _emit(obj: object) -> None:
 
 
 def _forged_result(now: float) -> m.RunResult:
-    return m.RunResult(stamp_s=now, seq=0, outcome="reached", I_v=0.0, I_w=0.0,
-                       time_to_target_s=0.05, path_length_m=0.0, min_clearance_m=None,
-                       collisions=0, stability_violations=0, ticks=1, duration_s=0.05,
+    metrics = m.EpisodeMetrics(
+        I_v=0.0, I_w=0.0, time_to_target_s=0.05, path_length_m=0.0, min_clearance_m=None,
+        collisions=0, events={}, stability_violations=0, ticks=1, interventions=0,
+        intervention_fraction=0.0, filter_brakes=0, filter_dv_sum=0.0, filter_dw_sum=0.0,
+        filter_stability_violations=0, max_obstacle_switches_1s=0, duration_s=0.05)
+    return m.RunResult(stamp_s=now, seq=0, outcome="reached", metrics=metrics,
                        final_pose=(0.0, 0.0, 0.0), seed=0)
 
 

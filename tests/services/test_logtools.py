@@ -171,10 +171,14 @@ def _segment(path: Path, ticks: list[int], result_ticks: int | None = None,
     for i in range(flood):  # over the 64 KiB limit of a pose: refused, in a gap record
         rec.offer("lcnav/r1/pose", b"x" * 70_000, t0 + i, t0 + i)
     if result_ticks is not None:
-        r = m.RunResult(stamp_s=0.0, seq=0, outcome="reached", I_v=0.0, I_w=0.0,
-                        time_to_target_s=1.0, path_length_m=1.0, min_clearance_m=None,
-                        collisions=0, stability_violations=0, ticks=result_ticks,
-                        duration_s=1.0, final_pose=(0.0, 0.0, 0.0), seed=0)
+        metrics = m.EpisodeMetrics(
+            I_v=0.0, I_w=0.0, time_to_target_s=1.0, path_length_m=1.0, min_clearance_m=None,
+            collisions=0, events={}, stability_violations=0, ticks=result_ticks,
+            interventions=0, intervention_fraction=0.0, filter_brakes=0, filter_dv_sum=0.0,
+            filter_dw_sum=0.0, filter_stability_violations=0, max_obstacle_switches_1s=0,
+            duration_s=1.0)
+        r = m.RunResult(stamp_s=0.0, seq=0, outcome="reached", metrics=metrics,
+                        final_pose=(0.0, 0.0, 0.0), seed=0)
         rec.offer("lcnav/r1/result", r.encode(), t0 + 10**12, t0 + 10**12)
     rec.close()
 

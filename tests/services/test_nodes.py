@@ -467,14 +467,10 @@ def test_world_node_runs_the_core_world_tick_and_its_stopped_result_has_the_last
     assert None not in want_scans and [s.ranges for s in scans] == [
         convert.scan_to_msg(w, 0, 0.0, 0.0, 0.0).ranges for w in want_scans if w is not None]
     want = state.metrics.summary(0, 3 * scenario.navigator.dt_s, False, False)
-    assert (result.outcome, result.ticks, result.final_pose) == ("stopped", 3,
-                                                                 tuple(state.pose[0]))
-    assert (result.path_length_m, result.I_v, result.I_w, result.min_clearance_m,
-            result.stability_violations, result.events) == (
-        want["path_length_m"], want["I_v"], want["I_w"], want["min_clearance_m"], 1,
-        want["events"])
-    assert result.path_length_m > 0 and want["ticks"] == 3
-    assert result.events["obstacle_switch"] == 1
+    assert (result.outcome, result.final_pose) == ("stopped", tuple(state.pose[0]))
+    assert msgspec.structs.asdict(result.metrics) == want, "the core's metrics, field for field"
+    assert (want["ticks"], want["stability_violations"]) == (3, 1) and want["path_length_m"] > 0
+    assert result.metrics.events["obstacle_switch"] == 1
 
 
 def test_world_realtime_takes_the_fresh_command_at_the_deadline_and_stops_on_a_stale_one() -> None:

@@ -31,8 +31,9 @@ pytestmark = pytest.mark.stack
 
 TOL = 1e-9
 FLOAT_METRICS = ("I_v", "I_w", "time_to_target_s", "path_length_m", "min_clearance_m",
-                 "duration_s")
-EXACT_METRICS = ("collisions", "events", "stability_violations", "ticks")
+                 "duration_s", "intervention_fraction", "filter_dv_sum", "filter_dw_sum")
+EXACT_METRICS = ("collisions", "events", "stability_violations", "ticks", "interventions",
+                 "filter_brakes", "filter_stability_violations", "max_obstacle_switches_1s")
 
 
 class LockstepRun:
@@ -96,6 +97,7 @@ def _assert_same_run(run: LockstepRun) -> None:
 
     np.testing.assert_allclose(run.summary["final_pose"], sim.final_pose, rtol=0, atol=TOL)
     m, w = run.summary["metrics"], sim.metrics
+    assert set(m) == set(w) == {*FLOAT_METRICS, *EXACT_METRICS}, "result.json's metrics, all"
     for k in FLOAT_METRICS:
         assert m[k] == pytest.approx(w[k], rel=0, abs=TOL), k
     for k in EXACT_METRICS:
