@@ -108,7 +108,10 @@ class NavigatorParams:
     group_gaps: bool = True  # obstacles closer than 2 (R_R + Margin) are avoided as one
     switch_dwell_s: float = 0.5  # the avoided obstacle is kept at least this long
     target_yield: bool = True  # a target inside an EI: avoid only if the path meets the
-    # obstacle grown by R_R (attraction wins otherwise)
+    # obstacle grown by R_R + target_yield_clear_m (attraction wins otherwise)
+    target_yield_clear_m: float = 0.05  # what the straight path to a target must clear beyond
+    # R_R for the avoidance to yield: more than the safety layer keeps (filter_margin_m), or the
+    # layer stops the robot on a path that grazes the obstacle (0: the path may touch it)
     mover_horizon_s: float = 2.0  # a moving obstacle is chosen and circled as the ellipse
     # swept by its next mover_horizon_s of motion, passed behind (0: as static, SPEC)
     stall_reverse_s: float = 1.0  # held still this long by the safety layer while avoiding:
@@ -154,7 +157,8 @@ class NavigatorParams:
                      "filter_range_m", "switch_dwell_s", "mover_horizon_s", "chain_link_m",
                      "stall_reverse_s", "plan_cell_m", "plan_lookahead_m", "plan_clear_m",
                      "filter_mover_horizon_s", "filter_mover_clearance_m",
-                     "filter_mover_min_speed_m_s", "filter_mover_speed_error_m_s"):
+                     "filter_mover_min_speed_m_s", "filter_mover_speed_error_m_s",
+                     "target_yield_clear_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise LcnavInputError(f"navigator.{name} must be >= 0, got {value}")
@@ -330,6 +334,7 @@ def navigator_vector(params: NavigatorParams) -> FloatArray:
     vector[nk.END_GAP] = 2.0 * params.robot_radius_m + params.filter_margin_m
     vector[nk.GROUP_GAP] = 2.0 * params.influence_m
     vector[nk.PLAN_STATIC_SPEED] = nk.plan_static_speed(params)
+    vector[nk.YIELD_CLEAR] = params.target_yield_clear_m
     vector.flags.writeable = False
     return vector
 

@@ -35,8 +35,8 @@ from lcnav_core.world_kernels import radius_towards
 (DT, R_R, V_MAX, W_MAX, K_V, K_P, MARGIN, INFLUENCE, XI, XI_REP, MU, SAFETY_P, T_MAX, EPS,
  JUMP_CENTRE, JUMP_AXIS, LCNAV, INSIDE_FIRST, SCOPE_DEEPEST, ELLIPTIC, FILTER_ON, GROUPS,
  DWELL, YIELD, MOVER_HORIZON, STALL_REVERSE, CHAINS, END_GAP, GROUP_GAP, PLAN_STATIC_SPEED,
- ) = range(30)
-N_PARAMS = 30
+ YIELD_CLEAR) = range(31)
+N_PARAMS = 31
 
 ATTRACTION, AVOIDANCE, REACHED = 0, 1, 2
 PHASE_NONE, PHASE_ATTRACTIVE, PHASE_REPULSIVE = 0, 1, 2
@@ -178,8 +178,10 @@ def constrained_obstacles(view_e: np.ndarray, view_v: np.ndarray, ei: np.ndarray
     """Step 2: obstacle j is constrained when the segment robot -> target meets EI_j.
     lcnav's target yield: a target inside an EI makes that obstacle constrain only if the
     straight path, up to where the target is reached (R_T short of it), meets the obstacle
-    grown by R_R: the hierarchy intends attraction whenever the obstacle does not stand on
-    the way (the safety layer keeps the margin). Returns whether any is constrained."""
+    grown by R_R + target_yield_clear_m: the hierarchy intends attraction whenever the
+    obstacle does not stand on the way. The clearance is more than the safety layer keeps,
+    so that the layer never holds the robot still on a path that grazes the obstacle (it
+    did so, in attraction, until the timeout). Returns whether any is constrained."""
     short = min(max(1.0 - target_r / max(d_target, 1e-12), 0.0), 1.0)
     ax, ay = px + short * (tx - px), py + short * (ty - py)
     found = False
@@ -188,8 +190,8 @@ def constrained_obstacles(view_e: np.ndarray, view_v: np.ndarray, ei: np.ndarray
         c = view_v[j] and segment_meets(px, py, tx, ty, e[0], e[1], e[2], e[3], e[4])
         if c and prm[YIELD] > 0.0 and level(tx, ty, e[0], e[1], e[2], e[3], e[4]) <= 1.0:
             o = view_e[j]
-            c = segment_meets(px, py, ax, ay, o[0], o[1], o[2] + prm[R_R], o[3] + prm[R_R],
-                              o[4])
+            grow = prm[R_R] + prm[YIELD_CLEAR]
+            c = segment_meets(px, py, ax, ay, o[0], o[1], o[2] + grow, o[3] + grow, o[4])
         constrained[j] = c
         found = found or c
     return found

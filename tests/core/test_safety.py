@@ -367,6 +367,22 @@ def test_a_target_03_m_from_a_wall_is_reached() -> None:
     assert result.metrics["min_clearance_m"] > 0.0
 
 
+@pytest.mark.parametrize("y_m", [1.305, 1.325])
+def test_a_target_past_a_grazed_obstacle_is_reached(y_m: float) -> None:
+    # The straight path runs 0.005-0.025 m outside the circle grown by R_R (1.3 m): less than
+    # the 0.03 m the layer keeps. With the yield's bare R_R the robot stayed in attraction and
+    # the layer held it still there until the timeout; with target_yield_clear_m it avoids.
+    circle = {"circle": {"x_m": 5.0, "y_m": 0.0, "radius_m": 1.0}}
+    s = scenario([circle], start=(0.0, y_m, 0.0), target=(5.6, y_m))
+    bare = run_one(dataclasses.replace(
+        s, navigator=dataclasses.replace(s.navigator, target_yield_clear_m=0.0)))
+    assert bare.outcome == "timeout" and bare.metrics["min_clearance_m"] == pytest.approx(
+        0.03, abs=0.005)
+    result = run_one(s)
+    assert result.outcome == "reached" and result.metrics["interventions"] == 0
+    assert result.metrics["min_clearance_m"] > 0.1
+
+
 def test_a_target_at_the_start_is_reached_at_tick_0() -> None:
     s = scenario([], start=(3.0, 0.0, 0.0), target=(3.0, 0.0))
     result = run_one(s)
