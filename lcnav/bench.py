@@ -225,6 +225,26 @@ def _gain(base: list[EpisodeResult], other: list[EpisodeResult], key: str) -> di
             "median_paired": float(np.median(1.0 - arr[:, 1] / arr[:, 0])), "pairs": len(pairs)}
 
 
+def _versus(mine: list[EpisodeResult], dwa: list[EpisodeResult]) -> dict[str, Any]:
+    """A mode against the DWA baseline on the same scenes: how many each alone reached, and
+    the means of time to target, I_v and I_w over the scenes both reached (the per-method
+    means weigh each method's own successes: a method that fails the hard scenes looks
+    faster there)."""
+    both = [(a.metrics, b.metrics) for a, b in zip(mine, dwa, strict=True)
+            if a.outcome == "reached" and b.outcome == "reached"]
+    out: dict[str, Any] = {
+        "both_reached": len(both),
+        "only_mode_reached": sum(a.outcome == "reached" and b.outcome != "reached"
+                                 for a, b in zip(mine, dwa, strict=True)),
+        "only_dwa_reached": sum(b.outcome == "reached" and a.outcome != "reached"
+                                for a, b in zip(mine, dwa, strict=True)),
+    }
+    for key in ("time_to_target_s", "I_v", "I_w"):
+        out[key] = ({"mode": float(np.mean([a[key] for a, _ in both])),
+                     "dwa": float(np.mean([b[key] for _, b in both]))} if both else None)
+    return out
+
+
 def summarise(results: dict[str, list[EpisodeResult]], wall_s: float) -> dict[str, Any]:
     """The bench.json mapping from per-mode episode results."""
     modes: dict[str, Any] = {}
@@ -272,6 +292,9 @@ def summarise(results: dict[str, list[EpisodeResult]], wall_s: float) -> dict[st
             out["gains"] = gains["af"]
         elif gains:
             out["gains"] = next(iter(gains.values()))
+    if DWA_MODE in results:
+        out["versus_dwa"] = {m: _versus(results[m], results[DWA_MODE])
+                             for m in results if m != DWA_MODE}
     total = sum(r.metrics["ticks"] for rs in results.values() for r in rs)
     out["robot_steps"] = total
     out["episodes_per_s"] = sum(len(rs) for rs in results.values()) / wall_s if wall_s else None
@@ -310,6 +333,14 @@ def markdown_table(summary: dict[str, Any]) -> str:
             f"{_fmt(m['time_to_target_s']['mean'])} | {_fmt(m['min_clearance_m']['median'])} | "
             f"{_fmt(m.get('ticks_with_intervention'), True)} | "
             f"{m.get('max_obstacle_switches_1s', '-')} |")
+    for mode, c in summary.get("versus_dwa", {}).items():
+        if c["both_reached"]:
+            lines.append("")
+            lines.append(
+                f"{mode} against dwa on the {c['both_reached']} scenarios both reached "
+                f"({c['only_mode_reached']} only {mode}, {c['only_dwa_reached']} only dwa): "
+                + "; ".join(f"{k} {_fmt(c[k]['mode'])} against {_fmt(c[k]['dwa'])}"
+                            for k in ("time_to_target_s", "I_v", "I_w")))
     for mode, g in summary.get("gains_by_mode", {}).items():
         lines.append("")
         lines.append(

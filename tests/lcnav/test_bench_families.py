@@ -69,6 +69,17 @@ def test_bench_several_families_with_dwa(tmp_path: Path) -> None:
         if reached:
             assert fb["modes"]["dwa"]["I_w"]["mean"] == pytest.approx(
                 np.mean([e["I_w"] for e in reached]))
+        # The paired comparison: the scenes both reached, and who alone reached the others.
+        mine, dwa = ([e["outcome"] == "reached" for e in eps[m]] for m in ("af+sm", "dwa"))
+        both = [i for i in range(3) if mine[i] and dwa[i]]
+        versus = fb["versus_dwa"]["af+sm"]
+        assert (versus["both_reached"], versus["only_mode_reached"],
+                versus["only_dwa_reached"]) == (
+            len(both), sum(a and not b for a, b in zip(mine, dwa, strict=True)),
+            sum(b and not a for a, b in zip(mine, dwa, strict=True)))
+        if both:
+            assert versus["time_to_target_s"]["dwa"] == pytest.approx(
+                np.mean([eps["dwa"][i]["time_to_target_s"] for i in both]))
     md = (tmp_path / "bench.md").read_text()
     assert "| clutter | dwa |" in md and "| movers | af+sm |" in md
 
