@@ -112,6 +112,9 @@ class NavigatorParams:
     target_yield_clear_m: float = 0.05  # what the straight path to a target must clear beyond
     # R_R for the avoidance to yield: more than the safety layer keeps (filter_margin_m), or the
     # layer stops the robot on a path that grazes the obstacle (0: the path may touch it)
+    car_approach: bool = True  # a car-like robot whose target lies inside its minimum
+    # turning circle drives straight away from it until it can turn onto it (eq 9 alone has
+    # it flip between forward and reverse every tick there)
     mover_horizon_s: float = 2.0  # a moving obstacle is chosen and circled as the ellipse
     # swept by its next mover_horizon_s of motion, passed behind (0: as static, SPEC)
     stall_reverse_s: float = 1.0  # held still this long by the safety layer while avoiding:
@@ -335,6 +338,7 @@ def navigator_vector(params: NavigatorParams) -> FloatArray:
     vector[nk.GROUP_GAP] = 2.0 * params.influence_m
     vector[nk.PLAN_STATIC_SPEED] = nk.plan_static_speed(params)
     vector[nk.YIELD_CLEAR] = params.target_yield_clear_m
+    vector[nk.CAR_APPROACH] = lcnav and params.car_approach
     vector.flags.writeable = False
     return vector
 

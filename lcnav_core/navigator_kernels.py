@@ -28,15 +28,15 @@ from lcnav_core.grouping import apply_groups, level, point_distance, update_grou
 from lcnav_core.kernels import B1, B1W, B2, B2W, B3, B3W, F1, F1W, F2, F2W, F3, F3W, I1, I2, I2W
 from lcnav_core.kernels import helper as _helper
 from lcnav_core.kernels import kernel as _kernel
-from lcnav_core.safety_kernels import filter_robot, filter_scratch
+from lcnav_core.safety_kernels import KAPPA, filter_robot, filter_scratch
 from lcnav_core.world_kernels import radius_towards
 
 # Indices into the parameter vector (navigator.navigator_vector()).
 (DT, R_R, V_MAX, W_MAX, K_V, K_P, MARGIN, INFLUENCE, XI, XI_REP, MU, SAFETY_P, T_MAX, EPS,
  JUMP_CENTRE, JUMP_AXIS, LCNAV, INSIDE_FIRST, SCOPE_DEEPEST, ELLIPTIC, FILTER_ON, GROUPS,
  DWELL, YIELD, MOVER_HORIZON, STALL_REVERSE, CHAINS, END_GAP, GROUP_GAP, PLAN_STATIC_SPEED,
- YIELD_CLEAR) = range(31)
-N_PARAMS = 31
+ YIELD_CLEAR, CAR_APPROACH) = range(32)
+N_PARAMS = 32
 
 ATTRACTION, AVOIDANCE, REACHED = 0, 1, 2
 PHASE_NONE, PHASE_ATTRACTIVE, PHASE_REPULSIVE = 0, 1, 2
@@ -450,6 +450,36 @@ def nominal_command(theta_e: float, theta_d_dot: float, dist: float, reached: bo
     return v, theta_d_dot + prm[K_P] * theta_e
 
 
+#: Leaving the turning circle: the target must be this much beyond its edge (m) before a car
+#: that backed or drove straight away from it turns onto it again (hysteresis).
+CAR_EXIT_M = 0.1
+
+
+@_helper
+def car_approach(px: float, py: float, theta: float, tx: float, ty: float, target_r: float,
+                 theta_e: float, dist: float, v_prev: float, w_prev: float, kappa: float,
+                 v_nom: float, w_nom: float, prm: np.ndarray) -> tuple[float, float, bool]:
+    """lcnav's car-like approach to a target under attraction (after step 10). A target inside
+    the minimum turning circle on its side (centre R_min to that side of the robot, the target
+    nearer to it than R_min - R_T) is on no path the car can turn onto: eq 9 asks for a turn in
+    place at about zero speed, and the vehicle's limits then picked forward or reverse by
+    that speed's sign, which flipped every tick (+-0.45 m/s for tens of seconds). The car drives
+    straight away from it instead, backwards when the target is ahead, forwards when it is
+    behind, until the target is CAR_EXIT_M beyond the circle's edge (the hysteresis: while the
+    last command was this straight move); eq 9 then turns it onto the target. Returns
+    (v, w, straight)."""
+    r_min = 1.0 / kappa
+    side = 1.0 if theta_e >= 0.0 else -1.0
+    cx, cy = px - side * r_min * math.sin(theta), py + side * r_min * math.cos(theta)
+    gap = r_min - target_r - math.hypot(tx - cx, ty - cy)  # > 0: inside, out of reach
+    away = -1.0 if math.cos(theta_e) >= 0.0 else 1.0
+    going = w_prev == 0.0 and v_prev * away > 0.0  # the last tick was this straight move
+    if gap > 0.0 or (going and gap > -CAR_EXIT_M):
+        speed = 0.5 * prm[V_MAX] * math.exp(-prm[K_V] / max(dist, 1e-12))
+        return away * speed, 0.0, True
+    return v_nom, w_nom, False
+
+
 @_helper
 def switch_events(started: bool, controller: int, controller_prev: int, reached: bool,
                   avoiding: bool, was_avoiding: bool, same_obstacle: bool, repulsive: bool,
@@ -677,6 +707,9 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
         v_nom, w_nom = nominal_command(theta_e, theta_d_dot,
                                        d_ro[slot] if avoiding else d_target, reached,
                                        prm)  # 10
+        if prm[CAR_APPROACH] > 0.0 and controller == ATTRACTION and math.isfinite(lim[KAPPA]):
+            v_nom, w_nom, _ = car_approach(px, py, theta, ax, ay, target_r, theta_e, d_target,
+                                           s_v[r], s_w[r], lim[KAPPA], v_nom, w_nom, prm)
         # Steps 12 and 13 before 11: the adaptive function starts at the events, decays at T.
         events = switch_events(started, controller, s_controller[r], reached, avoiding,
                                was_avoiding, same_obstacle, repulsive, s_phase[r], avoided_id,

@@ -404,6 +404,25 @@ def test_a_car_never_commands_a_turn_tighter_than_its_radius() -> None:
     assert result.outcome != "collision" and min(tr["clearance_m"]) > 0.0
 
 
+@pytest.mark.parametrize("offset", [(0.0, 0.5), (0.3, 0.6), (0.2, -0.5), (-0.3, 0.5)])
+def test_a_car_reaches_a_target_inside_its_turning_circle(offset: tuple[float, float]) -> None:
+    # The target 0.5-0.67 m to the side: inside the 0.9 m turning circle on its side (0.3-0.4
+    # m from its centre, < 0.9 - R_T). Eq 9 asks for a turn in place; without the approach
+    # the vehicle's limits flipped forward/reverse every tick and it never got there.
+    s = scenario([], start=(3.0, 0.0, 0.0), target=(3.0 + offset[0], offset[1]),
+                 robot={"kind": "ackermann", "r_min_m": 0.9}, timeout_s=60.0)
+    bare = run_one(dataclasses.replace(
+        s, navigator=dataclasses.replace(s.navigator, car_approach=False)))
+    assert bare.outcome == "timeout" and bare.trace is not None
+    assert np.count_nonzero(np.diff(np.sign(bare.trace["v"]))) > 500
+    result = run_one(s)
+    assert result.outcome == "reached" and result.trace is not None
+    v, w = np.array(result.trace["v"]), np.array(result.trace["w"])
+    assert np.all(np.abs(w) <= np.abs(v) / 0.9 + 1e-12)
+    if offset[0] >= 0.0:  # ahead: back straight out of the circle, then one arc onto it
+        assert np.count_nonzero(np.diff(np.sign(v))) == 1 and result.metrics["ticks"] < 60
+
+
 def test_noaf_in_clutter_does_not_chatter() -> None:
     from lcnav_core.scenario import GeneratorParams, random_scenario
 
