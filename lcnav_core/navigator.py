@@ -112,6 +112,9 @@ class NavigatorParams:
     target_yield_clear_m: float = 0.05  # what the straight path to a target must clear beyond
     # R_R for the avoidance to yield: more than the safety layer keeps (filter_margin_m), or the
     # layer stops the robot on a path that grazes the obstacle (0: the path may touch it)
+    gear_dwell_s: float = 0.25  # a car-like robot keeps driving the way it drives (forward,
+    # backward) at least this long where that way has a safe moving command (0: off): the
+    # layer's cost, trading speed for turn rate, flipped it every few ticks by obstacles
     car_approach: bool = True  # a car-like robot whose target lies inside its minimum
     # turning circle drives straight away from it until it can turn onto it (eq 9 alone has
     # it flip between forward and reverse every tick there)
@@ -161,7 +164,7 @@ class NavigatorParams:
                      "stall_reverse_s", "plan_cell_m", "plan_lookahead_m", "plan_clear_m",
                      "filter_mover_horizon_s", "filter_mover_clearance_m",
                      "filter_mover_min_speed_m_s", "filter_mover_speed_error_m_s",
-                     "target_yield_clear_m"):
+                     "target_yield_clear_m", "gear_dwell_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise LcnavInputError(f"navigator.{name} must be >= 0, got {value}")
@@ -204,6 +207,7 @@ class NavigatorState:
     started: BoolArray  # False before the first tick (no previous command to continue)
     held_s: FloatArray  # how long the avoided obstacle has been the avoided one (dwell)
     stalled_s: FloatArray  # how long the safety layer has held the robot still in avoidance
+    gear_s: FloatArray  # a car: how long it has driven in its direction (+ forward, - back)
     groups: GroupCache  # the groups of close obstacles, measured again only on a change
     plan: PlanCache  # the path over known walls, made again only on a change
 
@@ -224,7 +228,7 @@ class NavigatorState:
             w_applied=np.broadcast_to(np.asarray(w0_rad_s, dtype=np.float64), (batch,)).copy(),
             g_v=zeros.copy(), g_w=zeros.copy(), amp_v=zeros.copy(), amp_w=zeros.copy(),
             started=np.zeros(batch, dtype=bool), held_s=zeros.copy(), stalled_s=zeros.copy(),
-            groups=GroupCache.empty(batch), plan=PlanCache.empty(batch),
+            gear_s=zeros.copy(), groups=GroupCache.empty(batch), plan=PlanCache.empty(batch),
         )
 
     def take(self, index: IntArray) -> NavigatorState:
@@ -339,6 +343,7 @@ def navigator_vector(params: NavigatorParams) -> FloatArray:
     vector[nk.PLAN_STATIC_SPEED] = nk.plan_static_speed(params)
     vector[nk.YIELD_CLEAR] = params.target_yield_clear_m
     vector[nk.CAR_APPROACH] = lcnav and params.car_approach
+    vector[nk.GEAR_DWELL] = params.gear_dwell_s if lcnav else 0.0
     vector.flags.writeable = False
     return vector
 
@@ -497,7 +502,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
             state.controller, state.avoided_id, state.direction, state.phase, state.growth_m,
             state.avoided_ellipse, state.target, state.v_applied, state.w_applied, state.g_v,
             state.g_w, state.amp_v, state.amp_w, state.started, state.held_s, state.stalled_s,
-            fresh, *_group_arrays(old), out_f, out_i, out_b, avoided_ellipse, goal,
+            state.gear_s, fresh, *_group_arrays(old), out_f, out_i, out_b, avoided_ellipse, goal,
             cycle_axes, command, *_group_arrays(groups))
     try:
         nk.navigator_kernel(*args)
@@ -512,7 +517,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         avoided_ellipse=avoided_ellipse, target=goal, v_applied=f[nk.O_V],
         w_applied=f[nk.O_W], g_v=f[nk.O_G_V], g_w=f[nk.O_G_W], amp_v=f[nk.O_AMP_V],
         amp_w=f[nk.O_AMP_W], started=b[nk.O_STARTED], held_s=f[nk.O_HELD],
-        stalled_s=f[nk.O_STALLED], groups=groups, plan=plan))
+        stalled_s=f[nk.O_STALLED], gear_s=f[nk.O_GEAR], groups=groups, plan=plan))
     trace: Trace = _filled(Trace, dict(
         v_nominal=f[nk.O_V_NOM], w_nominal=f[nk.O_W_NOM], v=f[nk.O_V], w=f[nk.O_W],
         g_v=f[nk.O_G_V], g_w=f[nk.O_G_W], horizon_s=f[nk.O_HORIZON],

@@ -28,15 +28,15 @@ from lcnav_core.grouping import apply_groups, level, point_distance, update_grou
 from lcnav_core.kernels import B1, B1W, B2, B2W, B3, B3W, F1, F1W, F2, F2W, F3, F3W, I1, I2, I2W
 from lcnav_core.kernels import helper as _helper
 from lcnav_core.kernels import kernel as _kernel
-from lcnav_core.safety_kernels import KAPPA, filter_robot, filter_scratch
+from lcnav_core.safety_kernels import KAPPA, STUCK_V, filter_robot, filter_scratch
 from lcnav_core.world_kernels import radius_towards
 
 # Indices into the parameter vector (navigator.navigator_vector()).
 (DT, R_R, V_MAX, W_MAX, K_V, K_P, MARGIN, INFLUENCE, XI, XI_REP, MU, SAFETY_P, T_MAX, EPS,
  JUMP_CENTRE, JUMP_AXIS, LCNAV, INSIDE_FIRST, SCOPE_DEEPEST, ELLIPTIC, FILTER_ON, GROUPS,
  DWELL, YIELD, MOVER_HORIZON, STALL_REVERSE, CHAINS, END_GAP, GROUP_GAP, PLAN_STATIC_SPEED,
- YIELD_CLEAR, CAR_APPROACH) = range(32)
-N_PARAMS = 32
+ YIELD_CLEAR, CAR_APPROACH, GEAR_DWELL) = range(33)
+N_PARAMS = 33
 
 ATTRACTION, AVOIDANCE, REACHED = 0, 1, 2
 PHASE_NONE, PHASE_ATTRACTIVE, PHASE_REPULSIVE = 0, 1, 2
@@ -48,8 +48,8 @@ STALL_ASKED_M_S = 0.2  # ... and the method asks for more than this
 # Rows of the kernel's outputs (navigator.navigator_step names them).
 (O_V_NOM, O_W_NOM, O_V, O_W, O_G_V, O_G_W, O_HORIZON, O_LYAPUNOV, O_THETA_D, O_THETA_D_DOT,
  O_THETA_E, O_DELTA, O_V_METHOD, O_W_METHOD, O_H_MIN, O_GROWTH, O_AMP_V, O_AMP_W, O_HELD,
- O_STALLED) = range(20)
-N_OUT_F = 20
+ O_STALLED, O_GEAR) = range(21)
+N_OUT_F = 21
 (O_CONTROLLER, O_AVOIDED_ID, O_AVOIDED_INDEX, O_DIRECTION, O_PHASE, O_EVENTS,
  O_FILTER_CODE) = range(7)
 N_OUT_I = 7
@@ -481,6 +481,17 @@ def car_approach(px: float, py: float, theta: float, tx: float, ty: float, targe
 
 
 @_helper
+def gear_time(gear_s: float, v: float, dt: float) -> float:
+    """How long the robot has driven its way after a tick at speed v (+ forward, - backward),
+    counted from its last change of way; a standstill (|v| <= STUCK_V) changes nothing."""
+    if v > STUCK_V:
+        return gear_s + dt if gear_s > 0.0 else dt
+    if v < -STUCK_V:
+        return gear_s - dt if gear_s < 0.0 else -dt
+    return gear_s
+
+
+@_helper
 def switch_events(started: bool, controller: int, controller_prev: int, reached: bool,
                   avoiding: bool, was_avoiding: bool, same_obstacle: bool, repulsive: bool,
                   phase_prev: int, avoided_id: int, avoided_id_prev: int, e: np.ndarray,
@@ -599,7 +610,7 @@ def safety_horizon_kernel(delta_m: np.ndarray, prm: np.ndarray, out: np.ndarray)
 
 NAVIGATOR_SIGNATURE = types.void(
     F2, F3, B2, I2, F3, F2, F2, B1, B1, B1, F3, B2, F1, F1,  # inputs, parameters
-    I1, I1, I1, I1, F1, F2, F2, F1, F1, F1, F1, F1, F1, B1, F1, F1,  # the state
+    I1, I1, I1, I1, F1, F2, F2, F1, F1, F1, F1, F1, F1, B1, F1, F1, F1,  # the state
     types.boolean, F3, B2, I2, B2, B3, F3, B3,  # the group cache
     F2W, I2W, B2W, F2W, F2W, F2W, F2W,  # outputs
     F3W, B2W, I2W, B2W, B3W, F3W, B3W)  # the new group cache
@@ -616,7 +627,8 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
                      s_avoided_e: np.ndarray, s_target: np.ndarray, s_v: np.ndarray,
                      s_w: np.ndarray, s_g_v: np.ndarray, s_g_w: np.ndarray,
                      s_amp_v: np.ndarray, s_amp_w: np.ndarray, s_started: np.ndarray,
-                     s_held: np.ndarray, s_stalled: np.ndarray, fresh: bool,
+                     s_held: np.ndarray, s_stalled: np.ndarray, s_gear: np.ndarray,
+                     fresh: bool,
                      key: np.ndarray, key_valid: np.ndarray, key_ids: np.ndarray,
                      root: np.ndarray, members: np.ndarray, group: np.ndarray,
                      close: np.ndarray, out_f: np.ndarray, out_i: np.ndarray,
@@ -728,10 +740,14 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
         v_method = min(max(v_nom + g_v, -prm[V_MAX]), prm[V_MAX])  # 15
         w_method = min(max(w_nom + g_w, -prm[W_MAX]), prm[W_MAX])
         if prm[FILTER_ON] > 0.0:  # lcnav's safety layer (lcnav_core.safety)
+            # lcnav's gear dwell: a car that changed its way keeps it for gear_dwell_s.
+            gear = s_gear[r]
+            lock = (math.copysign(1.0, gear) if 0.0 < abs(gear) < prm[GEAR_DWELL]
+                    and math.isfinite(lim[KAPPA]) else 0.0)
             v, w, filter_code, h_min = filter_robot(
                 px, py, theta, v_method, w_method, s_v[r], s_w[r], ellipses[r], valid[r],
                 velocity[r], scan[r], scan_valid[r], lim, ell, both, st, mv, thr, near_d,
-                near_x, near_y)
+                near_x, near_y, lock)
         else:
             v, w, filter_code, h_min = v_method, w_method, 0, math.inf
         # Step 14 last: lcnav's half of the monitor judges the command the layer applied.
@@ -748,6 +764,7 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
         # lcnav's counters: how long the avoided obstacle has been kept (dwell, step 4) and
         # the safety layer has held the robot still against the method (stall, step 6).
         f[O_HELD] = s_held[r] + prm[DT] if avoiding and same_obstacle else 0.0
+        f[O_GEAR] = gear_time(s_gear[r], v, prm[DT])
         f[O_STALLED] = (s_stalled[r] + prm[DT] if avoiding and abs(v) < STALL_SPEED_M_S
                         and v_method > STALL_ASKED_M_S and s_stalled[r] < prm[STALL_REVERSE]
                         else 0.0)

@@ -144,11 +144,17 @@ def best_in_half(lo: float, hi: float, v_nom: float, w_nom: float, w_ref: float,
 @_helper
 def solve(v_lo: float, v_hi: float, lo_f: float, hi_f: float, lo_r: float, hi_r: float,
           v_nom: float, w_nom: float, w_ref: float, kappa: float,
-          weight: float) -> tuple[float, float, bool]:
+          weight: float, lock: float) -> tuple[float, float, bool]:
+    """The least-cost command over both halves (v >= 0, v <= 0) within the bounds; with
+    `lock` +1 (-1), the forward (backward) half wherever it has a safe moving command."""
     vf, wf, cf = best_in_half(max(max(v_lo, 0.0), lo_f), min(v_hi, hi_f), v_nom, w_nom, w_ref,
                               1.0, kappa, weight)
     vr, wr, cr = best_in_half(max(v_lo, lo_r), min(min(v_hi, 0.0), hi_r), v_nom, w_nom, w_ref,
                               -1.0, kappa, weight)
+    if lock > 0.0 and math.isfinite(cf) and vf > STUCK_V:
+        return vf, wf, True
+    if lock < 0.0 and math.isfinite(cr) and vr < -STUCK_V:
+        return vr, wr, True
     if cf <= cr:
         return vf, wf, math.isfinite(cf)
     return vr, wr, True
@@ -351,12 +357,14 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
                  points: np.ndarray, point_valid: np.ndarray, k: np.ndarray, ell: np.ndarray,
                  both: np.ndarray, st: np.ndarray, mv: np.ndarray, thr: np.ndarray,
                  near_d: np.ndarray, near_x: np.ndarray, near_y: np.ndarray,
-                 ) -> tuple[float, float, int, float]:
+                 lock: float) -> tuple[float, float, int, float]:
     """The safety layer for one robot at (px, py, th) with the method's command (v_nom, w_nom)
     and the last applied one (v_prev, w_prev), against its obstacles (M, 5) and scan points
     (K, 2): the applied (v, w), the FILTER_* code and the smallest barrier value after the
     command. `ell`, `both` (4,), `st` (M + K, 3), `mv` (M + K, 7), `thr`, `near_*` (M + K,)
-    are scratch space (see filter_scratch)."""
+    are scratch space (see filter_scratch). `lock` +1 (-1) keeps a car driving forward
+    (backward) where that half of the speeds has a safe moving command (the navigator's
+    gear dwell; the escape from a standstill may take either way); 0 chooses freely."""
     dt = k[DT]
     up = k[ACCEL] * dt if k[ACCEL] > 0 else math.inf
     down = k[DECEL] * dt if k[DECEL] > 0 else math.inf
@@ -451,9 +459,9 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
     kappa, weight = k[KAPPA], k[W_WEIGHT]
     inf = math.inf
     v_veh, w_veh, _ = solve(v_lo, v_hi, -inf, inf, -inf, inf, v_nom, w_nom, w_ref, kappa,
-                            weight)
+                            weight, lock)
     v, w, feasible = solve(v_lo, v_hi, both[0], both[1], both[2], both[3], v_nom, w_nom,
-                           w_ref, kappa, weight)
+                           w_ref, kappa, weight, lock)
     evaded = False
     if n_mv > 0 and not (feasible and look_ahead(px, py, th, v, w, mv, n_mv, thr, k)[0]):
         # Stopping is no escape from an obstacle that comes to the robot: the command
@@ -471,7 +479,7 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
         code = MOVER if (v != v_veh or w != w_veh) else NONE
     elif v != v_veh or w != w_veh:
         v_ell, _, _ = solve(v_lo, v_hi, ell[0], ell[1], ell[2], ell[3], v_nom, w_nom,
-                            w_ref, kappa, weight)
+                            w_ref, kappa, weight, lock)
         code = ELLIPSE if v_ell != v_veh else SCAN
     elif v_veh != v_nom or w_veh != w_nom:
         code = VEHICLE
@@ -531,7 +539,7 @@ def filter_kernel(pose: np.ndarray, command: np.ndarray, previous: np.ndarray,
         v, w, c, h = filter_robot(pose[r, 0], pose[r, 1], pose[r, 2], command[r, 0],
                                   command[r, 1], previous[r, 0], previous[r, 1], ellipses[r],
                                   valid[r], velocity[r], points[r], point_valid[r], k, ell,
-                                  both, st, mv, thr, near_d, near_x, near_y)
+                                  both, st, mv, thr, near_d, near_x, near_y, 0.0)
         out[r, 0], out[r, 1] = v, w
         code[r] = c
         h_min[r] = h

@@ -412,7 +412,7 @@ def test_a_car_reaches_a_target_inside_its_turning_circle(offset: tuple[float, f
     s = scenario([], start=(3.0, 0.0, 0.0), target=(3.0 + offset[0], offset[1]),
                  robot={"kind": "ackermann", "r_min_m": 0.9}, timeout_s=60.0)
     bare = run_one(dataclasses.replace(
-        s, navigator=dataclasses.replace(s.navigator, car_approach=False)))
+        s, navigator=dataclasses.replace(s.navigator, car_approach=False, gear_dwell_s=0.0)))
     assert bare.outcome == "timeout" and bare.trace is not None
     assert np.count_nonzero(np.diff(np.sign(bare.trace["v"]))) > 500
     result = run_one(s)
@@ -421,6 +421,31 @@ def test_a_car_reaches_a_target_inside_its_turning_circle(offset: tuple[float, f
     assert np.all(np.abs(w) <= np.abs(v) / 0.9 + 1e-12)
     if offset[0] >= 0.0:  # ahead: back straight out of the circle, then one arc onto it
         assert np.count_nonzero(np.diff(np.sign(v))) == 1 and result.metrics["ticks"] < 60
+
+
+def test_a_car_turning_by_a_wall_keeps_its_way_for_the_gear_dwell() -> None:
+    # 0.5 m from a wall ahead, the target 4 m to the left: the car backs and fills. Without
+    # the dwell the layer's cost (trading speed for turn rate) changed its way every 1-2
+    # ticks at first; with it the first changes come a dwell (5 ticks) apart, and later ones
+    # sooner only where the way it keeps has no safe moving command or the escape acts.
+    wall = {"rectangle": {"x_m": 4.0, "y_m": 0.0, "length_m": 0.4, "width_m": 6.0,
+                          "angle_rad": 0.0}}
+    s = scenario([wall], start=(3.0, 0.0, 0.0), target=(3.0, 4.0),
+                 robot={"kind": "ackermann", "r_min_m": 0.9})
+    free = run_one(dataclasses.replace(
+        s, navigator=dataclasses.replace(s.navigator, gear_dwell_s=0.0)))
+    result = run_one(s)
+    assert free.trace is not None and result.trace is not None
+    assert result.outcome == "reached" and result.metrics["min_clearance_m"] > 0.05
+
+    def changes(v: list[float]) -> np.ndarray:
+        moving = np.array([x for x in v if abs(x) > 0.02])
+        return np.nonzero(np.diff(np.sign(moving)))[0]
+
+    held, loose = changes(result.trace["v"]), changes(free.trace["v"])
+    assert len(held) < len(loose) and result.metrics["I_v"] < free.metrics["I_v"]
+    assert np.diff(held)[:4].min() >= 2 and np.diff(held)[0] == 5
+    assert np.diff(loose)[:4].max() == 1
 
 
 def test_noaf_in_clutter_does_not_chatter() -> None:
