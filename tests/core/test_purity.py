@@ -31,7 +31,7 @@ def test_importing_the_core_loads_no_service_package() -> None:
         "print(json.dumps(sorted(sys.modules)))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, timeout=60)
+                         check=True, timeout=300)  # a first compile of the kernels
     loaded = set(json.loads(out.stdout))
     assert set(core_modules()) <= loaded  # the imports did happen
     bad = sorted(m for m in loaded if m.split(".")[0] in FORBIDDEN)
