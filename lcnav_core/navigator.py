@@ -120,6 +120,13 @@ class NavigatorParams:
     # 0: off, the limit cycles go round walls too)
     plan_lookahead_m: float = 2.5  # the aim point's distance along that path, at most
     plan_clear_m: float = 0.1  # the path keeps this beyond R_R from obstacles where it can
+    speed_full_heading_rad: float = 0.0  # step 10's speed profile: full speed (eq 9's
+    # exp(-K_v/d) alone) up to this heading error, then a raised cosine down to speed_floor
+    # at pi (0 with speed_floor -1: eq 9's cos(theta_e))
+    speed_floor: float = -1.0  # the profile's factor at a heading error of pi (-1 to 1)
+    start_full_speed_rad: float = 0.1  # lcnav's start: full speed (eq 9 without the
+    # cos(theta_e)) while turning toward the first set-point, until the heading error first
+    # comes within this or the robot first avoids (0: eq 9 from the first tick)
 
     def __post_init__(self) -> None:
         positive = ("dt_s", "robot_radius_m", "v_max_m_s", "w_max_rad_s", "k_p_1_s",
@@ -153,7 +160,7 @@ class NavigatorParams:
                      "command_timeout_s", "filter_lookahead_m", "filter_margin_m",
                      "filter_range_m", "switch_dwell_s", "mover_horizon_s", "chain_link_m",
                      "stall_reverse_s", "plan_cell_m", "plan_lookahead_m", "plan_clear_m",
-                     "filter_mover_horizon_s", "filter_mover_clearance_m",
+                     "start_full_speed_rad", "filter_mover_horizon_s", "filter_mover_clearance_m",
                      "filter_mover_min_speed_m_s", "filter_mover_speed_error_m_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -162,6 +169,12 @@ class NavigatorParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise LcnavInputError(f"navigator.{name} must be a positive number, got {value}")
+        if not 0.0 <= self.speed_full_heading_rad <= math.pi:
+            raise LcnavInputError("navigator.speed_full_heading_rad must be within [0, pi], got "
+                                  f"{self.speed_full_heading_rad}")
+        if not -1.0 <= self.speed_floor <= 1.0:
+            raise LcnavInputError(
+                f"navigator.speed_floor must be within [-1, 1], got {self.speed_floor}")
         if self.safety_scope not in ("deepest", "avoided"):
             raise LcnavInputError(
                 f"navigator.safety_scope must be 'deepest' or 'avoided', got {self.safety_scope!r}")
@@ -197,6 +210,7 @@ class NavigatorState:
     started: BoolArray  # False before the first tick (no previous command to continue)
     held_s: FloatArray  # how long the avoided obstacle has been the avoided one (dwell)
     stalled_s: FloatArray  # how long the safety layer has held the robot still in avoidance
+    under_way: BoolArray  # lcnav's start turn is over (start_full_speed_rad)
     groups: GroupCache  # the groups of close obstacles, measured again only on a change
     plan: PlanCache  # the path over known walls, made again only on a change
 
@@ -217,6 +231,7 @@ class NavigatorState:
             w_applied=np.broadcast_to(np.asarray(w0_rad_s, dtype=np.float64), (batch,)).copy(),
             g_v=zeros.copy(), g_w=zeros.copy(), amp_v=zeros.copy(), amp_w=zeros.copy(),
             started=np.zeros(batch, dtype=bool), held_s=zeros.copy(), stalled_s=zeros.copy(),
+            under_way=np.zeros(batch, dtype=bool),
             groups=GroupCache.empty(batch), plan=PlanCache.empty(batch),
         )
 
@@ -330,6 +345,11 @@ def navigator_vector(params: NavigatorParams) -> FloatArray:
     vector[nk.END_GAP] = 2.0 * params.robot_radius_m + params.filter_margin_m
     vector[nk.GROUP_GAP] = 2.0 * params.influence_m
     vector[nk.PLAN_STATIC_SPEED] = nk.plan_static_speed(params)
+    # -1: eq 9's cos(theta_e) itself (also lcnav's default 0, -1, which it equals)
+    profile = params.speed_full_heading_rad > 0.0 or params.speed_floor > -1.0
+    vector[nk.SPEED_FULL] = params.speed_full_heading_rad if lcnav and profile else -1.0
+    vector[nk.SPEED_FLOOR] = params.speed_floor
+    vector[nk.START_FULL] = params.start_full_speed_rad if lcnav else 0.0
     vector.flags.writeable = False
     return vector
 
@@ -488,7 +508,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
             state.controller, state.avoided_id, state.direction, state.phase, state.growth_m,
             state.avoided_ellipse, state.target, state.v_applied, state.w_applied, state.g_v,
             state.g_w, state.amp_v, state.amp_w, state.started, state.held_s, state.stalled_s,
-            fresh, *_group_arrays(old), out_f, out_i, out_b, avoided_ellipse, goal,
+            state.under_way, fresh, *_group_arrays(old), out_f, out_i, out_b, avoided_ellipse, goal,
             cycle_axes, command, *_group_arrays(groups))
     try:
         nk.navigator_kernel(*args)
@@ -503,7 +523,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         avoided_ellipse=avoided_ellipse, target=goal, v_applied=f[nk.O_V],
         w_applied=f[nk.O_W], g_v=f[nk.O_G_V], g_w=f[nk.O_G_W], amp_v=f[nk.O_AMP_V],
         amp_w=f[nk.O_AMP_W], started=b[nk.O_STARTED], held_s=f[nk.O_HELD],
-        stalled_s=f[nk.O_STALLED], groups=groups, plan=plan))
+        stalled_s=f[nk.O_STALLED], under_way=b[nk.O_UNDER_WAY], groups=groups, plan=plan))
     trace: Trace = _filled(Trace, dict(
         v_nominal=f[nk.O_V_NOM], w_nominal=f[nk.O_W_NOM], v=f[nk.O_V], w=f[nk.O_W],
         g_v=f[nk.O_G_V], g_w=f[nk.O_G_W], horizon_s=f[nk.O_HORIZON],

@@ -35,8 +35,8 @@ from lcnav_core.world_kernels import radius_towards
 (DT, R_R, V_MAX, W_MAX, K_V, K_P, MARGIN, INFLUENCE, XI, XI_REP, MU, SAFETY_P, T_MAX, EPS,
  JUMP_CENTRE, JUMP_AXIS, LCNAV, INSIDE_FIRST, SCOPE_DEEPEST, ELLIPTIC, FILTER_ON, GROUPS,
  DWELL, YIELD, MOVER_HORIZON, STALL_REVERSE, CHAINS, END_GAP, GROUP_GAP, PLAN_STATIC_SPEED,
- ) = range(30)
-N_PARAMS = 30
+ SPEED_FULL, SPEED_FLOOR, START_FULL) = range(33)
+N_PARAMS = 33
 
 ATTRACTION, AVOIDANCE, REACHED = 0, 1, 2
 PHASE_NONE, PHASE_ATTRACTIVE, PHASE_REPULSIVE = 0, 1, 2
@@ -53,8 +53,8 @@ N_OUT_F = 20
 (O_CONTROLLER, O_AVOIDED_ID, O_AVOIDED_INDEX, O_DIRECTION, O_PHASE, O_EVENTS,
  O_FILTER_CODE) = range(7)
 N_OUT_I = 7
-O_STABILITY_OK, O_FILTER_OK, O_STARTED = range(3)
-N_OUT_B = 3
+O_STABILITY_OK, O_FILTER_OK, O_STARTED, O_UNDER_WAY = range(4)
+N_OUT_B = 4
 
 _TWO_PI = 2.0 * math.pi
 
@@ -437,14 +437,35 @@ def limit_cycle(px: float, py: float, vx: float, vy: float, h: float, k: float, 
 
 
 @_helper
+def heading_factor(theta_e: float, starting: bool, prm: np.ndarray) -> float:
+    """Step 10's slowing for the heading error: eq 9's cos(theta_e) under the printed method
+    (SPEED_FULL < 0). lcnav's speed profile (speed_full_heading_rad = f, speed_floor = s):
+    1 up to |theta_e| = f, then a raised cosine down to s at |theta_e| = pi,
+    s + (1 - s) (1 + cos(pi (|theta_e| - f) / (pi - f))) / 2 (f = 0, s = -1 is cos(theta_e)),
+    so that the short heading errors of a set-point switch do not dip the speed. lcnav's
+    start (`starting`): 1 while the robot turns toward its first set-point."""
+    if starting:
+        return 1.0
+    full = prm[SPEED_FULL]
+    if full < 0.0:
+        return math.cos(theta_e)
+    err = abs(theta_e)
+    if err <= full:
+        return 1.0
+    floor = prm[SPEED_FLOOR]
+    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * (err - full)
+                                                          / (math.pi - full)))
+
+
+@_helper
 def nominal_command(theta_e: float, theta_d_dot: float, dist: float, reached: bool,
-                    prm: np.ndarray) -> tuple[float, float]:
+                    starting: bool, prm: np.ndarray) -> tuple[float, float]:
     """Step 10 (eq 9): v = v_max exp(-K_v/d) cos(theta_e), w = theta_d_dot + K_p theta_e, with
     d the target distance under attraction and D_RO under avoidance; 0 once the target is
-    reached."""
+    reached. lcnav's speed profile replaces cos(theta_e) (`heading_factor`)."""
     if reached:
         return 0.0, 0.0
-    v = prm[V_MAX] * math.exp(-prm[K_V] / max(dist, 1e-12)) * math.cos(theta_e)
+    v = prm[V_MAX] * math.exp(-prm[K_V] / max(dist, 1e-12)) * heading_factor(theta_e, starting, prm)
     return v, theta_d_dot + prm[K_P] * theta_e
 
 
@@ -567,7 +588,7 @@ def safety_horizon_kernel(delta_m: np.ndarray, prm: np.ndarray, out: np.ndarray)
 
 NAVIGATOR_SIGNATURE = types.void(
     F2, F3, B2, I2, F3, F2, F2, B1, B1, B1, F3, B2, F1, F1,  # inputs, parameters
-    I1, I1, I1, I1, F1, F2, F2, F1, F1, F1, F1, F1, F1, B1, F1, F1,  # the state
+    I1, I1, I1, I1, F1, F2, F2, F1, F1, F1, F1, F1, F1, B1, F1, F1, B1,  # the state
     types.boolean, F3, B2, I2, B2, B3, F3, B3,  # the group cache
     F2W, I2W, B2W, F2W, F2W, F2W, F2W,  # outputs
     F3W, B2W, I2W, B2W, B3W, F3W, B3W)  # the new group cache
@@ -584,7 +605,8 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
                      s_avoided_e: np.ndarray, s_target: np.ndarray, s_v: np.ndarray,
                      s_w: np.ndarray, s_g_v: np.ndarray, s_g_w: np.ndarray,
                      s_amp_v: np.ndarray, s_amp_w: np.ndarray, s_started: np.ndarray,
-                     s_held: np.ndarray, s_stalled: np.ndarray, fresh: bool,
+                     s_held: np.ndarray, s_stalled: np.ndarray, s_under_way: np.ndarray,
+                     fresh: bool,
                      key: np.ndarray, key_valid: np.ndarray, key_ids: np.ndarray,
                      root: np.ndarray, members: np.ndarray, group: np.ndarray,
                      close: np.ndarray, out_f: np.ndarray, out_i: np.ndarray,
@@ -672,14 +694,19 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
             theta_d = math.atan2(ay - py, ax - px)
             theta_d_dot = ((ay - py) * vx - (ax - px) * vy) / max(d_aim**2, 1e-12)
         theta_e = wrap_angle(theta_d - theta)
-        v_nom, w_nom = nominal_command(theta_e, theta_d_dot,
-                                       d_ro[slot] if avoiding else d_target, reached,
-                                       prm)  # 10
-        # Steps 12 and 13 before 11: the adaptive function starts at the events, decays at T.
+        # Step 12 before 10 and 11: the adaptive function starts at the events, decays at T.
         events = switch_events(started, controller, s_controller[r], reached, avoiding,
                                was_avoiding, same_obstacle, repulsive, s_phase[r], avoided_id,
                                avoided_prev, view_e[slot], s_avoided_e[r], tx, ty,
                                s_target[r], prm)  # 12
+        # lcnav's start: full speed while turning toward the first set-point, over once the
+        # heading error first comes within start_full_speed_rad, or at the first avoidance
+        # or event (a robot at rest has no command for eq 9's cos(theta_e) to slow).
+        under_way = (prm[START_FULL] <= 0.0 or (started and s_under_way[r]) or avoiding
+                     or events != 0 or abs(theta_e) <= prm[START_FULL])
+        v_nom, w_nom = nominal_command(theta_e, theta_d_dot,
+                                       d_ro[slot] if avoiding else d_target, reached,
+                                       not under_way, prm)  # 10
         if prm[SCOPE_DEEPEST] > 0.0:  # 13
             delta_m = deepest_penetration(ellipses[r], valid[r], px, py, prm[INFLUENCE])
         else:
@@ -703,6 +730,7 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
         out_b[O_STABILITY_OK, r] = stability_monitor(theta_e, g_w, prm[K_P])
         out_b[O_FILTER_OK, r] = stability_monitor(theta_e, w - w_nom, prm[K_P])
         out_b[O_STARTED, r] = True
+        out_b[O_UNDER_WAY, r] = under_way
 
         f = out_f[:, r]
         f[O_V_NOM], f[O_W_NOM], f[O_V], f[O_W] = v_nom, w_nom, v, w
