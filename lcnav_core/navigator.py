@@ -126,7 +126,8 @@ class NavigatorParams:
     speed_floor: float = -1.0  # the profile's factor at a heading error of pi (-1 to 1)
     start_full_speed_rad: float = 0.1  # lcnav's start: full speed (eq 9 without the
     # cos(theta_e)) while turning toward the first set-point, until the heading error first
-    # comes within this or the robot first avoids (0: eq 9 from the first tick)
+    # comes within this or the robot first avoids (0: eq 9 from the first tick; unicycles
+    # only, a car starts by eq 9)
 
     def __post_init__(self) -> None:
         positive = ("dt_s", "robot_radius_m", "v_max_m_s", "w_max_rad_s", "k_p_1_s",
@@ -349,7 +350,11 @@ def navigator_vector(params: NavigatorParams) -> FloatArray:
     profile = params.speed_full_heading_rad > 0.0 or params.speed_floor > -1.0
     vector[nk.SPEED_FULL] = params.speed_full_heading_rad if lcnav and profile else -1.0
     vector[nk.SPEED_FLOOR] = params.speed_floor
-    vector[nk.START_FULL] = params.start_full_speed_rad if lcnav else 0.0
+    # A car starts by eq 9: driving off forward on its >= r_min arc sweeps more ground, and
+    # ending the start in avoidance with the target abeam (eq 9's v ~ 0, which a car cannot
+    # turn at) made 3 of 50 ackermann scenes rock between +-0.44 m/s for seconds.
+    unicycle = params.vehicle_kind == "unicycle"
+    vector[nk.START_FULL] = params.start_full_speed_rad if lcnav and unicycle else 0.0
     vector.flags.writeable = False
     return vector
 

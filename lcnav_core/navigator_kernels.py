@@ -446,13 +446,13 @@ def heading_factor(theta_e: float, starting: bool, prm: np.ndarray) -> float:
     start (`starting`): 1 while the robot turns toward its first set-point."""
     if starting:
         return 1.0
-    full = prm[SPEED_FULL]
+    full = float(prm[SPEED_FULL])
     if full < 0.0:
         return math.cos(theta_e)
     err = abs(theta_e)
     if err <= full:
         return 1.0
-    floor = prm[SPEED_FLOOR]
+    floor = float(prm[SPEED_FLOOR])
     return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * (err - full)
                                                           / (math.pi - full)))
 

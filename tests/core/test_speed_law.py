@@ -34,8 +34,9 @@ def test_the_start_drives_at_full_speed_and_paper_keeps_eq9(theta: float) -> Non
     full = lcnav.v_max_m_s * math.exp(-lcnav.k_v_m / 10.0)
     assert first_command(lcnav, theta)[0] == pytest.approx(full, abs=1e-12)
     # the printed method, and lcnav with the start rule off: eq 9's cos(theta_e) (theta_d = 0)
-    for params in (NavigatorParams(method="paper"),
-                   NavigatorParams(start_full_speed_rad=0.0)):
+    # and a car, which starts by eq 9
+    for params in (NavigatorParams(method="paper"), NavigatorParams(start_full_speed_rad=0.0),
+                   NavigatorParams(vehicle_kind="ackermann", r_min_m=0.9)):
         assert first_command(params, theta)[0] == pytest.approx(eq9_speed(params, -theta),
                                                                 abs=1e-12)
     # the turn rate is eq 9's either way
