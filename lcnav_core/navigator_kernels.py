@@ -465,7 +465,8 @@ def nominal_command(theta_e: float, theta_d_dot: float, dist: float, reached: bo
     reached. lcnav's speed profile replaces cos(theta_e) (`heading_factor`)."""
     if reached:
         return 0.0, 0.0
-    v = prm[V_MAX] * math.exp(-prm[K_V] / max(dist, 1e-12)) * heading_factor(theta_e, starting, prm)
+    factor = heading_factor(theta_e, starting, prm)
+    v = prm[V_MAX] * math.exp(-prm[K_V] / max(dist, 1e-12)) * factor
     return v, theta_d_dot + prm[K_P] * theta_e
 
 
@@ -694,14 +695,16 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
             theta_d = math.atan2(ay - py, ax - px)
             theta_d_dot = ((ay - py) * vx - (ax - px) * vy) / max(d_aim**2, 1e-12)
         theta_e = wrap_angle(theta_d - theta)
-        # Step 12 before 10 and 11: the adaptive function starts at the events, decays at T.
+        # Steps 12 and 13 before 11 (12 before 10 too, for lcnav's start): the adaptive
+        # function starts at the events, decays at T.
         events = switch_events(started, controller, s_controller[r], reached, avoiding,
                                was_avoiding, same_obstacle, repulsive, s_phase[r], avoided_id,
                                avoided_prev, view_e[slot], s_avoided_e[r], tx, ty,
                                s_target[r], prm)  # 12
         # lcnav's start: full speed while turning toward the first set-point, over once the
         # heading error first comes within start_full_speed_rad, or at the first avoidance
-        # or event (a robot at rest has no command for eq 9's cos(theta_e) to slow).
+        # or event. Eq 9 would start a robot facing away backwards and pass through 0 as it
+        # turns: I_v counts that 1 - cos(theta_e(0)) (the first command's step is not).
         under_way = (prm[START_FULL] <= 0.0 or (started and s_under_way[r]) or avoiding
                      or events != 0 or abs(theta_e) <= prm[START_FULL])
         v_nom, w_nom = nominal_command(theta_e, theta_d_dot,
