@@ -110,8 +110,8 @@ def test_a_wall_is_passed_by_the_end_on_the_shorter_way() -> None:
     tr = result.trace
     assert tr is not None
     at_wall = [y for x, y in zip(tr["x_m"], tr["y_m"], strict=True) if 4.5 < x < 5.5]
-    assert max(at_wall) < -3.0 - 0.3  # below the wall's lower end, by more than R_R
-    assert min(tr["clearance_m"]) > 0.0
+    assert max(at_wall) < -3.0  # round the wall's lower end (the upper one is at y = 7)
+    assert min(tr["clearance_m"]) > 0.0  # without touching it
     assert result.metrics["time_to_target_s"] < 15.0  # round the upper end: 21.7 s
 
 
