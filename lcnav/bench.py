@@ -130,7 +130,10 @@ def _run_chunk(args: tuple[str, list[tuple[str, int]], dict[str, ModeSpec], int,
         rows = [k for k, (m, _) in enumerate(part) if specs[m].method == method]
         jobs = [part[k] for k in rows]
         planner = specs[jobs[0][0]].planner
-        params = [dataclasses.replace(base, **specs[m].changes) for m, _ in jobs]
+        # One parameter object per mode (replace() validates: ~0.1 ms each).
+        by_mode = {m: dataclasses.replace(base, **specs[m].changes) for m in dict.fromkeys(
+            m for m, _ in jobs)}
+        params = [by_mode[m] for m, _ in jobs]
         record = tuple(k for k, (_, i) in enumerate(jobs) if i == 0)
         res = run_episodes([drawn[i] for _, i in jobs], params,
                            [seed * 1_000_003 + i for _, i in jobs], perception, record=record,
@@ -344,16 +347,32 @@ def families_table(summary: dict[str, Any]) -> str:
 
 
 def write_outputs(out_dir: Path, summary: dict[str, Any],
-                  results: dict[str, list[EpisodeResult]]) -> list[Path]:
+                  results: dict[str, list[EpisodeResult]], plotter: Any = None) -> list[Path]:
     """bench.json, bench.md, episodes.json, traces.json and the PNG plots; with several
-    families, those of each family in DIR/<family>/ and the combined bench.json, bench.md."""
+    families, those of each family in DIR/<family>/ and the combined bench.json, bench.md.
+    Every table is written before the first plot is drawn. `plotter`: a
+    `lcnav.plot_child.PlotChild` to draw the plots in (started before the heavy imports);
+    None draws them here, in forked processes. A plot that fails raises
+    `lcnav.plot_child.PlotError` (the tables are written by then)."""
+    from lcnav.plot_child import draw_jobs
+
+    jobs: list[tuple[str, tuple[Any, ...]]] = []
+    written = _write_tables(out_dir, summary, results, jobs)
+    written += plotter.draw(jobs) if plotter is not None else draw_jobs(jobs)
+    return written
+
+
+def _write_tables(out_dir: Path, summary: dict[str, Any],
+                  results: dict[str, list[EpisodeResult]],
+                  jobs: list[tuple[str, tuple[Any, ...]]]) -> list[Path]:
+    """write_outputs' files but the plots, whose jobs are appended to `jobs`."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     if "families" in summary:
         for fam, fs in summary["families"].items():
             mine = {k.split("/", 1)[1]: rs for k, rs in results.items()
                     if k.split("/", 1)[0] == fam}
-            written += write_outputs(out_dir / fam, fs, mine)
+            written += _write_tables(out_dir / fam, fs, mine, jobs)
         (out_dir / "bench.json").write_text(json.dumps(summary, indent=2))
         (out_dir / "bench.md").write_text(markdown_table(summary))
         return [out_dir / "bench.json", out_dir / "bench.md", *written]
@@ -366,7 +385,7 @@ def write_outputs(out_dir: Path, summary: dict[str, Any],
     traces = {mode: rs[0].trace for mode, rs in results.items() if rs and rs[0].trace}
     (out_dir / "traces.json").write_text(json.dumps(traces))
     written += [out_dir / n for n in ("bench.json", "bench.md", "episodes.json", "traces.json")]
-    written += plot_bench(out_dir, episodes, traces)
+    jobs += plot_jobs(out_dir, episodes, traces)
     return written
 
 
@@ -376,40 +395,31 @@ def plot_bench(out_dir: Path, episodes: dict[str, list[dict[str, Any]]],
     scenario (paired.png); v, w for scenario 0 with and without the adaptive function; G and
     T under safety mode; V over time. `parallel`: drawn by forked processes, one per core
     (matplotlib's layout and text are most of a bench's time after its episodes)."""
-    from lcnav import plots
+    from lcnav.plot_child import draw_jobs
 
-    jobs: list[tuple[Any, tuple[Any, ...]]] = []
+    return draw_jobs(plot_jobs(out_dir, episodes, traces), parallel)
+
+
+def plot_jobs(out_dir: Path, episodes: dict[str, list[dict[str, Any]]],
+              traces: dict[str, Any]) -> list[tuple[str, tuple[Any, ...]]]:
+    """`plot_bench`'s plots as (function name in lcnav.plots, arguments) jobs: what a
+    plotting process that never imported this module can draw."""
+    jobs: list[tuple[str, tuple[Any, ...]]] = []
     per_mode = {mode: {k: [e[k] for e in eps if e["outcome"] == "reached"] for k in ("I_v", "I_w")}
                 for mode, eps in episodes.items()}
-    jobs.append((plots.plot_distributions, (per_mode, out_dir / "distributions.png")))
+    jobs.append(("plot_distributions", (per_mode, out_dir / "distributions.png")))
     if "noaf" in episodes and "af" in episodes:
         both = [(b, a) for b, a in zip(episodes["noaf"], episodes["af"], strict=True)
                 if b["outcome"] == a["outcome"] == "reached"]
         if both:
             series = {k: ([b[k] for b, _ in both], [a[k] for _, a in both])
                       for k in ("I_v", "I_w")}
-            jobs.append((plots.plot_paired, ({"scenarios": series}, out_dir / "paired.png")))
+            jobs.append(("plot_paired", ({"scenarios": series}, out_dir / "paired.png")))
     if traces:
-        jobs.append((plots.plot_commands, (
+        jobs.append(("plot_commands", (
             {m: t for m, t in traces.items() if m in ("noaf", "af")} or traces,
             out_dir / "commands.png")))
         sm = traces.get("af+sm") or next(iter(traces.values()))
-        jobs.append((plots.plot_adaptive, (sm, out_dir / "adaptive.png")))
-        jobs.append((plots.plot_lyapunov, (sm, out_dir / "lyapunov.png")))
-    return _draw(jobs, parallel)
-
-
-def _draw(jobs: list[tuple[Any, tuple[Any, ...]]], parallel: bool) -> list[Path]:
-    """Run the plot jobs (function, arguments), in a pool of forked processes when asked and
-    the platform forks (the children inherit the imported matplotlib), else here."""
-    import multiprocessing
-
-    workers = min(os.cpu_count() or 1, len(jobs))
-    if not parallel or workers < 2 or "fork" not in multiprocessing.get_all_start_methods():
-        return [Path(fn(*args)) for fn, args in jobs]
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
-                             initializer=distributed.ignore_sigint) as pool:
-        futures = [pool.submit(fn, *args) for fn, args in jobs]
-        return [Path(f.result()) for f in futures]
+        jobs.append(("plot_adaptive", (sm, out_dir / "adaptive.png")))
+        jobs.append(("plot_lyapunov", (sm, out_dir / "lyapunov.png")))
+    return jobs

@@ -87,9 +87,23 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    from lcnav.plot_child import PlotChild
+
+    # First, before numba and the kernels are imported here: the plotting process imports
+    # matplotlib on the other core meanwhile, and draws once the tables are written.
+    plotter = PlotChild.start()
+    try:
+        return _bench(args, plotter)
+    finally:
+        if plotter is not None:
+            plotter.close()  # a run that failed before its plots: the child ends with it
+
+
+def _bench(args: argparse.Namespace, plotter: Any) -> int:
     from tqdm import tqdm
 
     from lcnav import bench
+    from lcnav.plot_child import PlotError
     from lcnav_core.families import family_names
 
     modes = bench.parse_modes(args.modes)
@@ -104,7 +118,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
             progress=bar.update, family=families[0] if len(families) == 1 else families,
             methods=methods, cluster=args.cluster)
     out = Path(args.out)
-    written = bench.write_outputs(out, summary, results)
+    try:
+        written = bench.write_outputs(out, summary, results, plotter)
+    except PlotError as exc:
+        print(bench.markdown_table(summary))
+        print(f"lcnav: error: the plots were not all written ({exc}); bench.json, bench.md, "
+              f"episodes.json and traces.json are in {out}", file=sys.stderr)
+        return EXIT_CODES["error"]
     print(bench.markdown_table(summary))
     figures = [summary] if "families" not in summary else list(summary["families"].values())
     episodes_s = sum(f["episodes_per_s"] * f["wall_s"] for f in figures) / summary["wall_s"]
@@ -124,7 +144,12 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+BUILTIN_COMMANDS = ("sim", "bench", "scenarios")  # defined in this module
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The `lcnav` parser; with `command` one of BUILTIN_COMMANDS (the one being run), without
+    the subcommands the other modules register (not imported)."""
     parser = argparse.ArgumentParser(
         prog="lcnav", description="Reactive navigation with elliptic limit-cycle set-points "
         "(Adouane): simulate, evaluate, run the multi-process stack, review runs.",
@@ -193,6 +218,10 @@ def build_parser() -> argparse.ArgumentParser:
     sc.set_defaults(func=cmd_scenarios)
 
     # Subcommands that live with the code they drive; each module registers its own parser.
+    # Running one of the commands above needs none of them (their imports cost ~1 s of CPU:
+    # the bus, the renderer, matplotlib), so they are left out then.
+    if command in BUILTIN_COMMANDS:
+        return parser
     for module in ("lcnav.launcher", "lcnav.logtools", "lcnav.render_cmd", "lcnav.report",
                    "lcnav.bench_perception", "lcnav.sweep", "lcnav.replay"):
         try:
@@ -206,8 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    words = sys.argv[1:] if argv is None else argv
+    parser = build_parser(words[0] if words else None)
+    args = parser.parse_args(words)
     try:
         return int(args.func(args))
     except LcnavInputError as exc:

@@ -28,8 +28,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Ellipse, Polygon
 from numpy.typing import NDArray
 
+from lcnav_core.codes import CONTROLLER_NAMES, EVENT_NAMES
 from lcnav_core.errors import LcnavInputError
-from lcnav_core.navigator import CONTROLLER_NAMES, EVENT_NAMES
 
 __all__ = [
     "SceneShapes",

@@ -21,6 +21,7 @@ from numba import types
 from numpy.typing import NDArray
 
 from lcnav_core import navigator_kernels as nk
+from lcnav_core.codes import CONTROLLER_NAMES, EVENT_NAMES, PHASE_NAMES  # noqa: F401 (re-exported)
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.grouping import GroupCache
 from lcnav_core.plan import PlanCache, aim_points, update_plans
@@ -32,22 +33,13 @@ BoolArray = NDArray[np.bool_]
 
 # Controller codes (NavigatorState.controller, Trace.controller).
 ATTRACTION, AVOIDANCE, REACHED = nk.ATTRACTION, nk.AVOIDANCE, nk.REACHED
-CONTROLLER_NAMES = ("attraction", "avoidance", "reached")
 # Phase codes.
 PHASE_NONE, PHASE_ATTRACTIVE, PHASE_REPULSIVE = (
     nk.PHASE_NONE, nk.PHASE_ATTRACTIVE, nk.PHASE_REPULSIVE)
-PHASE_NAMES = ("none", "attractive", "repulsive")
 # Switch events (SPEC §3.12), as bits of Trace.events.
 EVENT_CONTROLLER, EVENT_OBSTACLE, EVENT_REPULSIVE = (
     nk.EVENT_CONTROLLER, nk.EVENT_OBSTACLE, nk.EVENT_REPULSIVE)
 EVENT_SETPOINT_JUMP, EVENT_TARGET = nk.EVENT_SETPOINT_JUMP, nk.EVENT_TARGET
-EVENT_NAMES = {
-    EVENT_CONTROLLER: "controller_switch",
-    EVENT_OBSTACLE: "obstacle_switch",
-    EVENT_REPULSIVE: "phase_repulsive",
-    EVENT_SETPOINT_JUMP: "setpoint_jump",
-    EVENT_TARGET: "target_change",
-}
 
 
 def event_names(bits: int) -> list[str]:

@@ -24,6 +24,19 @@ import numpy as np
 from numba import types
 
 from lcnav_core.chains import parent_id
+from lcnav_core.codes import (  # the codes the kernel writes (with their names there)
+    ATTRACTION,
+    AVOIDANCE,
+    EVENT_CONTROLLER,
+    EVENT_OBSTACLE,
+    EVENT_REPULSIVE,
+    EVENT_SETPOINT_JUMP,
+    EVENT_TARGET,
+    PHASE_ATTRACTIVE,
+    PHASE_NONE,
+    PHASE_REPULSIVE,
+    REACHED,
+)
 from lcnav_core.grouping import apply_groups, level, point_distance, update_groups
 from lcnav_core.kernels import B1, B1W, B2, B2W, B3, B3W, F1, F1W, F2, F2W, F3, F3W, I1, I2, I2W
 from lcnav_core.kernels import helper as _helper
@@ -38,10 +51,6 @@ from lcnav_core.world_kernels import radius_towards
  ) = range(30)
 N_PARAMS = 30
 
-ATTRACTION, AVOIDANCE, REACHED = 0, 1, 2
-PHASE_NONE, PHASE_ATTRACTIVE, PHASE_REPULSIVE = 0, 1, 2
-EVENT_CONTROLLER, EVENT_OBSTACLE, EVENT_REPULSIVE, EVENT_SETPOINT_JUMP, EVENT_TARGET = (
-    1, 2, 4, 8, 16)
 STALL_SPEED_M_S = 0.05  # slower than this while the method asks for more: held still
 STALL_ASKED_M_S = 0.2  # ... and the method asks for more than this
 

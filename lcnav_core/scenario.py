@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from lcnav_core import scenario_kernels as sk
 from lcnav_core.config import from_mapping
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.geometry import (
@@ -690,7 +691,13 @@ class GeneratorParams:
             raise LcnavInputError("generator: need 0 < b_min_m <= a_range_m[0] <= a_range_m[1]")
 
 
-def _boundary_samples(o: ObstacleSpec, n: int = 48) -> FloatArray:
+SAMPLES = 48  # boundary samples of an ellipse-like shape in the overlap test
+# cos and sin of their angle grid, computed once (the same numbers every call computed)
+SAMPLE_COS = np.cos(np.linspace(0, 2 * np.pi, SAMPLES, endpoint=False))
+SAMPLE_SIN = np.sin(np.linspace(0, 2 * np.pi, SAMPLES, endpoint=False))
+
+
+def _boundary_samples(o: ObstacleSpec, n: int = SAMPLES) -> FloatArray:
     if o.is_polygon:
         v = np.asarray(o.vertices)
         t = np.linspace(0, 1, 8, endpoint=False)
@@ -698,9 +705,13 @@ def _boundary_samples(o: ObstacleSpec, n: int = 48) -> FloatArray:
         return np.asarray((v[:, None, :] + t[None, :, None] * edges[:, None, :]).reshape(-1, 2),
                           dtype=np.float64)
     h, k, a, b, om = o.ellipse
-    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    if n == SAMPLES:
+        cos_t, sin_t = SAMPLE_COS, SAMPLE_SIN
+    else:
+        t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        cos_t, sin_t = np.cos(t), np.sin(t)
     c, s = math.cos(om), math.sin(om)
-    x, y = a * np.cos(t), b * np.sin(t)
+    x, y = a * cos_t, b * sin_t
     return np.stack([h + c * x - s * y, k + s * x + c * y], axis=-1)
 
 
@@ -722,10 +733,8 @@ def _overlaps_any(o: ObstacleSpec, mine: FloatArray, placed: list[ObstacleSpec],
     ell = [i for i, p in enumerate(placed) if not p.is_polygon]
     if ell and not o.is_polygon:
         others = np.array([placed[i].ellipse for i in ell])
-        if np.any(ellipse_level(mine[:, None, :], others[None]) <= 1.0):
-            return True
         theirs = np.stack([placed_samples[i] for i in ell])
-        if np.any(ellipse_level(theirs, np.asarray(o.ellipse)) <= 1.0):
+        if sk.overlaps(mine, np.asarray(o.ellipse, dtype=np.float64), others, theirs):
             return True
         rest = [i for i, p in enumerate(placed) if p.is_polygon]
     else:
@@ -733,14 +742,32 @@ def _overlaps_any(o: ObstacleSpec, mine: FloatArray, placed: list[ObstacleSpec],
     return any(_inside(mine, placed[i]) or _inside(placed_samples[i], o) for i in rest)
 
 
-def _draw_shape(kind: str, oid: int, rng: np.random.Generator,
-                gen: GeneratorParams) -> ObstacleSpec:
+def _ellipse_numbers(rng: np.random.Generator, gen: GeneratorParams,
+                     ) -> tuple[float, float, float, float, float]:
+    """The draws of one random ellipse: centre, semi-axes, tilt (x_m, y_m, a_m, b_m,
+    omega_rad), before normalising."""
     x, y = rng.uniform(0, gen.arena_m, size=2)
     a = rng.uniform(*gen.a_range_m)
     tilt = rng.uniform(-math.pi / 2, math.pi / 2)
+    return x, y, a, rng.uniform(gen.b_min_m, a), tilt
+
+
+def _normalised(x: float, y: float, a: float, b: float, om: float) -> list[float]:
+    """geometry.normalise_ellipse of one ellipse, in scalars (the same operations: a swap
+    where b > a, Omega into [-pi/2, pi/2) by the floor modulo numpy's np.mod also is)."""
+    swap = b > a
+    omega = om + (0.5 * math.pi if swap else 0.0)
+    return [x, y, b if swap else a, a if swap else b,
+            (omega + 0.5 * math.pi) % math.pi - 0.5 * math.pi]
+
+
+def _draw_shape(kind: str, oid: int, rng: np.random.Generator,
+                gen: GeneratorParams) -> ObstacleSpec:
     if kind == "ellipse":
-        b = rng.uniform(gen.b_min_m, a)
-        return make_obstacle(oid, kind, _EllipseIn(x, y, a, b, tilt))
+        return make_obstacle(oid, kind, _EllipseIn(*_ellipse_numbers(rng, gen)))
+    x, y = rng.uniform(0, gen.arena_m, size=2)
+    a = rng.uniform(*gen.a_range_m)
+    tilt = rng.uniform(-math.pi / 2, math.pi / 2)
     if kind == "circle":
         return make_obstacle(oid, kind, _CircleIn(x, y, a))
     if kind == "rectangle":
@@ -771,6 +798,11 @@ def random_scenario(rng: np.random.Generator, gen: GeneratorParams = GeneratorPa
     ends = np.stack([start_xy, target_xy])
     obstacles: list[ObstacleSpec] = []
     samples: list[FloatArray] = []  # boundary samples of each placed obstacle
+    # The ellipse-like shapes placed, as arrays for the compiled test (scenario_kernels),
+    # and which placed shapes are polygons (tested by the numpy path).
+    ell_e, ell_s = np.empty((gen.obstacles, 5)), np.empty((gen.obstacles, SAMPLES, 2))
+    n_ell, polygons = 0, []
+    influence = float(navigator.influence_m)
     attempts = 0
     while len(obstacles) < gen.obstacles:
         attempts += 1
@@ -778,17 +810,34 @@ def random_scenario(rng: np.random.Generator, gen: GeneratorParams = GeneratorPa
             raise LcnavInputError(
                 f"generator: could not place {gen.obstacles} obstacles in {gen.max_attempts} "
                 "attempts; use fewer or smaller obstacles, or a larger arena")
-        kind = gen.kinds[len(obstacles) % len(gen.kinds)]
-        o = _draw_shape(kind, len(obstacles), rng, gen)
-        ei = influence_ellipses(np.asarray(o.ellipse), navigator)
-        if np.any(ellipse_level(ends, ei) <= 1.0):
-            continue
-        if o.is_polygon and np.any(disc_ellipse_overlap(ends, navigator.influence_m,
-                                                        np.asarray(o.ellipse))):
-            continue
-        mine = _boundary_samples(o)
-        if _overlaps_any(o, mine, obstacles, samples):
-            continue
+        oid = len(obstacles)
+        kind = gen.kinds[oid % len(gen.kinds)]
+        if kind == "ellipse":  # the hot path: the ObstacleSpec only once placed
+            e, o = np.array(_normalised(*_ellipse_numbers(rng, gen))), None
+        else:
+            o = _draw_shape(kind, oid, rng, gen)
+            e = np.asarray(o.ellipse, dtype=np.float64)
+        if o is None or not o.is_polygon:
+            mine = np.empty((SAMPLES, 2))
+            if not sk.placement_ok(e, influence, ends, ell_e[:n_ell], ell_s[:n_ell],
+                                   SAMPLE_COS, SAMPLE_SIN, mine):
+                continue
+            if o is None:  # make_obstacle's, without its numpy normalisation again
+                o = ObstacleSpec(oid, kind, tuple(map(float, e)))  # type: ignore[arg-type]
+            if any(_inside(mine, obstacles[i]) or _inside(samples[i], o) for i in polygons):
+                continue
+            ell_e[n_ell], ell_s[n_ell] = e, mine
+            n_ell += 1
+        else:
+            ei = influence_ellipses(e, navigator)
+            if np.any(ellipse_level(ends, ei) <= 1.0):
+                continue
+            if np.any(disc_ellipse_overlap(ends, navigator.influence_m, e)):
+                continue
+            mine = _boundary_samples(o)
+            if _overlaps_any(o, mine, obstacles, samples):
+                continue
+            polygons.append(oid)
         obstacles.append(o)
         samples.append(mine)
     return Scenario(

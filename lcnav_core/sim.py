@@ -104,8 +104,10 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
     base = dataclasses.replace(per_episode[0], adaptive=True, safety=True)
     world = build_world(scenarios, base.chain_link_m if base.lcnav else 0.0)
     batch = world.batch
+    # The modes of a bench batch share a few parameter objects: each distinct one checked once.
+    distinct = {id(p): p for p in per_episode}.values()
     if len(per_episode) != batch or any(
-            dataclasses.replace(p, adaptive=True, safety=True) != base for p in per_episode):
+            dataclasses.replace(p, adaptive=True, safety=True) != base for p in distinct):
         raise LcnavInputError("run_episodes: one parameter set per episode, differing only in "
                               "adaptive and safety")
     adaptive = np.array([p.adaptive for p in per_episode])
@@ -191,13 +193,15 @@ def run_episodes(scenarios: Sequence[Scenario], params: NavigatorParams | Sequen
 
     traces = {ep: _trace_lists(ticks) for ep, ticks in rows.items()}
     results = []
+    # asdict of one parameter set costs ~0.3 ms: once per distinct set, a copy per episode.
+    as_dicts = {id(p): _params_dict(p) for p in distinct}
     for ep in range(batch):
         metrics = final_metrics[ep]
         assert metrics is not None
         results.append(EpisodeResult(
             outcome=OUTCOMES[int(outcome[ep])], metrics=metrics,
             final_pose=[float(v) for v in final_pose[ep]], seed=int(seeds[ep]),
-            params=_params_dict(per_episode[ep]), trace=traces.get(ep)))
+            params=dict(as_dicts[id(per_episode[ep])]), trace=traces.get(ep)))
     return results
 
 

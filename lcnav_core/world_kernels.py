@@ -171,21 +171,25 @@ def clearance_row(px: float, py: float, ellipses: Any, ellipse_valid: Any, polyg
                   polygon_valid: Any, exact_below: float, radius: float) -> float:
     """world.signed_clearance of one robot disc (centre (px, py), `radius`) among one row's
     shapes: ellipses (M, 5), polygons (P, V, 2) and their masks."""
-    bound = math.inf
     lowest = math.inf
     for j in range(ellipses.shape[0]):
-        if not ellipse_valid[j]:
-            continue
-        e = ellipses[j]
-        r = math.hypot(px - e[0], py - e[1])
-        upper = r - radius_towards(px, py, e[0], e[1], e[2], e[3], e[4])
-        if upper >= 0.0:  # inside: no cheap upper bound
-            bound = min(bound, upper)
-        lowest = min(lowest, r - e[2])
+        if ellipse_valid[j]:
+            e = ellipses[j]
+            lowest = min(lowest, math.hypot(px - e[0], py - e[1]) - e[2])
     dist = math.inf
     if lowest > exact_below + radius:
         dist = lowest
     else:
+        # The upper bounds only where the exact distances are wanted (most ticks a robot is
+        # farther from everything than its closest approach so far: none are).
+        bound = math.inf
+        for j in range(ellipses.shape[0]):
+            if ellipse_valid[j]:
+                e = ellipses[j]
+                upper = (math.hypot(px - e[0], py - e[1])
+                         - radius_towards(px, py, e[0], e[1], e[2], e[3], e[4]))
+                if upper >= 0.0:  # inside: no cheap upper bound
+                    bound = min(bound, upper)
         # The slack keeps a circle (lower == upper up to rounding) a candidate of itself.
         slack = bound + 1e-9 * (1.0 + abs(bound))
         for j in range(ellipses.shape[0]):
@@ -210,6 +214,13 @@ def discover_row(px: float, py: float, truth: Any, truth_valid: Any, discovered:
             continue
         e = truth[j]
         r = math.hypot(px - e[0], py - e[1])
+        # Far beyond the range whatever the direction (the centre-to-boundary distance is at
+        # most the larger semi-axis, to rounding far below the 1e-9 margin): out of range,
+        # as the bounds below would find, without their trigonometry.
+        longest = max(e[2], e[3])
+        if r - longest > range_max_m + 1e-9 * (1.0 + longest):
+            out[j] = False
+            continue
         upper = r - radius_towards(px, py, e[0], e[1], e[2], e[3], e[4])
         if upper <= range_max_m:
             out[j] = True
