@@ -13,9 +13,10 @@ and the parent waits for it: the command still exits only once every file is wri
 
 The child imports nothing of the parent's after the fork and holds no kernel. It ends when
 it has drawn (or on `close()`, or when the parent's end of the pipe closes: a parent that
-died leaves no child behind). A plot that fails comes back as `PlotError` with the child's
-traceback; a child that died comes back as `PlotError` naming its exit code. Where the
-platform cannot fork, `start()` returns None and the caller draws in its own process.
+died leaves no child behind). A plot that fails comes back as `PlotError` naming it and its
+cause (the child's traceback in `details`); a child that died comes back as `PlotError`
+naming its exit code. Where the platform cannot fork, `start()` returns None and the caller
+draws in its own process.
 """
 
 from __future__ import annotations
@@ -34,7 +35,10 @@ Job = tuple[str, tuple[Any, ...]]  # (function name in lcnav.plots, its argument
 
 
 class PlotError(RuntimeError):
-    """A plot could not be drawn (the message names it and carries the cause)."""
+    """A plot could not be drawn: the message names it and its cause; `details` holds the
+    plotting process's traceback when it came from there."""
+
+    details: str = ""
 
 
 def _warm() -> None:
@@ -61,13 +65,30 @@ def draw_jobs(jobs: Sequence[Job], parallel: bool = True) -> list[Path]:
     calls = [(getattr(plots, name), args) for name, args in jobs]
     workers = min(os.cpu_count() or 1, len(calls))
     if not parallel or workers < 2 or "fork" not in multiprocessing.get_all_start_methods():
-        return [Path(fn(*args)) for fn, args in calls]
+        return [_named(name, lambda fn=fn, args=args: fn(*args))
+                for (name, _), (fn, args) in zip(jobs, calls, strict=True)]
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
                              initializer=_ignore_sigint) as pool:
-        futures = [pool.submit(fn, *args) for fn, args in calls]
-        return [Path(f.result()) for f in futures]
+        futures = [pool.submit(_call, name, args) for name, args in jobs]
+        return [_named(name, f.result) for (name, _), f in zip(jobs, futures, strict=True)]
+
+
+def _call(name: str, args: tuple[Any, ...]) -> Any:
+    """A pool worker's job: the plot by its name (what goes through the pipe is the name,
+    never a function object)."""
+    from lcnav import plots
+
+    return getattr(plots, name)(*args)
+
+
+def _named(name: str, call: Any) -> Path:
+    """call()'s file; its failure as a PlotError naming the plot and the cause."""
+    try:
+        return Path(call())
+    except Exception as exc:
+        raise PlotError(f"{name}: {type(exc).__name__}: {exc}") from exc
 
 
 def _ignore_sigint() -> None:
@@ -98,12 +119,13 @@ def _serve(conn: Connection, other_end: Connection) -> None:
         return
     jobs, parallel = request
     if failure is not None:
-        conn.send(("error", f"importing matplotlib / lcnav.plots failed:\n{failure}"))
+        last = failure.strip().splitlines()[-1]
+        conn.send(("error", (f"importing matplotlib / lcnav.plots failed: {last}", failure)))
         return
     try:
         paths = draw_jobs(jobs, parallel)
-    except Exception:  # every failure goes back to the parent, which reports it
-        conn.send(("error", traceback.format_exc()))
+    except Exception as exc:  # every failure goes back to the parent, which reports it
+        conn.send(("error", (str(exc), traceback.format_exc())))
     else:
         conn.send(("ok", [str(p) for p in paths]))
 
@@ -130,6 +152,10 @@ class PlotChild:
         child_end.close()
         return cls(process, parent_end)
 
+    @property
+    def pid(self) -> int:
+        return int(self._process.pid)
+
     def draw(self, jobs: Sequence[Job], parallel: bool = True) -> list[Path]:
         """Have the child draw `jobs`; wait for it; the files in the jobs' order. Once only."""
         if self._used:
@@ -147,7 +173,10 @@ class PlotChild:
             self._conn.close()
         self._process.join()
         if status != "ok":
-            raise PlotError(f"drawing {names} failed in the plotting process:\n{payload}")
+            cause, details = payload
+            error = PlotError(f"{cause} (in the plotting process)")
+            error.details = details  # the child's traceback
+            raise error
         return [Path(p) for p in payload]
 
     def close(self) -> None:

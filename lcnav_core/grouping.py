@@ -190,6 +190,16 @@ def surrounding_ellipse(ellipses: np.ndarray, members: np.ndarray, out: np.ndarr
 
 
 @_helper
+def _moved(e: np.ndarray, key: np.ndarray) -> bool:
+    """Whether an obstacle (5,) differs from its cached self by more than TOLERANCE_M."""
+    moved = False
+    for q in range(5):
+        if abs(e[q] - key[q]) > TOLERANCE_M:
+            moved = True
+    return moved
+
+
+@_helper
 def update_groups(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
                   velocity: np.ndarray, fresh: bool, key: np.ndarray, key_valid: np.ndarray,
                   key_ids: np.ndarray, root: np.ndarray, members: np.ndarray,
@@ -206,17 +216,22 @@ def update_groups(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
     redo = fresh
     for j in range(m):
         static[j] = valid[j] and not math.hypot(velocity[j, 0], velocity[j, 1]) > 1e-6
-        moved = False
-        for q in range(5):
-            if abs(ellipses[j, q] - key[j, q]) > TOLERANCE_M:
-                moved = True
-        changed[j] = static[j] != key_valid[j] or ids[j] != key_ids[j] or moved
-        if static[j] != key_valid[j] or ids[j] != key_ids[j] or (moved and static[j]):
+        # Whether it moved matters to the redo only for a static obstacle (the others'
+        # `changed` is measured below, when redoing).
+        if static[j] != key_valid[j] or ids[j] != key_ids[j] or (
+                static[j] and _moved(ellipses[j], key[j])):
             redo = True
-    if not redo:
-        new_key[:], new_key_valid[:], new_key_ids[:] = key, key_valid, key_ids
-        new_root[:], new_members[:], new_group[:], new_close[:] = root, members, group, close
+    if not redo:  # the rows copied (loops: cheaper than numba's slice assignment here)
+        for i in range(m):
+            for q in range(5):
+                new_key[i, q], new_group[i, q] = key[i, q], group[i, q]
+            new_key_valid[i], new_key_ids[i], new_root[i] = key_valid[i], key_ids[i], root[i]
+            for j in range(m):
+                new_members[i, j], new_close[i, j] = members[i, j], close[i, j]
         return
+    for j in range(m):
+        changed[j] = (static[j] != key_valid[j] or ids[j] != key_ids[j]
+                      or _moved(ellipses[j], key[j]))
     for i in range(m):
         for j in range(m):
             new_close[i, j] = (close[i, j] and not (changed[i] or changed[j]) and static[i]
