@@ -7,8 +7,10 @@ Runs `python -m lcnav.cli bench --quiet` `--repeat` times (default protocol: 100
 3 modes, truth perception, the default engine) and prints the median wall time beside its
 goal (issue 15: <= 6 s) and beside floors measured in the same run: a bare Python start-up,
 and the start-up plus the imports the command needs (lcnav.cli, lcnav.bench, lcnav.plots and
-matplotlib). The time inside the protocol (`bench.json`'s `wall_s`: the episodes on the
-workers) is printed apart from the rest (imports, tables, plots).
+matplotlib; and the main process's alone, lcnav.cli and lcnav.bench: matplotlib and
+lcnav.plots load in the plotting child meanwhile). The time inside the protocol
+(`bench.json`'s `wall_s`: the episodes on the workers) is printed apart from the rest
+(imports, tables, plots).
 
 `--estimated-episodes N` also runs `--perception estimated --workers 2` on N scenarios once
 and scales the time of its episodes to the default 1000 (goal: <= 120 s on 2 workers). The child
@@ -58,8 +60,13 @@ def main() -> None:
     bare = statistics.median(timed([py, "-c", "pass"])[0] for _ in range(3))
     imports = statistics.median(timed([py, "-c", "import lcnav.cli, lcnav.bench, lcnav.plots"])[0]
                                 for _ in range(3))
+    # What the command's main process imports before its workers start (matplotlib loads in
+    # the plotting child meanwhile, lcnav.plot_child).
+    parent = statistics.median(timed([py, "-c", "import lcnav.cli, lcnav.bench"])[0]
+                               for _ in range(3))
     print(f"floors: python start-up {bare:.2f} s; start-up + the command's imports "
-          f"{imports:.2f} s")
+          f"{imports:.2f} s (of which the main process's before its workers start "
+          f"{parent:.2f} s)")
     walls, cpus, inside = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench"

@@ -266,7 +266,10 @@ def update_groups(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
             surrounding_ellipse(ellipses, new_members[r], new_group[r])
         else:
             new_group[r, :] = 0.0
-    new_key[:], new_key_valid[:], new_key_ids[:] = ellipses, static, ids
+    for j in range(m):
+        for q in range(5):
+            new_key[j, q] = ellipses[j, q]
+        new_key_valid[j], new_key_ids[j] = static[j], ids[j]
 
 
 @_helper

@@ -147,7 +147,11 @@ def choice_view(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
     or merged, a group formed or broken), so that the choice cannot change more than once per
     dwell."""
     m = valid.shape[0]
-    view_e[:m], view_v[:m], view_i[:m], view_vel[:m] = ellipses, valid, ids, velocity
+    for j in range(m):  # loops: numba's slice assignments cost more than these copies
+        for q in range(5):
+            view_e[j, q] = ellipses[j, q]
+        view_v[j], view_i[j] = valid[j], ids[j]
+        view_vel[j, 0], view_vel[j, 1] = velocity[j, 0], velocity[j, 1]
     if grouped:
         apply_groups(root, members, group, px, py, tx, ty, prm[INFLUENCE], view_e, view_v,
                      view_i, ids)
@@ -158,7 +162,9 @@ def choice_view(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
             moving[j] = swept(view_e[j], view_vel[j, 0], view_vel[j, 1], prm[MOVER_HORIZON],
                               view_e[j])
     view_v[m], view_i[m] = False, avoided_id
-    view_e[m, :], view_vel[m, :] = avoided_ellipse, 0.0
+    for q in range(5):
+        view_e[m, q] = avoided_ellipse[q]
+    view_vel[m, 0], view_vel[m, 1] = 0.0, 0.0
     if prm[DWELL] > 0.0 and was_avoiding and avoided_id >= 0 and held_s < prm[DWELL] - 1e-9:
         present = False
         for j in range(m):
@@ -175,9 +181,9 @@ def choice_view(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
 def influence_ellipses(view_e: np.ndarray, n: int, influence_m: float, ei: np.ndarray) -> None:
     """Step 1: the ellipses of influence, same centre and tilt, axes + R_R + Margin."""
     for j in range(n):
-        ei[j, :] = view_e[j]
-        ei[j, 2] += influence_m
-        ei[j, 3] += influence_m
+        ei[j, 0], ei[j, 1], ei[j, 4] = view_e[j, 0], view_e[j, 1], view_e[j, 4]
+        ei[j, 2] = view_e[j, 2] + influence_m
+        ei[j, 3] = view_e[j, 3] + influence_m
 
 
 @_helper
@@ -667,7 +673,8 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
         same_obstacle = was_avoiding and avoided_id == avoided_prev
         phase, repulsive, growth = cycle_phase(avoiding, same_obstacle, x_o, s_phase[r],
                                                s_growth[r], prm)  # 7
-        cycle[:] = ei[slot]
+        for q in range(5):
+            cycle[q] = ei[slot, q]
         cycle[2] += growth - prm[XI]
         cycle[3] += growth - prm[XI]
         # Steps 8-9: theta_d, its analytic rate along the last applied command, theta_e.
@@ -730,10 +737,12 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
         i[O_AVOIDED_INDEX] = slot if avoiding else -1
         i[O_PHASE], i[O_EVENTS], i[O_FILTER_CODE] = phase, events, filter_code
         if avoiding:
-            out_avoided_e[r, :] = view_e[slot]
+            for q in range(5):
+                out_avoided_e[r, q] = view_e[slot, q]
             out_axes[r, 0], out_axes[r, 1] = cycle[2], cycle[3]
         else:
-            out_avoided_e[r, :] = 0.0
+            for q in range(5):
+                out_avoided_e[r, q] = 0.0
             out_axes[r, 0], out_axes[r, 1] = 0.0, 0.0
         out_target[r, 0], out_target[r, 1] = tx, ty
         out_command[r, 0], out_command[r, 1] = v, w

@@ -186,8 +186,13 @@ def clearance_row(px: float, py: float, ellipses: Any, ellipse_valid: Any, polyg
         for j in range(ellipses.shape[0]):
             if ellipse_valid[j]:
                 e = ellipses[j]
-                upper = (math.hypot(px - e[0], py - e[1])
-                         - radius_towards(px, py, e[0], e[1], e[2], e[3], e[4]))
+                r = math.hypot(px - e[0], py - e[1])
+                # Its upper bound is at least r minus the larger semi-axis (to rounding far
+                # below the 1e-9 margin): one above the smallest so far cannot lower it.
+                longest = max(e[2], e[3])
+                if r - longest > bound + 1e-9 * (1.0 + longest):
+                    continue
+                upper = r - radius_towards(px, py, e[0], e[1], e[2], e[3], e[4])
                 if upper >= 0.0:  # inside: no cheap upper bound
                     bound = min(bound, upper)
         # The slack keeps a circle (lower == upper up to rounding) a candidate of itself.
