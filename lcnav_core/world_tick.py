@@ -220,12 +220,15 @@ def build_world(scenarios: Sequence[Scenario], link_m: float | None = None) -> W
     truth_valid = np.zeros((b, n_obst), dtype=bool)
     movers = []
     for row, s in enumerate(scenarios):
-        ie = ip = ti = 0
+        # A row's slots filled in one numpy assignment each (per obstacle they were most of
+        # a bench chunk's set-up).
+        ip = ti = 0
+        row_ellipses: list[tuple[float, ...]] = []
+        row_ell_ids: list[int] = []
+        row_truth_ids: list[int] = []
         for o, links in zip(s.obstacles, seen[row], strict=True):
             k = len(links)
-            truth[row, ti:ti + k] = links
-            truth_ids[row, ti:ti + k] = [o.id] if k == 1 else [link_id(o.id, j) for j in range(k)]
-            truth_valid[row, ti:ti + k] = True
+            row_truth_ids += [o.id] if k == 1 else [link_id(o.id, j) for j in range(k)]
             if o.is_polygon:
                 v = np.asarray(o.vertices)
                 polygons[row, ip, : len(v)] = v
@@ -235,14 +238,21 @@ def build_world(scenarios: Sequence[Scenario], link_m: float | None = None) -> W
                 kind, si = "polygon", ip
                 ip += 1
             else:
-                ellipses[row, ie] = o.ellipse
-                ell_valid[row, ie] = True
-                ell_ids[row, ie] = o.id
-                kind, si = "ellipse", ie
-                ie += 1
+                kind, si = "ellipse", len(row_ellipses)
+                row_ellipses.append(o.ellipse)
+                row_ell_ids.append(o.id)
             if o.motion.kind != "static":
                 movers.append((row, ti, kind, si, o.motion))
             ti += k
+        if ti:
+            truth[row, :ti] = np.concatenate(seen[row])
+            truth_ids[row, :ti] = row_truth_ids
+            truth_valid[row, :ti] = True
+        if row_ellipses:
+            ie = len(row_ellipses)
+            ellipses[row, :ie] = row_ellipses
+            ell_valid[row, :ie] = True
+            ell_ids[row, :ie] = row_ell_ids
     return WorldModel(
         shapes0=Shapes(ellipses, ell_valid, ell_ids, polygons, poly_valid, poly_ids),
         truth0=truth, truth_ids=truth_ids, truth_valid=truth_valid,
