@@ -12,6 +12,13 @@ lcnav.plots load in the plotting child meanwhile). The time inside the protocol
 (`bench.json`'s `wall_s`: the episodes on the workers) is printed apart from the rest
 (imports, tables, plots).
 
+`--parts` also measures the CPU of the command's critical path piece by piece, each in a
+fresh process, which a loaded machine inflates far less than the wall clock: the main
+process's imports before its workers start, one worker's half of the episodes (the first
+chunk of the default local pool: scenarios 0-499 x 3 modes), and the plots drawn one after
+the other from the run's episodes.json and traces.json (the command draws them on two
+processes); their sum with half the plots is an estimate of the wall time on an idle machine.
+
 `--estimated-episodes N` also runs `--perception estimated --workers 2` on N scenarios once
 and scales the time of its episodes to the default 1000 (goal: <= 120 s on 2 workers). The child
 processes' CPU time is printed too: on a shared machine the wall clock also counts the time
@@ -52,6 +59,8 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--estimated-episodes", type=int, default=0)
+    p.add_argument("--parts", action="store_true",
+                   help="also the CPU of the critical path's parts (see the module docstring)")
     p.add_argument("extra", nargs="*", help="more `lcnav bench` arguments (after --)")
     args = p.parse_args()
     py = sys.executable
@@ -78,6 +87,7 @@ def main() -> None:
             cpus.append(cpu)
             inside.append(float(json.loads((out / "bench.json").read_text())["wall_s"]))
         executor = json.loads((out / "bench.json").read_text()).get("executor")
+        parts = measure_parts(py, out, args.episodes) if args.parts else None
     wall = statistics.median(walls)
     print(f"lcnav bench --episodes {args.episodes} {' '.join(args.extra)} ({executor}): median "
           f"wall {wall:.2f} s over {args.repeat} runs ({', '.join(f'{w:.2f}' for w in walls)}); "
@@ -86,6 +96,12 @@ def main() -> None:
     print(f"  episodes (bench.json wall_s) {statistics.median(inside):.2f} s, the rest "
           f"(imports, tables, plots) {wall - statistics.median(inside):.2f} s; CPU of the "
           f"processes {statistics.median(cpus):.2f} s")
+    if parts is not None:
+        imports_s, chunk_s, plots_s = parts
+        print(f"  critical path by parts (CPU, fastest of 2): main process's imports "
+              f"{imports_s:.2f} s + a worker's half of the episodes {chunk_s:.2f} s + the plots "
+              f"{plots_s:.2f} s / 2 processes = {imports_s + chunk_s + plots_s / 2:.2f} s "
+              f"(an idle machine's wall, estimated: fork, results and tables not counted)")
     if args.estimated_episodes:
         with tempfile.TemporaryDirectory() as tmp:
             n = args.estimated_episodes
@@ -100,6 +116,49 @@ def main() -> None:
               f"(episodes {episodes_s:.1f} s, CPU {cpu:.1f} s); scaled to 1000 scenarios "
               f"{scaled:.0f} s; goal <= {GOAL_ESTIMATED_S:.0f} s: "
               f"{scaled / GOAL_ESTIMATED_S:.2f} x goal")
+
+CHUNK = """
+import sys, time
+from lcnav import bench
+episodes = int(sys.argv[1])
+specs = bench.mode_specs(["lcnav"], ["noaf", "af", "af+sm"])
+jobs = [(m, i) for i in range(episodes) for m in specs]
+half = jobs[:-(-len(jobs) // 2)]  # run_protocol's first chunk on 2 workers
+t = time.process_time()
+bench._run_chunk(("random", half, specs, 10, 0, ("ellipse",), "truth"))
+print(time.process_time() - t)
+"""
+
+PLOTS = """
+import json, sys, tempfile, time
+from pathlib import Path
+from lcnav import bench, plots
+from lcnav.plot_child import _warm
+out = Path(sys.argv[1])
+episodes = json.loads((out / "episodes.json").read_text())
+traces = json.loads((out / "traces.json").read_text())
+_warm()  # paid by the plotting child while the episodes run
+with tempfile.TemporaryDirectory() as tmp:
+    t = time.process_time()
+    for name, args in bench.plot_jobs(Path(tmp), episodes, traces):
+        getattr(plots, name)(*args)
+    print(time.process_time() - t)
+"""
+
+
+def measure_parts(py: str, out: Path, episodes: int) -> tuple[float, float, float]:
+    """CPU seconds of the main process's imports, one worker's chunk and the plots."""
+    def cpu_of(code: str, *argv: str) -> float:
+        res = subprocess.run([py, "-c", code, *argv], check=True, capture_output=True,
+                             text=True)
+        return float(res.stdout.split()[-1])
+
+    imports = min(timed([py, "-c", "import lcnav.cli as c; c.build_parser('bench'); "
+                         "import lcnav.bench"])[1] for _ in range(3))
+    chunk = min(cpu_of(CHUNK, str(episodes)) for _ in range(2))
+    plots = min(cpu_of(PLOTS, str(out)) for _ in range(2))
+    return imports, chunk, plots
+
 
 if __name__ == "__main__":
     main()

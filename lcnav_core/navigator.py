@@ -20,8 +20,8 @@ import numpy as np
 from numba import types
 from numpy.typing import NDArray
 
+from lcnav_core import codes
 from lcnav_core import navigator_kernels as nk
-from lcnav_core.codes import CONTROLLER_NAMES, EVENT_NAMES, PHASE_NAMES  # noqa: F401 (re-exported)
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.grouping import GroupCache
 from lcnav_core.plan import PlanCache, aim_points, update_plans
@@ -31,15 +31,19 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
+# The codes and their names (lcnav_core.codes, where the kernel takes them too).
 # Controller codes (NavigatorState.controller, Trace.controller).
-ATTRACTION, AVOIDANCE, REACHED = nk.ATTRACTION, nk.AVOIDANCE, nk.REACHED
+ATTRACTION, AVOIDANCE, REACHED = codes.ATTRACTION, codes.AVOIDANCE, codes.REACHED
+CONTROLLER_NAMES = codes.CONTROLLER_NAMES
 # Phase codes.
 PHASE_NONE, PHASE_ATTRACTIVE, PHASE_REPULSIVE = (
-    nk.PHASE_NONE, nk.PHASE_ATTRACTIVE, nk.PHASE_REPULSIVE)
+    codes.PHASE_NONE, codes.PHASE_ATTRACTIVE, codes.PHASE_REPULSIVE)
+PHASE_NAMES = codes.PHASE_NAMES
 # Switch events (SPEC §3.12), as bits of Trace.events.
 EVENT_CONTROLLER, EVENT_OBSTACLE, EVENT_REPULSIVE = (
-    nk.EVENT_CONTROLLER, nk.EVENT_OBSTACLE, nk.EVENT_REPULSIVE)
-EVENT_SETPOINT_JUMP, EVENT_TARGET = nk.EVENT_SETPOINT_JUMP, nk.EVENT_TARGET
+    codes.EVENT_CONTROLLER, codes.EVENT_OBSTACLE, codes.EVENT_REPULSIVE)
+EVENT_SETPOINT_JUMP, EVENT_TARGET = codes.EVENT_SETPOINT_JUMP, codes.EVENT_TARGET
+EVENT_NAMES = codes.EVENT_NAMES
 
 
 def event_names(bits: int) -> list[str]:

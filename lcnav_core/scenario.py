@@ -801,7 +801,8 @@ def random_scenario(rng: np.random.Generator, gen: GeneratorParams = GeneratorPa
     # The ellipse-like shapes placed, as arrays for the compiled test (scenario_kernels),
     # and which placed shapes are polygons (tested by the numpy path).
     ell_e, ell_s = np.empty((gen.obstacles, 5)), np.empty((gen.obstacles, SAMPLES, 2))
-    n_ell, polygons = 0, []
+    n_ell = 0
+    polygons: list[int] = []  # indices of the placed polygons
     influence = float(navigator.influence_m)
     attempts = 0
     while len(obstacles) < gen.obstacles:
