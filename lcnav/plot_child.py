@@ -12,16 +12,15 @@ and their tables written, it draws the plots (in two processes where there are t
 and the parent waits for it: the command still exits only once every file is written.
 
 The child imports nothing of the parent's after the fork and holds no kernel. It ends when
-it has drawn (or on `close()`, or when the parent's end of the pipe closes: a parent that
-died leaves no child behind). A plot that fails comes back as `PlotError` naming it and its
-cause (the child's traceback in `details`); a child that died comes back as `PlotError`
-naming its exit code. Where the platform cannot fork, `start()` returns None and the caller
-draws in its own process.
+it has drawn (it is killed by `close()` when nothing is to be drawn, and it ends when the
+parent's end of the pipe closes: a parent that died leaves no child behind). A plot that
+fails comes back as `PlotError` naming it and its cause (the child's traceback in
+`details`); a child that died comes back as `PlotError` naming its exit code. Where the
+platform cannot fork, `start()` returns None and the caller draws in its own process.
 """
 
 from __future__ import annotations
 
-import contextlib
 import multiprocessing
 import os
 import signal
@@ -180,13 +179,10 @@ class PlotChild:
         return [Path(p) for p in payload]
 
     def close(self) -> None:
-        """End the child without drawing (the run failed or drew nothing)."""
+        """End the child without drawing (the run failed, or drew nothing): at once, it has
+        done nothing worth waiting for."""
         if not self._used:
             self._used = True
-            with contextlib.suppress(OSError):
-                self._conn.send(None)
             self._conn.close()
-        self._process.join(timeout=5.0)
-        if self._process.is_alive():
             self._process.kill()
-            self._process.join()
+        self._process.join()
