@@ -24,6 +24,19 @@ import numpy as np
 from numba import types
 
 from lcnav_core.chains import parent_id
+from lcnav_core.codes import (  # the codes the kernel writes (with their names there)
+    ATTRACTION,
+    AVOIDANCE,
+    EVENT_CONTROLLER,
+    EVENT_OBSTACLE,
+    EVENT_REPULSIVE,
+    EVENT_SETPOINT_JUMP,
+    EVENT_TARGET,
+    PHASE_ATTRACTIVE,
+    PHASE_NONE,
+    PHASE_REPULSIVE,
+    REACHED,
+)
 from lcnav_core.grouping import apply_groups, level, point_distance, update_groups
 from lcnav_core.kernels import B1, B1W, B2, B2W, B3, B3W, F1, F1W, F2, F2W, F3, F3W, I1, I2, I2W
 from lcnav_core.kernels import helper as _helper
@@ -38,10 +51,6 @@ from lcnav_core.world_kernels import radius_towards
  YIELD_CLEAR, CAR_APPROACH, GEAR_DWELL, SPEED_FULL, SPEED_FLOOR, START_FULL) = range(36)
 N_PARAMS = 36
 
-ATTRACTION, AVOIDANCE, REACHED = 0, 1, 2
-PHASE_NONE, PHASE_ATTRACTIVE, PHASE_REPULSIVE = 0, 1, 2
-EVENT_CONTROLLER, EVENT_OBSTACLE, EVENT_REPULSIVE, EVENT_SETPOINT_JUMP, EVENT_TARGET = (
-    1, 2, 4, 8, 16)
 STALL_SPEED_M_S = 0.05  # slower than this while the method asks for more: held still
 STALL_ASKED_M_S = 0.2  # ... and the method asks for more than this
 
@@ -138,7 +147,11 @@ def choice_view(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
     or merged, a group formed or broken), so that the choice cannot change more than once per
     dwell."""
     m = valid.shape[0]
-    view_e[:m], view_v[:m], view_i[:m], view_vel[:m] = ellipses, valid, ids, velocity
+    for j in range(m):  # loops: numba's slice assignments cost more than these copies
+        for q in range(5):
+            view_e[j, q] = ellipses[j, q]
+        view_v[j], view_i[j] = valid[j], ids[j]
+        view_vel[j, 0], view_vel[j, 1] = velocity[j, 0], velocity[j, 1]
     if grouped:
         apply_groups(root, members, group, px, py, tx, ty, prm[INFLUENCE], view_e, view_v,
                      view_i, ids)
@@ -149,7 +162,9 @@ def choice_view(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
             moving[j] = swept(view_e[j], view_vel[j, 0], view_vel[j, 1], prm[MOVER_HORIZON],
                               view_e[j])
     view_v[m], view_i[m] = False, avoided_id
-    view_e[m, :], view_vel[m, :] = avoided_ellipse, 0.0
+    for q in range(5):
+        view_e[m, q] = avoided_ellipse[q]
+    view_vel[m, 0], view_vel[m, 1] = 0.0, 0.0
     if prm[DWELL] > 0.0 and was_avoiding and avoided_id >= 0 and held_s < prm[DWELL] - 1e-9:
         present = False
         for j in range(m):
@@ -166,9 +181,9 @@ def choice_view(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
 def influence_ellipses(view_e: np.ndarray, n: int, influence_m: float, ei: np.ndarray) -> None:
     """Step 1: the ellipses of influence, same centre and tilt, axes + R_R + Margin."""
     for j in range(n):
-        ei[j, :] = view_e[j]
-        ei[j, 2] += influence_m
-        ei[j, 3] += influence_m
+        ei[j, 0], ei[j, 1], ei[j, 4] = view_e[j, 0], view_e[j, 1], view_e[j, 4]
+        ei[j, 2] = view_e[j, 2] + influence_m
+        ei[j, 3] = view_e[j, 3] + influence_m
 
 
 @_helper
@@ -725,7 +740,8 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
         same_obstacle = was_avoiding and avoided_id == avoided_prev
         phase, repulsive, growth = cycle_phase(avoiding, same_obstacle, x_o, s_phase[r],
                                                s_growth[r], prm)  # 7
-        cycle[:] = ei[slot]
+        for q in range(5):
+            cycle[q] = ei[slot, q]
         cycle[2] += growth - prm[XI]
         cycle[3] += growth - prm[XI]
         # Steps 8-9: theta_d, its analytic rate along the last applied command, theta_e.
@@ -804,10 +820,12 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
         i[O_AVOIDED_INDEX] = slot if avoiding else -1
         i[O_PHASE], i[O_EVENTS], i[O_FILTER_CODE] = phase, events, filter_code
         if avoiding:
-            out_avoided_e[r, :] = view_e[slot]
+            for q in range(5):
+                out_avoided_e[r, q] = view_e[slot, q]
             out_axes[r, 0], out_axes[r, 1] = cycle[2], cycle[3]
         else:
-            out_avoided_e[r, :] = 0.0
+            for q in range(5):
+                out_avoided_e[r, q] = 0.0
             out_axes[r, 0], out_axes[r, 1] = 0.0, 0.0
         out_target[r, 0], out_target[r, 1] = tx, ty
         out_command[r, 0], out_command[r, 1] = v, w
