@@ -11,6 +11,7 @@ navigator service all call this function.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
@@ -23,7 +24,7 @@ from numpy.typing import NDArray
 from lcnav_core import navigator_kernels as nk
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.grouping import GroupCache
-from lcnav_core.plan import PlanCache, aim_points, update_plans
+from lcnav_core.plan import PlanCache, aim_points, engage_rows, smooth_aims, update_plans
 from lcnav_core.safety import FilterLimits
 
 FloatArray = NDArray[np.float64]
@@ -120,6 +121,12 @@ class NavigatorParams:
     # 0: off, the limit cycles go round walls too)
     plan_lookahead_m: float = 2.5  # the aim point's distance along that path, at most
     plan_clear_m: float = 0.1  # the path keeps this beyond R_R from obstacles where it can
+    plan_blocked_count: int = 2  # a robot that knows no chain plans too, until its target
+    # changes, once its straight way to the target meets the ellipses of influence of this
+    # many known static obstacles (0: never; clutter, where cycle after cycle loops)
+    plan_blocked_range_m: float = 4.0  # ... of its way's first this many metres (0: all)
+    plan_stuck_s: float = 10.0  # ... or once it has come no nearer the target (by
+    # lcnav_core.plan.PROGRESS_M) for this long with static obstacles known (0: never)
 
     def __post_init__(self) -> None:
         positive = ("dt_s", "robot_radius_m", "v_max_m_s", "w_max_rad_s", "k_p_1_s",
@@ -153,6 +160,7 @@ class NavigatorParams:
                      "command_timeout_s", "filter_lookahead_m", "filter_margin_m",
                      "filter_range_m", "switch_dwell_s", "mover_horizon_s", "chain_link_m",
                      "stall_reverse_s", "plan_cell_m", "plan_lookahead_m", "plan_clear_m",
+                     "plan_stuck_s", "plan_blocked_range_m",
                      "filter_mover_horizon_s", "filter_mover_clearance_m",
                      "filter_mover_min_speed_m_s", "filter_mover_speed_error_m_s"):
             value = getattr(self, name)
@@ -162,6 +170,9 @@ class NavigatorParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise LcnavInputError(f"navigator.{name} must be a positive number, got {value}")
+        if not (isinstance(self.plan_blocked_count, int) and self.plan_blocked_count >= 0):
+            raise LcnavInputError("navigator.plan_blocked_count must be a whole number >= 0, "
+                                  f"got {self.plan_blocked_count!r}")
         if self.safety_scope not in ("deepest", "avoided"):
             raise LcnavInputError(
                 f"navigator.safety_scope must be 'deepest' or 'avoided', got {self.safety_scope!r}")
@@ -395,12 +406,14 @@ class _Constants:
 
 def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target: FloatArray,
               params: NavigatorParams) -> tuple[FloatArray, BoolArray | None, PlanCache]:
-    """lcnav's path over known walls (before SPEC step 1, lcnav_core.plan): a robot that
-    knows a chain's link aims at the point `plan_lookahead_m` along a shortest path over the
-    static obstacles it knows, in place of the target, in steps 2-9 (the speed of step 10
-    still slows for the target itself). Returns the aim (B, 3) (the target's radius kept),
-    which robots plan (B,) and the plan cache for the state; the target itself and None
-    when no robot plans (the chains or the plans off, or no link known)."""
+    """lcnav's path over known static obstacles (before SPEC step 1, lcnav_core.plan): a
+    robot that knows a chain's link, or whose way the known static obstacles block
+    (`plan_blocked_count`, `plan_stuck_s`: lcnav_core.plan.engage_rows), aims at the point
+    `plan_lookahead_m` along a shortest path over the static obstacles it knows, in place of
+    the target, in steps 2-9 (the speed of step 10 still slows for the target itself).
+    Returns the aim (B, 3) (the target's radius kept), which robots plan (B,) and the plan
+    cache for the state; the target itself and None when no robot plans (the chains or the
+    plans off, or nothing known)."""
     plan = state.plan
     if not (params.lcnav and params.plan_cell_m > 0 and params.chain_link_m > 0):
         return target, None, plan
@@ -408,24 +421,39 @@ def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target
     if not ids.size:
         return target, None, plan
     # plan_rows is the one scan of the ids for links (cheaper than a numpy max beforehand)
-    planned, static = np.empty(ids.shape[0], dtype=bool), np.empty(ids.shape, dtype=bool)
+    batch = ids.shape[0]
+    planned, static = np.empty(batch, dtype=bool), np.empty(ids.shape, dtype=bool)
+    valid, velocity = obstacles.valid, obstacles.velocity
     try:
-        anyone = nk.plan_rows(obstacles.valid, ids, obstacles.velocity,
-                              nk.plan_static_speed(params), planned, static)
+        nk.plan_rows(valid, ids, velocity, nk.plan_static_speed(params), planned, static)
     except TypeError:  # another dtype or layout
-        anyone = nk.plan_rows(np.ascontiguousarray(obstacles.valid, dtype=bool),
-                              np.ascontiguousarray(ids, dtype=np.int64),
-                              np.ascontiguousarray(obstacles.velocity, dtype=np.float64),
-                              nk.plan_static_speed(params), planned, static)
+        valid = np.ascontiguousarray(valid, dtype=bool)
+        velocity = np.ascontiguousarray(velocity, dtype=np.float64)
+        nk.plan_rows(valid, np.ascontiguousarray(ids, dtype=np.int64), velocity,
+                     nk.plan_static_speed(params), planned, static)
+    ellipses = np.ascontiguousarray(obstacles.ellipses, dtype=np.float64)
+    goal = np.ascontiguousarray(target[:, :2], dtype=np.float64)
+    engaged, engaged_goal = np.empty(batch, dtype=bool), np.empty((batch, 2))
+    progress, stuck = np.empty(batch), np.empty(batch)
+    anyone = engage_rows(np.ascontiguousarray(p, dtype=np.float64), goal, ellipses, static,
+                         params.influence_m, params.plan_blocked_count,
+                         params.plan_blocked_range_m, params.plan_stuck_s,
+                         params.dt_s, plan.engaged, plan.engaged_goal, plan.progress_m,
+                         plan.stuck_s, engaged, engaged_goal, progress, stuck, planned)
+    plan = dataclasses.replace(plan, engaged=engaged, engaged_goal=engaged_goal,
+                               progress_m=progress, stuck_s=stuck)
     if not anyone:
+        if np.isfinite(plan.aim[:, 0]).any():
+            plan = dataclasses.replace(plan, aim=np.full_like(plan.aim, np.nan))
         return target, None, plan
     rows = np.nonzero(planned)[0]
     radius = params.robot_radius_m
-    plan = update_plans(plan, rows, obstacles.ellipses, static, p, target[:, :2],
+    plan = update_plans(plan, rows, ellipses, static, p, goal,
                         params.plan_cell_m, radius, params.influence_m, params.dt_s)
     aim = np.array(target, dtype=np.float64, copy=True)
-    aim[:, :2] = aim_points(plan, rows, p, target[:, :2], params.plan_lookahead_m,
-                            radius + params.plan_clear_m)
+    aim[:, :2], plan = smooth_aims(
+        plan, rows, aim_points(plan, rows, p, goal, params.plan_lookahead_m,
+                               radius + params.plan_clear_m), params.dt_s)
     return aim, planned, plan
 
 

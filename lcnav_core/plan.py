@@ -27,6 +27,7 @@ and the safety layer guards every obstacle as before.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -36,7 +37,8 @@ import numpy as np
 from numba import types
 from numpy.typing import NDArray
 
-from lcnav_core.kernels import B1, F1, F2, F2W
+from lcnav_core.kernels import B1, B1W, B2, F1, F1W, F2, F2W, F3
+from lcnav_core.kernels import helper as _helper
 from lcnav_core.kernels import kernel as _kernel
 
 FloatArray = NDArray[np.float64]
@@ -47,6 +49,8 @@ GRID_N = 160  # cells per side (the cell grows when the known world is wider tha
 W_FREE, W_NEAR, W_CORE = 1.0, 30.0, 1000.0
 _BORDER_M = 2.0  # free space kept round the known world (room to go round a wall's end)
 _KEY_TOLERANCE_M = 0.02  # obstacles that moved less than this keep the plan
+PROGRESS_M = 0.5  # the progress monitor: coming this much nearer the target is progress
+AIM_TAU_S = 0.25  # the aim point's lag (smooth_aims)
 REPLAN_S = 0.5  # a plan is made again for changed obstacles at most this often (a wall seen
 # meanwhile is the safety layer's; 0.5 s is 0.5 m at full speed, an eighth of the range)
 
@@ -165,6 +169,25 @@ def cost_to_go(weight: FloatArray, gi: int, gj: int, field: FloatArray) -> None:
                     keys[pos], cells[pos] = nd, ni * n + nj
 
 
+@_helper
+def sight(distance: FloatArray, origin: FloatArray, cell_m: float, px: float, py: float,
+          tx: float, ty: float, limit: float) -> bool:
+    """Whether the straight line from (px, py) to (tx, ty) keeps `limit` from the obstacles
+    (cells off the grid count as free)."""
+    n = distance.shape[0]
+    length = math.hypot(tx - px, ty - py)
+    samples = int(length / (0.3 * cell_m)) + 1
+    for m in range(1, samples + 1):
+        f = m / samples
+        si = int((py + f * (ty - py) - origin[1]) / cell_m)
+        sj = int((px + f * (tx - px) - origin[0]) / cell_m)
+        if si < 0 or sj < 0 or si >= n or sj >= n:
+            continue
+        if distance[si, sj] < limit:
+            return False
+    return True
+
+
 @_kernel(_pair(types.float64, 2)(F2, F2, F1, types.float64, F1, F1, types.int64, types.float64))
 def aim_point(field: FloatArray, distance: FloatArray, origin: FloatArray, cell_m: float,
               p: FloatArray, goal: FloatArray, steps: int, clear_m: float) -> tuple[float, float]:
@@ -173,6 +196,10 @@ def aim_point(field: FloatArray, distance: FloatArray, origin: FloatArray, cell_
     the obstacles as the path up to it does (or clear_m), or the goal (2,) itself once the
     descent reaches the goal's cell and p sees it."""
     n = field.shape[0]
+    # The goal in a straight line clear by clear_m: the goal itself (a cell's centre on the
+    # descent jumps by a cell as the robot moves, and each jump is a jump of theta_d).
+    if sight(distance, origin, cell_m, p[0], p[1], goal[0], goal[1], clear_m):
+        return goal[0], goal[1]
     ci = min(max(int((p[1] - origin[1]) / cell_m), 0), n - 1)
     cj = min(max(int((p[0] - origin[0]) / cell_m), 0), n - 1)
     path_i = np.empty(steps + 1, dtype=np.int64)
@@ -203,20 +230,7 @@ def aim_point(field: FloatArray, distance: FloatArray, origin: FloatArray, cell_
         else:
             tx = origin[0] + (path_j[k] + 0.5) * cell_m
             ty = origin[1] + (path_i[k] + 0.5) * cell_m
-        limit = min(path_w[k], clear_m)
-        length = math.hypot(tx - p[0], ty - p[1])
-        samples = int(length / (0.3 * cell_m)) + 1
-        seen = True
-        for m in range(1, samples + 1):
-            f = m / samples
-            si = int((p[1] + f * (ty - p[1]) - origin[1]) / cell_m)
-            sj = int((p[0] + f * (tx - p[0]) - origin[0]) / cell_m)
-            if si < 0 or sj < 0 or si >= n or sj >= n:
-                continue
-            if distance[si, sj] < limit:
-                seen = False
-                break
-        if seen:
+        if sight(distance, origin, cell_m, p[0], p[1], tx, ty, min(path_w[k], clear_m)):
             return tx, ty
     if count > 1:
         return (origin[0] + (path_j[1] + 0.5) * cell_m, origin[1] + (path_i[1] + 0.5) * cell_m)
@@ -254,6 +268,63 @@ def plan_stale(origin: FloatArray, cell_m: float, obstacles: FloatArray, plan_go
     return bool(k != obstacles.shape[0])
 
 
+@_kernel(types.boolean(F2, F2, F3, B2, types.float64, types.int64, types.float64,
+                        types.float64, types.float64, B1, F2, F1, F1, B1W, F2W, F1W, F1W, B1W))
+def engage_rows(p: FloatArray, goal: FloatArray, ellipses: FloatArray, static: BoolArray,
+                influence_m: float, count: int, reach_m: float, stuck_limit_s: float,
+                dt_s: float, engaged: BoolArray, engaged_goal: FloatArray, progress_m: FloatArray,
+                stuck_s: FloatArray, new_engaged: BoolArray, new_goal: FloatArray,
+                new_progress: FloatArray, new_stuck: FloatArray, planned: BoolArray) -> bool:
+    """The robots (B,) that plan although they know no wall, added into `planned`, and the
+    trigger's state one tick (dt_s) later (new_*). A robot with static obstacles (`ellipses`
+    (B, M, 5) where `static` (B, M)) engages, and then plans until its target `goal` (B, 2)
+    changes, when the first reach_m (0: all) of its straight way from p (B, 2) to the
+    target meets the ellipses of influence (axes + influence_m) of at least `count` of
+    them (0: never), or when it has
+    not come PROGRESS_M nearer the target for stuck_limit_s (0: never; `progress_m` is the
+    nearest it has been, `stuck_s` the time since). Whether any robot plans."""
+    anyone = False
+    for r in range(p.shape[0]):
+        px, py, gx, gy = p[r, 0], p[r, 1], goal[r, 0], goal[r, 1]
+        same = abs(engaged_goal[r, 0] - gx) <= 1e-9 and abs(engaged_goal[r, 1] - gy) <= 1e-9
+        d = math.hypot(gx - px, gy - py)
+        best, stuck, on = (progress_m[r], stuck_s[r], engaged[r]) if same else (
+            math.inf, 0.0, False)
+        if d < best - PROGRESS_M:
+            best, stuck = d, 0.0
+        else:
+            stuck += dt_s
+        known = False
+        hits = 0
+        # The way's first reach_m: the obstacles that block it now, not at the far end.
+        f = 1.0 if reach_m <= 0.0 or d <= reach_m else reach_m / d
+        ex, ey = px + f * (gx - px), py + f * (gy - py)
+        for j in range(static.shape[1]):
+            if not static[r, j]:
+                continue
+            known = True
+            if on or count <= 0 or hits >= count:
+                continue
+            h, k, a, b, om = ellipses[r, j]
+            a, b = a + influence_m, b + influence_m
+            c, s = math.cos(om), math.sin(om)
+            # The segment in the frame where the ellipse of influence is the unit circle.
+            x0, y0 = (c * (px - h) + s * (py - k)) / a, (-s * (px - h) + c * (py - k)) / b
+            x1, y1 = (c * (ex - h) + s * (ey - k)) / a, (-s * (ex - h) + c * (ey - k)) / b
+            dx, dy = x1 - x0, y1 - y0
+            length2 = dx * dx + dy * dy
+            t = 0.0 if length2 <= 0.0 else min(max(-(x0 * dx + y0 * dy) / length2, 0.0), 1.0)
+            if (x0 + t * dx) ** 2 + (y0 + t * dy) ** 2 <= 1.0:
+                hits += 1
+        if known and not on:
+            on = (count > 0 and hits >= count) or (stuck_limit_s > 0.0 and stuck >= stuck_limit_s)
+        new_engaged[r], new_progress[r], new_stuck[r] = on, best, stuck
+        new_goal[r, 0], new_goal[r, 1] = gx, gy
+        planned[r] = planned[r] or on
+        anyone = anyone or planned[r]
+    return anyone
+
+
 class Grid(NamedTuple):
     """One robot's plan: the grid's corner `origin` (2,) and `cell_m`, the distance from
     each cell to the obstacles and the cost-to-go (N, N), and the static obstacles (K, 5) and
@@ -276,13 +347,22 @@ class PlanCache:
 
     age_s: FloatArray
     grids: tuple[Grid | None, ...]
+    engaged: BoolArray  # (B,) planning since its way was blocked (engage_rows), for the
+    engaged_goal: FloatArray  # (B, 2) target it has
+    progress_m: FloatArray  # (B,) the nearest it has been to that target (progress monitor)
+    stuck_s: FloatArray  # (B,) how long since it last came PROGRESS_M nearer
+    aim: FloatArray  # (B, 2) the aim point applied last tick (NaN: it did not plan)
 
     @staticmethod
     def empty(batch: int) -> PlanCache:
-        return PlanCache(np.zeros(batch), (None,) * batch)
+        return PlanCache(np.zeros(batch), (None,) * batch, np.zeros(batch, dtype=bool),
+                         np.full((batch, 2), np.nan), np.full(batch, np.inf), np.zeros(batch),
+                         np.full((batch, 2), np.nan))
 
     def take(self, index: NDArray[np.int64]) -> PlanCache:
-        return PlanCache(self.age_s[index], tuple(self.grids[i] for i in np.asarray(index)))
+        return PlanCache(self.age_s[index], tuple(self.grids[i] for i in np.asarray(index)),
+                         self.engaged[index], self.engaged_goal[index], self.progress_m[index],
+                         self.stuck_s[index], self.aim[index])
 
 
 def _grid_for(static: FloatArray, p: FloatArray, goal: FloatArray, cell_m: float,
@@ -330,7 +410,7 @@ def update_plans(cache: PlanCache, rows: NDArray[np.int64], ellipses: FloatArray
         cost_to_go(weight, gi, gj, field)
         grids[r] = Grid(origin, cell, distance, field, obstacles, goal[r].copy())
         age[r] = 0.0
-    return PlanCache(age, tuple(grids))
+    return dataclasses.replace(cache, age_s=age, grids=tuple(grids))
 
 
 def aim_points(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: FloatArray,
@@ -347,3 +427,19 @@ def aim_points(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: F
         out[r] = aim_point(grid.field, grid.distance, grid.origin, grid.cell_m, p[r],
                            goal[r], steps, clear_m)
     return out
+
+
+def smooth_aims(cache: PlanCache, rows: NDArray[np.int64], aims: FloatArray,
+                dt_s: float) -> tuple[FloatArray, PlanCache]:
+    """The aim points (B, 2) of `rows` after a first-order lag of AIM_TAU_S (the others, and a
+    robot that starts planning, as given) and the cache that remembers them. The path's aim
+    still jumps where the point it sees changes (a corner comes into view): theta_d would
+    jump with it, and w by K_p times that."""
+    out = np.array(aims, dtype=np.float64, copy=True)
+    last = np.full_like(cache.aim, np.nan)
+    before = cache.aim[rows]
+    held = np.isfinite(before[:, 0])
+    gain = min(1.0, dt_s / AIM_TAU_S)
+    out[rows[held]] = before[held] + gain * (out[rows[held]] - before[held])
+    last[rows] = out[rows]
+    return out, dataclasses.replace(cache, aim=last)
