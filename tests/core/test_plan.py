@@ -13,6 +13,7 @@ import pytest
 
 from lcnav_core.chains import parent_ids, point_links
 from lcnav_core.geometry import ellipse_level
+from lcnav_core.navigator import NavigatorParams
 from lcnav_core.plan import (
     GRID_N,
     W_CORE,
@@ -21,7 +22,9 @@ from lcnav_core.plan import (
     PlanCache,
     aim_points,
     cost_to_go,
+    engage_rows,
     rasterise,
+    smooth_aims,
     update_plans,
 )
 from lcnav_core.scenario import Scenario, scenario_from_mapping
@@ -231,3 +234,122 @@ def test_the_printed_method_and_other_shapes_make_no_plan() -> None:
     assert a.trace == b.trace  # the printed method ignores the plans' fields
     assert run_one(off).trace != run_one(s).trace  # and lcnav's method uses them
     assert np.all(parent_ids(np.array([3, 7])) == [3, 7])
+
+
+def engage(p: tuple[float, float], goal: tuple[float, float], circles: list[tuple[float, ...]],
+           cache: PlanCache, count: int = 2, reach_m: float = 0.0, stuck_s: float = 0.0,
+           dt_s: float = 0.5) -> tuple[bool, PlanCache]:
+    """One robot through engage_rows: whether it plans, and the trigger's next state."""
+    ellipses = np.array([[[x, y, r, r, 0.0] for x, y, r in circles] or [[0, 0, 1, 1, 0]]], float)
+    static = np.array([[True] * len(circles) or [False]])
+    planned = np.zeros(1, bool)
+    out = (np.empty(1, bool), np.empty((1, 2)), np.empty(1), np.empty(1))
+    engage_rows(np.array([p], float), np.array([goal], float), ellipses, static, 0.6, count,
+                reach_m, stuck_s, dt_s, cache.engaged, cache.engaged_goal, cache.progress_m,
+                cache.stuck_s, *out, planned)
+    return bool(planned[0]), dataclasses.replace(cache, engaged=out[0], engaged_goal=out[1],
+                                                 progress_m=out[2], stuck_s=out[3])
+
+
+def test_a_way_blocked_by_two_known_obstacles_engages_the_plan_until_the_target_moves() -> None:
+    """The way from (0, 0) to (10, 0) and circles of radius 0.2 (ellipses of influence 0.8):
+    one at (5, 0.7) meets it (0.7 < 0.8), one at (7, 1) does not (1 > 0.8), one at (3, -0.5)
+    does. Two meet it: the robot plans, and keeps planning with nothing in the way until its
+    target moves. With a 4 m reach only (3, -0.5) is within the way's first 4 m ((5, 0.7) is
+    1.22 m from (4, 0))."""
+    empty = PlanCache.empty(1)
+    one = [(5.0, 0.7, 0.2), (7.0, 1.0, 0.2)]
+    two = [*one, (3.0, -0.5, 0.2)]
+    assert not engage((0, 0), (10, 0), one, empty)[0]
+    on, cache = engage((0, 0), (10, 0), two, empty)
+    assert on and cache.engaged[0]
+    assert engage((0, 0), (10, 0), [(20.0, 20.0, 0.2)], cache)[0]  # latched
+    assert not engage((0, 0), (10, 1), [(20.0, 20.0, 0.2)], cache)[0]  # a new target
+    assert not engage((0, 0), (10, 0), two, empty, reach_m=4.0)[0]
+    assert engage((0, 0), (10, 0), two, empty, count=3)[0] is False
+    assert engage((0, 0), (10, 0), two, empty, count=0)[0] is False
+
+
+def test_no_progress_for_the_stuck_time_engages_the_plan() -> None:
+    """A robot that stays 10 m from its target with a known obstacle off its way: 0.5 s
+    ticks, stuck after 1 s (its first tick sets the nearest distance); without a known
+    static obstacle there is nothing to plan round, and it never engages."""
+    far = [(0.0, 5.0, 0.2)]
+    cache = PlanCache.empty(1)
+    for tick in range(3):
+        on, cache = engage((0, 0), (10, 0), far, cache, stuck_s=1.0)
+        assert on == (tick == 2), tick
+    assert cache.stuck_s[0] == 1.0 and cache.progress_m[0] == 10.0
+    cache = PlanCache.empty(1)
+    for _ in range(4):
+        on, cache = engage((0, 0), (10, 0), [], cache, stuck_s=1.0)
+        assert not on
+    # Coming 0.5 m nearer is progress: the clock starts again.
+    cache = PlanCache.empty(1)
+    for x in (0.0, 0.3, 0.6, 0.9):
+        on, cache = engage((x, 0), (10, 0), far, cache, stuck_s=1.0)
+    assert not on and cache.stuck_s[0] == 0.5 and cache.progress_m[0] == pytest.approx(9.4)
+
+
+def test_the_aim_lags_by_a_quarter_second() -> None:
+    """A robot that starts planning aims at the path's point at once; then the aim moves a
+    tick's share (dt / 0.25 s = 0.2) of the way to the new point; a robot that stops
+    planning forgets it."""
+    rows = np.array([0])
+    aims, cache = smooth_aims(PlanCache.empty(2), rows, np.array([[1.0, 0.0], [5.0, 5.0]]),
+                              0.05)
+    assert np.array_equal(aims, [[1.0, 0.0], [5.0, 5.0]]) and np.isnan(cache.aim[1, 0])
+    aims, cache = smooth_aims(cache, rows, np.array([[2.0, 1.0], [5.0, 5.0]]), 0.05)
+    assert np.allclose(aims[0], [1.2, 0.2])
+    aims, cache = smooth_aims(cache, np.array([1]), np.array([[2.0, 1.0], [6.0, 6.0]]), 0.05)
+    assert np.array_equal(aims[1], [6.0, 6.0]) and np.isnan(cache.aim[0, 0])
+
+
+# Scene 6 of the clutter family (seed 0), rounded: (x, y, a, b, omega) of 25 ellipses.
+CLUTTER_LOOP = [
+    (8.91, 7.26, 0.6, 0.5, -1.36), (6.44, 11.17, 0.96, 0.8, -1.24),
+    (6.24, 15.35, 1.21, 0.79, 0.12), (1.23, 18.22, 1.25, 1.04, 0.41),
+    (3.14, 14.69, 1.03, 0.56, 0.95), (5.75, 3.42, 0.9, 0.24, -0.12),
+    (3.9, 17.26, 0.46, 0.33, 0.56), (6.87, 12.79, 0.94, 0.64, -0.33),
+    (1.52, 7.37, 0.86, 0.69, -0.82), (7.09, 7.44, 1.42, 0.93, 1.09),
+    (14.03, 2.13, 0.41, 0.3, 1.52), (4.06, 4.11, 0.73, 0.42, -0.69),
+    (2.64, 9.71, 1.24, 0.56, -0.53), (19.31, 6.56, 0.81, 0.43, -1.52),
+    (4.69, 8.18, 0.99, 0.49, -0.15), (3.46, 1.62, 0.62, 0.53, 0.26),
+    (15.67, 18.22, 0.57, 0.4, -1.53), (18.07, 17.75, 1.01, 0.42, -0.25),
+    (9.15, 5.3, 1.12, 0.91, -0.48), (17.25, 5.72, 1.45, 1.43, 1.55),
+    (4.53, 6.25, 0.76, 0.24, -1.25), (14.9, 6.48, 1.19, 0.66, 0.35),
+    (16.38, 15.6, 1.35, 1.3, 0.28), (0.71, 9.01, 0.7, 0.45, 0.64),
+    (10.32, 9.87, 1.08, 0.61, -1.45),
+]
+
+
+def test_a_clutter_loop_is_broken_by_the_plan() -> None:
+    """25 ellipses, no wall: with the limit cycles alone (no plan trigger) the robot loops
+    round the obstacles for the whole 60 s (34.7 m driven, 23.7 m from start to target);
+    engaged by the progress monitor alone (after 10 s without coming 0.5 m nearer) it
+    reaches; engaged by the blocked way (two known obstacles on it) it reaches sooner, on a
+    shorter path than the looping run drove, with no contact. The printed method never
+    plans."""
+    names = ("x_m", "y_m", "a_m", "b_m", "omega_rad")
+    s = scenario_from_mapping({
+        "name": "clutter-loop", "arena": [0, 0, 20, 20], "timeout_s": 60.0,
+        "robot": {"x_m": 2.18, "y_m": 1.87, "theta_rad": 1.45},
+        "target": {"x_m": 18.85, "y_m": 19.24, "radius_m": 0.2},
+        "obstacles": [{"ellipse": dict(zip(names, o, strict=True))} for o in CLUTTER_LOOP]},
+        "clutter-loop.yaml")
+    assert s.navigator.plan_blocked_count == NavigatorParams().plan_blocked_count == 2
+
+    def run(**fields: Any) -> Any:
+        nav = dataclasses.replace(s.navigator, **fields)
+        return run_one(dataclasses.replace(s, navigator=nav), record=False)
+
+    looping = run(plan_blocked_count=0, plan_stuck_s=0.0)
+    assert looping.outcome == "timeout"
+    monitored = run(plan_blocked_count=0)
+    assert monitored.outcome == "reached"
+    planned = run()
+    assert planned.outcome == "reached" and planned.metrics["min_clearance_m"] > 0.0
+    assert planned.metrics["time_to_target_s"] < monitored.metrics["time_to_target_s"]
+    assert planned.metrics["path_length_m"] < looping.metrics["path_length_m"]
+    paper = run(method="paper")
+    assert paper.outcome != "reached"
