@@ -123,7 +123,8 @@ class NavigatorParams:
     plan_clear_m: float = 0.1  # the path keeps this beyond R_R from obstacles where it can
     plan_blocked_count: int = 2  # a robot that knows no chain plans too, until its target
     # changes, once its straight way to the target meets the ellipses of influence of this
-    # many known static obstacles (0: never; clutter, where cycle after cycle loops)
+    # many known static obstacles (0: never; close ones, a group, count as one): clutter,
+    # where cycle after cycle loops
     plan_blocked_range_m: float = 4.0  # ... of its way's first this many metres (0: all)
     plan_stuck_s: float = 10.0  # ... or once it has come no nearer the target (by
     # lcnav_core.plan.PROGRESS_M) for this long with static obstacles known (0: never)
@@ -436,7 +437,9 @@ def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target
     engaged, engaged_goal = np.empty(batch, dtype=bool), np.empty((batch, 2))
     progress, stuck = np.empty(batch), np.empty(batch)
     anyone = engage_rows(np.ascontiguousarray(p, dtype=np.float64), goal, ellipses, static,
-                         params.influence_m, params.plan_blocked_count,
+                         params.influence_m,
+                         2.0 * params.influence_m if params.group_gaps else 0.0,
+                         params.plan_blocked_count,
                          params.plan_blocked_range_m, params.plan_stuck_s,
                          params.dt_s, plan.engaged, plan.engaged_goal, plan.progress_m,
                          plan.stuck_s, engaged, engaged_goal, progress, stuck, planned)

@@ -268,21 +268,23 @@ def plan_stale(origin: FloatArray, cell_m: float, obstacles: FloatArray, plan_go
     return bool(k != obstacles.shape[0])
 
 
-@_kernel(types.boolean(F2, F2, F3, B2, types.float64, types.int64, types.float64,
-                        types.float64, types.float64, B1, F2, F1, F1, B1W, F2W, F1W, F1W, B1W))
+@_kernel(types.boolean(F2, F2, F3, B2, types.float64, types.float64, types.int64,
+                        types.float64, types.float64, types.float64, B1, F2, F1, F1, B1W, F2W,
+                        F1W, F1W, B1W))
 def engage_rows(p: FloatArray, goal: FloatArray, ellipses: FloatArray, static: BoolArray,
-                influence_m: float, count: int, reach_m: float, stuck_limit_s: float,
-                dt_s: float, engaged: BoolArray, engaged_goal: FloatArray, progress_m: FloatArray,
-                stuck_s: FloatArray, new_engaged: BoolArray, new_goal: FloatArray,
-                new_progress: FloatArray, new_stuck: FloatArray, planned: BoolArray) -> bool:
+                influence_m: float, group_gap_m: float, count: int, reach_m: float,
+                stuck_limit_s: float, dt_s: float, engaged: BoolArray,
+                engaged_goal: FloatArray, progress_m: FloatArray, stuck_s: FloatArray,
+                new_engaged: BoolArray, new_goal: FloatArray, new_progress: FloatArray,
+                new_stuck: FloatArray, planned: BoolArray) -> bool:
     """The robots (B,) that plan although they know no wall, added into `planned`, and the
     trigger's state one tick (dt_s) later (new_*). A robot with static obstacles (`ellipses`
     (B, M, 5) where `static` (B, M)) engages, and then plans until its target `goal` (B, 2)
     changes, when the first reach_m (0: all) of its straight way from p (B, 2) to the
     target meets the ellipses of influence (axes + influence_m) of at least `count` of
-    them (0: never), or when it has
-    not come PROGRESS_M nearer the target for stuck_limit_s (0: never; `progress_m` is the
-    nearest it has been, `stuck_s` the time since). Whether any robot plans."""
+    them (0: never; obstacles nearer each other than group_gap_m count as one), or when it
+    has not come PROGRESS_M nearer the target for stuck_limit_s (0: never; `progress_m` is
+    the nearest it has been, `stuck_s` the time since). Whether any robot plans."""
     anyone = False
     for r in range(p.shape[0]):
         px, py, gx, gy = p[r, 0], p[r, 1], goal[r, 0], goal[r, 1]
@@ -296,6 +298,7 @@ def engage_rows(p: FloatArray, goal: FloatArray, ellipses: FloatArray, static: B
             stuck += dt_s
         known = False
         hits = 0
+        hit = np.empty(max(count, 1), dtype=np.int64)
         # The way's first reach_m: the obstacles that block it now, not at the far end.
         f = 1.0 if reach_m <= 0.0 or d <= reach_m else reach_m / d
         ex, ey = px + f * (gx - px), py + f * (gy - py)
@@ -314,7 +317,19 @@ def engage_rows(p: FloatArray, goal: FloatArray, ellipses: FloatArray, static: B
             dx, dy = x1 - x0, y1 - y0
             length2 = dx * dx + dy * dy
             t = 0.0 if length2 <= 0.0 else min(max(-(x0 * dx + y0 * dy) / length2, 0.0), 1.0)
-            if (x0 + t * dx) ** 2 + (y0 + t * dy) ** 2 <= 1.0:
+            if (x0 + t * dx) ** 2 + (y0 + t * dy) ** 2 > 1.0:
+                continue
+            # Obstacles nearer each other than group_gap_m are one (the navigator's groups,
+            # one limit cycle): their surfaces' distance, at most that of the enclosing discs.
+            alone = True
+            for q in range(hits):
+                o = hit[q]
+                gap = (math.hypot(h - ellipses[r, o, 0], k - ellipses[r, o, 1])
+                       - max(ellipses[r, j, 2], ellipses[r, j, 3])
+                       - max(ellipses[r, o, 2], ellipses[r, o, 3]))
+                alone = alone and gap >= group_gap_m
+            if alone:
+                hit[hits] = j
                 hits += 1
         if known and not on:
             on = (count > 0 and hits >= count) or (stuck_limit_s > 0.0 and stuck >= stuck_limit_s)

@@ -93,12 +93,15 @@ def test_direction_memory_kept_through_obstacle_change_and_dropped_after() -> No
 
 def test_dwell_holds_the_choice() -> None:
     """lcnav keeps the avoided obstacle for switch_dwell_s (10 ticks) before a closer one
-    may take over; the switch then fires its event."""
+    may take over; the switch then fires its event. (Both on the way: the plan trigger,
+    off here, would plan round them instead, lcnav_core.plan.engage_rows.)"""
+    cycles = dataclasses.replace(P, plan_blocked_count=0)
     state = NavigatorState.initial(1)
-    _, state, tr = step(state, (0.0, 0.3, 0.0), obstacles(CIRCLE))
+    _, state, tr = step(state, (0.0, 0.3, 0.0), obstacles(CIRCLE), params=cycles)
     other = (2.0, 0.5, 0.5, 0.5, 0.0)
     for k in range(1, 13):
-        _, state, tr = step(state, (0.0, 0.3, 0.0), obstacles(CIRCLE, other, ids=(0, 7)))
+        _, state, tr = step(state, (0.0, 0.3, 0.0), obstacles(CIRCLE, other, ids=(0, 7)),
+                            params=cycles)
         if k <= 10:
             assert tr.avoided_id[0] == 0 and not tr.events[0] & EVENT_OBSTACLE, k
         else:
@@ -211,7 +214,11 @@ def test_no_event_no_g_and_adaptive_off_no_g() -> None:
 
 @pytest.fixture(scope="module")
 def default_runs() -> dict[str, dict[str, np.ndarray]]:
+    # The limit cycles' switches: the plan engaged by the blocked way (its obstacles two on
+    # the way) would leave three events in the run; only the walls' plan, as before, here.
     scenario = load_scenario("default")
+    scenario = dataclasses.replace(scenario, navigator=dataclasses.replace(
+        scenario.navigator, plan_blocked_count=0, plan_stuck_s=0.0))
     runs = {}
     for name, kwargs in {"af": {"safety": False}, "af+sm": {}, "noaf": {"adaptive": False}}.items():
         result = run_one(scenario, **kwargs)

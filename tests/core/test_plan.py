@@ -244,8 +244,8 @@ def engage(p: tuple[float, float], goal: tuple[float, float], circles: list[tupl
     static = np.array([[True] * len(circles) or [False]])
     planned = np.zeros(1, bool)
     out = (np.empty(1, bool), np.empty((1, 2)), np.empty(1), np.empty(1))
-    engage_rows(np.array([p], float), np.array([goal], float), ellipses, static, 0.6, count,
-                reach_m, stuck_s, dt_s, cache.engaged, cache.engaged_goal, cache.progress_m,
+    engage_rows(np.array([p], float), np.array([goal], float), ellipses, static, 0.6, 1.2,
+                count, reach_m, stuck_s, dt_s, cache.engaged, cache.engaged_goal, cache.progress_m,
                 cache.stuck_s, *out, planned)
     return bool(planned[0]), dataclasses.replace(cache, engaged=out[0], engaged_goal=out[1],
                                                  progress_m=out[2], stuck_s=out[3])
@@ -254,9 +254,9 @@ def engage(p: tuple[float, float], goal: tuple[float, float], circles: list[tupl
 def test_a_way_blocked_by_two_known_obstacles_engages_the_plan_until_the_target_moves() -> None:
     """The way from (0, 0) to (10, 0) and circles of radius 0.2 (ellipses of influence 0.8):
     one at (5, 0.7) meets it (0.7 < 0.8), one at (7, 1) does not (1 > 0.8), one at (3, -0.5)
-    does. Two meet it: the robot plans, and keeps planning with nothing in the way until its
-    target moves. With a 4 m reach only (3, -0.5) is within the way's first 4 m ((5, 0.7) is
-    1.22 m from (4, 0))."""
+    does. Two meet it (farther apart than a group's 1.2 m): the robot plans, and keeps
+    planning with nothing in the way until its target moves. With a 4 m reach only (3, -0.5)
+    is within the way's first 4 m ((5, 0.7) is 1.22 m from (4, 0))."""
     empty = PlanCache.empty(1)
     one = [(5.0, 0.7, 0.2), (7.0, 1.0, 0.2)]
     two = [*one, (3.0, -0.5, 0.2)]
@@ -268,6 +268,10 @@ def test_a_way_blocked_by_two_known_obstacles_engages_the_plan_until_the_target_
     assert not engage((0, 0), (10, 0), two, empty, reach_m=4.0)[0]
     assert engage((0, 0), (10, 0), two, empty, count=3)[0] is False
     assert engage((0, 0), (10, 0), two, empty, count=0)[0] is False
+    # Two circles 1.1 m apart surface to surface (under the 1.2 m of a group) are one.
+    pair = [(5.0, 0.75, 0.2), (5.0, -0.75, 0.2)]
+    assert not engage((0, 0), (10, 0), pair, empty)[0]
+    assert engage((0, 0), (10, 0), [(5.0, 0.8, 0.2), (5.0, -0.8, 0.2)], empty)[0]
 
 
 def test_no_progress_for_the_stuck_time_engages_the_plan() -> None:
