@@ -11,7 +11,6 @@ navigator service all call this function.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
@@ -24,7 +23,18 @@ from numpy.typing import NDArray
 from lcnav_core import navigator_kernels as nk
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.grouping import GroupCache
-from lcnav_core.plan import PlanCache, aim_points, engage_rows, smooth_aims, update_plans
+from lcnav_core.plan import (
+    E_COUNT,
+    E_DT,
+    E_GROUP_GAP,
+    E_INFLUENCE,
+    E_REACH,
+    E_STUCK,
+    PlanCache,
+    engage_rows,
+    follow_aims,
+    update_plans,
+)
 from lcnav_core.safety import FilterLimits
 
 FloatArray = NDArray[np.float64]
@@ -405,8 +415,9 @@ class _Constants:
         return arrays
 
 
-def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target: FloatArray,
-              params: NavigatorParams) -> tuple[FloatArray, BoolArray | None, PlanCache]:
+def _plan_aim(obstacles: Obstacles, state: NavigatorState, pose: FloatArray,
+              target: FloatArray, params: NavigatorParams,
+              ) -> tuple[FloatArray, BoolArray | None, PlanCache]:
     """lcnav's path over known static obstacles (before SPEC step 1, lcnav_core.plan): a
     robot that knows a chain's link, or whose way the known static obstacles block
     (`plan_blocked_count`, `plan_stuck_s`: lcnav_core.plan.engage_rows), aims at the point
@@ -433,31 +444,47 @@ def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target
         nk.plan_rows(valid, np.ascontiguousarray(ids, dtype=np.int64), velocity,
                      nk.plan_static_speed(params), planned, static)
     ellipses = np.ascontiguousarray(obstacles.ellipses, dtype=np.float64)
-    goal = np.ascontiguousarray(target[:, :2], dtype=np.float64)
-    engaged, engaged_goal = np.empty(batch, dtype=bool), np.empty((batch, 2))
-    progress, stuck = np.empty(batch), np.empty(batch)
-    anyone = engage_rows(np.ascontiguousarray(p, dtype=np.float64), goal, ellipses, static,
-                         params.influence_m,
-                         2.0 * params.influence_m if params.group_gaps else 0.0,
-                         params.plan_blocked_count,
-                         params.plan_blocked_range_m, params.plan_stuck_s,
-                         params.dt_s, plan.engaged, plan.engaged_goal, plan.progress_m,
-                         plan.stuck_s, engaged, engaged_goal, progress, stuck, planned)
-    plan = dataclasses.replace(plan, engaged=engaged, engaged_goal=engaged_goal,
-                               progress_m=progress, stuck_s=stuck)
+    trigger = np.empty_like(plan.trigger)
+    try:
+        anyone = engage_rows(pose, target, ellipses, static, _trigger_vector(params),
+                             plan.trigger, trigger, planned)
+    except TypeError:  # another dtype or layout
+        anyone = engage_rows(np.ascontiguousarray(pose, dtype=np.float64),
+                             np.ascontiguousarray(target, dtype=np.float64), ellipses, static,
+                             _trigger_vector(params), plan.trigger, trigger, planned)
     if not anyone:
-        if np.isfinite(plan.aim[:, 0]).any():
-            plan = dataclasses.replace(plan, aim=np.full_like(plan.aim, np.nan))
-        return target, None, plan
+        return target, None, PlanCache(plan.age_s, plan.grids, trigger)
     rows = np.nonzero(planned)[0]
     radius = params.robot_radius_m
-    plan = update_plans(plan, rows, ellipses, static, p, goal,
-                        params.plan_cell_m, radius, params.influence_m, params.dt_s)
+    goal = target[:, :2]
+    plan = update_plans(PlanCache(plan.age_s, plan.grids, trigger), rows, ellipses, static,
+                        pose[:, :2], goal, params.plan_cell_m, radius, params.influence_m,
+                        params.dt_s)
     aim = np.array(target, dtype=np.float64, copy=True)
-    aim[:, :2], plan = smooth_aims(
-        plan, rows, aim_points(plan, rows, p, goal, params.plan_lookahead_m,
-                               radius + params.plan_clear_m), params.dt_s)
+    aim[:, :2] = follow_aims(plan, rows, pose[:, :2], goal, params.plan_lookahead_m,
+                             radius + params.plan_clear_m, params.dt_s)
     return aim, planned, plan
+
+
+# The last parameter set and its vector, by identity, replaced as one tuple (a thread never
+# reads one set's vector under another's identity).
+_TRIGGER: list[tuple[NavigatorParams | None, FloatArray]] = [(None, np.zeros(0))]
+
+
+def _trigger_vector(params: NavigatorParams) -> FloatArray:
+    """engage_rows' parameters (lcnav_core.plan.E_*), kept for the last parameter set by
+    identity (hashing NavigatorParams for an lru_cache costs more than a robot's step)."""
+    known, vector = _TRIGGER[0]
+    if known is params:
+        return vector
+    vector = np.zeros(6)
+    vector[[E_INFLUENCE, E_GROUP_GAP, E_COUNT, E_REACH, E_STUCK, E_DT]] = (
+        params.influence_m, 2.0 * params.influence_m if params.group_gaps else 0.0,
+        params.plan_blocked_count, params.plan_blocked_range_m, params.plan_stuck_s,
+        params.dt_s)
+    vector.flags.writeable = False
+    _TRIGGER[0] = (params, vector)
+    return vector
 
 
 def _new_cache(batch: int, m: int) -> GroupCache:
@@ -498,7 +525,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     if scan_points is None or scan_valid is None:
         scan_points, scan_valid = fill[2:4]
     # lcnav: with a chain known, steps 2-9 aim along a path (the target when none is made).
-    aim, planned, plan = _plan_aim(obstacles, state, pose[:, :2], target, params)
+    aim, planned, plan = _plan_aim(obstacles, state, pose, target, params)
     groups = state.groups
     fresh = False
     if params.lcnav and params.group_gaps and m > 1:

@@ -27,7 +27,6 @@ and the safety layer guards every obstacle as before.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -37,7 +36,7 @@ import numpy as np
 from numba import types
 from numpy.typing import NDArray
 
-from lcnav_core.kernels import B1, B1W, B2, F1, F1W, F2, F2W, F3
+from lcnav_core.kernels import B1, B1W, B2, F1, F2, F2W, F3
 from lcnav_core.kernels import helper as _helper
 from lcnav_core.kernels import kernel as _kernel
 
@@ -268,37 +267,48 @@ def plan_stale(origin: FloatArray, cell_m: float, obstacles: FloatArray, plan_go
     return bool(k != obstacles.shape[0])
 
 
-@_kernel(types.boolean(F2, F2, F3, B2, types.float64, types.float64, types.int64,
-                        types.float64, types.float64, types.float64, B1, F2, F1, F1, B1W, F2W,
-                        F1W, F1W, B1W))
-def engage_rows(p: FloatArray, goal: FloatArray, ellipses: FloatArray, static: BoolArray,
-                influence_m: float, group_gap_m: float, count: int, reach_m: float,
-                stuck_limit_s: float, dt_s: float, engaged: BoolArray,
-                engaged_goal: FloatArray, progress_m: FloatArray, stuck_s: FloatArray,
-                new_engaged: BoolArray, new_goal: FloatArray, new_progress: FloatArray,
-                new_stuck: FloatArray, planned: BoolArray) -> bool:
+# Columns of PlanCache.trigger (engage_rows' state per robot).
+T_ENGAGED, T_GOAL_X, T_GOAL_Y, T_NEAREST, T_STUCK, T_AIM_X, T_AIM_Y = range(7)
+N_TRIGGER = 7
+# engage_rows' parameters, in this order.
+E_INFLUENCE, E_GROUP_GAP, E_COUNT, E_REACH, E_STUCK, E_DT = range(6)
+
+
+@_kernel(types.boolean(F2, F2, F3, B2, F1, F2, F2W, B1W))
+def engage_rows(pose: FloatArray, target: FloatArray, ellipses: FloatArray,
+                static: BoolArray, prm: FloatArray, trigger: FloatArray,
+                new_trigger: FloatArray, planned: BoolArray) -> bool:
     """The robots (B,) that plan although they know no wall, added into `planned`, and the
-    trigger's state one tick (dt_s) later (new_*). A robot with static obstacles (`ellipses`
-    (B, M, 5) where `static` (B, M)) engages, and then plans until its target `goal` (B, 2)
-    changes, when the first reach_m (0: all) of its straight way from p (B, 2) to the
-    target meets the ellipses of influence (axes + influence_m) of at least `count` of
-    them (0: never; obstacles nearer each other than group_gap_m count as one), or when it
-    has not come PROGRESS_M nearer the target for stuck_limit_s (0: never; `progress_m` is
-    the nearest it has been, `stuck_s` the time since). Whether any robot plans."""
+    trigger's state (`trigger` (B, N_TRIGGER), T_* columns) one tick (prm[E_DT]) later into
+    `new_trigger` (the aim columns kept where the robot plans, NaN elsewhere). A robot with
+    static obstacles (`ellipses` (B, M, 5) where `static` (B, M)) engages, and then plans
+    until its target (`target` (B, >= 2)) changes, when the first prm[E_REACH] (0: all) of
+    its straight way from `pose` (B, >= 2) to the target meets the ellipses of influence
+    (axes + prm[E_INFLUENCE]) of at least prm[E_COUNT] of them (0: never; obstacles nearer
+    each other than prm[E_GROUP_GAP] count as one), or when it has not come PROGRESS_M
+    nearer the target for prm[E_STUCK] s (0: never; T_NEAREST is the nearest it has been,
+    T_STUCK the time since). One compiled call with few arguments: a call's cost grows with
+    them. Whether any robot plans."""
+    influence_m, group_gap_m, reach_m, stuck_limit_s = (
+        prm[E_INFLUENCE], prm[E_GROUP_GAP], prm[E_REACH], prm[E_STUCK])
+    count = int(prm[E_COUNT])
+    hit = np.empty(max(count, 1), dtype=np.int64)
     anyone = False
-    for r in range(p.shape[0]):
-        px, py, gx, gy = p[r, 0], p[r, 1], goal[r, 0], goal[r, 1]
-        same = abs(engaged_goal[r, 0] - gx) <= 1e-9 and abs(engaged_goal[r, 1] - gy) <= 1e-9
+    for r in range(pose.shape[0]):
+        px, py, gx, gy = pose[r, 0], pose[r, 1], target[r, 0], target[r, 1]
+        old = trigger[r]
+        same = abs(old[T_GOAL_X] - gx) <= 1e-9 and abs(old[T_GOAL_Y] - gy) <= 1e-9
         d = math.hypot(gx - px, gy - py)
-        best, stuck, on = (progress_m[r], stuck_s[r], engaged[r]) if same else (
-            math.inf, 0.0, False)
+        if same:
+            best, stuck, on = old[T_NEAREST], old[T_STUCK], old[T_ENGAGED] > 0.0
+        else:
+            best, stuck, on = math.inf, 0.0, False
         if d < best - PROGRESS_M:
             best, stuck = d, 0.0
         else:
-            stuck += dt_s
+            stuck += prm[E_DT]
         known = False
         hits = 0
-        hit = np.empty(max(count, 1), dtype=np.int64)
         # The way's first reach_m: the obstacles that block it now, not at the far end.
         f = 1.0 if reach_m <= 0.0 or d <= reach_m else reach_m / d
         ex, ey = px + f * (gx - px), py + f * (gy - py)
@@ -333,9 +343,13 @@ def engage_rows(p: FloatArray, goal: FloatArray, ellipses: FloatArray, static: B
                 hits += 1
         if known and not on:
             on = (count > 0 and hits >= count) or (stuck_limit_s > 0.0 and stuck >= stuck_limit_s)
-        new_engaged[r], new_progress[r], new_stuck[r] = on, best, stuck
-        new_goal[r, 0], new_goal[r, 1] = gx, gy
+        new = new_trigger[r]
+        new[T_ENGAGED] = 1.0 if on else 0.0
+        new[T_GOAL_X], new[T_GOAL_Y], new[T_NEAREST], new[T_STUCK] = gx, gy, best, stuck
         planned[r] = planned[r] or on
+        # A robot that does not plan on this tick forgets its last aim.
+        new[T_AIM_X], new[T_AIM_Y] = ((old[T_AIM_X], old[T_AIM_Y]) if planned[r]
+                                      else (math.nan, math.nan))
         anyone = anyone or planned[r]
     return anyone
 
@@ -362,22 +376,19 @@ class PlanCache:
 
     age_s: FloatArray
     grids: tuple[Grid | None, ...]
-    engaged: BoolArray  # (B,) planning since its way was blocked (engage_rows), for the
-    engaged_goal: FloatArray  # (B, 2) target it has
-    progress_m: FloatArray  # (B,) the nearest it has been to that target (progress monitor)
-    stuck_s: FloatArray  # (B,) how long since it last came PROGRESS_M nearer
-    aim: FloatArray  # (B, 2) the aim point applied last tick (NaN: it did not plan)
+    trigger: FloatArray  # (B, N_TRIGGER) engage_rows' state (T_* columns): engaged, the
+    # target it is for, the nearest it came, the time since, and the aim of the last tick
+    # (NaN: it did not plan)
 
     @staticmethod
     def empty(batch: int) -> PlanCache:
-        return PlanCache(np.zeros(batch), (None,) * batch, np.zeros(batch, dtype=bool),
-                         np.full((batch, 2), np.nan), np.full(batch, np.inf), np.zeros(batch),
-                         np.full((batch, 2), np.nan))
+        trigger = np.zeros((batch, N_TRIGGER))
+        trigger[:, [T_GOAL_X, T_GOAL_Y, T_AIM_X, T_AIM_Y]] = np.nan
+        return PlanCache(np.zeros(batch), (None,) * batch, trigger)
 
     def take(self, index: NDArray[np.int64]) -> PlanCache:
         return PlanCache(self.age_s[index], tuple(self.grids[i] for i in np.asarray(index)),
-                         self.engaged[index], self.engaged_goal[index], self.progress_m[index],
-                         self.stuck_s[index], self.aim[index])
+                         self.trigger[index])
 
 
 def _grid_for(static: FloatArray, p: FloatArray, goal: FloatArray, cell_m: float,
@@ -425,7 +436,7 @@ def update_plans(cache: PlanCache, rows: NDArray[np.int64], ellipses: FloatArray
         cost_to_go(weight, gi, gj, field)
         grids[r] = Grid(origin, cell, distance, field, obstacles, goal[r].copy())
         age[r] = 0.0
-    return dataclasses.replace(cache, age_s=age, grids=tuple(grids))
+    return PlanCache(age, tuple(grids), cache.trigger)
 
 
 def aim_points(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: FloatArray,
@@ -444,17 +455,27 @@ def aim_points(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: F
     return out
 
 
-def smooth_aims(cache: PlanCache, rows: NDArray[np.int64], aims: FloatArray,
-                dt_s: float) -> tuple[FloatArray, PlanCache]:
-    """The aim points (B, 2) of `rows` after a first-order lag of AIM_TAU_S (the others, and a
-    robot that starts planning, as given) and the cache that remembers them. The path's aim
-    still jumps where the point it sees changes (a corner comes into view): theta_d would
-    jump with it, and w by K_p times that."""
-    out = np.array(aims, dtype=np.float64, copy=True)
-    last = np.full_like(cache.aim, np.nan)
-    before = cache.aim[rows]
-    held = np.isfinite(before[:, 0])
+def follow_aims(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: FloatArray,
+                lookahead_m: float, clear_m: float, dt_s: float) -> FloatArray:
+    """The aim points (B, 2) of `rows` (others: their goal) as aim_points gives them, after a
+    first-order lag of AIM_TAU_S (a robot that starts planning aims at once), remembered in
+    the cache's trigger (T_AIM_X, T_AIM_Y: written in place, the cache being this tick's
+    own). The path's aim still jumps where the point it sees changes (a corner comes into
+    view): theta_d would jump with it, and w by K_p times that."""
+    out = np.array(goal, dtype=np.float64, copy=True)
+    p, goal = np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(goal, np.float64)
     gain = min(1.0, dt_s / AIM_TAU_S)
-    out[rows[held]] = before[held] + gain * (out[rows[held]] - before[held])
-    last[rows] = out[rows]
-    return out, dataclasses.replace(cache, aim=last)
+    memory = cache.trigger
+    for r in rows:
+        grid = cache.grids[r]
+        if grid is None:
+            continue
+        steps = max(1, math.ceil(lookahead_m / grid.cell_m))
+        x, y = aim_point(grid.field, grid.distance, grid.origin, grid.cell_m, p[r], goal[r],
+                         steps, clear_m)
+        bx, by = memory[r, T_AIM_X], memory[r, T_AIM_Y]
+        if bx == bx:  # planned last tick (not NaN)
+            x, y = bx + gain * (x - bx), by + gain * (y - by)
+        out[r, 0], out[r, 1] = x, y
+        memory[r, T_AIM_X], memory[r, T_AIM_Y] = x, y
+    return out

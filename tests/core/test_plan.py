@@ -15,7 +15,18 @@ from lcnav_core.chains import parent_ids, point_links
 from lcnav_core.geometry import ellipse_level
 from lcnav_core.navigator import NavigatorParams
 from lcnav_core.plan import (
+    E_COUNT,
+    E_DT,
+    E_GROUP_GAP,
+    E_INFLUENCE,
+    E_REACH,
+    E_STUCK,
     GRID_N,
+    T_AIM_X,
+    T_AIM_Y,
+    T_ENGAGED,
+    T_NEAREST,
+    T_STUCK,
     W_CORE,
     W_FREE,
     W_NEAR,
@@ -23,8 +34,8 @@ from lcnav_core.plan import (
     aim_points,
     cost_to_go,
     engage_rows,
+    follow_aims,
     rasterise,
-    smooth_aims,
     update_plans,
 )
 from lcnav_core.scenario import Scenario, scenario_from_mapping
@@ -239,16 +250,18 @@ def test_the_printed_method_and_other_shapes_make_no_plan() -> None:
 def engage(p: tuple[float, float], goal: tuple[float, float], circles: list[tuple[float, ...]],
            cache: PlanCache, count: int = 2, reach_m: float = 0.0, stuck_s: float = 0.0,
            dt_s: float = 0.5) -> tuple[bool, PlanCache]:
-    """One robot through engage_rows: whether it plans, and the trigger's next state."""
+    """One robot through engage_rows (influence 0.6 m, groups within 1.2 m): whether it
+    plans, and the cache with the trigger's next state."""
     ellipses = np.array([[[x, y, r, r, 0.0] for x, y, r in circles] or [[0, 0, 1, 1, 0]]], float)
     static = np.array([[True] * len(circles) or [False]])
     planned = np.zeros(1, bool)
-    out = (np.empty(1, bool), np.empty((1, 2)), np.empty(1), np.empty(1))
-    engage_rows(np.array([p], float), np.array([goal], float), ellipses, static, 0.6, 1.2,
-                count, reach_m, stuck_s, dt_s, cache.engaged, cache.engaged_goal, cache.progress_m,
-                cache.stuck_s, *out, planned)
-    return bool(planned[0]), dataclasses.replace(cache, engaged=out[0], engaged_goal=out[1],
-                                                 progress_m=out[2], stuck_s=out[3])
+    prm = np.zeros(6)
+    prm[[E_INFLUENCE, E_GROUP_GAP, E_COUNT, E_REACH, E_STUCK, E_DT]] = (
+        0.6, 1.2, count, reach_m, stuck_s, dt_s)
+    trigger = np.empty_like(cache.trigger)
+    engage_rows(np.array([[*p, 0.0]], float), np.array([[*goal, 0.2]], float), ellipses,
+                static, prm, cache.trigger, trigger, planned)
+    return bool(planned[0]), dataclasses.replace(cache, trigger=trigger)
 
 
 def test_a_way_blocked_by_two_known_obstacles_engages_the_plan_until_the_target_moves() -> None:
@@ -262,7 +275,7 @@ def test_a_way_blocked_by_two_known_obstacles_engages_the_plan_until_the_target_
     two = [*one, (3.0, -0.5, 0.2)]
     assert not engage((0, 0), (10, 0), one, empty)[0]
     on, cache = engage((0, 0), (10, 0), two, empty)
-    assert on and cache.engaged[0]
+    assert on and cache.trigger[0, T_ENGAGED] == 1.0
     assert engage((0, 0), (10, 0), [(20.0, 20.0, 0.2)], cache)[0]  # latched
     assert not engage((0, 0), (10, 1), [(20.0, 20.0, 0.2)], cache)[0]  # a new target
     assert not engage((0, 0), (10, 0), two, empty, reach_m=4.0)[0]
@@ -283,7 +296,7 @@ def test_no_progress_for_the_stuck_time_engages_the_plan() -> None:
     for tick in range(3):
         on, cache = engage((0, 0), (10, 0), far, cache, stuck_s=1.0)
         assert on == (tick == 2), tick
-    assert cache.stuck_s[0] == 1.0 and cache.progress_m[0] == 10.0
+    assert cache.trigger[0, T_STUCK] == 1.0 and cache.trigger[0, T_NEAREST] == 10.0
     cache = PlanCache.empty(1)
     for _ in range(4):
         on, cache = engage((0, 0), (10, 0), [], cache, stuck_s=1.0)
@@ -292,21 +305,26 @@ def test_no_progress_for_the_stuck_time_engages_the_plan() -> None:
     cache = PlanCache.empty(1)
     for x in (0.0, 0.3, 0.6, 0.9):
         on, cache = engage((x, 0), (10, 0), far, cache, stuck_s=1.0)
-    assert not on and cache.stuck_s[0] == 0.5 and cache.progress_m[0] == pytest.approx(9.4)
+    assert not on and cache.trigger[0, T_STUCK] == 0.5
+    assert cache.trigger[0, T_NEAREST] == pytest.approx(9.4)
 
 
 def test_the_aim_lags_by_a_quarter_second() -> None:
-    """A robot that starts planning aims at the path's point at once; then the aim moves a
-    tick's share (dt / 0.25 s = 0.2) of the way to the new point; a robot that stops
-    planning forgets it."""
+    """In free space the path's aim is the goal in sight. A robot that starts planning aims
+    at it at once; one that planned last tick moves its aim a tick's share (dt / 0.25 s =
+    0.2) of the way from the last aim; the aim is remembered for the next tick."""
+    p, goal = np.array([[0.0, 0.0], [1.0, 1.0]]), np.array([[2.0, 1.0], [5.0, 5.0]])
     rows = np.array([0])
-    aims, cache = smooth_aims(PlanCache.empty(2), rows, np.array([[1.0, 0.0], [5.0, 5.0]]),
-                              0.05)
-    assert np.array_equal(aims, [[1.0, 0.0], [5.0, 5.0]]) and np.isnan(cache.aim[1, 0])
-    aims, cache = smooth_aims(cache, rows, np.array([[2.0, 1.0], [5.0, 5.0]]), 0.05)
-    assert np.allclose(aims[0], [1.2, 0.2])
-    aims, cache = smooth_aims(cache, np.array([1]), np.array([[2.0, 1.0], [6.0, 6.0]]), 0.05)
-    assert np.array_equal(aims[1], [6.0, 6.0]) and np.isnan(cache.aim[0, 0])
+    free = update_plans(PlanCache.empty(2), rows, np.ones((2, 1, 5)), np.zeros((2, 1), bool),
+                        p, goal, 0.15, 0.3, 0.6, 0.05)
+    aims = follow_aims(free, rows, p, goal, 2.5, 0.4, 0.05)
+    assert np.array_equal(aims, goal)
+    assert np.array_equal(free.trigger[0, [T_AIM_X, T_AIM_Y]], goal[0])
+    assert np.isnan(free.trigger[1, [T_AIM_X, T_AIM_Y]]).all()
+    free.trigger[0, [T_AIM_X, T_AIM_Y]] = 1.0, 0.0
+    aims = follow_aims(free, rows, p, goal, 2.5, 0.4, 0.05)
+    assert np.allclose(aims[0], [1.2, 0.2]) and np.array_equal(aims[1], goal[1])
+    assert np.array_equal(free.trigger[0, [T_AIM_X, T_AIM_Y]], aims[0])
 
 
 # Scene 6 of the clutter family (seed 0), rounded: (x, y, a, b, omega) of 25 ellipses.
