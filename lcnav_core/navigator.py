@@ -133,8 +133,8 @@ class NavigatorParams:
     plan_clear_m: float = 0.1  # the path keeps this beyond R_R from obstacles where it can
     plan_blocked_count: int = 2  # a robot that knows no chain plans too, until its target
     # changes, once its straight way to the target meets the ellipses of influence of this
-    # many known static obstacles (0: never; close ones, a group, count as one): clutter,
-    # where cycle after cycle loops
+    # many known static obstacles (0: never; two with a gap the robot cannot pass count as
+    # one): clutter, where cycle after cycle loops
     plan_blocked_range_m: float = 4.0  # ... of its way's first this many metres (0: all)
     plan_stuck_s: float = 10.0  # ... or once it has come no nearer the target (by
     # lcnav_core.plan.PROGRESS_M) for this long with static obstacles known (0: never)
@@ -479,7 +479,7 @@ def _trigger_vector(params: NavigatorParams) -> FloatArray:
         return vector
     vector = np.zeros(6)
     vector[[E_INFLUENCE, E_GROUP_GAP, E_COUNT, E_REACH, E_STUCK, E_DT]] = (
-        params.influence_m, 2.0 * params.influence_m if params.group_gaps else 0.0,
+        params.influence_m, 2.0 * params.robot_radius_m + params.filter_margin_m,
         params.plan_blocked_count, params.plan_blocked_range_m, params.plan_stuck_s,
         params.dt_s)
     vector.flags.writeable = False

@@ -250,14 +250,14 @@ def test_the_printed_method_and_other_shapes_make_no_plan() -> None:
 def engage(p: tuple[float, float], goal: tuple[float, float], circles: list[tuple[float, ...]],
            cache: PlanCache, count: int = 2, reach_m: float = 0.0, stuck_s: float = 0.0,
            dt_s: float = 0.5) -> tuple[bool, PlanCache]:
-    """One robot through engage_rows (influence 0.6 m, groups within 1.2 m): whether it
+    """One robot through engage_rows (influence 0.6 m, gaps under 0.63 m one): whether it
     plans, and the cache with the trigger's next state."""
     ellipses = np.array([[[x, y, r, r, 0.0] for x, y, r in circles] or [[0, 0, 1, 1, 0]]], float)
     static = np.array([[True] * len(circles) or [False]])
     planned = np.zeros(1, bool)
     prm = np.zeros(6)
     prm[[E_INFLUENCE, E_GROUP_GAP, E_COUNT, E_REACH, E_STUCK, E_DT]] = (
-        0.6, 1.2, count, reach_m, stuck_s, dt_s)
+        0.6, 0.63, count, reach_m, stuck_s, dt_s)
     trigger = np.empty_like(cache.trigger)
     engage_rows(np.array([[*p, 0.0]], float), np.array([[*goal, 0.2]], float), ellipses,
                 static, prm, cache.trigger, trigger, planned)
@@ -267,7 +267,7 @@ def engage(p: tuple[float, float], goal: tuple[float, float], circles: list[tupl
 def test_a_way_blocked_by_two_known_obstacles_engages_the_plan_until_the_target_moves() -> None:
     """The way from (0, 0) to (10, 0) and circles of radius 0.2 (ellipses of influence 0.8):
     one at (5, 0.7) meets it (0.7 < 0.8), one at (7, 1) does not (1 > 0.8), one at (3, -0.5)
-    does. Two meet it (farther apart than a group's 1.2 m): the robot plans, and keeps
+    does. Two meet it (with a gap between them): the robot plans, and keeps
     planning with nothing in the way until its target moves. With a 4 m reach only (3, -0.5)
     is within the way's first 4 m ((5, 0.7) is 1.22 m from (4, 0))."""
     empty = PlanCache.empty(1)
@@ -281,10 +281,10 @@ def test_a_way_blocked_by_two_known_obstacles_engages_the_plan_until_the_target_
     assert not engage((0, 0), (10, 0), two, empty, reach_m=4.0)[0]
     assert engage((0, 0), (10, 0), two, empty, count=3)[0] is False
     assert engage((0, 0), (10, 0), two, empty, count=0)[0] is False
-    # Two circles 1.1 m apart surface to surface (under the 1.2 m of a group) are one.
-    pair = [(5.0, 0.75, 0.2), (5.0, -0.75, 0.2)]
+    # Two circles 0.5 m apart surface to surface (a gap the robot cannot pass) are one.
+    pair = [(5.0, 0.45, 0.2), (5.0, -0.45, 0.2)]
     assert not engage((0, 0), (10, 0), pair, empty)[0]
-    assert engage((0, 0), (10, 0), [(5.0, 0.8, 0.2), (5.0, -0.8, 0.2)], empty)[0]
+    assert engage((0, 0), (10, 0), [(5.0, 0.55, 0.2), (5.0, -0.55, 0.2)], empty)[0]
 
 
 def test_no_progress_for_the_stuck_time_engages_the_plan() -> None:
