@@ -181,7 +181,12 @@ class NavigatorParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise LcnavInputError(f"navigator.{name} must be a positive number, got {value}")
-        if not (isinstance(self.plan_blocked_count, int) and self.plan_blocked_count >= 0):
+        count = self.plan_blocked_count
+        if isinstance(count, float) and count.is_integer():  # 2.0 from a JSON file is 2
+            object.__setattr__(self, "plan_blocked_count", int(count))
+        if not (isinstance(self.plan_blocked_count, int)
+                and not isinstance(self.plan_blocked_count, bool)
+                and self.plan_blocked_count >= 0):
             raise LcnavInputError("navigator.plan_blocked_count must be a whole number >= 0, "
                                   f"got {self.plan_blocked_count!r}")
         if self.safety_scope not in ("deepest", "avoided"):

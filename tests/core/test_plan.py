@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from lcnav_core.chains import parent_ids, point_links
+from lcnav_core.errors import LcnavInputError
 from lcnav_core.geometry import ellipse_level
 from lcnav_core.navigator import NavigatorParams
 from lcnav_core.plan import (
@@ -375,3 +376,10 @@ def test_a_clutter_loop_is_broken_by_the_plan() -> None:
     assert planned.metrics["path_length_m"] < looping.metrics["path_length_m"]
     paper = run(method="paper")
     assert paper.outcome != "reached"
+
+
+def test_the_trigger_s_count_is_a_whole_number() -> None:
+    assert NavigatorParams(plan_blocked_count=3.0).plan_blocked_count == 3  # JSON's 3.0
+    for bad in (2.5, -1, True):
+        with pytest.raises(LcnavInputError, match="plan_blocked_count must be a whole number"):
+            NavigatorParams(plan_blocked_count=bad)  # type: ignore[arg-type]
