@@ -181,8 +181,8 @@ class NavigatorParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise LcnavInputError(f"navigator.{name} must be a positive number, got {value}")
-        count = self.plan_blocked_count
-        if isinstance(count, float) and count.is_integer():  # 2.0 from a JSON file is 2
+        count: Any = self.plan_blocked_count  # a float when a JSON file wrote 2.0
+        if isinstance(count, float) and count.is_integer():
             object.__setattr__(self, "plan_blocked_count", int(count))
         if not (isinstance(self.plan_blocked_count, int)
                 and not isinstance(self.plan_blocked_count, bool)
