@@ -438,15 +438,15 @@ def _plan_aim(obstacles: Obstacles, state: NavigatorState, pose: FloatArray,
     if not ids.size:
         return target, None, plan
     # plan_rows is the one scan of the ids for links (cheaper than a numpy max beforehand)
-    batch = ids.shape[0]
-    planned, static = np.empty(batch, dtype=bool), np.empty(ids.shape, dtype=bool)
-    valid, velocity = obstacles.valid, obstacles.velocity
+    # (then engage_rows adds the robots whose way is blocked, and says whether any plans)
+    planned, static = np.empty(ids.shape[0], dtype=bool), np.empty(ids.shape, dtype=bool)
     try:
-        nk.plan_rows(valid, ids, velocity, nk.plan_static_speed(params), planned, static)
+        nk.plan_rows(obstacles.valid, ids, obstacles.velocity, nk.plan_static_speed(params),
+                     planned, static)
     except TypeError:  # another dtype or layout
-        valid = np.ascontiguousarray(valid, dtype=bool)
-        velocity = np.ascontiguousarray(velocity, dtype=np.float64)
-        nk.plan_rows(valid, np.ascontiguousarray(ids, dtype=np.int64), velocity,
+        nk.plan_rows(np.ascontiguousarray(obstacles.valid, dtype=bool),
+                     np.ascontiguousarray(ids, dtype=np.int64),
+                     np.ascontiguousarray(obstacles.velocity, dtype=np.float64),
                      nk.plan_static_speed(params), planned, static)
     ellipses = np.ascontiguousarray(obstacles.ellipses, dtype=np.float64)
     trigger = np.empty_like(plan.trigger)

@@ -21,6 +21,11 @@ aims at a point on a shortest path over what it knows instead of at the target i
   the aim is its farthest point the robot sees in a straight line through cells no heavier
   than the path's own (pure pursuit): the target itself once it is on the path and in sight.
 
+The same path serves a robot that knows no chain once its way is blocked
+(`engage_rows`: two known static obstacles on the way's first metres, or no progress toward
+the target for a while), where limit cycle after limit cycle loops in clutter; it then plans
+until its target changes. The aim follows the path's point with a short lag (`follow_aims`).
+
 The navigator then attracts to that aim point; the limit cycles stay for moving obstacles,
 and the safety layer guards every obstacle as before.
 """
@@ -49,7 +54,7 @@ W_FREE, W_NEAR, W_CORE = 1.0, 30.0, 1000.0
 _BORDER_M = 2.0  # free space kept round the known world (room to go round a wall's end)
 _KEY_TOLERANCE_M = 0.02  # obstacles that moved less than this keep the plan
 PROGRESS_M = 0.5  # the progress monitor: coming this much nearer the target is progress
-AIM_TAU_S = 0.25  # the aim point's lag (smooth_aims)
+AIM_TAU_S = 0.25  # the aim point's lag (follow_aims)
 REPLAN_S = 0.5  # a plan is made again for changed obstacles at most this often (a wall seen
 # meanwhile is the safety layer's; 0.5 s is 0.5 m at full speed, an eighth of the range)
 
@@ -192,8 +197,8 @@ def aim_point(field: FloatArray, distance: FloatArray, origin: FloatArray, cell_
               p: FloatArray, goal: FloatArray, steps: int, clear_m: float) -> tuple[float, float]:
     """The point the robot at p (2,) aims at: the farthest of the first `steps` cells of the
     cost-to-go's descent from p's cell that p sees in a straight line keeping as far from
-    the obstacles as the path up to it does (or clear_m), or the goal (2,) itself once the
-    descent reaches the goal's cell and p sees it."""
+    the obstacles as the path up to it does (or clear_m), or the goal (2,) itself when p
+    sees it clear by clear_m or once the descent reaches the goal's cell and p sees it."""
     n = field.shape[0]
     # The goal in a straight line clear by clear_m: the goal itself (a cell's centre on the
     # descent jumps by a cell as the robot moves, and each jump is a jump of theta_d).
