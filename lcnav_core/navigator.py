@@ -24,7 +24,18 @@ from lcnav_core import codes
 from lcnav_core import navigator_kernels as nk
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.grouping import GroupCache
-from lcnav_core.plan import PlanCache, aim_points, update_plans
+from lcnav_core.plan import (
+    E_COUNT,
+    E_DT,
+    E_GROUP_GAP,
+    E_INFLUENCE,
+    E_REACH,
+    E_STUCK,
+    PlanCache,
+    engage_rows,
+    follow_aims,
+    update_plans,
+)
 from lcnav_core.safety import FilterLimits
 
 FloatArray = NDArray[np.float64]
@@ -133,6 +144,13 @@ class NavigatorParams:
     # cos(theta_e)) while turning toward the first set-point, until the heading error first
     # comes within this or the robot first avoids (0: eq 9 from the first tick; unicycles
     # only, a car starts by eq 9)
+    plan_blocked_count: int = 2  # a robot that knows no chain plans too, until its target
+    # changes, once its straight way to the target meets the ellipses of influence of this
+    # many known static obstacles (0: never; two with a gap the robot cannot pass count as
+    # one): clutter, where cycle after cycle loops
+    plan_blocked_range_m: float = 4.0  # ... of its way's first this many metres (0: all)
+    plan_stuck_s: float = 10.0  # ... or once it has come no nearer the target (by
+    # lcnav_core.plan.PROGRESS_M) for this long with static obstacles known (0: never)
 
     def __post_init__(self) -> None:
         positive = ("dt_s", "robot_radius_m", "v_max_m_s", "w_max_rad_s", "k_p_1_s",
@@ -166,7 +184,8 @@ class NavigatorParams:
                      "command_timeout_s", "filter_lookahead_m", "filter_margin_m",
                      "filter_range_m", "switch_dwell_s", "mover_horizon_s", "chain_link_m",
                      "stall_reverse_s", "plan_cell_m", "plan_lookahead_m", "plan_clear_m",
-                     "start_full_speed_rad", "filter_mover_horizon_s", "filter_mover_clearance_m",
+                     "start_full_speed_rad", "plan_stuck_s", "plan_blocked_range_m",
+                     "filter_mover_horizon_s", "filter_mover_clearance_m",
                      "filter_mover_min_speed_m_s", "filter_mover_speed_error_m_s",
                      "target_yield_clear_m", "gear_dwell_s"):
             value = getattr(self, name)
@@ -182,6 +201,14 @@ class NavigatorParams:
         if not -1.0 <= self.speed_floor <= 1.0:
             raise LcnavInputError(
                 f"navigator.speed_floor must be within [-1, 1], got {self.speed_floor}")
+        count: Any = self.plan_blocked_count  # a float when a JSON file wrote 2.0
+        if isinstance(count, float) and count.is_integer():
+            object.__setattr__(self, "plan_blocked_count", int(count))
+        if not (isinstance(self.plan_blocked_count, int)
+                and not isinstance(self.plan_blocked_count, bool)
+                and self.plan_blocked_count >= 0):
+            raise LcnavInputError("navigator.plan_blocked_count must be a whole number >= 0, "
+                                  f"got {self.plan_blocked_count!r}")
         if self.safety_scope not in ("deepest", "avoided"):
             raise LcnavInputError(
                 f"navigator.safety_scope must be 'deepest' or 'avoided', got {self.safety_scope!r}")
@@ -428,14 +455,17 @@ class _Constants:
         return arrays
 
 
-def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target: FloatArray,
-              params: NavigatorParams) -> tuple[FloatArray, BoolArray | None, PlanCache]:
-    """lcnav's path over known walls (before SPEC step 1, lcnav_core.plan): a robot that
-    knows a chain's link aims at the point `plan_lookahead_m` along a shortest path over the
-    static obstacles it knows, in place of the target, in steps 2-9 (the speed of step 10
-    still slows for the target itself). Returns the aim (B, 3) (the target's radius kept),
-    which robots plan (B,) and the plan cache for the state; the target itself and None
-    when no robot plans (the chains or the plans off, or no link known)."""
+def _plan_aim(obstacles: Obstacles, state: NavigatorState, pose: FloatArray,
+              target: FloatArray, params: NavigatorParams,
+              ) -> tuple[FloatArray, BoolArray | None, PlanCache]:
+    """lcnav's path over known static obstacles (before SPEC step 1, lcnav_core.plan): a
+    robot that knows a chain's link, or whose way the known static obstacles block
+    (`plan_blocked_count`, `plan_stuck_s`: lcnav_core.plan.engage_rows), aims at the point
+    `plan_lookahead_m` along a shortest path over the static obstacles it knows, in place of
+    the target, in steps 2-9 (the speed of step 10 still slows for the target itself).
+    Returns the aim (B, 3) (the target's radius kept), which robots plan (B,) and the plan
+    cache for the state; the target itself and None when no robot plans (the chains or the
+    plans off, or nothing known)."""
     plan = state.plan
     if not (params.lcnav and params.plan_cell_m > 0 and params.chain_link_m > 0):
         return target, None, plan
@@ -443,25 +473,58 @@ def _plan_aim(obstacles: Obstacles, state: NavigatorState, p: FloatArray, target
     if not ids.size:
         return target, None, plan
     # plan_rows is the one scan of the ids for links (cheaper than a numpy max beforehand)
+    # (then engage_rows adds the robots whose way is blocked, and says whether any plans)
     planned, static = np.empty(ids.shape[0], dtype=bool), np.empty(ids.shape, dtype=bool)
     try:
-        anyone = nk.plan_rows(obstacles.valid, ids, obstacles.velocity,
-                              nk.plan_static_speed(params), planned, static)
+        nk.plan_rows(obstacles.valid, ids, obstacles.velocity, nk.plan_static_speed(params),
+                     planned, static)
     except TypeError:  # another dtype or layout
-        anyone = nk.plan_rows(np.ascontiguousarray(obstacles.valid, dtype=bool),
-                              np.ascontiguousarray(ids, dtype=np.int64),
-                              np.ascontiguousarray(obstacles.velocity, dtype=np.float64),
-                              nk.plan_static_speed(params), planned, static)
+        nk.plan_rows(np.ascontiguousarray(obstacles.valid, dtype=bool),
+                     np.ascontiguousarray(ids, dtype=np.int64),
+                     np.ascontiguousarray(obstacles.velocity, dtype=np.float64),
+                     nk.plan_static_speed(params), planned, static)
+    ellipses = np.ascontiguousarray(obstacles.ellipses, dtype=np.float64)
+    trigger = np.empty_like(plan.trigger)
+    try:
+        anyone = engage_rows(pose, target, ellipses, static, _trigger_vector(params),
+                             plan.trigger, trigger, planned)
+    except TypeError:  # another dtype or layout
+        anyone = engage_rows(np.ascontiguousarray(pose, dtype=np.float64),
+                             np.ascontiguousarray(target, dtype=np.float64), ellipses, static,
+                             _trigger_vector(params), plan.trigger, trigger, planned)
     if not anyone:
-        return target, None, plan
+        return target, None, PlanCache(plan.age_s, plan.grids, trigger)
     rows = np.nonzero(planned)[0]
     radius = params.robot_radius_m
-    plan = update_plans(plan, rows, obstacles.ellipses, static, p, target[:, :2],
-                        params.plan_cell_m, radius, params.influence_m, params.dt_s)
+    goal = target[:, :2]
+    plan = update_plans(PlanCache(plan.age_s, plan.grids, trigger), rows, ellipses, static,
+                        pose[:, :2], goal, params.plan_cell_m, radius, params.influence_m,
+                        params.dt_s)
     aim = np.array(target, dtype=np.float64, copy=True)
-    aim[:, :2] = aim_points(plan, rows, p, target[:, :2], params.plan_lookahead_m,
-                            radius + params.plan_clear_m)
+    aim[:, :2] = follow_aims(plan, rows, pose[:, :2], goal, params.plan_lookahead_m,
+                             radius + params.plan_clear_m, params.dt_s)
     return aim, planned, plan
+
+
+# The last parameter set and its vector, by identity, replaced as one tuple (a thread never
+# reads one set's vector under another's identity).
+_TRIGGER: list[tuple[NavigatorParams | None, FloatArray]] = [(None, np.zeros(0))]
+
+
+def _trigger_vector(params: NavigatorParams) -> FloatArray:
+    """engage_rows' parameters (lcnav_core.plan.E_*), kept for the last parameter set by
+    identity (hashing NavigatorParams for an lru_cache costs more than a robot's step)."""
+    known, vector = _TRIGGER[0]
+    if known is params:
+        return vector
+    vector = np.zeros(6)
+    vector[[E_INFLUENCE, E_GROUP_GAP, E_COUNT, E_REACH, E_STUCK, E_DT]] = (
+        params.influence_m, 2.0 * params.robot_radius_m + params.filter_margin_m,
+        params.plan_blocked_count, params.plan_blocked_range_m, params.plan_stuck_s,
+        params.dt_s)
+    vector.flags.writeable = False
+    _TRIGGER[0] = (params, vector)
+    return vector
 
 
 def _new_cache(batch: int, m: int) -> GroupCache:
@@ -502,7 +565,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
     if scan_points is None or scan_valid is None:
         scan_points, scan_valid = fill[2:4]
     # lcnav: with a chain known, steps 2-9 aim along a path (the target when none is made).
-    aim, planned, plan = _plan_aim(obstacles, state, pose[:, :2], target, params)
+    aim, planned, plan = _plan_aim(obstacles, state, pose, target, params)
     groups = state.groups
     fresh = False
     if params.lcnav and params.group_gaps and m > 1:

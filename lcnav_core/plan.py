@@ -21,6 +21,11 @@ aims at a point on a shortest path over what it knows instead of at the target i
   the aim is its farthest point the robot sees in a straight line through cells no heavier
   than the path's own (pure pursuit): the target itself once it is on the path and in sight.
 
+The same path serves a robot that knows no chain once its way is blocked
+(`engage_rows`: two known static obstacles on the way's first metres, or no progress toward
+the target for a while), where limit cycle after limit cycle loops in clutter; it then plans
+until its target changes. The aim follows the path's point with a short lag (`follow_aims`).
+
 The navigator then attracts to that aim point; the limit cycles stay for moving obstacles,
 and the safety layer guards every obstacle as before.
 """
@@ -36,7 +41,8 @@ import numpy as np
 from numba import types
 from numpy.typing import NDArray
 
-from lcnav_core.kernels import B1, F1, F2, F2W
+from lcnav_core.kernels import B1, B1W, B2, F1, F2, F2W, F3
+from lcnav_core.kernels import helper as _helper
 from lcnav_core.kernels import kernel as _kernel
 
 FloatArray = NDArray[np.float64]
@@ -47,6 +53,8 @@ GRID_N = 160  # cells per side (the cell grows when the known world is wider tha
 W_FREE, W_NEAR, W_CORE = 1.0, 30.0, 1000.0
 _BORDER_M = 2.0  # free space kept round the known world (room to go round a wall's end)
 _KEY_TOLERANCE_M = 0.02  # obstacles that moved less than this keep the plan
+PROGRESS_M = 0.5  # the progress monitor: coming this much nearer the target is progress
+AIM_TAU_S = 0.25  # the aim point's lag (follow_aims)
 REPLAN_S = 0.5  # a plan is made again for changed obstacles at most this often (a wall seen
 # meanwhile is the safety layer's; 0.5 s is 0.5 m at full speed, an eighth of the range)
 
@@ -165,14 +173,37 @@ def cost_to_go(weight: FloatArray, gi: int, gj: int, field: FloatArray) -> None:
                     keys[pos], cells[pos] = nd, ni * n + nj
 
 
+@_helper
+def sight(distance: FloatArray, origin: FloatArray, cell_m: float, px: float, py: float,
+          tx: float, ty: float, limit: float) -> bool:
+    """Whether the straight line from (px, py) to (tx, ty) keeps `limit` from the obstacles
+    (cells off the grid count as free)."""
+    n = distance.shape[0]
+    length = math.hypot(tx - px, ty - py)
+    samples = int(length / (0.3 * cell_m)) + 1
+    for m in range(1, samples + 1):
+        f = m / samples
+        si = int((py + f * (ty - py) - origin[1]) / cell_m)
+        sj = int((px + f * (tx - px) - origin[0]) / cell_m)
+        if si < 0 or sj < 0 or si >= n or sj >= n:
+            continue
+        if distance[si, sj] < limit:
+            return False
+    return True
+
+
 @_kernel(_pair(types.float64, 2)(F2, F2, F1, types.float64, F1, F1, types.int64, types.float64))
 def aim_point(field: FloatArray, distance: FloatArray, origin: FloatArray, cell_m: float,
               p: FloatArray, goal: FloatArray, steps: int, clear_m: float) -> tuple[float, float]:
     """The point the robot at p (2,) aims at: the farthest of the first `steps` cells of the
     cost-to-go's descent from p's cell that p sees in a straight line keeping as far from
-    the obstacles as the path up to it does (or clear_m), or the goal (2,) itself once the
-    descent reaches the goal's cell and p sees it."""
+    the obstacles as the path up to it does (or clear_m), or the goal (2,) itself when p
+    sees it clear by clear_m or once the descent reaches the goal's cell and p sees it."""
     n = field.shape[0]
+    # The goal in a straight line clear by clear_m: the goal itself (a cell's centre on the
+    # descent jumps by a cell as the robot moves, and each jump is a jump of theta_d).
+    if sight(distance, origin, cell_m, p[0], p[1], goal[0], goal[1], clear_m):
+        return goal[0], goal[1]
     ci = min(max(int((p[1] - origin[1]) / cell_m), 0), n - 1)
     cj = min(max(int((p[0] - origin[0]) / cell_m), 0), n - 1)
     path_i = np.empty(steps + 1, dtype=np.int64)
@@ -203,20 +234,7 @@ def aim_point(field: FloatArray, distance: FloatArray, origin: FloatArray, cell_
         else:
             tx = origin[0] + (path_j[k] + 0.5) * cell_m
             ty = origin[1] + (path_i[k] + 0.5) * cell_m
-        limit = min(path_w[k], clear_m)
-        length = math.hypot(tx - p[0], ty - p[1])
-        samples = int(length / (0.3 * cell_m)) + 1
-        seen = True
-        for m in range(1, samples + 1):
-            f = m / samples
-            si = int((p[1] + f * (ty - p[1]) - origin[1]) / cell_m)
-            sj = int((p[0] + f * (tx - p[0]) - origin[0]) / cell_m)
-            if si < 0 or sj < 0 or si >= n or sj >= n:
-                continue
-            if distance[si, sj] < limit:
-                seen = False
-                break
-        if seen:
+        if sight(distance, origin, cell_m, p[0], p[1], tx, ty, min(path_w[k], clear_m)):
             return tx, ty
     if count > 1:
         return (origin[0] + (path_j[1] + 0.5) * cell_m, origin[1] + (path_i[1] + 0.5) * cell_m)
@@ -254,6 +272,93 @@ def plan_stale(origin: FloatArray, cell_m: float, obstacles: FloatArray, plan_go
     return bool(k != obstacles.shape[0])
 
 
+# Columns of PlanCache.trigger (engage_rows' state per robot).
+T_ENGAGED, T_GOAL_X, T_GOAL_Y, T_NEAREST, T_STUCK, T_AIM_X, T_AIM_Y = range(7)
+N_TRIGGER = 7
+# engage_rows' parameters, in this order.
+E_INFLUENCE, E_GROUP_GAP, E_COUNT, E_REACH, E_STUCK, E_DT = range(6)
+
+
+@_kernel(types.boolean(F2, F2, F3, B2, F1, F2, F2W, B1W))
+def engage_rows(pose: FloatArray, target: FloatArray, ellipses: FloatArray,
+                static: BoolArray, prm: FloatArray, trigger: FloatArray,
+                new_trigger: FloatArray, planned: BoolArray) -> bool:
+    """The robots (B,) that plan although they know no wall, added into `planned`, and the
+    trigger's state (`trigger` (B, N_TRIGGER), T_* columns) one tick (prm[E_DT]) later into
+    `new_trigger` (the aim columns kept where the robot plans, NaN elsewhere). A robot with
+    static obstacles (`ellipses` (B, M, 5) where `static` (B, M)) engages, and then plans
+    until its target (`target` (B, >= 2)) changes, when the first prm[E_REACH] (0: all) of
+    its straight way from `pose` (B, >= 2) to the target meets the ellipses of influence
+    (axes + prm[E_INFLUENCE]) of at least prm[E_COUNT] of them (0: never; obstacles nearer
+    each other than prm[E_GROUP_GAP] count as one), or when it has not come PROGRESS_M
+    nearer the target for prm[E_STUCK] s (0: never; T_NEAREST is the nearest it has been,
+    T_STUCK the time since). One compiled call with few arguments: a call's cost grows with
+    them. Whether any robot plans."""
+    influence_m, group_gap_m, reach_m, stuck_limit_s = (
+        prm[E_INFLUENCE], prm[E_GROUP_GAP], prm[E_REACH], prm[E_STUCK])
+    count = int(prm[E_COUNT])
+    hit = np.empty(max(count, 1), dtype=np.int64)
+    anyone = False
+    for r in range(pose.shape[0]):
+        px, py, gx, gy = pose[r, 0], pose[r, 1], target[r, 0], target[r, 1]
+        old = trigger[r]
+        same = abs(old[T_GOAL_X] - gx) <= 1e-9 and abs(old[T_GOAL_Y] - gy) <= 1e-9
+        d = math.hypot(gx - px, gy - py)
+        if same:
+            best, stuck, on = old[T_NEAREST], old[T_STUCK], old[T_ENGAGED] > 0.0
+        else:
+            best, stuck, on = math.inf, 0.0, False
+        if d < best - PROGRESS_M:
+            best, stuck = d, 0.0
+        else:
+            stuck += prm[E_DT]
+        known = False
+        hits = 0
+        # The way's first reach_m: the obstacles that block it now, not at the far end.
+        f = 1.0 if reach_m <= 0.0 or d <= reach_m else reach_m / d
+        ex, ey = px + f * (gx - px), py + f * (gy - py)
+        for j in range(static.shape[1]):
+            if not static[r, j]:
+                continue
+            known = True
+            if on or count <= 0 or hits >= count:
+                continue
+            h, k, a, b, om = ellipses[r, j]
+            a, b = a + influence_m, b + influence_m
+            c, s = math.cos(om), math.sin(om)
+            # The segment in the frame where the ellipse of influence is the unit circle.
+            x0, y0 = (c * (px - h) + s * (py - k)) / a, (-s * (px - h) + c * (py - k)) / b
+            x1, y1 = (c * (ex - h) + s * (ey - k)) / a, (-s * (ex - h) + c * (ey - k)) / b
+            dx, dy = x1 - x0, y1 - y0
+            length2 = dx * dx + dy * dy
+            t = 0.0 if length2 <= 0.0 else min(max(-(x0 * dx + y0 * dy) / length2, 0.0), 1.0)
+            if (x0 + t * dx) ** 2 + (y0 + t * dy) ** 2 > 1.0:
+                continue
+            # Obstacles nearer each other than group_gap_m are one (the navigator's groups,
+            # one limit cycle): their surfaces' distance, at most that of the enclosing discs.
+            alone = True
+            for q in range(hits):
+                o = hit[q]
+                gap = (math.hypot(h - ellipses[r, o, 0], k - ellipses[r, o, 1])
+                       - max(ellipses[r, j, 2], ellipses[r, j, 3])
+                       - max(ellipses[r, o, 2], ellipses[r, o, 3]))
+                alone = alone and gap >= group_gap_m
+            if alone:
+                hit[hits] = j
+                hits += 1
+        if known and not on:
+            on = (count > 0 and hits >= count) or (stuck_limit_s > 0.0 and stuck >= stuck_limit_s)
+        new = new_trigger[r]
+        new[T_ENGAGED] = 1.0 if on else 0.0
+        new[T_GOAL_X], new[T_GOAL_Y], new[T_NEAREST], new[T_STUCK] = gx, gy, best, stuck
+        planned[r] = planned[r] or on
+        # A robot that does not plan on this tick forgets its last aim.
+        new[T_AIM_X], new[T_AIM_Y] = ((old[T_AIM_X], old[T_AIM_Y]) if planned[r]
+                                      else (math.nan, math.nan))
+        anyone = anyone or planned[r]
+    return anyone
+
+
 class Grid(NamedTuple):
     """One robot's plan: the grid's corner `origin` (2,) and `cell_m`, the distance from
     each cell to the obstacles and the cost-to-go (N, N), and the static obstacles (K, 5) and
@@ -276,13 +381,19 @@ class PlanCache:
 
     age_s: FloatArray
     grids: tuple[Grid | None, ...]
+    trigger: FloatArray  # (B, N_TRIGGER) engage_rows' state (T_* columns): engaged, the
+    # target it is for, the nearest it came, the time since, and the aim of the last tick
+    # (NaN: it did not plan)
 
     @staticmethod
     def empty(batch: int) -> PlanCache:
-        return PlanCache(np.zeros(batch), (None,) * batch)
+        trigger = np.zeros((batch, N_TRIGGER))
+        trigger[:, [T_GOAL_X, T_GOAL_Y, T_AIM_X, T_AIM_Y]] = np.nan
+        return PlanCache(np.zeros(batch), (None,) * batch, trigger)
 
     def take(self, index: NDArray[np.int64]) -> PlanCache:
-        return PlanCache(self.age_s[index], tuple(self.grids[i] for i in np.asarray(index)))
+        return PlanCache(self.age_s[index], tuple(self.grids[i] for i in np.asarray(index)),
+                         self.trigger[index])
 
 
 def _grid_for(static: FloatArray, p: FloatArray, goal: FloatArray, cell_m: float,
@@ -330,7 +441,7 @@ def update_plans(cache: PlanCache, rows: NDArray[np.int64], ellipses: FloatArray
         cost_to_go(weight, gi, gj, field)
         grids[r] = Grid(origin, cell, distance, field, obstacles, goal[r].copy())
         age[r] = 0.0
-    return PlanCache(age, tuple(grids))
+    return PlanCache(age, tuple(grids), cache.trigger)
 
 
 def aim_points(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: FloatArray,
@@ -346,4 +457,30 @@ def aim_points(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: F
         steps = max(1, math.ceil(lookahead_m / grid.cell_m))
         out[r] = aim_point(grid.field, grid.distance, grid.origin, grid.cell_m, p[r],
                            goal[r], steps, clear_m)
+    return out
+
+
+def follow_aims(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: FloatArray,
+                lookahead_m: float, clear_m: float, dt_s: float) -> FloatArray:
+    """The aim points (B, 2) of `rows` (others: their goal) as aim_points gives them, after a
+    first-order lag of AIM_TAU_S (a robot that starts planning aims at once), remembered in
+    the cache's trigger (T_AIM_X, T_AIM_Y: written in place, the cache being this tick's
+    own). The path's aim still jumps where the point it sees changes (a corner comes into
+    view): theta_d would jump with it, and w by K_p times that."""
+    out = np.array(goal, dtype=np.float64, copy=True)
+    p, goal = np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(goal, np.float64)
+    gain = min(1.0, dt_s / AIM_TAU_S)
+    memory = cache.trigger
+    for r in rows:
+        grid = cache.grids[r]
+        if grid is None:
+            continue
+        steps = max(1, math.ceil(lookahead_m / grid.cell_m))
+        x, y = aim_point(grid.field, grid.distance, grid.origin, grid.cell_m, p[r], goal[r],
+                         steps, clear_m)
+        bx, by = memory[r, T_AIM_X], memory[r, T_AIM_Y]
+        if bx == bx:  # planned last tick (not NaN)
+            x, y = bx + gain * (x - bx), by + gain * (y - by)
+        out[r, 0], out[r, 1] = x, y
+        memory[r, T_AIM_X], memory[r, T_AIM_Y] = x, y
     return out
