@@ -132,6 +132,11 @@ class EstimatorParams:
         moving_chi2: ... and v^T P_v^-1 v exceeds this (chi-square, 2 dof; 9.21 = 99 %) ...
         moving_confirm_s: ... without a break for at least this long (s): a static obstacle
             coming into view drifts for a moment, a moving one keeps going.
+        moving_axis_max_m: a track whose major semi-axis exceeds this (m) is static: the
+            centre of a long shape seen in part moves as more of it comes into view, and
+            along its axis its motion is not observed at all (a wall's track whose fit jumps
+            over a corner read up to 7 m/s and became a mover). 1.5 m is above every mover
+            lcnav meets (the `movers` family's circles of at most 0.6 m, robots of 0.3 m).
         moving_point_max_age_s: a moving track keeps only points younger than this (s); its
             points are shifted by its velocity every step, so old ones do not smear the fit.
     """
@@ -168,6 +173,7 @@ class EstimatorParams:
     moving_chi2: float = 9.21
     moving_point_max_age_s: float = 1.0
     moving_confirm_s: float = 1.0
+    moving_axis_max_m: float = 1.5
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -211,6 +217,7 @@ class EstimatorParams:
             "moving_speed_min_m_s",
             "moving_chi2",
             "moving_confirm_s",
+            "moving_axis_max_m",
         )
         for name in non_negative:
             if getattr(self, name) < 0.0:
@@ -256,7 +263,8 @@ class TrackEstimate:
 
     ellipse (5,): (h_m, k_m, A_m, B_m, Omega_rad), the surrounding ellipse, A >= B > 0;
     covariance (5, 5): its filter covariance (m^2, m*rad, rad^2); n_points: stored points;
-    last_seen_s: time of the last scan that gave it points; velocity_m_s (2,): centre velocity.
+    last_seen_s: time of the last scan that gave it points; velocity_m_s (2,): centre velocity
+    (0 while the motion test does not find it significant).
     """
 
     id: int
@@ -775,7 +783,7 @@ def estimator_step(
     # -- motion classification: speed well above its uncertainty and above a floor
     since, moving = kernels.classify_motion(
         x, P, _c(since), t, params.moving_speed_min_m_s, params.moving_chi2,
-        params.moving_confirm_s,
+        params.moving_confirm_s, params.moving_axis_max_m,
     )  # fmt: skip
 
     new_state = EstimatorState(
@@ -872,7 +880,11 @@ def _estimates(state: EstimatorState, counts: IntArray) -> tuple[TrackEstimate, 
     # one copy per field for all tracks; each track gets its own rows of them
     ell = state.x[:, :5].copy()
     cov = state.P[:, :5, :5].copy()
-    vel = state.x[:, 5:7].copy()
+    # A velocity the motion test does not find significant is reported as 0: a static
+    # obstacle's estimate wanders by up to 0.5 m/s (its centre moves as more of it comes into
+    # view), which would make it a mover to the navigator (circled by a swept ellipse, left
+    # out of the plan over walls, predicted by the safety layer's look-ahead).
+    vel = np.where(np.isfinite(state.significant_since_s)[:, None], state.x[:, 5:7], 0.0)
     return tuple(
         TrackEstimate(
             id=i, ellipse=ell[row], covariance=cov[row], n_points=n, last_seen_s=seen,

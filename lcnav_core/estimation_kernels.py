@@ -700,16 +700,20 @@ def min_scale_to_contain(ell: Any, pts: Any, mask: Any) -> Any:
 # --------------------------------------------------------------------------------------------
 
 
-@_kernel(_tuple((F1W, B1W))(F2, F3, F1, _f8, _f8, _f8, _f8))
+@_kernel(_tuple((F1W, B1W))(F2, F3, F1, _f8, _f8, _f8, _f8, _f8))
 def classify_motion(x: Any, P: Any, since: Any, t: float, speed_min: float, chi2_min: float,
-                    confirm_s: float) -> Any:  # fmt: skip
-    """Which tracks move: speed above `speed_min` and v^T P_v^-1 v above `chi2_min`, without a
-    break for `confirm_s`. Returns (since when each velocity has been significant (inf: not
-    now), moving)."""
+                    confirm_s: float, axis_max: float) -> Any:  # fmt: skip
+    """Which tracks move: major semi-axis at most `axis_max`, speed above `speed_min` and
+    v^T P_v^-1 v above `chi2_min`, without a break for `confirm_s`. Returns (since when each
+    velocity has been significant (inf: not now), moving)."""
     n = x.shape[0]
     since_out = np.empty(n)
     moving = np.empty(n, np.bool_)
     for r in range(n):
+        if x[r, 2] > axis_max:  # a long shape's centre velocity is not observed (see caller)
+            since_out[r] = np.inf
+            moving[r] = False
+            continue
         vx, vy = x[r, 5], x[r, 6]
         pxx, pxy, pyy = P[r, 5, 5], P[r, 5, 6], P[r, 6, 6]
         det = pxx * pyy - pxy**2
