@@ -97,6 +97,15 @@ class EstimatorParams:
             points stay spread over the whole seen boundary.
         max_points_per_track: hard cap on a track's stored points (-); beyond it (after the
             coarsening) the oldest go.
+        thin_cell_max_m: ... but the cell grows no coarser than this (m), and a track at it
+            keeps up to `max_points_long_track` points (-; at least `max_points_per_track`)
+            instead. A wall's track (a barrier
+            and the arena's sides merged into one track over their corners, 40 m or more of
+            faces) otherwise coarsened to 0.8 m cells and dropped its oldest faces: its links
+            (`chained_estimates`) were then a point or two each, with gaps between them
+            that the plan over walls took for openings (a robot stopped for good in a
+            corner it took for a way through). 0.2 m keeps a face's links contiguous and
+            the gaps between links under a robot's diameter.
         carve_margin_m: free-space carving (m): a stored point is dropped when the beams on
             both sides of it reach more than this beyond it (`carved_points`). That is the
             evidence that removes a moving obstacle's old points; the margin covers noise
@@ -153,6 +162,8 @@ class EstimatorParams:
     thin_cell_m: float = 0.05
     carve_margin_m: float = 0.15
     max_points_per_track: int = 160
+    thin_cell_max_m: float = 0.2
+    max_points_long_track: int = 1500
     min_minor_axis_m: float = 0.05
     collinear_thickness_m: float = 0.02
     collinear_ratio: float = 0.05
@@ -185,6 +196,7 @@ class EstimatorParams:
         positive = (
             "breakpoint_lambda_rad",
             "thin_cell_m",
+            "thin_cell_max_m",
             "min_minor_axis_m",
             "fit_max_extent_ratio",
             "meas_center_sigma_m",
@@ -235,6 +247,11 @@ class EstimatorParams:
             raise LcnavInputError(
                 f"estimator.max_missing_beams: must be an integer >= 0, got "
                 f"{self.max_missing_beams!r}"
+            )
+        if not isinstance(self.max_points_long_track, int) or self.max_points_long_track < 5:
+            raise LcnavInputError(
+                f"estimator.max_points_long_track: must be an integer >= 5, got "
+                f"{self.max_points_long_track!r}"
             )
         if not isinstance(self.max_points_per_track, int) or self.max_points_per_track < 5:
             raise LcnavInputError(
@@ -666,17 +683,20 @@ def _merge_swallows_sensor(
 
 
 def _thin(
-    rows: IntArray, xy: FloatArray, cell: FloatArray, cap: int
+    rows: IntArray, xy: FloatArray, cell: FloatArray, cap: int, cell_max: float = math.inf,
+    cap_long: int | None = None,
 ) -> tuple[IntArray, IntArray, FloatArray]:
     """Which points to keep of a track store (any order; among a track's points, a later
     index is newer): the newest point in each grid cell of its track (cell sizes `cell` per
-    track row), then at most `cap` per track, newest kept.
+    track row), then at most `cap` per track (`cap_long`, default `cap`, for a track whose
+    cell has reached `cell_max`), newest kept.
 
     Returns (keep: indices into the input, sorted by (row, index), i.e. grouped by track with
-    the oldest first; their rows; the per-row cell sizes, doubled for tracks that still
-    exceed the cap so the next scans thin them coarser).
+    the oldest first; their rows; the per-row cell sizes, doubled (up to `cell_max`) for
+    tracks that still exceed the cap so the next scans thin them coarser).
     """
-    out: tuple[IntArray, IntArray, FloatArray] = kernels.thin(rows, xy, _c(cell), cap)
+    out: tuple[IntArray, IntArray, FloatArray] = kernels.thin(
+        rows, xy, _c(cell), cap, cell_max, cap if cap_long is None else cap_long)
     return out
 
 
@@ -760,7 +780,8 @@ def estimator_step(
     # -- accumulate points (old then new; thinning groups them by row, oldest first)
     all_rows, all_xy, all_var, all_t, cell, counts = kernels.accumulate(
         pt_rows, _c(pt_xy), _c(pt_var), _c(pt_t), new_rows, new_pts, new_var, t, _c(cell),
-        params.max_points_per_track,
+        params.max_points_per_track, params.thin_cell_max_m,
+        max(params.max_points_long_track, params.max_points_per_track),
     )  # fmt: skip
 
     # -- fit, surround, filter the tracks that got points this scan

@@ -399,7 +399,7 @@ def associate(pts: Any, order: Any, bounds: Any, x: Any, P: Any, gate_margin: fl
 
 
 @_helper
-def _thin(rows: Any, xy: Any, cell: Any, cap: int) -> Any:
+def _thin(rows: Any, xy: Any, cell: Any, cap: int, cell_max: float, cap_long: int) -> Any:
     """See `thin`."""
     n_rows = cell.shape[0]
     n = rows.shape[0]
@@ -437,18 +437,22 @@ def _thin(rows: Any, xy: Any, cell: Any, cap: int) -> Any:
             slot[rows[i]] += 1
     n_keep = keep.shape[0]
     new_cell = cell.copy()
+    row_cap = np.empty(n_rows, np.int64)
     over = False
     for r in range(n_rows):
-        if counts[r] > cap:
-            new_cell[r] = 2.0 * cell[r]
+        coarse = cell[r] >= cell_max  # a long shape's cell: no coarser, the larger cap
+        row_cap[r] = cap_long if coarse else cap
+        if counts[r] > row_cap[r]:
+            if not coarse:
+                new_cell[r] = min(2.0 * cell[r], cell_max)
             over = True
     if over:
-        # keep the newest `cap` of each row
+        # keep the newest `row_cap` of each row
         sel = np.empty(n_keep, np.bool_)
         start = 0
         for r in range(n_rows):
             for i in range(counts[r]):
-                sel[start + i] = counts[r] - 1 - i < cap
+                sel[start + i] = counts[r] - 1 - i < row_cap[r]
             start += counts[r]
         keep = keep[sel]
     kept_rows = np.empty(keep.shape[0], np.int64)
@@ -457,16 +461,18 @@ def _thin(rows: Any, xy: Any, cell: Any, cap: int) -> Any:
     return keep, kept_rows, new_cell
 
 
-@_kernel(_tuple((I1W, I1W, F1W))(I1, F2, F1, _i8))
-def thin(rows: Any, xy: Any, cell: Any, cap: int) -> Any:
+@_kernel(_tuple((I1W, I1W, F1W))(I1, F2, F1, _i8, _f8, _i8))
+def thin(rows: Any, xy: Any, cell: Any, cap: int, cell_max: float, cap_long: int) -> Any:
     """The points to keep of a track store (see `estimation._thin`): (indices into the input,
     grouped by row, oldest first; their rows; the per-row cells, doubled where still over)."""
-    return _thin(rows, xy, cell, cap)
+    return _thin(rows, xy, cell, cap, cell_max, cap_long)
 
 
-@_kernel(_tuple((I1W, F2W, F1W, F1W, F1W, I1W))(I1, F2, F1, F1, I1, F2, F1, _f8, F1, _i8))
+@_kernel(_tuple((I1W, F2W, F1W, F1W, F1W, I1W))(I1, F2, F1, F1, I1, F2, F1, _f8, F1, _i8, _f8,
+                                                 _i8))
 def accumulate(pt_rows: Any, pt_xy: Any, pt_var: Any, pt_t: Any, new_rows: Any, new_xy: Any,
-               new_var: Any, t: float, cell: Any, cap: int) -> Any:  # fmt: skip
+               new_var: Any, t: float, cell: Any, cap: int, cell_max: float,
+               cap_long: int) -> Any:  # fmt: skip
     """The point store after a scan: the stored points (rows, xy, variances, times), then the
     scan's new ones (time t), thinned (`_thin`). Returns (rows, xy, var, t of the kept points,
     grouped by row, oldest first; the per-row cells; the per-row point counts)."""
@@ -478,7 +484,7 @@ def accumulate(pt_rows: Any, pt_xy: Any, pt_var: Any, pt_t: Any, new_rows: Any, 
     rows[n_old:] = new_rows
     xy[:n_old] = pt_xy
     xy[n_old:] = new_xy
-    keep, kept_rows, new_cell = _thin(rows, xy, cell, cap)
+    keep, kept_rows, new_cell = _thin(rows, xy, cell, cap, cell_max, cap_long)
     m = keep.shape[0]
     out_xy = np.empty((m, 2))
     out_var = np.empty(m)
