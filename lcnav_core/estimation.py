@@ -4,7 +4,7 @@ Pipeline of one `estimator_step` (all in the WORLD frame, SI units):
 
 1. predict every track's filter to the scan time (constant-velocity centre), shift the stored
    points of moving tracks by their velocity and age their old points out; drop tracks unseen
-   for longer than `expiry_s`;
+   for longer than `expiry_s` (`long_expiry_s` for a long track);
 2. turn the scan's hits into world points with a range-dependent variance (`scan_points`);
 3. split them into segments with the adaptive breakpoint rule, 360-degree wrap handled
    (`cluster_points`);
@@ -137,6 +137,12 @@ class EstimatorParams:
         init_velocity_sigma_m_s: prior standard deviation of a new track's velocity (m/s).
     Lifecycle and motion
         expiry_s: a track unseen for longer than this is dropped (s); its id is never reused.
+        long_expiry_s: ... except a track longer than `moving_axis_max_m` (major semi-axis),
+            kept this long (s): such a track is never moving (below), and a wall does not go
+            away when the robot looks elsewhere. Forgotten after 5 s, the walls behind the
+            robot were free space again to the plan over walls, which then led the robot
+            back to look at them (on `walls`, a robot went round its half of the arena twice
+            and timed out in front of a corridor it had already seen).
         moving_speed_min_m_s: a track is "moving" when its speed exceeds this (m/s) ...
         moving_chi2: ... and v^T P_v^-1 v exceeds this (chi-square, 2 dof; 9.21 = 99 %) ...
         moving_confirm_s: ... without a break for at least this long (s): a static obstacle
@@ -180,6 +186,7 @@ class EstimatorParams:
     proc_omega_rad2_s: float = 1e-2
     init_velocity_sigma_m_s: float = 0.5
     expiry_s: float = 5.0
+    long_expiry_s: float = 60.0
     moving_speed_min_m_s: float = 0.15
     moving_chi2: float = 9.21
     moving_point_max_age_s: float = 1.0
@@ -204,6 +211,7 @@ class EstimatorParams:
             "meas_omega_sigma_rad",
             "init_velocity_sigma_m_s",
             "expiry_s",
+            "long_expiry_s",
             "moving_point_max_age_s",
             "bridge_gap_ratio",
         )
@@ -721,7 +729,9 @@ def estimator_step(
 
     # -- predict, and drop tracks unseen for too long (state arrays are read-only: whatever
     # is edited in place below is a copy)
-    alive = (t - state.last_seen_s) <= params.expiry_s
+    expiry = np.where(state.x[:, 2] > params.moving_axis_max_m, params.long_expiry_s,
+                      params.expiry_s)
+    alive = (t - state.last_seen_s) <= expiry
     if alive.all():
         x, P = _predict(state.x, state.P, dt, params)
         ids = state.ids
