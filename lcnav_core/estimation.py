@@ -289,7 +289,7 @@ class TrackEstimate:
     ellipse (5,): (h_m, k_m, A_m, B_m, Omega_rad), the surrounding ellipse, A >= B > 0;
     covariance (5, 5): its filter covariance (m^2, m*rad, rad^2); n_points: stored points;
     last_seen_s: time of the last scan that gave it points; velocity_m_s (2,): centre velocity
-    (0 while the motion test does not find it significant).
+    (0 for a track longer than `EstimatorParams.moving_axis_max_m`, which never moves).
     """
 
     id: int
@@ -832,7 +832,7 @@ def estimator_step(
         pt_var=_ro(all_var),
         pt_t=_ro(all_t),
     )
-    return new_state, _estimates(new_state, counts)
+    return new_state, _estimates(new_state, counts, params.moving_axis_max_m)
 
 
 def _new_and_merged(
@@ -901,21 +901,28 @@ def _new_and_merged(
     )  # fmt: skip
 
 
-def estimates(state: EstimatorState) -> tuple[TrackEstimate, ...]:
-    """The state's tracks as `TrackEstimate`s, sorted by id."""
+def estimates(state: EstimatorState,
+              params: EstimatorParams | None = None) -> tuple[TrackEstimate, ...]:
+    """The state's tracks as `TrackEstimate`s, sorted by id (as `estimator_step` returned
+    them under `params`, default EstimatorParams())."""
     counts = np.bincount(np.searchsorted(state.ids, state.pt_id), minlength=state.n_tracks)
-    return _estimates(state, counts)
+    long_axis_m = (params or EstimatorParams()).moving_axis_max_m
+    return _estimates(state, counts, long_axis_m)
 
 
-def _estimates(state: EstimatorState, counts: IntArray) -> tuple[TrackEstimate, ...]:
+def _estimates(state: EstimatorState, counts: IntArray,
+               long_axis_m: float) -> tuple[TrackEstimate, ...]:
     # one copy per field for all tracks; each track gets its own rows of them
     ell = state.x[:, :5].copy()
     cov = state.P[:, :5, :5].copy()
-    # A velocity the motion test does not find significant is reported as 0: a static
-    # obstacle's estimate wanders by up to 0.5 m/s (its centre moves as more of it comes into
-    # view), which would make it a mover to the navigator (circled by a swept ellipse, left
-    # out of the plan over walls, predicted by the safety layer's look-ahead).
-    vel = np.where(np.isfinite(state.significant_since_s)[:, None], state.x[:, 5:7], 0.0)
+    # A long track's velocity is reported as 0: it is never moving (moving_axis_max_m), and
+    # its estimate wanders by up to several m/s (its centre moves as more of it comes into
+    # view, or jumps when its fit goes over a corner), which would make it a mover to the
+    # navigator (circled by a swept ellipse, left out of the plan over walls, predicted by
+    # the safety layer's look-ahead). A short track's velocity is reported as it is: the
+    # motion test rarely passes for a 0.3 m/s mover (its velocity's variance stays large),
+    # and the navigator's look-ahead needs a crosser's velocity from the first scans.
+    vel = np.where((state.x[:, 2] > long_axis_m)[:, None], 0.0, state.x[:, 5:7])
     return tuple(
         TrackEstimate(
             id=i, ellipse=ell[row], covariance=cov[row], n_points=n, last_seen_s=seen,
