@@ -99,9 +99,9 @@ class EstimatorParams:
             coarsening) the oldest go.
         thin_cell_max_m: ... but the cell grows no coarser than this (m), and a track at it
             keeps up to `max_points_long_track` points (-; at least `max_points_per_track`)
-            instead. A wall's track (a barrier
-            and the arena's sides merged into one track over their corners, 40 m or more of
-            faces) otherwise coarsened to 0.8 m cells and dropped its oldest faces: its links
+            instead. A wall's track (a barrier and the arena's sides merged into one track
+            over their corners, 40 m or more of faces) otherwise coarsened to 0.8 m cells
+            and dropped its oldest faces: its links
             (`chained_estimates`) were then a point or two each, with gaps between them
             that the plan over walls took for openings (a robot stopped for good in a
             corner it took for a way through). 0.2 m keeps a face's links contiguous and
