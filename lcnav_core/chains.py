@@ -151,9 +151,7 @@ def _two_faces(pts: FloatArray, v: FloatArray, group: IntArray, vc: FloatArray,
     tilt = np.abs(np.angle(np.exp(2j * (om[0::2] - om[1::2])))) / 2.0  # axes mod pi
     d = mean[1::2] - mean[0::2]
     gap = np.abs(-np.sin(om[0::2]) * d[:, 0] + np.cos(om[0::2]) * d[:, 1])
-    faces: BoolArray = (thin[0::2] & thin[1::2] & (tilt <= _FACE_TILT_MAX_RAD)
-                        & (gap <= _FACE_GAP_MAX_M))
-    return faces
+    return thin[0::2] & thin[1::2] & (tilt <= _FACE_TILT_MAX_RAD) & (gap <= _FACE_GAP_MAX_M)
 
 
 def point_links(points: FloatArray, owners: IntArray, cell_m: float,
