@@ -29,7 +29,6 @@ from lcnav_core.kernels import helper as _helper
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-BoolArray = NDArray[np.bool_]
 
 LINK_ID_BASE = 1_000_000_000
 LINKS_PER_SHAPE_MAX = 1000
@@ -118,42 +117,6 @@ _POINT_STRETCH = 1.1  # a point link's major axis over its box's half-length: th
 # 1 / sqrt(1 - 1/1.1^2) = 2.4 times as thick as the box (which a seen face has not got)
 
 
-_FACE_GAP_MAX_M = 0.5  # two faces further apart than this in one cell are not one wall's
-_FACE_TILT_MAX_RAD = 0.15  # ... nor two faces that are not parallel (a corner's two arms)
-
-
-def _two_faces(pts: FloatArray, v: FloatArray, group: IntArray, vc: FloatArray,
-               thin_m: float) -> BoolArray:
-    """Per cell, whether its points (pts (N, 2), their across-axis coordinate v (N,) in the
-    cell's principal frame, their cell `group` (N,), the box's middle vc per cell) are two
-    thin faces: split at the middle, each side at least 3 points within `thin_m` of its own
-    principal axis, the two axes parallel (within _FACE_TILT_MAX_RAD) and their means at
-    most _FACE_GAP_MAX_M apart. A wall seen at its end from both sides (its two faces in one
-    cell, where the cell's own axis tilts when the faces hold unequal shares of the points)
-    is so; an arc is not (a 0.5 m circle's 1 m arc bows by 0.27 m, each half still by
-    0.07 m)."""
-    n = vc.shape[0]
-    key = 2 * group + (v > vc[group]).astype(np.int64)
-    count = np.bincount(key, minlength=2 * n).astype(np.float64)
-    safe = np.maximum(count, 1.0)
-    mean = np.stack([np.bincount(key, pts[:, k], 2 * n) for k in (0, 1)], axis=-1) / safe[:, None]
-    rel = pts - mean[key]
-    sxx = np.bincount(key, rel[:, 0] ** 2, 2 * n)
-    syy = np.bincount(key, rel[:, 1] ** 2, 2 * n)
-    sxy = np.bincount(key, rel[:, 0] * rel[:, 1], 2 * n)
-    om = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-    across = -np.sin(om)[key] * rel[:, 0] + np.cos(om)[key] * rel[:, 1]
-    lo = np.full(2 * n, np.inf)
-    hi = np.full(2 * n, -np.inf)
-    np.minimum.at(lo, key, across)
-    np.maximum.at(hi, key, across)
-    thin = (count >= 3) & (0.5 * (hi - lo) <= thin_m)
-    tilt = np.abs(np.angle(np.exp(2j * (om[0::2] - om[1::2])))) / 2.0  # axes mod pi
-    d = mean[1::2] - mean[0::2]
-    gap = np.abs(-np.sin(om[0::2]) * d[:, 0] + np.cos(om[0::2]) * d[:, 1])
-    return thin[0::2] & thin[1::2] & (tilt <= _FACE_TILT_MAX_RAD) & (gap <= _FACE_GAP_MAX_M)
-
-
 def point_links(points: FloatArray, owners: IntArray, cell_m: float,
                 half_width_min_m: float, straight_m: float = 0.1, thin_m: float = 0.05,
                 ) -> tuple[FloatArray, IntArray, FloatArray]:
@@ -167,8 +130,7 @@ def point_links(points: FloatArray, owners: IntArray, cell_m: float,
     straight (their box more than `straight_m` half-thick: a corner) is cut again into
     cells of half the size, down to a quarter metre. Also returns, per track id up to the
     largest, the fraction of its `cell_m` cells (of 3 points or more) whose points lie
-    within `thin_m` of their axis (or form two such faces, `_two_faces`): near 1 for a wall's
-    face (with a corner or two; counted by
+    within `thin_m` of their axis: near 1 for a wall's face (with a corner or two; counted by
     cells, as the points crowd near the sensor), low for a round obstacle's arc (a 0.5 m
     circle's 1 m arc bows by 0.27 m). Links are ordered by (owner, column,
     row)."""
@@ -206,8 +168,7 @@ def point_links(points: FloatArray, owners: IntArray, cell_m: float,
     thickness = 0.5 * (v_hi - v_lo)
     size = int(own.max()) + 1 if len(own) else 0
     counted = count >= 3
-    thin = (np.bincount(owner, counted & ((thickness <= thin_m)
-                                          | _two_faces(pts, v, group, vc, thin_m)), size)
+    thin = (np.bincount(owner, counted & (thickness <= thin_m), size)
             / np.maximum(np.bincount(owner, counted, size), 1.0))
     bent = (thickness > straight_m) & (count >= 3)
     if cell_m < 0.5 or not np.any(bent):

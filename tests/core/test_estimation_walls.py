@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lcnav_core import estimation as E  # noqa: N812 (short name for the module under test)
-from lcnav_core.chains import parent_ids, point_links
+from lcnav_core.chains import parent_ids
 from tests.core.test_estimation import make_scan
 
 # An arena's corner as the range sensor sees it: two 0.2 m thick walls meeting at (0, 0)
@@ -128,22 +128,3 @@ def test_a_track_at_the_coarsest_cell_keeps_the_larger_cap():
     assert keep.tolist() == list(range(240, 400))  # the newest
     keep, _, cell = E._thin(rows, xy, np.array([0.2]), 160, 0.2, 300)
     assert len(keep) == 300 and cell[0] == 0.2
-
-
-def test_a_wall_seen_from_both_sides_is_thin_an_arc_is_not():
-    # A 0.3 m wall's end seen from both sides puts both faces in one cell; counted as not
-    # thin, its track stayed one ellipse that reached the robot and held it braking.
-    rng = np.random.default_rng(6)
-    x = rng.uniform(0.05, 2.95, 120)
-    faces = np.stack([x, np.where(np.arange(120) % 2 == 0, 0.0, 0.3)
-                      + rng.normal(0.0, 0.01, 120)], axis=-1) + [10.0, 10.3]
-    _, _, thin = point_links(faces, np.zeros(120, np.int64), 1.0, 0.05)
-    assert thin[0] == 1.0
-    one_face = faces[np.arange(120) % 2 == 0]
-    assert point_links(one_face, np.zeros(60, np.int64), 1.0, 0.05)[2][0] == 1.0
-    # an arc of a 0.5 m circle, and two faces too far apart for one wall, are not thin
-    t = rng.uniform(-1.2, 1.2, 120)
-    arc = np.stack([10.3 + 0.5 * np.cos(t), 10.5 + 0.5 * np.sin(t)], axis=-1)  # one cell
-    assert point_links(arc, np.zeros(120, np.int64), 1.0, 0.05)[2][0] <= 0.5
-    apart = faces * [1.0, 0.0] + np.where(np.arange(120) % 2 == 0, 10.1, 10.9)[:, None] * [0, 1]
-    assert point_links(apart, np.zeros(120, np.int64), 1.0, 0.05)[2][0] == 0.0
