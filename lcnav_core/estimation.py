@@ -150,8 +150,10 @@ class EstimatorParams:
         moving_axis_max_m: a track whose major semi-axis exceeds this (m) is static: the
             centre of a long shape seen in part moves as more of it comes into view, and
             along its axis its motion is not observed at all (a wall's track whose fit jumps
-            over a corner read up to 7 m/s and became a mover). 1.5 m is above every mover
-            lcnav meets (the `movers` family's circles of at most 0.6 m, robots of 0.3 m).
+            over a corner read up to 7 m/s and became a mover). 3 m (a 6 m long ellipse) is
+            above every mover's track seen: the `movers` family's circles of at most 0.6 m
+            are smeared along their way into tracks of up to 2.1 m semi-axis (with 1.5 m
+            here, such a crosser's velocity was reported as 0 and it struck the robot).
         moving_point_max_age_s: a moving track keeps only points younger than this (s); its
             points are shifted by its velocity every step, so old ones do not smear the fit.
     """
@@ -191,7 +193,7 @@ class EstimatorParams:
     moving_chi2: float = 9.21
     moving_point_max_age_s: float = 1.0
     moving_confirm_s: float = 1.0
-    moving_axis_max_m: float = 1.5
+    moving_axis_max_m: float = 3.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
