@@ -38,10 +38,10 @@ def along_the_walls():
     return up + along
 
 
-def test_a_wall_seen_while_driving_along_it_reports_no_motion():
+def test_a_long_walls_track_seen_while_driving_reports_no_motion():
     # The centre of a wall's track moves as more of the wall comes into view; reported as a
     # velocity (up to 0.5 m/s on the `walls` family, 7 m/s for a track merged over a
-    # corner) it made short walls movers to the navigator.
+    # corner) it made walls movers to the navigator. A long track is never moving.
     _, outs = drive(along_the_walls(), np.random.default_rng(3))
     long_tracks = 0
     for state, out in outs:
