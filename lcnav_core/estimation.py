@@ -4,7 +4,7 @@ Pipeline of one `estimator_step` (all in the WORLD frame, SI units):
 
 1. predict every track's filter to the scan time (constant-velocity centre), shift the stored
    points of moving tracks by their velocity and age their old points out; drop tracks unseen
-   for longer than `expiry_s`;
+   for longer than `expiry_s` (`long_expiry_s` for a long track);
 2. turn the scan's hits into world points with a range-dependent variance (`scan_points`);
 3. split them into segments with the adaptive breakpoint rule, 360-degree wrap handled
    (`cluster_points`);
@@ -97,6 +97,15 @@ class EstimatorParams:
             points stay spread over the whole seen boundary.
         max_points_per_track: hard cap on a track's stored points (-); beyond it (after the
             coarsening) the oldest go.
+        thin_cell_max_m: ... but the cell grows no coarser than this (m), and a track at it
+            keeps up to `max_points_long_track` points (-; at least `max_points_per_track`)
+            instead. A wall's track (a barrier and the arena's sides merged into one track
+            over their corners, 40 m or more of faces) otherwise coarsened to 0.8 m cells
+            and dropped its oldest faces: its links
+            (`chained_estimates`) were then a point or two each, with gaps between them
+            that the plan over walls took for openings (a robot stopped for good in a
+            corner it took for a way through). 0.2 m keeps a face's links contiguous and
+            the gaps between links under a robot's diameter.
         carve_margin_m: free-space carving (m): a stored point is dropped when the beams on
             both sides of it reach more than this beyond it (`carved_points`). That is the
             evidence that removes a moving obstacle's old points; the margin covers noise
@@ -128,10 +137,23 @@ class EstimatorParams:
         init_velocity_sigma_m_s: prior standard deviation of a new track's velocity (m/s).
     Lifecycle and motion
         expiry_s: a track unseen for longer than this is dropped (s); its id is never reused.
+        long_expiry_s: ... except a track longer than `moving_axis_max_m` (major semi-axis),
+            kept this long (s): such a track is never moving (below), and a wall does not go
+            away when the robot looks elsewhere. Forgotten after 5 s, the walls behind the
+            robot were free space again to the plan over walls, which then led the robot
+            back to look at them (on `walls`, a robot went round its half of the arena twice
+            and timed out in front of a corridor it had already seen).
         moving_speed_min_m_s: a track is "moving" when its speed exceeds this (m/s) ...
         moving_chi2: ... and v^T P_v^-1 v exceeds this (chi-square, 2 dof; 9.21 = 99 %) ...
         moving_confirm_s: ... without a break for at least this long (s): a static obstacle
             coming into view drifts for a moment, a moving one keeps going.
+        moving_axis_max_m: a track whose major semi-axis exceeds this (m) is static: the
+            centre of a long shape seen in part moves as more of it comes into view, and
+            along its axis its motion is not observed at all (a wall's track whose fit jumps
+            over a corner read up to 7 m/s and became a mover). 3 m (a 6 m long ellipse) is
+            above every mover's track seen: the `movers` family's circles of at most 0.6 m
+            are smeared along their way into tracks of up to 2.1 m semi-axis (with 1.5 m
+            here, such a crosser's velocity was reported as 0 and it struck the robot).
         moving_point_max_age_s: a moving track keeps only points younger than this (s); its
             points are shifted by its velocity every step, so old ones do not smear the fit.
     """
@@ -148,6 +170,8 @@ class EstimatorParams:
     thin_cell_m: float = 0.05
     carve_margin_m: float = 0.15
     max_points_per_track: int = 160
+    thin_cell_max_m: float = 0.2
+    max_points_long_track: int = 1500
     min_minor_axis_m: float = 0.05
     collinear_thickness_m: float = 0.02
     collinear_ratio: float = 0.05
@@ -164,10 +188,12 @@ class EstimatorParams:
     proc_omega_rad2_s: float = 1e-2
     init_velocity_sigma_m_s: float = 0.5
     expiry_s: float = 5.0
+    long_expiry_s: float = 60.0
     moving_speed_min_m_s: float = 0.15
     moving_chi2: float = 9.21
     moving_point_max_age_s: float = 1.0
     moving_confirm_s: float = 1.0
+    moving_axis_max_m: float = 3.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -179,6 +205,7 @@ class EstimatorParams:
         positive = (
             "breakpoint_lambda_rad",
             "thin_cell_m",
+            "thin_cell_max_m",
             "min_minor_axis_m",
             "fit_max_extent_ratio",
             "meas_center_sigma_m",
@@ -186,6 +213,7 @@ class EstimatorParams:
             "meas_omega_sigma_rad",
             "init_velocity_sigma_m_s",
             "expiry_s",
+            "long_expiry_s",
             "moving_point_max_age_s",
             "bridge_gap_ratio",
         )
@@ -211,6 +239,7 @@ class EstimatorParams:
             "moving_speed_min_m_s",
             "moving_chi2",
             "moving_confirm_s",
+            "moving_axis_max_m",
         )
         for name in non_negative:
             if getattr(self, name) < 0.0:
@@ -228,6 +257,11 @@ class EstimatorParams:
             raise LcnavInputError(
                 f"estimator.max_missing_beams: must be an integer >= 0, got "
                 f"{self.max_missing_beams!r}"
+            )
+        if not isinstance(self.max_points_long_track, int) or self.max_points_long_track < 5:
+            raise LcnavInputError(
+                f"estimator.max_points_long_track: must be an integer >= 5, got "
+                f"{self.max_points_long_track!r}"
             )
         if not isinstance(self.max_points_per_track, int) or self.max_points_per_track < 5:
             raise LcnavInputError(
@@ -256,7 +290,8 @@ class TrackEstimate:
 
     ellipse (5,): (h_m, k_m, A_m, B_m, Omega_rad), the surrounding ellipse, A >= B > 0;
     covariance (5, 5): its filter covariance (m^2, m*rad, rad^2); n_points: stored points;
-    last_seen_s: time of the last scan that gave it points; velocity_m_s (2,): centre velocity.
+    last_seen_s: time of the last scan that gave it points; velocity_m_s (2,): centre velocity
+    (0 for a track longer than `EstimatorParams.moving_axis_max_m`, which never moves).
     """
 
     id: int
@@ -658,17 +693,20 @@ def _merge_swallows_sensor(
 
 
 def _thin(
-    rows: IntArray, xy: FloatArray, cell: FloatArray, cap: int
+    rows: IntArray, xy: FloatArray, cell: FloatArray, cap: int, cell_max: float = math.inf,
+    cap_long: int | None = None,
 ) -> tuple[IntArray, IntArray, FloatArray]:
     """Which points to keep of a track store (any order; among a track's points, a later
     index is newer): the newest point in each grid cell of its track (cell sizes `cell` per
-    track row), then at most `cap` per track, newest kept.
+    track row), then at most `cap` per track (`cap_long`, default `cap`, for a track whose
+    cell has reached `cell_max`), newest kept.
 
     Returns (keep: indices into the input, sorted by (row, index), i.e. grouped by track with
-    the oldest first; their rows; the per-row cell sizes, doubled for tracks that still
-    exceed the cap so the next scans thin them coarser).
+    the oldest first; their rows; the per-row cell sizes, doubled (up to `cell_max`) for
+    tracks that still exceed the cap so the next scans thin them coarser).
     """
-    out: tuple[IntArray, IntArray, FloatArray] = kernels.thin(rows, xy, _c(cell), cap)
+    out: tuple[IntArray, IntArray, FloatArray] = kernels.thin(
+        rows, xy, _c(cell), cap, cell_max, cap if cap_long is None else cap_long)
     return out
 
 
@@ -693,7 +731,9 @@ def estimator_step(
 
     # -- predict, and drop tracks unseen for too long (state arrays are read-only: whatever
     # is edited in place below is a copy)
-    alive = (t - state.last_seen_s) <= params.expiry_s
+    expiry = np.where(state.x[:, 2] > params.moving_axis_max_m, params.long_expiry_s,
+                      params.expiry_s)
+    alive = (t - state.last_seen_s) <= expiry
     if alive.all():
         x, P = _predict(state.x, state.P, dt, params)
         ids = state.ids
@@ -752,7 +792,8 @@ def estimator_step(
     # -- accumulate points (old then new; thinning groups them by row, oldest first)
     all_rows, all_xy, all_var, all_t, cell, counts = kernels.accumulate(
         pt_rows, _c(pt_xy), _c(pt_var), _c(pt_t), new_rows, new_pts, new_var, t, _c(cell),
-        params.max_points_per_track,
+        params.max_points_per_track, params.thin_cell_max_m,
+        max(params.max_points_long_track, params.max_points_per_track),
     )  # fmt: skip
 
     # -- fit, surround, filter the tracks that got points this scan
@@ -775,7 +816,7 @@ def estimator_step(
     # -- motion classification: speed well above its uncertainty and above a floor
     since, moving = kernels.classify_motion(
         x, P, _c(since), t, params.moving_speed_min_m_s, params.moving_chi2,
-        params.moving_confirm_s,
+        params.moving_confirm_s, params.moving_axis_max_m,
     )  # fmt: skip
 
     new_state = EstimatorState(
@@ -793,7 +834,7 @@ def estimator_step(
         pt_var=_ro(all_var),
         pt_t=_ro(all_t),
     )
-    return new_state, _estimates(new_state, counts)
+    return new_state, _estimates(new_state, counts, params.moving_axis_max_m)
 
 
 def _new_and_merged(
@@ -862,17 +903,28 @@ def _new_and_merged(
     )  # fmt: skip
 
 
-def estimates(state: EstimatorState) -> tuple[TrackEstimate, ...]:
-    """The state's tracks as `TrackEstimate`s, sorted by id."""
+def estimates(state: EstimatorState,
+              params: EstimatorParams | None = None) -> tuple[TrackEstimate, ...]:
+    """The state's tracks as `TrackEstimate`s, sorted by id (as `estimator_step` returned
+    them under `params`, default EstimatorParams())."""
     counts = np.bincount(np.searchsorted(state.ids, state.pt_id), minlength=state.n_tracks)
-    return _estimates(state, counts)
+    long_axis_m = (params or EstimatorParams()).moving_axis_max_m
+    return _estimates(state, counts, long_axis_m)
 
 
-def _estimates(state: EstimatorState, counts: IntArray) -> tuple[TrackEstimate, ...]:
+def _estimates(state: EstimatorState, counts: IntArray,
+               long_axis_m: float) -> tuple[TrackEstimate, ...]:
     # one copy per field for all tracks; each track gets its own rows of them
     ell = state.x[:, :5].copy()
     cov = state.P[:, :5, :5].copy()
-    vel = state.x[:, 5:7].copy()
+    # A long track's velocity is reported as 0: it is never moving (moving_axis_max_m), and
+    # its estimate wanders by up to several m/s (its centre moves as more of it comes into
+    # view, or jumps when its fit goes over a corner), which would make it a mover to the
+    # navigator (circled by a swept ellipse, left out of the plan over walls, predicted by
+    # the safety layer's look-ahead). A short track's velocity is reported as it is: the
+    # motion test rarely passes for a 0.3 m/s mover (its velocity's variance stays large),
+    # and the navigator's look-ahead needs a crosser's velocity from the first scans.
+    vel = np.where((state.x[:, 2] > long_axis_m)[:, None], 0.0, state.x[:, 5:7])
     return tuple(
         TrackEstimate(
             id=i, ellipse=ell[row], covariance=cov[row], n_points=n, last_seen_s=seen,
