@@ -47,8 +47,10 @@ from lcnav_core.sim import run_episodes
 
 # Bump when a change to the code changes the episodes' results: old chunk files are then
 # not reused (their key no longer matches).
-RESULTS_VERSION = 4  # 2: the safety layer, groups, dwell, movers; 3: chains, stall reversal,
-# the movers look-ahead, the car escape; 4: the path past walls, the estimator's walls as chains
+RESULTS_VERSION = 5  # 2: the safety layer, groups, dwell, movers; 3: chains, stall reversal,
+# the movers look-ahead, the car escape; 4: the path past walls, the estimator's walls as chains;
+# 5: the start rule, the path through clutter, the yield's clearance, the car's approach and
+# gear dwell, the estimator's long tracks
 MODE_NAMES = ("noaf", "af", "af+sm")
 
 # --- families -------------------------------------------------------------------------------
