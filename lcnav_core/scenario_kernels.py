@@ -20,6 +20,7 @@ from typing import Any
 
 from numba import types
 
+from lcnav_core.grouping import level
 from lcnav_core.kernels import F1, F2, F2W, F3
 from lcnav_core.kernels import helper as _helper
 from lcnav_core.kernels import kernel as _kernel
@@ -28,25 +29,16 @@ _f8, _b1 = types.float64, types.boolean
 
 
 @_helper
-def _level(px: float, py: float, h: float, k: float, a: float, b: float, om: float) -> float:
-    """geometry.ellipse_level of one point: (R(-om)(p - c) / (a, b))^2 summed."""
-    c, s = math.cos(om), math.sin(om)
-    dx, dy = px - h, py - k
-    ux, uy = c * dx + s * dy, -s * dx + c * dy
-    return (ux / a) ** 2 + (uy / b) ** 2
-
-
-@_helper
 def _overlaps(samples: Any, e: Any, placed: Any, placed_samples: Any) -> bool:
     h, k, a, b, om = e[0], e[1], e[2], e[3], e[4]
     for p in range(placed.shape[0]):
         q = placed[p]
         for i in range(samples.shape[0]):
-            if _level(samples[i, 0], samples[i, 1], q[0], q[1], q[2], q[3], q[4]) <= 1.0:
+            if level(samples[i, 0], samples[i, 1], q[0], q[1], q[2], q[3], q[4]) <= 1.0:
                 return True
     for p in range(placed.shape[0]):
         for i in range(placed_samples.shape[1]):
-            if _level(placed_samples[p, i, 0], placed_samples[p, i, 1], h, k, a, b,
+            if level(placed_samples[p, i, 0], placed_samples[p, i, 1], h, k, a, b,
                       om) <= 1.0:
                 return True
     return False
@@ -76,6 +68,6 @@ def placement_ok(e: Any, influence_m: float, ends: Any, placed: Any, placed_samp
         samples[i, 1] = k + s * x + c * y
     ai, bi = a + influence_m, b + influence_m
     for j in range(ends.shape[0]):
-        if _level(ends[j, 0], ends[j, 1], h, k, ai, bi, om) <= 1.0:
+        if level(ends[j, 0], ends[j, 1], h, k, ai, bi, om) <= 1.0:
             return False
     return not _overlaps(samples, e, placed, placed_samples)
