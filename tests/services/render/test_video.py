@@ -54,9 +54,9 @@ def test_odd_size_is_refused(tmp_path: Path) -> None:
 def test_render_log_frame_count(run_mcap: Path, recorded_run, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     out = tmp_path / "run.mp4"
     res = render_log(run_mcap, out, fps=10, size=320, speed=2.0, progress=False)
-    t_end = recorded_run[1].trace["t_s"][-1]  # 26.55 s (the default run: a path past its walls)
+    t_end = recorded_run[1].trace["t_s"][-1]  # 25.85 s (the default run, planned past its walls)
     expected = FrameClock(10, 2.0).count(0.0, t_end)
-    assert res.frames == expected == 133  # sim 0.0 .. 26.4 s every 0.2 s
+    assert res.frames == expected == 130  # sim 0.0 .. 25.8 s every 0.2 s
     assert _probe(out) == (expected, 320, 320, "h264", "yuv420p")
     assert res.missing == []
 
