@@ -9,6 +9,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar, cast
 
 import numba
+import numpy as np
 from numba import types
 
 _F = TypeVar("_F", bound=Callable[..., Any])
@@ -35,6 +36,20 @@ def kernel(signature: Any) -> Callable[[_F], _F]:
         return cast(_F, numba.njit(signature, cache=True, nogil=True, error_model="numpy")(fn))
 
     return wrap
+
+
+def call(compiled: Any, *args: Any) -> Any:
+    """`compiled(*args)`; when an input has another dtype or layout (a list, a strided view,
+    int32: numba raises TypeError), again with every array converted to the kernel's own
+    argument type (C-contiguous, its dtype). Arrays that already match are passed as they are,
+    so the outputs a caller allocated are written in place."""
+    try:
+        return compiled(*args)
+    except TypeError:
+        kinds = compiled.signatures[0]  # a numba dispatcher's explicit signature
+        return compiled(*(np.ascontiguousarray(a, dtype=t.dtype.name)
+                          if isinstance(t, types.Array) else a
+                          for a, t in zip(args, kinds, strict=True)))
 
 
 def helper(fn: _F) -> _F:

@@ -17,13 +17,13 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
 import numpy as np
-from numba import types
 from numpy.typing import NDArray
 
 from lcnav_core import codes
 from lcnav_core import navigator_kernels as nk
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.grouping import GroupCache
+from lcnav_core.kernels import call
 from lcnav_core.plan import (
     E_COUNT,
     E_DT,
@@ -422,21 +422,32 @@ class _Constants:
     """The kernel's constant inputs for the last parameter set, by identity: hashing a
     NavigatorParams (50 fields) for an lru_cache costs more than one robot's whole step."""
 
-    # (params, (navigator vector, filter vector)), replaced as one tuple so that a thread
-    # never reads one parameter set's vectors under another's identity.
-    last: ClassVar[tuple[NavigatorParams | None, tuple[FloatArray, FloatArray]]] = (
-        None, (np.zeros(0), np.zeros(0)))
+    # (params, (navigator vector, filter vector, plan trigger vector)), replaced as one tuple
+    # so that a thread never reads one parameter set's vectors under another's identity.
+    last: ClassVar[tuple[NavigatorParams | None, tuple[FloatArray, FloatArray, FloatArray]]] = (
+        None, (np.zeros(0), np.zeros(0), np.zeros(0)))
     fills: ClassVar[dict[tuple[int, bool, bool], tuple[Any, ...]]] = {}
 
     @classmethod
-    def vectors_for(cls, params: NavigatorParams) -> tuple[FloatArray, FloatArray]:
+    def _all_for(cls, params: NavigatorParams) -> tuple[FloatArray, FloatArray, FloatArray]:
         known, vectors = cls.last
         if params is not known:
             limits = filter_limits(params).vector()
             limits.flags.writeable = False
-            vectors = (navigator_vector(params), limits)
+            vectors = (navigator_vector(params), limits, _trigger_vector(params))
             cls.last = (params, vectors)
         return vectors
+
+    @classmethod
+    def vectors_for(cls, params: NavigatorParams) -> tuple[FloatArray, FloatArray]:
+        """The navigator kernel's parameter and safety-layer vectors."""
+        nav, limits, _ = cls._all_for(params)
+        return nav, limits
+
+    @classmethod
+    def trigger_for(cls, params: NavigatorParams) -> FloatArray:
+        """lcnav_core.plan.engage_rows' parameter vector."""
+        return cls._all_for(params)[2]
 
     @classmethod
     def fill(cls, batch: int, adaptive: bool, safety: bool) -> tuple[Any, ...]:
@@ -475,23 +486,12 @@ def _plan_aim(obstacles: Obstacles, state: NavigatorState, pose: FloatArray,
     # plan_rows is the one scan of the ids for links (cheaper than a numpy max beforehand)
     # (then engage_rows adds the robots whose way is blocked, and says whether any plans)
     planned, static = np.empty(ids.shape[0], dtype=bool), np.empty(ids.shape, dtype=bool)
-    try:
-        nk.plan_rows(obstacles.valid, ids, obstacles.velocity, nk.plan_static_speed(params),
-                     planned, static)
-    except TypeError:  # another dtype or layout
-        nk.plan_rows(np.ascontiguousarray(obstacles.valid, dtype=bool),
-                     np.ascontiguousarray(ids, dtype=np.int64),
-                     np.ascontiguousarray(obstacles.velocity, dtype=np.float64),
-                     nk.plan_static_speed(params), planned, static)
+    call(nk.plan_rows, obstacles.valid, ids, obstacles.velocity, nk.plan_static_speed(params),
+         planned, static)
     ellipses = np.ascontiguousarray(obstacles.ellipses, dtype=np.float64)
     trigger = np.empty_like(plan.trigger)
-    try:
-        anyone = engage_rows(pose, target, ellipses, static, _trigger_vector(params),
-                             plan.trigger, trigger, planned)
-    except TypeError:  # another dtype or layout
-        anyone = engage_rows(np.ascontiguousarray(pose, dtype=np.float64),
-                             np.ascontiguousarray(target, dtype=np.float64), ellipses, static,
-                             _trigger_vector(params), plan.trigger, trigger, planned)
+    anyone = call(engage_rows, pose, target, ellipses, static, _Constants.trigger_for(params),
+                  plan.trigger, trigger, planned)
     if not anyone:
         return target, None, PlanCache(plan.age_s, plan.grids, trigger)
     rows = np.nonzero(planned)[0]
@@ -506,24 +506,14 @@ def _plan_aim(obstacles: Obstacles, state: NavigatorState, pose: FloatArray,
     return aim, planned, plan
 
 
-# The last parameter set and its vector, by identity, replaced as one tuple (a thread never
-# reads one set's vector under another's identity).
-_TRIGGER: list[tuple[NavigatorParams | None, FloatArray]] = [(None, np.zeros(0))]
-
-
 def _trigger_vector(params: NavigatorParams) -> FloatArray:
-    """engage_rows' parameters (lcnav_core.plan.E_*), kept for the last parameter set by
-    identity (hashing NavigatorParams for an lru_cache costs more than a robot's step)."""
-    known, vector = _TRIGGER[0]
-    if known is params:
-        return vector
+    """engage_rows' parameters (lcnav_core.plan.E_*)."""
     vector = np.zeros(6)
     vector[[E_INFLUENCE, E_GROUP_GAP, E_COUNT, E_REACH, E_STUCK, E_DT]] = (
         params.influence_m, 2.0 * params.robot_radius_m + params.filter_margin_m,
         params.plan_blocked_count, params.plan_blocked_range_m, params.plan_stuck_s,
         params.dt_s)
     vector.flags.writeable = False
-    _TRIGGER[0] = (params, vector)
     return vector
 
 
@@ -589,12 +579,7 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
             state.gear_s, state.under_way, fresh, *_group_arrays(old), out_f, out_i, out_b,
             avoided_ellipse, goal,
             cycle_axes, command, *_group_arrays(groups))
-    try:
-        nk.navigator_kernel(*args)
-    except TypeError:
-        # An input of another dtype or layout (a list, a strided view, int32): converted once.
-        nk.navigator_kernel(*(_as_kernel_type(a, t) for a, t in
-                              zip(args, nk.NAVIGATOR_SIGNATURE.args, strict=True)))
+    call(nk.navigator_kernel, *args)
     f, i, b = list(out_f), list(out_i), list(out_b)
     new_state: NavigatorState = _filled(NavigatorState, dict(
         controller=i[nk.O_CONTROLLER], avoided_id=i[nk.O_AVOIDED_ID],
@@ -616,11 +601,3 @@ def navigator_step(state: NavigatorState, pose: FloatArray, obstacles: Obstacles
         filter_code=i[nk.O_FILTER_CODE], h_min_m=f[nk.O_H_MIN],
         filter_stability_ok=b[nk.O_FILTER_OK]))
     return command, new_state, trace
-
-
-def _as_kernel_type(value: Any, kind: Any) -> Any:
-    """`value` as the kernel's argument type `kind` (C-contiguous, its dtype; the outputs,
-    allocated here, always match)."""
-    if not isinstance(kind, types.Array):
-        return value
-    return np.ascontiguousarray(value, dtype=kind.dtype.name)
