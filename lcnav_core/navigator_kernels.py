@@ -495,7 +495,7 @@ CAR_EXIT_M = 0.1
 @_helper
 def car_approach(px: float, py: float, theta: float, tx: float, ty: float, target_r: float,
                  theta_e: float, dist: float, v_prev: float, w_prev: float, kappa: float,
-                 v_nom: float, w_nom: float, prm: np.ndarray) -> tuple[float, float, bool]:
+                 v_nom: float, w_nom: float, prm: np.ndarray) -> tuple[float, float]:
     """lcnav's car-like approach to a target under attraction (after step 10). A target inside
     the minimum turning circle on its side (centre R_min to that side of the robot, the target
     nearer to it than R_min - R_T) is on no path the car can turn onto: eq 9 asks for a turn in
@@ -503,8 +503,8 @@ def car_approach(px: float, py: float, theta: float, tx: float, ty: float, targe
     that speed's sign, which flipped every tick (+-0.45 m/s for tens of seconds). The car drives
     straight away from it instead, backwards when the target is ahead, forwards when it is
     behind, until the target is CAR_EXIT_M beyond the circle's edge (the hysteresis: while the
-    last command was this straight move); eq 9 then turns it onto the target. Returns
-    (v, w, straight)."""
+    last command was this straight move); eq 9 then turns it onto the target. Returns the
+    command (v, w): eq 9's where the target is within reach."""
     r_min = 1.0 / kappa
     side = 1.0 if theta_e >= 0.0 else -1.0
     cx, cy = px - side * r_min * math.sin(theta), py + side * r_min * math.cos(theta)
@@ -513,8 +513,8 @@ def car_approach(px: float, py: float, theta: float, tx: float, ty: float, targe
     going = w_prev == 0.0 and v_prev * away > 0.0  # the last tick was this straight move
     if gap > 0.0 or (going and gap > -CAR_EXIT_M):
         speed = 0.5 * prm[V_MAX] * math.exp(-prm[K_V] / max(dist, 1e-12))
-        return away * speed, 0.0, True
-    return v_nom, w_nom, False
+        return away * speed, 0.0
+    return v_nom, w_nom
 
 
 @_helper
@@ -771,7 +771,7 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
                                        d_ro[slot] if avoiding else d_target, reached,
                                        not under_way, prm)  # 10
         if prm[CAR_APPROACH] > 0.0 and controller == ATTRACTION and math.isfinite(lim[KAPPA]):
-            v_nom, w_nom, _ = car_approach(px, py, theta, ax, ay, target_r, theta_e, d_target,
+            v_nom, w_nom = car_approach(px, py, theta, ax, ay, target_r, theta_e, d_target,
                                            s_v[r], s_w[r], lim[KAPPA], v_nom, w_nom, prm)
         if prm[SCOPE_DEEPEST] > 0.0:  # 13
             delta_m = deepest_penetration(ellipses[r], valid[r], px, py, prm[INFLUENCE])
