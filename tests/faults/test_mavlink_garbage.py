@@ -175,6 +175,9 @@ class DamagingProxy:
                         if not data:
                             break
                         self._forward(data, up, self.to_sim, self.clean_sim, "to_sim")
+        except OSError:
+            # A peer closing with bytes unread resets the connection: the end of the stream.
+            pass
         finally:
             down.close()
             up.close()

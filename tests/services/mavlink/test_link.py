@@ -412,6 +412,10 @@ class _GarbageProxy:
                     if not data:
                         break
                     up.sendall(data)
+        except OSError:
+            # The link closing its socket with bytes unread resets the connection: that is
+            # the end of the stream here, not a failure of the proxy.
+            pass
         finally:
             down.close()
             up.close()
