@@ -115,11 +115,13 @@ def chain_links(vertices: FloatArray, ellipse: FloatArray, link_m: float,
 _POINT_STRETCH = 1.1  # a point link's major axis over its box's half-length: the link
 # overhangs the box's ends by a tenth (a wall's end stays where it is seen) and is
 # 1 / sqrt(1 - 1/1.1^2) = 2.4 times as thick as the box (which a seen face has not got)
+_POINT_SQUEEZE = math.sqrt(1.0 - 1.0 / _POINT_STRETCH**2)  # that box's half-width over lb
+POINT_STRAIGHT_M = 0.1  # point_links' default straight_m
 
 
 def point_links(points: FloatArray, owners: IntArray, cell_m: float,
-                half_width_min_m: float, straight_m: float = 0.1, thin_m: float = 0.05,
-                ) -> tuple[FloatArray, IntArray, FloatArray]:
+                half_width_min_m: float, straight_m: float = POINT_STRAIGHT_M,
+                thin_m: float = 0.05) -> tuple[FloatArray, IntArray, FloatArray]:
     """The link ellipses (K, 5) round tracks' points (N, 2) (`owners` (N,) the track of each
     point), and each link's owner (K,): each track's points binned on a world-fixed grid of
     `cell_m` squares (so a cell's link changes only where its own points do), and each
@@ -134,49 +136,14 @@ def point_links(points: FloatArray, owners: IntArray, cell_m: float,
     cells, as the points crowd near the sensor), low for a round obstacle's arc (a 0.5 m
     circle's 1 m arc bows by 0.27 m). Links are ordered by (owner, column,
     row)."""
-    pts = np.asarray(points, dtype=np.float64)
-    own = np.asarray(owners, dtype=np.int64)
-    cells = np.floor(pts / cell_m).astype(np.int64)
-    order = np.lexsort((cells[:, 1], cells[:, 0], own))
-    cells, pts, own = cells[order], pts[order], own[order]
-    new = np.ones(len(pts), dtype=bool)
-    new[1:] = np.any(cells[1:] != cells[:-1], axis=1) | (own[1:] != own[:-1])
-    start = np.flatnonzero(new)
-    group = np.cumsum(new) - 1
-    count = np.diff(np.append(start, len(pts))).astype(np.float64)
-    mean = np.stack([np.bincount(group, pts[:, k]) for k in (0, 1)], axis=-1) / count[:, None]
-    rel = pts - mean[group]
-    sxx = np.bincount(group, rel[:, 0] ** 2)
-    syy = np.bincount(group, rel[:, 1] ** 2)
-    sxy = np.bincount(group, rel[:, 0] * rel[:, 1])
-    omega = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # each cell's principal axis
-    c, s = np.cos(omega)[group], np.sin(omega)[group]
-    u, v = c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]
-    u_lo, u_hi = np.minimum.reduceat(u, start), np.maximum.reduceat(u, start)
-    v_lo, v_hi = np.minimum.reduceat(v, start), np.maximum.reduceat(v, start)
-    half_l = np.maximum(0.5 * (u_hi - u_lo), half_width_min_m)
-    half_w = np.maximum(0.5 * (v_hi - v_lo), half_width_min_m)
-    uc, vc = 0.5 * (u_lo + u_hi), 0.5 * (v_lo + v_hi)
-    cw, sw = np.cos(omega), np.sin(omega)
-    centre = mean + np.stack([cw * uc - sw * vc, sw * uc + cw * vc], axis=-1)
-    la = _POINT_STRETCH * half_l
-    lb = half_w / math.sqrt(1.0 - 1.0 / _POINT_STRETCH**2)
-    major = la >= lb
-    links = np.stack([centre[:, 0], centre[:, 1], np.maximum(la, lb), np.minimum(la, lb),
-                      np.where(major, omega, omega + 0.5 * math.pi)], axis=-1)
-    owner = own[start]
-    thickness = 0.5 * (v_hi - v_lo)
-    size = int(own.max()) + 1 if len(own) else 0
-    counted = count >= 3
-    thin = (np.bincount(owner, counted & (thickness <= thin_m), size)
-            / np.maximum(np.bincount(owner, counted, size), 1.0))
-    bent = (thickness > straight_m) & (count >= 3)
-    if cell_m < 0.5 or not np.any(bent):
-        return links, owner, thin
-    take = bent[group]
-    sub, sub_owner, _ = point_links(pts[take], own[take], 0.5 * cell_m, half_width_min_m,
-                                    straight_m, thin_m)
-    links = np.concatenate([links[~bent], sub])
-    owner = np.concatenate([owner[~bent], sub_owner])
-    order = np.argsort(owner, kind="stable")
-    return links[order], owner[order], thin
+    from lcnav_core import estimation_kernels  # compiled with the estimator's kernels
+
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    own = np.ascontiguousarray(owners, dtype=np.int64).reshape(-1)
+    if own.shape[0] != pts.shape[0] or (own.shape[0] and own.min() < 0):
+        raise ValueError(f"point_links: owners must be one track id >= 0 per point, got "
+                         f"{own.shape[0]} owners for {pts.shape[0]} points")
+    out: tuple[FloatArray, IntArray, FloatArray] = estimation_kernels.point_links(
+        pts, own, float(cell_m), float(half_width_min_m), float(straight_m), float(thin_m),
+        _POINT_STRETCH, _POINT_SQUEEZE)
+    return out

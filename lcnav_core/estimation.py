@@ -978,33 +978,33 @@ def chained_estimates(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
     of a wall the estimator calls static is noise, which would make them movers to the
     navigator. Tracks with ids from `chains.PARENT_ID_MAX` on stay one ellipse (their links'
     ids would leave the links' range). `cell_m` 0: the tracks unchanged."""
-    from lcnav_core.chains import PARENT_ID_MAX, link_id, point_links
+    from lcnav_core import chains
+    from lcnav_core.chains import PARENT_ID_MAX, link_id
 
     candidate = [row for row, tr in enumerate(tracks)
                  if cell_m > 0 and tr.id < PARENT_ID_MAX and not state.moving[row]
                  and tr.n_points >= 5 and tr.ellipse[2] > 0.5 * CHAIN_EMPTY_EXTENT_M]
     if not candidate:
         return tracks
-    ids = [tracks[row].id for row in candidate]
-    take = np.isin(state.pt_id, ids)
-    pts, owner = state.pt_xy[take], state.pt_id[take]
-    links, link_owner, thin = point_links(pts, owner, cell_m, _CHAIN_HALF_WIDTH_M,
-                                          thin_m=CHAIN_THIN_M)
+    # one compiled pass over the candidates' points: `chains.point_links` (the links and
+    # the thin fraction of each track's cells) and each track's extent along its axis and
+    # median normalised radius
+    thin, extent, level, links, link_owner = kernels.wall_candidates(
+        state.pt_xy, state.pt_id, np.array([tracks[row].id for row in candidate], np.int64),
+        np.array([tracks[row].ellipse for row in candidate], np.float64).reshape(-1, 5),
+        float(cell_m), _CHAIN_HALF_WIDTH_M, chains.POINT_STRAIGHT_M, CHAIN_THIN_M,
+        chains._POINT_STRETCH, chains._POINT_SQUEEZE,
+    )  # fmt: skip
     links_of: dict[int, FloatArray] = {}
-    for row in candidate:
+    for j, row in enumerate(candidate):
         tr = tracks[row]
-        if thin[tr.id] < CHAIN_THIN_FRACTION_SHORT:
+        if thin[j] < CHAIN_THIN_FRACTION_SHORT:
             continue
-        h, k, a, b, om = tr.ellipse
-        rel = pts[owner == tr.id] - np.array([h, k])
-        u = rel[:, 0] * math.cos(om) + rel[:, 1] * math.sin(om)
-        v = -rel[:, 0] * math.sin(om) + rel[:, 1] * math.cos(om)
-        extent = float(np.max(u) - np.min(u))
-        level = float(np.median((u / a) ** 2 + (v / b) ** 2))
-        empty = level < CHAIN_EMPTY_LEVEL or b > CHAIN_EMPTY_MINOR_M
-        if ((extent > CHAIN_LENGTH_MIN_M and thin[tr.id] >= CHAIN_THIN_FRACTION)
-                or (extent > CHAIN_EMPTY_EXTENT_M and empty)):
-            links_of[tr.id] = links[link_owner == tr.id]
+        empty = level[j] < CHAIN_EMPTY_LEVEL or tr.ellipse[3] > CHAIN_EMPTY_MINOR_M
+        if ((extent[j] > CHAIN_LENGTH_MIN_M and thin[j] >= CHAIN_THIN_FRACTION)
+                or (extent[j] > CHAIN_EMPTY_EXTENT_M and empty)):
+            lo, hi = np.searchsorted(link_owner, (tr.id, tr.id + 1))
+            links_of[tr.id] = links[lo:hi]
     if not links_of:
         return tracks
     out: list[TrackEstimate] = []

@@ -921,3 +921,215 @@ def fit_and_filter(x: Any, P: Any, upd: Any, is_new: Any, xy: Any, var: Any, sta
             x[r, 2] = x[r, 2] * sc + surround_margin
             x[r, 3] = x[r, 3] * sc + surround_margin
     return failed
+
+
+# --------------------------------------------------------------------------------------------
+# Links round a wall's points (`lcnav_core.chains.point_links`)
+# --------------------------------------------------------------------------------------------
+
+
+@_helper
+def _point_links(points: Any, owners: Any, cell_m: float, half_width_min: float,
+                 straight_m: float, thin_m: float, stretch: float, squeeze: float) -> Any:
+    """`chains.point_links` (see there; `stretch` its _POINT_STRETCH, `squeeze` the minor
+    axis factor sqrt(1 - 1 / stretch^2)): (links (K, 5), their owners (K,), the thin
+    fraction per owner up to the largest).
+
+    The same arithmetic in the same order as the numpy formulation it replaces, so the
+    results are bit-identical: sums run over each cell's points in their (stable) sort
+    order, starting from 0.0, as np.bincount's do. The recursion into bent cells is a loop
+    over levels: the links of every level, appended level by level, then stably sorted by
+    owner, are the recursion's order (a stable sort by owner of the unbent links followed by
+    the sub-level's owner-sorted links)."""
+    size = 0
+    for i in range(owners.shape[0]):
+        size = max(size, owners[i] + 1)
+    n_all = points.shape[0]
+    links = np.empty((n_all, 5))  # every point ends in one link's cell: K <= N
+    link_owner = np.empty(n_all, np.int64)
+    n_links = 0
+    thin = np.zeros(size)
+    pts = points.copy()
+    own = owners.copy()
+    cell = cell_m
+    top = True
+    while True:
+        n = pts.shape[0]
+        cx = np.empty(n, np.int64)
+        cy = np.empty(n, np.int64)
+        for i in range(n):
+            cx[i] = np.int64(math.floor(pts[i, 0] / cell))
+            cy[i] = np.int64(math.floor(pts[i, 1] / cell))
+        # np.lexsort((cy, cx, own)): stable sorts by the minor key first
+        order = np.argsort(cy, kind="mergesort")
+        order = order[np.argsort(cx[order], kind="mergesort")]
+        order = order[np.argsort(own[order], kind="mergesort")]
+        sp = np.empty((n, 2))
+        so = np.empty(n, np.int64)
+        group = np.empty(n, np.int64)
+        g = -1
+        for j in range(n):
+            i = order[j]
+            sp[j, 0] = pts[i, 0]
+            sp[j, 1] = pts[i, 1]
+            so[j] = own[i]
+            if (j == 0 or cx[i] != cx[order[j - 1]] or cy[i] != cy[order[j - 1]]
+                    or own[i] != own[order[j - 1]]):
+                g += 1
+            group[j] = g
+        n_groups = g + 1
+        count = np.zeros(n_groups)
+        mx = np.zeros(n_groups)
+        my = np.zeros(n_groups)
+        for j in range(n):
+            count[group[j]] += 1.0
+            mx[group[j]] += sp[j, 0]
+            my[group[j]] += sp[j, 1]
+        for g in range(n_groups):
+            mx[g] = mx[g] / count[g]
+            my[g] = my[g] / count[g]
+        sxx = np.zeros(n_groups)
+        syy = np.zeros(n_groups)
+        sxy = np.zeros(n_groups)
+        for j in range(n):
+            g = group[j]
+            rx = sp[j, 0] - mx[g]
+            ry = sp[j, 1] - my[g]
+            sxx[g] += rx * rx
+            syy[g] += ry * ry
+            sxy[g] += rx * ry
+        omega = np.empty(n_groups)
+        cw = np.empty(n_groups)
+        sw = np.empty(n_groups)
+        for g in range(n_groups):
+            omega[g] = 0.5 * math.atan2(2.0 * sxy[g], sxx[g] - syy[g])  # principal axis
+            cw[g] = math.cos(omega[g])
+            sw[g] = math.sin(omega[g])
+        u_lo = np.empty(n_groups)
+        u_hi = np.empty(n_groups)
+        v_lo = np.empty(n_groups)
+        v_hi = np.empty(n_groups)
+        for j in range(n):
+            g = group[j]
+            rx = sp[j, 0] - mx[g]
+            ry = sp[j, 1] - my[g]
+            u = cw[g] * rx + sw[g] * ry
+            v = -sw[g] * rx + cw[g] * ry
+            if j == 0 or group[j - 1] != g:
+                u_lo[g] = u_hi[g] = u
+                v_lo[g] = v_hi[g] = v
+            else:
+                u_lo[g] = min(u_lo[g], u)
+                u_hi[g] = max(u_hi[g], u)
+                v_lo[g] = min(v_lo[g], v)
+                v_hi[g] = max(v_hi[g], v)
+        bent = np.zeros(n_groups, np.bool_)
+        for g in range(n_groups):
+            thickness = 0.5 * (v_hi[g] - v_lo[g])
+            bent[g] = thickness > straight_m and count[g] >= 3.0
+        if top:
+            counted = np.zeros(size)
+            for j in range(n):
+                if j == 0 or group[j - 1] != group[j]:
+                    g = group[j]
+                    if count[g] >= 3.0:
+                        counted[so[j]] += 1.0
+                        if 0.5 * (v_hi[g] - v_lo[g]) <= thin_m:
+                            thin[so[j]] += 1.0
+            for k in range(size):
+                thin[k] = thin[k] / max(counted[k], 1.0)
+            top = False
+        last = cell < 0.5 or not bent.any()
+        for j in range(n):
+            g = group[j]
+            if (j > 0 and group[j - 1] == g) or (bent[g] and not last):
+                continue
+            half_l = max(0.5 * (u_hi[g] - u_lo[g]), half_width_min)
+            half_w = max(0.5 * (v_hi[g] - v_lo[g]), half_width_min)
+            uc = 0.5 * (u_lo[g] + u_hi[g])
+            vc = 0.5 * (v_lo[g] + v_hi[g])
+            la = stretch * half_l
+            lb = half_w / squeeze
+            links[n_links, 0] = mx[g] + (cw[g] * uc - sw[g] * vc)
+            links[n_links, 1] = my[g] + (sw[g] * uc + cw[g] * vc)
+            links[n_links, 2] = max(la, lb)
+            links[n_links, 3] = min(la, lb)
+            links[n_links, 4] = omega[g] if la >= lb else omega[g] + _HALF_PI
+            link_owner[n_links] = so[j]
+            n_links += 1
+        if last:
+            break
+        take = np.empty(n, np.bool_)
+        for j in range(n):
+            take[j] = bent[group[j]]
+        pts = sp[take]
+        own = so[take]
+        cell = 0.5 * cell
+    order = np.argsort(link_owner[:n_links], kind="mergesort")
+    return links[order], link_owner[order], thin
+
+
+@_kernel(_tuple((F2W, I1W, F1W))(F2, I1, _f8, _f8, _f8, _f8, _f8, _f8))
+def point_links(points: Any, owners: Any, cell_m: float, half_width_min: float,
+                straight_m: float, thin_m: float, stretch: float, squeeze: float) -> Any:
+    """`_point_links` (`chains.point_links`)."""
+    return _point_links(points, owners, cell_m, half_width_min, straight_m, thin_m, stretch,
+                        squeeze)
+
+
+@_kernel(_tuple((F1W, F1W, F1W, F2W, I1W))(F2, I1, I1, F2, _f8, _f8, _f8, _f8, _f8, _f8))
+def wall_candidates(pt_xy: Any, pt_id: Any, ids: Any, ellipses: Any, cell_m: float,
+                    half_width_min: float, straight_m: float, thin_m: float, stretch: float,
+                    squeeze: float) -> Any:
+    """What `estimation.chained_estimates` measures of its candidate tracks `ids` (C,),
+    sorted, with ellipses (C, 5): per candidate (the thin fraction of its cells, the extent of
+    its points along its ellipse's axis, the median of their normalised radius
+    (p - c)^T Q (p - c)), and the links (K, 5) round the candidates' points with their owners
+    (K,), sorted by owner (`_point_links` of the stored points whose id is a candidate's, in
+    store order). A candidate must own points."""
+    n_cand = ids.shape[0]
+    take = np.zeros(pt_id.shape[0], np.bool_)
+    n_pts = np.zeros(n_cand, np.int64)
+    for i in range(pt_id.shape[0]):
+        j = np.searchsorted(ids, pt_id[i])
+        if j < n_cand and ids[j] == pt_id[i]:
+            take[i] = True
+            n_pts[j] += 1
+    pts = pt_xy[take]
+    own = pt_id[take]
+    links, owner, thin_of = _point_links(pts, own, cell_m, half_width_min, straight_m, thin_m,
+                                         stretch, squeeze)
+    thin = np.empty(n_cand)
+    extent = np.empty(n_cand)
+    level = np.empty(n_cand)
+    for j in range(n_cand):
+        h, k, a, b, om = ellipses[j, 0], ellipses[j, 1], ellipses[j, 2], ellipses[j, 3], \
+            ellipses[j, 4]
+        c = math.cos(om)
+        s = math.sin(om)
+        r2 = np.empty(n_pts[j])
+        m = 0
+        u_lo = math.inf
+        u_hi = -math.inf
+        for i in range(own.shape[0]):
+            if own[i] != ids[j]:
+                continue
+            rx = pts[i, 0] - h
+            ry = pts[i, 1] - k
+            u = rx * c + ry * s
+            v = -rx * s + ry * c
+            u_lo = min(u_lo, u)
+            u_hi = max(u_hi, u)
+            ua = u / a
+            vb = v / b
+            r2[m] = ua * ua + vb * vb
+            m += 1
+        if m == 0:  # no points: nothing measured (chained_estimates never asks)
+            thin[j] = extent[j] = level[j] = math.nan
+            continue
+        r2 = np.sort(r2)
+        half = m // 2
+        level[j] = r2[half] if m % 2 else (r2[half - 1] + r2[half]) / 2.0  # np.median's
+        extent[j] = u_hi - u_lo
+        thin[j] = thin_of[ids[j]]
+    return thin, extent, level, links, owner
