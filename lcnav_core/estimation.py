@@ -30,6 +30,7 @@ pi, see ARCHITECTURE.md).
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, fields
 from typing import Any, TypeVar
@@ -978,14 +979,59 @@ def chained_estimates(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
     of a wall the estimator calls static is noise, which would make them movers to the
     navigator. Tracks with ids from `chains.PARENT_ID_MAX` on stay one ellipse (their links'
     ids would leave the links' range). `cell_m` 0: the tracks unchanged."""
+    from lcnav_core.chains import link_id
+
+    links_of = wall_links(state, tracks, cell_m)
+    if not links_of:
+        return tracks
+    out: list[TrackEstimate] = []
+    for tr in tracks:
+        if tr.id not in links_of:
+            out.append(tr)
+            continue
+        out.extend(TrackEstimate(id=link_id(tr.id, k), ellipse=link, covariance=tr.covariance,
+                                 n_points=tr.n_points, last_seen_s=tr.last_seen_s,
+                                 velocity_m_s=np.zeros(2))
+                   for k, link in enumerate(links_of[tr.id]))
+    return tuple(out)
+
+
+_ZERO_VELOCITY = _ro(np.zeros(2))
+
+
+def chained_tracks(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
+                   cell_m: float) -> list[tuple[int, FloatArray, FloatArray]]:
+    """`chained_estimates` as (id, ellipse (5,), velocity (2,) m/s) tuples, what the
+    simulator hands `perception.obstacles_from_tracks`: the same values in the same order,
+    without building a `TrackEstimate` per link (a wall has tens of them, and building them
+    cost more than finding them). The arrays are read-only views, shared."""
+    from lcnav_core.chains import link_id
+
+    links_of = wall_links(state, tracks, cell_m)
+    out: list[tuple[int, FloatArray, FloatArray]] = []
+    for tr in tracks:
+        links = links_of.get(tr.id)
+        if links is None:
+            out.append((tr.id, tr.ellipse, tr.velocity_m_s))
+            continue
+        first = link_id(tr.id, 0)  # link k's id is first + k
+        out.extend(zip(range(first, first + links.shape[0]), _ro(links),
+                       itertools.repeat(_ZERO_VELOCITY)))
+    return out
+
+
+def wall_links(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
+               cell_m: float) -> dict[int, FloatArray]:
+    """The links (K, 5) round each wall of `tracks` (by track id; see `chained_estimates`,
+    which replaces each wall by its links; {} when there is none or `cell_m` is 0)."""
     from lcnav_core import chains
-    from lcnav_core.chains import PARENT_ID_MAX, link_id
+    from lcnav_core.chains import PARENT_ID_MAX
 
     candidate = [row for row, tr in enumerate(tracks)
                  if cell_m > 0 and tr.id < PARENT_ID_MAX and not state.moving[row]
                  and tr.n_points >= 5 and tr.ellipse[2] > 0.5 * CHAIN_EMPTY_EXTENT_M]
     if not candidate:
-        return tracks
+        return {}
     # one compiled pass over the candidates' points: `chains.point_links` (the links and
     # the thin fraction of each track's cells) and each track's extent along its axis and
     # median normalised radius
@@ -1005,15 +1051,4 @@ def chained_estimates(state: EstimatorState, tracks: tuple[TrackEstimate, ...],
                 or (extent[j] > CHAIN_EMPTY_EXTENT_M and empty)):
             lo, hi = np.searchsorted(link_owner, (tr.id, tr.id + 1))
             links_of[tr.id] = links[lo:hi]
-    if not links_of:
-        return tracks
-    out: list[TrackEstimate] = []
-    for tr in tracks:
-        if tr.id not in links_of:
-            out.append(tr)
-            continue
-        out.extend(TrackEstimate(id=link_id(tr.id, k), ellipse=link, covariance=tr.covariance,
-                                 n_points=tr.n_points, last_seen_s=tr.last_seen_s,
-                                 velocity_m_s=np.zeros(2))
-                   for k, link in enumerate(links_of[tr.id]))
-    return tuple(out)
+    return links_of

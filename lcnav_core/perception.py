@@ -65,9 +65,11 @@ def obstacles_from_tracks(per_robot: Sequence[Sequence[TrackTuple]]) -> Obstacle
     ids = np.full((b, m), -1, dtype=np.int64)
     vel = np.zeros((b, m, 2))
     for row, tracks in enumerate(per_robot):
-        for i, (oid, ellipse, v) in enumerate(tracks):
-            ellipses[row, i] = ellipse
-            valid[row, i] = True
-            ids[row, i] = oid
-            vel[row, i] = v
+        n = len(tracks)
+        if n:  # one assignment per field and robot (walls' links make tens of tracks)
+            oid, ellipse, v = zip(*tracks, strict=True)
+            ellipses[row, :n] = ellipse
+            valid[row, :n] = True
+            ids[row, :n] = oid
+            vel[row, :n] = v
     return Obstacles(ellipses=ellipses, valid=valid, ids=ids, velocity=vel)

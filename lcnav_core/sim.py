@@ -209,7 +209,7 @@ def _estimated(alive: IntArray, scans: Sequence[Scan | None], world: WorldModel,
                estimators: dict[int, Any], est_params: Any, chain_cell_m: float,
                ) -> tuple[Obstacles, FloatArray, NDArray[np.bool_]]:
     """`estimated` perception for every running robot: the world's scan into its estimator,
-    its walls as links on a `chain_cell_m` grid (`estimation.chained_estimates`; 0: off).
+    its walls as links on a `chain_cell_m` grid (`estimation.chained_tracks`; 0: off).
     Also the scans' hits in the world frame (B, N, 2) and their mask, for the safety layer."""
     from lcnav_core import estimation  # only `estimated` perception needs it
 
@@ -221,8 +221,7 @@ def _estimated(alive: IntArray, scans: Sequence[Scan | None], world: WorldModel,
         assert scan is not None  # every running robot has one
         estimators[int(ep)], found = estimation.estimator_step(estimators[int(ep)], scan,
                                                                est_params)
-        found = estimation.chained_estimates(estimators[int(ep)], found, chain_cell_m)
-        per_robot.append([(tr.id, tr.ellipse, tr.velocity_m_s) for tr in found])
+        per_robot.append(estimation.chained_tracks(estimators[int(ep)], found, chain_cell_m))
         pts = scan.points_world()
         points[row, :len(pts)], hits[row, :len(pts)] = pts, True
     return obstacles_from_tracks(per_robot), points, hits
