@@ -929,6 +929,46 @@ def fit_and_filter(x: Any, P: Any, upd: Any, is_new: Any, xy: Any, var: Any, sta
 
 
 @_helper
+def _lexsort3(a: Any, b: Any, c: Any) -> Any:
+    """np.lexsort((c, b, a)) of three int64 arrays: the stable order by (a, b, c). One
+    counting sort on the packed key (a, b, c) when its range is small (a wall's cells: tens
+    to hundreds of keys), else one stable sort of that key, else (a range beyond int64)
+    three stable sorts, minor key first."""
+    n = a.shape[0]
+    if n == 0:
+        return np.zeros(0, np.int64)
+    lo_a, hi_a, lo_b, hi_b, lo_c, hi_c = a[0], a[0], b[0], b[0], c[0], c[0]
+    for i in range(n):
+        lo_a, hi_a = min(lo_a, a[i]), max(hi_a, a[i])
+        lo_b, hi_b = min(lo_b, b[i]), max(hi_b, b[i])
+        lo_c, hi_c = min(lo_c, c[i]), max(hi_c, c[i])
+    span_a = float(hi_a - lo_a) + 1.0
+    span_b = float(hi_b - lo_b) + 1.0
+    span_c = float(hi_c - lo_c) + 1.0
+    if span_a * span_b * span_c >= 2.0**62:
+        order = np.argsort(c, kind="mergesort")
+        order = order[np.argsort(b[order], kind="mergesort")]
+        return order[np.argsort(a[order], kind="mergesort")]
+    nb, nc = hi_b - lo_b + 1, hi_c - lo_c + 1
+    key = np.empty(n, np.int64)
+    for i in range(n):
+        key[i] = ((a[i] - lo_a) * nb + (b[i] - lo_b)) * nc + (c[i] - lo_c)
+    n_keys = (hi_a - lo_a + 1) * nb * nc
+    if n_keys > 4 * n + 4096:
+        return np.argsort(key, kind="mergesort")
+    slot = np.zeros(n_keys + 1, np.int64)  # counting sort: stable, in input order per key
+    for i in range(n):
+        slot[key[i] + 1] += 1
+    for k in range(n_keys):
+        slot[k + 1] += slot[k]
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        order[slot[key[i]]] = i
+        slot[key[i]] += 1
+    return order
+
+
+@_helper
 def _point_links(points: Any, owners: Any, cell_m: float, half_width_min: float,
                  straight_m: float, thin_m: float, stretch: float, squeeze: float) -> Any:
     """`chains.point_links` (see there; `stretch` its _POINT_STRETCH, `squeeze` the minor
@@ -953,6 +993,7 @@ def _point_links(points: Any, owners: Any, cell_m: float, half_width_min: float,
     own = owners.copy()
     cell = cell_m
     top = True
+    top_only = True
     while True:
         n = pts.shape[0]
         cx = np.empty(n, np.int64)
@@ -960,10 +1001,7 @@ def _point_links(points: Any, owners: Any, cell_m: float, half_width_min: float,
         for i in range(n):
             cx[i] = np.int64(math.floor(pts[i, 0] / cell))
             cy[i] = np.int64(math.floor(pts[i, 1] / cell))
-        # np.lexsort((cy, cx, own)): stable sorts by the minor key first
-        order = np.argsort(cy, kind="mergesort")
-        order = order[np.argsort(cx[order], kind="mergesort")]
-        order = order[np.argsort(own[order], kind="mergesort")]
+        order = _lexsort3(own, cx, cy)
         sp = np.empty((n, 2))
         so = np.empty(n, np.int64)
         group = np.empty(n, np.int64)
@@ -1059,12 +1097,15 @@ def _point_links(points: Any, owners: Any, cell_m: float, half_width_min: float,
             n_links += 1
         if last:
             break
+        top_only = False
         take = np.empty(n, np.bool_)
         for j in range(n):
             take[j] = bent[group[j]]
         pts = sp[take]
         own = so[take]
         cell = 0.5 * cell
+    if top_only:  # one level: its links are in (owner, column, row) order already
+        return links[:n_links].copy(), link_owner[:n_links].copy(), thin
     order = np.argsort(link_owner[:n_links], kind="mergesort")
     return links[order], link_owner[order], thin
 
