@@ -7,7 +7,8 @@ Each case runs `--repeat` times; the fastest run is printed, as wall time and as
 process's CPU time (the others, and the gap between the two, measure what else the machine was
 doing). Cases: the random family under truth perception (one batch of the three modes, as
 `lcnav bench` pairs them), the movers family, and a few episodes of estimated perception
-(scan + estimator per robot).
+(scan + estimator per robot) in the random and the walls family (where the walls' tracks
+become chains of links, `estimation.chained_tracks`).
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=100, help="random-family scenes (x 3 modes)")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--only", default="", help="run only the cases whose name contains this "
-                   "(random, movers, truth, estimated)")
+                   "(random, movers, walls, truth, estimated)")
     args = p.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}, numpy {np.__version__}")
@@ -62,6 +63,8 @@ def main() -> None:
                            for i in range(max(1, args.episodes // 5))], "truth"),
         ("random, estimated", [make_scenario(i, 10, 0, ("ellipse",))
                                for i in range(max(1, args.episodes // 20))], "estimated"),
+        ("walls, estimated", [make_scenario(i, 10, 0, ("ellipse",), "walls")
+                              for i in range(max(1, args.episodes // 50))], "estimated"),
     ]
     for name, scenarios, perception in cases:
         if args.only not in name:
