@@ -213,7 +213,7 @@ def _estimated(alive: IntArray, scans: Sequence[Scan | None], world: WorldModel,
     Also the scans' hits in the world frame (B, N, 2) and their mask, for the safety layer."""
     from lcnav_core import estimation  # only `estimated` perception needs it
 
-    per_robot: list[list[TrackTuple]] = []
+    per_robot: list[Sequence[TrackTuple]] = []
     points = np.zeros((alive.size, world.sensor.beams, 2))
     hits = np.zeros((alive.size, world.sensor.beams), dtype=bool)
     for row, ep in enumerate(alive):
