@@ -1122,7 +1122,7 @@ def point_links(points: Any, owners: Any, cell_m: float, half_width_min: float,
 def wall_candidates(pt_xy: Any, pt_id: Any, ids: Any, ellipses: Any, cell_m: float,
                     half_width_min: float, straight_m: float, thin_m: float, stretch: float,
                     squeeze: float) -> Any:
-    """What `estimation.chained_estimates` measures of its candidate tracks `ids` (C,),
+    """What `estimation.wall_links` measures of its candidate tracks `ids` (C,),
     sorted, with ellipses (C, 5): per candidate (the thin fraction of its cells, the extent of
     its points along its ellipse's axis, the median of their normalised radius
     (p - c)^T Q (p - c)), and the links (K, 5) round the candidates' points with their owners
@@ -1144,8 +1144,8 @@ def wall_candidates(pt_xy: Any, pt_id: Any, ids: Any, ellipses: Any, cell_m: flo
     extent = np.empty(n_cand)
     level = np.empty(n_cand)
     for j in range(n_cand):
-        h, k, a, b, om = ellipses[j, 0], ellipses[j, 1], ellipses[j, 2], ellipses[j, 3], \
-            ellipses[j, 4]
+        h, k = ellipses[j, 0], ellipses[j, 1]
+        a, b, om = ellipses[j, 2], ellipses[j, 3], ellipses[j, 4]
         c = math.cos(om)
         s = math.sin(om)
         r2 = np.empty(n_pts[j])
