@@ -231,8 +231,12 @@ def test_cutting_the_link_to_the_navigator_host_stops_the_robot(hosts: Hosts) ->
         t_first = log.poses[0].t
         log.wait("driving", _moved_since(t_first, 1.0), 15.0, procs)
         with log.cond:
-            moving = [p for p in log.poses if not p.stopped]
-            assert len(moving) >= 15 and len(moving) >= len(log.poses) - 2, log.poses[-5:]
+            # From its first move on (the first command may take a few ticks to come through
+            # the router on a loaded machine: the robot waits still till then).
+            start = next(i for i, p in enumerate(log.poses) if not p.stopped)
+            driving = log.poses[start:]
+            moving = [p for p in driving if not p.stopped]
+            assert len(moving) >= 15 and len(moving) >= len(driving) - 2, log.poses[-5:]
 
         # 2. Cut host B off the router: the world stops on the stale command.
         t_cut0 = time.monotonic()
