@@ -7,6 +7,8 @@ Points are arrays `(..., 2)` in the world frame. Every function broadcasts over 
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -281,9 +283,17 @@ def enclosing_ellipse(points: FloatArray, tolerance: float = 1e-3,
     Mahalanobis value is within `tolerance` of its optimum 3 (the duality gap), so the area is
     within a factor (1 + tolerance) of the minimum (Khachiyan converges linearly: 1e-3 takes
     ~40 ms for an L-shaped wall, 1e-5 over a second); the result is then scaled so that every
-    point is inside.
+    point is inside. Remembered per set of points (the same scenario is loaded by every
+    service of a stack and by many tests: its L-shaped wall is the cost of a load).
     """
-    pts = np.asarray(points, dtype=np.float64)
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    return _enclosing_ellipse(pts.tobytes(), pts.shape, tolerance, max_iterations).copy()
+
+
+@functools.lru_cache(maxsize=512)
+def _enclosing_ellipse(raw: bytes, shape: tuple[int, ...], tolerance: float,
+                       max_iterations: int) -> FloatArray:
+    pts = np.frombuffer(raw, dtype=np.float64).reshape(shape)
     n = pts.shape[0]
     lifted = np.vstack([pts.T, np.ones(n)])  # (3, N)
     u = np.full(n, 1.0 / n)
