@@ -25,16 +25,20 @@ from lcnav_core.errors import LcnavInputError
 from lcnav_core.grouping import GroupCache
 from lcnav_core.kernels import call
 from lcnav_core.plan import (
+    E_CLEAR,
     E_COUNT,
     E_DT,
     E_GROUP_GAP,
     E_INFLUENCE,
+    E_LOOKAHEAD,
     E_REACH,
+    E_STATIC_SPEED,
     E_STUCK,
+    N_PLAN_PARAMS,
     PlanCache,
-    engage_rows,
-    follow_aims,
-    update_plans,
+    aim_rows,
+    plan_tick,
+    rebuild_plans,
 )
 from lcnav_core.safety import FilterLimits
 
@@ -446,7 +450,7 @@ class _Constants:
 
     @classmethod
     def trigger_for(cls, params: NavigatorParams) -> FloatArray:
-        """lcnav_core.plan.engage_rows' parameter vector."""
+        """lcnav_core.plan.plan_tick's parameter vector."""
         return cls._all_for(params)[2]
 
     @classmethod
@@ -483,36 +487,38 @@ def _plan_aim(obstacles: Obstacles, state: NavigatorState, pose: FloatArray,
     ids = obstacles.ids
     if not ids.size:
         return target, None, plan
-    # plan_rows is the one scan of the ids for links (cheaper than a numpy max beforehand)
-    # (then engage_rows adds the robots whose way is blocked, and says whether any plans)
-    planned, static = np.empty(ids.shape[0], dtype=bool), np.empty(ids.shape, dtype=bool)
-    call(nk.plan_rows, obstacles.valid, ids, obstacles.velocity, nk.plan_static_speed(params),
-         planned, static)
-    ellipses = np.ascontiguousarray(obstacles.ellipses, dtype=np.float64)
-    trigger = np.empty_like(plan.trigger)
-    anyone = call(engage_rows, pose, target, ellipses, static, _Constants.trigger_for(params),
-                  plan.trigger, trigger, planned)
-    if not anyone:
-        return target, None, PlanCache(plan.age_s, plan.grids, trigger)
-    rows = np.nonzero(planned)[0]
-    radius = params.robot_radius_m
-    goal = target[:, :2]
-    plan = update_plans(PlanCache(plan.age_s, plan.grids, trigger), rows, ellipses, static,
-                        pose[:, :2], goal, params.plan_cell_m, radius, params.influence_m,
-                        params.dt_s)
-    aim = np.array(target, dtype=np.float64, copy=True)
-    aim[:, :2] = follow_aims(plan, rows, pose[:, :2], goal, params.plan_lookahead_m,
-                             radius + params.plan_clear_m, params.dt_s)
+    # One compiled call: which robots plan (a chain's link known, or engage_rows' trigger),
+    # their ages, stale checks and aims; only the stale plans come back here to be made again.
+    batch = ids.shape[0]
+    planned, static = np.empty(batch, dtype=bool), np.empty(ids.shape, dtype=bool)
+    stale = np.empty(batch, dtype=bool)
+    trigger, age = np.empty_like(plan.trigger), np.empty(batch)
+    aim = np.empty(target.shape)
+    prm = _Constants.trigger_for(params)
+    count = call(plan_tick, obstacles.valid, ids, obstacles.velocity, pose, target,
+                 obstacles.ellipses, prm, plan.trigger, plan.age_s, plan.grid_table,
+                 plan.grid_address, trigger, age, planned, static, stale, aim)
+    if count < 0:
+        return target, None, plan.with_state(plan.age_s, trigger)
+    plan = plan.with_state(age, trigger)
+    if count:
+        rows = np.nonzero(stale)[0]
+        plan = rebuild_plans(plan, rows, obstacles.ellipses, static, pose, target,
+                             params.plan_cell_m, params.robot_radius_m, params.influence_m)
+        call(aim_rows, rows, pose, target, prm, plan.grid_table, plan.grid_address,
+             plan.trigger, aim)
     return aim, planned, plan
 
 
 def _trigger_vector(params: NavigatorParams) -> FloatArray:
-    """engage_rows' parameters (lcnav_core.plan.E_*)."""
-    vector = np.zeros(6)
-    vector[[E_INFLUENCE, E_GROUP_GAP, E_COUNT, E_REACH, E_STUCK, E_DT]] = (
+    """lcnav_core.plan.plan_tick's parameters (lcnav_core.plan.E_*)."""
+    vector = np.zeros(N_PLAN_PARAMS)
+    vector[[E_INFLUENCE, E_GROUP_GAP, E_COUNT, E_REACH, E_STUCK, E_DT, E_STATIC_SPEED,
+            E_LOOKAHEAD, E_CLEAR]] = (
         params.influence_m, 2.0 * params.robot_radius_m + params.filter_margin_m,
         params.plan_blocked_count, params.plan_blocked_range_m, params.plan_stuck_s,
-        params.dt_s)
+        params.dt_s, nk.plan_static_speed(params), params.plan_lookahead_m,
+        params.robot_radius_m + params.plan_clear_m)
     vector.flags.writeable = False
     return vector
 

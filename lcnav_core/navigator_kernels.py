@@ -38,7 +38,7 @@ from lcnav_core.codes import (  # the codes the kernel writes (with their names 
     REACHED,
 )
 from lcnav_core.grouping import apply_groups, level, point_distance, update_groups
-from lcnav_core.kernels import B1, B1W, B2, B2W, B3, B3W, F1, F1W, F2, F2W, F3, F3W, I1, I2, I2W
+from lcnav_core.kernels import B1, B2, B2W, B3, B3W, F1, F1W, F2, F2W, F3, F3W, I1, I2, I2W
 from lcnav_core.kernels import helper as _helper
 from lcnav_core.kernels import kernel as _kernel
 from lcnav_core.safety_kernels import KAPPA, STUCK_V, filter_robot, filter_scratch
@@ -618,24 +618,6 @@ def plan_static_speed(params: Any) -> float:
     safety layer does, filter_mover_min_speed_m_s (an estimate of a static obstacle reads up
     to that; 1 cm/s at least)."""
     return max(0.01, float(params.filter_mover_min_speed_m_s))
-
-
-@_kernel(types.boolean(B2, I2, F3, types.float64, B1W, B2W))
-def plan_rows(valid: np.ndarray, ids: np.ndarray, velocity: np.ndarray, static_m_s: float,
-              planned: np.ndarray, static: np.ndarray) -> bool:
-    """Which robots plan (lcnav_core.plan: those that know a chain's link) into `planned`
-    (B,), and their static obstacles (speed at most `static_m_s`) into `static` (B, M);
-    whether any robot plans."""
-    anyone = False
-    for r in range(valid.shape[0]):
-        planned[r] = False
-        for j in range(valid.shape[1]):
-            static[r, j] = valid[r, j] and math.hypot(velocity[r, j, 0],
-                                                      velocity[r, j, 1]) <= static_m_s
-            if valid[r, j] and parent_id(ids[r, j]) != ids[r, j]:
-                planned[r] = True
-        anyone = anyone or planned[r]
-    return anyone
 
 
 @_kernel(types.void(F1, F1, F1W))

@@ -34,18 +34,23 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple, cast
 
 import numpy as np
 from numba import types
+from numba.core.extending import intrinsic
+from numba.np.numpy_support import carray
 from numpy.typing import NDArray
 
-from lcnav_core.kernels import B1, B1W, B2, F1, F2, F2W, F3
+from lcnav_core.chains import parent_id
+from lcnav_core.kernels import B1W, B2, B2W, F1, F1W, F2, F2W, F3, I1, I2
+from lcnav_core.kernels import call as _call
 from lcnav_core.kernels import helper as _helper
 from lcnav_core.kernels import kernel as _kernel
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 _pair = cast(Callable[..., Any], types.UniTuple)
 BoolArray = NDArray[np.bool_]
 
@@ -174,17 +179,17 @@ def cost_to_go(weight: FloatArray, gi: int, gj: int, field: FloatArray) -> None:
 
 
 @_helper
-def sight(distance: FloatArray, origin: FloatArray, cell_m: float, px: float, py: float,
+def sight(distance: FloatArray, ox: float, oy: float, cell_m: float, px: float, py: float,
           tx: float, ty: float, limit: float) -> bool:
     """Whether the straight line from (px, py) to (tx, ty) keeps `limit` from the obstacles
-    (cells off the grid count as free)."""
+    (cells off the grid, whose corner is (ox, oy), count as free)."""
     n = distance.shape[0]
     length = math.hypot(tx - px, ty - py)
     samples = int(length / (0.3 * cell_m)) + 1
     for m in range(1, samples + 1):
         f = m / samples
-        si = int((py + f * (ty - py) - origin[1]) / cell_m)
-        sj = int((px + f * (tx - px) - origin[0]) / cell_m)
+        si = int((py + f * (ty - py) - oy) / cell_m)
+        sj = int((px + f * (tx - px) - ox) / cell_m)
         if si < 0 or sj < 0 or si >= n or sj >= n:
             continue
         if distance[si, sj] < limit:
@@ -192,20 +197,19 @@ def sight(distance: FloatArray, origin: FloatArray, cell_m: float, px: float, py
     return True
 
 
-@_kernel(_pair(types.float64, 2)(F2, F2, F1, types.float64, F1, F1, types.int64, types.float64))
-def aim_point(field: FloatArray, distance: FloatArray, origin: FloatArray, cell_m: float,
-              p: FloatArray, goal: FloatArray, steps: int, clear_m: float) -> tuple[float, float]:
-    """The point the robot at p (2,) aims at: the farthest of the first `steps` cells of the
-    cost-to-go's descent from p's cell that p sees in a straight line keeping as far from
-    the obstacles as the path up to it does (or clear_m), or the goal (2,) itself when p
-    sees it clear by clear_m or once the descent reaches the goal's cell and p sees it."""
+@_helper
+def _aim(field: FloatArray, distance: FloatArray, ox: float, oy: float, cell_m: float,
+         px: float, py: float, gx: float, gy: float, steps: int,
+         clear_m: float) -> tuple[float, float]:
+    """aim_point's rule (the grid's corner (ox, oy), the robot at (px, py), the goal at
+    (gx, gy)): the one implementation, for a robot alone and in a batch."""
     n = field.shape[0]
     # The goal in a straight line clear by clear_m: the goal itself (a cell's centre on the
     # descent jumps by a cell as the robot moves, and each jump is a jump of theta_d).
-    if sight(distance, origin, cell_m, p[0], p[1], goal[0], goal[1], clear_m):
-        return goal[0], goal[1]
-    ci = min(max(int((p[1] - origin[1]) / cell_m), 0), n - 1)
-    cj = min(max(int((p[0] - origin[0]) / cell_m), 0), n - 1)
+    if sight(distance, ox, oy, cell_m, px, py, gx, gy, clear_m):
+        return gx, gy
+    ci = min(max(int((py - oy) / cell_m), 0), n - 1)
+    cj = min(max(int((px - ox) / cell_m), 0), n - 1)
     path_i = np.empty(steps + 1, dtype=np.int64)
     path_j = np.empty(steps + 1, dtype=np.int64)
     path_w = np.empty(steps + 1)
@@ -230,31 +234,40 @@ def aim_point(field: FloatArray, distance: FloatArray, origin: FloatArray, cell_
         at_goal = best == 0.0
     for k in range(count - 1, 0, -1):
         if k == count - 1 and at_goal:
-            tx, ty = goal[0], goal[1]
+            tx, ty = gx, gy
         else:
-            tx = origin[0] + (path_j[k] + 0.5) * cell_m
-            ty = origin[1] + (path_i[k] + 0.5) * cell_m
-        if sight(distance, origin, cell_m, p[0], p[1], tx, ty, min(path_w[k], clear_m)):
+            tx = ox + (path_j[k] + 0.5) * cell_m
+            ty = oy + (path_i[k] + 0.5) * cell_m
+        if sight(distance, ox, oy, cell_m, px, py, tx, ty, min(path_w[k], clear_m)):
             return tx, ty
     if count > 1:
-        return (origin[0] + (path_j[1] + 0.5) * cell_m, origin[1] + (path_i[1] + 0.5) * cell_m)
-    return goal[0], goal[1]
+        return ox + (path_j[1] + 0.5) * cell_m, oy + (path_i[1] + 0.5) * cell_m
+    return gx, gy
 
 
-@_kernel(types.boolean(F1, types.float64, F2, F1, types.boolean, F2, B1, types.float64,
-                        types.float64, types.float64, types.float64))
-def plan_stale(origin: FloatArray, cell_m: float, obstacles: FloatArray, plan_goal: FloatArray,
-               due: bool, ellipses: FloatArray, static: BoolArray, px: float, py: float,
-               gx: float, gy: float) -> bool:
-    """Whether a robot's plan (its grid's `origin` and `cell_m`, the obstacles (K, 5) and the
-    target it was made for) must be made again: the target (gx, gy) moved, the robot (px,
-    py) left the grid, or, when `due` (REPLAN_S since the plan), its static obstacles
-    (`ellipses` (M, 5) where `static` (M,)) changed in number or one by more than
-    _KEY_TOLERANCE_M. One compiled call per robot and tick: the numpy checks cost more than
-    the whole navigator step."""
-    if not (abs(plan_goal[0] - gx) <= 1e-9 and abs(plan_goal[1] - gy) <= 1e-9):
+@_kernel(_pair(types.float64, 2)(F2, F2, F1, types.float64, F1, F1, types.int64, types.float64))
+def aim_point(field: FloatArray, distance: FloatArray, origin: FloatArray, cell_m: float,
+              p: FloatArray, goal: FloatArray, steps: int, clear_m: float) -> tuple[float, float]:
+    """The point the robot at p (2,) aims at: the farthest of the first `steps` cells of the
+    cost-to-go's descent from p's cell that p sees in a straight line keeping as far from
+    the obstacles as the path up to it does (or clear_m), or the goal (2,) itself when p
+    sees it clear by clear_m or once the descent reaches the goal's cell and p sees it."""
+    return _aim(field, distance, origin[0], origin[1], cell_m, p[0], p[1], goal[0], goal[1],
+                steps, clear_m)
+
+
+@_helper
+def _stale(ox: float, oy: float, cell_m: float, obstacles: FloatArray, plan_gx: float,
+           plan_gy: float, due: bool, ellipses: FloatArray, static: BoolArray, px: float,
+           py: float, gx: float, gy: float) -> bool:
+    """Whether a robot's plan (its grid's corner (ox, oy) and `cell_m`, the obstacles (K, 5)
+    and the target (plan_gx, plan_gy) it was made for) must be made again: the target (gx,
+    gy) moved, the robot (px, py) left the grid, or, when `due` (REPLAN_S since the plan),
+    its static obstacles (`ellipses` (M, 5) where `static` (M,)) changed in number or one by
+    more than _KEY_TOLERANCE_M."""
+    if not (abs(plan_gx - gx) <= 1e-9 and abs(plan_gy - gy) <= 1e-9):
         return True
-    for inside in ((px - origin[0]) / cell_m, (py - origin[1]) / cell_m):
+    for inside in ((px - ox) / cell_m, (py - oy) / cell_m):
         if inside < 1.0 or inside > GRID_N - 1.0:
             return True
     if not due:
@@ -275,8 +288,79 @@ def plan_stale(origin: FloatArray, cell_m: float, obstacles: FloatArray, plan_go
 # Columns of PlanCache.trigger (engage_rows' state per robot).
 T_ENGAGED, T_GOAL_X, T_GOAL_Y, T_NEAREST, T_STUCK, T_AIM_X, T_AIM_Y = range(7)
 N_TRIGGER = 7
-# engage_rows' parameters, in this order.
+# The plan's parameters (engage_rows reads the first six), in this order: engage_rows'
+# (the ellipses of influence's growth, the gap under which obstacles are one, how many on
+# the way engage, the way's reach, the stuck time, the tick) and plan_tick's (the speed up to
+# which an obstacle is static, the look-ahead, the clearance the aim's sight line keeps).
 E_INFLUENCE, E_GROUP_GAP, E_COUNT, E_REACH, E_STUCK, E_DT = range(6)
+E_STATIC_SPEED, E_LOOKAHEAD, E_CLEAR = range(6, 9)
+N_PLAN_PARAMS = 9
+
+
+@_helper
+def _engage(r: int, pose: FloatArray, target: FloatArray, ellipses: FloatArray,
+            static: BoolArray, prm: FloatArray, trigger: FloatArray, new_trigger: FloatArray,
+            planned: BoolArray, hit: IntArray) -> bool:
+    """engage_rows for robot r (`hit` (>= prm[E_COUNT]) its scratch): whether it plans."""
+    influence_m, group_gap_m, reach_m, stuck_limit_s = (
+        prm[E_INFLUENCE], prm[E_GROUP_GAP], prm[E_REACH], prm[E_STUCK])
+    count = int(prm[E_COUNT])
+    px, py, gx, gy = pose[r, 0], pose[r, 1], target[r, 0], target[r, 1]
+    old = trigger[r]
+    same = abs(old[T_GOAL_X] - gx) <= 1e-9 and abs(old[T_GOAL_Y] - gy) <= 1e-9
+    d = math.hypot(gx - px, gy - py)
+    if same:
+        best, stuck, on = old[T_NEAREST], old[T_STUCK], old[T_ENGAGED] > 0.0
+    else:
+        best, stuck, on = math.inf, 0.0, False
+    if d < best - PROGRESS_M:
+        best, stuck = d, 0.0
+    else:
+        stuck += prm[E_DT]
+    known = False
+    hits = 0
+    # The way's first reach_m: the obstacles that block it now, not at the far end.
+    f = 1.0 if reach_m <= 0.0 or d <= reach_m else reach_m / d
+    ex, ey = px + f * (gx - px), py + f * (gy - py)
+    for j in range(static.shape[1]):
+        if not static[r, j]:
+            continue
+        known = True
+        if on or count <= 0 or hits >= count:
+            continue
+        h, k, a, b, om = ellipses[r, j]
+        a, b = a + influence_m, b + influence_m
+        c, s = math.cos(om), math.sin(om)
+        # The segment in the frame where the ellipse of influence is the unit circle.
+        x0, y0 = (c * (px - h) + s * (py - k)) / a, (-s * (px - h) + c * (py - k)) / b
+        x1, y1 = (c * (ex - h) + s * (ey - k)) / a, (-s * (ex - h) + c * (ey - k)) / b
+        dx, dy = x1 - x0, y1 - y0
+        length2 = dx * dx + dy * dy
+        t = 0.0 if length2 <= 0.0 else min(max(-(x0 * dx + y0 * dy) / length2, 0.0), 1.0)
+        if (x0 + t * dx) ** 2 + (y0 + t * dy) ** 2 > 1.0:
+            continue
+        # Obstacles nearer each other than group_gap_m are one (the navigator's groups,
+        # one limit cycle): their surfaces' distance, at most that of the enclosing discs.
+        alone = True
+        for q in range(hits):
+            o = hit[q]
+            gap = (math.hypot(h - ellipses[r, o, 0], k - ellipses[r, o, 1])
+                   - max(ellipses[r, j, 2], ellipses[r, j, 3])
+                   - max(ellipses[r, o, 2], ellipses[r, o, 3]))
+            alone = alone and gap >= group_gap_m
+        if alone:
+            hit[hits] = j
+            hits += 1
+    if known and not on:
+        on = (count > 0 and hits >= count) or (stuck_limit_s > 0.0 and stuck >= stuck_limit_s)
+    new = new_trigger[r]
+    new[T_ENGAGED] = 1.0 if on else 0.0
+    new[T_GOAL_X], new[T_GOAL_Y], new[T_NEAREST], new[T_STUCK] = gx, gy, best, stuck
+    planned[r] = planned[r] or on
+    # A robot that does not plan on this tick forgets its last aim.
+    new[T_AIM_X], new[T_AIM_Y] = ((old[T_AIM_X], old[T_AIM_Y]) if planned[r]
+                                  else (math.nan, math.nan))
+    return bool(planned[r])
 
 
 @_kernel(types.boolean(F2, F2, F3, B2, F1, F2, F2W, B1W))
@@ -292,77 +376,163 @@ def engage_rows(pose: FloatArray, target: FloatArray, ellipses: FloatArray,
     (axes + prm[E_INFLUENCE]) of at least prm[E_COUNT] of them (0: never; obstacles nearer
     each other than prm[E_GROUP_GAP] count as one), or when it has not come PROGRESS_M
     nearer the target for prm[E_STUCK] s (0: never; T_NEAREST is the nearest it has been,
-    T_STUCK the time since). One compiled call with few arguments: a call's cost grows with
-    them. Whether any robot plans."""
-    influence_m, group_gap_m, reach_m, stuck_limit_s = (
-        prm[E_INFLUENCE], prm[E_GROUP_GAP], prm[E_REACH], prm[E_STUCK])
-    count = int(prm[E_COUNT])
-    hit = np.empty(max(count, 1), dtype=np.int64)
+    T_STUCK the time since). Whether any robot plans. (The navigator runs this inside
+    plan_tick.)"""
+    hit = np.empty(max(int(prm[E_COUNT]), 1), dtype=np.int64)
     anyone = False
     for r in range(pose.shape[0]):
-        px, py, gx, gy = pose[r, 0], pose[r, 1], target[r, 0], target[r, 1]
-        old = trigger[r]
-        same = abs(old[T_GOAL_X] - gx) <= 1e-9 and abs(old[T_GOAL_Y] - gy) <= 1e-9
-        d = math.hypot(gx - px, gy - py)
-        if same:
-            best, stuck, on = old[T_NEAREST], old[T_STUCK], old[T_ENGAGED] > 0.0
-        else:
-            best, stuck, on = math.inf, 0.0, False
-        if d < best - PROGRESS_M:
-            best, stuck = d, 0.0
-        else:
-            stuck += prm[E_DT]
-        known = False
-        hits = 0
-        # The way's first reach_m: the obstacles that block it now, not at the far end.
-        f = 1.0 if reach_m <= 0.0 or d <= reach_m else reach_m / d
-        ex, ey = px + f * (gx - px), py + f * (gy - py)
-        for j in range(static.shape[1]):
-            if not static[r, j]:
-                continue
-            known = True
-            if on or count <= 0 or hits >= count:
-                continue
-            h, k, a, b, om = ellipses[r, j]
-            a, b = a + influence_m, b + influence_m
-            c, s = math.cos(om), math.sin(om)
-            # The segment in the frame where the ellipse of influence is the unit circle.
-            x0, y0 = (c * (px - h) + s * (py - k)) / a, (-s * (px - h) + c * (py - k)) / b
-            x1, y1 = (c * (ex - h) + s * (ey - k)) / a, (-s * (ex - h) + c * (ey - k)) / b
-            dx, dy = x1 - x0, y1 - y0
-            length2 = dx * dx + dy * dy
-            t = 0.0 if length2 <= 0.0 else min(max(-(x0 * dx + y0 * dy) / length2, 0.0), 1.0)
-            if (x0 + t * dx) ** 2 + (y0 + t * dy) ** 2 > 1.0:
-                continue
-            # Obstacles nearer each other than group_gap_m are one (the navigator's groups,
-            # one limit cycle): their surfaces' distance, at most that of the enclosing discs.
-            alone = True
-            for q in range(hits):
-                o = hit[q]
-                gap = (math.hypot(h - ellipses[r, o, 0], k - ellipses[r, o, 1])
-                       - max(ellipses[r, j, 2], ellipses[r, j, 3])
-                       - max(ellipses[r, o, 2], ellipses[r, o, 3]))
-                alone = alone and gap >= group_gap_m
-            if alone:
-                hit[hits] = j
-                hits += 1
-        if known and not on:
-            on = (count > 0 and hits >= count) or (stuck_limit_s > 0.0 and stuck >= stuck_limit_s)
-        new = new_trigger[r]
-        new[T_ENGAGED] = 1.0 if on else 0.0
-        new[T_GOAL_X], new[T_GOAL_Y], new[T_NEAREST], new[T_STUCK] = gx, gy, best, stuck
-        planned[r] = planned[r] or on
-        # A robot that does not plan on this tick forgets its last aim.
-        new[T_AIM_X], new[T_AIM_Y] = ((old[T_AIM_X], old[T_AIM_Y]) if planned[r]
-                                      else (math.nan, math.nan))
-        anyone = anyone or planned[r]
+        on = _engage(r, pose, target, ellipses, static, prm, trigger, new_trigger, planned, hit)
+        anyone = anyone or on
     return anyone
+
+
+# Where the compiled code finds each robot's grid: the numbers of PlanCache.grid_table
+# (B, N_GRID) and the addresses of its arrays in PlanCache.grid_address (B, N_ADDRESS; 0: no
+# plan yet).
+G_ORIGIN_X, G_ORIGIN_Y, G_CELL, G_GOAL_X, G_GOAL_Y, G_COUNT = range(6)
+N_GRID = 6
+A_DISTANCE, A_FIELD, A_OBSTACLES = range(3)
+N_ADDRESS = 3
+
+
+def _pointer_typing(typingctx: Any, address: Any) -> Any:
+    """The float64 pointer at an integer address (compiled code only: `_pointer`)."""
+    signature = _cpointer(types.float64)(types.int64)
+
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        return builder.inttoptr(args[0], context.get_value_type(sig.return_type))
+
+    return signature, codegen
+
+
+_cpointer = cast(Callable[..., Any], types.CPointer)
+_pointer = cast(Callable[[int], Any], intrinsic(_pointer_typing))
+
+
+@_helper
+def _square(address: int) -> FloatArray:
+    """The C-contiguous float64 (GRID_N, GRID_N) array at `address` (a grid's distance or
+    cost-to-go)."""
+    square: FloatArray = carray(_pointer(address), (GRID_N, GRID_N))
+    return square
+
+
+@_helper
+def _obstacles(address: int, count: int) -> FloatArray:
+    """The C-contiguous float64 (count, 5) array at `address` (a grid's obstacles)."""
+    obstacles: FloatArray = carray(_pointer(address), (count, 5))
+    return obstacles
+
+
+@_helper
+def _stale_row(r: int, age_s: float, ellipses: FloatArray, static: BoolArray, px: float,
+               py: float, gx: float, gy: float, table: FloatArray, address: IntArray) -> bool:
+    """Whether robot r's plan must be made again (none yet, or `_stale`), its age being
+    age_s."""
+    if address[r, A_DISTANCE] == 0:
+        return True
+    obstacles = _obstacles(address[r, A_OBSTACLES], int(table[r, G_COUNT]))
+    return _stale(table[r, G_ORIGIN_X], table[r, G_ORIGIN_Y], table[r, G_CELL], obstacles,
+                  table[r, G_GOAL_X], table[r, G_GOAL_Y], age_s >= REPLAN_S - 1e-9,
+                  ellipses[r], static[r], px, py, gx, gy)
+
+
+@_helper
+def _follow(r: int, px: float, py: float, gx: float, gy: float, prm: FloatArray,
+            table: FloatArray, address: IntArray, trigger: FloatArray, aim: FloatArray) -> None:
+    """Robot r's aim into aim[r, :2]: aim_point on its grid, after a first-order lag of
+    AIM_TAU_S from the aim of its last tick (trigger's T_AIM_X, T_AIM_Y, NaN: it did not
+    plan, and then aims at once), which it replaces in `trigger`."""
+    cell = table[r, G_CELL]
+    steps = max(1, math.ceil(prm[E_LOOKAHEAD] / cell))
+    x, y = _aim(_square(address[r, A_FIELD]), _square(address[r, A_DISTANCE]),
+                table[r, G_ORIGIN_X], table[r, G_ORIGIN_Y], cell, px, py, gx, gy, steps,
+                prm[E_CLEAR])
+    bx, by = trigger[r, T_AIM_X], trigger[r, T_AIM_Y]
+    if bx == bx:  # planned last tick (not NaN)
+        gain = min(1.0, prm[E_DT] / AIM_TAU_S)
+        x, y = bx + gain * (x - bx), by + gain * (y - by)
+    aim[r, 0], aim[r, 1] = x, y
+    trigger[r, T_AIM_X], trigger[r, T_AIM_Y] = x, y
+
+
+@_kernel(types.int64(B2, I2, F3, F2, F2, F3, F1, F2, F1, F2, I2, F2W, F1W, B1W, B2W, B1W, F2W))
+def plan_tick(valid: BoolArray, ids: IntArray, velocity: FloatArray, pose: FloatArray,
+              target: FloatArray, ellipses: FloatArray, prm: FloatArray, trigger: FloatArray,
+              age_s: FloatArray, table: FloatArray, address: IntArray, new_trigger: FloatArray,
+              new_age_s: FloatArray, planned: BoolArray, static: BoolArray, stale: BoolArray,
+              aim: FloatArray) -> int:
+    """One tick of the plans for a batch (B robots, M obstacles), one compiled call (the
+    navigator's, before its kernel): which robots plan into `planned` (B,) (those that know
+    a chain's link among the `valid` obstacles' `ids` (B, M), and those engage_rows engages),
+    their static obstacles (speed from `velocity` (B, M, 2) at most prm[E_STATIC_SPEED]) into
+    `static` (B, M), the trigger's next state into `new_trigger`, the plans' ages (only the
+    planning robots age: a robot's plan must not depend on its batch) into `new_age_s`, and
+    `aim` (B, >= 2): the target (B, >= 2) where the robot does not plan, else `_follow`'s
+    aim on its grid (`table`, `address`: PlanCache's). A planning robot whose plan is stale
+    (`_stale_row`: none yet, target moved, off its grid, obstacles changed and REPLAN_S
+    since) is marked in `stale` (B,) and left for the caller to plan again (rebuild_plans)
+    and aim (aim_rows). The number of stale robots, or -1 when no robot plans."""
+    hit = np.empty(max(int(prm[E_COUNT]), 1), dtype=np.int64)
+    anyone = False
+    count = 0
+    for r in range(valid.shape[0]):
+        links = False
+        for j in range(valid.shape[1]):
+            static[r, j] = valid[r, j] and math.hypot(velocity[r, j, 0],
+                                                      velocity[r, j, 1]) <= prm[E_STATIC_SPEED]
+            if valid[r, j] and parent_id(ids[r, j]) != ids[r, j]:
+                links = True
+        planned[r] = links
+        on = _engage(r, pose, target, ellipses, static, prm, trigger, new_trigger, planned, hit)
+        anyone = anyone or on
+        for q in range(target.shape[1]):
+            aim[r, q] = target[r, q]
+        new_age_s[r] = age_s[r]
+        stale[r] = False
+        if not on:
+            continue
+        new_age_s[r] = age_s[r] + prm[E_DT]
+        px, py, gx, gy = pose[r, 0], pose[r, 1], target[r, 0], target[r, 1]
+        if _stale_row(r, new_age_s[r], ellipses, static, px, py, gx, gy, table, address):
+            stale[r] = True
+            count += 1
+            continue
+        _follow(r, px, py, gx, gy, prm, table, address, new_trigger, aim)
+    return count if anyone else -1
+
+
+@_kernel(types.void(I1, F2, F2, F1, F2, I2, F2W, F2W))
+def aim_rows(rows: IntArray, pose: FloatArray, target: FloatArray, prm: FloatArray,
+             table: FloatArray, address: IntArray, trigger: FloatArray, aim: FloatArray) -> None:
+    """`_follow` for each robot of `rows` that has a plan, from `pose` (B, >= 2) to `target`
+    (B, >= 2), into `aim` (B, >= 2) and `trigger`."""
+    for r in rows:
+        if address[r, A_DISTANCE] != 0:
+            _follow(r, pose[r, 0], pose[r, 1], target[r, 0], target[r, 1], prm, table,
+                    address, trigger, aim)
+
+
+@_kernel(types.void(I1, F1, types.float64, F3, B2, F2, F2, F2, I2, F1W, B1W))
+def age_rows(rows: IntArray, age_s: FloatArray, dt_s: float, ellipses: FloatArray,
+             static: BoolArray, p: FloatArray, goal: FloatArray, table: FloatArray,
+             address: IntArray, new_age_s: FloatArray, stale: BoolArray) -> None:
+    """update_plans' compiled part: the ages one tick (dt_s) later (only `rows` age) into
+    `new_age_s`, and which of `rows` must plan again (`_stale_row`) into `stale` (B,)."""
+    for r in range(age_s.shape[0]):
+        new_age_s[r] = age_s[r]
+        stale[r] = False
+    for r in rows:
+        new_age_s[r] = age_s[r] + dt_s
+        stale[r] = _stale_row(r, new_age_s[r], ellipses, static, p[r, 0], p[r, 1], goal[r, 0],
+                              goal[r, 1], table, address)
 
 
 class Grid(NamedTuple):
     """One robot's plan: the grid's corner `origin` (2,) and `cell_m`, the distance from
     each cell to the obstacles and the cost-to-go (N, N), and the static obstacles (K, 5) and
-    the target (2,) it was made for."""
+    the target (2,) it was made for (all C-contiguous float64: the compiled code reads them
+    where they are)."""
 
     origin: FloatArray
     cell_m: float
@@ -372,28 +542,84 @@ class Grid(NamedTuple):
     goal: FloatArray
 
 
+def _grid_row(grid: Grid) -> tuple[list[float], list[int]]:
+    """A grid's row of PlanCache.grid_table and of grid_address (its arrays' addresses: each
+    checked to be what the compiled code reads there)."""
+    square, obstacles = (GRID_N, GRID_N), grid.obstacles
+    for name, array, shape in (("distance", grid.distance, square), ("field", grid.field, square),
+                               ("obstacles", obstacles, (obstacles.shape[0], 5))):
+        if not (array.dtype == np.float64 and array.flags.c_contiguous and array.shape == shape):
+            raise ValueError(f"plan.Grid.{name} must be a C-contiguous float64 array of shape "
+                             f"{shape}, got {array.dtype} {array.shape}: make grids with "
+                             "update_plans")
+    return ([float(grid.origin[0]), float(grid.origin[1]), grid.cell_m, float(grid.goal[0]),
+             float(grid.goal[1]), float(obstacles.shape[0])],
+            [grid.distance.ctypes.data, grid.field.ctypes.data, obstacles.ctypes.data])
+
+
 @dataclass(frozen=True)
 class PlanCache:
     """Per robot (B rows): the time since its plan was made (`age_s` (B,)) and the plan
     (`grids`, None before the first). Rows are kept as a tuple so that a new plan replaces
     one row without copying the rest, and each row's key is its own obstacles (a batch's
-    padding changes with the other robots' obstacle counts; a robot's plan must not)."""
+    padding changes with the other robots' obstacle counts; a robot's plan must not).
+
+    The compiled code (plan_tick, aim_rows) reads each grid where its arrays are:
+    `grid_table` (B, N_GRID) holds each grid's numbers and `grid_address` (B, N_ADDRESS) the
+    addresses of its arrays, both derived from `grids` (never passed in: __post_init__,
+    take and the pickle and copy protocols make them again from the grids this cache
+    holds, which keeps those arrays alive as long as the addresses are read). A cache's
+    arrays are never written once another tick's cache holds them: every tick makes its
+    own trigger and ages, and a new plan copies the table and addresses before it changes
+    its rows; the grids' arrays are written only while the plan is made."""
 
     age_s: FloatArray
     grids: tuple[Grid | None, ...]
     trigger: FloatArray  # (B, N_TRIGGER) engage_rows' state (T_* columns): engaged, the
     # target it is for, the nearest it came, the time since, and the aim of the last tick
     # (NaN: it did not plan)
+    grid_table: FloatArray = field(init=False, repr=False)
+    grid_address: IntArray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        table, address = np.zeros((len(self.grids), N_GRID)), np.zeros(
+            (len(self.grids), N_ADDRESS), dtype=np.int64)
+        for r, grid in enumerate(self.grids):
+            if grid is not None:
+                table[r], address[r] = _grid_row(grid)
+        object.__setattr__(self, "grid_table", table)
+        object.__setattr__(self, "grid_address", address)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # A copy or an unpickled cache holds other arrays: its addresses are made again.
+        return PlanCache, (self.age_s, self.grids, self.trigger)
+
+    @staticmethod
+    def _of(age_s: FloatArray, grids: tuple[Grid | None, ...], trigger: FloatArray,
+            table: FloatArray, address: IntArray) -> PlanCache:
+        """A cache without __init__ (no pass over the grids): only with the table and
+        addresses of these very grids (a cache's own, or ones rebuild_plans updated)."""
+        cache = object.__new__(PlanCache)
+        cache.__dict__.update(age_s=age_s, grids=grids, trigger=trigger, grid_table=table,
+                              grid_address=address)
+        return cache
 
     @staticmethod
     def empty(batch: int) -> PlanCache:
         trigger = np.zeros((batch, N_TRIGGER))
         trigger[:, [T_GOAL_X, T_GOAL_Y, T_AIM_X, T_AIM_Y]] = np.nan
-        return PlanCache(np.zeros(batch), (None,) * batch, trigger)
+        return PlanCache._of(np.zeros(batch), (None,) * batch, trigger,
+                             np.zeros((batch, N_GRID)), np.zeros((batch, N_ADDRESS), np.int64))
+
+    def with_state(self, age_s: FloatArray, trigger: FloatArray) -> PlanCache:
+        """This cache's plans with another tick's ages and trigger."""
+        return PlanCache._of(age_s, self.grids, trigger, self.grid_table, self.grid_address)
 
     def take(self, index: NDArray[np.int64]) -> PlanCache:
-        return PlanCache(self.age_s[index], tuple(self.grids[i] for i in np.asarray(index)),
-                         self.trigger[index])
+        grids = self.grids
+        taken = tuple([grids[i] for i in np.asarray(index).tolist()])
+        return PlanCache._of(self.age_s[index], taken, self.trigger[index],
+                             self.grid_table[index], self.grid_address[index])
 
 
 def _grid_for(static: FloatArray, p: FloatArray, goal: FloatArray, cell_m: float,
@@ -411,42 +637,52 @@ def _grid_for(static: FloatArray, p: FloatArray, goal: FloatArray, cell_m: float
     return centre - 0.5 * GRID_N * cell, cell
 
 
+def rebuild_plans(cache: PlanCache, rows: NDArray[np.int64], ellipses: FloatArray,
+                  static: BoolArray, p: FloatArray, goal: FloatArray, cell_m: float,
+                  core_m: float, soft_m: float) -> PlanCache:
+    """The cache with the plans of `rows` made again (age 0) for their static obstacles
+    (`ellipses` (B, M, 5) where `static` (B, M)), from p (B, >= 2) to goal (B, >= 2): the
+    grid round them (_grid_for), its distances and weights (rasterise) and the cost-to-go
+    from the goal (cost_to_go)."""
+    age, grids = cache.age_s.copy(), list(cache.grids)
+    table, address = cache.grid_table.copy(), cache.grid_address.copy()
+    for r in np.asarray(rows).tolist():
+        obstacles = np.ascontiguousarray(ellipses[r][static[r]], dtype=np.float64)
+        here = np.array(p[r, :2], dtype=np.float64)
+        there = np.array(goal[r, :2], dtype=np.float64)
+        origin, cell = _grid_for(obstacles, here, there, cell_m, soft_m)
+        distance, weight = np.empty((GRID_N, GRID_N)), np.empty((GRID_N, GRID_N))
+        rasterise(obstacles, origin, cell, core_m, soft_m, distance, weight)
+        field_ = np.empty((GRID_N, GRID_N))
+        gi = min(max(int((there[1] - origin[1]) / cell), 0), GRID_N - 1)
+        gj = min(max(int((there[0] - origin[0]) / cell), 0), GRID_N - 1)
+        cost_to_go(weight, gi, gj, field_)
+        grid = Grid(origin, cell, distance, field_, obstacles, there)
+        grids[r] = grid
+        table[r], address[r] = _grid_row(grid)
+        age[r] = 0.0
+    return PlanCache._of(age, tuple(grids), cache.trigger, table, address)
+
+
 def update_plans(cache: PlanCache, rows: NDArray[np.int64], ellipses: FloatArray,
                  static: BoolArray, p: FloatArray, goal: FloatArray, cell_m: float,
                  core_m: float, soft_m: float, dt_s: float) -> PlanCache:
     """The cache one tick (dt_s) later, with the plans of `rows` made again where there is
     none, the target moved or the robot left its grid, and, at most every REPLAN_S, where
     their static obstacles (`ellipses` (B, M, 5) where `static` (B, M)) changed (in number,
-    or one by more than _KEY_TOLERANCE_M)."""
-    # Only the planning rows age: a robot's plan must not depend on what else is in its batch.
-    age = cache.age_s.copy()
-    age[rows] += dt_s
-    grids = list(cache.grids)
-    ellipses = np.ascontiguousarray(ellipses, dtype=np.float64)
-    static = np.ascontiguousarray(static, dtype=bool)
-    for r in rows:
-        grid = grids[r]
-        if grid is not None and not plan_stale(
-                grid.origin, grid.cell_m, grid.obstacles, grid.goal,
-                bool(age[r] >= REPLAN_S - 1e-9), ellipses[r], static[r], float(p[r, 0]),
-                float(p[r, 1]), float(goal[r, 0]), float(goal[r, 1])):
-            continue
-        obstacles = np.ascontiguousarray(ellipses[r][static[r]], dtype=np.float64)
-        origin, cell = _grid_for(obstacles, p[r], goal[r], cell_m, soft_m)
-        distance, weight = np.empty((GRID_N, GRID_N)), np.empty((GRID_N, GRID_N))
-        rasterise(obstacles, origin, cell, core_m, soft_m, distance, weight)
-        field = np.empty((GRID_N, GRID_N))
-        gi = min(max(int((goal[r, 1] - origin[1]) / cell), 0), GRID_N - 1)
-        gj = min(max(int((goal[r, 0] - origin[0]) / cell), 0), GRID_N - 1)
-        cost_to_go(weight, gi, gj, field)
-        grids[r] = Grid(origin, cell, distance, field, obstacles, goal[r].copy())
-        age[r] = 0.0
-    return PlanCache(age, tuple(grids), cache.trigger)
+    or one by more than _KEY_TOLERANCE_M). (The navigator does this inside plan_tick.)"""
+    batch = cache.age_s.shape[0]
+    age, stale = np.empty(batch), np.empty(batch, dtype=bool)
+    rows = np.asarray(rows, dtype=np.int64)
+    _call(age_rows, rows, cache.age_s, dt_s, ellipses, static, p, goal, cache.grid_table,
+          cache.grid_address, age, stale)
+    return rebuild_plans(cache.with_state(age, cache.trigger), np.nonzero(stale)[0], ellipses,
+                         static, p, goal, cell_m, core_m, soft_m)
 
 
 def aim_points(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: FloatArray,
                lookahead_m: float, clear_m: float) -> FloatArray:
-    """The aim point (B, 2) of each robot of `rows` (others: their goal)."""
+    """The aim point (B, 2) of each robot of `rows` (others: their goal), without the lag."""
     out = np.array(goal, dtype=np.float64, copy=True)
     # Contiguous once, so that each row is a view rather than a copy per robot.
     p, goal = np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(goal, np.float64)
@@ -466,21 +702,11 @@ def follow_aims(cache: PlanCache, rows: NDArray[np.int64], p: FloatArray, goal: 
     first-order lag of AIM_TAU_S (a robot that starts planning aims at once), remembered in
     the cache's trigger (T_AIM_X, T_AIM_Y: written in place, the cache being this tick's
     own). The path's aim still jumps where the point it sees changes (a corner comes into
-    view): theta_d would jump with it, and w by K_p times that."""
+    view): theta_d would jump with it, and w by K_p times that. (The navigator does this
+    inside plan_tick.)"""
     out = np.array(goal, dtype=np.float64, copy=True)
-    p, goal = np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(goal, np.float64)
-    gain = min(1.0, dt_s / AIM_TAU_S)
-    memory = cache.trigger
-    for r in rows:
-        grid = cache.grids[r]
-        if grid is None:
-            continue
-        steps = max(1, math.ceil(lookahead_m / grid.cell_m))
-        x, y = aim_point(grid.field, grid.distance, grid.origin, grid.cell_m, p[r], goal[r],
-                         steps, clear_m)
-        bx, by = memory[r, T_AIM_X], memory[r, T_AIM_Y]
-        if bx == bx:  # planned last tick (not NaN)
-            x, y = bx + gain * (x - bx), by + gain * (y - by)
-        out[r, 0], out[r, 1] = x, y
-        memory[r, T_AIM_X], memory[r, T_AIM_Y] = x, y
+    prm = np.zeros(N_PLAN_PARAMS)
+    prm[[E_LOOKAHEAD, E_CLEAR, E_DT]] = lookahead_m, clear_m, dt_s
+    _call(aim_rows, np.asarray(rows, dtype=np.int64), p, goal, prm, cache.grid_table,
+          cache.grid_address, cache.trigger, out)
     return out

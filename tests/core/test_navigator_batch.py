@@ -18,10 +18,11 @@ FAMILIES = ("random", "clutter", "walls", "movers", "narrow", "near-target")
 
 def _same(a: object, b: object) -> bool:
     """Bit for bit: equal values and dtypes (nan equal to nan), through the caches' nested
-    dataclasses and tuples (a plan's grid is a NamedTuple, None before the first)."""
+    dataclasses and tuples (a plan's grid is a NamedTuple, None before the first); fields
+    out of the comparison (compare=False: where a plan's arrays are in memory) skipped."""
     if dataclasses.is_dataclass(a) and dataclasses.is_dataclass(b):
         return all(_same(getattr(a, f.name), getattr(b, f.name))
-                   for f in dataclasses.fields(a))
+                   for f in dataclasses.fields(a) if f.compare)
     if a is None or b is None:
         return a is b
     if isinstance(a, tuple) and isinstance(b, tuple):

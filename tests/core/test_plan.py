@@ -4,8 +4,10 @@ and whole runs through a barrier's opening, a corridor and out of a U."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
+import pickle
 from typing import Any
 
 import numpy as np
@@ -14,7 +16,7 @@ import pytest
 from lcnav_core.chains import parent_ids, point_links
 from lcnav_core.errors import LcnavInputError
 from lcnav_core.geometry import ellipse_level
-from lcnav_core.navigator import NavigatorParams
+from lcnav_core.navigator import NavigatorParams, NavigatorState, navigator_step
 from lcnav_core.plan import (
     E_COUNT,
     E_DT,
@@ -40,7 +42,8 @@ from lcnav_core.plan import (
     update_plans,
 )
 from lcnav_core.scenario import Scenario, scenario_from_mapping
-from lcnav_core.sim import run_one
+from lcnav_core.sim import build_world, run_one
+from lcnav_core.world_tick import TickCommands, world_reset, world_tick
 
 
 def test_the_cost_to_go_of_a_free_grid_is_the_octile_distance() -> None:
@@ -383,3 +386,87 @@ def test_the_trigger_s_count_is_a_whole_number() -> None:
     for bad in (2.5, -1, True):
         with pytest.raises(LcnavInputError, match="plan_blocked_count must be a whole number"):
             NavigatorParams(plan_blocked_count=bad)  # type: ignore[arg-type]
+
+
+def _arrays(cache: PlanCache, addresses: bool = True) -> list[np.ndarray]:
+    """Copies of every array a plan cache holds (its grids' too; where they are in memory
+    unless `addresses` is False)."""
+    out = [cache.age_s.copy(), cache.trigger.copy(), cache.grid_table.copy()]
+    out += [cache.grid_address.copy()] if addresses else []
+    for grid in cache.grids:
+        if grid is not None:
+            out += [np.array(a, copy=True) for a in grid if isinstance(a, np.ndarray)]
+    return out
+
+
+def _equal(a: list[np.ndarray], b: list[np.ndarray]) -> bool:
+    return len(a) == len(b) and all(
+        x.shape == y.shape and bool(np.all((x == y) | ((x != x) & (y != y))))
+        for x, y in zip(a, b, strict=True))
+
+
+def test_a_step_leaves_the_state_it_was_given_as_it_was() -> None:
+    """Through the barrier's scene, plans made and made again: stepping a state twice gives
+    the same result, and the state stepped from (its plan's ages, trigger, table, addresses
+    and grids) is unchanged after both steps; the plans were made again on the way."""
+    s = boxed(barrier((8.7, 10.0)), start=(2.0, 2.0, 0.0), target=(2.0, 10.0))
+    params = s.navigator
+    world = build_world([s], params.chain_link_m)
+    rngs = [np.random.default_rng(0)]
+    world_state, obs = world_reset(world, rngs)
+    state = NavigatorState.initial(1)
+    made = set()
+    for _ in range(300):
+        if world_state.ended_now[0]:
+            break
+        seen = obs.truth_view(world)
+        before = _arrays(state.plan)
+        command, new, trace = navigator_step(state, world_state.pose, seen, world.targets,
+                                             params)
+        again = navigator_step(state, world_state.pose, seen, world.targets, params)
+        assert np.array_equal(command, again[0])
+        assert _equal(_arrays(new.plan, False), _arrays(again[1].plan, False))
+        assert _equal(before, _arrays(state.plan))
+        state = new
+        made |= {id(g) for g in state.plan.grids if g is not None}
+        world_state, obs = world_tick(world, world_state,
+                                      TickCommands.from_trace(command, trace), rngs)
+    assert len(made) >= 2, made
+
+
+def test_a_copied_or_unpickled_cache_reads_its_own_grids() -> None:
+    """The compiled code reads a grid where its arrays are: a copy, a deep copy and an
+    unpickled cache hold the addresses of their own arrays (never the original's), and aim
+    as the original does after it is gone."""
+    wall = wall_links(-5.0, 3.0, 0.0)
+    p, goal = np.array([[0.0, -3.0]]), np.array([[0.0, 3.0]])
+    rows = np.array([0])
+    cache = update_plans(PlanCache.empty(1), rows, wall[None], np.ones((1, len(wall)), bool),
+                         p, goal, 0.15, 0.3, 0.6, 0.05)
+    grid = cache.grids[0]
+    assert grid is not None
+    assert cache.grid_address[0].tolist() == [
+        grid.distance.ctypes.data, grid.field.ctypes.data, grid.obstacles.ctypes.data]
+    assert cache.grid_table[0].tolist() == [*grid.origin, grid.cell_m, *grid.goal, len(wall)]
+    aim = follow_aims(cache, rows, p, goal, 2.5, 0.4, 0.05)
+    assert aim[0, 0] > 0.5  # round the wall's open end (the test above)
+    copies = [copy.copy(cache), copy.deepcopy(cache), pickle.loads(pickle.dumps(cache))]
+    for other in copies[1:]:
+        held = other.grids[0]
+        assert held is not None and held.distance is not grid.distance
+        assert other.grid_address[0, 0] == held.distance.ctypes.data
+    del cache, grid
+    for other in copies:
+        other.trigger[0, [T_AIM_X, T_AIM_Y]] = np.nan  # aim at once, as the first time
+        assert np.array_equal(follow_aims(other, rows, p, goal, 2.5, 0.4, 0.05), aim)
+
+
+def test_a_grid_the_compiled_code_cannot_read_is_refused() -> None:
+    wall = wall_links(-5.0, 3.0, 0.0)
+    grid = update_plans(PlanCache.empty(1), np.array([0]), wall[None],
+                        np.ones((1, len(wall)), bool), np.array([[0.0, -3.0]]),
+                        np.array([[0.0, 3.0]]), 0.15, 0.3, 0.6, 0.05).grids[0]
+    assert grid is not None
+    strided = grid._replace(field=np.asfortranarray(grid.field))
+    with pytest.raises(ValueError, match=r"Grid\.field must be a C-contiguous float64"):
+        PlanCache(np.zeros(1), (strided,), PlanCache.empty(1).trigger)
