@@ -123,36 +123,42 @@ def rasterise(ellipses: FloatArray, origin: FloatArray, cell_m: float, core_m: f
 @_kernel(types.void(F2, types.int64, types.int64, F2W))
 def cost_to_go(weight: FloatArray, gi: int, gj: int, field: FloatArray) -> None:
     """field (N, N): Dijkstra's cost from cell (gi, gj) over the 8-connected grid, an edge
-    costing its length (in cells) times the mean weight of its two cells. The queue is a
-    binary heap in flat arrays (lazy deletion: a cell may be queued more than once)."""
+    costing its length (in cells) times the mean weight of its two cells (weights in [1,
+    1e6]: rasterise's). The queue is Dial's: buckets of width 1 in a ring, each a chain of
+    entries (lazy deletion: a cell may be queued more than once). Every edge costing at least
+    1, a bucket's cells are final in any order, and a cell's cost is the one solution of
+    field[v] = min over its neighbours u of (field[u] + edge), whatever the order cells are
+    settled in: bit for bit what a binary heap gave, twice as fast."""
     n = weight.shape[0]
+    lo, hi = np.inf, 0.0
     for i in range(n):
         for j in range(n):
             field[i, j] = np.inf
-    capacity = 8 * n * n + 1
-    keys = np.empty(capacity)
-    cells = np.empty(capacity, dtype=np.int64)
-    size = 1
-    keys[0], cells[0] = 0.0, gi * n + gj
-    field[gi, gj] = 0.0
+            lo, hi = min(lo, weight[i, j]), max(hi, weight[i, j])
+    if not (lo >= 1.0 and hi <= 1e6):
+        raise ValueError("plan.cost_to_go: the weights must be in [1, 1e6]")
     diag = math.sqrt(2.0)
-    while size > 0:
-        d, idx = keys[0], cells[0]
-        size -= 1
-        if size > 0:  # the last entry sifts down from the root
-            key, cell = keys[size], cells[size]
-            pos = 0
-            while True:
-                child = 2 * pos + 1
-                if child >= size:
-                    break
-                if child + 1 < size and keys[child + 1] < keys[child]:
-                    child += 1
-                if keys[child] >= key:
-                    break
-                keys[pos], cells[pos] = keys[child], cells[child]
-                pos = child
-            keys[pos], cells[pos] = key, cell
+    # More buckets than an edge's cost spans (a power of two: the ring's index is a mask).
+    ring = 1
+    while ring < int(diag * hi) + 2:
+        ring *= 2
+    mask = ring - 1
+    head = np.full(ring, -1, dtype=np.int64)
+    capacity = 8 * n * n + 1  # each cell is queued at most once per neighbour, and the goal
+    chain = np.empty(capacity, dtype=np.int64)
+    cells = np.empty(capacity, dtype=np.int64)
+    keys = np.empty(capacity)
+    cells[0], keys[0], chain[0], head[0] = gi * n + gj, 0.0, -1, 0
+    used, queued, bucket = 1, 1, 0
+    field[gi, gj] = 0.0
+    while queued > 0:
+        entry = head[bucket & mask]
+        if entry < 0:
+            bucket += 1
+            continue
+        head[bucket & mask] = chain[entry]
+        queued -= 1
+        d, idx = keys[entry], cells[entry]
         i, j = idx // n, idx % n
         if d > field[i, j]:
             continue
@@ -167,15 +173,11 @@ def cost_to_go(weight: FloatArray, gi: int, gj: int, field: FloatArray) -> None:
                 nd = d + step * 0.5 * (weight[i, j] + weight[ni, nj])
                 if nd < field[ni, nj]:
                     field[ni, nj] = nd
-                    pos = size  # sift up
-                    size += 1
-                    while pos > 0:
-                        parent = (pos - 1) // 2
-                        if keys[parent] <= nd:
-                            break
-                        keys[pos], cells[pos] = keys[parent], cells[parent]
-                        pos = parent
-                    keys[pos], cells[pos] = nd, ni * n + nj
+                    slot = int(nd) & mask  # a later bucket: nd >= d + 1
+                    cells[used], keys[used], chain[used] = ni * n + nj, nd, head[slot]
+                    head[slot] = used
+                    used += 1
+                    queued += 1
 
 
 @_helper

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import heapq
 import math
 import pickle
 from typing import Any
@@ -54,6 +55,47 @@ def test_the_cost_to_go_of_a_free_grid_is_the_octile_distance() -> None:
     di, dj = np.abs(i - 10), np.abs(j - 4)
     octile = np.maximum(di, dj) + (math.sqrt(2.0) - 1.0) * np.minimum(di, dj)
     assert np.allclose(field, octile, atol=1e-9)
+
+
+def _dijkstra(weight: np.ndarray, gi: int, gj: int) -> np.ndarray:
+    """The textbook Dijkstra (heapq), the edge cost in cost_to_go's own expression."""
+    n = weight.shape[0]
+    field = np.full((n, n), np.inf)
+    field[gi, gj] = 0.0
+    queue = [(0.0, gi, gj)]
+    while queue:
+        d, i, j = heapq.heappop(queue)
+        if d > field[i, j]:
+            continue
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                ni, nj = i + di, j + dj
+                if (di or dj) and 0 <= ni < n and 0 <= nj < n:
+                    step = math.sqrt(2.0) if di and dj else 1.0
+                    nd = d + step * 0.5 * (weight[i, j] + weight[ni, nj])
+                    if nd < field[ni, nj]:
+                        field[ni, nj] = nd
+                        heapq.heappush(queue, (nd, ni, nj))
+    return field
+
+
+def test_the_cost_to_go_is_dijkstra_s_bit_for_bit() -> None:
+    """On rasterised obstacles (weights 1 to 1000) and on random weights, cost_to_go's
+    buckets settle the cells in another order than a binary heap, to the same bits."""
+    rng = np.random.default_rng(3)
+    n = 48
+    distance, weight = np.empty((n, n)), np.empty((n, n))
+    ellipses = np.column_stack([rng.uniform(0, 7, 6), rng.uniform(0, 7, 6),
+                                rng.uniform(0.2, 1.5, 6), rng.uniform(0.1, 0.6, 6),
+                                rng.uniform(-3, 3, 6)])
+    rasterise(ellipses, np.zeros(2), 0.15, 0.3, 0.6, distance, weight)
+    field = np.empty((n, n))
+    for w in (weight, rng.uniform(1.0, 9.0, (n, n)), np.round(rng.uniform(1.0, 4.0, (n, n)))):
+        gi, gj = (int(x) for x in rng.integers(0, n, 2))
+        cost_to_go(w, gi, gj, field)
+        assert np.array_equal(field, _dijkstra(w, gi, gj))
+    with pytest.raises(ValueError, match="weights must be in"):
+        cost_to_go(np.full((3, 3), 0.5), 1, 1, field[:3, :3].copy())
 
 
 def test_a_heavy_cell_costs_its_weight() -> None:
