@@ -390,7 +390,9 @@ def engage_rows(pose: FloatArray, target: FloatArray, ellipses: FloatArray,
 
 # Where the compiled code finds each robot's grid: the numbers of PlanCache.grid_table
 # (B, N_GRID) and the addresses of its arrays in PlanCache.grid_address (B, N_ADDRESS; 0: no
-# plan yet).
+# plan yet). Addresses, because the grids are separate arrays (a new plan replaces one
+# robot's alone): numba's typed list of them costs ~23 us a call to pass, and stacking the
+# planning robots' grids would copy 400 kB per robot and tick.
 G_ORIGIN_X, G_ORIGIN_Y, G_CELL, G_GOAL_X, G_GOAL_Y, G_COUNT = range(6)
 N_GRID = 6
 A_DISTANCE, A_FIELD, A_OBSTACLES = range(3)
