@@ -287,14 +287,15 @@ def enclosing_ellipse(points: FloatArray, tolerance: float = 1e-3,
     service of a stack and by many tests: its L-shaped wall is the cost of a load).
     """
     pts = np.ascontiguousarray(points, dtype=np.float64)
-    return _enclosing_ellipse(pts.tobytes(), pts.shape, tolerance, max_iterations).copy()
+    ellipse: FloatArray = _enclosing_ellipse(pts.tobytes(), pts.shape[0], tolerance,
+                                             max_iterations).copy()
+    return ellipse
 
 
 @functools.lru_cache(maxsize=512)
-def _enclosing_ellipse(raw: bytes, shape: tuple[int, ...], tolerance: float,
+def _enclosing_ellipse(raw: bytes, n: int, tolerance: float,
                        max_iterations: int) -> FloatArray:
-    pts = np.frombuffer(raw, dtype=np.float64).reshape(shape)
-    n = pts.shape[0]
+    pts = np.frombuffer(raw, dtype=np.float64).reshape(n, 2)
     lifted = np.vstack([pts.T, np.ones(n)])  # (3, N)
     u = np.full(n, 1.0 / n)
     for _ in range(max_iterations):
