@@ -144,6 +144,21 @@ def test_an_estimate_overlapping_the_robot_is_skipped_where_a_scan_guards() -> N
     assert out.code[0] == FILTER_BRAKE
 
 
+def test_a_start_by_an_arc_seen_by_the_estimator_is_left() -> None:
+    """`start-near` scene 17 of seed 0 (as `lcnav bench` draws and seeds it), estimated
+    perception: the start 0.1-0.4 m from a 1.1 x 1.0 m ellipse whose arc the estimator
+    chains. Before, the arc's links stood 0.12 m out of it, the robot stopped 0.12 m from
+    the surface with its barrier below zero and stayed braked until the timeout; now it
+    reaches, without contact."""
+    from lcnav_core.families import FAMILIES, family_scenario
+    from lcnav_core.sim import run_episodes
+
+    s = family_scenario("start-near", np.random.default_rng([0, 17, FAMILIES.index("start-near")]))
+    result = run_episodes([s], s.navigator, [17], "estimated")[0]
+    assert result.outcome == "reached"
+    assert result.metrics["min_clearance_m"] > 0.0
+
+
 def test_a_mover_into_a_stopped_robot_means_brake_or_retreat() -> None:
     lim = limits()
     e = np.array([[[0.7, 0.0, 0.3, 0.3, 0.0]]])  # a circle 0.4 m away (h = 0.07)...
