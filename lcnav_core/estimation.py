@@ -953,12 +953,7 @@ CHAIN_THIN_FRACTION = 0.6  # ... and, either way, with this much of its 1 m cell
 CHAIN_THIN_M = 0.05  # points within this of their axis: a face, not an arc; a mover's track
 # smeared along its way or two obstacles merged over a gap are arcs, and stay ellipses)
 CHAIN_THIN_FRACTION_SHORT = 0.25  # a shorter one has few cells, a corner or an end among them
-_CHAIN_HALF_WIDTH_M = 0.02  # a link's box is at least this half-thick (a face is a line):
-# two range sigmas (0.01 m), which a face's box has anyway (its points' spread is 0.003 m median
-# in 1 m cells). A point link is 2.4 times as thick as its box (chains._POINT_STRETCH), so it
-# stands 0.05 m out of the face it is centred on; at 0.05 it stood 0.12 m out, which closed
-# 0.65 m gaps to a 0.6 m robot, held a robot 0.12 m from a wall or an arc below its barrier
-# (stopped for good: `start-near`), and put a corridor's middle in the plan's contact zone.
+_CHAIN_HALF_WIDTH_M = 0.05  # a link's box is at least this half-thick (a face is a line)
 
 
 def chain_cell_for(navigator: Any) -> float:

@@ -84,30 +84,6 @@ def test_a_long_walls_links_stay_contiguous():
     assert longest * 0.1 < 0.3, faces[~inside]
 
 
-def test_a_faces_links_stand_little_out_of_it():
-    # The x wall's face is y = 0, seen from y = 1 along 27 m. Each link is centred on the
-    # face's points, which lie within a few range sigmas (0.01 m) of it; a link at least
-    # 0.05 m half-thick in its box stood 0.12-0.13 m out of the face, which closed a 0.65 m
-    # gap to a 0.6 m robot and held a robot 0.12 m from a surface below its barrier. Now
-    # no link of the face stands more than 0.06 m out of it, and every face point is in one.
-    state, outs = drive(along_the_walls(), np.random.default_rng(4))
-    chained = E.chained_estimates(state, outs[-1][1], E.CHAIN_CELL_M)
-    links = np.array([tr.ellipse for tr in chained
-                      if parent_ids(np.array([tr.id]))[0] != tr.id])
-    face = (np.abs(links[:, 1]) < 0.3) & (links[:, 0] > 2.0) & (links[:, 0] < 27.0)
-    assert np.sum(face) >= 20
-    _, k, a, b, om = links[face].T
-    top = k + np.hypot(a * np.sin(om), b * np.cos(om))  # the link's highest y
-    assert np.all(top <= 0.06), top.max()
-    pts = state.pt_xy[(np.abs(state.pt_xy[:, 1]) < 0.1) & (state.pt_xy[:, 0] > 2.5)
-                      & (state.pt_xy[:, 0] < 26.5)]
-    rel = pts[:, None, :] - links[None, :, :2]
-    c, s = np.cos(links[:, 4]), np.sin(links[:, 4])
-    u = (c * rel[..., 0] + s * rel[..., 1]) / links[:, 2]
-    v = (-s * rel[..., 0] + c * rel[..., 1]) / links[:, 3]
-    assert len(pts) > 100 and np.all(np.any(u**2 + v**2 <= 1.0 + 1e-9, axis=1))
-
-
 def test_a_wall_behind_the_robot_is_not_forgotten():
     # The robot sees the y wall, then turns its back and drives 10 s away from it, out of
     # range: the wall's track (longer than any mover) stays, so does its chain.

@@ -147,9 +147,10 @@ def test_an_estimate_overlapping_the_robot_is_skipped_where_a_scan_guards() -> N
 def test_a_start_by_an_arc_seen_by_the_estimator_is_left() -> None:
     """`start-near` scene 17 of seed 0 (as `lcnav bench` draws and seeds it), estimated
     perception: the start 0.1-0.4 m from a 1.1 x 1.0 m ellipse whose arc the estimator
-    chains. Before, the arc's links stood 0.12 m out of it, the robot stopped 0.12 m from
-    the surface with its barrier below zero and stayed braked until the timeout; now it
-    reaches, without contact."""
+    chains. The arc's links stand 0.12 m out of it: the robot stopped 0.12 m from the
+    surface, the links 0.27-0.29 m from its centre (inside its disc), and before the layer
+    skipped such an estimate their barrier (below zero) held it braked until the timeout;
+    now it reaches, without contact."""
     from lcnav_core.families import FAMILIES, family_scenario
     from lcnav_core.sim import run_episodes
 
