@@ -405,11 +405,13 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
         if lower > reach and not moving:
             continue
         dist, nx, ny = closest_normal(px, py, e0, e1, a, b, om)
-        if dist < 0.0 or (scanned and dist < k[RADIUS]):
-            # It holds the robot's centre, or (with a raw scan to guard the robot) overlaps
-            # its disc: a wrong estimate, as the robot stands in free space (it would be a
-            # collision). Kept, its barrier (far below zero) would allow no command at all,
-            # and the robot, at rest, would see the same scans and stay for good.
+        if dist < 0.0 or (scanned and dist < k[RADIUS] and speed <= k[M_SPEED]):
+            # It holds the robot's centre, or (a static one, with a raw scan to guard the
+            # robot) overlaps its disc: a wrong estimate, as the robot stands in free space
+            # (it would be a collision). Kept, its barrier (below zero) may allow no command
+            # at all, and the robot, at rest, would see the same scans and stay for good. A
+            # mover's stays: it is the look-ahead's (skipped, 1 of 50 `movers` scenes
+            # collided).
             continue
         # A mover closing on the robot enters the look-ahead (stopping is no escape from
         # it); one moving away keeps its barrier (with its velocity) like a static one.

@@ -127,7 +127,8 @@ def test_an_estimate_overlapping_the_robot_is_skipped_where_a_scan_guards() -> N
     into its 0.3 m disc (the centre outside): with a raw scan (estimated perception) that is
     a wrong estimate, as one holding the centre is, and full speed ahead goes through; kept,
     its barrier (0.2 - 0.33 m) asks for 0.52 m/s of escape across a way that runs along it,
-    so the robot at rest stayed braked for good (`start-near`, estimated). Without a scan
+    so the robot at rest stayed braked for good (`start-near`, estimated). A mover's
+    estimate is kept (the look-ahead's: skipped, a `movers` scene collided). Without a scan
     (truth perception, where an ellipse round a rectangle may overlap a robot that touches
     nothing) the barrier stays."""
     lim = limits()
@@ -142,6 +143,11 @@ def test_an_estimate_overlapping_the_robot_is_skipped_where_a_scan_guards() -> N
     clear = one((0.0, 0.62, 0.3, 0.3, 0.0))
     out = safety_filter(pose, nominal, rest, *clear, lim, far, np.ones((1, 1), bool))
     assert out.code[0] == FILTER_BRAKE
+    # A mover's (0.3 m/s toward the robot) stays, for the look-ahead: the command changes.
+    e, valid, _ = circle
+    out = safety_filter(pose, nominal, rest, e, valid, np.array([[[0.0, -0.3]]]), lim, far,
+                        np.ones((1, 1), bool))
+    assert out.code[0] != FILTER_NONE and not np.array_equal(out.command, nominal)
 
 
 def test_a_start_by_an_arc_seen_by_the_estimator_is_left() -> None:
