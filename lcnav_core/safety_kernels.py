@@ -370,7 +370,6 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
     down = k[DECEL] * dt if k[DECEL] > 0 else math.inf
     reach_b = braking(k[V_MAX], k[T_CMD], k[DECEL])
     g_dt = k[GAMMA] * dt
-    scanned = points.shape[0] > 0  # a raw scan is given (estimated perception)
     # The longest an escape's stopping path takes (s): a slow obstacle's travel meanwhile is
     # taken off its clearance.
     esc_s = dt + k[T_CMD] + (0.5 * k[V_MAX] / k[DECEL] if k[DECEL] > 0.0 else 0.0)
@@ -405,14 +404,8 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
         if lower > reach and not moving:
             continue
         dist, nx, ny = closest_normal(px, py, e0, e1, a, b, om)
-        if dist < 0.0 or (scanned and dist < k[RADIUS] and speed <= k[M_SPEED]):
-            # It holds the robot's centre, or (a static one, with a raw scan to guard the
-            # robot) overlaps its disc: a wrong estimate, as the robot stands in free space
-            # (it would be a collision). Kept, its barrier (below zero) may allow no command
-            # at all, and the robot, at rest, would see the same scans and stay for good. A
-            # mover's stays: it is the look-ahead's (skipped, 1 of 50 `movers` scenes
-            # collided).
-            continue
+        if dist < 0.0:
+            continue  # holds the robot's centre: a wrong estimate, the scan guards
         # A mover closing on the robot enters the look-ahead (stopping is no escape from
         # it); one moving away keeps its barrier (with its velocity) like a static one.
         moving = moving and nx * vox + ny * voy > 0.0

@@ -122,50 +122,6 @@ def test_scan_points_guard_what_the_ellipses_miss() -> None:
     assert out.command[0, 0] == pytest.approx(4.0 * (0.5 - 0.33), rel=1e-9)
 
 
-def test_an_estimate_overlapping_the_robot_is_skipped_where_a_scan_guards() -> None:
-    """A circle of 0.3 m centred 0.5 m to the robot's left reaches 0.2 m from its centre,
-    into its 0.3 m disc (the centre outside): with a raw scan (estimated perception) that is
-    a wrong estimate, as one holding the centre is, and full speed ahead goes through; kept,
-    its barrier (0.2 - 0.33 m) asks for 0.52 m/s of escape across a way that runs along it,
-    so the robot at rest stayed braked for good (`start-near`, estimated). A mover's
-    estimate is kept (the look-ahead's: skipped, a `movers` scene collided). Without a scan
-    (truth perception, where an ellipse round a rectangle may overlap a robot that touches
-    nothing) the barrier stays."""
-    lim = limits()
-    pose, nominal, rest = np.array([[0.0, 0.0, 0.0]]), np.array([[1.0, 0.0]]), np.zeros((1, 2))
-    circle = one((0.0, 0.5, 0.3, 0.3, 0.0))
-    far = np.array([[[-3.0, 0.0]]])  # a hit beyond the scan's 1 m: nothing near
-    out = safety_filter(pose, nominal, rest, *circle, lim, far, np.ones((1, 1), bool))
-    assert out.code[0] == FILTER_NONE and np.array_equal(out.command, nominal)
-    truth = safety_filter(pose, nominal, rest, *circle, lim)
-    assert truth.code[0] == FILTER_BRAKE and truth.command[0, 0] == 0.0
-    # Just clear of the disc it is a barrier again, with a scan too.
-    clear = one((0.0, 0.62, 0.3, 0.3, 0.0))
-    out = safety_filter(pose, nominal, rest, *clear, lim, far, np.ones((1, 1), bool))
-    assert out.code[0] == FILTER_BRAKE
-    # A mover's (0.3 m/s toward the robot) stays, for the look-ahead: the command changes.
-    e, valid, _ = circle
-    out = safety_filter(pose, nominal, rest, e, valid, np.array([[[0.0, -0.3]]]), lim, far,
-                        np.ones((1, 1), bool))
-    assert out.code[0] != FILTER_NONE and not np.array_equal(out.command, nominal)
-
-
-def test_a_start_by_an_arc_seen_by_the_estimator_is_left() -> None:
-    """`start-near` scene 17 of seed 0 (as `lcnav bench` draws and seeds it), estimated
-    perception: the start 0.1-0.4 m from a 1.1 x 1.0 m ellipse whose arc the estimator
-    chains. The arc's links stand 0.12 m out of it: the robot stopped 0.12 m from the
-    surface, the links 0.27-0.29 m from its centre (inside its disc), and before the layer
-    skipped such an estimate their barrier (below zero) held it braked until the timeout;
-    now it reaches, without contact."""
-    from lcnav_core.families import FAMILIES, family_scenario
-    from lcnav_core.sim import run_episodes
-
-    s = family_scenario("start-near", np.random.default_rng([0, 17, FAMILIES.index("start-near")]))
-    result = run_episodes([s], s.navigator, [17], "estimated")[0]
-    assert result.outcome == "reached"
-    assert result.metrics["min_clearance_m"] > 0.0
-
-
 def test_a_mover_into_a_stopped_robot_means_brake_or_retreat() -> None:
     lim = limits()
     e = np.array([[[0.7, 0.0, 0.3, 0.3, 0.0]]])  # a circle 0.4 m away (h = 0.07)...
