@@ -1029,10 +1029,13 @@ def _point_links(points: Any, owners: Any, cell_m: float, half_width_min: float,
         sxx = np.zeros(n_groups)
         syy = np.zeros(n_groups)
         sxy = np.zeros(n_groups)
+        rel = np.empty((n, 2))  # each point from its cell's mean, for the moments and the extents
         for j in range(n):
             g = group[j]
             rx = sp[j, 0] - mx[g]
             ry = sp[j, 1] - my[g]
+            rel[j, 0] = rx
+            rel[j, 1] = ry
             sxx[g] += rx * rx
             syy[g] += ry * ry
             sxy[g] += rx * ry
@@ -1049,10 +1052,8 @@ def _point_links(points: Any, owners: Any, cell_m: float, half_width_min: float,
         v_hi = np.empty(n_groups)
         for j in range(n):
             g = group[j]
-            rx = sp[j, 0] - mx[g]
-            ry = sp[j, 1] - my[g]
-            u = cw[g] * rx + sw[g] * ry
-            v = -sw[g] * rx + cw[g] * ry
+            u = cw[g] * rel[j, 0] + sw[g] * rel[j, 1]
+            v = -sw[g] * rel[j, 0] + cw[g] * rel[j, 1]
             if j == 0 or group[j - 1] != g:
                 u_lo[g] = u_hi[g] = u
                 v_lo[g] = v_hi[g] = v
