@@ -182,8 +182,9 @@ STUCK_V = 0.02
 
 @_helper
 def escape_speed(dists: np.ndarray, nx: np.ndarray, ny: np.ndarray, n: int, th: float,
-                 sign: float, cap: float, k: np.ndarray) -> tuple[float, float]:
-    """A car's way out of a standstill: the highest speed u <= cap in direction ``sign``
+                 sign: float, cap: float, kappa: float, k: np.ndarray) -> tuple[float, float]:
+    """A robot's way out of a standstill on a path of curvature <= kappa (a car's bound;
+    0: straight on): the highest speed u <= cap in direction ``sign``
     (+1 forward, -1 reverse) whose whole stopping path (this tick, the command held for
     t_cmd, then braking along the same arc: length L = u (dt + t_cmd) + u^2 / (2 decel))
     keeps every near obstacle clear of the robot's disc by the margin; and the least
@@ -193,10 +194,10 @@ def escape_speed(dists: np.ndarray, nx: np.ndarray, ny: np.ndarray, n: int, th: 
     path of curvature <= kappa the heading turns by <= kappa s after s metres, so
     n . D(s) >= a s - kappa s^2 / 2, with a = n . (sign e) the rate of opening straight on.
     The clearance h0 + a s - kappa s^2 / 2 stays >= 0 on s in [0, L] iff
-    L <= (a + sqrt(a^2 + 2 kappa h0)) / kappa (h0 >= 0). Unlike the barrier's braking term,
-    which counts any motion as approaching, this sees that backing away from what is ahead
-    (or driving away from what is behind) opens the distance."""
-    kappa = k[KAPPA]
+    L <= (a + sqrt(a^2 + 2 kappa h0)) / kappa (h0 >= 0), which tends to h0 / -a (a < 0) or
+    no bound (a > 0) as kappa -> 0. Unlike the barrier's braking term, which counts any
+    motion as approaching, this sees that backing away from what is ahead (or driving away
+    from what is behind) opens the distance."""
     c, s = sign * math.cos(th), sign * math.sin(th)
     # Beyond the scan range a point is not seen: the path stays within what is looked at.
     l_max = k[RANGE] - k[RADIUS] - k[MARGIN]
@@ -206,7 +207,10 @@ def escape_speed(dists: np.ndarray, nx: np.ndarray, ny: np.ndarray, n: int, th: 
         a = nx[j] * c + ny[j] * s
         if h0 == 0.0 and a <= 0.0:
             return 0.0, dists[j] - k[RADIUS] - k[MARGIN]
-        l_max = min(l_max, (a + math.sqrt(a * a + 2.0 * kappa * h0)) / kappa)
+        if kappa > 0.0:
+            l_max = min(l_max, (a + math.sqrt(a * a + 2.0 * kappa * h0)) / kappa)
+        elif a < 0.0:
+            l_max = min(l_max, h0 / -a)
     tau = k[DT] + k[T_CMD]
     if l_max <= 0.0:
         return 0.0, 0.0
@@ -389,7 +393,7 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
     ell[0], ell[1], ell[2], ell[3] = -math.inf, math.inf, -math.inf, math.inf
     d_min = math.inf
     n_st = n_mv = 0
-    n_near, any_moving = 0, False
+    n_near, any_moving, any_fast = 0, False, False
     for j in range(ellipses.shape[0]):
         if not valid[j]:
             continue
@@ -421,6 +425,7 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
         near_d[n_near], near_x[n_near], near_y[n_near] = dist - speed * esc_s, nx, ny
         n_near += 1
         any_moving = any_moving or moving
+        any_fast = any_fast or speed > k[M_SPEED]
         add_barrier(ell, dist, nx, ny, ex, ey, vox, voy, b_prev, k)
         if not moving:
             st[n_st, 0] = (g_dt * (dist - k[RADIUS] - k[MARGIN]) + (1.0 - g_dt) * b_prev
@@ -486,28 +491,45 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
     else:
         code = NONE
     h_r = d_min - k[RADIUS] - k[MARGIN] - braking(v, k[T_CMD], k[DECEL])
-    if (math.isfinite(kappa) and abs(v_nom) > STUCK_V and abs(v) <= STUCK_V
+    car = math.isfinite(kappa)
+    if (abs(v_nom) > STUCK_V and (abs(v) <= STUCK_V if car else code == BRAKE and not any_fast)
             and n_near > 0 and not any_moving and not evaded):
         # A car held at a standstill cannot turn in place. Unless it could start the way
         # the method asks from rest (the barrier with nothing to brake), it moves off
         # along a stopping path that stays clear: that way if it can (away from what is
         # behind), else the other way (backing away from what is ahead), its heading
-        # turning the way the method asks.
+        # turning the way the method asks. A unicycle can turn in place, but not out of a
+        # barrier already below zero at rest (an estimate that jumped into the margin: any
+        # speed's braking term outweighs the opening it gains in a tick, so no command is
+        # feasible and the robot, seeing the same scans, would stay braked for good): it
+        # moves off straight (w = 0) along a stopping path no closer to anything than now,
+        # on every tick the barrier stays infeasible (not only from rest: it would inch),
+        # unless something near moves (a crosser in the margin would run into it).
         go = 1.0 if v_nom > 0 else -1.0
         rest = np.empty(4)
         rest[0], rest[1], rest[2], rest[3] = -math.inf, math.inf, -math.inf, math.inf
         for j in range(n_near):
             add_barrier(rest, near_d[j], near_x[j], near_y[j], ex, ey, 0.0, 0.0, 0.0, k)
-        start = min(rest[1], k[V_MAX]) if go > 0 else min(-rest[2], k[V_MAX])
+        # The fastest start from rest the barrier allows the way the method asks (0 if none:
+        # below zero at rest, only speeds beyond the vehicle's would keep it).
+        if go > 0:
+            lo_s, hi_s = max(rest[0], 0.0), min(rest[1], k[V_MAX])
+        else:
+            lo_s, hi_s = max(-rest[3], 0.0), min(-rest[2], k[V_MAX])
+        start = hi_s if lo_s <= hi_s else 0.0
         if start < 2.0 * k[ACCEL] * dt + STUCK_V:
             side = 1.0 if w_ref > 0 else -1.0
             for sign in (go, -go):
-                if sign == go and approaches(near_x, near_y, n_near, th, go):
-                    continue  # inching on towards what holds it would gain nothing
+                if car and sign == go and approaches(near_x, near_y, n_near, th, go):
+                    # Inching on towards what holds it would gain nothing (a unicycle's
+                    # straight path is bounded by escape_speed: whatever holds it, within
+                    # the margin, allows no speed towards it; the rest, only their gaps).
+                    continue
                 cap = min(abs(v_nom), 0.5 * k[V_MAX]) if sign == go else 0.5 * k[V_MAX]
-                u, least = escape_speed(near_d, near_x, near_y, n_near, th, sign, cap, k)
+                u, least = escape_speed(near_d, near_x, near_y, n_near, th, sign, cap,
+                                        kappa if car else 0.0, k)
                 v_esc = min(max(sign * u, v_lo), v_hi)
-                w_esc = side * kappa * abs(v_esc)
+                w_esc = side * kappa * abs(v_esc) if car else 0.0
                 if u > STUCK_V and v_esc * sign > 0.0 and w_lo <= w_esc <= w_hi:
                     v, w, h_r = v_esc, w_esc, least
                     code = ESCAPE

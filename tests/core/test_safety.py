@@ -267,6 +267,50 @@ def test_a_car_stuck_at_an_obstacle_turns_out_of_it_without_touching() -> None:
     assert float(prev[0, 0]) > 0.3  # and the car drives on
 
 
+def test_a_unicycle_inside_the_margin_of_what_is_ahead_backs_straight_out() -> None:
+    """At rest 0.08 m inside the margin of a circle dead ahead (an estimate that jumped), with
+    a braking distance and a command timeout: at rest every speed's barrier term is below
+    zero (backing at 0.05 m/s, all that 1 m/s^2 allows in a tick, opens 2.5 mm but counts
+    a 2.5 cm braking term), so no command is feasible. The method asking full speed on, the
+    robot backs straight out at the tick's 0.05 m/s (w = 0), not braked for good, along a
+    stopping path no closer than now."""
+    lim = limits(**{**CAR, "curvature_max_1_m": math.inf, "w_max_rad_s": 2.0})
+    e, valid, vel = one((0.55, 0.0, 0.3, 0.3, 0.0))
+    pose = np.array([[0.0, 0.0, 0.0]])
+    out = safety_filter(pose, np.array([[1.0, 0.0]]), np.zeros((1, 2)), e, valid, vel, lim)
+    assert out.code[0] == FILTER_ESCAPE
+    assert out.command[0, 0] == pytest.approx(-0.05) and out.command[0, 1] == 0.0
+    clear = point_ellipse_distance(stopping_path(pose[0], -0.05, 0.0, lim)[:, :2], e[0])
+    assert float(clear.min()) >= 0.25 - 1e-9
+
+
+@pytest.mark.parametrize("vehicle", [{}, dict(accel_max_m_s2=1.0, decel_max_m_s2=0.8,
+                                              alpha_max_rad_s2=2.0944,
+                                              command_timeout_s=0.5)])
+def test_a_unicycle_held_by_an_estimate_overhanging_a_wall_drives_out(
+        vehicle: dict[str, float]) -> None:
+    """Closed loop: a long thin ellipse (a wall's, overhanging its end) reaches 0.1 m into
+    the margin of a robot at rest beside it, the method asking full speed along it. The
+    robot drives out straight, never nearer the ellipse than it was, and past its end goes
+    on at the method's speed; with vehicle limits too (braking distance, command timeout)."""
+    lim = limits(**vehicle)
+    robot = RobotParams(**{k: v for k, v in vehicle.items() if k != "command_timeout_s"})
+    e, valid, vel = one((0.4, -1.0, 2.0, 0.2, math.pi / 2))  # its end at y = 1
+    pose, prev = np.array([[0.0, 0.0, math.pi / 2]]), np.zeros((1, 2))
+    start = float(point_ellipse_distance(pose[:, :2], e[0])[0])
+    assert start < 0.33  # inside the margin
+    escapes, nearest = 0, start
+    for _ in range(200):
+        out = safety_filter(pose, np.array([[1.0, 0.0]]), prev, e, valid, vel, lim)
+        escapes += int(out.code[0] == FILTER_ESCAPE)
+        actuated = limit_command(out.command, prev, robot, lim.dt_s)
+        pose, prev = unicycle_step(pose, actuated, lim.dt_s), actuated
+        nearest = min(nearest, float(point_ellipse_distance(pose[:, :2], e[0])[0]))
+    assert escapes > 0
+    assert nearest >= start - 1e-9
+    assert pose[0, 1] > 1.0 and float(prev[0, 0]) > 0.9
+
+
 # -- vehicle models -------------------------------------------------------------------------
 
 def test_ackermann_plant_bounds_curvature_and_slews_speed() -> None:
