@@ -575,7 +575,14 @@ class PlanCache:
     holds, which keeps those arrays alive as long as the addresses are read). A cache's
     arrays are never written once another tick's cache holds them: every tick makes its
     own trigger and ages, and a new plan copies the table and addresses before it changes
-    its rows; the grids' arrays are written only while the plan is made."""
+    its rows; the grids' arrays are written only while the plan is made.
+
+    `shared` maps what a grid is made from (its static obstacles, corner, cell, target and
+    clearances: every input of rasterise and cost_to_go) to a grid some robot of the batch
+    holds, so that robots that plan the same (the paired modes of a bench scene, from the
+    same place on the same discoveries) make it once and read one copy: the same numbers,
+    as they are the same inputs. Shared by the caches of one batch (take, with_state);
+    rebuild_plans keeps only the grids still held."""
 
     age_s: FloatArray
     grids: tuple[Grid | None, ...]
@@ -584,6 +591,7 @@ class PlanCache:
     # (NaN: it did not plan)
     grid_table: FloatArray = field(init=False, repr=False)
     grid_address: IntArray = field(init=False, repr=False, compare=False)
+    shared: dict[bytes, Grid] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         table, address = np.zeros((len(self.grids), N_GRID)), np.zeros(
@@ -593,6 +601,7 @@ class PlanCache:
                 table[r], address[r] = _grid_row(grid)
         object.__setattr__(self, "grid_table", table)
         object.__setattr__(self, "grid_address", address)
+        object.__setattr__(self, "shared", {})
 
     def __reduce__(self) -> tuple[Any, ...]:
         # A copy or an unpickled cache holds other arrays: its addresses are made again.
@@ -600,12 +609,12 @@ class PlanCache:
 
     @staticmethod
     def _of(age_s: FloatArray, grids: tuple[Grid | None, ...], trigger: FloatArray,
-            table: FloatArray, address: IntArray) -> PlanCache:
+            table: FloatArray, address: IntArray, shared: dict[bytes, Grid]) -> PlanCache:
         """A cache without __init__ (no pass over the grids): only with the table and
         addresses of these very grids (a cache's own, or ones rebuild_plans updated)."""
         cache = object.__new__(PlanCache)
         cache.__dict__.update(age_s=age_s, grids=grids, trigger=trigger, grid_table=table,
-                              grid_address=address)
+                              grid_address=address, shared=shared)
         return cache
 
     @staticmethod
@@ -613,17 +622,19 @@ class PlanCache:
         trigger = np.zeros((batch, N_TRIGGER))
         trigger[:, [T_GOAL_X, T_GOAL_Y, T_AIM_X, T_AIM_Y]] = np.nan
         return PlanCache._of(np.zeros(batch), (None,) * batch, trigger,
-                             np.zeros((batch, N_GRID)), np.zeros((batch, N_ADDRESS), np.int64))
+                             np.zeros((batch, N_GRID)), np.zeros((batch, N_ADDRESS), np.int64),
+                             {})
 
     def with_state(self, age_s: FloatArray, trigger: FloatArray) -> PlanCache:
         """This cache's plans with another tick's ages and trigger."""
-        return PlanCache._of(age_s, self.grids, trigger, self.grid_table, self.grid_address)
+        return PlanCache._of(age_s, self.grids, trigger, self.grid_table, self.grid_address,
+                             self.shared)
 
     def take(self, index: NDArray[np.int64]) -> PlanCache:
         grids = self.grids
         taken = tuple([grids[i] for i in np.asarray(index).tolist()])
         return PlanCache._of(self.age_s[index], taken, self.trigger[index],
-                             self.grid_table[index], self.grid_address[index])
+                             self.grid_table[index], self.grid_address[index], self.shared)
 
 
 def _grid_for(static: FloatArray, p: FloatArray, goal: FloatArray, cell_m: float,
@@ -647,25 +658,37 @@ def rebuild_plans(cache: PlanCache, rows: NDArray[np.int64], ellipses: FloatArra
     """The cache with the plans of `rows` made again (age 0) for their static obstacles
     (`ellipses` (B, M, 5) where `static` (B, M)), from p (B, >= 2) to goal (B, >= 2): the
     grid round them (_grid_for), its distances and weights (rasterise) and the cost-to-go
-    from the goal (cost_to_go)."""
+    from the goal (cost_to_go); or the grid another robot holds that was made from the same
+    inputs (PlanCache.shared)."""
     age, grids = cache.age_s.copy(), list(cache.grids)
     table, address = cache.grid_table.copy(), cache.grid_address.copy()
+    shared = cache.shared
     for r in np.asarray(rows).tolist():
         obstacles = np.ascontiguousarray(ellipses[r][static[r]], dtype=np.float64)
         here = np.array(p[r, :2], dtype=np.float64)
         there = np.array(goal[r, :2], dtype=np.float64)
         origin, cell = _grid_for(obstacles, here, there, cell_m, soft_m)
-        distance, weight = np.empty((GRID_N, GRID_N)), np.empty((GRID_N, GRID_N))
-        rasterise(obstacles, origin, cell, core_m, soft_m, distance, weight)
-        field_ = np.empty((GRID_N, GRID_N))
-        gi = min(max(int((there[1] - origin[1]) / cell), 0), GRID_N - 1)
-        gj = min(max(int((there[0] - origin[0]) / cell), 0), GRID_N - 1)
-        cost_to_go(weight, gi, gj, field_)
-        grid = Grid(origin, cell, distance, field_, obstacles, there)
+        # Every input of the grid, bit for bit (fixed-length numbers, then the obstacles).
+        key = (np.array([cell, core_m, soft_m, origin[0], origin[1], there[0], there[1]])
+               .tobytes() + obstacles.tobytes())
+        grid = shared.get(key)
+        if grid is None:
+            distance, weight = np.empty((GRID_N, GRID_N)), np.empty((GRID_N, GRID_N))
+            rasterise(obstacles, origin, cell, core_m, soft_m, distance, weight)
+            field_ = np.empty((GRID_N, GRID_N))
+            gi = min(max(int((there[1] - origin[1]) / cell), 0), GRID_N - 1)
+            gj = min(max(int((there[0] - origin[0]) / cell), 0), GRID_N - 1)
+            cost_to_go(weight, gi, gj, field_)
+            grid = Grid(origin, cell, distance, field_, obstacles, there)
+            shared[key] = grid
         grids[r] = grid
         table[r], address[r] = _grid_row(grid)
         age[r] = 0.0
-    return PlanCache._of(age, tuple(grids), cache.trigger, table, address)
+    # Only the grids a robot still holds stay shared (the memory of one grid per robot).
+    held = {id(g) for g in grids if g is not None}
+    for key in [k for k, g in shared.items() if id(g) not in held]:
+        del shared[key]
+    return PlanCache._of(age, tuple(grids), cache.trigger, table, address, shared)
 
 
 def update_plans(cache: PlanCache, rows: NDArray[np.int64], ellipses: FloatArray,

@@ -512,3 +512,32 @@ def test_a_grid_the_compiled_code_cannot_read_is_refused() -> None:
     strided = grid._replace(field=np.asfortranarray(grid.field))
     with pytest.raises(ValueError, match=r"Grid\.field must be a C-contiguous float64"):
         PlanCache(np.zeros(1), (strided,), PlanCache.empty(1).trigger)
+
+
+def test_robots_that_plan_from_the_same_inputs_share_one_grid_equal_to_a_lone_robot_s() -> None:
+    """Rows 0 and 2 see the same wall from the same place to the same target: one grid made
+    once (PlanCache.shared), equal bit for bit to the grid a robot alone makes; row 1 stands
+    elsewhere, outside the wall's box (another grid corner), and gets its own. Once no row
+    holds a grid it is no longer shared."""
+    wall = wall_links(-5.0, 3.0, 0.0)
+    ellipses = np.broadcast_to(wall, (3, *wall.shape)).copy()
+    static = np.ones((3, len(wall)), bool)
+    p = np.array([[0.0, -3.0], [9.0, -3.0], [0.0, -3.0]])
+    goal = np.array([[0.0, 3.0]] * 3)
+    rows = np.array([0, 1, 2])
+    cache = update_plans(PlanCache.empty(3), rows, ellipses, static, p, goal, 0.15, 0.3, 0.6,
+                         0.05)
+    first, other, third = cache.grids
+    assert first is third and first is not other and other is not None
+    assert len(cache.shared) == 2
+    for r in (0, 1):
+        alone = update_plans(PlanCache.empty(1), np.array([0]), ellipses[r:r + 1],
+                             static[r:r + 1], p[r:r + 1], goal[r:r + 1], 0.15, 0.3, 0.6,
+                             0.05)
+        assert _equal(_arrays(alone, False)[3:], _arrays(cache.take(np.array([r])), False)[3:])
+    moved = ellipses.copy()
+    moved[1, :, 0] += 1.0  # row 1's wall moves: its plan is made again, the old one dropped
+    later = update_plans(cache.with_state(np.full(3, 0.5), cache.trigger), np.array([1]),
+                         moved, static, p, goal, 0.15, 0.3, 0.6, 0.05)
+    assert later.grids[1] is not other and later.grids[0] is first
+    assert {id(g) for g in later.shared.values()} == {id(first), id(later.grids[1])}
