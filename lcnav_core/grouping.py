@@ -190,11 +190,12 @@ def surrounding_ellipse(ellipses: np.ndarray, members: np.ndarray, out: np.ndarr
 
 
 @_helper
-def _moved(e: np.ndarray, key: np.ndarray) -> bool:
-    """Whether an obstacle (5,) differs from its cached self by more than TOLERANCE_M."""
+def _moved(ellipses: np.ndarray, key: np.ndarray, j: int) -> bool:
+    """Whether obstacle j of (M, 5) differs from its cached self (key (M, 5)) by more than
+    TOLERANCE_M (by row: a view of a row costs two atomic reference counts)."""
     moved = False
     for q in range(5):
-        if abs(e[q] - key[q]) > TOLERANCE_M:
+        if abs(ellipses[j, q] - key[j, q]) > TOLERANCE_M:
             moved = True
     return moved
 
@@ -219,7 +220,7 @@ def update_groups(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
         # Whether it moved matters to the redo only for a static obstacle (the others'
         # `changed` is measured below, when redoing).
         if static[j] != key_valid[j] or ids[j] != key_ids[j] or (
-                static[j] and _moved(ellipses[j], key[j])):
+                static[j] and _moved(ellipses, key, j)):
             redo = True
     if not redo:  # the rows copied (loops: cheaper than numba's slice assignment here)
         for i in range(m):
@@ -231,7 +232,7 @@ def update_groups(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
         return
     for j in range(m):
         changed[j] = (static[j] != key_valid[j] or ids[j] != key_ids[j]
-                      or _moved(ellipses[j], key[j]))
+                      or _moved(ellipses, key, j))
     for i in range(m):
         for j in range(m):
             new_close[i, j] = (close[i, j] and not (changed[i] or changed[j]) and static[i]

@@ -113,23 +113,25 @@ def segment_meets(x0: float, y0: float, x1: float, y1: float, h: float, k: float
 
 
 @_helper
-def swept(e: np.ndarray, vx: float, vy: float, horizon_s: float, out: np.ndarray) -> bool:
-    """A moving obstacle (speed > 1 cm/s) as the ellipse swept by its next `horizon_s` of
-    motion into `out` (5,): centred half-way, the axis along the velocity grown by half the
-    travel; False (out untouched) for a static one."""
+def swept(view: np.ndarray, j: int, vx: float, vy: float, horizon_s: float) -> bool:
+    """A moving obstacle (speed > 1 cm/s), row j of `view` (N, 5), replaced by the ellipse
+    swept by its next `horizon_s` of motion: centred half-way, the axis along the velocity
+    grown by half the travel; False (the row untouched) for a static one. (Indexed by row,
+    here and in the helpers below, never through a view of the row: each view costs two
+    atomic reference counts, which cost more than a step's arithmetic on the row.)"""
     speed = math.hypot(vx, vy)
     if not speed > 0.01:
         return False
     half = 0.5 * speed * horizon_s
     heading = math.atan2(vy, vx)
     # The obstacle's extent along and across its heading (its support function).
-    rel = heading - e[4]
-    along = math.hypot(e[2] * math.cos(rel), e[3] * math.sin(rel))
-    across = math.hypot(e[2] * math.sin(rel), e[3] * math.cos(rel))
+    rel = heading - view[j, 4]
+    along = math.hypot(view[j, 2] * math.cos(rel), view[j, 3] * math.sin(rel))
+    across = math.hypot(view[j, 2] * math.sin(rel), view[j, 3] * math.cos(rel))
     a, b = along + half, across
-    out[0], out[1] = e[0] + 0.5 * vx * horizon_s, e[1] + 0.5 * vy * horizon_s
-    out[2], out[3] = max(a, b), min(a, b)
-    out[4] = heading if a >= b else heading + 0.5 * math.pi
+    view[j, 0], view[j, 1] = view[j, 0] + 0.5 * vx * horizon_s, view[j, 1] + 0.5 * vy * horizon_s
+    view[j, 2], view[j, 3] = max(a, b), min(a, b)
+    view[j, 4] = heading if a >= b else heading + 0.5 * math.pi
     return True
 
 
@@ -159,8 +161,7 @@ def choice_view(ellipses: np.ndarray, valid: np.ndarray, ids: np.ndarray,
         moving[j] = False
     if prm[MOVER_HORIZON] > 0.0:
         for j in range(m):
-            moving[j] = swept(view_e[j], view_vel[j, 0], view_vel[j, 1], prm[MOVER_HORIZON],
-                              view_e[j])
+            moving[j] = swept(view_e, j, view_vel[j, 0], view_vel[j, 1], prm[MOVER_HORIZON])
     view_v[m], view_i[m] = False, avoided_id
     for q in range(5):
         view_e[m, q] = avoided_ellipse[q]
@@ -201,12 +202,13 @@ def constrained_obstacles(view_e: np.ndarray, view_v: np.ndarray, ei: np.ndarray
     ax, ay = px + short * (tx - px), py + short * (ty - py)
     found = False
     for j in range(n):
-        e = ei[j]
-        c = view_v[j] and segment_meets(px, py, tx, ty, e[0], e[1], e[2], e[3], e[4])
-        if c and prm[YIELD] > 0.0 and level(tx, ty, e[0], e[1], e[2], e[3], e[4]) <= 1.0:
-            o = view_e[j]
+        c = view_v[j] and segment_meets(px, py, tx, ty, ei[j, 0], ei[j, 1], ei[j, 2],
+                                        ei[j, 3], ei[j, 4])
+        if c and prm[YIELD] > 0.0 and level(tx, ty, ei[j, 0], ei[j, 1], ei[j, 2], ei[j, 3],
+                                            ei[j, 4]) <= 1.0:
             grow = prm[R_R] + prm[YIELD_CLEAR]
-            c = segment_meets(px, py, ax, ay, o[0], o[1], o[2] + grow, o[3] + grow, o[4])
+            c = segment_meets(px, py, ax, ay, view_e[j, 0], view_e[j, 1], view_e[j, 2] + grow,
+                              view_e[j, 3] + grow, view_e[j, 4])
         constrained[j] = c
         found = found or c
     return found
@@ -219,9 +221,8 @@ def penetrations(view_e: np.ndarray, view_v: np.ndarray, ei: np.ndarray, n: int,
     obstacle of the view; delta is -inf on padding."""
     for j in range(n):
         d_ro[j] = math.hypot(px - view_e[j, 0], py - view_e[j, 1])
-        e = ei[j]
-        delta[j] = (radius_towards(px, py, e[0], e[1], e[2], e[3], e[4]) - d_ro[j]
-                    if view_v[j] else -math.inf)
+        delta[j] = (radius_towards(px, py, ei[j, 0], ei[j, 1], ei[j, 2], ei[j, 3], ei[j, 4])
+                    - d_ro[j] if view_v[j] else -math.inf)
 
 
 @_helper
@@ -565,16 +566,18 @@ def safety_horizon(delta_m: float, prm: np.ndarray) -> float:
 
 
 @_helper
-def deepest_penetration(ellipses: np.ndarray, valid: np.ndarray, px: float, py: float,
+def deepest_penetration(ellipses: np.ndarray, valid: np.ndarray, r: int, px: float, py: float,
                         influence_m: float) -> float:
-    """Step 13, scope "deepest" (choice): the largest delta over the perceived obstacles (the
-    members' own ellipses, not their group's or their swept ones); -inf with none."""
+    """Step 13, scope "deepest" (choice): the largest delta over robot r's perceived
+    obstacles (ellipses (B, M, 5) where valid (B, M); the members' own ellipses, not their
+    group's or their swept ones); -inf with none."""
     deepest = -math.inf
-    for j in range(valid.shape[0]):
-        if valid[j]:
-            e = ellipses[j]
-            d = (radius_towards(px, py, e[0], e[1], e[2] + influence_m, e[3] + influence_m,
-                                e[4]) - math.hypot(px - e[0], py - e[1]))
+    for j in range(valid.shape[1]):
+        if valid[r, j]:
+            h, k = ellipses[r, j, 0], ellipses[r, j, 1]
+            d = (radius_towards(px, py, h, k, ellipses[r, j, 2] + influence_m,
+                                ellipses[r, j, 3] + influence_m, ellipses[r, j, 4])
+                 - math.hypot(px - h, py - k))
             deepest = max(deepest, d)
     return deepest
 
@@ -756,7 +759,7 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
             v_nom, w_nom = car_approach(px, py, theta, ax, ay, target_r, theta_e, d_target,
                                            s_v[r], s_w[r], lim[KAPPA], v_nom, w_nom, prm)
         if prm[SCOPE_DEEPEST] > 0.0:  # 13
-            delta_m = deepest_penetration(ellipses[r], valid[r], px, py, prm[INFLUENCE])
+            delta_m = deepest_penetration(ellipses, valid, r, px, py, prm[INFLUENCE])
         else:
             delta_m = delta[slot] if avoiding else -math.inf
         horizon = safety_horizon(delta_m, prm) if safety[r] else prm[T_MAX]

@@ -170,12 +170,14 @@ def ray_polygon(ox: float, oy: float, dx: float, dy: float, v: Any) -> float:
 def clearance_row(px: float, py: float, ellipses: Any, ellipse_valid: Any, polygons: Any,
                   polygon_valid: Any, exact_below: float, radius: float) -> float:
     """world.signed_clearance of one robot disc (centre (px, py), `radius`) among one row's
-    shapes: ellipses (M, 5), polygons (P, V, 2) and their masks."""
+    shapes: ellipses (M, 5), polygons (P, V, 2) and their masks. (The ellipses are read by
+    row and column, never through a view of a row: a view costs two atomic reference
+    counts, more than this loop's arithmetic on it.)"""
     lowest = math.inf
     for j in range(ellipses.shape[0]):
         if ellipse_valid[j]:
-            e = ellipses[j]
-            lowest = min(lowest, math.hypot(px - e[0], py - e[1]) - e[2])
+            lowest = min(lowest, math.hypot(px - ellipses[j, 0], py - ellipses[j, 1])
+                         - ellipses[j, 2])
     dist = math.inf
     if lowest > exact_below + radius:
         dist = lowest
@@ -185,14 +187,14 @@ def clearance_row(px: float, py: float, ellipses: Any, ellipse_valid: Any, polyg
         bound = math.inf
         for j in range(ellipses.shape[0]):
             if ellipse_valid[j]:
-                e = ellipses[j]
-                r = math.hypot(px - e[0], py - e[1])
+                h, k, a, b = ellipses[j, 0], ellipses[j, 1], ellipses[j, 2], ellipses[j, 3]
+                r = math.hypot(px - h, py - k)
                 # Its upper bound is at least r minus the larger semi-axis (to rounding far
                 # below the 1e-9 margin): one above the smallest so far cannot lower it.
-                longest = max(e[2], e[3])
+                longest = max(a, b)
                 if r - longest > bound + 1e-9 * (1.0 + longest):
                     continue
-                upper = r - radius_towards(px, py, e[0], e[1], e[2], e[3], e[4])
+                upper = r - radius_towards(px, py, h, k, a, b, ellipses[j, 4])
                 if upper >= 0.0:  # inside: no cheap upper bound
                     bound = min(bound, upper)
         # The slack keeps a circle (lower == upper up to rounding) a candidate of itself.
@@ -200,9 +202,10 @@ def clearance_row(px: float, py: float, ellipses: Any, ellipse_valid: Any, polyg
         for j in range(ellipses.shape[0]):
             if not ellipse_valid[j]:
                 continue
-            e = ellipses[j]
-            if math.hypot(px - e[0], py - e[1]) - e[2] <= slack:
-                dist = min(dist, ellipse_distance(px, py, e[0], e[1], e[2], e[3], e[4]))
+            h, k, a = ellipses[j, 0], ellipses[j, 1], ellipses[j, 2]
+            if math.hypot(px - h, py - k) - a <= slack:
+                dist = min(dist, ellipse_distance(px, py, h, k, a, ellipses[j, 3],
+                                                  ellipses[j, 4]))
     for j in range(polygons.shape[0]):
         if polygon_valid[j]:
             dist = min(dist, polygon_distance(px, py, polygons[j]))
@@ -217,20 +220,20 @@ def discover_row(px: float, py: float, truth: Any, truth_valid: Any, discovered:
         if discovered[j] or not truth_valid[j]:
             out[j] = discovered[j]
             continue
-        e = truth[j]
-        r = math.hypot(px - e[0], py - e[1])
+        h, k, a, b, om = truth[j, 0], truth[j, 1], truth[j, 2], truth[j, 3], truth[j, 4]
+        r = math.hypot(px - h, py - k)
         # Far beyond the range whatever the direction (the centre-to-boundary distance is at
         # most the larger semi-axis, to rounding far below the 1e-9 margin): out of range,
         # as the bounds below would find, without their trigonometry.
-        longest = max(e[2], e[3])
+        longest = max(a, b)
         if r - longest > range_max_m + 1e-9 * (1.0 + longest):
             out[j] = False
             continue
-        upper = r - radius_towards(px, py, e[0], e[1], e[2], e[3], e[4])
+        upper = r - radius_towards(px, py, h, k, a, b, om)
         if upper <= range_max_m:
             out[j] = True
-        elif r - e[2] <= range_max_m:
-            out[j] = ellipse_distance(px, py, e[0], e[1], e[2], e[3], e[4]) <= range_max_m
+        elif r - a <= range_max_m:
+            out[j] = ellipse_distance(px, py, h, k, a, b, om) <= range_max_m
         else:
             out[j] = False
 
