@@ -691,16 +691,18 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
         avoided_prev = s_avoided_id[r]
 
         # Steps 1-12 choose from and circle lcnav's view of the obstacles (groups, swept
-        # movers, the held one); step 13 and the safety layer see the perceived ones.
+        # movers, the held one); step 13 and the safety layer see the perceived ones. The
+        # robot's rows are viewed once (each view costs two atomic reference counts).
+        e_r, valid_r, ids_r, velocity_r = ellipses[r], valid[r], ids[r], velocity[r]
+        root_r, members_r, group_r = new_root[r], new_members[r], new_group[r]
         if grouped:
-            update_groups(ellipses[r], valid[r], ids[r], velocity[r], fresh, key[r],
-                          key_valid[r], key_ids[r], root[r], members[r], group[r], close[r],
-                          new_key[r], new_key_valid[r], new_key_ids[r], new_root[r],
-                          new_members[r], new_group[r], new_close[r], static, changed, labels,
-                          prm[GROUP_GAP])
-        choice_view(ellipses[r], valid[r], ids[r], velocity[r], new_root[r], new_members[r],
-                    new_group[r], grouped, px, py, tx, ty, was_avoiding, avoided_prev,
-                    s_held[r], s_avoided_e[r], prm, view_e, view_v, view_i, view_vel, moving)
+            update_groups(e_r, valid_r, ids_r, velocity_r, fresh, key[r], key_valid[r],
+                          key_ids[r], root[r], members[r], group[r], close[r], new_key[r],
+                          new_key_valid[r], new_key_ids[r], root_r, members_r, group_r,
+                          new_close[r], static, changed, labels, prm[GROUP_GAP])
+        choice_view(e_r, valid_r, ids_r, velocity_r, root_r, members_r, group_r, grouped, px,
+                    py, tx, ty, was_avoiding, avoided_prev, s_held[r], s_avoided_e[r], prm,
+                    view_e, view_v, view_i, view_vel, moving)
         influence_ellipses(view_e, n, prm[INFLUENCE], ei)  # step 1
         any_constrained = constrained_obstacles(view_e, view_v, ei, n, px, py, ax, ay,
                                                 target_r, d_aim, prm, constrained)  # 2
@@ -776,8 +778,8 @@ def navigator_kernel(pose: np.ndarray, ellipses: np.ndarray, valid: np.ndarray,
             lock = (math.copysign(1.0, gear) if 0.0 < abs(gear) < prm[GEAR_DWELL]
                     and math.isfinite(lim[KAPPA]) else 0.0)
             v, w, filter_code, h_min = filter_robot(
-                px, py, theta, v_method, w_method, s_v[r], s_w[r], ellipses[r], valid[r],
-                velocity[r], scan[r], scan_valid[r], lim, ell, both, st, mv, thr, near_d,
+                px, py, theta, v_method, w_method, s_v[r], s_w[r], e_r, valid_r,
+                velocity_r, scan[r], scan_valid[r], lim, ell, both, st, mv, thr, near_d,
                 near_x, near_y, lock)
         else:
             v, w, filter_code, h_min = v_method, w_method, 0, math.inf
