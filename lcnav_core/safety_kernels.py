@@ -178,6 +178,8 @@ def add_barrier(bounds: np.ndarray, dist: float, nx: float, ny: float, ex: float
 
 #: A car held below this speed (m/s) while the method asks to drive on is stuck.
 STUCK_V = 0.02
+#: A unicycle escapes a barrier below zero only with no scan hit this near the margin (m).
+ESCAPE_SCAN_CLEAR_M = 0.1
 
 
 @_helper
@@ -393,7 +395,7 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
     ell[0], ell[1], ell[2], ell[3] = -math.inf, math.inf, -math.inf, math.inf
     d_min = math.inf
     n_st = n_mv = 0
-    n_near, any_moving, any_fast = 0, False, False
+    n_near, any_moving, any_fast, scan_min = 0, False, False, math.inf
     for j in range(ellipses.shape[0]):
         if not valid[j]:
             continue
@@ -442,6 +444,7 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
         if dist > k[RANGE] or dist <= 0.0:
             continue
         d_min = min(d_min, dist)
+        scan_min = min(scan_min, dist)
         near_d[n_near], near_x[n_near], near_y[n_near] = dist, dx / dist, dy / dist
         n_near += 1
         add_barrier(both, dist, dx / dist, dy / dist, ex, ey, 0.0, 0.0, b_prev, k)
@@ -492,7 +495,9 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
         code = NONE
     h_r = d_min - k[RADIUS] - k[MARGIN] - braking(v, k[T_CMD], k[DECEL])
     car = math.isfinite(kappa)
-    if (abs(v_nom) > STUCK_V and (abs(v) <= STUCK_V if car else code == BRAKE and not any_fast)
+    if (abs(v_nom) > STUCK_V
+            and (abs(v) <= STUCK_V if car else code == BRAKE and not any_fast
+                 and scan_min > k[RADIUS] + k[MARGIN] + ESCAPE_SCAN_CLEAR_M)
             and n_near > 0 and not any_moving and not evaded):
         # A car held at a standstill cannot turn in place. Unless it could start the way
         # the method asks from rest (the barrier with nothing to brake), it moves off
@@ -504,7 +509,11 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
         # feasible and the robot, seeing the same scans, would stay braked for good): it
         # moves off straight (w = 0) along a stopping path no closer to anything than now,
         # on every tick the barrier stays infeasible (not only from rest: it would inch),
-        # unless something near moves (a crosser in the margin would run into it).
+        # unless something near moves, or the raw scan sees something within
+        # ESCAPE_SCAN_CLEAR_M of the margin: then what holds it is there (a crosser whose
+        # velocity the estimator has not found yet; backing away from one that strikes it
+        # anyway made it the robot's collision in 3 of 1000 estimated `movers` scenes), not
+        # an estimate's overhang into free space.
         go = 1.0 if v_nom > 0 else -1.0
         rest = np.empty(4)
         rest[0], rest[1], rest[2], rest[3] = -math.inf, math.inf, -math.inf, math.inf

@@ -282,6 +282,12 @@ def test_a_unicycle_inside_the_margin_of_what_is_ahead_backs_straight_out() -> N
     assert out.command[0, 0] == pytest.approx(-0.05) and out.command[0, 1] == 0.0
     clear = point_ellipse_distance(stopping_path(pose[0], -0.05, 0.0, lim)[:, :2], e[0])
     assert float(clear.min()) >= 0.25 - 1e-9
+    # The raw scan seeing the circle there (a hit on its surface, 0.25 m off: within 0.1 m
+    # of the margin) says it is real, maybe a crosser the estimator has not found moving
+    # yet: the robot brakes and stays, struck while stopped rather than hit while backing.
+    hit = safety_filter(pose, np.array([[1.0, 0.0]]), np.zeros((1, 2)), e, valid, vel, lim,
+                        np.array([[[0.25, 0.0]]]), np.ones((1, 1), bool))
+    assert hit.code[0] == FILTER_BRAKE and hit.command[0, 0] == 0.0
 
 
 @pytest.mark.parametrize("vehicle", [{}, dict(accel_max_m_s2=1.0, decel_max_m_s2=0.8,
