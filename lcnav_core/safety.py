@@ -55,6 +55,16 @@ of curvature <= kappa, n . D(s) >= a s - kappa s^2 / 2 (a = n . the direction of
 the clearance bound is exact arithmetic, not the barrier's linearisation. Not done near a
 moving obstacle (the barrier's rule applies there).
 
+A unicycle can turn in place, but not out of a barrier already below zero at rest (an
+estimate that jumped into the margin, as one ellipse round a short wall overhangs its end):
+every speed's braking term outweighs what it opens in a tick, no command is feasible, and
+the robot, seeing the same scans, would stay braked for good. On every such tick, while the
+method asks to move, it takes the same escape straight on (w = 0, kappa 0 in the bound),
+unless an obstacle near moves faster than `mover_min_speed_m_s` or the raw scan has a hit
+within ESCAPE_SCAN_CLEAR_M of the margin: then what holds it is really there (a crosser
+still estimated static; backing away from one that strikes it anyway made it the robot's
+collision in 3 of 1000 estimated `movers` scenes), not an overhang into free space.
+
 Guarantee (stated in the README): for static obstacles the filter knows, and a vehicle that
 applies commands within its modelled limits, the robot's disc never comes within `margin`
 of them and can always stop short of them, also when its commands stop for t_cmd. Moving
@@ -84,7 +94,8 @@ FILTER_ELLIPSE = sk.ELLIPSE  # slowed for an obstacle ellipse
 FILTER_SCAN = sk.SCAN  # slowed for a raw scan point the ellipses missed
 FILTER_BRAKE = sk.BRAKE  # no safe speed: braking as hard as the vehicle allows
 FILTER_MOVER = sk.MOVER  # steered or slowed by the movers' look-ahead
-FILTER_ESCAPE = sk.ESCAPE  # a car held at a standstill moves off along a clear stopping path
+FILTER_ESCAPE = sk.ESCAPE  # held for good (a car at a standstill, a unicycle below zero): it
+# moves off along a stopping path that comes no nearer anything
 FILTER_NAMES = ("none", "vehicle", "ellipse", "scan", "brake", "mover", "escape")
 INTERVENTIONS = (FILTER_ELLIPSE, FILTER_SCAN, FILTER_BRAKE, FILTER_MOVER, FILTER_ESCAPE)
 

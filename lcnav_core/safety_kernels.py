@@ -503,17 +503,10 @@ def filter_robot(px: float, py: float, th: float, v_nom: float, w_nom: float, v_
         # the method asks from rest (the barrier with nothing to brake), it moves off
         # along a stopping path that stays clear: that way if it can (away from what is
         # behind), else the other way (backing away from what is ahead), its heading
-        # turning the way the method asks. A unicycle can turn in place, but not out of a
-        # barrier already below zero at rest (an estimate that jumped into the margin: any
-        # speed's braking term outweighs the opening it gains in a tick, so no command is
-        # feasible and the robot, seeing the same scans, would stay braked for good): it
-        # moves off straight (w = 0) along a stopping path no closer to anything than now,
-        # on every tick the barrier stays infeasible (not only from rest: it would inch),
-        # unless something near moves, or the raw scan sees something within
-        # ESCAPE_SCAN_CLEAR_M of the margin: then what holds it is there (a crosser whose
-        # velocity the estimator has not found yet; backing away from one that strikes it
-        # anyway made it the robot's collision in 3 of 1000 estimated `movers` scenes), not
-        # an estimate's overhang into free space.
+        # turning the way the method asks. A unicycle held by a barrier below zero (no
+        # command feasible) moves off straight, on every such tick (from rest only, it would
+        # inch), unless something near moves or the scan sees what holds it
+        # (lcnav_core.safety's docstring says why).
         go = 1.0 if v_nom > 0 else -1.0
         rest = np.empty(4)
         rest[0], rest[1], rest[2], rest[3] = -math.inf, math.inf, -math.inf, math.inf
